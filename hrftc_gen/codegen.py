@@ -1,0 +1,228 @@
+"""Emit the C of every registered Function: CasADi writes the maths, jinja2 the glue.
+
+The output folder (``generated/`` by default) holds, for each registry group ``G``:
+
+- ``hrftc_G_casadi.inc``: CasADi's CodeGenerator output for the group's Functions, named
+  ``hrftc_casadi_<name>`` (CasADi's calling convention);
+- ``hrftc_G.c``: the public entry points ``hrftc_<name>`` that check their arguments and
+  call the maths (rendered from ``templates/hrftc_group.c.j2``);
+
+and once: ``hrftc.h`` (the public API), ``hrftc_internal.h``, ``hrftc_common.c``,
+``example_main.c``, ``Makefile``, ``CMakeLists.txt`` and ``manifest.json`` (generator and
+CasADi versions, the resolved configuration and its hash, the templates' hash, every file's
+hash). Nothing depends on the time or the machine, so generating twice gives the same bytes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.resources
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from importlib.resources.abc import Traversable
+from pathlib import Path
+
+import casadi as ca
+import jinja2
+
+from . import __version__
+from .config import GeneratorConfig
+from .errors import InputError
+from .model import N_JOINTS, N_STATES
+from .registry import Emitted, registry
+
+MANIFEST = "manifest.json"
+MATHS_PREFIX = "hrftc_casadi_"
+
+
+@dataclass(frozen=True)
+class Status:
+    macro: str
+    code: int
+    doc: str
+
+
+#: The status codes every entry point may return besides HRFTC_OK (0).
+STATUSES = (
+    Status("HRFTC_ERR_NULL_POINTER", -1, "a pointer argument is NULL"),
+    Status("HRFTC_ERR_NONFINITE_INPUT", -2, "an input holds NaN or Inf"),
+    Status("HRFTC_ERR_NONFINITE_OUTPUT", -3, "the result would hold NaN or Inf"),
+    Status("HRFTC_ERR_EVALUATION", -4, "the generated maths reported a failure"),
+)
+
+
+def template_root() -> Traversable:
+    """The templates: shipped in the package when installed, ``templates/`` in a checkout."""
+    try:
+        return importlib.resources.files("hrftc_gen.templates")
+    except ModuleNotFoundError:  # running from a source folder that was not installed
+        return Path(__file__).resolve().parent.parent / "templates"
+
+
+def _template_files() -> dict[str, str]:
+    return {entry.name: entry.read_text(encoding="utf-8")
+            for entry in sorted(template_root().iterdir(), key=lambda e: e.name)
+            if entry.name.endswith(".j2")}
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def templates_sha256(templates: dict[str, str]) -> str:
+    digest = hashlib.sha256()
+    for name, text in sorted(templates.items()):
+        digest.update(name.encode() + b"\0" + text.encode() + b"\0")
+    return digest.hexdigest()
+
+
+def maths_function(entry: Emitted) -> ca.Function:
+    """The registered Function under its C name in CasADi's calling convention."""
+    f = entry.function
+    inputs = f.sx_in()
+    return ca.Function(MATHS_PREFIX + f.name(), inputs, f.call(inputs), f.name_in(), f.name_out())
+
+
+def _shape(rows: int, cols: int) -> str:
+    return f"[{rows}]" if cols == 1 else f"[{rows}x{cols}] column-major"
+
+
+def function_spec(entry: Emitted) -> dict:
+    """What the templates need of one Function, as plain values."""
+    f = entry.function
+    def io(names, sizes):
+        return [{"name": name, "size": rows * cols, "shape": _shape(rows, cols)}
+                for name, (rows, cols) in zip(names, sizes)]
+    return {
+        "name": f.name(),
+        "summary": entry.summary,
+        "maths_symbol": MATHS_PREFIX + f.name(),
+        "inputs": io(f.name_in(), [f.size_in(i) for i in range(f.n_in())]),
+        "outputs": io(f.name_out(), [f.size_out(i) for i in range(f.n_out())]),
+        # C99 has no zero-length arrays.
+        "sz_arg": max(1, f.sz_arg()), "sz_res": max(1, f.sz_res()),
+        "sz_iw": max(1, f.sz_iw()), "sz_w": max(1, f.sz_w()),
+    }
+
+
+def _casadi_source(group: str, entries: list[Emitted]) -> str:
+    """CasADi's C for the group's Functions (written to a scratch folder, read back)."""
+    name = f"hrftc_{group}_casadi"
+    generator = ca.CodeGenerator(f"{name}.inc", {"with_header": False, "casadi_real": "hrftc_real",
+                                                  "with_export": False})
+    for entry in entries:
+        generator.add(maths_function(entry))
+    with tempfile.TemporaryDirectory(prefix="hrftc-casadi-") as scratch:
+        path = generator.generate(scratch + os.sep)
+        return Path(path).read_text(encoding="utf-8")
+
+
+def render(config: GeneratorConfig) -> dict[str, bytes]:
+    """Every file of the output folder, by name, in memory."""
+    entries = registry(config)
+    groups: dict[str, list[Emitted]] = {}
+    for entry in entries:
+        groups.setdefault(entry.group, []).append(entry)
+
+    templates = _template_files()
+    env = jinja2.Environment(loader=jinja2.DictLoader(templates), undefined=jinja2.StrictUndefined,
+                             trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True,
+                             autoescape=False)
+    sources = [{"source": "hrftc_common.c", "object": "hrftc_common.o",
+                "depends": ["hrftc.h", "hrftc_internal.h"]}]
+    sources += [{"source": f"hrftc_{g}.c", "object": f"hrftc_{g}.o",
+                 "depends": ["hrftc.h", "hrftc_internal.h", f"hrftc_{g}_casadi.inc"]}
+                for g in groups]
+    context = {
+        "generator_version": __version__, "casadi_version": ca.__version__,
+        "real_type": "double", "statuses": STATUSES, "n_joints": N_JOINTS, "n_states": N_STATES,
+        "Te": repr(config.discretisation.Te), "functions": [function_spec(e) for e in entries],
+        "sources": sources,
+    }
+
+    files: dict[str, str] = {}
+    for target in ("hrftc.h", "hrftc_internal.h", "hrftc_common.c", "example_main.c",
+                   "Makefile", "CMakeLists.txt"):
+        files[target] = env.get_template(f"{target}.j2").render(context)
+    for group, members in groups.items():
+        maths_file = f"hrftc_{group}_casadi.inc"
+        files[maths_file] = _casadi_source(group, members)
+        files[f"hrftc_{group}.c"] = env.get_template("hrftc_group.c.j2").render(
+            context, group=group, maths_file=maths_file,
+            functions=[function_spec(e) for e in members])
+
+    encoded = {name: text.encode("utf-8") for name, text in sorted(files.items())}
+    manifest = {
+        "generator": "hrftc-gen",
+        "generator_version": __version__,
+        "casadi_version": ca.__version__,
+        "config": config.as_dict(),
+        "config_sha256": config.sha256(),
+        "templates_sha256": templates_sha256(templates),
+        "functions": [{"name": e.name, "group": e.group,
+                       "inputs": [a["name"] for a in function_spec(e)["inputs"]],
+                       "outputs": [a["name"] for a in function_spec(e)["outputs"]]}
+                      for e in entries],
+        "files": {name: _sha256(data) for name, data in encoded.items()},
+    }
+    encoded[MANIFEST] = (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode("utf-8")
+    return encoded
+
+
+def _is_generated_folder(path: Path) -> bool:
+    if not path.is_dir():
+        return False
+    if not any(path.iterdir()):
+        return True
+    try:
+        manifest = json.loads((path / MANIFEST).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(manifest, dict) and manifest.get("generator") == "hrftc-gen"
+
+
+def write_folder(files: dict[str, bytes], out_dir: str | Path) -> Path:
+    """Replace ``out_dir`` by exactly ``files``, all or nothing.
+
+    The files are written to a sibling scratch folder first and swapped in by rename, so an
+    error leaves the previous folder as it was. A folder that is neither empty nor an earlier
+    output of this tool (no hrftc-gen manifest) is never replaced.
+    """
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not _is_generated_folder(out_dir):
+        raise InputError(f"{out_dir}: refusing to replace a folder that is not hrftc-gen output"
+                         f" (expected an empty folder or one with a hrftc-gen {MANIFEST})")
+    parent = out_dir.resolve().parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        stage = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=parent))
+    except OSError as exc:
+        raise InputError(f"{out_dir}: cannot write there ({exc.strerror})") from None
+    try:
+        for name, data in files.items():
+            (stage / name).write_bytes(data)
+        os.chmod(stage, 0o755)
+        if out_dir.exists():
+            backup = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old.", dir=parent))
+            backup.rmdir()
+            os.rename(out_dir, backup)
+            try:
+                os.rename(stage, out_dir)
+            except OSError:
+                os.rename(backup, out_dir)
+                raise
+            shutil.rmtree(backup)
+        else:
+            os.rename(stage, out_dir)
+    except OSError as exc:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise InputError(f"{out_dir}: cannot write there ({exc.strerror})") from None
+    return out_dir
+
+
+def generate(config: GeneratorConfig, out_dir: str | Path) -> Path:
+    """Render everything for ``config`` and write it to ``out_dir``."""
+    return write_folder(render(config), out_dir)

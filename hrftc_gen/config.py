@@ -1,0 +1,88 @@
+"""The generator's configuration: what `hrftc-gen generate --config FILE` reads.
+
+    [parameters]          # overrides of Table 1, any of b1..b17
+    b10 = 0.78
+    [discretisation]
+    Te = 0.001            # sample period, s
+    substeps = 1          # RK4 steps per sample
+
+Every key has a default (Table 1, Te = 1 ms, one RK4 step per sample), so no file at all
+is the paper's arm. Unknown keys, wrong types and values out of range are errors.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .model import A465, A465Parameters, Discretisation
+from .tomlfile import TableReader, load_toml
+
+SECTIONS = ("parameters", "discretisation")
+
+
+@dataclass(frozen=True)
+class GeneratorConfig:
+    parameters: A465Parameters = field(default_factory=A465Parameters)
+    discretisation: Discretisation = field(default_factory=Discretisation)
+
+    def plant(self) -> A465:
+        return A465(self.parameters, self.discretisation)
+
+    def as_dict(self) -> dict:
+        return {"parameters": self.parameters.as_dict(),
+                "discretisation": dataclasses.asdict(self.discretisation)}
+
+    def sha256(self) -> str:
+        """Hash of the resolved configuration (defaults filled in), for the manifest."""
+        canonical = json.dumps(self.as_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(canonical.encode()).hexdigest()
+
+
+def config_from_dict(data: dict, where: str) -> GeneratorConfig:
+    """Check ``data`` (a parsed TOML document or a manifest's copy) and build the config."""
+    root = TableReader(data, where)
+    root.reject_unknown(SECTIONS)
+
+    section = root.sub("parameters")
+    section.reject_unknown(A465Parameters.names())
+    defaults = A465Parameters()
+    parameters = A465Parameters(**{name: section.number(name, getattr(defaults, name))
+                                   for name in A465Parameters.names()})
+
+    section = root.sub("discretisation")
+    section.reject_unknown(("Te", "substeps"))
+    discretisation = Discretisation(
+        Te=section.number("Te", Discretisation.Te, low=0.0, low_open=True, high=0.1),
+        substeps=section.integer("substeps", Discretisation.substeps, low=1, high=100))
+
+    config = GeneratorConfig(parameters, discretisation)
+    _check_mass_matrix_invertible(config, where)
+    return config
+
+
+def load_config(path: str | Path | None) -> GeneratorConfig:
+    """The configuration in ``path``, or the defaults when ``path`` is None."""
+    if path is None:
+        return GeneratorConfig()
+    return config_from_dict(load_toml(path), str(path))
+
+
+def _check_mass_matrix_invertible(config: GeneratorConfig, where: str) -> None:
+    # D depends on θ2, θ3 only. A parameter set whose det D reaches zero on a fine grid gives a
+    # plant that neither the filter's model nor the linearising controller can invert.
+    grid = np.linspace(-np.pi, np.pi, 73)
+    t2, t3 = np.meshgrid(grid, grid)
+    theta = np.vstack([np.zeros(t2.size), t2.ravel(), t3.ravel()])
+    D = np.asarray(config.plant().mass_matrix.map(theta.shape[1])(theta))
+    D = D.reshape(3, theta.shape[1], 3).transpose(1, 0, 2)  # (N, 3, 3)
+    det = np.linalg.det(D)
+    if not (np.all(det > 0) and np.all(D[:, 0, 0] > 0)):
+        raise InputError(f"{where}: parameters: expected values for which the mass matrix D(θ)"
+                         f" is invertible for every θ, got min det D = {det.min():.3g}")

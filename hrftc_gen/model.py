@@ -1,0 +1,209 @@
+"""The Thermo CRS A465 arm, first three joints, as CasADi expressions and Functions.
+
+This is the one place where the plant lives (MODEL.md §1): the identified parameters of
+Table 1 and the expressions of D(θ), C(θ, ω) and g(θ) of eq. (43), with the actuator fault
+of eq. (21) entering as (I − ρ)τ. Everything downstream (estimators, controllers, the
+generated C) is derived from the Functions built here, so a user with another reading of
+eq. (43), or another arm, changes this module only.
+
+State ``x = [θ1, θ2, θ3, ω1, ω2, ω3]`` (rad, rad/s), input ``τ`` (the identified model's
+torque units), loss ``ρ = [ρ1, ρ2, ρ3]`` with ρj ∈ [0, 1] (0 healthy, 1 dead).
+
+    >>> from hrftc_gen.model import A465
+    >>> arm = A465()
+    >>> x_next = arm.plant_step(x, tau, rho)     # one RK4 step of Te seconds
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from functools import cached_property
+
+import casadi as ca
+
+N_JOINTS = 3
+N_STATES = 2 * N_JOINTS
+
+
+@dataclass(frozen=True)
+class A465Parameters:
+    """Identified parameters b1..b17 of eq. (43), Table 1 of the paper (non-SI, as identified)."""
+
+    b1: float = 0.4701
+    b2: float = 0.1094
+    b3: float = 0.0151
+    b4: float = 0.0591
+    b5: float = 0.0626
+    b6: float = 0.0229
+    b7: float = -0.0054
+    b8: float = -0.0051
+    b9: float = 0.0097
+    b10: float = 0.7741
+    b11: float = 0.2345
+    b12: float = 0.0731
+    b13: float = 0.1991
+    b14: float = 0.0603
+    b15: float = 0.7218
+    b16: float = 0.1033
+    b17: float = 0.0906
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        return tuple(field.name for field in dataclasses.fields(cls))
+
+    def as_dict(self) -> dict[str, float]:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class Discretisation:
+    """Fixed-step RK4 at the sample period ``Te`` (s), split into ``substeps`` RK4 steps."""
+
+    Te: float = 1e-3
+    substeps: int = 1
+
+
+def mass_matrix_expr(p: A465Parameters, theta: ca.SX) -> ca.SX:
+    """D(θ) of eq. (43) in the reading of MODEL.md §1 (identified row by row, not symmetric)."""
+    s2, s3 = ca.sin(theta[1]), ca.sin(theta[2])
+    c2, c3 = ca.cos(theta[1]), ca.cos(theta[2])
+    c23 = c2 * c3 + s2 * s3  # cos(θ2 − θ3)
+    d11 = (p.b1 + p.b5 + p.b2 * s2**2 + p.b6 * c2**2 + p.b4 * s3**2 + p.b7 * c3**2
+           + 2 * p.b3 * s2 * s3)
+    zero = ca.SX(0)
+    return ca.blockcat([
+        [d11, zero, zero],
+        [zero, p.b13 + 0.5 * p.b3 * c23, p.b14 + 0.5 * p.b3 * c23],
+        [zero, p.b17 + 0.5 * p.b3 * c23, ca.SX(p.b16)],
+    ])
+
+
+def coriolis_matrix_expr(p: A465Parameters, theta: ca.SX, omega: ca.SX) -> ca.SX:
+    """C(θ, ω) of eq. (43), viscous terms b10, b15 included (MODEL.md §1)."""
+    s2, s3 = ca.sin(theta[1]), ca.sin(theta[2])
+    c2, c3 = ca.cos(theta[1]), ca.cos(theta[2])
+    s23 = s2 * c3 - c2 * s3  # sin(θ2 − θ3)
+    S23 = s2 * c3 + c2 * s3  # sin(θ2 + θ3)
+    w1, w2, w3 = omega[0], omega[1], omega[2]
+    return ca.blockcat([
+        [ca.SX(0), (p.b2 * s2 * c2 + p.b3 * c2 * s3) * w1, (p.b3 * s2 * c3 + p.b4 * s3 * c3) * w1],
+        [-(2 * p.b11 * s2 * c2 + 2 * p.b12 * s3 * c3 + 0.5 * p.b3 * S23) * w1,
+         -0.5 * p.b3 * s23 * w2 + p.b10, 0.5 * p.b3 * s23 * w3],
+        [-(2 * p.b12 * s3 * c3 + 0.5 * p.b3 * s2 * c3) * w1, -0.5 * p.b3 * s23 * w2, ca.SX(p.b15)],
+    ])
+
+
+def gravity_expr(p: A465Parameters, theta: ca.SX) -> ca.SX:
+    """g(θ) of eq. (43); joint 1 turns about the vertical and feels no gravity."""
+    s2, s3 = ca.sin(theta[1]), ca.sin(theta[2])
+    return ca.vertcat(0, p.b8 * s2 + p.b9 * s3, p.b9 * s3)
+
+
+def _function(name: str, inputs: dict[str, ca.SX], outputs: dict[str, ca.SX]) -> ca.Function:
+    # Dense outputs: the C API then hands out plain column-major arrays of fixed size.
+    return ca.Function(name, list(inputs.values()), [ca.densify(v) for v in outputs.values()],
+                       list(inputs), list(outputs))
+
+
+class A465:
+    """The A465 plant (first three joints) with actuator loss, as CasADi Functions.
+
+    Every Function takes and returns dense column vectors/matrices (column-major in C).
+    Functions are built on first use and cached; nothing is computed at construction.
+    """
+
+    def __init__(self, parameters: A465Parameters | None = None,
+                 discretisation: Discretisation | None = None):
+        self.parameters = parameters if parameters is not None else A465Parameters()
+        self.discretisation = discretisation if discretisation is not None else Discretisation()
+        self._x = ca.SX.sym("x", N_STATES)
+        self._tau = ca.SX.sym("tau", N_JOINTS)
+        self._rho = ca.SX.sym("rho", N_JOINTS)
+
+    @property
+    def Te(self) -> float:
+        return self.discretisation.Te
+
+    # -- the three matrices of eq. (43) -------------------------------------------------------
+    @cached_property
+    def mass_matrix(self) -> ca.Function:
+        """theta[3] -> D[3x3], eq. (43)."""
+        theta = ca.SX.sym("theta", N_JOINTS)
+        return _function("mass_matrix", {"theta": theta},
+                         {"D": mass_matrix_expr(self.parameters, theta)})
+
+    @cached_property
+    def coriolis_matrix(self) -> ca.Function:
+        """(theta[3], omega[3]) -> C[3x3], eq. (43)."""
+        theta, omega = ca.SX.sym("theta", N_JOINTS), ca.SX.sym("omega", N_JOINTS)
+        return _function("coriolis_matrix", {"theta": theta, "omega": omega},
+                         {"C": coriolis_matrix_expr(self.parameters, theta, omega)})
+
+    @cached_property
+    def bias(self) -> ca.Function:
+        """(theta[3], omega[3]) -> h[3] = C(θ, ω) ω + g(θ), the torque the arm needs at rest acceleration."""
+        theta, omega = ca.SX.sym("theta", N_JOINTS), ca.SX.sym("omega", N_JOINTS)
+        h = (coriolis_matrix_expr(self.parameters, theta, omega) @ omega
+             + gravity_expr(self.parameters, theta))
+        return _function("bias", {"theta": theta, "omega": omega}, {"h": h})
+
+    # -- continuous and discrete dynamics -----------------------------------------------------
+    def dynamics_expr(self, x: ca.SX, tau: ca.SX, rho: ca.SX) -> ca.SX:
+        """ẋ = f(x, τ, ρ): D(θ) ω̇ + C(θ, ω) ω + g(θ) = (I − ρ) τ, eqs. (42), (21)."""
+        p = self.parameters
+        theta, omega = x[:N_JOINTS], x[N_JOINTS:]
+        rhs = (1 - rho) * tau - coriolis_matrix_expr(p, theta, omega) @ omega - gravity_expr(p, theta)
+        # A sparse symbolic solve: CasADi sees D's block structure (1 + 2x2) and exploits it.
+        omega_dot = ca.solve(mass_matrix_expr(p, theta), rhs)
+        return ca.vertcat(omega, omega_dot)
+
+    @cached_property
+    def dynamics(self) -> ca.Function:
+        """(x[6], tau[3], rho[3]) -> xdot[6]."""
+        return _function("dynamics", {"x": self._x, "tau": self._tau, "rho": self._rho},
+                         {"xdot": self.dynamics_expr(self._x, self._tau, self._rho)})
+
+    def plant_step_expr(self, x: ca.SX, tau: ca.SX, rho: ca.SX) -> ca.SX:
+        """x(k+1) from x(k) by classical RK4 over Te with τ, ρ held (zero-order hold)."""
+        n, Te = self.discretisation.substeps, self.discretisation.Te
+        h = Te / n
+        for _ in range(n):
+            k1 = self.dynamics_expr(x, tau, rho)
+            k2 = self.dynamics_expr(x + (h / 2) * k1, tau, rho)
+            k3 = self.dynamics_expr(x + (h / 2) * k2, tau, rho)
+            k4 = self.dynamics_expr(x + h * k3, tau, rho)
+            x = x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+        return x
+
+    @cached_property
+    def plant_step(self) -> ca.Function:
+        """(x[6], tau[3], rho[3]) -> x_next[6], one RK4 sample of Te seconds."""
+        return _function("plant_step", {"x": self._x, "tau": self._tau, "rho": self._rho},
+                         {"x_next": self.plant_step_expr(self._x, self._tau, self._rho)})
+
+    # -- Jacobians of f, derived by CasADi ----------------------------------------------------
+    def _dynamics_jacobian(self, name: str, wrt: ca.SX, out: str) -> ca.Function:
+        f = self.dynamics_expr(self._x, self._tau, self._rho)
+        return _function(name, {"x": self._x, "tau": self._tau, "rho": self._rho},
+                         {out: ca.jacobian(f, wrt)})
+
+    @cached_property
+    def dynamics_jac_x(self) -> ca.Function:
+        """(x, tau, rho) -> A[6x6] = ∂f/∂x."""
+        return self._dynamics_jacobian("dynamics_jac_x", self._x, "A")
+
+    @cached_property
+    def dynamics_jac_tau(self) -> ca.Function:
+        """(x, tau, rho) -> B[6x3] = ∂f/∂τ."""
+        return self._dynamics_jacobian("dynamics_jac_tau", self._tau, "B")
+
+    @cached_property
+    def dynamics_jac_rho(self) -> ca.Function:
+        """(x, tau, rho) -> F[6x3] = ∂f/∂ρ."""
+        return self._dynamics_jacobian("dynamics_jac_rho", self._rho, "F")
+
+    def functions(self) -> tuple[ca.Function, ...]:
+        """Every Function of the plant, in the order they are emitted."""
+        return (self.mass_matrix, self.coriolis_matrix, self.bias, self.dynamics, self.plant_step,
+                self.dynamics_jac_x, self.dynamics_jac_tau, self.dynamics_jac_rho)

@@ -1,0 +1,75 @@
+"""The one list of everything that is emitted as C.
+
+`generate`, `verify` and the tests all loop over :func:`registry`; adding a Function to the
+generated code is one :class:`Emitted` entry here, nothing else. Each entry says which C
+source it goes to, what it is (for the header's comments) and from what range `verify`
+draws each of its inputs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from .config import GeneratorConfig
+from .model import N_JOINTS
+
+
+@dataclass(frozen=True)
+class Box:
+    """Inputs drawn uniformly, element by element, from [low, high]."""
+
+    low: tuple[float, ...]
+    high: tuple[float, ...]
+
+    def sample(self, rng: np.random.Generator, count: int) -> np.ndarray:
+        return rng.uniform(self.low, self.high, size=(count, len(self.low)))
+
+
+ANGLES = Box((-np.pi,) * N_JOINTS, (np.pi,) * N_JOINTS)  # rad
+VELOCITIES = Box((-5.0,) * N_JOINTS, (5.0,) * N_JOINTS)  # rad/s
+#: Realistic ranges of the named signals (issue 2): every input called so is drawn from these.
+SIGNAL_DOMAINS: dict[str, Box] = {
+    "theta": ANGLES,
+    "omega": VELOCITIES,
+    "x": Box(ANGLES.low + VELOCITIES.low, ANGLES.high + VELOCITIES.high),
+    "tau": Box((-20.0,) * N_JOINTS, (20.0,) * N_JOINTS),
+    "rho": Box((0.0,) * N_JOINTS, (0.95,) * N_JOINTS),
+}
+
+
+@dataclass(frozen=True)
+class Emitted:
+    """One Function emitted as C: ``hrftc_<name>`` in ``hrftc_<group>`` sources."""
+
+    function: ca.Function
+    group: str
+    summary: str  # one line of ASCII for the C header
+    domains: dict[str, Box] = field(default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        return self.function.name()
+
+    def domain(self, input_name: str) -> Box:
+        try:
+            return self.domains.get(input_name) or SIGNAL_DOMAINS[input_name]
+        except KeyError:
+            raise KeyError(f"{self.name}: no sampling range for input '{input_name}'") from None
+
+
+def registry(config: GeneratorConfig) -> tuple[Emitted, ...]:
+    """Every emitted Function for ``config``, in emission order."""
+    arm = config.plant()
+    return (
+        Emitted(arm.mass_matrix, "model", "mass matrix D(theta), eq. (43)"),
+        Emitted(arm.coriolis_matrix, "model", "Coriolis and viscous matrix C(theta, omega), eq. (43)"),
+        Emitted(arm.bias, "model", "bias torque C(theta, omega) omega + g(theta), eq. (43)"),
+        Emitted(arm.dynamics, "model", "continuous dynamics xdot = f(x, tau, rho), eqs. (42), (21)"),
+        Emitted(arm.plant_step, "model", "one RK4 sample of Te: x(k+1) from x(k), tau and rho held"),
+        Emitted(arm.dynamics_jac_x, "model", "Jacobian df/dx of the continuous dynamics"),
+        Emitted(arm.dynamics_jac_tau, "model", "Jacobian df/dtau of the continuous dynamics"),
+        Emitted(arm.dynamics_jac_rho, "model", "Jacobian df/drho of the continuous dynamics"),
+    )

@@ -1,0 +1,84 @@
+"""Reading and checking the TOML files a user writes (generator config, later scenarios).
+
+Every check raises :class:`InputError` with one line that names the file, the dotted key and
+the expected form, so a typo never turns into a silent default.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from .errors import InputError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on Python 3.10 only
+    import tomli as tomllib
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    """Parse ``path``; a missing or malformed file is an :class:`InputError`."""
+    path = Path(path)
+    try:
+        with path.open("rb") as handle:
+            return tomllib.load(handle)
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a folder, expected a TOML file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: not valid TOML ({exc})") from None
+
+
+class TableReader:
+    """Checked access to one TOML table; ``where`` is the file name used in messages."""
+
+    def __init__(self, table: Any, where: str, prefix: str = ""):
+        if not isinstance(table, dict):
+            raise InputError(f"{where}: {prefix.rstrip('.') or 'file'} must be a table")
+        self.table, self.where, self.prefix = table, where, prefix
+
+    def key(self, name: str) -> str:
+        return f"{self.prefix}{name}"
+
+    def fail(self, name: str, expected: str) -> InputError:
+        got = self.table.get(name, None)
+        return InputError(f"{self.where}: {self.key(name)}: expected {expected}, got {got!r}")
+
+    def reject_unknown(self, allowed: tuple[str, ...] | list[str]) -> None:
+        for name in self.table:
+            if name not in allowed:
+                shown = ", ".join(allowed)
+                raise InputError(f"{self.where}: unknown key '{self.key(name)}'"
+                                 f" (expected one of: {shown})")
+
+    def sub(self, name: str) -> TableReader:
+        return TableReader(self.table.get(name, {}), self.where, self.key(name) + ".")
+
+    def number(self, name: str, default: float, *, low: float | None = None,
+               high: float | None = None, low_open: bool = False) -> float:
+        """A finite real number in [low, high] (or (low, high] with ``low_open``)."""
+        if name not in self.table:
+            return default
+        value = self.table[name]
+        lo = "" if low is None else (f" > {low:g}" if low_open else f" >= {low:g}")
+        hi = "" if high is None else f" <= {high:g}"
+        expected = "a finite number" + (lo + ("," if lo and hi else "") + hi if lo or hi else "")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise self.fail(name, expected)
+        if low is not None and (value <= low if low_open else value < low):
+            raise self.fail(name, expected)
+        if high is not None and value > high:
+            raise self.fail(name, expected)
+        return float(value)
+
+    def integer(self, name: str, default: int, *, low: int, high: int) -> int:
+        if name not in self.table:
+            return default
+        value = self.table[name]
+        if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+            raise self.fail(name, f"an integer in {low}..{high}")
+        return value

@@ -1,0 +1,214 @@
+"""Run every generated C function beside its CasADi twin on the same inputs.
+
+Inputs are seeded: ``samples`` random points drawn from each input's realistic range (see
+:mod:`hrftc_gen.registry`) and every sample of a 10 s closed-loop RK4 trajectory of the arm
+(:func:`reference_trajectory`). An output element agrees when
+
+    |C − symbolic| ≤ tolerance · max(1, |symbolic|)
+
+and a report row gives, per function, the largest absolute difference, the largest of the
+scaled differences |C − symbolic| / max(1, |symbolic|) (the "rel" column), and where the
+worst one was.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from .build import compile_shared_library, load_library
+from .codegen import MANIFEST
+from .config import config_from_dict
+from .errors import InputError
+from .model import A465, N_JOINTS
+from .registry import Emitted, registry
+
+TOLERANCE = 1e-12
+
+
+@dataclass(frozen=True)
+class FunctionReport:
+    name: str
+    samples: int
+    max_abs_diff: float
+    max_rel_diff: float
+    passed: bool
+    worst: str  # where the largest scaled difference was, with both values
+
+
+@dataclass(frozen=True)
+class VerifyReport:
+    folder: str
+    library: str
+    tolerance: float
+    random_samples: int
+    trajectory_samples: int
+    functions: tuple[FunctionReport, ...]
+
+    @property
+    def passed(self) -> bool:
+        return all(f.passed for f in self.functions)
+
+    def as_dict(self) -> dict:
+        data = asdict(self)
+        data["passed"] = self.passed
+        return data
+
+
+def reference_trajectory(arm: A465, duration: float = 10.0) -> dict[str, np.ndarray]:
+    """Samples of a 10 s RK4 run: the arm tracks sinusoids under PD + bias compensation.
+
+    Losses of 0.3, 0.7 and 0.9 hit actuators 1, 2, 3 at 3, 4 and 6 s (the paper's scenario 1),
+    so the trajectory covers healthy and faulty dynamics. Returns each named signal as an
+    array of shape (samples, size).
+    """
+    Te = arm.Te
+    steps = int(round(duration / Te))
+    t = np.arange(steps + 1) * Te
+    amplitude, frequency = np.array([1.0, 0.6, 0.8]), np.array([0.31, 0.47, 0.23])
+    theta_ref = amplitude * np.sin(2 * np.pi * np.outer(t, frequency))
+    kp, kd = 40.0, 8.0
+    x = np.full(2 * N_JOINTS, -0.5)
+    xs, taus, rhos = [], [], []
+    for k in range(steps + 1):
+        rho = np.array([0.3 * (t[k] >= 3.0), 0.7 * (t[k] >= 4.0), 0.9 * (t[k] >= 6.0)])
+        bias = np.asarray(arm.bias(x[:N_JOINTS], x[N_JOINTS:])).ravel()
+        tau = np.clip(bias + kp * (theta_ref[k] - x[:N_JOINTS]) - kd * x[N_JOINTS:], -20, 20)
+        xs.append(x), taus.append(tau), rhos.append(rho)
+        x = np.asarray(arm.plant_step(x, tau, rho)).ravel()
+    xs = np.array(xs)
+    return {"x": xs, "theta": xs[:, :N_JOINTS].copy(), "omega": xs[:, N_JOINTS:].copy(),
+            "tau": np.array(taus), "rho": np.array(rhos)}
+
+
+def sample_inputs(entry: Emitted, rng: np.random.Generator, samples: int,
+                  trajectory: dict[str, np.ndarray]) -> list[np.ndarray]:
+    """Each input as (N, size): random points, then the trajectory's (random where it has none)."""
+    f = entry.function
+    count = len(next(iter(trajectory.values())))
+    inputs = []
+    for i, name in enumerate(f.name_in()):
+        random = entry.domain(name).sample(rng, samples)
+        along = trajectory[name] if name in trajectory else entry.domain(name).sample(rng, count)
+        block = np.vstack([random, along])
+        assert block.shape[1] == f.numel_in(i), (entry.name, name)
+        inputs.append(np.ascontiguousarray(block))
+    return inputs
+
+
+def evaluate_symbolic(f: ca.Function, inputs: list[np.ndarray]) -> list[np.ndarray]:
+    """Evaluate ``f`` on N column-major samples at once (CasADi's map, no Python loop)."""
+    n = inputs[0].shape[0]
+    args = []
+    for i, block in enumerate(inputs):
+        rows, cols = f.size_in(i)
+        args.append(block.reshape(n, cols, rows).transpose(2, 0, 1).reshape(rows, n * cols))
+    outs = f.map(n)(*args)
+    outs = outs if isinstance(outs, (list, tuple)) else [outs]
+    results = []
+    for i, out in enumerate(outs):
+        rows, cols = f.size_out(i)
+        results.append(np.asarray(out).reshape(rows, n, cols).transpose(1, 2, 0).reshape(n, -1))
+    return results
+
+
+def evaluate_c(library: ctypes.CDLL, f: ca.Function,
+               inputs: list[np.ndarray]) -> tuple[list[np.ndarray], np.ndarray]:
+    """Call ``hrftc_<name>`` once per sample; returns the outputs and each call's status."""
+    entry = getattr(library, "hrftc_" + f.name())
+    entry.restype = ctypes.c_int
+    entry.argtypes = [ctypes.c_void_p] * (f.n_in() + f.n_out())
+    n = inputs[0].shape[0]
+    outputs = [np.zeros((n, f.numel_out(i))) for i in range(f.n_out())]
+    blocks = inputs + outputs
+    bases = [b.ctypes.data for b in blocks]
+    strides = [b.strides[0] for b in blocks]
+    status = np.empty(n, dtype=int)
+    for k in range(n):
+        status[k] = entry(*[base + k * stride for base, stride in zip(bases, strides)])
+    return outputs, status
+
+
+def compare(entry: Emitted, inputs: list[np.ndarray], c_out: list[np.ndarray],
+            status: np.ndarray, symbolic: list[np.ndarray], tolerance: float) -> FunctionReport:
+    f = entry.function
+    n = len(status)
+    if np.any(status != 0):
+        k = int(np.flatnonzero(status != 0)[0])
+        point = ", ".join(f"{name}={np.array2string(block[k], precision=4)}"
+                          for name, block in zip(f.name_in(), inputs))
+        return FunctionReport(entry.name, n, float("inf"), float("inf"), False,
+                              f"sample {k}: status {status[k]} at {point}")
+    max_abs, max_rel, worst = 0.0, 0.0, "exact"
+    for i, (c, s) in enumerate(zip(c_out, symbolic)):
+        diff = np.abs(c - s)
+        rel = diff / np.maximum(1.0, np.abs(s))
+        max_abs = max(max_abs, float(diff.max()))
+        k, j = np.unravel_index(int(np.argmax(rel)), rel.shape)
+        if rel[k, j] > max_rel:
+            max_rel = float(rel[k, j])
+            worst = f"{f.name_out(i)}[{j}] at sample {k}: C {c[k, j]!r}, symbolic {s[k, j]!r}"
+    return FunctionReport(entry.name, n, max_abs, max_rel, max_rel <= tolerance, worst)
+
+
+def read_manifest(folder: Path) -> dict:
+    path = folder / MANIFEST
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(f"{folder}: no {MANIFEST}; expected a folder written by"
+                         " `hrftc-gen generate`") from None
+    except ValueError as exc:
+        raise InputError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(manifest, dict) or manifest.get("generator") != "hrftc-gen":
+        raise InputError(f"{path}: expected a manifest written by hrftc-gen")
+    return manifest
+
+
+def verify_folder(folder: str | Path, samples: int = 1000, seed: int = 0,
+                  tolerance: float = TOLERANCE, build_dir: str | Path | None = None,
+                  trajectory_duration: float = 10.0) -> VerifyReport:
+    """Compile ``folder``, then compare every registered Function with its generated C."""
+    folder = Path(folder)
+    manifest = read_manifest(folder)
+    config = config_from_dict(manifest.get("config", {}), f"{folder / MANIFEST}: config")
+    entries = registry(config)
+    listed = [f.get("name") for f in manifest.get("functions", [])]
+    if listed != [e.name for e in entries]:
+        raise InputError(f"{folder / MANIFEST}: lists functions {listed}, this hrftc-gen emits"
+                         f" {[e.name for e in entries]}; regenerate with `hrftc-gen generate`")
+    with tempfile.TemporaryDirectory(prefix="hrftc-verify-") as scratch:
+        path = compile_shared_library(folder, build_dir or scratch)
+        library = load_library(path)
+        trajectory = reference_trajectory(config.plant(), trajectory_duration)
+        rng = np.random.default_rng(seed)
+        rows = []
+        for entry in entries:
+            inputs = sample_inputs(entry, rng, samples, trajectory)
+            c_out, status = evaluate_c(library, entry.function, inputs)
+            symbolic = evaluate_symbolic(entry.function, inputs)
+            rows.append(compare(entry, inputs, c_out, status, symbolic, tolerance))
+    return VerifyReport(str(folder), path.name, tolerance, samples,
+                        len(next(iter(trajectory.values()))), tuple(rows))
+
+
+def format_report(report: VerifyReport) -> str:
+    lines = [f"verify {report.folder}: {report.random_samples} random +"
+             f" {report.trajectory_samples} trajectory points per function,"
+             f" pass when |C - symbolic| <= {report.tolerance:g} * max(1, |symbolic|)",
+             f"{'function':<20} {'samples':>8} {'max abs diff':>13} {'max rel diff':>13}  pass"]
+    for row in report.functions:
+        lines.append(f"{row.name:<20} {row.samples:>8} {row.max_abs_diff:>13.3e}"
+                     f" {row.max_rel_diff:>13.3e}  {'yes' if row.passed else 'NO'}")
+    failed = [row for row in report.functions if not row.passed]
+    for row in failed:
+        lines.append(f"mismatch in {row.name}: {row.worst}")
+    lines.append(f"{len(failed)} of {len(report.functions)} functions differ" if failed
+                 else f"all {len(report.functions)} functions agree")
+    return "\n".join(lines)
