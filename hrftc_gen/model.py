@@ -148,6 +148,20 @@ class A465:
              + gravity_expr(self.parameters, theta))
         return _function("bias", {"theta": theta, "omega": omega}, {"h": h})
 
+    @cached_property
+    def inverse_dynamics(self) -> ca.Function:
+        """(theta[3], omega[3], alpha[3]) -> tau[3] = D(θ) α + C(θ, ω) ω + g(θ), healthy arm.
+
+        The torque that gives the acceleration α; the feedback linearisation of §3.4 and the
+        feed-forward of a reference trajectory."""
+        theta, omega = ca.SX.sym("theta", N_JOINTS), ca.SX.sym("omega", N_JOINTS)
+        alpha = ca.SX.sym("alpha", N_JOINTS)
+        p = self.parameters
+        tau = (mass_matrix_expr(p, theta) @ alpha + coriolis_matrix_expr(p, theta, omega) @ omega
+               + gravity_expr(p, theta))
+        return _function("inverse_dynamics", {"theta": theta, "omega": omega, "alpha": alpha},
+                         {"tau": tau})
+
     # -- continuous and discrete dynamics -----------------------------------------------------
     def dynamics_expr(self, x: ca.SX, tau: ca.SX, rho: ca.SX) -> ca.SX:
         """ẋ = f(x, τ, ρ): D(θ) ω̇ + C(θ, ω) ω + g(θ) = (I − ρ) τ, eqs. (42), (21)."""
@@ -205,5 +219,6 @@ class A465:
 
     def functions(self) -> tuple[ca.Function, ...]:
         """Every Function of the plant, in the order they are emitted."""
-        return (self.mass_matrix, self.coriolis_matrix, self.bias, self.dynamics, self.plant_step,
+        return (self.mass_matrix, self.coriolis_matrix, self.bias, self.inverse_dynamics,
+                self.dynamics, self.plant_step,
                 self.dynamics_jac_x, self.dynamics_jac_tau, self.dynamics_jac_rho)

@@ -1,0 +1,333 @@
+"""UKF, AUKF, JUKF and AJUKF steps from one builder (MODEL.md §2; paper eqs. 2–11, Algorithm 1,
+eqs. 22–24).
+
+Two switches select the variant: ``joint`` augments the state with the losses ρ as a random
+walk (eq. 22: X = [x; ρ], n = 9), ``adaptive`` estimates the noise covariances online with the
+forgetting factor Γk = (1 − ϱ)/(1 − ϱᵏ) of Algorithm 1. The measurement is y = [θ; ω] + v.
+
+How the covariances stay symmetric positive definite (the printed algorithm does not):
+
+1. *Predicted covariance about the central sigma point.* With α = 0.15, n = 9 the central
+   weights are W0m ≈ −43, W0c ≈ −40 and Σ Wc (γi − x̄)(γi − x̄)ᵀ can be indefinite. With
+   di = γi − γ0 and m = x̄ − γ0 = Σi≥1 Wi di that sum equals, exactly,
+   ``Σi≥1 Wi di diᵀ + (β − α²) m mᵀ``, a sum of positive semidefinite terms whenever β ≥ α²
+   (paper: β = 2). The filter uses this form; it is the textbook UT, reordered.
+2. *Linear measurement.* y = Hx + v with H = [I 0], so ŷ = H x̄, Pyy = H P⁻ Hᵀ + R̂ and
+   Pxy = P⁻ Hᵀ exactly (the UT of a linear map; no second sigma-point set), and the update is
+   the Joseph form ``P = (I − KH) P⁻ (I − KH)ᵀ + K R̂ Kᵀ``, positive definite for any gain.
+   The gain K = Pxy Pyy⁻¹ comes from a Cholesky solve.
+3. *Noise updates that cannot subtract.* R̂ from the post-fit residual εk = yk − H x̂k − r̂:
+   ``R̂k = (1 − Γk) R̂k−1 + Γk (εk εkᵀ + H Pk Hᵀ)`` (unbiased: E[εεᵀ] = R − H P Hᵀ), and Q̂ from
+   the state corrections: ``Q̂k = (1 − Γk) Q̂k−1 + Γk Kk ξk ξkᵀ Kkᵀ`` (its mean is K Pyy Kᵀ = P⁻ − P,
+   which equals Q at the filter's fixed point). Both are convex combinations of a positive
+   definite matrix and a positive semidefinite one, so they stay positive definite. These
+   replace Algorithm 1's subtracting updates (the paper's own "positive definite variant" is
+   damaged in the text).
+4. *Γk bounded.* Γ1 = 1 would set R̂ from one sample (rank one, singular); Γk is capped at
+   ``gamma_max`` < 1 so the previous estimate always keeps weight.
+5. *Guarded Cholesky.* Each Cholesky pivot below ``pivot_floor`` times the matrix's largest
+   diagonal entry is raised to it, and the step's ``guards`` output counts the pivots raised
+   (P's, then Pyy's), so a guard is never silent. Every covariance is symmetrised as it is formed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from functools import cached_property
+
+import casadi as ca
+
+from .model import A465, N_JOINTS, N_STATES
+
+N_MEASUREMENTS = N_STATES  # y = [θ; ω] + v
+N_GUARDS = 2               # pivots raised in chol(P), in chol(Pyy)
+N_NOISE_STATS = 4 * N_MEASUREMENTS  # y(k−1), r(k−1), E[r²], E[r r(k−1)]: the noise estimator
+
+
+@dataclass(frozen=True)
+class FilterOptions:
+    """Options of the sigma-point filter; the four paper variants are in :data:`VARIANTS`."""
+
+    joint: bool = True          # augment the state with ρ (JUKF, AJUKF)
+    adaptive: bool = True       # estimate Q̂, R̂ online (AUKF, AJUKF)
+    alpha: float = 0.15         # sigma-point spread (paper)
+    beta: float = 2.0           # prior-distribution weight (paper: Gaussian)
+    kappa: float = 0.0          # secondary scaling (paper)
+    forgetting: float = 0.999   # ϱ of Γk = (1 − ϱ)/(1 − ϱᵏ), for the noise of x and y
+    noise_floor: float = 1e-12  # least diagonal entry of Q̂ and R̂
+    jump_memories: tuple[float, ...] = (0.8, 0.95, 0.99)  # evidence windows ≈ 5, 20, 100 samples
+    jump_threshold: float = 25.0  # χ²(1) level at which a loss jump is accepted (5σ)
+    jump_coupling: float = 0.05   # squared signature correlation above which evidence is shared
+    pivot_floor: float = 1e-14  # relative floor on Cholesky pivots (point 5)
+
+    @property
+    def n(self) -> int:
+        return N_STATES + (N_JOINTS if self.joint else 0)
+
+    @property
+    def weights(self) -> tuple[float, float, float]:
+        """(W0m, W0c, Wi) of eq. (5)."""
+        n, a = self.n, self.alpha
+        lam = a * a * (n + self.kappa) - n
+        w0m = lam / (n + lam)
+        return w0m, w0m + 1 - a * a + self.beta, 1.0 / (2 * (n + lam))
+
+    @property
+    def spread(self) -> float:
+        """sqrt(n + λ): how far the sigma points stand from the mean, in Cholesky columns."""
+        return (self.alpha ** 2 * (self.n + self.kappa)) ** 0.5
+
+
+VARIANTS: dict[str, FilterOptions] = {
+    "ukf": FilterOptions(joint=False, adaptive=False),
+    "aukf": FilterOptions(joint=False, adaptive=True),
+    "jukf": FilterOptions(joint=True, adaptive=False),
+    "ajukf": FilterOptions(joint=True, adaptive=True),
+}
+
+
+def symmetrise(M: ca.SX) -> ca.SX:
+    return 0.5 * (M + M.T)
+
+
+def guarded_cholesky(M: ca.SX, pivot_floor: float) -> tuple[ca.SX, ca.SX]:
+    """Lower L with L Lᵀ = M; pivots below ``pivot_floor``·max diag(M) are raised to it.
+
+    Returns (L, number of pivots raised).
+    """
+    n = M.shape[0]
+    floor = pivot_floor * ca.mmax(ca.diag(M)) + 1e-300
+    L = ca.SX.zeros(n, n)
+    raised = ca.SX(0)
+    for j in range(n):
+        pivot = M[j, j] - ca.sumsqr(L[j, :j]) if j else M[j, j]
+        raised += ca.if_else(pivot < floor, 1, 0)
+        L[j, j] = ca.sqrt(ca.fmax(pivot, floor))
+        for i in range(j + 1, n):
+            dot = ca.dot(L[i, :j], L[j, :j]) if j else 0
+            L[i, j] = (M[i, j] - dot) / L[j, j]
+    return L, raised
+
+
+def forward_substitution(L: ca.SX, B: ca.SX) -> ca.SX:
+    """X with L X = B for lower-triangular L (written out: a symbolic solve would be dense QR)."""
+    n = L.shape[0]
+    rows = []
+    for i in range(n):
+        acc = B[i, :]
+        for j in range(i):
+            acc = acc - L[i, j] * rows[j]
+        rows.append(acc / L[i, i])
+    return ca.vertcat(*rows)
+
+
+def cholesky_solve(L: ca.SX, B: ca.SX) -> ca.SX:
+    """X with (L Lᵀ) X = B, by a forward and a backward substitution."""
+    Z = forward_substitution(L, B)
+    n = L.shape[0]
+    rows = [None] * n
+    for i in reversed(range(n)):
+        acc = Z[i, :]
+        for j in range(i + 1, n):
+            acc = acc - L[j, i] * rows[j]
+        rows[i] = acc / L[i, i]
+    return ca.vertcat(*rows)
+
+
+@dataclass(frozen=True)
+class FilterStep:
+    """The filter step of one variant of ``arm``; ``function`` is its CasADi Function."""
+
+    arm: A465
+    options: FilterOptions
+    name: str
+
+    @property
+    def n(self) -> int:
+        return self.options.n
+
+    @property
+    def n_stats(self) -> int:
+        """Size of the adaptation's memory: noise moments, and the loss-jump test (AJUKF)."""
+        if not self.options.adaptive:
+            return 1  # C has no empty arrays; unused
+        windows = len(self.options.jump_memories)
+        jump = N_STATES * N_JOINTS + windows * (N_JOINTS + N_JOINTS ** 2)  # Σ; G, J per window
+        return N_NOISE_STATS + (jump if self.options.joint else 0)
+
+    def transition(self, X: ca.SX, tau: ca.SX) -> ca.SX:
+        """One sample of the filter's model: the plant with ρ held, ρ a random walk (eq. 23)."""
+        if self.options.joint:
+            x, rho = X[:N_STATES], X[N_STATES:]
+            return ca.vertcat(self.arm.plant_step_expr(x, tau, rho), rho)
+        return self.arm.plant_step_expr(X, tau, ca.SX.zeros(N_JOINTS))
+
+    @cached_property
+    def function(self) -> ca.Function:
+        """The step: (x̂, P, Q̂, R̂, stats, k, τ(k−1), y(k)) -> the same at k, NIS, guards."""
+        o, n, m = self.options, self.n, N_MEASUREMENTS
+        x_hat, P = ca.SX.sym("x_hat", n), ca.SX.sym("P", n, n)
+        Q_hat, R_hat = ca.SX.sym("Q_hat", n, n), ca.SX.sym("R_hat", m, m)
+        stats = ca.SX.sym("stats", self.n_stats)
+        k, tau, y = ca.SX.sym("k"), ca.SX.sym("tau", N_JOINTS), ca.SX.sym("y", m)
+        W0m, W0c, Wi = o.weights
+        H = ca.horzcat(ca.SX.eye(m), ca.SX.zeros(m, n - m))
+
+        # Time update (eqs. 3-5): sigma points about x̂, propagated through the model.
+        L, raised_P = guarded_cholesky(symmetrise(P), o.pivot_floor)
+        spread = o.spread * L
+        gamma0 = self.transition(x_hat, tau)
+        D = ca.horzcat(*[self.transition(x_hat + s * spread[:, j], tau) - gamma0
+                         for s in (1, -1) for j in range(n)])
+        mean_offset = Wi * ca.sum2(D)                         # x̄ − γ0 (W0m multiplies d0 = 0)
+        P_gamma = Wi * (D @ D.T) + (W0c - W0m - 1) * (mean_offset @ mean_offset.T)
+        x_pred = gamma0 + mean_offset
+        P_pred = symmetrise(P_gamma) + Q_hat
+
+        # Measurement update (eqs. 8-11): linear measurement, Cholesky gain, Joseph form.
+        Pyy = symmetrise(H @ P_pred @ H.T + R_hat)
+        Lyy, raised_yy = guarded_cholesky(Pyy, o.pivot_floor)
+        K = cholesky_solve(Lyy, (P_pred @ H.T).T).T
+        xi = y - H @ x_pred
+        x_new = x_pred + K @ xi
+        I_KH = ca.SX.eye(n) - K @ H
+        P_new = symmetrise(I_KH @ P_pred @ I_KH.T + K @ R_hat @ K.T)
+        nis = ca.sumsqr(forward_substitution(Lyy, xi))
+
+        k_new = k + 1
+        jumps = ca.SX.zeros(N_JOINTS)
+        if o.adaptive:
+            Q_new, R_new, noise_stats = self._noise_update(Q_hat, R_hat, stats[:N_NOISE_STATS],
+                                                           k_new, tau, y, x_hat)
+            stats_new = noise_stats
+            if o.joint:
+                x_new, P_new, jump_stats, jumps = self._loss_jump(
+                    stats[N_NOISE_STATS:], x_hat, tau, K, Lyy, xi, x_new, P_new)
+                stats_new = ca.vertcat(noise_stats, jump_stats)
+        else:
+            Q_new, R_new, stats_new = Q_hat, R_hat, stats
+
+        return ca.Function(
+            self.name, [x_hat, P, Q_hat, R_hat, stats, k, tau, y],
+            [ca.densify(v) for v in (x_new, P_new, Q_new, R_new, stats_new, k_new, nis,
+                                     ca.vertcat(raised_P, raised_yy), jumps)],
+            ["x_hat", "P", "Q_hat", "R_hat", "stats", "k", "tau", "y"],
+            ["x_hat_next", "P_next", "Q_hat_next", "R_hat_next", "stats_next", "k_next", "nis",
+             "guards", "jumps"])
+
+    def _noise_update(self, Q_hat, R_hat, stats, k, tau, y, x_hat):
+        """Q̂, R̂ of x and y by covariance matching on the measurements' one-step residuals.
+
+        With every state measured, rk = yk − f(yk−1, τk−1, ρ̂k−1) ≈ wk−1 + vk − F vk−1, so per
+        channel E[rk²] ≈ Q + 2R and E[rk rk−1] ≈ −R (F = I + O(Te)): both noises are identified
+        from two moments of the measurements alone, exponentially weighted by Γk (Algorithm 1's
+        forgetting factor). No filter quantity enters, so no feedback can drive Q̂ → 0 while R̂
+        grows, which Algorithm 1's simultaneous Sage-Husa update does here. Each diagonal entry is
+        floored at ``noise_floor``. The losses' block of Q̂ is kept as it is: their changes are
+        handled by :meth:`_loss_jump`.
+        """
+        o, m = self.options, N_MEASUREMENTS
+        y_prev, r_prev = stats[:m], stats[m:2 * m]
+        c0, c1 = stats[2 * m:3 * m], stats[3 * m:4 * m]
+        rho_hat = x_hat[N_STATES:] if o.joint else ca.SX.zeros(N_JOINTS)
+        r = y - self.arm.plant_step_expr(y_prev, tau, rho_hat)
+        Gamma = (1 - o.forgetting) / (1 - o.forgetting ** k)
+        first = k <= 1   # no previous measurement yet
+        second = k <= 2  # no previous residual yet
+        c0_new = ca.if_else(first, c0, (1 - Gamma) * c0 + Gamma * r ** 2)
+        c1_new = ca.if_else(second, c1, (1 - Gamma) * c1 + Gamma * r * r_prev)
+        R_diag = ca.fmax(o.noise_floor, -c1_new)
+        Q_diag = ca.fmax(o.noise_floor, c0_new - 2 * R_diag)
+        # Until both moments exist, keep the prior Q̂, R̂.
+        R_diag = ca.if_else(second, ca.diag(R_hat), R_diag)
+        Q_diag = ca.if_else(second, ca.diag(Q_hat)[:N_STATES], Q_diag)
+        if o.joint:
+            Q_diag = ca.vertcat(Q_diag, ca.diag(Q_hat)[N_STATES:])
+        stats_new = ca.vertcat(y, ca.if_else(first, r_prev, r), c0_new, c1_new)
+        return ca.diag(Q_diag), ca.diag(R_diag), stats_new
+
+    def _loss_jump(self, stats, x_hat, tau, K, Lyy, xi, x_new, P_new):
+        """Generalised likelihood-ratio test for a jump in ρ, and the jump when it is accepted.
+
+        Eq. (22) models ρ as a slow random walk, which cannot follow a fault's step, and the
+        paper's Sage-Husa inflation of Q̂ cannot start while the loss's gain is near zero. Instead,
+        after Willsky and Jones (1976): Σ (6×3), the signature of a unit loss jump on the
+        predicted state, follows the filter, Σ⁻ = A (I − Kx) Σ + B with A = ∂f/∂x, B = ∂f/∂ρ.
+        Evidence G = Σ λⁱ Σ⁻ᵀ Pyy⁻¹ ξ and information J = Σ λⁱ Σ⁻ᵀ Pyy⁻¹ Σ⁻ are accumulated
+        over a bank of windows (``jump_memories``; the bank stands for the unknown jump time:
+        a long window dilutes a recent jump, a short one cannot see a small one). For a jump of
+        actuator j alone a window gives the size νj = Gj / Jjj and the statistic Gj² / Jjj
+        (χ²(1) without a jump). Per sample, the largest statistic over windows and actuators is
+        accepted when it exceeds ``jump_threshold``; actuators whose signatures overlap the
+        accepted one's (joints 2 and 3 share D's 2x2 block) are not tested in the same sample,
+        and their evidence is cleared with the accepted one's, so a fault of joint 2 is not
+        blamed on joint 3 next; a decoupled actuator (joint 1) is tested on what is left. An
+        accepted jump corrects ρ̂j and x̂ (by Σ νj) and raises P's entry for ρj to 1/Jjj
+        (adding a positive semidefinite term keeps P positive definite).
+        """
+        o, nx, nj = self.options, N_STATES, N_JOINTS
+        nw = len(o.jump_memories)
+        sig = ca.reshape(stats[:nx * nj], nx, nj)
+        offset = nx * nj
+        evidence, info = [], []
+        for _ in range(nw):
+            evidence.append(stats[offset:offset + nj])
+            info.append(ca.reshape(stats[offset + nj:offset + nj + nj * nj], nj, nj))
+            offset += nj + nj * nj
+        x, rho = x_hat[:nx], x_hat[nx:]
+        step = self.arm.plant_step_expr(x, tau, rho)
+        A, B = ca.jacobian(step, x), ca.jacobian(step, rho)
+        Kx = K[:nx, :]
+        sig_pred = A @ sig + B                       # Σ⁻ at this sample (Σ is stored after update)
+        white = forward_substitution(Lyy, sig_pred)  # Lyy⁻¹ Σ⁻
+        g, I = white.T @ forward_substitution(Lyy, xi), white.T @ white
+        evidence = [lam * G + g for lam, G in zip(o.jump_memories, evidence)]
+        info = [symmetrise(lam * J + I) for lam, J in zip(o.jump_memories, info)]
+        overlap = [[ca.if_else(I[i, j] ** 2 > o.jump_coupling * I[i, i] * I[j, j], 1, 0)
+                    for j in range(nj)] for i in range(nj)]
+
+        accept, nu, var = ca.SX.zeros(nj), ca.SX.zeros(nj), ca.SX.zeros(nj)
+        for _ in range(nj):
+            blocked = [ca.fmin(1, sum(accept[j] * overlap[i][j] for j in range(nj)))
+                       for i in range(nj)]
+            stat = [[ca.if_else(blocked[j], 0, G[j] ** 2 / (J[j, j] + 1e-300)) for j in range(nj)]
+                    for G, J in zip(evidence, info)]
+            best = stat[0][0]
+            for row in stat:
+                for value in row:
+                    best = ca.fmax(best, value)
+            found = ca.SX(0)  # one acceptance per pass: the first (window, actuator) at the best
+            for w in range(nw):
+                for j in range(nj):
+                    pick = ca.if_else(ca.logic_and(ca.logic_and(stat[w][j] >= best,
+                                                                stat[w][j] > o.jump_threshold),
+                                                   found == 0), 1, 0)
+                    found = found + pick
+                    size = evidence[w][j] / (info[w][j, j] + 1e-300)
+                    e_j = ca.SX.zeros(nj)
+                    e_j[j] = pick
+                    accept = accept + e_j
+                    nu = nu + e_j * size
+                    var = var + e_j / (info[w][j, j] + 1e-300)
+                    # What this jump explains is no longer evidence for the others, in every window.
+                    evidence = [G - Jw[:, j] * (pick * size) for G, Jw in zip(evidence, info)]
+
+        coupled = ca.vertcat(*[ca.fmin(1, sum(accept[j] * overlap[i][j] for j in range(nj)))
+                               for i in range(nj)])
+        keep = 1 - ca.fmax(accept, coupled)
+        evidence = [keep * G for G in evidence]
+        info = [J * (keep @ keep.T) for J in info]
+        sig_new = (ca.SX.eye(nx) - Kx) @ sig_pred    # Σ after this sample's update
+        jump = accept * nu
+        x_new = x_new + ca.vertcat(sig_new @ jump, jump)
+        P_new = P_new + ca.diag(ca.vertcat(ca.SX.zeros(nx), accept * ca.fmax(0, var - ca.diag(P_new)[nx:])))
+        packed = [ca.vec(sig_new)] + [ca.vertcat(G, ca.vec(J)) for G, J in zip(evidence, info)]
+        return x_new, P_new, ca.vertcat(*packed), accept
+
+
+def filter_step(arm: A465, variant: str, options: FilterOptions | None = None) -> FilterStep:
+    """The step of ``variant`` (ukf, aukf, jukf, ajukf); ``options`` override the paper's."""
+    base = VARIANTS[variant]
+    if options is not None:
+        base = replace(options, joint=base.joint, adaptive=base.adaptive)
+    return FilterStep(arm, base, f"{variant}_step")
