@@ -39,34 +39,57 @@ def library_sources(folder: str | Path) -> list[Path]:
     return sources
 
 
-def sources_sha256(folder: str | Path, flags: tuple[str, ...]) -> str:
-    """Hash of every file that goes into the build, and of the flags."""
-    digest = hashlib.sha256(" ".join(flags).encode() + b"\0")
-    for path in sorted(Path(folder).iterdir()):
-        if path.suffix in (".c", ".h", ".inc"):
+def _headers_sha256(folder: Path) -> bytes:
+    digest = hashlib.sha256()
+    for path in sorted(folder.iterdir()):
+        if path.suffix in (".h", ".inc"):
             digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
-    return digest.hexdigest()
+    return digest.digest()
+
+
+def default_build_dir() -> Path | None:
+    """``$HRFTC_GEN_BUILD_CACHE`` if set: objects and libraries are kept there by hash."""
+    cache = os.environ.get("HRFTC_GEN_BUILD_CACHE")
+    return Path(cache) if cache else None
 
 
 def compile_shared_library(folder: str | Path, build_dir: str | Path,
                            flags: tuple[str, ...] = STRICT_FLAGS) -> Path:
-    """Compile ``folder``'s library sources into ``build_dir/libhrftc_<hash>.so``."""
+    """Compile ``folder``'s library sources into ``build_dir/libhrftc_<hash>.so``.
+
+    Each object is named after the hash of its source, the headers and the flags, and the
+    library after the hash of its objects, so an unchanged source is not compiled again and
+    a changed one always gives a new library name.
+    """
     folder, build_dir = Path(folder), Path(build_dir)
     sources = library_sources(folder)
-    target = build_dir / f"libhrftc_{sources_sha256(folder, flags)[:16]}.so"
-    if target.exists():
-        return target
     build_dir.mkdir(parents=True, exist_ok=True)
-    partial = target.with_suffix(".so.partial")
-    command = [find_compiler(), *flags, "-fPIC", "-shared", "-o", str(partial),
-               *map(str, sources), "-lm"]
-    result = subprocess.run(command, capture_output=True, text=True, check=False)
+    compiler = find_compiler()
+    common = hashlib.sha256(" ".join(flags).encode() + b"\0" + _headers_sha256(folder))
+    objects = []
+    for source in sources:
+        digest = common.copy()
+        digest.update(source.read_bytes())
+        obj = build_dir / f"{source.stem}_{digest.hexdigest()[:16]}.o"
+        if not obj.exists():
+            _run(folder, [compiler, *flags, "-fPIC", "-c", str(source), "-o"], obj)
+        objects.append(obj)
+    name = hashlib.sha256(b"".join(o.name.encode() for o in objects)).hexdigest()[:16]
+    target = build_dir / f"libhrftc_{name}.so"
+    if not target.exists():
+        _run(folder, [compiler, "-shared", *map(str, objects), "-lm", "-o"], target)
+    return target
+
+
+def _run(folder: Path, command: list[str], target: Path) -> None:
+    """Run ``command`` + [partial file], then rename it to ``target``: no half-built file."""
+    partial = target.with_name(target.name + f".{os.getpid()}.partial")
+    result = subprocess.run(command + [str(partial)], capture_output=True, text=True, check=False)
     if result.returncode != 0 or result.stderr.strip():
         partial.unlink(missing_ok=True)
         first = next((line for line in result.stderr.splitlines() if line.strip()), "no message")
         raise BuildError(f"compiling {folder} failed: {first}")
-    partial.rename(target)
-    return target
+    partial.replace(target)
 
 
 def load_library(path: str | Path) -> ctypes.CDLL:

@@ -19,7 +19,6 @@ import hashlib
 import importlib.resources
 import json
 import os
-import shutil
 import tempfile
 from dataclasses import dataclass
 from importlib.resources.abc import Traversable
@@ -30,7 +29,7 @@ import jinja2
 
 from . import __version__
 from .config import GeneratorConfig
-from .errors import InputError
+from .files import replace_folder
 from .model import N_JOINTS, N_STATES
 from .registry import Emitted, registry
 
@@ -173,10 +172,6 @@ def render(config: GeneratorConfig) -> dict[str, bytes]:
 
 
 def _is_generated_folder(path: Path) -> bool:
-    if not path.is_dir():
-        return False
-    if not any(path.iterdir()):
-        return True
     try:
         manifest = json.loads((path / MANIFEST).read_text(encoding="utf-8"))
     except (OSError, ValueError):
@@ -185,42 +180,9 @@ def _is_generated_folder(path: Path) -> bool:
 
 
 def write_folder(files: dict[str, bytes], out_dir: str | Path) -> Path:
-    """Replace ``out_dir`` by exactly ``files``, all or nothing.
-
-    The files are written to a sibling scratch folder first and swapped in by rename, so an
-    error leaves the previous folder as it was. A folder that is neither empty nor an earlier
-    output of this tool (no hrftc-gen manifest) is never replaced.
-    """
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not _is_generated_folder(out_dir):
-        raise InputError(f"{out_dir}: refusing to replace a folder that is not hrftc-gen output"
-                         f" (expected an empty folder or one with a hrftc-gen {MANIFEST})")
-    parent = out_dir.resolve().parent
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-        stage = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=parent))
-    except OSError as exc:
-        raise InputError(f"{out_dir}: cannot write there ({exc.strerror})") from None
-    try:
-        for name, data in files.items():
-            (stage / name).write_bytes(data)
-        os.chmod(stage, 0o755)
-        if out_dir.exists():
-            backup = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old.", dir=parent))
-            backup.rmdir()
-            os.rename(out_dir, backup)
-            try:
-                os.rename(stage, out_dir)
-            except OSError:
-                os.rename(backup, out_dir)
-                raise
-            shutil.rmtree(backup)
-        else:
-            os.rename(stage, out_dir)
-    except OSError as exc:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise InputError(f"{out_dir}: cannot write there ({exc.strerror})") from None
-    return out_dir
+    """Replace ``out_dir`` by exactly ``files``, all or nothing (see :func:`replace_folder`)."""
+    return replace_folder(files, out_dir, _is_generated_folder,
+                          f"hrftc-gen output (with a hrftc-gen {MANIFEST})")
 
 
 def generate(config: GeneratorConfig, out_dir: str | Path) -> Path:

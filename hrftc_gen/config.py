@@ -5,6 +5,9 @@
     [discretisation]
     Te = 0.001            # sample period, s
     substeps = 1          # RK4 steps per sample
+    [filter]              # sigma-point filter options (hrftc_gen.estimation.FilterOptions)
+    alpha = 0.15
+    forgetting = 0.999
 
 Every key has a default (Table 1, Te = 1 ms, one RK4 step per sample), so no file at all
 is the paper's arm. Unknown keys, wrong types and values out of range are errors.
@@ -21,23 +24,32 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .estimation import FilterOptions
 from .model import A465, A465Parameters, Discretisation
 from .tomlfile import TableReader, load_toml
 
-SECTIONS = ("parameters", "discretisation")
+SECTIONS = ("parameters", "discretisation", "filter")
+#: Filter options a config may set (the variant switches `joint`, `adaptive` are not options).
+FILTER_KEYS = ("alpha", "beta", "kappa", "forgetting", "noise_floor", "jump_memories",
+               "jump_threshold", "jump_coupling", "jump_nis_tolerance", "pivot_floor")
 
 
 @dataclass(frozen=True)
 class GeneratorConfig:
     parameters: A465Parameters = field(default_factory=A465Parameters)
     discretisation: Discretisation = field(default_factory=Discretisation)
+    filter: FilterOptions = field(default_factory=FilterOptions)
 
     def plant(self) -> A465:
         return A465(self.parameters, self.discretisation)
 
     def as_dict(self) -> dict:
+        filter_options = {name: value for name, value in dataclasses.asdict(self.filter).items()
+                          if name in FILTER_KEYS}
+        filter_options["jump_memories"] = list(self.filter.jump_memories)
         return {"parameters": self.parameters.as_dict(),
-                "discretisation": dataclasses.asdict(self.discretisation)}
+                "discretisation": dataclasses.asdict(self.discretisation),
+                "filter": filter_options}
 
     def sha256(self) -> str:
         """Hash of the resolved configuration (defaults filled in), for the manifest."""
@@ -62,7 +74,26 @@ def config_from_dict(data: dict, where: str) -> GeneratorConfig:
         Te=section.number("Te", Discretisation.Te, low=0.0, low_open=True, high=0.1),
         substeps=section.integer("substeps", Discretisation.substeps, low=1, high=100))
 
-    config = GeneratorConfig(parameters, discretisation)
+    section = root.sub("filter")
+    section.reject_unknown(FILTER_KEYS)
+    d = FilterOptions()
+    memories = section.vector("jump_memories", d.jump_memories, low=0.0, high=0.9999,
+                              min_size=1, max_size=4)
+    filter_options = FilterOptions(
+        alpha=section.number("alpha", d.alpha, low=0.0, low_open=True, high=1.0),
+        beta=section.number("beta", d.beta, low=d.alpha ** 2),
+        kappa=section.number("kappa", d.kappa, low=0.0),
+        forgetting=section.number("forgetting", d.forgetting, low=0.0, low_open=True,
+                                  high=0.99999),
+        noise_floor=section.number("noise_floor", d.noise_floor, low=0.0, low_open=True,
+                                   high=1.0),
+        jump_memories=memories,
+        jump_threshold=section.number("jump_threshold", d.jump_threshold, low=1.0),
+        jump_coupling=section.number("jump_coupling", d.jump_coupling, low=0.0, high=1.0),
+        jump_nis_tolerance=section.number("jump_nis_tolerance", d.jump_nis_tolerance, low=1.0),
+        pivot_floor=section.number("pivot_floor", d.pivot_floor, low=0.0, low_open=True,
+                                   high=1e-3))
+    config = GeneratorConfig(parameters, discretisation, filter_options)
     _check_mass_matrix_invertible(config, where)
     return config
 

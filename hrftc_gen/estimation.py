@@ -58,6 +58,7 @@ class FilterOptions:
     jump_memories: tuple[float, ...] = (0.8, 0.95, 0.99)  # evidence windows ≈ 5, 20, 100 samples
     jump_threshold: float = 25.0  # χ²(1) level at which a loss jump is accepted (5σ)
     jump_coupling: float = 0.05   # squared signature correlation above which evidence is shared
+    jump_nis_tolerance: float = 3.0  # mean NIS per channel above which evidence is discounted
     pivot_floor: float = 1e-14  # relative floor on Cholesky pivots (point 5)
 
     @property
@@ -152,7 +153,7 @@ class FilterStep:
         if not self.options.adaptive:
             return 1  # C has no empty arrays; unused
         windows = len(self.options.jump_memories)
-        jump = N_STATES * N_JOINTS + windows * (N_JOINTS + N_JOINTS ** 2)  # Σ; G, J per window
+        jump = N_STATES * N_JOINTS + windows * (N_JOINTS + N_JOINTS ** 2) + 1  # Σ; G, J; NIS
         return N_NOISE_STATS + (jump if self.options.joint else 0)
 
     def transition(self, X: ca.SX, tau: ca.SX) -> ca.SX:
@@ -280,7 +281,13 @@ class FilterStep:
         Kx = K[:nx, :]
         sig_pred = A @ sig + B                       # Σ⁻ at this sample (Σ is stored after update)
         white = forward_substitution(Lyy, sig_pred)  # Lyy⁻¹ Σ⁻
-        g, I = white.T @ forward_substitution(Lyy, xi), white.T @ white
+        white_xi = forward_substitution(Lyy, xi)
+        # A jump of the noise itself (Q̂ lags it) inflates every channel's innovations at once,
+        # a loss only those of its joint: evidence is discounted by the recent mean NIS per
+        # channel in excess of ``jump_nis_tolerance``, so noise changes do not read as faults.
+        nis_mean = 0.9 * stats[-1] + 0.1 * ca.sumsqr(white_xi) / N_MEASUREMENTS
+        inflation = ca.fmax(1, nis_mean / o.jump_nis_tolerance)
+        g, I = white.T @ white_xi / inflation, white.T @ white / inflation
         evidence = [lam * G + g for lam, G in zip(o.jump_memories, evidence)]
         info = [symmetrise(lam * J + I) for lam, J in zip(o.jump_memories, info)]
         overlap = [[ca.if_else(I[i, j] ** 2 > o.jump_coupling * I[i, i] * I[j, j], 1, 0)
@@ -321,7 +328,8 @@ class FilterStep:
         jump = accept * nu
         x_new = x_new + ca.vertcat(sig_new @ jump, jump)
         P_new = P_new + ca.diag(ca.vertcat(ca.SX.zeros(nx), accept * ca.fmax(0, var - ca.diag(P_new)[nx:])))
-        packed = [ca.vec(sig_new)] + [ca.vertcat(G, ca.vec(J)) for G, J in zip(evidence, info)]
+        packed = ([ca.vec(sig_new)] + [ca.vertcat(G, ca.vec(J)) for G, J in zip(evidence, info)]
+                  + [nis_mean])
         return x_new, P_new, ca.vertcat(*packed), accept
 
 

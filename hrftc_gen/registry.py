@@ -14,6 +14,7 @@ import casadi as ca
 import numpy as np
 
 from .config import GeneratorConfig
+from .estimation import VARIANTS, filter_step
 from .model import N_JOINTS
 
 
@@ -37,7 +38,23 @@ SIGNAL_DOMAINS: dict[str, Box] = {
     "x": Box(ANGLES.low + VELOCITIES.low, ANGLES.high + VELOCITIES.high),
     "tau": Box((-20.0,) * N_JOINTS, (20.0,) * N_JOINTS),
     "rho": Box((0.0,) * N_JOINTS, (0.95,) * N_JOINTS),
+    "alpha": Box((-20.0,) * N_JOINTS, (20.0,) * N_JOINTS),  # rad/s²
 }
+
+
+@dataclass(frozen=True)
+class Covariance:
+    """Symmetric positive definite n×n inputs, column-major: A Aᵀ + εI with A's entries of size
+    ``scale`` (what a filter meets: every covariance it is handed is one)."""
+
+    n: int
+    scale: float = 1.0
+    epsilon: float = 1e-6
+
+    def sample(self, rng: np.random.Generator, count: int) -> np.ndarray:
+        A = rng.normal(0.0, self.scale, size=(count, self.n, self.n)) / np.sqrt(self.n)
+        M = A @ A.transpose(0, 2, 1) + self.epsilon * self.scale ** 2 * np.eye(self.n)
+        return M.transpose(0, 2, 1).reshape(count, -1)
 
 
 @dataclass(frozen=True)
@@ -47,13 +64,13 @@ class Emitted:
     function: ca.Function
     group: str
     summary: str  # one line of ASCII for the C header
-    domains: dict[str, Box] = field(default_factory=dict)
+    domains: dict[str, Box | Covariance] = field(default_factory=dict)
 
     @property
     def name(self) -> str:
         return self.function.name()
 
-    def domain(self, input_name: str) -> Box:
+    def domain(self, input_name: str) -> Box | Covariance:
         try:
             return self.domains.get(input_name) or SIGNAL_DOMAINS[input_name]
         except KeyError:
@@ -72,4 +89,21 @@ def registry(config: GeneratorConfig) -> tuple[Emitted, ...]:
         Emitted(arm.dynamics_jac_x, "model", "Jacobian df/dx of the continuous dynamics"),
         Emitted(arm.dynamics_jac_tau, "model", "Jacobian df/dtau of the continuous dynamics"),
         Emitted(arm.dynamics_jac_rho, "model", "Jacobian df/drho of the continuous dynamics"),
-    )
+        Emitted(arm.inverse_dynamics, "model",
+                "inverse dynamics tau = D(theta) alpha + C(theta, omega) omega + g(theta)"),
+    ) + tuple(_filter_entry(config, variant) for variant in VARIANTS)
+
+
+def _filter_entry(config: GeneratorConfig, variant: str) -> Emitted:
+    step = filter_step(config.plant(), variant, config.filter)
+    n = step.n
+    angles_losses = ANGLES.low + VELOCITIES.low + ((-0.1,) * N_JOINTS if n > 6 else ())
+    highs = ANGLES.high + VELOCITIES.high + ((1.0,) * N_JOINTS if n > 6 else ())
+    return Emitted(
+        step.function, "estimation",
+        f"one {variant.upper()} step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k)",
+        {"x_hat": Box(angles_losses, highs), "P": Covariance(n, 0.1),
+         "Q_hat": Covariance(n, 3e-3), "R_hat": Covariance(6, 3e-3),
+         "stats": Box((-1e-4,) * step.n_stats, (1e-4,) * step.n_stats),
+         "k": Box((0.0,), (5000.0,)),
+         "y": Box(ANGLES.low + VELOCITIES.low, ANGLES.high + VELOCITIES.high)})

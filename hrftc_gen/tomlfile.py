@@ -82,3 +82,22 @@ class TableReader:
         if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
             raise self.fail(name, f"an integer in {low}..{high}")
         return value
+
+    def vector(self, name: str, default: tuple[float, ...], *, size: int | None = None,
+               low: float | None = None, high: float | None = None, min_size: int = 1,
+               max_size: int = 1000) -> tuple[float, ...]:
+        """A list of finite numbers, each in [low, high], of ``size`` (or min..max) entries."""
+        if name not in self.table:
+            return tuple(default)
+        value = self.table[name]
+        count = f"{size}" if size is not None else f"{min_size} to {max_size}"
+        bounds = ("" if low is None else f" >= {low:g}") + ("" if high is None else f" <= {high:g}")
+        expected = f"a list of {count} finite numbers{bounds and ' each' + bounds}"
+        ok = isinstance(value, list) and (len(value) == size if size is not None
+                                          else min_size <= len(value) <= max_size)
+        ok = ok and all(not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+                        and (low is None or v >= low) and (high is None or v <= high)
+                        for v in value)
+        if not ok:
+            raise self.fail(name, expected)
+        return tuple(float(v) for v in value)

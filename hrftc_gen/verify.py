@@ -22,7 +22,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .build import compile_shared_library, load_library
+from .build import compile_shared_library, default_build_dir, load_library
 from .codegen import MANIFEST
 from .config import config_from_dict
 from .errors import InputError
@@ -184,7 +184,7 @@ def verify_folder(folder: str | Path, samples: int = 1000, seed: int = 0,
         raise InputError(f"{folder / MANIFEST}: lists functions {listed}, this hrftc-gen emits"
                          f" {[e.name for e in entries]}; regenerate with `hrftc-gen generate`")
     with tempfile.TemporaryDirectory(prefix="hrftc-verify-") as scratch:
-        path = compile_shared_library(folder, build_dir or scratch)
+        path = compile_shared_library(folder, build_dir or default_build_dir() or scratch)
         library = load_library(path)
         trajectory = reference_trajectory(config.plant(), trajectory_duration)
         rng = np.random.default_rng(seed)

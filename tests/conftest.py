@@ -41,3 +41,17 @@ def require_tool():
             pytest.skip(f"{name} is not installed")
         return path
     return find
+
+
+@pytest.fixture(scope="session", autouse=True)
+def shared_build_cache(tmp_path_factory):
+    """One build cache for the session: each generated source is compiled once."""
+    import os
+    cache = tmp_path_factory.mktemp("build-cache")
+    previous = os.environ.get("HRFTC_GEN_BUILD_CACHE")
+    os.environ["HRFTC_GEN_BUILD_CACHE"] = str(cache)
+    yield cache
+    if previous is None:
+        os.environ.pop("HRFTC_GEN_BUILD_CACHE", None)
+    else:
+        os.environ["HRFTC_GEN_BUILD_CACHE"] = previous

@@ -1,0 +1,239 @@
+"""Scenario files: what a simulation runs (DESIGN.md), read and checked, and the packaged ones.
+
+    name = "example"
+    duration = 10.0            # s
+    seed = 7
+    [plant]
+    x0 = [-0.5, -0.5, -0.5, -0.5, -0.5, -0.5]
+    [reference]                # θd,j(t) = offset + amplitude · s(2π f t + phase), per joint
+    offset = [0.0, 0.0, 0.0]
+    amplitude = [0.8, 0.8, 0.8]    # rad
+    frequency = [0.8, 0.6, 0.8]    # Hz
+    phase = [0.0, 0.0, 0.0]        # rad
+    harmonics = 4              # s: odd harmonics of a wave whose acceleration is square
+    [[noise]]                  # true noise, piecewise constant from `start` on
+    start = 0.0
+    process = 1e-5             # Q = process · I
+    measurement = 1e-5         # R = measurement · I
+    [[faults]]
+    actuator = 1               # 1-based
+    time = 3.0                 # s
+    loss = 0.3                 # ρj after `time`
+    [filter]
+    x0 = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]   # initial estimate (losses start at 0)
+    P0 = 10.0                  # initial P = P0 · I
+    Q0 = 1e-10                 # initial Q̂ = Q0 · I
+    R0 = 0.01                  # initial R̂ = R0 · I
+    [detector]
+    threshold = 0.05           # alarm when ρ̂j exceeds it (default: the calibrated one)
+    warmup = 1.0               # s during which the filter converges and no alarm is raised
+
+The reference is smooth (a finite sum of sines) and, with ``harmonics`` > 1, keeps its
+acceleration, and so the torque, away from zero most of the time: a loss is only observable
+while its actuator pushes (MODEL.md §4), joint 1 above all, which feels no gravity.
+"""
+
+from __future__ import annotations
+
+import importlib.resources
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .model import N_JOINTS, N_STATES
+from .tomlfile import TableReader, load_toml
+
+PACKAGED = ("paper-table2", "paper-table4", "paper-unknown-noise", "paper-varying-noise")
+
+
+@dataclass(frozen=True)
+class Reference:
+    offset: tuple[float, ...] = (0.0,) * N_JOINTS
+    amplitude: tuple[float, ...] = (0.8, 0.8, 0.8)
+    frequency: tuple[float, ...] = (0.8, 0.6, 0.8)
+    phase: tuple[float, ...] = (0.0,) * N_JOINTS
+    harmonics: int = 4
+
+    def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """θd, θ̇d, θ̈d at times ``t``, each of shape (len(t), 3).
+
+        s(φ) = Σ_{k odd ≤ 2H−1} sin(kφ)/k³, scaled to peak 1: for large H a parabolic wave,
+        whose second derivative is a square wave (constant |θ̈d| between reversals).
+        """
+        t = np.asarray(t, dtype=float)
+        k = np.arange(1, 2 * self.harmonics, 2, dtype=float)
+        scale = 1.0 / np.sum((-1.0) ** ((k - 1) // 2) / k ** 3)  # s(π/2) = 1
+        theta, omega, alpha = (np.zeros((t.size, N_JOINTS)) for _ in range(3))
+        for j in range(N_JOINTS):
+            w = 2 * np.pi * self.frequency[j]
+            phi = np.outer(w * t + self.phase[j], k)
+            a = self.amplitude[j] * scale
+            theta[:, j] = self.offset[j] + a * np.sum(np.sin(phi) / k ** 3, axis=1)
+            omega[:, j] = a * w * np.sum(np.cos(phi) / k ** 2, axis=1)
+            alpha[:, j] = -a * w * w * np.sum(np.sin(phi) / k, axis=1)
+        return theta, omega, alpha
+
+
+@dataclass(frozen=True)
+class NoisePhase:
+    start: float
+    process: float
+    measurement: float
+
+
+@dataclass(frozen=True)
+class Fault:
+    actuator: int  # 1-based
+    time: float
+    loss: float
+
+
+@dataclass(frozen=True)
+class FilterStart:
+    x0: tuple[float, ...] = (0.0,) * N_STATES
+    P0: float = 10.0
+    Q0: float = 1e-10
+    R0: float = 0.01
+
+
+@dataclass(frozen=True)
+class Detector:
+    threshold: float | None = None  # None: the calibrated threshold
+    warmup: float = 1.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str = ""
+    duration: float = 10.0
+    seed: int = 7
+    x0: tuple[float, ...] = (-0.5,) * N_STATES
+    reference: Reference = field(default_factory=Reference)
+    noise: tuple[NoisePhase, ...] = (NoisePhase(0.0, 1e-5, 1e-5),)
+    faults: tuple[Fault, ...] = ()
+    filter: FilterStart = field(default_factory=FilterStart)
+    detector: Detector = field(default_factory=Detector)
+
+    def losses(self, t: np.ndarray) -> np.ndarray:
+        """True ρ at times ``t``, shape (len(t), 3)."""
+        rho = np.zeros((np.size(t), N_JOINTS))
+        for fault in sorted(self.faults, key=lambda f: f.time):
+            rho[np.asarray(t) >= fault.time - 1e-12, fault.actuator - 1] = fault.loss
+        return rho
+
+    def noise_levels(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(process, measurement) variances in force at times ``t``."""
+        t = np.asarray(t)
+        q, r = np.empty(t.size), np.empty(t.size)
+        for phase in sorted(self.noise, key=lambda p: p.start):
+            on = t >= phase.start - 1e-12
+            q[on], r[on] = phase.process, phase.measurement
+        return q, r
+
+    def fault_of(self, actuator: int) -> Fault | None:
+        """The first fault of ``actuator`` (1-based), if any."""
+        own = [f for f in self.faults if f.actuator == actuator]
+        return min(own, key=lambda f: f.time) if own else None
+
+
+TOP_KEYS = ("name", "description", "duration", "seed", "plant", "reference", "noise", "faults",
+            "filter", "detector")
+
+
+def scenario_from_dict(data: dict, where: str) -> Scenario:
+    root = TableReader(data, where)
+    root.reject_unknown(TOP_KEYS)
+    name = data.get("name", Path(where).stem)
+    if not isinstance(name, str) or not name:
+        raise root.fail("name", "a non-empty string")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        raise root.fail("description", "a string")
+    duration = root.number("duration", 10.0, low=0.0, low_open=True, high=3600.0)
+    seed = root.integer("seed", 7, low=0, high=2 ** 32 - 1)
+
+    plant = root.sub("plant")
+    plant.reject_unknown(("x0",))
+    x0 = plant.vector("x0", Scenario.x0, size=N_STATES, low=-100.0, high=100.0)
+
+    ref = root.sub("reference")
+    ref.reject_unknown(("offset", "amplitude", "frequency", "phase", "harmonics"))
+    d = Reference()
+    reference = Reference(
+        offset=ref.vector("offset", d.offset, size=N_JOINTS, low=-np.pi, high=np.pi),
+        amplitude=ref.vector("amplitude", d.amplitude, size=N_JOINTS, low=0.0, high=np.pi),
+        frequency=ref.vector("frequency", d.frequency, size=N_JOINTS, low=0.0, high=10.0),
+        phase=ref.vector("phase", d.phase, size=N_JOINTS, low=-10.0, high=10.0),
+        harmonics=ref.integer("harmonics", d.harmonics, low=1, high=20))
+
+    noise = tuple(_noise_phase(TableReader(entry, where, f"noise[{i}]."))
+                  for i, entry in enumerate(_array_of_tables(root, "noise", [{}])))
+    if not any(phase.start == 0.0 for phase in noise):
+        raise InputError(f"{where}: noise: expected a phase with start = 0.0")
+    faults = tuple(_fault(TableReader(entry, where, f"faults[{i}]."), duration)
+                   for i, entry in enumerate(_array_of_tables(root, "faults", [])))
+
+    fil = root.sub("filter")
+    fil.reject_unknown(("x0", "P0", "Q0", "R0"))
+    f = FilterStart()
+    filter_start = FilterStart(
+        x0=fil.vector("x0", f.x0, size=N_STATES, low=-100.0, high=100.0),
+        P0=fil.number("P0", f.P0, low=0.0, low_open=True, high=1e6),
+        Q0=fil.number("Q0", f.Q0, low=0.0, low_open=True, high=1e3),
+        R0=fil.number("R0", f.R0, low=0.0, low_open=True, high=1e3))
+
+    det = root.sub("detector")
+    det.reject_unknown(("threshold", "warmup"))
+    threshold = (det.number("threshold", 0.0, low=0.0, low_open=True, high=1.0)
+                 if "threshold" in det.table else None)
+    detector = Detector(threshold, det.number("warmup", Detector.warmup, low=0.0, high=duration))
+    return Scenario(name, description, duration, seed, x0, reference, noise, faults,
+                    filter_start, detector)
+
+
+def _array_of_tables(root: TableReader, name: str, default: list) -> list:
+    value = root.table.get(name, default)
+    if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+        raise root.fail(name, f"an array of tables ([[{name}]])")
+    return value
+
+
+def _noise_phase(table: TableReader) -> NoisePhase:
+    table.reject_unknown(("start", "process", "measurement"))
+    return NoisePhase(table.number("start", 0.0, low=0.0),
+                      table.number("process", 1e-5, low=0.0, high=1.0),
+                      table.number("measurement", 1e-5, low=0.0, high=1.0))
+
+
+def _fault(table: TableReader, duration: float) -> Fault:
+    table.reject_unknown(("actuator", "time", "loss"))
+    for key in ("actuator", "time", "loss"):
+        if key not in table.table:
+            raise InputError(f"{table.where}: {table.key(key)}: missing (every fault needs"
+                             " actuator, time and loss)")
+    actuator = table.integer("actuator", 1, low=1, high=N_JOINTS)
+    time = table.number("time", 0.0, low=0.0, high=duration)
+    loss = table.number("loss", 0.0, low=0.0)
+    if loss >= 1.0:
+        raise table.fail("loss", "a number in [0, 1)")
+    return Fault(actuator, time, loss)
+
+
+def packaged_path(name: str):
+    return importlib.resources.files("hrftc_gen") / "scenarios" / f"{name}.toml"
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """A packaged scenario by name (``paper-table2`` ...) or a TOML file by path."""
+    text = str(name_or_path)
+    if text in PACKAGED:
+        with importlib.resources.as_file(packaged_path(text)) as path:
+            return scenario_from_dict(load_toml(path), text)
+    path = Path(text)
+    if not path.suffix and not path.exists():
+        raise InputError(f"{text}: no such scenario (expected one of {', '.join(PACKAGED)}"
+                         " or a .toml file)")
+    return scenario_from_dict(load_toml(path), str(path))

@@ -1,0 +1,251 @@
+"""Simulations: the arm with its true noise and faults, the filter on its measurements, the
+detector on the filter's loss estimates, and what a run writes (DESIGN.md).
+
+Estimation only (``--controller feedforward``): the arm is driven open loop by the healthy
+inverse-dynamics torque of the reference, τ = D(θd) θ̈d + C(θd, θ̇d) θ̇d + g(θd).
+
+Timing: x(k+1) = plant_step(x(k), τ(k), ρ(k)) + w(k), y(k) = x(k) + v(k); the filter's step k
+takes τ(k−1) and y(k) and returns the estimate of x(k).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .backends import CBackend, SymbolicBackend
+from .config import GeneratorConfig
+from .estimation import VARIANTS, filter_step
+from .files import replace_folder
+from .model import N_JOINTS, N_STATES
+from .scenario import Scenario
+
+ESTIMATORS = tuple(VARIANTS)
+
+
+@dataclass
+class Truth:
+    t: np.ndarray          # (N+1,)
+    x: np.ndarray          # (N+1, 6) true state
+    y: np.ndarray          # (N+1, 6) measurement
+    tau: np.ndarray        # (N+1, 3) applied torque (τ(N) unused)
+    rho: np.ndarray        # (N+1, 3) true loss
+    theta_ref: np.ndarray  # (N+1, 3)
+    process: np.ndarray    # (N+1,) true Q / I
+    measurement: np.ndarray  # (N+1,) true R / I
+
+
+@dataclass
+class Estimates:
+    """The filter's outputs at every sample k = 0..N (k = 0 is its initial state)."""
+
+    x_hat: np.ndarray   # (N+1, n)
+    P: np.ndarray       # (N+1, n, n)
+    Q_hat: np.ndarray   # (N+1, n, n)
+    R_hat: np.ndarray   # (N+1, 6, 6)
+    nis: np.ndarray     # (N+1,), nan at k = 0
+    guards: np.ndarray  # (N+1, 2) Cholesky pivots raised (P, Pyy)
+    jumps: np.ndarray   # (N+1, 3) loss jumps accepted
+
+
+def noise_draws(scenario: Scenario, steps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Standard normal draws for w(0..N−1) and v(0..N), from the run's seed only."""
+    rng = np.random.default_rng(seed)
+    return rng.standard_normal((steps, N_STATES)), rng.standard_normal((steps + 1, N_STATES))
+
+
+def simulate_open_loop(engine, scenario: Scenario, Te: float, seed: int) -> Truth:
+    """The arm under the feed-forward torque of the scenario's reference, with true noise."""
+    steps = int(round(scenario.duration / Te))
+    t = np.arange(steps + 1) * Te
+    theta_d, omega_d, alpha_d = scenario.reference.evaluate(t)
+    tau = np.array([engine.evaluate("inverse_dynamics", theta_d[k], omega_d[k], alpha_d[k])[0]
+                    for k in range(steps + 1)])
+    rho = scenario.losses(t)
+    q, r = scenario.noise_levels(t)
+    w, v = noise_draws(scenario, steps, seed)
+    x = np.empty((steps + 1, N_STATES))
+    x[0] = scenario.x0
+    for k in range(steps):
+        x[k + 1] = engine.evaluate("plant_step", x[k], tau[k], rho[k])[0] + np.sqrt(q[k]) * w[k]
+    y = x + np.sqrt(r)[:, None] * v
+    return Truth(t, x, y, tau, rho, theta_d, q, r)
+
+
+def initial_filter_state(scenario: Scenario, n: int, n_stats: int) -> list[np.ndarray]:
+    x_hat = np.zeros(n)
+    x_hat[:N_STATES] = scenario.filter.x0
+    eye = np.eye(n)
+    return [x_hat, (scenario.filter.P0 * eye).ravel(order="F"),
+            (scenario.filter.Q0 * eye).ravel(order="F"),
+            (scenario.filter.R0 * np.eye(N_STATES)).ravel(order="F"), np.zeros(n_stats),
+            np.zeros(1)]
+
+
+def run_filter(engine, config: GeneratorConfig, estimator: str, scenario: Scenario,
+               truth: Truth) -> Estimates:
+    step = filter_step(config.plant(), estimator, config.filter)
+    n, steps = step.n, len(truth.t) - 1
+    state = initial_filter_state(scenario, n, step.n_stats)
+    x_hat, P, Q, R = (np.empty((steps + 1, *shape)) for shape in ((n,), (n, n), (n, n), (6, 6)))
+    nis, guards, jumps = np.full(steps + 1, np.nan), np.zeros((steps + 1, 2)), np.zeros((steps + 1, 3))
+
+    def record(k, s):
+        x_hat[k] = s[0]
+        P[k] = s[1].reshape(n, n, order="F")
+        Q[k] = s[2].reshape(n, n, order="F")
+        R[k] = s[3].reshape(6, 6, order="F")
+
+    record(0, state)
+    name = step.name
+    for k in range(1, steps + 1):
+        out = engine.evaluate(name, *state, truth.tau[k - 1], truth.y[k])
+        state = out[:6]
+        record(k, state)
+        nis[k] = out[6][0]
+        guards[k] = out[7]
+        jumps[k] = out[8]
+    return Estimates(x_hat, P, Q, R, nis, guards, jumps)
+
+
+def engine_for(backend: str, config: GeneratorConfig):
+    return CBackend(config) if backend == "c" else SymbolicBackend(config)
+
+
+# -- detection and the summary --------------------------------------------------------------
+
+
+def alarms(estimates: Estimates, t: np.ndarray, threshold: float, warmup: float) -> np.ndarray:
+    """Per-actuator alarm at every sample: residual ρ̂j above ``threshold`` after ``warmup``.
+
+    The residual of actuator j is its estimated loss ρ̂j (MODEL.md §2); a loss is positive, so
+    only the upper side alarms. (N+1, 3) booleans; all False for filters without ρ̂.
+    """
+    if estimates.x_hat.shape[1] <= N_STATES:
+        return np.zeros((len(t), N_JOINTS), dtype=bool)
+    residual = estimates.x_hat[:, N_STATES:]
+    return (residual > threshold) & (t[:, None] >= warmup - 1e-12)
+
+
+def positive_definite(stack: np.ndarray) -> np.ndarray:
+    """Per matrix of (N, n, n): symmetric to rounding and all eigenvalues > 0."""
+    symmetric = np.all(np.abs(stack - stack.transpose(0, 2, 1))
+                       <= 1e-9 * np.abs(stack).max(axis=(1, 2), keepdims=True), axis=(1, 2))
+    return symmetric & (np.linalg.eigvalsh(0.5 * (stack + stack.transpose(0, 2, 1))).min(axis=1) > 0)
+
+
+def summarize(scenario: Scenario, truth: Truth, estimates: Estimates, *, backend: str,
+              controller: str, estimator: str, threshold: float) -> dict:
+    t = truth.t
+    alarm = alarms(estimates, t, threshold, scenario.detector.warmup)
+    joint = estimates.x_hat.shape[1] > N_STATES
+    last_second = t >= t[-1] - 1.0 + 1e-12
+    actuators = []
+    for j in range(N_JOINTS):
+        fault = scenario.fault_of(j + 1)
+        onset = fault.time if fault else np.inf
+        after = np.flatnonzero(alarm[:, j] & (t >= onset - 1e-12))
+        before = alarm[:, j] & (t < onset - 1e-12)
+        actuators.append({
+            "index": j + 1,
+            "fault_time": fault.time if fault else None,
+            "fault_loss": fault.loss if fault else None,
+            "detected_time": round(float(t[after[0]]), 9) if fault and after.size else None,
+            "detection_delay": (round(float(t[after[0]] - fault.time), 9)
+                                if fault and after.size else None),
+            "estimated_loss": (float(np.mean(estimates.x_hat[last_second, N_STATES + j]))
+                               if joint else None),
+            "false_alarm": bool(before.any() or (not fault and alarm[:, j].any())),
+        })
+    first_fault = min((f.time for f in scenario.faults), default=t[-1] + 1.0)
+    error = truth.x[:, :N_JOINTS] - truth.theta_ref
+    pre = (t >= scenario.detector.warmup) & (t < first_fault)
+    post = t >= first_fault
+
+    def rms(mask):
+        return float(np.sqrt(np.mean(error[mask] ** 2))) if mask.any() else None
+
+    position_error = estimates.x_hat[:, :N_JOINTS] - truth.x[:, :N_JOINTS]
+    sigma_v = np.sqrt(truth.measurement)
+    inside = np.all(np.abs(position_error) <= 3 * sigma_v[:, None], axis=1)
+    settled = t >= 2.0
+    outside = np.flatnonzero(~inside)
+    finite = bool(np.all(np.isfinite(estimates.x_hat)) and np.all(np.isfinite(estimates.P)))
+    return {
+        "scenario": scenario.name,
+        "backend": backend,
+        "controller": controller,
+        "estimator": estimator,
+        "seed": scenario.seed,
+        "threshold": threshold,
+        "actuators": actuators,
+        "tracking_rms": {"pre_fault": rms(pre), "post_fault": rms(post)},
+        "max_abs_tau": [float(v) for v in np.abs(truth.tau[:-1]).max(axis=0)],
+        "estimation": {
+            "position_rms_after_2s": [float(v) for v in
+                                      np.sqrt(np.mean(position_error[settled] ** 2, axis=0))],
+            "velocity_rms_after_2s": [float(v) for v in np.sqrt(np.mean(
+                (estimates.x_hat[settled, N_JOINTS:N_STATES] - truth.x[settled, N_JOINTS:]) ** 2,
+                axis=0))],
+            "fraction_within_3sigma_after_2s": float(np.mean(inside[settled])),
+            "within_3sigma_from": (float(t[outside[-1] + 1]) if outside.size and
+                                   outside[-1] + 1 < len(t) else (0.0 if not outside.size
+                                                                  else None)),
+            "nis_mean_after_2s": float(np.nanmean(estimates.nis[settled])),
+        },
+        "health": {
+            "finite": finite,
+            "P_positive_definite": bool(finite and positive_definite(estimates.P).all()),
+            "Q_hat_positive_definite": bool(finite and positive_definite(estimates.Q_hat).all()),
+            "R_hat_positive_definite": bool(finite and positive_definite(estimates.R_hat).all()),
+            "guards": {"cholesky_P": int(estimates.guards[:, 0].sum()),
+                       "cholesky_Pyy": int(estimates.guards[:, 1].sum())},
+            "loss_jumps": [[round(float(v), 9) for v in t[np.flatnonzero(estimates.jumps[:, j])]]
+                           for j in range(N_JOINTS)],
+        },
+    }
+
+
+# -- output ---------------------------------------------------------------------------------
+
+
+def trajectory_csv(truth: Truth, estimates: Estimates, alarm: np.ndarray) -> bytes:
+    n = estimates.x_hat.shape[1]
+    names = (["time"] + [f"x{i + 1}" for i in range(N_STATES)]
+             + [f"x{i + 1}_hat" for i in range(N_STATES)]
+             + [f"rho{j + 1}" for j in range(N_JOINTS)] + [f"rho{j + 1}_hat" for j in range(N_JOINTS)]
+             + [f"theta{j + 1}_ref" for j in range(N_JOINTS)] + [f"tau{j + 1}" for j in range(N_JOINTS)]
+             + ["phi1"] + [f"alarm{j + 1}" for j in range(N_JOINTS)])
+    rho_hat = (estimates.x_hat[:, N_STATES:] if n > N_STATES
+               else np.full((len(truth.t), N_JOINTS), np.nan))
+    phi1 = np.ones((len(truth.t), 1))  # no switch in open loop: the nominal law's weight is 1
+    table = np.hstack([truth.t[:, None], truth.x, estimates.x_hat[:, :N_STATES], truth.rho, rho_hat,
+                       truth.theta_ref, truth.tau, phi1, alarm.astype(float)])
+    buffer = io.StringIO()
+    np.savetxt(buffer, table, delimiter=",", header=",".join(names), comments="", fmt="%.12g")
+    return buffer.getvalue().encode()
+
+
+def _is_run_folder(path: Path) -> bool:
+    try:
+        return "scenario" in json.loads((path / "summary.json").read_text())
+    except (OSError, ValueError, TypeError):
+        return False
+
+
+def write_run(out_dir: str | Path, truth: Truth, estimates: Estimates, summary: dict,
+              plots: bool) -> Path:
+    """Write trajectory.csv, summary.json and figures/*.png, all or nothing."""
+    alarm = alarms(estimates, truth.t, summary["threshold"],
+                   summary.get("warmup", 0.0))
+    files = {"trajectory.csv": trajectory_csv(truth, estimates, alarm),
+             "summary.json": (json.dumps(summary, indent=2) + "\n").encode()}
+    if plots:
+        from .figures import estimation_figures
+        for name, png in estimation_figures(truth, estimates, summary, alarm).items():
+            files[f"figures/{name}"] = png
+    return replace_folder(files, out_dir, _is_run_folder, "a simulation output folder")
