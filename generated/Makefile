@@ -5,7 +5,7 @@ CFLAGS ?= -std=c99 -O2 -Wall -Wextra
 AR ?= ar
 LDLIBS = -lm
 
-OBJECTS = hrftc_common.o hrftc_model.o
+OBJECTS = hrftc_common.o hrftc_model.o hrftc_estimation.o
 
 all: libhrftc.a hrftc_example
 
@@ -17,6 +17,9 @@ hrftc_common.o: hrftc_common.c hrftc.h hrftc_internal.h
 
 hrftc_model.o: hrftc_model.c hrftc.h hrftc_internal.h hrftc_model_casadi.inc
 	$(CC) $(CFLAGS) -c hrftc_model.c -o $@
+
+hrftc_estimation.o: hrftc_estimation.c hrftc.h hrftc_internal.h hrftc_estimation_casadi.inc
+	$(CC) $(CFLAGS) -c hrftc_estimation.c -o $@
 
 hrftc_example: example_main.c hrftc.h libhrftc.a
 	$(CC) $(CFLAGS) example_main.c libhrftc.a $(LDLIBS) -o $@

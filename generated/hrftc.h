@@ -130,6 +130,175 @@ int hrftc_dynamics_jac_tau(const hrftc_real x[6], const hrftc_real tau[3], const
 #define HRFTC_DYNAMICS_JAC_RHO_F_SIZE 18
 int hrftc_dynamics_jac_rho(const hrftc_real x[6], const hrftc_real tau[3], const hrftc_real rho[3], hrftc_real F[18]);
 
+/* hrftc_inverse_dynamics: inverse dynamics tau = D(theta) alpha + C(theta, omega) omega + g(theta).
+ *   in  theta    [3]
+ *   in  omega    [3]
+ *   in  alpha    [3]
+ *   out tau      [3]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
+ * (outputs untouched), or HRFTC_OK. */
+#define HRFTC_INVERSE_DYNAMICS_THETA_SIZE 3
+#define HRFTC_INVERSE_DYNAMICS_OMEGA_SIZE 3
+#define HRFTC_INVERSE_DYNAMICS_ALPHA_SIZE 3
+#define HRFTC_INVERSE_DYNAMICS_TAU_SIZE 3
+int hrftc_inverse_dynamics(const hrftc_real theta[3], const hrftc_real omega[3], const hrftc_real alpha[3], hrftc_real tau[3]);
+
+/* hrftc_ukf_step: one UKF step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k).
+ *   in  x_hat    [6]
+ *   in  P        [6x6] column-major
+ *   in  Q_hat    [6x6] column-major
+ *   in  R_hat    [6x6] column-major
+ *   in  stats    [1]
+ *   in  k        [1]
+ *   in  tau      [3]
+ *   in  y        [6]
+ *   out x_hat_next [6]
+ *   out P_next   [6x6] column-major
+ *   out Q_hat_next [6x6] column-major
+ *   out R_hat_next [6x6] column-major
+ *   out stats_next [1]
+ *   out k_next   [1]
+ *   out nis      [1]
+ *   out guards   [2]
+ *   out jumps    [3]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
+ * (outputs untouched), or HRFTC_OK. */
+#define HRFTC_UKF_STEP_X_HAT_SIZE 6
+#define HRFTC_UKF_STEP_P_SIZE 36
+#define HRFTC_UKF_STEP_Q_HAT_SIZE 36
+#define HRFTC_UKF_STEP_R_HAT_SIZE 36
+#define HRFTC_UKF_STEP_STATS_SIZE 1
+#define HRFTC_UKF_STEP_K_SIZE 1
+#define HRFTC_UKF_STEP_TAU_SIZE 3
+#define HRFTC_UKF_STEP_Y_SIZE 6
+#define HRFTC_UKF_STEP_X_HAT_NEXT_SIZE 6
+#define HRFTC_UKF_STEP_P_NEXT_SIZE 36
+#define HRFTC_UKF_STEP_Q_HAT_NEXT_SIZE 36
+#define HRFTC_UKF_STEP_R_HAT_NEXT_SIZE 36
+#define HRFTC_UKF_STEP_STATS_NEXT_SIZE 1
+#define HRFTC_UKF_STEP_K_NEXT_SIZE 1
+#define HRFTC_UKF_STEP_NIS_SIZE 1
+#define HRFTC_UKF_STEP_GUARDS_SIZE 2
+#define HRFTC_UKF_STEP_JUMPS_SIZE 3
+int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[1], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[1], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3]);
+
+/* hrftc_aukf_step: one AUKF step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k).
+ *   in  x_hat    [6]
+ *   in  P        [6x6] column-major
+ *   in  Q_hat    [6x6] column-major
+ *   in  R_hat    [6x6] column-major
+ *   in  stats    [24]
+ *   in  k        [1]
+ *   in  tau      [3]
+ *   in  y        [6]
+ *   out x_hat_next [6]
+ *   out P_next   [6x6] column-major
+ *   out Q_hat_next [6x6] column-major
+ *   out R_hat_next [6x6] column-major
+ *   out stats_next [24]
+ *   out k_next   [1]
+ *   out nis      [1]
+ *   out guards   [2]
+ *   out jumps    [3]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
+ * (outputs untouched), or HRFTC_OK. */
+#define HRFTC_AUKF_STEP_X_HAT_SIZE 6
+#define HRFTC_AUKF_STEP_P_SIZE 36
+#define HRFTC_AUKF_STEP_Q_HAT_SIZE 36
+#define HRFTC_AUKF_STEP_R_HAT_SIZE 36
+#define HRFTC_AUKF_STEP_STATS_SIZE 24
+#define HRFTC_AUKF_STEP_K_SIZE 1
+#define HRFTC_AUKF_STEP_TAU_SIZE 3
+#define HRFTC_AUKF_STEP_Y_SIZE 6
+#define HRFTC_AUKF_STEP_X_HAT_NEXT_SIZE 6
+#define HRFTC_AUKF_STEP_P_NEXT_SIZE 36
+#define HRFTC_AUKF_STEP_Q_HAT_NEXT_SIZE 36
+#define HRFTC_AUKF_STEP_R_HAT_NEXT_SIZE 36
+#define HRFTC_AUKF_STEP_STATS_NEXT_SIZE 24
+#define HRFTC_AUKF_STEP_K_NEXT_SIZE 1
+#define HRFTC_AUKF_STEP_NIS_SIZE 1
+#define HRFTC_AUKF_STEP_GUARDS_SIZE 2
+#define HRFTC_AUKF_STEP_JUMPS_SIZE 3
+int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[24], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[24], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3]);
+
+/* hrftc_jukf_step: one JUKF step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k).
+ *   in  x_hat    [9]
+ *   in  P        [9x9] column-major
+ *   in  Q_hat    [9x9] column-major
+ *   in  R_hat    [6x6] column-major
+ *   in  stats    [1]
+ *   in  k        [1]
+ *   in  tau      [3]
+ *   in  y        [6]
+ *   out x_hat_next [9]
+ *   out P_next   [9x9] column-major
+ *   out Q_hat_next [9x9] column-major
+ *   out R_hat_next [6x6] column-major
+ *   out stats_next [1]
+ *   out k_next   [1]
+ *   out nis      [1]
+ *   out guards   [2]
+ *   out jumps    [3]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
+ * (outputs untouched), or HRFTC_OK. */
+#define HRFTC_JUKF_STEP_X_HAT_SIZE 9
+#define HRFTC_JUKF_STEP_P_SIZE 81
+#define HRFTC_JUKF_STEP_Q_HAT_SIZE 81
+#define HRFTC_JUKF_STEP_R_HAT_SIZE 36
+#define HRFTC_JUKF_STEP_STATS_SIZE 1
+#define HRFTC_JUKF_STEP_K_SIZE 1
+#define HRFTC_JUKF_STEP_TAU_SIZE 3
+#define HRFTC_JUKF_STEP_Y_SIZE 6
+#define HRFTC_JUKF_STEP_X_HAT_NEXT_SIZE 9
+#define HRFTC_JUKF_STEP_P_NEXT_SIZE 81
+#define HRFTC_JUKF_STEP_Q_HAT_NEXT_SIZE 81
+#define HRFTC_JUKF_STEP_R_HAT_NEXT_SIZE 36
+#define HRFTC_JUKF_STEP_STATS_NEXT_SIZE 1
+#define HRFTC_JUKF_STEP_K_NEXT_SIZE 1
+#define HRFTC_JUKF_STEP_NIS_SIZE 1
+#define HRFTC_JUKF_STEP_GUARDS_SIZE 2
+#define HRFTC_JUKF_STEP_JUMPS_SIZE 3
+int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[1], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[1], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3]);
+
+/* hrftc_ajukf_step: one AJUKF step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k).
+ *   in  x_hat    [9]
+ *   in  P        [9x9] column-major
+ *   in  Q_hat    [9x9] column-major
+ *   in  R_hat    [6x6] column-major
+ *   in  stats    [84]
+ *   in  k        [1]
+ *   in  tau      [3]
+ *   in  y        [6]
+ *   out x_hat_next [9]
+ *   out P_next   [9x9] column-major
+ *   out Q_hat_next [9x9] column-major
+ *   out R_hat_next [6x6] column-major
+ *   out stats_next [84]
+ *   out k_next   [1]
+ *   out nis      [1]
+ *   out guards   [2]
+ *   out jumps    [3]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
+ * (outputs untouched), or HRFTC_OK. */
+#define HRFTC_AJUKF_STEP_X_HAT_SIZE 9
+#define HRFTC_AJUKF_STEP_P_SIZE 81
+#define HRFTC_AJUKF_STEP_Q_HAT_SIZE 81
+#define HRFTC_AJUKF_STEP_R_HAT_SIZE 36
+#define HRFTC_AJUKF_STEP_STATS_SIZE 84
+#define HRFTC_AJUKF_STEP_K_SIZE 1
+#define HRFTC_AJUKF_STEP_TAU_SIZE 3
+#define HRFTC_AJUKF_STEP_Y_SIZE 6
+#define HRFTC_AJUKF_STEP_X_HAT_NEXT_SIZE 9
+#define HRFTC_AJUKF_STEP_P_NEXT_SIZE 81
+#define HRFTC_AJUKF_STEP_Q_HAT_NEXT_SIZE 81
+#define HRFTC_AJUKF_STEP_R_HAT_NEXT_SIZE 36
+#define HRFTC_AJUKF_STEP_STATS_NEXT_SIZE 84
+#define HRFTC_AJUKF_STEP_K_NEXT_SIZE 1
+#define HRFTC_AJUKF_STEP_NIS_SIZE 1
+#define HRFTC_AJUKF_STEP_GUARDS_SIZE 2
+#define HRFTC_AJUKF_STEP_JUMPS_SIZE 3
+int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[84], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[84], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3]);
+
 #ifdef __cplusplus
 } /* extern "C" */
 #endif

@@ -192,3 +192,26 @@ int hrftc_dynamics_jac_rho(const hrftc_real x[6], const hrftc_real tau[3], const
   for (i = 0; i < 18; ++i) F[i] = tmp_F[i];
   return HRFTC_OK;
 }
+
+int hrftc_inverse_dynamics(const hrftc_real theta[3], const hrftc_real omega[3], const hrftc_real alpha[3], hrftc_real tau[3]) {
+  const casadi_real* cas_arg[3];
+  casadi_real* cas_res[1];
+  casadi_int cas_iw[1];
+  casadi_real cas_w[20];
+  hrftc_real tmp_tau[3];
+  int i;
+  if (!theta || !omega || !alpha || !tau) return HRFTC_ERR_NULL_POINTER;
+  if (!hrftc_all_finite(theta, 3) ||
+      !hrftc_all_finite(omega, 3) ||
+      !hrftc_all_finite(alpha, 3)) {
+    return HRFTC_ERR_NONFINITE_INPUT;
+  }
+  cas_arg[0] = theta;
+  cas_arg[1] = omega;
+  cas_arg[2] = alpha;
+  cas_res[0] = tmp_tau;
+  if (hrftc_casadi_inverse_dynamics(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
+  if (!hrftc_all_finite(tmp_tau, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  for (i = 0; i < 3; ++i) tau[i] = tmp_tau[i];
+  return HRFTC_OK;
+}

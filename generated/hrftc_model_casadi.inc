@@ -37,6 +37,7 @@ extern "C" {
 #define casadi_f5 CASADI_PREFIX(f5)
 #define casadi_f6 CASADI_PREFIX(f6)
 #define casadi_f7 CASADI_PREFIX(f7)
+#define casadi_f8 CASADI_PREFIX(f8)
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
 #define casadi_s2 CASADI_PREFIX(s2)
@@ -2336,6 +2337,220 @@ int hrftc_casadi_dynamics_jac_rho_work(casadi_int *sz_arg, casadi_int* sz_res, c
 }
 
 int hrftc_casadi_dynamics_jac_rho_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 3*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 1*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  return 0;
+}
+
+/* hrftc_casadi_inverse_dynamics:(theta[3],omega[3],alpha[3])->(tau[3]) */
+static int casadi_f8(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19;
+  a00=5.3270000000000006e-01;
+  a01=1.0940000000000000e-01;
+  a02=arg[0]? arg[0][1] : 0;
+  a03=sin(a02);
+  a04=casadi_sq(a03);
+  a04=(a01*a04);
+  a00=(a00+a04);
+  a04=2.2900000000000000e-02;
+  a05=cos(a02);
+  a06=casadi_sq(a05);
+  a04=(a04*a06);
+  a00=(a00+a04);
+  a04=5.9100000000000000e-02;
+  a06=arg[0]? arg[0][2] : 0;
+  a07=sin(a06);
+  a08=casadi_sq(a07);
+  a08=(a04*a08);
+  a00=(a00+a08);
+  a08=-5.4000000000000003e-03;
+  a09=cos(a06);
+  a10=casadi_sq(a09);
+  a08=(a08*a10);
+  a00=(a00+a08);
+  a08=3.0200000000000001e-02;
+  a08=(a08*a03);
+  a08=(a08*a07);
+  a00=(a00+a08);
+  a08=arg[2]? arg[2][0] : 0;
+  a00=(a00*a08);
+  a08=sin(a02);
+  a01=(a01*a08);
+  a10=cos(a02);
+  a01=(a01*a10);
+  a11=1.5100000000000001e-02;
+  a12=(a11*a10);
+  a13=sin(a06);
+  a12=(a12*a13);
+  a01=(a01+a12);
+  a12=arg[1]? arg[1][0] : 0;
+  a01=(a01*a12);
+  a14=arg[1]? arg[1][1] : 0;
+  a01=(a01*a14);
+  a11=(a11*a08);
+  a15=cos(a06);
+  a11=(a11*a15);
+  a04=(a04*a13);
+  a04=(a04*a15);
+  a11=(a11+a04);
+  a11=(a11*a12);
+  a04=arg[1]? arg[1][2] : 0;
+  a11=(a11*a04);
+  a01=(a01+a11);
+  a00=(a00+a01);
+  if (res[0]!=0) res[0][0]=a00;
+  a00=1.9910000000000000e-01;
+  a01=7.5500000000000003e-03;
+  a05=(a05*a09);
+  a03=(a03*a07);
+  a05=(a05+a03);
+  a03=(a01*a05);
+  a00=(a00+a03);
+  a03=arg[2]? arg[2][1] : 0;
+  a00=(a00*a03);
+  a07=6.0299999999999999e-02;
+  a09=(a01*a05);
+  a07=(a07+a09);
+  a09=arg[2]? arg[2][2] : 0;
+  a07=(a07*a09);
+  a00=(a00+a07);
+  a07=-7.5500000000000003e-03;
+  a11=(a08*a15);
+  a16=(a10*a13);
+  a11=(a11-a16);
+  a16=(a07*a11);
+  a16=(a16*a14);
+  a17=7.7410000000000001e-01;
+  a16=(a16+a17);
+  a16=(a16*a14);
+  a17=4.6899999999999997e-01;
+  a17=(a17*a08);
+  a17=(a17*a10);
+  a18=1.4620000000000000e-01;
+  a19=(a18*a13);
+  a19=(a19*a15);
+  a17=(a17+a19);
+  a19=(a08*a15);
+  a10=(a10*a13);
+  a19=(a19+a10);
+  a19=(a01*a19);
+  a17=(a17+a19);
+  a17=(a17*a12);
+  a17=(a17*a12);
+  a16=(a16-a17);
+  a17=(a01*a11);
+  a17=(a17*a04);
+  a17=(a17*a04);
+  a16=(a16+a17);
+  a00=(a00+a16);
+  a16=-5.1000000000000004e-03;
+  a02=sin(a02);
+  a16=(a16*a02);
+  a02=9.7000000000000003e-03;
+  a06=sin(a06);
+  a17=(a02*a06);
+  a16=(a16+a17);
+  a00=(a00+a16);
+  if (res[0]!=0) res[0][1]=a00;
+  a00=9.0600000000000000e-02;
+  a05=(a01*a05);
+  a00=(a00+a05);
+  a00=(a00*a03);
+  a03=1.0330000000000000e-01;
+  a03=(a03*a09);
+  a00=(a00+a03);
+  a07=(a07*a11);
+  a07=(a07*a14);
+  a07=(a07*a14);
+  a18=(a18*a13);
+  a18=(a18*a15);
+  a01=(a01*a08);
+  a01=(a01*a15);
+  a18=(a18+a01);
+  a18=(a18*a12);
+  a18=(a18*a12);
+  a07=(a07-a18);
+  a18=7.2180000000000000e-01;
+  a18=(a18*a04);
+  a07=(a07+a18);
+  a00=(a00+a07);
+  a02=(a02*a06);
+  a00=(a00+a02);
+  if (res[0]!=0) res[0][2]=a00;
+  return 0;
+}
+
+int hrftc_casadi_inverse_dynamics(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f8(arg, res, iw, w, mem);
+}
+
+int hrftc_casadi_inverse_dynamics_checkout(void) {
+  return 0;
+}
+
+void hrftc_casadi_inverse_dynamics_release(int mem) {
+}
+
+void hrftc_casadi_inverse_dynamics_incref(void) {
+}
+
+void hrftc_casadi_inverse_dynamics_decref(void) {
+}
+
+casadi_int hrftc_casadi_inverse_dynamics_n_in(void) { return 3;}
+
+casadi_int hrftc_casadi_inverse_dynamics_n_out(void) { return 1;}
+
+casadi_real hrftc_casadi_inverse_dynamics_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_inverse_dynamics_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "theta";
+    case 1: return "omega";
+    case 2: return "alpha";
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_inverse_dynamics_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "tau";
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_inverse_dynamics_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    case 1: return casadi_s0;
+    case 2: return casadi_s0;
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_inverse_dynamics_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    default: return 0;
+  }
+}
+
+int hrftc_casadi_inverse_dynamics_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 3;
+  if (sz_res) *sz_res = 1;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 0;
+  return 0;
+}
+
+int hrftc_casadi_inverse_dynamics_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
   if (sz_arg) *sz_arg = 3*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 1*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);

@@ -7,7 +7,7 @@ import json
 import sys
 
 from . import __version__
-from .errors import HrftcError
+from .errors import HrftcError, InputError
 
 
 def _generate(args: argparse.Namespace) -> int:
@@ -29,6 +29,97 @@ def _verify(args: argparse.Namespace) -> int:
     else:
         print(format_report(report))
     return 0 if report.passed else 1
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from .calibrate import load_threshold
+    from .config import load_config
+    from .scenario import load_scenario
+    from .sim import engine_for, run_filter, simulate_open_loop, summarize, write_run
+
+    config = load_config(args.config)
+    scenario = load_scenario(args.scenario)
+    if args.seed is not None:
+        from dataclasses import replace
+        scenario = replace(scenario, seed=args.seed)
+    threshold = (scenario.detector.threshold if scenario.detector.threshold is not None
+                 else load_threshold(args.detector))
+    out = args.out or f"results/{scenario.name}"
+    engine = engine_for(args.backend, config)
+    truth = simulate_open_loop(engine, scenario, config.discretisation.Te, scenario.seed)
+    estimates = run_filter(engine, config, args.estimator, scenario, truth)
+    summary = summarize(scenario, truth, estimates, backend=args.backend,
+                        controller=args.controller, estimator=args.estimator, threshold=threshold)
+    write_run(out, truth, estimates, summary, plots=not args.no_plots)
+    print(format_run(summary))
+    print(f"wrote {out}/")
+    return 0
+
+
+def format_run(summary: dict) -> str:
+    lines = [f"{summary['scenario']}: {summary['estimator']} on the {summary['backend']} backend,"
+             f" threshold {summary['threshold']:.4g}",
+             f"{'actuator':>8} {'fault at':>9} {'loss':>6} {'detected':>9} {'delay ms':>9}"
+             f" {'estimate':>9} {'false alarm':>12}"]
+    for a in summary["actuators"]:
+        def show(value, fmt):
+            return format(value, fmt) if value is not None else "-"
+        delay = a["detection_delay"] * 1000 if a["detection_delay"] is not None else None
+        lines.append(f"{a['index']:>8} {show(a['fault_time'], '9.3f')} {show(a['fault_loss'], '6.3f')}"
+                     f" {show(a['detected_time'], '9.3f')} {show(delay, '9.0f')}"
+                     f" {show(a['estimated_loss'], '9.4f')} {'YES' if a['false_alarm'] else 'no':>12}")
+    e, h = summary["estimation"], summary["health"]
+    lines.append("position error RMS after 2 s: "
+                 + ", ".join(f"{v:.2e}" for v in e["position_rms_after_2s"])
+                 + f" rad; {100 * e['fraction_within_3sigma_after_2s']:.2f} % of samples within"
+                   " 3 sigma of the measurement noise")
+    lines.append(f"health: finite {h['finite']}, P positive definite {h['P_positive_definite']},"
+                 f" Cholesky guards fired {h['guards']['cholesky_P'] + h['guards']['cholesky_Pyy']}")
+    return "\n".join(lines)
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .calibrate import calibrate, validate
+    from .config import load_config
+
+    config = load_config(args.config)
+    result = calibrate(args.runs, args.false_alarm_rate, margin=args.margin,
+                       estimator=args.estimator, backend=args.backend, config=config,
+                       workers=args.workers)
+    if args.validate:
+        result["validation"] = validate(args.validate, result["threshold"],
+                                        estimator=args.estimator, backend=args.backend,
+                                        config=config, workers=args.workers)
+    out = Path(args.out)
+    try:
+        partial = out.with_name(out.name + ".partial")
+        partial.write_text(json.dumps(result, indent=2) + "\n")
+        partial.replace(out)
+    except OSError as exc:
+        raise InputError(f"{out}: cannot write there ({exc.strerror})") from None
+    peaks = result["peak_residual"]
+    print(f"{result['runs']} fault-free runs over {len(result['settings'])} noise settings:"
+          f" peak residual max {peaks['max']:.4g},"
+          f" {100 * (1 - args.false_alarm_rate):g} % quantile {result['quantile_of_peaks']:.4g}")
+    print(f"threshold = {args.margin:g} x quantile = {result['threshold']:.4g}; wrote {out}")
+    for name, row in result.get("validation", {}).get("scenarios", {}).items():
+        print(f"  {name}: {row['runs']} runs, false alarms in {row['runs_with_false_alarm']},"
+              f" missed {row['missed_detections']}, max delay {row['max_detection_delay']},"
+              f" max loss error {row['max_loss_error']}, not finite {row['runs_not_finite']},"
+              f" not PD {row['runs_not_positive_definite']}")
+    return 0
+
+
+def _probability(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not 0 < value < 1:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text!r}")
+    return value
 
 
 def _positive_int(text: str) -> int:
@@ -62,6 +153,42 @@ def parser() -> argparse.ArgumentParser:
     ver.add_argument("--seed", type=int, default=0, help="seed of the random points")
     ver.add_argument("--json", action="store_true", help="print the report as JSON")
     ver.set_defaults(run=_verify)
+
+    from .sim import ESTIMATORS
+    sim = commands.add_parser("simulate", help="run a scenario: the arm, its faults and noise,"
+                                               " the filter and the detector")
+    sim.add_argument("--scenario", required=True, metavar="NAME|FILE",
+                     help="a packaged scenario (paper-table2, paper-table4, paper-unknown-noise,"
+                          " paper-varying-noise) or a TOML file")
+    sim.add_argument("--backend", choices=("c", "symbolic"), default="c")
+    sim.add_argument("--controller", choices=("feedforward",), default="feedforward",
+                     help="feedforward: open loop on the reference's inverse dynamics")
+    sim.add_argument("--estimator", choices=ESTIMATORS, default="ajukf")
+    sim.add_argument("--out", metavar="DIR", help="output folder (default results/<scenario>/)")
+    sim.add_argument("--no-plots", action="store_true", help="skip figures/*.png")
+    sim.add_argument("--seed", type=int, help="override the scenario's seed")
+    sim.add_argument("--config", metavar="FILE", help="generator config (as for generate)")
+    sim.add_argument("--detector", metavar="FILE",
+                     help="threshold file from `calibrate` (default: the packaged calibration)")
+    sim.set_defaults(run=_simulate)
+
+    cal = commands.add_parser("calibrate", help="detection threshold from fault-free"
+                                                " Monte-Carlo runs")
+    cal.add_argument("--runs", metavar="N", type=_positive_int, default=100,
+                     help="runs per packaged noise setting (default 100)")
+    cal.add_argument("--false-alarm-rate", metavar="P", type=_probability, default=0.01,
+                     help="false alarms per fault-free run the threshold allows (default 0.01)")
+    cal.add_argument("--margin", type=float, default=1.5,
+                     help="threshold = margin x the (1 - P) quantile of the peaks (default 1.5)")
+    cal.add_argument("--validate", metavar="N", type=_positive_int,
+                     help="then run N fresh seeds of every packaged scenario at the threshold")
+    cal.add_argument("--estimator", choices=("ajukf", "jukf"), default="ajukf")
+    cal.add_argument("--backend", choices=("c", "symbolic"), default="c")
+    cal.add_argument("--workers", type=_positive_int, help="processes (default: all cores)")
+    cal.add_argument("--config", metavar="FILE", help="generator config (as for generate)")
+    cal.add_argument("--out", metavar="FILE", default="detector.json",
+                     help="where to write the threshold and its statistics")
+    cal.set_defaults(run=_calibrate)
     return top
 
 

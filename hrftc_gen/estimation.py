@@ -36,6 +36,7 @@ from dataclasses import dataclass, replace
 from functools import cached_property
 
 import casadi as ca
+import numpy as np
 
 from .model import A465, N_JOINTS, N_STATES
 
@@ -58,7 +59,8 @@ class FilterOptions:
     jump_memories: tuple[float, ...] = (0.8, 0.95, 0.99)  # evidence windows ≈ 5, 20, 100 samples
     jump_threshold: float = 25.0  # χ²(1) level at which a loss jump is accepted (5σ)
     jump_coupling: float = 0.05   # squared signature correlation above which evidence is shared
-    jump_nis_tolerance: float = 3.0  # mean NIS per channel above which evidence is discounted
+    jump_nis_tolerance: float = 1.0  # median channel NIS above which the evidence is scaled
+    jump_slack: float = 0.2       # a jump must land ρ̂j in (−slack, 1 + slack)
     pivot_floor: float = 1e-14  # relative floor on Cholesky pivots (point 5)
 
     @property
@@ -110,6 +112,15 @@ def guarded_cholesky(M: ca.SX, pivot_floor: float) -> tuple[ca.SX, ca.SX]:
     return L, raised
 
 
+def sorted_values(v: ca.SX) -> list[ca.SX]:
+    """The entries of ``v`` in increasing order (odd-even transposition network of fmin/fmax)."""
+    items = [v[i] for i in range(v.numel())]
+    for round_ in range(len(items)):
+        for i in range(round_ % 2, len(items) - 1, 2):
+            items[i], items[i + 1] = ca.fmin(items[i], items[i + 1]), ca.fmax(items[i], items[i + 1])
+    return items
+
+
 def forward_substitution(L: ca.SX, B: ca.SX) -> ca.SX:
     """X with L X = B for lower-triangular L (written out: a symbolic solve would be dense QR)."""
     n = L.shape[0]
@@ -153,7 +164,8 @@ class FilterStep:
         if not self.options.adaptive:
             return 1  # C has no empty arrays; unused
         windows = len(self.options.jump_memories)
-        jump = N_STATES * N_JOINTS + windows * (N_JOINTS + N_JOINTS ** 2) + 1  # Σ; G, J; NIS
+        jump = (N_STATES * N_JOINTS + windows * (N_JOINTS + N_JOINTS ** 2)  # Σ; G, J per window
+                + N_MEASUREMENTS)                                          # channels' NIS
         return N_NOISE_STATS + (jump if self.options.joint else 0)
 
     def transition(self, X: ca.SX, tau: ca.SX) -> ca.SX:
@@ -282,11 +294,15 @@ class FilterStep:
         sig_pred = A @ sig + B                       # Σ⁻ at this sample (Σ is stored after update)
         white = forward_substitution(Lyy, sig_pred)  # Lyy⁻¹ Σ⁻
         white_xi = forward_substitution(Lyy, xi)
-        # A jump of the noise itself (Q̂ lags it) inflates every channel's innovations at once,
-        # a loss only those of its joint: evidence is discounted by the recent mean NIS per
-        # channel in excess of ``jump_nis_tolerance``, so noise changes do not read as faults.
-        nis_mean = 0.9 * stats[-1] + 0.1 * ca.sumsqr(white_xi) / N_MEASUREMENTS
-        inflation = ca.fmax(1, nis_mean / o.jump_nis_tolerance)
+        # A jump of the noise itself (Q̂ lags it by about a second) inflates the innovations of
+        # every channel, a loss mostly those of its own joint. The evidence and information are
+        # divided by the median over channels of their recent mean squared whitened innovation
+        # (when above ``jump_nis_tolerance``): the statistic stays χ²-scaled while the noise
+        # estimate catches up, and a fault, which leaves most channels quiet, is not slowed.
+        channel_nis = 0.9 * stats[-N_MEASUREMENTS:] + 0.1 * white_xi ** 2
+        ordered = sorted_values(channel_nis)
+        median = 0.5 * (ordered[N_MEASUREMENTS // 2 - 1] + ordered[N_MEASUREMENTS // 2])
+        inflation = ca.fmax(1, median / o.jump_nis_tolerance)
         g, I = white.T @ white_xi / inflation, white.T @ white / inflation
         evidence = [lam * G + g for lam, G in zip(o.jump_memories, evidence)]
         info = [symmetrise(lam * J + I) for lam, J in zip(o.jump_memories, info)]
@@ -306,11 +322,13 @@ class FilterStep:
             found = ca.SX(0)  # one acceptance per pass: the first (window, actuator) at the best
             for w in range(nw):
                 for j in range(nj):
+                    size = evidence[w][j] / (info[w][j, j] + 1e-300)
+                    target = rho[j] + size  # a loss lies in [0, 1]: a jump must land near it
+                    plausible = ca.logic_and(target > -o.jump_slack, target < 1 + o.jump_slack)
                     pick = ca.if_else(ca.logic_and(ca.logic_and(stat[w][j] >= best,
                                                                 stat[w][j] > o.jump_threshold),
-                                                   found == 0), 1, 0)
+                                                   ca.logic_and(found == 0, plausible)), 1, 0)
                     found = found + pick
-                    size = evidence[w][j] / (info[w][j, j] + 1e-300)
                     e_j = ca.SX.zeros(nj)
                     e_j[j] = pick
                     accept = accept + e_j
@@ -329,8 +347,36 @@ class FilterStep:
         x_new = x_new + ca.vertcat(sig_new @ jump, jump)
         P_new = P_new + ca.diag(ca.vertcat(ca.SX.zeros(nx), accept * ca.fmax(0, var - ca.diag(P_new)[nx:])))
         packed = ([ca.vec(sig_new)] + [ca.vertcat(G, ca.vec(J)) for G, J in zip(evidence, info)]
-                  + [nis_mean])
+                  + [channel_nis])
         return x_new, P_new, ca.vertcat(*packed), accept
+
+
+def filter_trajectory(step: FilterStep, tau: np.ndarray, y: np.ndarray, *, P0: float = 10.0,
+                      Q0: float = 1e-10, R0: float = 0.01) -> dict[str, np.ndarray]:
+    """The filter's inputs at every sample of a run on measurements ``y`` (N+1, 6) under
+    torques ``tau`` (N+1, 3), started from x̂0 = [y0; 0], P0, Q0, R0 (the paper's unknown-noise
+    start). Evaluated symbolically in one CasADi ``mapaccum``; arrays of shape (N, size), the
+    row k−1 holding the inputs of step k."""
+    f, n = step.function, step.n
+    sizes = [f.numel_in(i) for i in range(6)]
+    packed = ca.SX.sym("state", sum(sizes))
+    parts = ca.vertsplit(packed, np.cumsum([0] + sizes).tolist())
+    drive = ca.SX.sym("drive", N_JOINTS + N_MEASUREMENTS)
+    args = [ca.reshape(p, *f.size_in(i)) for i, p in enumerate(parts)]
+    out = f(*args, drive[:N_JOINTS], drive[N_JOINTS:])
+    advance = ca.Function("advance", [packed, drive],
+                          [ca.vertcat(*[ca.vec(o) for o in out[:6]])]).mapaccum(len(y) - 1)
+    x0 = np.zeros(n)
+    x0[:N_STATES] = y[0]
+    start = np.concatenate([x0, (P0 * np.eye(n)).ravel(), (Q0 * np.eye(n)).ravel(),
+                            (R0 * np.eye(N_MEASUREMENTS)).ravel(), np.zeros(step.n_stats), [0.0]])
+    states = np.asarray(advance(start, np.hstack([tau[:-1], y[1:]]).T)).T  # after steps 1..N
+    before = np.vstack([start, states[:-1]])                               # inputs of steps 1..N
+    offsets = np.cumsum([0] + sizes)
+    names = f.name_in()[:6]
+    signals = {name: before[:, offsets[i]:offsets[i + 1]] for i, name in enumerate(names)}
+    signals["tau"], signals["y"] = tau[:-1], y[1:]
+    return signals
 
 
 def filter_step(arm: A465, variant: str, options: FilterOptions | None = None) -> FilterStep:

@@ -8,13 +8,14 @@ draws each of its inputs.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
 
 from .config import GeneratorConfig
-from .estimation import VARIANTS, filter_step
+from .estimation import VARIANTS, filter_step, filter_trajectory
 from .model import N_JOINTS
 
 
@@ -65,6 +66,9 @@ class Emitted:
     group: str
     summary: str  # one line of ASCII for the C header
     domains: dict[str, Box | Covariance] = field(default_factory=dict)
+    #: The Function's inputs along verify's reference run (its signals x, tau, rho, y, ...),
+    #: when they are not those signals themselves (a filter's are its own states).
+    along: Callable[[dict], dict] | None = field(default=None, compare=False)
 
     @property
     def name(self) -> str:
@@ -106,4 +110,5 @@ def _filter_entry(config: GeneratorConfig, variant: str) -> Emitted:
          "Q_hat": Covariance(n, 3e-3), "R_hat": Covariance(6, 3e-3),
          "stats": Box((-1e-4,) * step.n_stats, (1e-4,) * step.n_stats),
          "k": Box((0.0,), (5000.0,)),
-         "y": Box(ANGLES.low + VELOCITIES.low, ANGLES.high + VELOCITIES.high)})
+         "y": Box(ANGLES.low + VELOCITIES.low, ANGLES.high + VELOCITIES.high)},
+        along=lambda run: filter_trajectory(step, run["tau"], run["y"]))

@@ -182,6 +182,7 @@ def summarize(scenario: Scenario, truth: Truth, estimates: Estimates, *, backend
         "estimator": estimator,
         "seed": scenario.seed,
         "threshold": threshold,
+        "warmup": scenario.detector.warmup,
         "actuators": actuators,
         "tracking_rms": {"pre_fault": rms(pre), "post_fault": rms(post)},
         "max_abs_tau": [float(v) for v in np.abs(truth.tau[:-1]).max(axis=0)],
@@ -240,8 +241,7 @@ def _is_run_folder(path: Path) -> bool:
 def write_run(out_dir: str | Path, truth: Truth, estimates: Estimates, summary: dict,
               plots: bool) -> Path:
     """Write trajectory.csv, summary.json and figures/*.png, all or nothing."""
-    alarm = alarms(estimates, truth.t, summary["threshold"],
-                   summary.get("warmup", 0.0))
+    alarm = alarms(estimates, truth.t, summary["threshold"], summary["warmup"])
     files = {"trajectory.csv": trajectory_csv(truth, estimates, alarm),
              "summary.json": (json.dumps(summary, indent=2) + "\n").encode()}
     if plots:

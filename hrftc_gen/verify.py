@@ -65,8 +65,9 @@ def reference_trajectory(arm: A465, duration: float = 10.0) -> dict[str, np.ndar
     """Samples of a 10 s RK4 run: the arm tracks sinusoids under PD + bias compensation.
 
     Losses of 0.3, 0.7 and 0.9 hit actuators 1, 2, 3 at 3, 4 and 6 s (the paper's scenario 1),
-    so the trajectory covers healthy and faulty dynamics. Returns each named signal as an
-    array of shape (samples, size).
+    so the trajectory covers healthy and faulty dynamics; ``y`` is the state with seeded noise
+    of variance 1e-5 (the filters' input). Returns each named signal as an array of shape
+    (samples, size).
     """
     Te = arm.Te
     steps = int(round(duration / Te))
@@ -83,14 +84,17 @@ def reference_trajectory(arm: A465, duration: float = 10.0) -> dict[str, np.ndar
         xs.append(x), taus.append(tau), rhos.append(rho)
         x = np.asarray(arm.plant_step(x, tau, rho)).ravel()
     xs = np.array(xs)
+    noise = np.random.default_rng(20161).normal(0.0, np.sqrt(1e-5), xs.shape)
     return {"x": xs, "theta": xs[:, :N_JOINTS].copy(), "omega": xs[:, N_JOINTS:].copy(),
-            "tau": np.array(taus), "rho": np.array(rhos)}
+            "tau": np.array(taus), "rho": np.array(rhos), "y": xs + noise}
 
 
 def sample_inputs(entry: Emitted, rng: np.random.Generator, samples: int,
                   trajectory: dict[str, np.ndarray]) -> list[np.ndarray]:
     """Each input as (N, size): random points, then the trajectory's (random where it has none)."""
     f = entry.function
+    if entry.along is not None:
+        trajectory = entry.along(trajectory)
     count = len(next(iter(trajectory.values())))
     inputs = []
     for i, name in enumerate(f.name_in()):
@@ -199,8 +203,8 @@ def verify_folder(folder: str | Path, samples: int = 1000, seed: int = 0,
 
 
 def format_report(report: VerifyReport) -> str:
-    lines = [f"verify {report.folder}: {report.random_samples} random +"
-             f" {report.trajectory_samples} trajectory points per function,"
+    lines = [f"verify {report.folder}: {report.random_samples} random points and a"
+             f" {report.trajectory_samples}-sample trajectory per function,"
              f" pass when |C - symbolic| <= {report.tolerance:g} * max(1, |symbolic|)",
              f"{'function':<20} {'samples':>8} {'max abs diff':>13} {'max rel diff':>13}  pass"]
     for row in report.functions:

@@ -55,3 +55,16 @@ def shared_build_cache(tmp_path_factory):
         os.environ.pop("HRFTC_GEN_BUILD_CACHE", None)
     else:
         os.environ["HRFTC_GEN_BUILD_CACHE"] = previous
+
+
+@pytest.fixture(scope="session")
+def c_engine(default_config):
+    """The generated C of the default config, compiled once per session."""
+    from hrftc_gen.backends import CBackend
+    return CBackend(default_config)
+
+
+@pytest.fixture(scope="session")
+def symbolic_engine(default_config):
+    from hrftc_gen.backends import SymbolicBackend
+    return SymbolicBackend(default_config)

@@ -107,5 +107,5 @@ def test_parameters_live_in_one_place():
     arm = A465(p)
     assert _np(arm.coriolis_matrix([0, 0, 0], [0, 0, 0]))[1, 1] == 1.5
     assert A465Parameters.names() == tuple(f"b{i}" for i in range(1, 18))
-    assert len(A465().functions()) == 8
+    assert len(A465().functions()) == 9
     assert N_JOINTS == 3

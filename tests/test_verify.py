@@ -14,8 +14,8 @@ from hrftc_gen.verify import TOLERANCE, reference_trajectory, verify_folder
 def test_verify_cli_passes_on_committed_code(committed_generated, capsys):
     assert main(["verify", "--out", str(committed_generated)]) == 0
     out = capsys.readouterr().out
-    assert "1000 random + 10001 trajectory points" in out
-    assert "all 8 functions agree" in out
+    assert "1000 random points and a 10001-sample trajectory" in out
+    assert re.search(r"all \d+ functions agree", out)
 
 
 def test_verify_json_report(committed_generated, capsys):
@@ -26,7 +26,7 @@ def test_verify_json_report(committed_generated, capsys):
     assert set(rows) >= {"mass_matrix", "bias", "dynamics", "plant_step", "dynamics_jac_x",
                          "dynamics_jac_tau", "dynamics_jac_rho"}
     for row in rows.values():
-        assert row["samples"] == 50 + 10001
+        assert row["samples"] in (50 + 10001, 50 + 10000)  # a filter's run has no step 0
         assert row["max_rel_diff"] <= TOLERANCE
 
 
@@ -51,7 +51,7 @@ def test_verify_catches_a_perturbed_source(committed_generated, generated_copy, 
     assert row.max_abs_diff > 1e-12 and "D[" in row.worst and "symbolic" in row.worst
     assert main(["verify", "--out", str(generated_copy), "--samples", "20"]) == 1
     out = capsys.readouterr().out
-    assert "mismatch in mass_matrix" in out and "1 of 8 functions differ" in out
+    assert "mismatch in mass_matrix" in out and re.search(r"1 of \d+ functions differ", out)
 
 
 def test_verify_reports_a_missing_folder(tmp_path, capsys):

@@ -1,0 +1,179 @@
+"""The detector's threshold from fault-free Monte-Carlo runs, and Monte-Carlo checks of it.
+
+The paper picks its threshold "by trial and error" from fault-free runs under various noises.
+Here: every packaged noise setting (the packaged scenarios with their faults removed, each
+distinct setting once) is run with ``runs`` random seeds; each run's peak residual max_j ρ̂j
+after the warm-up is recorded; the threshold is ``margin`` times the (1 − P) quantile of those
+peaks, P the stated false-alarm rate per run. The statistics travel with the threshold in the
+JSON file the detector reads.
+
+``validate`` runs fresh seeds of every packaged scenario, faults included, at a threshold:
+false alarms, detection delays, loss errors and numerical health over all of them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .config import GeneratorConfig
+from .errors import InputError
+from .model import N_STATES
+from .scenario import PACKAGED, Scenario, load_scenario
+from .sim import engine_for, run_filter, simulate_open_loop, summarize
+
+DETECTOR_FILE = "detector.json"
+CALIBRATION_SEED_BASE = 100_000   # calibration seeds: base + i; validation uses other seeds
+VALIDATION_SEED_BASE = 200_000
+
+
+def packaged_detector_path():
+    import importlib.resources
+    return importlib.resources.files("hrftc_gen") / DETECTOR_FILE
+
+
+def load_threshold(path: str | Path | None = None) -> float:
+    """The threshold in ``path`` (a calibrate output), or the packaged calibration's."""
+    try:
+        text = (Path(path).read_text() if path is not None
+                else packaged_detector_path().read_text())
+        data = json.loads(text)
+        threshold = float(data["threshold"])
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except (ValueError, KeyError, TypeError):
+        raise InputError(f"{path or 'packaged ' + DETECTOR_FILE}: expected a JSON file written"
+                         " by `hrftc-gen calibrate` with a numeric 'threshold'") from None
+    if not 0 < threshold < 1:
+        raise InputError(f"{path}: threshold: expected a number in (0, 1), got {threshold}")
+    return threshold
+
+
+def fault_free_settings() -> list[Scenario]:
+    """Each distinct noise setting of the packaged scenarios, faults removed."""
+    settings, seen = [], set()
+    for name in PACKAGED:
+        scenario = replace(load_scenario(name), faults=())
+        key = (scenario.noise, scenario.filter, scenario.reference, scenario.duration, scenario.x0)
+        if key not in seen:
+            seen.add(key)
+            settings.append(replace(scenario, name=f"{name} (fault-free)"))
+    return settings
+
+
+# Each worker process keeps one engine (the compiled C, or the CasADi Functions).
+_worker: dict = {}
+
+
+def _init_worker(backend: str, config: GeneratorConfig) -> None:
+    _worker["engine"] = engine_for(backend, config)
+    _worker["config"] = config
+    _worker["backend"] = backend
+
+
+def _run_one(job: tuple[Scenario, str, float]) -> dict:
+    scenario, estimator, threshold = job
+    engine, config = _worker["engine"], _worker["config"]
+    truth = simulate_open_loop(engine, scenario, config.discretisation.Te, scenario.seed)
+    estimates = run_filter(engine, config, estimator, scenario, truth)
+    summary = summarize(scenario, truth, estimates, backend=_worker["backend"],
+                        controller="feedforward", estimator=estimator, threshold=threshold)
+    after = truth.t >= scenario.detector.warmup
+    summary["peak_residual"] = [float(v) for v in
+                                estimates.x_hat[after, N_STATES:].max(axis=0)]
+    return summary
+
+
+def run_many(jobs: list[tuple[Scenario, str, float]], backend: str, config: GeneratorConfig,
+             workers: int | None = None) -> list[dict]:
+    """Run the jobs on a process pool (one engine per process); results in job order."""
+    workers = workers or min(len(jobs), os.cpu_count() or 1)
+    if workers <= 1:
+        _init_worker(backend, config)
+        return [_run_one(job) for job in jobs]
+    engine_for(backend, config)  # compile once, before the workers look for the library
+    with ProcessPoolExecutor(workers, initializer=_init_worker,
+                             initargs=(backend, config)) as pool:
+        return list(pool.map(_run_one, jobs, chunksize=max(1, len(jobs) // (4 * workers))))
+
+
+def calibrate(runs: int, false_alarm_rate: float, *, margin: float = 1.5,
+              estimator: str = "ajukf", backend: str = "c",
+              config: GeneratorConfig | None = None, workers: int | None = None) -> dict:
+    """The threshold and the statistics it came from, as written to detector.json."""
+    if not 0 < false_alarm_rate < 1:
+        raise InputError(f"--false-alarm-rate: expected a number in (0, 1), got {false_alarm_rate}")
+    config = config or GeneratorConfig()
+    settings = fault_free_settings()
+    jobs = [(replace(s, seed=CALIBRATION_SEED_BASE + i), estimator, 1.0)
+            for s in settings for i in range(runs)]
+    results = run_many(jobs, backend, config, workers)
+    peaks = np.array([r["peak_residual"] for r in results])  # (runs, actuators)
+    per_run = peaks.max(axis=1)
+    quantile = float(np.quantile(per_run, 1 - false_alarm_rate))
+    threshold = margin * quantile
+    unhealthy = sum(not (r["health"]["finite"] and r["health"]["P_positive_definite"])
+                    for r in results)
+    return {
+        "threshold": threshold,
+        "false_alarm_rate": false_alarm_rate,
+        "margin": margin,
+        "quantile_of_peaks": quantile,
+        "estimator": estimator,
+        "backend": backend,
+        "runs": len(results),
+        "settings": [s.name for s in settings],
+        "seeds": [CALIBRATION_SEED_BASE, CALIBRATION_SEED_BASE + runs - 1],
+        "peak_residual": {
+            "per_actuator_max": [float(v) for v in peaks.max(axis=0)],
+            "per_actuator_mean": [float(v) for v in peaks.mean(axis=0)],
+            "per_actuator_std": [float(v) for v in peaks.std(axis=0)],
+            "max": float(per_run.max()),
+        },
+        "unhealthy_runs": unhealthy,
+        "generator_config_sha256": config.sha256(),
+        "generator_version": __version__,
+    }
+
+
+def validate(runs: int, threshold: float, *, estimator: str = "ajukf", backend: str = "c",
+             config: GeneratorConfig | None = None, workers: int | None = None) -> dict:
+    """Fresh seeds of every packaged scenario at ``threshold``: the Monte-Carlo table."""
+    config = config or GeneratorConfig()
+    report = {"runs_per_scenario": runs, "threshold": threshold, "estimator": estimator,
+              "scenarios": {}}
+    jobs = [(replace(load_scenario(name), seed=VALIDATION_SEED_BASE + i), estimator, threshold)
+            for name in PACKAGED for i in range(runs)]
+    results = run_many(jobs, backend, config, workers)
+    for name in PACKAGED:
+        mine = [r for r in results if r["scenario"] == name]
+        delays, errors = [], []
+        for r in mine:
+            for a in r["actuators"]:
+                if a["fault_time"] is not None:
+                    delays.append(np.inf if a["detection_delay"] is None else a["detection_delay"])
+                if a["estimated_loss"] is not None:
+                    errors.append(abs(a["estimated_loss"] - (a["fault_loss"] or 0.0)))
+        report["scenarios"][name] = {
+            "runs": len(mine),
+            "runs_with_false_alarm": sum(any(a["false_alarm"] for a in r["actuators"])
+                                         for r in mine),
+            "missed_detections": int(np.sum(np.isinf(delays))) if delays else 0,
+            "max_detection_delay": float(np.max(delays)) if delays else None,
+            "mean_detection_delay": (float(np.mean([d for d in delays if np.isfinite(d)]))
+                                     if delays and np.isfinite(delays).any() else None),
+            "max_loss_error": float(np.max(errors)) if errors else None,
+            "runs_not_finite": sum(not r["health"]["finite"] for r in mine),
+            "runs_not_positive_definite": sum(
+                not (r["health"]["P_positive_definite"] and r["health"]["Q_hat_positive_definite"]
+                     and r["health"]["R_hat_positive_definite"]) for r in mine),
+            "cholesky_guards_fired": sum(r["health"]["guards"]["cholesky_P"]
+                                         + r["health"]["guards"]["cholesky_Pyy"] for r in mine),
+        }
+    return report

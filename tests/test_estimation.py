@@ -1,0 +1,113 @@
+"""The sigma-point filters: exact on a linear plant, consistent with known noise, and their
+covariances positive definite whatever they are handed."""
+
+import casadi as ca
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from hrftc_gen.estimation import VARIANTS, FilterStep, filter_step
+from hrftc_gen.model import N_STATES
+
+
+class LinearArm:
+    """x(k+1) = A x(k) + B (1 − ρ) τ: the UKF must then be the Kalman filter."""
+
+    def __init__(self, seed=0):
+        rng = np.random.default_rng(seed)
+        self.A = np.eye(6) + 0.01 * rng.normal(size=(6, 6))
+        self.B = 0.01 * rng.normal(size=(6, 3))
+
+    def plant_step_expr(self, x, tau, rho):
+        return ca.DM(self.A) @ x + ca.DM(self.B) @ ((1 - rho) * tau)
+
+
+def _spd(rng, n, scale):
+    M = rng.normal(size=(n, n)) * scale
+    return M @ M.T + scale ** 2 * np.eye(n)
+
+
+def _call(step, x_hat, P, Q, R, tau, y, stats=None, k=0.0):
+    stats = np.zeros(step.n_stats) if stats is None else stats
+    out = step.function(x_hat, P, Q, R, stats, k, tau, y)
+    return [np.asarray(o) for o in out]
+
+
+def test_ukf_on_a_linear_plant_is_the_kalman_filter():
+    arm = LinearArm()
+    step = FilterStep(arm, VARIANTS["ukf"], "linear_ukf")
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        x_hat, tau, y = rng.normal(size=6), rng.normal(size=3), rng.normal(size=6)
+        P, Q, R = _spd(rng, 6, 0.3), _spd(rng, 6, 0.05), _spd(rng, 6, 0.1)
+        x_ukf, P_ukf = _call(step, x_hat, P, Q, R, tau, y)[:2]
+        # The Kalman filter, textbook form.
+        x_pred = arm.A @ x_hat + arm.B @ tau
+        P_pred = arm.A @ P @ arm.A.T + Q
+        K = P_pred @ np.linalg.inv(P_pred + R)
+        x_kf = x_pred + K @ (y - x_pred)
+        P_kf = (np.eye(6) - K) @ P_pred
+        np.testing.assert_allclose(x_ukf.ravel(), x_kf, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(P_ukf, P_kf, rtol=0, atol=1e-10 * np.abs(P_kf).max())
+
+
+def test_paper_weights_make_a_negative_centre_and_the_covariance_stays_pd(arm):
+    step = filter_step(arm, "ajukf")
+    W0m, W0c, Wi = step.options.weights
+    assert W0m < -40 and W0c < -40 and Wi > 0  # α = 0.15, n = 9: the printed algorithm's trap
+    rng = np.random.default_rng(2)
+    for _ in range(30):
+        x_hat = np.concatenate([rng.uniform(-3, 3, 3), rng.uniform(-5, 5, 3), rng.uniform(0, 0.9, 3)])
+        P, Q, R = _spd(rng, 9, 0.5), _spd(rng, 9, 3e-3), _spd(rng, 6, 3e-3)
+        stats = rng.uniform(-1e-5, 1e-5, step.n_stats)
+        out = _call(step, x_hat, P, Q, R, rng.uniform(-20, 20, 3), rng.uniform(-3, 3, 6),
+                    stats, k=float(rng.integers(0, 5000)))
+        for M in out[1:4]:
+            assert np.all(np.isfinite(M))
+            np.testing.assert_allclose(M, M.T, rtol=0, atol=1e-12 * np.abs(M).max())
+            assert np.linalg.eigvalsh(M).min() > 0
+        assert np.all(out[7] == 0)  # no guard needed for positive definite inputs
+
+
+def test_guard_fires_and_is_reported_on_an_indefinite_covariance(arm):
+    step = filter_step(arm, "aukf")
+    bad_P = -np.eye(6)
+    out = _call(step, np.zeros(6), bad_P, 1e-5 * np.eye(6), 1e-5 * np.eye(6), np.zeros(3),
+                np.zeros(6))
+    assert out[7][0] == 6  # every pivot of chol(P) raised, and counted
+    assert all(np.all(np.isfinite(o)) for o in out)
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_every_variant_has_the_same_signature(arm, variant):
+    f = filter_step(arm, variant).function
+    assert f.name_in() == ["x_hat", "P", "Q_hat", "R_hat", "stats", "k", "tau", "y"]
+    assert f.name_out()[:6] == ["x_hat_next", "P_next", "Q_hat_next", "R_hat_next",
+                                "stats_next", "k_next"]
+    assert f.size_in(0)[0] == (9 if VARIANTS[variant].joint else N_STATES)
+
+
+def test_nees_and_nis_inside_chi_square_bounds_with_known_noise(c_engine, default_config):
+    from dataclasses import replace
+
+    from hrftc_gen.scenario import FilterStart, load_scenario
+    from hrftc_gen.sim import run_filter, simulate_open_loop
+
+    base = load_scenario("paper-unknown-noise")
+    start = FilterStart(x0=base.x0, P0=1e-4, Q0=1e-5, R0=1e-5)  # the truth, told to the filter
+    runs, n, m = 12, 6, 6
+    nees, nis = [], []
+    for seed in range(runs):
+        scenario = replace(base, duration=3.0, filter=start, seed=seed)
+        truth = simulate_open_loop(c_engine, scenario, 1e-3, seed)
+        est = run_filter(c_engine, default_config, "ukf", scenario, truth)
+        e = est.x_hat - truth.x
+        nees.append(np.einsum("ki,kij,kj->k", e, np.linalg.inv(est.P), e))
+        nis.append(est.nis)
+    keep = slice(500, None)  # after the start-up transient
+    nees, nis = np.array(nees)[:, keep].mean(axis=0), np.array(nis)[:, keep].mean(axis=0)
+    for values, dof in ((nees, n), (nis, m)):
+        low, high = chi2.ppf([0.025, 0.975], runs * dof) / runs
+        inside = np.mean((values >= low) & (values <= high))
+        assert inside >= 0.9, (inside, values.mean())
+        assert abs(values.mean() - dof) < 0.1 * dof

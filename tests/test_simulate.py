@@ -1,0 +1,117 @@
+"""Estimation-only runs of the paper's scenarios, on the generated C: the acceptance figures."""
+
+import csv
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from hrftc_gen.calibrate import load_threshold, validate
+from hrftc_gen.cli import main
+from hrftc_gen.scenario import load_scenario
+from hrftc_gen.sim import run_filter, simulate_open_loop, summarize
+
+
+def _run(engine, config, name, estimator, **changes):
+    scenario = replace(load_scenario(name), **changes)
+    truth = simulate_open_loop(engine, scenario, config.discretisation.Te, scenario.seed)
+    estimates = run_filter(engine, config, estimator, scenario, truth)
+    summary = summarize(scenario, truth, estimates, backend="c", controller="feedforward",
+                        estimator=estimator, threshold=load_threshold())
+    return truth, estimates, summary
+
+
+@pytest.mark.parametrize("name", ["paper-table2", "paper-table4"])
+def test_ajukf_detects_every_fault_within_50_ms_and_estimates_within_001(c_engine,
+                                                                          default_config, name):
+    _, _, summary = _run(c_engine, default_config, name, "ajukf")
+    for actuator in summary["actuators"]:
+        assert not actuator["false_alarm"], actuator
+        assert actuator["detection_delay"] is not None, actuator
+        assert 0 <= actuator["detection_delay"] <= 0.050, actuator
+        assert abs(actuator["estimated_loss"] - actuator["fault_loss"]) <= 0.01, actuator
+    assert summary["health"]["P_positive_definite"]
+
+
+def test_aukf_converges_under_unknown_noise_and_ukf_does_not(c_engine, default_config):
+    aukf = _run(c_engine, default_config, "paper-unknown-noise", "aukf")[2]["estimation"]
+    ukf = _run(c_engine, default_config, "paper-unknown-noise", "ukf")[2]["estimation"]
+    sigma = np.sqrt(1e-5)
+    assert max(aukf["position_rms_after_2s"]) < sigma
+    assert aukf["fraction_within_3sigma_after_2s"] > 0.99
+    assert min(ukf["position_rms_after_2s"]) > 3 * sigma
+    assert ukf["fraction_within_3sigma_after_2s"] < 0.5
+
+
+def test_aukf_keeps_tracking_through_the_noise_jumps(c_engine, default_config):
+    truth, est, _ = _run(c_engine, default_config, "paper-varying-noise", "aukf")
+    sigma = np.sqrt(truth.measurement)
+    inside = np.all(np.abs(est.x_hat[:, :3] - truth.x[:, :3]) <= 3 * sigma[:, None], axis=1)
+    for start, stop in ((2.0, 4.0), (4.2, 8.0), (8.2, 12.0)):
+        window = (truth.t >= start) & (truth.t < stop)
+        assert inside[window].mean() > 0.98, (start, inside[window].mean())
+
+
+def test_symbolic_and_c_backends_give_the_same_run(c_engine, symbolic_engine, default_config):
+    runs = [_run(engine, default_config, "paper-table2", "ajukf")[:2]
+            for engine in (c_engine, symbolic_engine)]
+    (truth_c, est_c), (truth_s, est_s) = runs
+    assert truth_c.t[-1] == pytest.approx(10.0)
+    np.testing.assert_allclose(truth_c.x, truth_s.x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(est_c.x_hat, est_s.x_hat, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(est_c.P, est_s.P, rtol=0, atol=1e-9)
+
+
+def test_monte_carlo_runs_stay_finite_and_positive_definite(default_config):
+    report = validate(2, load_threshold(), config=default_config, workers=1)
+    for name, row in report["scenarios"].items():
+        assert row["runs_not_finite"] == 0 and row["runs_not_positive_definite"] == 0, name
+        assert row["runs_with_false_alarm"] == 0, name
+
+
+def test_simulate_cli_writes_csv_summary_and_figures(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["simulate", "--scenario", "paper-table2", "--estimator", "ajukf",
+                 "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "paper-table2: ajukf on the c backend" in printed
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("scenario", "backend", "controller", "estimator", "actuators", "tracking_rms",
+                "max_abs_tau"):
+        assert key in summary
+    assert summary["controller"] == "feedforward" and len(summary["actuators"]) == 3
+    assert {"index", "fault_time", "fault_loss", "detected_time", "estimated_loss",
+            "false_alarm"} <= set(summary["actuators"][0])
+    with (out / "trajectory.csv").open() as handle:
+        rows = list(csv.reader(handle))
+    assert rows[0][:2] == ["time", "x1"] and "rho1_hat" in rows[0] and "alarm3" in rows[0]
+    assert len(rows) == 10002
+    assert sorted(p.name for p in (out / "figures").iterdir()) == ["losses.png", "noise.png",
+                                                                    "position_error.png"]
+    assert (out / "figures" / "losses.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_simulate_no_plots_and_jukf(tmp_path):
+    out = tmp_path / "jukf"
+    assert main(["simulate", "--scenario", "paper-table4", "--estimator", "jukf", "--no-plots",
+                 "--out", str(out)]) == 0
+    assert not (out / "figures").exists()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["estimator"] == "jukf"
+
+
+def test_calibrate_cli_writes_threshold_with_statistics(tmp_path, capsys):
+    out = tmp_path / "detector.json"
+    assert main(["calibrate", "--runs", "1", "--workers", "1", "--out", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert 0 < data["threshold"] < 1 and data["runs"] == 2
+    assert data["threshold"] == pytest.approx(data["margin"] * data["quantile_of_peaks"])
+    assert len(data["peak_residual"]["per_actuator_max"]) == 3
+
+
+def test_calibrate_rejects_a_bad_rate(capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["calibrate", "--false-alarm-rate", "1.5"])
+    assert stop.value.code == 2
+    assert "expected a number in (0, 1)" in capsys.readouterr().err
