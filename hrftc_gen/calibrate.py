@@ -3,9 +3,11 @@
 The paper picks its threshold "by trial and error" from fault-free runs under various noises.
 Here: every packaged noise setting (the packaged scenarios with their faults removed, each
 distinct setting once) is run with ``runs`` random seeds; each run's peak residual max_j ρ̂j
-after the warm-up is recorded; the threshold is ``margin`` times the (1 − P) quantile of those
-peaks, P the stated false-alarm rate per run. The statistics travel with the threshold in the
-JSON file the detector reads.
+after the warm-up is recorded. The peak of a run is the maximum of many samples, so the peaks
+follow an extreme-value (Gumbel) law: it is fitted to them, and the threshold is ``margin``
+times the larger of the empirical and the fitted (1 − P) quantile, P the stated false-alarm
+rate per run (the fit extrapolates to rates the runs are too few to show). The statistics
+travel with the threshold in the JSON file the detector reads.
 
 ``validate`` runs fresh seeds of every packaged scenario, faults included, at a threshold:
 false alarms, detection delays, loss errors and numerical health over all of them.
@@ -103,7 +105,17 @@ def run_many(jobs: list[tuple[Scenario, str, float]], backend: str, config: Gene
         return list(pool.map(_run_one, jobs, chunksize=max(1, len(jobs) // (4 * workers))))
 
 
-def calibrate(runs: int, false_alarm_rate: float, *, margin: float = 1.5,
+def gumbel_fit(maxima: np.ndarray) -> tuple[float, float]:
+    """Location and scale of the Gumbel law fitted to per-run maxima by moments."""
+    scale = float(np.std(maxima, ddof=1) * np.sqrt(6) / np.pi) if maxima.size > 1 else 0.0
+    return float(np.mean(maxima) - 0.5772156649015329 * scale), scale
+
+
+def gumbel_quantile(location: float, scale: float, probability: float) -> float:
+    return location - scale * np.log(-np.log(probability))
+
+
+def calibrate(runs: int, false_alarm_rate: float, *, margin: float = 1.0,
               estimator: str = "ajukf", backend: str = "c",
               config: GeneratorConfig | None = None, workers: int | None = None) -> dict:
     """The threshold and the statistics it came from, as written to detector.json."""
@@ -116,7 +128,10 @@ def calibrate(runs: int, false_alarm_rate: float, *, margin: float = 1.5,
     results = run_many(jobs, backend, config, workers)
     peaks = np.array([r["peak_residual"] for r in results])  # (runs, actuators)
     per_run = peaks.max(axis=1)
-    quantile = float(np.quantile(per_run, 1 - false_alarm_rate))
+    empirical = float(np.quantile(per_run, 1 - false_alarm_rate))
+    location, scale = gumbel_fit(per_run)
+    extrapolated = gumbel_quantile(location, scale, 1 - false_alarm_rate)
+    quantile = max(empirical, extrapolated)
     threshold = margin * quantile
     unhealthy = sum(not (r["health"]["finite"] and r["health"]["P_positive_definite"])
                     for r in results)
@@ -125,6 +140,8 @@ def calibrate(runs: int, false_alarm_rate: float, *, margin: float = 1.5,
         "false_alarm_rate": false_alarm_rate,
         "margin": margin,
         "quantile_of_peaks": quantile,
+        "empirical_quantile": empirical,
+        "gumbel": {"location": location, "scale": scale, "quantile": extrapolated},
         "estimator": estimator,
         "backend": backend,
         "runs": len(results),

@@ -102,7 +102,9 @@ def _calibrate(args: argparse.Namespace) -> int:
     peaks = result["peak_residual"]
     print(f"{result['runs']} fault-free runs over {len(result['settings'])} noise settings:"
           f" peak residual max {peaks['max']:.4g},"
-          f" {100 * (1 - args.false_alarm_rate):g} % quantile {result['quantile_of_peaks']:.4g}")
+          f" {100 * (1 - args.false_alarm_rate):g} % quantile {result['quantile_of_peaks']:.4g}"
+          f" (empirical {result['empirical_quantile']:.4g}, Gumbel fit"
+          f" {result['gumbel']['quantile']:.4g})")
     print(f"threshold = {args.margin:g} x quantile = {result['threshold']:.4g}; wrote {out}")
     for name, row in result.get("validation", {}).get("scenarios", {}).items():
         print(f"  {name}: {row['runs']} runs, false alarms in {row['runs_with_false_alarm']},"
@@ -176,10 +178,11 @@ def parser() -> argparse.ArgumentParser:
                                                 " Monte-Carlo runs")
     cal.add_argument("--runs", metavar="N", type=_positive_int, default=100,
                      help="runs per packaged noise setting (default 100)")
-    cal.add_argument("--false-alarm-rate", metavar="P", type=_probability, default=0.01,
-                     help="false alarms per fault-free run the threshold allows (default 0.01)")
-    cal.add_argument("--margin", type=float, default=1.5,
-                     help="threshold = margin x the (1 - P) quantile of the peaks (default 1.5)")
+    cal.add_argument("--false-alarm-rate", metavar="P", type=_probability, default=0.001,
+                     help="false alarms per fault-free 10 s run the threshold allows"
+                          " (default 0.001)")
+    cal.add_argument("--margin", type=float, default=1.0,
+                     help="threshold = margin x the (1 - P) quantile of the peaks (default 1)")
     cal.add_argument("--validate", metavar="N", type=_positive_int,
                      help="then run N fresh seeds of every packaged scenario at the threshold")
     cal.add_argument("--estimator", choices=("ajukf", "jukf"), default="ajukf")

@@ -32,7 +32,7 @@ SECTIONS = ("parameters", "discretisation", "filter")
 #: Filter options a config may set (the variant switches `joint`, `adaptive` are not options).
 FILTER_KEYS = ("alpha", "beta", "kappa", "forgetting", "noise_floor", "jump_memories",
                "jump_threshold", "jump_coupling", "jump_nis_tolerance", "jump_slack",
-               "pivot_floor")
+               "jump_isolation", "pivot_floor")
 
 
 @dataclass(frozen=True)
@@ -93,6 +93,7 @@ def config_from_dict(data: dict, where: str) -> GeneratorConfig:
         jump_coupling=section.number("jump_coupling", d.jump_coupling, low=0.0, high=1.0),
         jump_nis_tolerance=section.number("jump_nis_tolerance", d.jump_nis_tolerance, low=1.0),
         jump_slack=section.number("jump_slack", d.jump_slack, low=0.0, high=10.0),
+        jump_isolation=section.number("jump_isolation", d.jump_isolation, low=0.0),
         pivot_floor=section.number("pivot_floor", d.pivot_floor, low=0.0, low_open=True,
                                    high=1e-3))
     config = GeneratorConfig(parameters, discretisation, filter_options)

@@ -61,6 +61,7 @@ class FilterOptions:
     jump_coupling: float = 0.05   # squared signature correlation above which evidence is shared
     jump_nis_tolerance: float = 1.0  # median channel NIS above which the evidence is scaled
     jump_slack: float = 0.2       # a jump must land ρ̂j in (−slack, 1 + slack)
+    jump_isolation: float = 10.0  # statistic by which a jump must beat an overlapping rival's
     pivot_floor: float = 1e-14  # relative floor on Cholesky pivots (point 5)
 
     @property
@@ -271,7 +272,9 @@ class FilterStep:
         a long window dilutes a recent jump, a short one cannot see a small one). For a jump of
         actuator j alone a window gives the size νj = Gj / Jjj and the statistic Gj² / Jjj
         (χ²(1) without a jump). Per sample, the largest statistic over windows and actuators is
-        accepted when it exceeds ``jump_threshold``; actuators whose signatures overlap the
+        accepted when it exceeds ``jump_threshold``, lands ρ̂j within ``jump_slack`` of [0, 1],
+        and beats the statistic of every overlapping actuator by ``jump_isolation`` (twice the
+        log-likelihood ratio of the two explanations); actuators whose signatures overlap the
         accepted one's (joints 2 and 3 share D's 2x2 block) are not tested in the same sample,
         and their evidence is cleared with the accepted one's, so a fault of joint 2 is not
         blamed on joint 3 next; a decoupled actuator (joint 1) is tested on what is left. An
@@ -325,8 +328,14 @@ class FilterStep:
                     size = evidence[w][j] / (info[w][j, j] + 1e-300)
                     target = rho[j] + size  # a loss lies in [0, 1]: a jump must land near it
                     plausible = ca.logic_and(target > -o.jump_slack, target < 1 + o.jump_slack)
-                    pick = ca.if_else(ca.logic_and(ca.logic_and(stat[w][j] >= best,
-                                                                stat[w][j] > o.jump_threshold),
+                    # Isolated: no overlapping actuator explains the evidence nearly as well.
+                    rival = ca.SX(0)
+                    for i in range(nj):
+                        if i != j:
+                            rival = ca.fmax(rival, overlap[i][j] * stat[w][i])
+                    isolated = stat[w][j] - rival >= o.jump_isolation
+                    decisive = ca.logic_and(stat[w][j] >= best, stat[w][j] > o.jump_threshold)
+                    pick = ca.if_else(ca.logic_and(ca.logic_and(decisive, isolated),
                                                    ca.logic_and(found == 0, plausible)), 1, 0)
                     found = found + pick
                     e_j = ca.SX.zeros(nj)

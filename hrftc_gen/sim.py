@@ -138,6 +138,14 @@ def positive_definite(stack: np.ndarray) -> np.ndarray:
     return symmetric & (np.linalg.eigvalsh(0.5 * (stack + stack.transpose(0, 2, 1))).min(axis=1) > 0)
 
 
+def settled_from(t: np.ndarray, ok: np.ndarray) -> float | None:
+    """The earliest time from which ``ok`` holds at every later sample (None: not at the end)."""
+    bad = np.flatnonzero(~ok)
+    if not bad.size:
+        return float(t[0])
+    return float(t[bad[-1] + 1]) if bad[-1] + 1 < len(t) else None
+
+
 def summarize(scenario: Scenario, truth: Truth, estimates: Estimates, *, backend: str,
               controller: str, estimator: str, threshold: float) -> dict:
     t = truth.t
@@ -173,7 +181,11 @@ def summarize(scenario: Scenario, truth: Truth, estimates: Estimates, *, backend
     sigma_v = np.sqrt(truth.measurement)
     inside = np.all(np.abs(position_error) <= 3 * sigma_v[:, None], axis=1)
     settled = t >= 2.0
-    outside = np.flatnonzero(~inside)
+    window = max(1, int(round(0.1 / (t[1] - t[0]))))
+    kernel = np.ones(window) / window
+    moving_rms = np.sqrt(np.stack([np.convolve(position_error[:, j] ** 2, kernel, "same")
+                                   for j in range(N_JOINTS)], axis=1))
+    rms_inside = np.all(moving_rms <= 3 * sigma_v[:, None], axis=1)
     finite = bool(np.all(np.isfinite(estimates.x_hat)) and np.all(np.isfinite(estimates.P)))
     return {
         "scenario": scenario.name,
@@ -193,9 +205,8 @@ def summarize(scenario: Scenario, truth: Truth, estimates: Estimates, *, backend
                 (estimates.x_hat[settled, N_JOINTS:N_STATES] - truth.x[settled, N_JOINTS:]) ** 2,
                 axis=0))],
             "fraction_within_3sigma_after_2s": float(np.mean(inside[settled])),
-            "within_3sigma_from": (float(t[outside[-1] + 1]) if outside.size and
-                                   outside[-1] + 1 < len(t) else (0.0 if not outside.size
-                                                                  else None)),
+            "within_3sigma_from": settled_from(t, inside),
+            "moving_rms_within_3sigma_from": settled_from(t, rms_inside),
             "nis_mean_after_2s": float(np.nanmean(estimates.nis[settled])),
         },
         "health": {
