@@ -18,6 +18,7 @@ from .build import compile_shared_library, default_build_dir, load_library
 from .codegen import render
 from .config import GeneratorConfig
 from .errors import HrftcError
+from .files import replace_folder
 from .registry import registry
 
 
@@ -54,9 +55,7 @@ def compiled_library(config: GeneratorConfig) -> Path:
     digest = hashlib.sha256(b"".join(name.encode() + b"\0" + data for name, data in files.items()))
     source_dir = _cache_dir() / f"src-{digest.hexdigest()[:16]}"
     if not (source_dir / "manifest.json").exists():
-        source_dir.mkdir(parents=True, exist_ok=True)
-        for name, data in files.items():
-            (source_dir / name).write_bytes(data)
+        replace_folder(files, source_dir, lambda _: True, "a build cache folder")
     return compile_shared_library(source_dir, _cache_dir())
 
 
@@ -89,7 +88,8 @@ class CBackend:
         return outputs
 
 
-def backend(kind: str, config: GeneratorConfig) -> SymbolicBackend | CBackend:
+def engine_for(kind: str, config: GeneratorConfig) -> SymbolicBackend | CBackend:
+    """The backend called ``kind`` ("c" or "symbolic") for ``config``."""
     if kind == "symbolic":
         return SymbolicBackend(config)
     if kind == "c":

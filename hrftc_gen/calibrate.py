@@ -5,8 +5,9 @@ Here: every packaged noise setting (the packaged scenarios with their faults rem
 distinct setting once) is run with ``runs`` random seeds; each run's peak residual max_j ρ̂j
 after the warm-up is recorded. The peak of a run is the maximum of many samples, so the peaks
 follow an extreme-value (Gumbel) law: it is fitted to them, and the threshold is ``margin``
-times the larger of the empirical and the fitted (1 − P) quantile, P the stated false-alarm
-rate per run (the fit extrapolates to rates the runs are too few to show). The statistics
+(1.5) times the larger of the empirical and the fitted (1 − P) quantile, P the stated false-alarm
+rate per run (the fit extrapolates to rates the runs are too few to show; the margin covers a
+tail heavier than the fit's, which validation runs showed). The statistics
 travel with the threshold in the JSON file the detector reads.
 
 ``validate`` runs fresh seeds of every packaged scenario, faults included, at a threshold:
@@ -28,7 +29,8 @@ from .config import GeneratorConfig
 from .errors import InputError
 from .model import N_STATES
 from .scenario import PACKAGED, Scenario, load_scenario
-from .sim import engine_for, run_filter, simulate_open_loop, summarize
+from .backends import engine_for
+from .sim import run_filter, simulate_open_loop, summarize
 
 DETECTOR_FILE = "detector.json"
 CALIBRATION_SEED_BASE = 100_000   # calibration seeds: base + i; validation uses other seeds
@@ -115,7 +117,7 @@ def gumbel_quantile(location: float, scale: float, probability: float) -> float:
     return location - scale * np.log(-np.log(probability))
 
 
-def calibrate(runs: int, false_alarm_rate: float, *, margin: float = 1.0,
+def calibrate(runs: int, false_alarm_rate: float, *, margin: float = 1.5,
               estimator: str = "ajukf", backend: str = "c",
               config: GeneratorConfig | None = None, workers: int | None = None) -> dict:
     """The threshold and the statistics it came from, as written to detector.json."""
@@ -153,6 +155,7 @@ def calibrate(runs: int, false_alarm_rate: float, *, margin: float = 1.0,
             "per_actuator_std": [float(v) for v in peaks.std(axis=0)],
             "max": float(per_run.max()),
         },
+        "per_run_peaks": [round(float(v), 6) for v in per_run],
         "unhealthy_runs": unhealthy,
         "generator_config_sha256": config.sha256(),
         "generator_version": __version__,

@@ -35,7 +35,8 @@ def _simulate(args: argparse.Namespace) -> int:
     from .calibrate import load_threshold
     from .config import load_config
     from .scenario import load_scenario
-    from .sim import engine_for, run_filter, simulate_open_loop, summarize, write_run
+    from .backends import engine_for
+    from .sim import run_filter, simulate_open_loop, summarize, write_run
 
     config = load_config(args.config)
     scenario = load_scenario(args.scenario)
@@ -181,8 +182,8 @@ def parser() -> argparse.ArgumentParser:
     cal.add_argument("--false-alarm-rate", metavar="P", type=_probability, default=0.001,
                      help="false alarms per fault-free 10 s run the threshold allows"
                           " (default 0.001)")
-    cal.add_argument("--margin", type=float, default=1.0,
-                     help="threshold = margin x the (1 - P) quantile of the peaks (default 1)")
+    cal.add_argument("--margin", type=float, default=1.5,
+                     help="threshold = margin x the (1 - P) quantile of the peaks (default 1.5)")
     cal.add_argument("--validate", metavar="N", type=_positive_int,
                      help="then run N fresh seeds of every packaged scenario at the threshold")
     cal.add_argument("--estimator", choices=("ajukf", "jukf"), default="ajukf")

@@ -26,7 +26,7 @@
     R0 = 0.01                  # initial R̂ = R0 · I
     [detector]
     threshold = 0.05           # alarm when ρ̂j exceeds it (default: the calibrated one)
-    warmup = 1.0               # s during which the filter converges and no alarm is raised
+    warmup = 2.0               # s during which the filter converges and no alarm is raised
 
 The reference is smooth (a finite sum of sines) and, with ``harmonics`` > 1, keeps its
 acceleration, and so the torque, away from zero most of the time: a loss is only observable
@@ -101,7 +101,7 @@ class FilterStart:
 @dataclass(frozen=True)
 class Detector:
     threshold: float | None = None  # None: the calibrated threshold
-    warmup: float = 1.0
+    warmup: float = 2.0
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .backends import CBackend, SymbolicBackend
 from .config import GeneratorConfig
 from .estimation import VARIANTS, filter_step
 from .files import replace_folder
@@ -112,10 +111,6 @@ def run_filter(engine, config: GeneratorConfig, estimator: str, scenario: Scenar
     return Estimates(x_hat, P, Q, R, nis, guards, jumps)
 
 
-def engine_for(backend: str, config: GeneratorConfig):
-    return CBackend(config) if backend == "c" else SymbolicBackend(config)
-
-
 # -- detection and the summary --------------------------------------------------------------
 
 
@@ -144,6 +139,24 @@ def settled_from(t: np.ndarray, ok: np.ndarray) -> float | None:
     if not bad.size:
         return float(t[0])
     return float(t[bad[-1] + 1]) if bad[-1] + 1 < len(t) else None
+
+
+def noise_phase_table(scenario: Scenario, t: np.ndarray, position_error: np.ndarray,
+                      inside: np.ndarray) -> list[dict]:
+    """Per phase of the true noise: the position error's RMS and the share of samples within
+    3σ of the measurement noise, from 0.2 s after the phase began (first phase: from 2 s)."""
+    starts = sorted(p.start for p in scenario.noise)
+    rows = []
+    for i, start in enumerate(starts):
+        stop = starts[i + 1] if i + 1 < len(starts) else np.inf
+        window = (t >= max(start + 0.2, 2.0 if i == 0 else 0.0)) & (t < stop)
+        if not window.any():
+            continue
+        rows.append({"start": start, "end": None if np.isinf(stop) else stop,
+                     "position_rms": [float(v) for v in
+                                      np.sqrt(np.mean(position_error[window] ** 2, axis=0))],
+                     "fraction_within_3sigma": float(np.mean(inside[window]))})
+    return rows
 
 
 def summarize(scenario: Scenario, truth: Truth, estimates: Estimates, *, backend: str,
@@ -208,6 +221,7 @@ def summarize(scenario: Scenario, truth: Truth, estimates: Estimates, *, backend
             "within_3sigma_from": settled_from(t, inside),
             "moving_rms_within_3sigma_from": settled_from(t, rms_inside),
             "nis_mean_after_2s": float(np.nanmean(estimates.nis[settled])),
+            "noise_phases": noise_phase_table(scenario, t, position_error, inside),
         },
         "health": {
             "finite": finite,
