@@ -95,12 +95,12 @@ def symmetrise(M: ca.SX) -> ca.SX:
 
 
 def guarded_cholesky(M: ca.SX, pivot_floor: float) -> tuple[ca.SX, ca.SX]:
-    """Lower L with L Lᵀ = M; pivots below ``pivot_floor``·max diag(M) are raised to it.
+    """Lower L with L Lᵀ = M; pivots below ``pivot_floor``·max |diag(M)| are raised to it.
 
     Returns (L, number of pivots raised).
     """
     n = M.shape[0]
-    floor = pivot_floor * ca.mmax(ca.diag(M)) + 1e-300
+    floor = pivot_floor * ca.fmax(ca.mmax(ca.fabs(ca.diag(M))), 1e-300)  # > 0 whatever M is
     L = ca.SX.zeros(n, n)
     raised = ca.SX(0)
     for j in range(n):
@@ -120,6 +120,12 @@ def sorted_values(v: ca.SX) -> list[ca.SX]:
         for i in range(round_ % 2, len(items) - 1, 2):
             items[i], items[i + 1] = ca.fmin(items[i], items[i + 1]), ca.fmax(items[i], items[i + 1])
     return items
+
+
+def median_value(v: ca.SX) -> ca.SX:
+    ordered = sorted_values(v)
+    middle = len(ordered) // 2
+    return ordered[middle] if len(ordered) % 2 else 0.5 * (ordered[middle - 1] + ordered[middle])
 
 
 def forward_substitution(L: ca.SX, B: ca.SX) -> ca.SX:
@@ -299,13 +305,14 @@ class FilterStep:
         white_xi = forward_substitution(Lyy, xi)
         # A jump of the noise itself (Q̂ lags it by about a second) inflates the innovations of
         # every channel, a loss mostly those of its own joint. The evidence and information are
-        # divided by the median over channels of their recent mean squared whitened innovation
-        # (when above ``jump_nis_tolerance``): the statistic stays χ²-scaled while the noise
+        # divided by the median over channels of their recent mean squared whitened innovation,
+        # or of this sample's if larger (when above ``jump_nis_tolerance``): the statistic stays
+        # χ²-scaled while the noise
         # estimate catches up, and a fault, which leaves most channels quiet, is not slowed.
+        # The sample's own median counts too, so the first sample of a noise jump is scaled.
         channel_nis = 0.9 * stats[-N_MEASUREMENTS:] + 0.1 * white_xi ** 2
-        ordered = sorted_values(channel_nis)
-        median = 0.5 * (ordered[N_MEASUREMENTS // 2 - 1] + ordered[N_MEASUREMENTS // 2])
-        inflation = ca.fmax(1, median / o.jump_nis_tolerance)
+        inflation = ca.fmax(1, ca.fmax(median_value(channel_nis), median_value(white_xi ** 2))
+                            / o.jump_nis_tolerance)
         g, I = white.T @ white_xi / inflation, white.T @ white / inflation
         evidence = [lam * G + g for lam, G in zip(o.jump_memories, evidence)]
         info = [symmetrise(lam * J + I) for lam, J in zip(o.jump_memories, info)]
