@@ -16,18 +16,20 @@ How the covariances stay symmetric positive definite (the printed algorithm does
    Pxy = P⁻ Hᵀ exactly (the UT of a linear map; no second sigma-point set), and the update is
    the Joseph form ``P = (I − KH) P⁻ (I − KH)ᵀ + K R̂ Kᵀ``, positive definite for any gain.
    The gain K = Pxy Pyy⁻¹ comes from a Cholesky solve.
-3. *Noise updates that cannot subtract.* R̂ from the post-fit residual εk = yk − H x̂k − r̂:
-   ``R̂k = (1 − Γk) R̂k−1 + Γk (εk εkᵀ + H Pk Hᵀ)`` (unbiased: E[εεᵀ] = R − H P Hᵀ), and Q̂ from
-   the state corrections: ``Q̂k = (1 − Γk) Q̂k−1 + Γk Kk ξk ξkᵀ Kkᵀ`` (its mean is K Pyy Kᵀ = P⁻ − P,
-   which equals Q at the filter's fixed point). Both are convex combinations of a positive
-   definite matrix and a positive semidefinite one, so they stay positive definite. These
-   replace Algorithm 1's subtracting updates (the paper's own "positive definite variant" is
-   damaged in the text).
-4. *Γk bounded.* Γ1 = 1 would set R̂ from one sample (rank one, singular); Γk is capped at
-   ``gamma_max`` < 1 so the previous estimate always keeps weight.
+3. *Noise estimates that cannot go indefinite.* Algorithm 1's Sage-Husa updates subtract, and
+   run together they drift (here: Q̂ → 1e-8, R̂ → 5e-4 with both truths 1e-5). Every state is
+   measured, so both noises are identified from the measurements alone: per channel the one-step
+   model residual r = y(k) − f(y(k−1), τ, ρ̂) has E[r²] ≈ Q + 2R and E[r(k) r(k−1)] ≈ −R. The two
+   moments are averaged with Algorithm 1's forgetting factor Γk; Q̂, R̂ are diagonal, each entry
+   floored at ``noise_floor`` (see :meth:`FilterStep._noise_update`).
+4. *No estimate from one sample.* Γ1 = 1 would set R̂ from a single sample; the prior Q̂, R̂ are
+   kept until both moments exist.
 5. *Guarded Cholesky.* Each Cholesky pivot below ``pivot_floor`` times the matrix's largest
-   diagonal entry is raised to it, and the step's ``guards`` output counts the pivots raised
+   |diagonal entry| is raised to it, and the step's ``guards`` output counts the pivots raised
    (P's, then Pyy's), so a guard is never silent. Every covariance is symmetrised as it is formed.
+
+The AJUKF follows a fault's step in ρ with a likelihood-ratio test for a jump of the losses
+(:meth:`FilterStep._loss_jump`); ``docs/estimation.md`` gives the reasons and the numbers.
 """
 
 from __future__ import annotations
@@ -41,7 +43,6 @@ import numpy as np
 from .model import A465, N_JOINTS, N_STATES
 
 N_MEASUREMENTS = N_STATES  # y = [θ; ω] + v
-N_GUARDS = 2               # pivots raised in chol(P), in chol(Pyy)
 N_NOISE_STATS = 4 * N_MEASUREMENTS  # y(k−1), r(k−1), E[r²], E[r r(k−1)]: the noise estimator
 
 
