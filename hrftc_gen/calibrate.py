@@ -186,6 +186,8 @@ def validate(runs: int, threshold: float, *, estimator: str = "ajukf", backend: 
                                          for r in mine),
             "missed_detections": int(np.sum(np.isinf(delays))) if delays else 0,
             "max_detection_delay": float(np.max(delays)) if delays else None,
+            "faults": len(delays),
+            "detected_within_50ms": int(np.sum(np.array(delays) <= 0.050)) if delays else 0,
             "mean_detection_delay": (float(np.mean([d for d in delays if np.isfinite(d)]))
                                      if delays and np.isfinite(delays).any() else None),
             "max_loss_error": float(np.max(errors)) if errors else None,
