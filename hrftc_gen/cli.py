@@ -32,11 +32,11 @@ def _verify(args: argparse.Namespace) -> int:
 
 
 def _simulate(args: argparse.Namespace) -> int:
+    from .backends import engine_for
     from .calibrate import load_threshold
     from .config import load_config
     from .scenario import load_scenario
-    from .backends import engine_for
-    from .sim import run_filter, simulate_open_loop, summarize, write_run
+    from .sim import check_run_folder, run_filter, simulate_open_loop, summarize, write_run
 
     config = load_config(args.config)
     scenario = load_scenario(args.scenario)
@@ -46,6 +46,7 @@ def _simulate(args: argparse.Namespace) -> int:
     threshold = (scenario.detector.threshold if scenario.detector.threshold is not None
                  else load_threshold(args.detector))
     out = args.out or f"results/{scenario.name}"
+    check_run_folder(out)
     engine = engine_for(args.backend, config)
     truth = simulate_open_loop(engine, scenario, config.discretisation.Te, scenario.seed)
     estimates = run_filter(engine, config, args.estimator, scenario, truth)

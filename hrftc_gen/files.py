@@ -11,6 +11,14 @@ from pathlib import Path
 from .errors import InputError
 
 
+def check_replaceable(out_dir: Path, is_ours: Callable[[Path], bool], what: str) -> None:
+    """Raise unless ``out_dir`` is absent, empty, or ``is_ours`` (so it may be replaced)."""
+    if out_dir.exists() and not (out_dir.is_dir() and (not any(out_dir.iterdir())
+                                                        or is_ours(out_dir))):
+        raise InputError(f"{out_dir}: refusing to replace a folder that is not {what}"
+                         " (expected an empty folder or one this command wrote)")
+
+
 def replace_folder(files: dict[str, bytes], out_dir: str | Path,
                    is_ours: Callable[[Path], bool], what: str) -> Path:
     """Replace ``out_dir`` by exactly ``files`` (names may contain '/').
@@ -21,10 +29,7 @@ def replace_folder(files: dict[str, bytes], out_dir: str | Path,
     error message).
     """
     out_dir = Path(out_dir)
-    if out_dir.exists() and not (out_dir.is_dir() and (not any(out_dir.iterdir())
-                                                        or is_ours(out_dir))):
-        raise InputError(f"{out_dir}: refusing to replace a folder that is not {what}"
-                         " (expected an empty folder or one this command wrote)")
+    check_replaceable(out_dir, is_ours, what)
     parent = out_dir.resolve().parent
     try:
         parent.mkdir(parents=True, exist_ok=True)

@@ -19,7 +19,7 @@ import numpy as np
 
 from .config import GeneratorConfig
 from .estimation import VARIANTS, filter_step
-from .files import replace_folder
+from .files import check_replaceable, replace_folder
 from .model import N_JOINTS, N_STATES
 from .scenario import Scenario
 
@@ -261,6 +261,11 @@ def _is_run_folder(path: Path) -> bool:
         return "scenario" in json.loads((path / "summary.json").read_text())
     except (OSError, ValueError, TypeError):
         return False
+
+
+def check_run_folder(out_dir: str | Path) -> None:
+    """Fail before a run, not after it, when its output folder may not be replaced."""
+    check_replaceable(Path(out_dir), _is_run_folder, "a simulation output folder")
 
 
 def write_run(out_dir: str | Path, truth: Truth, estimates: Estimates, summary: dict,

@@ -75,3 +75,12 @@ def test_simulate_with_a_bad_scenario_exits_2_and_writes_nothing(tmp_path, capsy
 def test_unknown_scenario_name(capsys):
     assert main(["simulate", "--scenario", "paper-table9", "--no-plots"]) == 2
     assert "no such scenario" in capsys.readouterr().err
+
+
+def test_simulate_refuses_a_foreign_output_folder_before_running(tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("keep")
+    assert main(["simulate", "--scenario", "paper-table2", "--out", str(out)]) == 2
+    assert "refusing to replace" in capsys.readouterr().err
+    assert [p.name for p in out.iterdir()] == ["notes.txt"]
