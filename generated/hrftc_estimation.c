@@ -216,7 +216,7 @@ int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hr
   const casadi_real* cas_arg[8];
   casadi_real* cas_res[9];
   casadi_int cas_iw[1];
-  casadi_real cas_w[651];
+  casadi_real cas_w[777];
   hrftc_real tmp_x_hat_next[9];
   hrftc_real tmp_P_next[81];
   hrftc_real tmp_Q_hat_next[81];

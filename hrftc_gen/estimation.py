@@ -223,7 +223,7 @@ class FilterStep:
             stats_new = noise_stats
             if o.joint:
                 x_new, P_new, jump_stats, jumps = self._loss_jump(
-                    stats[N_NOISE_STATS:], x_hat, tau, K, Lyy, xi, x_new, P_new)
+                    stats[N_NOISE_STATS:], x_hat, gamma0, K, Lyy, xi, x_new, P_new)
                 stats_new = ca.vertcat(noise_stats, jump_stats)
         else:
             Q_new, R_new, stats_new = Q_hat, R_hat, stats
@@ -267,7 +267,7 @@ class FilterStep:
         stats_new = ca.vertcat(y, ca.if_else(first, r_prev, r), c0_new, c1_new)
         return ca.diag(Q_diag), ca.diag(R_diag), stats_new
 
-    def _loss_jump(self, stats, x_hat, tau, K, Lyy, xi, x_new, P_new):
+    def _loss_jump(self, stats, x_hat, gamma0, K, Lyy, xi, x_new, P_new):
         """Generalised likelihood-ratio test for a jump in ρ, and the jump when it is accepted.
 
         Eq. (22) models ρ as a slow random walk, which cannot follow a fault's step, and the
@@ -297,9 +297,11 @@ class FilterStep:
             evidence.append(stats[offset:offset + nj])
             info.append(ca.reshape(stats[offset + nj:offset + nj + nj * nj], nj, nj))
             offset += nj + nj * nj
-        x, rho = x_hat[:nx], x_hat[nx:]
-        step = self.arm.plant_step_expr(x, tau, rho)
-        A, B = ca.jacobian(step, x), ca.jacobian(step, rho)
+        rho = x_hat[nx:]
+        # A and B of the central sigma point's propagation γ0 = f(x̂, τ, ρ̂), which the time
+        # update computed already.
+        AB = ca.jacobian(gamma0[:nx], x_hat)
+        A, B = AB[:, :nx], AB[:, nx:]
         Kx = K[:nx, :]
         sig_pred = A @ sig + B                       # Σ⁻ at this sample (Σ is stored after update)
         white = forward_substitution(Lyy, sig_pred)  # Lyy⁻¹ Σ⁻
