@@ -48,7 +48,8 @@ class VerifyReport:
     library: str
     tolerance: float
     random_samples: int
-    trajectory_samples: int
+    trajectory_samples: int  # samples of the reference run (a filter's own run has one fewer)
+    Te: float
     functions: tuple[FunctionReport, ...]
 
     @property
@@ -199,12 +200,14 @@ def verify_folder(folder: str | Path, samples: int = 1000, seed: int = 0,
             symbolic = evaluate_symbolic(entry.function, inputs)
             rows.append(compare(entry, inputs, c_out, status, symbolic, tolerance))
     return VerifyReport(str(folder), path.name, tolerance, samples,
-                        len(next(iter(trajectory.values()))), tuple(rows))
+                        len(next(iter(trajectory.values()))), config.discretisation.Te,
+                        tuple(rows))
 
 
 def format_report(report: VerifyReport) -> str:
-    lines = [f"verify {report.folder}: {report.random_samples} random points and a"
-             f" {report.trajectory_samples}-sample trajectory per function,"
+    duration = (report.trajectory_samples - 1) * report.Te
+    lines = [f"verify {report.folder}: {report.random_samples} random points and the samples of"
+             f" a {duration:g} s trajectory per function,"
              f" pass when |C - symbolic| <= {report.tolerance:g} * max(1, |symbolic|)",
              f"{'function':<20} {'samples':>8} {'max abs diff':>13} {'max rel diff':>13}  pass"]
     for row in report.functions:

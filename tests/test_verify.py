@@ -14,7 +14,7 @@ from hrftc_gen.verify import TOLERANCE, reference_trajectory, verify_folder
 def test_verify_cli_passes_on_committed_code(committed_generated, capsys):
     assert main(["verify", "--out", str(committed_generated)]) == 0
     out = capsys.readouterr().out
-    assert "1000 random points and a 10001-sample trajectory" in out
+    assert "1000 random points and the samples of a 10 s trajectory" in out
     assert re.search(r"all \d+ functions agree", out)
 
 
