@@ -30,7 +30,7 @@ from .errors import InputError
 from .model import N_STATES
 from .scenario import PACKAGED, Scenario, load_scenario
 from .backends import engine_for
-from .sim import run_filter, simulate_open_loop, summarize
+from .sim import run_estimation
 
 DETECTOR_FILE = "detector.json"
 CALIBRATION_SEED_BASE = 100_000   # calibration seeds: base + i; validation uses other seeds
@@ -84,10 +84,8 @@ def _init_worker(backend: str, config: GeneratorConfig) -> None:
 def _run_one(job: tuple[Scenario, str, float]) -> dict:
     scenario, estimator, threshold = job
     engine, config = _worker["engine"], _worker["config"]
-    truth = simulate_open_loop(engine, scenario, config.discretisation.Te, scenario.seed)
-    estimates = run_filter(engine, config, estimator, scenario, truth)
-    summary = summarize(scenario, truth, estimates, backend=_worker["backend"],
-                        controller="feedforward", estimator=estimator, threshold=threshold)
+    truth, estimates, summary = run_estimation(engine, config, scenario, estimator,
+                                               backend=_worker["backend"], threshold=threshold)
     after = truth.t >= scenario.detector.warmup
     summary["peak_residual"] = [float(v) for v in
                                 estimates.x_hat[after, N_STATES:].max(axis=0)]

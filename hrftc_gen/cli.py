@@ -36,7 +36,7 @@ def _simulate(args: argparse.Namespace) -> int:
     from .calibrate import load_threshold
     from .config import load_config
     from .scenario import load_scenario
-    from .sim import check_run_folder, run_filter, simulate_open_loop, summarize, write_run
+    from .sim import check_run_folder, run_estimation, write_run
 
     config = load_config(args.config)
     scenario = load_scenario(args.scenario)
@@ -48,10 +48,8 @@ def _simulate(args: argparse.Namespace) -> int:
     out = args.out or f"results/{scenario.name}"
     check_run_folder(out)
     engine = engine_for(args.backend, config)
-    truth = simulate_open_loop(engine, scenario, config.discretisation.Te, scenario.seed)
-    estimates = run_filter(engine, config, args.estimator, scenario, truth)
-    summary = summarize(scenario, truth, estimates, backend=args.backend,
-                        controller=args.controller, estimator=args.estimator, threshold=threshold)
+    truth, estimates, summary = run_estimation(engine, config, scenario, args.estimator,
+                                               backend=args.backend, threshold=threshold)
     write_run(out, truth, estimates, summary, plots=not args.no_plots)
     print(format_run(summary))
     print(f"wrote {out}/")

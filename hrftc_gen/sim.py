@@ -51,14 +51,15 @@ class Estimates:
     jumps: np.ndarray   # (N+1, 3) loss jumps accepted
 
 
-def noise_draws(scenario: Scenario, steps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def noise_draws(steps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Standard normal draws for w(0..N−1) and v(0..N), from the run's seed only."""
     rng = np.random.default_rng(seed)
     return rng.standard_normal((steps, N_STATES)), rng.standard_normal((steps + 1, N_STATES))
 
 
-def simulate_open_loop(engine, scenario: Scenario, Te: float, seed: int) -> Truth:
-    """The arm under the feed-forward torque of the scenario's reference, with true noise."""
+def simulate_open_loop(engine, scenario: Scenario, Te: float) -> Truth:
+    """The arm under the feed-forward torque of the scenario's reference, with the true noise
+    drawn from the scenario's seed."""
     steps = int(round(scenario.duration / Te))
     t = np.arange(steps + 1) * Te
     theta_d, omega_d, alpha_d = scenario.reference.evaluate(t)
@@ -66,7 +67,7 @@ def simulate_open_loop(engine, scenario: Scenario, Te: float, seed: int) -> Trut
                     for k in range(steps + 1)])
     rho = scenario.losses(t)
     q, r = scenario.noise_levels(t)
-    w, v = noise_draws(scenario, steps, seed)
+    w, v = noise_draws(steps, scenario.seed)
     x = np.empty((steps + 1, N_STATES))
     x[0] = scenario.x0
     for k in range(steps):
@@ -109,6 +110,16 @@ def run_filter(engine, config: GeneratorConfig, estimator: str, scenario: Scenar
         guards[k] = out[7]
         jumps[k] = out[8]
     return Estimates(x_hat, P, Q, R, nis, guards, jumps)
+
+
+def run_estimation(engine, config: GeneratorConfig, scenario: Scenario, estimator: str, *,
+                   backend: str, threshold: float) -> tuple[Truth, Estimates, dict]:
+    """An estimation-only run of ``scenario``: the arm, the filter, and the run's summary."""
+    truth = simulate_open_loop(engine, scenario, config.discretisation.Te)
+    estimates = run_filter(engine, config, estimator, scenario, truth)
+    summary = summarize(scenario, truth, estimates, backend=backend, controller="feedforward",
+                        estimator=estimator, threshold=threshold)
+    return truth, estimates, summary
 
 
 # -- detection and the summary --------------------------------------------------------------

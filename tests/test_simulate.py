@@ -10,16 +10,13 @@ import pytest
 from hrftc_gen.calibrate import load_threshold, validate
 from hrftc_gen.cli import main
 from hrftc_gen.scenario import load_scenario
-from hrftc_gen.sim import run_filter, simulate_open_loop, summarize
+from hrftc_gen.sim import run_estimation
 
 
 def _run(engine, config, name, estimator, **changes):
     scenario = replace(load_scenario(name), **changes)
-    truth = simulate_open_loop(engine, scenario, config.discretisation.Te, scenario.seed)
-    estimates = run_filter(engine, config, estimator, scenario, truth)
-    summary = summarize(scenario, truth, estimates, backend="c", controller="feedforward",
-                        estimator=estimator, threshold=load_threshold())
-    return truth, estimates, summary
+    return run_estimation(engine, config, scenario, estimator, backend=engine.name,
+                          threshold=load_threshold())
 
 
 @pytest.mark.parametrize("name", ["paper-table2", "paper-table4"])
