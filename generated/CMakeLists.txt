@@ -6,7 +6,7 @@ set(CMAKE_C_STANDARD 99)
 set(CMAKE_C_STANDARD_REQUIRED ON)
 set(CMAKE_C_EXTENSIONS OFF)
 
-add_library(hrftc STATIC hrftc_common.c hrftc_model.c hrftc_estimation.c)
+add_library(hrftc STATIC hrftc_common.c hrftc_model.c hrftc_controller.c hrftc_step.c)
 target_include_directories(hrftc PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 find_library(HRFTC_LIBM m)
 if(HRFTC_LIBM)

@@ -5,7 +5,7 @@ CFLAGS ?= -std=c99 -O2 -Wall -Wextra
 AR ?= ar
 LDLIBS = -lm
 
-OBJECTS = hrftc_common.o hrftc_model.o hrftc_estimation.o
+OBJECTS = hrftc_common.o hrftc_model.o hrftc_controller.o hrftc_step.o
 
 all: libhrftc.a hrftc_example
 
@@ -18,8 +18,11 @@ hrftc_common.o: hrftc_common.c hrftc.h hrftc_internal.h
 hrftc_model.o: hrftc_model.c hrftc.h hrftc_internal.h hrftc_model_casadi.inc
 	$(CC) $(CFLAGS) -c hrftc_model.c -o $@
 
-hrftc_estimation.o: hrftc_estimation.c hrftc.h hrftc_internal.h hrftc_estimation_casadi.inc
-	$(CC) $(CFLAGS) -c hrftc_estimation.c -o $@
+hrftc_controller.o: hrftc_controller.c hrftc.h hrftc_internal.h hrftc_controller_casadi.inc
+	$(CC) $(CFLAGS) -c hrftc_controller.c -o $@
+
+hrftc_step.o: hrftc_step.c hrftc.h hrftc_internal.h
+	$(CC) $(CFLAGS) -c hrftc_step.c -o $@
 
 hrftc_example: example_main.c hrftc.h libhrftc.a
 	$(CC) $(CFLAGS) example_main.c libhrftc.a $(LDLIBS) -o $@

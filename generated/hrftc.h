@@ -6,7 +6,8 @@
  * On any error nothing is written to the outputs, so a caller's buffers (and state) keep
  * what they held. Inputs and outputs may alias (e.g. x and x_next of hrftc_plant_step).
  * Matrices are dense and column-major: element (i, j) of an r-by-c matrix M is M[i + r*j].
- * No entry point allocates memory or keeps state between calls.
+ * No entry point allocates memory; only the controller (hrftc_step, below) has a state, in a
+ * struct the caller owns.
  *
  * Units are those of the identified model (MODEL.md, section 1): angles rad, velocities rad/s.
  */
@@ -25,6 +26,7 @@ typedef double hrftc_real;
 #define HRFTC_ERR_NONFINITE_INPUT (-2)  /* an input holds NaN or Inf */
 #define HRFTC_ERR_NONFINITE_OUTPUT (-3)  /* the result would hold NaN or Inf */
 #define HRFTC_ERR_EVALUATION (-4)  /* the generated maths reported a failure */
+#define HRFTC_ERR_INVALID_SETTING (-5)  /* a setting is outside its range */
 
 /* A one-line English description of a status code (never NULL). */
 const char* hrftc_status_string(int status);
@@ -298,6 +300,299 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
 #define HRFTC_AJUKF_STEP_GUARDS_SIZE 2
 #define HRFTC_AJUKF_STEP_JUMPS_SIZE 3
 int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[84], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[84], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3]);
+
+/* hrftc_feedback_linearisation: feedback linearisation with loss compensation, tau = (D v + C omega + g)/(1 - rho).
+ *   in  theta    [3]
+ *   in  omega    [3]
+ *   in  v        [3]
+ *   in  rho      [3]
+ *   out tau      [3]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
+ * (outputs untouched), or HRFTC_OK. */
+#define HRFTC_FEEDBACK_LINEARISATION_THETA_SIZE 3
+#define HRFTC_FEEDBACK_LINEARISATION_OMEGA_SIZE 3
+#define HRFTC_FEEDBACK_LINEARISATION_V_SIZE 3
+#define HRFTC_FEEDBACK_LINEARISATION_RHO_SIZE 3
+#define HRFTC_FEEDBACK_LINEARISATION_TAU_SIZE 3
+int hrftc_feedback_linearisation(const hrftc_real theta[3], const hrftc_real omega[3], const hrftc_real v[3], const hrftc_real rho[3], hrftc_real tau[3]);
+
+/* hrftc_hinf_law: one sample of the per-joint discrete H-infinity controller (eqs. 27-32).
+ *   in  xc       [9]
+ *   in  e        [3]
+ *   in  edot     [3]
+ *   out xc_next  [9]
+ *   out v_fb     [3]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
+ * (outputs untouched), or HRFTC_OK. */
+#define HRFTC_HINF_LAW_XC_SIZE 9
+#define HRFTC_HINF_LAW_E_SIZE 3
+#define HRFTC_HINF_LAW_EDOT_SIZE 3
+#define HRFTC_HINF_LAW_XC_NEXT_SIZE 9
+#define HRFTC_HINF_LAW_V_FB_SIZE 3
+int hrftc_hinf_law(const hrftc_real xc[9], const hrftc_real e[3], const hrftc_real edot[3], hrftc_real xc_next[9], hrftc_real v_fb[3]);
+
+/* hrftc_ntsm_law: acceleration asked by the non-singular terminal sliding mode law (eqs. 34, 40).
+ *   in  e        [3]
+ *   in  edot     [3]
+ *   in  alpha_ref [3]
+ *   out v        [3]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
+ * (outputs untouched), or HRFTC_OK. */
+#define HRFTC_NTSM_LAW_E_SIZE 3
+#define HRFTC_NTSM_LAW_EDOT_SIZE 3
+#define HRFTC_NTSM_LAW_ALPHA_REF_SIZE 3
+#define HRFTC_NTSM_LAW_V_SIZE 3
+int hrftc_ntsm_law(const hrftc_real e[3], const hrftc_real edot[3], const hrftc_real alpha_ref[3], hrftc_real v[3]);
+
+/* hrftc_smc_law: acceleration asked by the linear sliding mode law (the SM-FTC comparator).
+ *   in  e        [3]
+ *   in  edot     [3]
+ *   in  alpha_ref [3]
+ *   out v        [3]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
+ * (outputs untouched), or HRFTC_OK. */
+#define HRFTC_SMC_LAW_E_SIZE 3
+#define HRFTC_SMC_LAW_EDOT_SIZE 3
+#define HRFTC_SMC_LAW_ALPHA_REF_SIZE 3
+#define HRFTC_SMC_LAW_V_SIZE 3
+int hrftc_smc_law(const hrftc_real e[3], const hrftc_real edot[3], const hrftc_real alpha_ref[3], hrftc_real v[3]);
+
+/* hrftc_fuzzy_switch: fuzzy switch: held residuals, memberships of 'normal', phi1 (eqs. 25, 26).
+ *   in  residual [3]
+ *   in  held     [3]
+ *   in  armed    [1]
+ *   in  threshold [1]
+ *   out held_next [3]
+ *   out membership [3]
+ *   out phi1     [1]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
+ * (outputs untouched), or HRFTC_OK. */
+#define HRFTC_FUZZY_SWITCH_RESIDUAL_SIZE 3
+#define HRFTC_FUZZY_SWITCH_HELD_SIZE 3
+#define HRFTC_FUZZY_SWITCH_ARMED_SIZE 1
+#define HRFTC_FUZZY_SWITCH_THRESHOLD_SIZE 1
+#define HRFTC_FUZZY_SWITCH_HELD_NEXT_SIZE 3
+#define HRFTC_FUZZY_SWITCH_MEMBERSHIP_SIZE 3
+#define HRFTC_FUZZY_SWITCH_PHI1_SIZE 1
+int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], const hrftc_real armed[1], const hrftc_real threshold[1], hrftc_real held_next[3], hrftc_real membership[3], hrftc_real phi1[1]);
+
+/* hrftc_controller_init: the state of controller_step at start: filter at [x_hat0; 0], P0 I, Q0 I, R0 I.
+ *   in  x_hat0   [6]
+ *   in  P0       [1]
+ *   in  Q0       [1]
+ *   in  R0       [1]
+ *   in  threshold [1]
+ *   in  warmup   [1]
+ *   in  law      [1]
+ *   out state    [310]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
+ * (outputs untouched), or HRFTC_OK. */
+#define HRFTC_CONTROLLER_INIT_X_HAT0_SIZE 6
+#define HRFTC_CONTROLLER_INIT_P0_SIZE 1
+#define HRFTC_CONTROLLER_INIT_Q0_SIZE 1
+#define HRFTC_CONTROLLER_INIT_R0_SIZE 1
+#define HRFTC_CONTROLLER_INIT_THRESHOLD_SIZE 1
+#define HRFTC_CONTROLLER_INIT_WARMUP_SIZE 1
+#define HRFTC_CONTROLLER_INIT_LAW_SIZE 1
+#define HRFTC_CONTROLLER_INIT_STATE_SIZE 310
+int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[310]);
+
+/* hrftc_controller_step: the whole controller for one sample (AJUKF, detector, switch, laws).
+ *   in  state    [310]
+ *   in  y        [6]
+ *   in  theta_ref [3]
+ *   in  omega_ref [3]
+ *   in  alpha_ref [3]
+ *   out state_next [310]
+ *   out tau      [3]
+ *   out x_hat    [6]
+ *   out rho_hat  [3]
+ *   out residual [3]
+ *   out alarm    [3]
+ *   out phi1     [1]
+ *   out active_law [1]
+ *   out nis      [1]
+ *   out guards   [2]
+ *   out jumps    [3]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
+ * (outputs untouched), or HRFTC_OK. */
+#define HRFTC_CONTROLLER_STEP_STATE_SIZE 310
+#define HRFTC_CONTROLLER_STEP_Y_SIZE 6
+#define HRFTC_CONTROLLER_STEP_THETA_REF_SIZE 3
+#define HRFTC_CONTROLLER_STEP_OMEGA_REF_SIZE 3
+#define HRFTC_CONTROLLER_STEP_ALPHA_REF_SIZE 3
+#define HRFTC_CONTROLLER_STEP_STATE_NEXT_SIZE 310
+#define HRFTC_CONTROLLER_STEP_TAU_SIZE 3
+#define HRFTC_CONTROLLER_STEP_X_HAT_SIZE 6
+#define HRFTC_CONTROLLER_STEP_RHO_HAT_SIZE 3
+#define HRFTC_CONTROLLER_STEP_RESIDUAL_SIZE 3
+#define HRFTC_CONTROLLER_STEP_ALARM_SIZE 3
+#define HRFTC_CONTROLLER_STEP_PHI1_SIZE 1
+#define HRFTC_CONTROLLER_STEP_ACTIVE_LAW_SIZE 1
+#define HRFTC_CONTROLLER_STEP_NIS_SIZE 1
+#define HRFTC_CONTROLLER_STEP_GUARDS_SIZE 2
+#define HRFTC_CONTROLLER_STEP_JUMPS_SIZE 3
+int hrftc_controller_step(const hrftc_real state[310], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[310], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3]);
+
+/* hrftc_controller_init_jukf: the state of controller_step_jukf at start: filter at [x_hat0; 0], P0 I, Q0 I, R0 I.
+ *   in  x_hat0   [6]
+ *   in  P0       [1]
+ *   in  Q0       [1]
+ *   in  R0       [1]
+ *   in  threshold [1]
+ *   in  warmup   [1]
+ *   in  law      [1]
+ *   out state    [227]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
+ * (outputs untouched), or HRFTC_OK. */
+#define HRFTC_CONTROLLER_INIT_JUKF_X_HAT0_SIZE 6
+#define HRFTC_CONTROLLER_INIT_JUKF_P0_SIZE 1
+#define HRFTC_CONTROLLER_INIT_JUKF_Q0_SIZE 1
+#define HRFTC_CONTROLLER_INIT_JUKF_R0_SIZE 1
+#define HRFTC_CONTROLLER_INIT_JUKF_THRESHOLD_SIZE 1
+#define HRFTC_CONTROLLER_INIT_JUKF_WARMUP_SIZE 1
+#define HRFTC_CONTROLLER_INIT_JUKF_LAW_SIZE 1
+#define HRFTC_CONTROLLER_INIT_JUKF_STATE_SIZE 227
+int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[227]);
+
+/* hrftc_controller_step_jukf: the whole controller for one sample (JUKF, detector, switch, laws).
+ *   in  state    [227]
+ *   in  y        [6]
+ *   in  theta_ref [3]
+ *   in  omega_ref [3]
+ *   in  alpha_ref [3]
+ *   out state_next [227]
+ *   out tau      [3]
+ *   out x_hat    [6]
+ *   out rho_hat  [3]
+ *   out residual [3]
+ *   out alarm    [3]
+ *   out phi1     [1]
+ *   out active_law [1]
+ *   out nis      [1]
+ *   out guards   [2]
+ *   out jumps    [3]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
+ * (outputs untouched), or HRFTC_OK. */
+#define HRFTC_CONTROLLER_STEP_JUKF_STATE_SIZE 227
+#define HRFTC_CONTROLLER_STEP_JUKF_Y_SIZE 6
+#define HRFTC_CONTROLLER_STEP_JUKF_THETA_REF_SIZE 3
+#define HRFTC_CONTROLLER_STEP_JUKF_OMEGA_REF_SIZE 3
+#define HRFTC_CONTROLLER_STEP_JUKF_ALPHA_REF_SIZE 3
+#define HRFTC_CONTROLLER_STEP_JUKF_STATE_NEXT_SIZE 227
+#define HRFTC_CONTROLLER_STEP_JUKF_TAU_SIZE 3
+#define HRFTC_CONTROLLER_STEP_JUKF_X_HAT_SIZE 6
+#define HRFTC_CONTROLLER_STEP_JUKF_RHO_HAT_SIZE 3
+#define HRFTC_CONTROLLER_STEP_JUKF_RESIDUAL_SIZE 3
+#define HRFTC_CONTROLLER_STEP_JUKF_ALARM_SIZE 3
+#define HRFTC_CONTROLLER_STEP_JUKF_PHI1_SIZE 1
+#define HRFTC_CONTROLLER_STEP_JUKF_ACTIVE_LAW_SIZE 1
+#define HRFTC_CONTROLLER_STEP_JUKF_NIS_SIZE 1
+#define HRFTC_CONTROLLER_STEP_JUKF_GUARDS_SIZE 2
+#define HRFTC_CONTROLLER_STEP_JUKF_JUMPS_SIZE 3
+int hrftc_controller_step_jukf(const hrftc_real state[227], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[227], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3]);
+
+
+/* ---- The controller: one call per sample (hrftc_step) -------------------------------------
+ *
+ * hrftc_step takes the measurement y(k) = [theta; omega] and the reference at sample k and
+ * returns the torque to apply until sample k+1: filter, fault detector, fuzzy switch and laws in
+ * one call. The state lives in a struct the caller owns; hrftc_init sets it. On any error the
+ * state and the output are left as they were. The law is chosen at init:
+ */
+#define HRFTC_LAW_HRFTC 0  /* --controller hrftc */
+#define HRFTC_LAW_HINF 1  /* --controller hinf */
+#define HRFTC_LAW_NTSM_FTC 2  /* --controller ntsm-ftc */
+#define HRFTC_LAW_SMC_FTC 3  /* --controller smc-ftc */
+
+/* active_law output: which law the torque came from. */
+#define HRFTC_ACTIVE_HINF 0   /* phi1 = 1 */
+#define HRFTC_ACTIVE_FTC 1    /* phi1 = 0: the sliding-mode fault-tolerant law */
+#define HRFTC_ACTIVE_BLEND 2  /* 0 < phi1 < 1 */
+
+/* State of hrftc_step (AJUKF filter). Treat as opaque; the fields are for logging. */
+typedef struct {
+  hrftc_real x_hat[9];  /* filter estimate [theta; omega; rho] */
+  hrftc_real P[81];  /* its covariance, column-major */
+  hrftc_real Q_hat[81];  /* estimated process noise covariance */
+  hrftc_real R_hat[36];  /* estimated measurement noise covariance */
+  hrftc_real stats[84];  /* the filter's adaptation memory */
+  hrftc_real k[1];  /* filter steps taken */
+  hrftc_real tau[3];  /* torque of the last step, applied until the next */
+  hrftc_real xc[9];  /* H-infinity controller states, per joint */
+  hrftc_real held[3];  /* held residuals the switch reads */
+  hrftc_real threshold[1];  /* detection threshold on the residual rho_hat_j */
+  hrftc_real warmup[1];  /* s: no alarm before this time */
+  hrftc_real law[1];  /* 0 hrftc, 1 hinf, 2 ntsm-ftc, 3 smc-ftc */
+} hrftc_state;
+
+/* What hrftc_step returns for one sample. */
+typedef struct {
+  hrftc_real tau[3];
+  hrftc_real x_hat[6];
+  hrftc_real rho_hat[3];
+  hrftc_real residual[3];
+  hrftc_real alarm[3];
+  hrftc_real phi1[1];
+  hrftc_real active_law[1];
+  hrftc_real nis[1];
+  hrftc_real guards[2];
+  hrftc_real jumps[3];
+} hrftc_output;
+
+/* Start the controller: filter estimate [x_hat0; 0] with covariance P0 I, noise estimates
+ * Q0 I and R0 I (all > 0), alarm when rho_hat_j > threshold (> 0) after warmup (>= 0) s, and
+ * law one of HRFTC_LAW_*. Returns HRFTC_ERR_INVALID_SETTING for anything out of range. */
+int hrftc_init(hrftc_state* state, const hrftc_real x_hat0[HRFTC_N_STATES], hrftc_real P0,
+    hrftc_real Q0, hrftc_real R0, hrftc_real threshold, hrftc_real warmup, int law);
+
+/* One sample: y = [theta; omega] measured at k, the reference's angle, velocity and
+ * acceleration at k. Writes out->tau (torque to hold over the next sample) and the logs. */
+int hrftc_step(hrftc_state* state, const hrftc_real y[HRFTC_N_STATES],
+    const hrftc_real theta_ref[HRFTC_N_JOINTS], const hrftc_real omega_ref[HRFTC_N_JOINTS],
+    const hrftc_real alpha_ref[HRFTC_N_JOINTS], hrftc_output* out);
+
+/* State of hrftc_step_jukf (JUKF filter). Treat as opaque; the fields are for logging. */
+typedef struct {
+  hrftc_real x_hat[9];  /* filter estimate [theta; omega; rho] */
+  hrftc_real P[81];  /* its covariance, column-major */
+  hrftc_real Q_hat[81];  /* estimated process noise covariance */
+  hrftc_real R_hat[36];  /* estimated measurement noise covariance */
+  hrftc_real stats[1];  /* the filter's adaptation memory */
+  hrftc_real k[1];  /* filter steps taken */
+  hrftc_real tau[3];  /* torque of the last step, applied until the next */
+  hrftc_real xc[9];  /* H-infinity controller states, per joint */
+  hrftc_real held[3];  /* held residuals the switch reads */
+  hrftc_real threshold[1];  /* detection threshold on the residual rho_hat_j */
+  hrftc_real warmup[1];  /* s: no alarm before this time */
+  hrftc_real law[1];  /* 0 hrftc, 1 hinf, 2 ntsm-ftc, 3 smc-ftc */
+} hrftc_jukf_state;
+
+/* What hrftc_step_jukf returns for one sample. */
+typedef struct {
+  hrftc_real tau[3];
+  hrftc_real x_hat[6];
+  hrftc_real rho_hat[3];
+  hrftc_real residual[3];
+  hrftc_real alarm[3];
+  hrftc_real phi1[1];
+  hrftc_real active_law[1];
+  hrftc_real nis[1];
+  hrftc_real guards[2];
+  hrftc_real jumps[3];
+} hrftc_jukf_output;
+
+/* Start the controller: filter estimate [x_hat0; 0] with covariance P0 I, noise estimates
+ * Q0 I and R0 I (all > 0), alarm when rho_hat_j > threshold (> 0) after warmup (>= 0) s, and
+ * law one of HRFTC_LAW_*. Returns HRFTC_ERR_INVALID_SETTING for anything out of range. */
+int hrftc_init_jukf(hrftc_jukf_state* state, const hrftc_real x_hat0[HRFTC_N_STATES], hrftc_real P0,
+    hrftc_real Q0, hrftc_real R0, hrftc_real threshold, hrftc_real warmup, int law);
+
+/* One sample: y = [theta; omega] measured at k, the reference's angle, velocity and
+ * acceleration at k. Writes out->tau (torque to hold over the next sample) and the logs. */
+int hrftc_step_jukf(hrftc_jukf_state* state, const hrftc_real y[HRFTC_N_STATES],
+    const hrftc_real theta_ref[HRFTC_N_JOINTS], const hrftc_real omega_ref[HRFTC_N_JOINTS],
+    const hrftc_real alpha_ref[HRFTC_N_JOINTS], hrftc_jukf_output* out);
 
 #ifdef __cplusplus
 } /* extern "C" */

@@ -10,6 +10,7 @@ const char* hrftc_status_string(int status) {
     case HRFTC_ERR_NONFINITE_INPUT: return "an input holds NaN or Inf";
     case HRFTC_ERR_NONFINITE_OUTPUT: return "the result would hold NaN or Inf";
     case HRFTC_ERR_EVALUATION: return "the generated maths reported a failure";
+    case HRFTC_ERR_INVALID_SETTING: return "a setting is outside its range";
     default: return "unknown status code";
   }
 }

@@ -36,7 +36,9 @@ def _simulate(args: argparse.Namespace) -> int:
     from .calibrate import load_threshold
     from .config import load_config
     from .scenario import load_scenario
-    from .sim import check_run_folder, run_estimation, write_run
+    from .control import LAWS
+    from .sim import (CLOSED_LOOP_ESTIMATORS, check_run_folder, run_closed_loop, run_estimation,
+                      simulate_closed_loop, write_run)
 
     config = load_config(args.config)
     scenario = load_scenario(args.scenario)
@@ -46,19 +48,36 @@ def _simulate(args: argparse.Namespace) -> int:
     threshold = (scenario.detector.threshold if scenario.detector.threshold is not None
                  else load_threshold(args.detector))
     out = args.out or f"results/{scenario.name}"
+    closed_loop = args.controller != "feedforward"
+    if closed_loop and args.estimator not in CLOSED_LOOP_ESTIMATORS:
+        raise InputError(f"--estimator {args.estimator}: expected one of"
+                         f" {', '.join(CLOSED_LOOP_ESTIMATORS)} with --controller"
+                         f" {args.controller} (the controller needs the estimated losses)")
     check_run_folder(out)
     engine = engine_for(args.backend, config)
-    truth, estimates, summary = run_estimation(engine, config, scenario, args.estimator,
-                                               backend=args.backend, threshold=threshold)
-    write_run(out, truth, estimates, summary, plots=not args.no_plots)
+    if not closed_loop:
+        truth, estimates, summary = run_estimation(engine, config, scenario, args.estimator,
+                                                   backend=args.backend, threshold=threshold)
+        write_run(out, truth, estimates, summary, plots=not args.no_plots)
+    else:
+        truth, estimates, log, summary = run_closed_loop(
+            engine, config, scenario, args.controller, args.estimator, backend=args.backend,
+            threshold=threshold)
+        comparisons = {}
+        if not args.no_plots:  # the paper's figures set the laws side by side
+            comparisons = {law: simulate_closed_loop(engine, config, scenario, law,
+                                                     args.estimator, threshold)[0]
+                           for law in LAWS if law != args.controller}
+        write_run(out, truth, estimates, summary, plots=not args.no_plots, log=log,
+                  comparisons=comparisons)
     print(format_run(summary))
     print(f"wrote {out}/")
     return 0
 
 
 def format_run(summary: dict) -> str:
-    lines = [f"{summary['scenario']}: {summary['estimator']} on the {summary['backend']} backend,"
-             f" threshold {summary['threshold']:.4g}",
+    lines = [f"{summary['scenario']}: {summary['controller']} with {summary['estimator']} on the"
+             f" {summary['backend']} backend, threshold {summary['threshold']:.4g}",
              f"{'actuator':>8} {'fault at':>9} {'loss':>6} {'detected':>9} {'delay ms':>9}"
              f" {'estimate':>9} {'false alarm':>12}"]
     for a in summary["actuators"]:
@@ -75,6 +94,16 @@ def format_run(summary: dict) -> str:
                    " 3 sigma of the measurement noise")
     lines.append(f"health: finite {h['finite']}, P positive definite {h['P_positive_definite']},"
                  f" Cholesky guards fired {h['guards']['cholesky_P'] + h['guards']['cholesky_Pyy']}")
+    control = summary.get("control")
+    if control:
+        lines.append(f"tracking RMS after the warm-up {control['tracking_rms_after_warmup']:.4f}"
+                     f" rad, effort {control['effort_after_warmup']:.4g}, phi1 min"
+                     f" {control['phi1_min_after_warmup']:.3f}")
+        for f in control["faults"]:
+            recovery = (f"{1000 * f['recovery_time']:.0f} ms" if f["recovery_time"] is not None
+                        else "not within the run")
+            lines.append(f"  fault {f['actuator']} at {f['time']:g} s: tracking RMS next second"
+                         f" {f['tracking_rms_next_second']:.4f} rad, recovered in {recovery}")
     return "\n".join(lines)
 
 
@@ -156,15 +185,17 @@ def parser() -> argparse.ArgumentParser:
     ver.add_argument("--json", action="store_true", help="print the report as JSON")
     ver.set_defaults(run=_verify)
 
-    from .sim import ESTIMATORS
+    from .sim import CONTROLLERS, ESTIMATORS
     sim = commands.add_parser("simulate", help="run a scenario: the arm, its faults and noise,"
                                                " the filter and the detector")
     sim.add_argument("--scenario", required=True, metavar="NAME|FILE",
                      help="a packaged scenario (paper-table2, paper-table4, paper-unknown-noise,"
                           " paper-varying-noise) or a TOML file")
     sim.add_argument("--backend", choices=("c", "symbolic"), default="c")
-    sim.add_argument("--controller", choices=("feedforward",), default="feedforward",
-                     help="feedforward: open loop on the reference's inverse dynamics")
+    sim.add_argument("--controller", choices=CONTROLLERS, default="feedforward",
+                     help="hrftc: H-infinity, switched to NTSM-FTC on a fault; hinf, ntsm-ftc,"
+                          " smc-ftc: one law throughout; feedforward (default): open loop on"
+                          " the reference's inverse dynamics")
     sim.add_argument("--estimator", choices=ESTIMATORS, default="ajukf")
     sim.add_argument("--out", metavar="DIR", help="output folder (default results/<scenario>/)")
     sim.add_argument("--no-plots", action="store_true", help="skip figures/*.png")

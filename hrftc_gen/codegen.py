@@ -8,8 +8,10 @@ The output folder (``generated/`` by default) holds, for each registry group ``G
   call the maths (rendered from ``templates/hrftc_group.c.j2``);
 
 and once: ``hrftc.h`` (the public API), ``hrftc_internal.h``, ``hrftc_common.c``,
-``example_main.c``, ``Makefile``, ``CMakeLists.txt`` and ``manifest.json`` (generator and
-CasADi versions, the resolved configuration and its hash, the templates' hash, every file's
+``hrftc_step.c`` (the struct API ``hrftc_init``/``hrftc_step`` over the flat controller
+steps), ``example_main.c``, ``Makefile``, ``CMakeLists.txt`` and ``manifest.json``
+(generator and CasADi versions, the resolved configuration and its hash, the H∞ design's
+provenance and matrices, the controller state's layout, the templates' hash, every file's
 hash). Nothing depends on the time or the machine, so generating twice gives the same bytes.
 """
 
@@ -29,6 +31,8 @@ import jinja2
 
 from . import __version__
 from .config import GeneratorConfig
+from .control import LAWS
+from .controller import LOG_OUTPUTS
 from .files import replace_folder
 from .model import N_JOINTS, N_STATES
 from .registry import Emitted, registry
@@ -50,6 +54,7 @@ STATUSES = (
     Status("HRFTC_ERR_NONFINITE_INPUT", -2, "an input holds NaN or Inf"),
     Status("HRFTC_ERR_NONFINITE_OUTPUT", -3, "the result would hold NaN or Inf"),
     Status("HRFTC_ERR_EVALUATION", -4, "the generated maths reported a failure"),
+    Status("HRFTC_ERR_INVALID_SETTING", -5, "a setting is outside its range"),
 )
 
 
@@ -79,9 +84,13 @@ def templates_sha256(templates: dict[str, str]) -> str:
 
 
 def maths_function(entry: Emitted) -> ca.Function:
-    """The registered Function under its C name in CasADi's calling convention."""
+    """The registered Function under its C name in CasADi's calling convention.
+
+    The wrapper calls the registered Function rather than copying its expression, so a
+    Function that several others call (a filter step inside the controller steps) is emitted
+    once per group: CasADi's CodeGenerator adds each dependency once."""
     f = entry.function
-    inputs = f.sx_in()
+    inputs = f.mx_in()
     return ca.Function(MATHS_PREFIX + f.name(), inputs, f.call(inputs), f.name_in(), f.name_out())
 
 
@@ -92,6 +101,7 @@ def _shape(rows: int, cols: int) -> str:
 def function_spec(entry: Emitted) -> dict:
     """What the templates need of one Function, as plain values."""
     f = entry.function
+    maths = maths_function(entry)  # the work arrays are the emitted wrapper's
     def io(names, sizes):
         return [{"name": name, "size": rows * cols, "shape": _shape(rows, cols)}
                 for name, (rows, cols) in zip(names, sizes)]
@@ -102,9 +112,31 @@ def function_spec(entry: Emitted) -> dict:
         "inputs": io(f.name_in(), [f.size_in(i) for i in range(f.n_in())]),
         "outputs": io(f.name_out(), [f.size_out(i) for i in range(f.n_out())]),
         # C99 has no zero-length arrays.
-        "sz_arg": max(1, f.sz_arg()), "sz_res": max(1, f.sz_res()),
-        "sz_iw": max(1, f.sz_iw()), "sz_w": max(1, f.sz_w()),
+        "sz_arg": max(1, maths.sz_arg()), "sz_res": max(1, maths.sz_res()),
+        "sz_iw": max(1, maths.sz_iw()), "sz_w": max(1, maths.sz_w()),
     }
+
+
+def controller_api(entries: tuple[Emitted, ...]) -> list[dict]:
+    """What the templates need of each controller step's struct API (``hrftc_step`` & co)."""
+    api = []
+    for entry in entries:
+        step = entry.controller
+        if step is None:
+            continue
+        suffix = step.name.removeprefix("controller_step")  # "" or "_jukf"
+        variant = step.filter.name.removesuffix("_step")
+        api.append({
+            "variant": variant.upper(), "suffix": suffix,
+            "state_type": f"hrftc{suffix}_state", "output_type": f"hrftc{suffix}_output",
+            "init": f"hrftc_init{suffix}", "step": f"hrftc_step{suffix}",
+            "flat_init": f"hrftc_{step.init_name}", "flat_step": f"hrftc_{step.name}",
+            "state_size": step.size,
+            "fields": [{"name": f.name, "size": f.size, "doc": f.doc} for f in step.layout],
+            "outputs": [{"name": "tau", "size": N_JOINTS}]
+                       + [{"name": n, "size": size} for n, size in LOG_OUTPUTS],
+        })
+    return api
 
 
 def _casadi_source(group: str, entries: list[Emitted]) -> str:
@@ -126,6 +158,7 @@ def render(config: GeneratorConfig) -> dict[str, bytes]:
     for entry in entries:
         groups.setdefault(entry.group, []).append(entry)
 
+    specs = {e.name: function_spec(e) for e in entries}
     templates = _template_files()
     env = jinja2.Environment(loader=jinja2.DictLoader(templates), undefined=jinja2.StrictUndefined,
                              trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True,
@@ -135,23 +168,29 @@ def render(config: GeneratorConfig) -> dict[str, bytes]:
     sources += [{"source": f"hrftc_{g}.c", "object": f"hrftc_{g}.o",
                  "depends": ["hrftc.h", "hrftc_internal.h", f"hrftc_{g}_casadi.inc"]}
                 for g in groups]
+    sources.append({"source": "hrftc_step.c", "object": "hrftc_step.o",
+                    "depends": ["hrftc.h", "hrftc_internal.h"]})
+    controllers = controller_api(entries)
+    laws = next(e.controller.laws for e in entries if e.controller is not None)
     context = {
         "generator_version": __version__, "casadi_version": ca.__version__,
         "real_type": "double", "statuses": STATUSES, "n_joints": N_JOINTS, "n_states": N_STATES,
-        "Te": repr(config.discretisation.Te), "functions": [function_spec(e) for e in entries],
-        "sources": sources,
+        "Te": repr(config.discretisation.Te), "functions": list(specs.values()),
+        "sources": sources, "controllers": controllers,
+        "laws": [{"macro": "HRFTC_LAW_" + law.upper().replace("-", "_"), "name": law, "code": i}
+                 for i, law in enumerate(LAWS)],
     }
 
     files: dict[str, str] = {}
-    for target in ("hrftc.h", "hrftc_internal.h", "hrftc_common.c", "example_main.c",
-                   "Makefile", "CMakeLists.txt"):
+    for target in ("hrftc.h", "hrftc_internal.h", "hrftc_common.c", "hrftc_step.c",
+                   "example_main.c", "Makefile", "CMakeLists.txt"):
         files[target] = env.get_template(f"{target}.j2").render(context)
     for group, members in groups.items():
         maths_file = f"hrftc_{group}_casadi.inc"
         files[maths_file] = _casadi_source(group, members)
         files[f"hrftc_{group}.c"] = env.get_template("hrftc_group.c.j2").render(
             context, group=group, maths_file=maths_file,
-            functions=[function_spec(e) for e in members])
+            functions=[specs[e.name] for e in members])
 
     encoded = {name: text.encode("utf-8") for name, text in sorted(files.items())}
     manifest = {
@@ -162,9 +201,11 @@ def render(config: GeneratorConfig) -> dict[str, bytes]:
         "config_sha256": config.sha256(),
         "templates_sha256": templates_sha256(templates),
         "functions": [{"name": e.name, "group": e.group,
-                       "inputs": [a["name"] for a in function_spec(e)["inputs"]],
-                       "outputs": [a["name"] for a in function_spec(e)["outputs"]]}
+                       "inputs": [a["name"] for a in specs[e.name]["inputs"]],
+                       "outputs": [a["name"] for a in specs[e.name]["outputs"]]}
                       for e in entries],
+        "hinf": laws.hinf.provenance(config.control),
+        "controller_state": {c["state_type"]: c["fields"] for c in controllers},
         "files": {name: _sha256(data) for name, data in encoded.items()},
     }
     encoded[MANIFEST] = (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode("utf-8")

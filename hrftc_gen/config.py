@@ -8,9 +8,13 @@
     [filter]              # sigma-point filter options (hrftc_gen.estimation.FilterOptions)
     alpha = 0.15
     forgetting = 0.999
+    [control]             # weights and gains of the laws (hrftc_gen.control.ControlOptions)
+    hinf_bandwidth = 8.0
+    ntsm_gain = 40.0
 
-Every key has a default (Table 1, Te = 1 ms, one RK4 step per sample), so no file at all
-is the paper's arm. Unknown keys, wrong types and values out of range are errors.
+Every key has a default (Table 1, Te = 1 ms, one RK4 step per sample, the documented
+weights and gains), so no file at all is the paper's arm and our controller. Unknown keys,
+wrong types, values out of range and weights for which no H∞ controller exists are errors.
 """
 
 from __future__ import annotations
@@ -24,11 +28,12 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .control import ControlOptions, design_hinf
 from .estimation import FilterOptions
 from .model import A465, A465Parameters, Discretisation
 from .tomlfile import TableReader, load_toml
 
-SECTIONS = ("parameters", "discretisation", "filter")
+SECTIONS = ("parameters", "discretisation", "filter", "control")
 #: Filter options a config may set (the variant switches `joint`, `adaptive` are not options).
 FILTER_KEYS = ("alpha", "beta", "kappa", "forgetting", "noise_floor", "jump_memories",
                "jump_threshold", "jump_coupling", "jump_nis_tolerance", "jump_slack",
@@ -40,6 +45,7 @@ class GeneratorConfig:
     parameters: A465Parameters = field(default_factory=A465Parameters)
     discretisation: Discretisation = field(default_factory=Discretisation)
     filter: FilterOptions = field(default_factory=FilterOptions)
+    control: ControlOptions = field(default_factory=ControlOptions)
 
     def plant(self) -> A465:
         return A465(self.parameters, self.discretisation)
@@ -50,7 +56,8 @@ class GeneratorConfig:
         filter_options["jump_memories"] = list(self.filter.jump_memories)
         return {"parameters": self.parameters.as_dict(),
                 "discretisation": dataclasses.asdict(self.discretisation),
-                "filter": filter_options}
+                "filter": filter_options,
+                "control": dataclasses.asdict(self.control)}
 
     def sha256(self) -> str:
         """Hash of the resolved configuration (defaults filled in), for the manifest."""
@@ -96,8 +103,10 @@ def config_from_dict(data: dict, where: str) -> GeneratorConfig:
         jump_isolation=section.number("jump_isolation", d.jump_isolation, low=0.0),
         pivot_floor=section.number("pivot_floor", d.pivot_floor, low=0.0, low_open=True,
                                    high=1e-3))
-    config = GeneratorConfig(parameters, discretisation, filter_options)
+    config = GeneratorConfig(parameters, discretisation, filter_options,
+                             _control_options(root.sub("control")))
     _check_mass_matrix_invertible(config, where)
+    design_hinf(config.control, config.discretisation.Te, where)
     return config
 
 
@@ -120,3 +129,26 @@ def _check_mass_matrix_invertible(config: GeneratorConfig, where: str) -> None:
     if not (np.all(det > 0) and np.all(D[:, 0, 0] > 0)):
         raise InputError(f"{where}: parameters: expected values for which the mass matrix D(θ)"
                          f" is invertible for every θ, got min det D = {det.min():.3g}")
+
+
+def _control_options(section: TableReader) -> ControlOptions:
+    d = ControlOptions()
+    section.reject_unknown([f.name for f in dataclasses.fields(ControlOptions)])
+    positive = {name: section.number(name, getattr(d, name), low=0.0, low_open=True)
+                for name in ("hinf_bandwidth", "hinf_disturbance", "hinf_effort",
+                             "hinf_noise_position", "hinf_noise_velocity", "ntsm_beta",
+                             "ntsm_gain", "ntsm_boundary", "smc_lambda", "smc_gain",
+                             "smc_boundary", "switch_band", "switch_recovery_rate")}
+    p = section.integer("ntsm_p", d.ntsm_p, low=1, high=99)
+    q = section.integer("ntsm_q", d.ntsm_q, low=1, high=99)
+    if p % 2 == 0 or q % 2 == 0 or not 1 < p / q < 2:
+        raise InputError(f"{section.where}: control.ntsm_p, control.ntsm_q: expected odd integers"
+                         f" with 1 < p/q < 2 (eq. 34), got p = {p}, q = {q}")
+    return ControlOptions(
+        **positive, ntsm_p=p, ntsm_q=q,
+        hinf_peak=section.number("hinf_peak", d.hinf_peak, low=1.0, low_open=True),
+        hinf_steady_error=section.number("hinf_steady_error", d.hinf_steady_error, low=0.0,
+                                         low_open=True, high=0.5),
+        hinf_gamma_margin=section.number("hinf_gamma_margin", d.hinf_gamma_margin, low=1.0,
+                                         low_open=True, high=100.0),
+        loss_bound=section.number("loss_bound", d.loss_bound, low=0.0, high=0.99))

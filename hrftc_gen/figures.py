@@ -69,3 +69,59 @@ def estimation_figures(truth, estimates, summary: dict, alarm: np.ndarray) -> di
     ax_q.set_title(title)
     figures["noise.png"] = _png(fig)
     return figures
+
+
+def control_figures(truth, log, summary: dict, comparisons: dict) -> dict[str, bytes]:
+    """tracking.png (Fig. 7), torques.png (Fig. 8), ftc_comparison.png (Fig. 9).
+
+    ``comparisons`` holds the same scenario under other laws (Truth by law name); the figures
+    set this run beside them where the paper does."""
+    t = truth.t
+    law = summary["controller"]
+    runs = {law: truth, **comparisons}
+    title = f"{summary['scenario']}: {summary['estimator'].upper()} ({summary['backend']})"
+    switches = summary["control"]["switch_to_ftc"]
+    figures = {}
+
+    fig, axes = plt.subplots(N_JOINTS, 1, sharex=True, figsize=(8, 7))
+    for j, ax in enumerate(axes):
+        ax.plot(t, truth.theta_ref[:, j], "k--", lw=1.2, label="reference")
+        for name in ("hrftc", "hinf"):
+            if name in runs:
+                ax.plot(t, runs[name].x[:, j], lw=0.8, label={"hrftc": "HRFTC",
+                                                              "hinf": "H-infinity alone"}[name])
+        if law not in ("hrftc", "hinf"):
+            ax.plot(t, truth.x[:, j], lw=0.8, label=law)
+        ax.set_ylabel(f"theta{j + 1} (rad)")
+        ax.legend(loc="upper right", fontsize=7)
+    axes[-1].set_xlabel("time (s)")
+    axes[0].set_title(f"{title}: tracking")
+    figures["tracking.png"] = _png(fig)
+
+    fig, axes = plt.subplots(N_JOINTS, 1, sharex=True, figsize=(8, 7))
+    for j, ax in enumerate(axes):
+        ax.plot(t, truth.tau[:, j], lw=0.6, label=f"tau{j + 1} ({law})")
+        for k, instant in enumerate(switches):
+            ax.axvline(instant, color="tab:red", lw=0.8, ls=":",
+                       label="switch to the FTC law" if k == 0 else None)
+        ax.set_ylabel(f"tau{j + 1}")
+        ax.legend(loc="upper right", fontsize=7)
+    axes[-1].set_xlabel("time (s)")
+    axes[0].set_title(f"{title}: torques, phi1 min {summary['control']['phi1_min_after_warmup']:.2f}")
+    figures["torques.png"] = _png(fig)
+
+    if "ntsm-ftc" in runs and "smc-ftc" in runs:
+        fig, axes = plt.subplots(N_JOINTS, 1, sharex=True, figsize=(8, 7))
+        for j, ax in enumerate(axes):
+            for name, label in (("smc-ftc", "SM-FTC"), ("ntsm-ftc", "NTSM-FTC")):
+                run = runs[name]
+                ax.plot(t, run.x[:, j] - run.theta_ref[:, j], lw=0.6, label=label)
+            ax.axhline(0.01, color="k", lw=0.6, ls=":")
+            ax.axhline(-0.01, color="k", lw=0.6, ls=":")
+            ax.set_ylabel(f"e{j + 1} (rad)")
+            ax.set_ylim(-0.15, 0.15)
+            ax.legend(loc="upper right", fontsize=7)
+        axes[-1].set_xlabel("time (s)")
+        axes[0].set_title(f"{summary['scenario']}: NTSM-FTC against SM-FTC, tracking error")
+        figures["ftc_comparison.png"] = _png(fig)
+    return figures

@@ -15,6 +15,8 @@ import casadi as ca
 import numpy as np
 
 from .config import GeneratorConfig
+from .control import LAWS, ControlLaws
+from .controller import ControllerStep, controller_trajectory
 from .estimation import VARIANTS, filter_step, filter_trajectory
 from .model import N_JOINTS
 
@@ -44,6 +46,16 @@ SIGNAL_DOMAINS: dict[str, Box] = {
 
 
 @dataclass(frozen=True)
+class Choice:
+    """Inputs drawn from a few allowed values (a mode switch, a flag)."""
+
+    values: tuple[float, ...]
+
+    def sample(self, rng: np.random.Generator, count: int) -> np.ndarray:
+        return rng.choice(np.asarray(self.values, dtype=float), size=(count, 1))
+
+
+@dataclass(frozen=True)
 class Covariance:
     """Symmetric positive definite n×n inputs, column-major: A Aᵀ + εI with A's entries of size
     ``scale`` (what a filter meets: every covariance it is handed is one)."""
@@ -59,22 +71,34 @@ class Covariance:
 
 
 @dataclass(frozen=True)
+class Stacked:
+    """A flat vector made of parts, each drawn from its own domain (a controller's state)."""
+
+    parts: tuple
+
+    def sample(self, rng: np.random.Generator, count: int) -> np.ndarray:
+        return np.hstack([part.sample(rng, count) for part in self.parts])
+
+
+@dataclass(frozen=True)
 class Emitted:
     """One Function emitted as C: ``hrftc_<name>`` in ``hrftc_<group>`` sources."""
 
     function: ca.Function
     group: str
     summary: str  # one line of ASCII for the C header
-    domains: dict[str, Box | Covariance] = field(default_factory=dict)
+    domains: dict[str, Box | Choice | Covariance | Stacked] = field(default_factory=dict)
     #: The Function's inputs along verify's reference run (its signals x, tau, rho, y, ...),
     #: when they are not those signals themselves (a filter's are its own states).
     along: Callable[[dict], dict] | None = field(default=None, compare=False)
+    #: Set on a controller step: its state layout gives the C struct API (hrftc_step & co).
+    controller: ControllerStep | None = field(default=None, compare=False)
 
     @property
     def name(self) -> str:
         return self.function.name()
 
-    def domain(self, input_name: str) -> Box | Covariance:
+    def domain(self, input_name: str) -> Box | Choice | Covariance | Stacked:
         try:
             return self.domains.get(input_name) or SIGNAL_DOMAINS[input_name]
         except KeyError:
@@ -84,6 +108,8 @@ class Emitted:
 def registry(config: GeneratorConfig) -> tuple[Emitted, ...]:
     """Every emitted Function for ``config``, in emission order."""
     arm = config.plant()
+    filters = {variant: filter_step(arm, variant, config.filter) for variant in VARIANTS}
+    laws = ControlLaws(arm, config.control)
     return (
         Emitted(arm.mass_matrix, "model", "mass matrix D(theta), eq. (43)"),
         Emitted(arm.coriolis_matrix, "model", "Coriolis and viscous matrix C(theta, omega), eq. (43)"),
@@ -95,20 +121,81 @@ def registry(config: GeneratorConfig) -> tuple[Emitted, ...]:
         Emitted(arm.dynamics_jac_rho, "model", "Jacobian df/drho of the continuous dynamics"),
         Emitted(arm.inverse_dynamics, "model",
                 "inverse dynamics tau = D(theta) alpha + C(theta, omega) omega + g(theta)"),
-    ) + tuple(_filter_entry(config, variant) for variant in VARIANTS)
+    ) + tuple(_filter_entry(step) for step in filters.values()) + _law_entries(laws) + tuple(
+        entry for variant, name in CONTROLLER_STEPS.items()
+        for entry in _controller_entries(ControllerStep(filters[variant], laws, name)))
 
 
-def _filter_entry(config: GeneratorConfig, variant: str) -> Emitted:
-    step = filter_step(config.plant(), variant, config.filter)
+#: The closed-loop steps emitted: filter variant -> name of the flat step Function.
+CONTROLLER_STEPS = {"ajukf": "controller_step", "jukf": "controller_step_jukf"}
+
+ERRORS = Box((-0.5,) * N_JOINTS, (0.5,) * N_JOINTS)  # rad
+RATE_ERRORS = Box((-3.0,) * N_JOINTS, (3.0,) * N_JOINTS)  # rad/s
+THRESHOLDS = Box((0.005,), (0.1,))
+#: Losses a little outside [0, 1): the laws must clip what a filter hands them.
+ESTIMATED_LOSSES = Box((-0.1,) * N_JOINTS, (1.0,) * N_JOINTS)
+
+
+def _filter_domains(step) -> dict:
     n = step.n
-    angles_losses = ANGLES.low + VELOCITIES.low + ((-0.1,) * N_JOINTS if n > 6 else ())
-    highs = ANGLES.high + VELOCITIES.high + ((1.0,) * N_JOINTS if n > 6 else ())
+    angles_losses = ANGLES.low + VELOCITIES.low + ESTIMATED_LOSSES.low[:n - 6]
+    highs = ANGLES.high + VELOCITIES.high + ESTIMATED_LOSSES.high[:n - 6]
+    return {"x_hat": Box(angles_losses, highs), "P": Covariance(n, 0.1),
+            "Q_hat": Covariance(n, 3e-3), "R_hat": Covariance(6, 3e-3),
+            "stats": Box((-1e-4,) * step.n_stats, (1e-4,) * step.n_stats),
+            "k": Box((0.0,), (5000.0,)),
+            "y": Box(ANGLES.low + VELOCITIES.low, ANGLES.high + VELOCITIES.high)}
+
+
+def _filter_entry(step) -> Emitted:
+    variant = step.name.removesuffix("_step")
     return Emitted(
-        step.function, "estimation",
+        step.function, "controller",
         f"one {variant.upper()} step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k)",
-        {"x_hat": Box(angles_losses, highs), "P": Covariance(n, 0.1),
-         "Q_hat": Covariance(n, 3e-3), "R_hat": Covariance(6, 3e-3),
-         "stats": Box((-1e-4,) * step.n_stats, (1e-4,) * step.n_stats),
-         "k": Box((0.0,), (5000.0,)),
-         "y": Box(ANGLES.low + VELOCITIES.low, ANGLES.high + VELOCITIES.high)},
-        along=lambda run: filter_trajectory(step, run["tau"], run["y"]))
+        _filter_domains(step), along=lambda run: filter_trajectory(step, run["tau"], run["y"]))
+
+
+def _law_entries(laws: ControlLaws) -> tuple[Emitted, ...]:
+    order = laws.hinf.order
+    errors = {"e": ERRORS, "edot": RATE_ERRORS, "alpha_ref": SIGNAL_DOMAINS["alpha"]}
+    return (
+        Emitted(laws.feedback_linearisation, "controller",
+                "feedback linearisation with loss compensation, tau = (D v + C omega + g)/(1 - rho)",
+                {"v": SIGNAL_DOMAINS["alpha"], "rho": ESTIMATED_LOSSES}),
+        Emitted(laws.hinf_law, "controller",
+                "one sample of the per-joint discrete H-infinity controller (eqs. 27-32)",
+                {"xc": Box((-1.0,) * order * N_JOINTS, (1.0,) * order * N_JOINTS), **errors}),
+        Emitted(laws.ntsm_law, "controller",
+                "acceleration asked by the non-singular terminal sliding mode law (eqs. 34, 40)",
+                errors),
+        Emitted(laws.smc_law, "controller",
+                "acceleration asked by the linear sliding mode law (the SM-FTC comparator)",
+                errors),
+        Emitted(laws.fuzzy_switch, "controller",
+                "fuzzy switch: held residuals, memberships of 'normal', phi1 (eqs. 25, 26)",
+                {"residual": ESTIMATED_LOSSES, "held": Box((0.0,) * N_JOINTS, (1.0,) * N_JOINTS),
+                 "armed": Choice((0.0, 1.0)), "threshold": THRESHOLDS}),
+    )
+
+
+def _controller_entries(step: ControllerStep) -> tuple[Emitted, Emitted]:
+    filter_domains = _filter_domains(step.filter)
+    order = step.laws.hinf.order
+    parts = {"tau": SIGNAL_DOMAINS["tau"],
+             "xc": Box((-1.0,) * order * N_JOINTS, (1.0,) * order * N_JOINTS),
+             "held": Box((0.0,) * N_JOINTS, (0.5,) * N_JOINTS), "threshold": THRESHOLDS,
+             "warmup": Box((0.0,), (3.0,)), "law": Choice(tuple(range(len(LAWS))))}
+    state = Stacked(tuple(filter_domains.get(f.name) or parts[f.name] for f in step.layout))
+    references = {"theta_ref": ANGLES, "omega_ref": VELOCITIES, "alpha_ref": SIGNAL_DOMAINS["alpha"]}
+    init = Emitted(step.init, "controller",
+                   f"the state of {step.name} at start: filter at [x_hat0; 0], P0 I, Q0 I, R0 I",
+                   {"x_hat0": SIGNAL_DOMAINS["x"], "P0": Box((1e-3,), (10.0,)),
+                    "Q0": Box((1e-10,), (1e-3,)), "R0": Box((1e-10,), (1e-2,)),
+                    "threshold": THRESHOLDS, "warmup": Box((0.0,), (3.0,)),
+                    "law": Choice(tuple(range(len(LAWS))))})
+    variant = step.filter.name.removesuffix("_step").upper()
+    run = Emitted(step.function, "controller",
+                  f"the whole controller for one sample ({variant}, detector, switch, laws)",
+                  {"state": state, "y": filter_domains["y"], **references},
+                  along=lambda run: controller_trajectory(step, run), controller=step)
+    return init, run

@@ -3,6 +3,8 @@ detector on the filter's loss estimates, and what a run writes (DESIGN.md).
 
 Estimation only (``--controller feedforward``): the arm is driven open loop by the healthy
 inverse-dynamics torque of the reference, τ = D(θd) θ̈d + C(θd, θ̇d) θ̇d + g(θd).
+Closed loop (``--controller hrftc|hinf|ntsm-ftc|smc-ftc``): the generated controller step
+(:mod:`hrftc_gen.controller`) is called once per sample on y(k) and returns τ(k).
 
 Timing: x(k+1) = plant_step(x(k), τ(k), ρ(k)) + w(k), y(k) = x(k) + v(k); the filter's step k
 takes τ(k−1) and y(k) and returns the estimate of x(k).
@@ -18,12 +20,17 @@ from pathlib import Path
 import numpy as np
 
 from .config import GeneratorConfig
+from .control import LAWS, ControlLaws
+from .controller import LOG_OUTPUTS, ControllerStep
 from .estimation import VARIANTS, filter_step
 from .files import check_replaceable, replace_folder
 from .model import N_JOINTS, N_STATES
 from .scenario import Scenario
 
 ESTIMATORS = tuple(VARIANTS)
+CONTROLLERS = ("feedforward",) + LAWS
+#: Estimators a closed loop can run: those that estimate the losses.
+CLOSED_LOOP_ESTIMATORS = tuple(name for name, o in VARIANTS.items() if o.joint)
 
 
 @dataclass
@@ -122,6 +129,82 @@ def run_estimation(engine, config: GeneratorConfig, scenario: Scenario, estimato
     return truth, estimates, summary
 
 
+@dataclass
+class ControllerLog:
+    """What the controller step reported at every sample k = 0..N."""
+
+    phi1: np.ndarray        # (N+1,)
+    active_law: np.ndarray  # (N+1,)
+    alarm: np.ndarray       # (N+1, 3) booleans
+
+
+def controller_step(config: GeneratorConfig, estimator: str) -> ControllerStep:
+    from .registry import CONTROLLER_STEPS
+    arm = config.plant()
+    return ControllerStep(filter_step(arm, estimator, config.filter),
+                          ControlLaws(arm, config.control), CONTROLLER_STEPS[estimator])
+
+
+def simulate_closed_loop(engine, config: GeneratorConfig, scenario: Scenario, law: str,
+                         estimator: str, threshold: float
+                         ) -> tuple[Truth, Estimates, ControllerLog]:
+    """The arm under the controller step of ``estimator`` running ``law``, sample by sample."""
+    step = controller_step(config, estimator)
+    Te, n = config.discretisation.Te, step.filter.n
+    steps = int(round(scenario.duration / Te))
+    t = np.arange(steps + 1) * Te
+    theta_d, omega_d, alpha_d = scenario.reference.evaluate(t)
+    rho = scenario.losses(t)
+    q, r = scenario.noise_levels(t)
+    w, v = noise_draws(steps, scenario.seed)
+    start = scenario.filter
+    (state,) = engine.evaluate(step.init_name, np.asarray(start.x0), [start.P0], [start.Q0],
+                               [start.R0], [threshold], [scenario.detector.warmup],
+                               [float(LAWS.index(law))])
+    parts = step.offsets()
+    x = np.empty((steps + 1, N_STATES))
+    y = np.empty((steps + 1, N_STATES))
+    tau = np.zeros((steps + 1, N_JOINTS))
+    states = np.empty((steps + 1, step.size))
+    logs = {name: np.empty((steps + 1, size)) for name, size in LOG_OUTPUTS}
+    x[0] = scenario.x0
+    for k in range(steps + 1):
+        y[k] = x[k] + np.sqrt(r[k]) * v[k]
+        out = engine.evaluate(step.name, state, y[k], theta_d[k], omega_d[k], alpha_d[k])
+        state, tau[k] = out[0], out[1]
+        states[k] = state
+        for (name, _), value in zip(LOG_OUTPUTS, out[2:]):
+            logs[name][k] = value
+        if k < steps:
+            x[k + 1] = (engine.evaluate("plant_step", x[k], tau[k], rho[k])[0]
+                        + np.sqrt(q[k]) * w[k])
+    truth = Truth(t, x, y, tau, rho, theta_d, q, r)
+
+    def block(name, *shape):
+        return states[:, parts[name]].reshape(steps + 1, *shape, order="F") if shape \
+            else states[:, parts[name]]
+
+    estimates = Estimates(
+        block("x_hat"), states[:, parts["P"]].reshape(-1, n, n).transpose(0, 2, 1),
+        states[:, parts["Q_hat"]].reshape(-1, n, n).transpose(0, 2, 1),
+        states[:, parts["R_hat"]].reshape(-1, 6, 6).transpose(0, 2, 1),
+        logs["nis"][:, 0], logs["guards"], logs["jumps"])
+    return truth, estimates, ControllerLog(logs["phi1"][:, 0], logs["active_law"][:, 0],
+                                           logs["alarm"] > 0.5)
+
+
+def run_closed_loop(engine, config: GeneratorConfig, scenario: Scenario, law: str,
+                    estimator: str, *, backend: str, threshold: float
+                    ) -> tuple[Truth, Estimates, ControllerLog, dict]:
+    """A closed-loop run of ``scenario`` and its summary (with the control figures)."""
+    truth, estimates, log = simulate_closed_loop(engine, config, scenario, law, estimator,
+                                                 threshold)
+    summary = summarize(scenario, truth, estimates, backend=backend, controller=law,
+                        estimator=estimator, threshold=threshold, alarm=log.alarm)
+    summary["control"] = control_summary(scenario, truth, log)
+    return truth, estimates, log, summary
+
+
 # -- detection and the summary --------------------------------------------------------------
 
 
@@ -171,9 +254,12 @@ def noise_phase_table(scenario: Scenario, t: np.ndarray, position_error: np.ndar
 
 
 def summarize(scenario: Scenario, truth: Truth, estimates: Estimates, *, backend: str,
-              controller: str, estimator: str, threshold: float) -> dict:
+              controller: str, estimator: str, threshold: float,
+              alarm: np.ndarray | None = None) -> dict:
+    """The run's summary.json; ``alarm`` (N+1, 3) is the controller's own, when it has one."""
     t = truth.t
-    alarm = alarms(estimates, t, threshold, scenario.detector.warmup)
+    if alarm is None:
+        alarm = alarms(estimates, t, threshold, scenario.detector.warmup)
     joint = estimates.x_hat.shape[1] > N_STATES
     last_second = t >= t[-1] - 1.0 + 1e-12
     actuators = []
@@ -247,10 +333,71 @@ def summarize(scenario: Scenario, truth: Truth, estimates: Estimates, *, backend
     }
 
 
+RECOVERY_BOUND = 0.01  # rad: the issue's |e| bound
+RECOVERY_WINDOW = 0.1  # s: trailing RMS window of the error
+RECOVERY_HOLD = 0.2    # s: the error must stay recovered this long
+
+
+def trailing_rms(values: np.ndarray, window: int) -> np.ndarray:
+    """RMS of the last ``window`` samples at every sample (fewer at the start)."""
+    squares = np.concatenate([[0.0], np.cumsum(values ** 2)])
+    k = np.arange(1, len(values) + 1)
+    lo = np.maximum(0, k - window)
+    return np.sqrt((squares[k] - squares[lo]) / (k - lo))
+
+
+def control_summary(scenario: Scenario, truth: Truth, log: ControllerLog) -> dict:
+    """Tracking, recovery and effort figures of a closed-loop run (issue 4's table).
+
+    Per fault: the RMS of the tracking error e = θ − θd over all joints in the second after it;
+    the recovery time, from the fault until the faulted joint's 100 ms trailing RMS error is
+    back below max(0.01 rad, 1.5 × the median of that trailing RMS over the run after the
+    warm-up) and stays there for 0.2 s (the process noise of the paper's scenarios alone keeps
+    |e| above 0.01 rad most of the time, so the bound is the larger of the two: the fault's
+    transient is over when the error is back to the joint's usual level); the effort ∫‖τ‖² dt
+    in that second. Over the run after the warm-up: RMS error, effort, the least φ1, and the instants
+    the switch left or regained the H∞ law.
+    """
+    t, Te = truth.t, truth.t[1] - truth.t[0]
+    error = truth.x[:, :N_JOINTS] - truth.theta_ref
+    effort = np.sum(truth.tau ** 2, axis=1)
+    window, hold = int(round(RECOVERY_WINDOW / Te)), int(round(RECOVERY_HOLD / Te))
+    after_warmup = t >= scenario.detector.warmup - 1e-12
+    faults = []
+    for fault in sorted(scenario.faults, key=lambda f: f.time):
+        j = fault.actuator - 1
+        second = (t >= fault.time - 1e-12) & (t < fault.time + 1.0 - 1e-12)
+        level = trailing_rms(error[:, j], window)
+        bound = max(RECOVERY_BOUND, 1.5 * float(np.median(level[after_warmup])))
+        ok = level <= bound
+        recovery = None
+        for k in np.flatnonzero(ok & (t >= fault.time - 1e-12)):
+            if ok[k:k + hold].all() and k + hold <= len(t):
+                recovery = round(float(t[k] - fault.time), 9)
+                break
+        faults.append({
+            "actuator": fault.actuator, "time": fault.time, "loss": fault.loss,
+            "tracking_rms_next_second": float(np.sqrt(np.mean(error[second] ** 2))),
+            "recovery_bound": bound, "recovery_time": recovery,
+            "effort_next_second": float(np.sum(effort[second]) * Te),
+        })
+    leaves = np.flatnonzero((log.phi1[1:] < 1.0) & (log.phi1[:-1] >= 1.0)) + 1
+    returns = np.flatnonzero((log.phi1[1:] >= 1.0) & (log.phi1[:-1] < 1.0)) + 1
+    return {
+        "faults": faults,
+        "tracking_rms_after_warmup": float(np.sqrt(np.mean(error[after_warmup] ** 2))),
+        "effort_after_warmup": float(np.sum(effort[after_warmup]) * Te),
+        "phi1_min_after_warmup": float(log.phi1[after_warmup].min()),
+        "switch_to_ftc": [round(float(v), 9) for v in t[leaves]],
+        "switch_to_hinf": [round(float(v), 9) for v in t[returns]],
+    }
+
+
 # -- output ---------------------------------------------------------------------------------
 
 
-def trajectory_csv(truth: Truth, estimates: Estimates, alarm: np.ndarray) -> bytes:
+def trajectory_csv(truth: Truth, estimates: Estimates, alarm: np.ndarray,
+                   phi1: np.ndarray | None = None) -> bytes:
     n = estimates.x_hat.shape[1]
     names = (["time"] + [f"x{i + 1}" for i in range(N_STATES)]
              + [f"x{i + 1}_hat" for i in range(N_STATES)]
@@ -259,9 +406,10 @@ def trajectory_csv(truth: Truth, estimates: Estimates, alarm: np.ndarray) -> byt
              + ["phi1"] + [f"alarm{j + 1}" for j in range(N_JOINTS)])
     rho_hat = (estimates.x_hat[:, N_STATES:] if n > N_STATES
                else np.full((len(truth.t), N_JOINTS), np.nan))
-    phi1 = np.ones((len(truth.t), 1))  # no switch in open loop: the nominal law's weight is 1
+    if phi1 is None:  # no switch in open loop: the nominal law's weight is 1
+        phi1 = np.ones(len(truth.t))
     table = np.hstack([truth.t[:, None], truth.x, estimates.x_hat[:, :N_STATES], truth.rho, rho_hat,
-                       truth.theta_ref, truth.tau, phi1, alarm.astype(float)])
+                       truth.theta_ref, truth.tau, phi1[:, None], alarm.astype(float)])
     buffer = io.StringIO()
     np.savetxt(buffer, table, delimiter=",", header=",".join(names), comments="", fmt="%.12g")
     return buffer.getvalue().encode()
@@ -280,13 +428,22 @@ def check_run_folder(out_dir: str | Path) -> None:
 
 
 def write_run(out_dir: str | Path, truth: Truth, estimates: Estimates, summary: dict,
-              plots: bool) -> Path:
-    """Write trajectory.csv, summary.json and figures/*.png, all or nothing."""
-    alarm = alarms(estimates, truth.t, summary["threshold"], summary["warmup"])
-    files = {"trajectory.csv": trajectory_csv(truth, estimates, alarm),
+              plots: bool, log: ControllerLog | None = None,
+              comparisons: dict[str, Truth] | None = None) -> Path:
+    """Write trajectory.csv, summary.json and figures/*.png, all or nothing.
+
+    ``log`` is a closed loop's controller log; ``comparisons`` the same scenario under the other
+    laws, by name, for the figures that set them side by side."""
+    alarm = (log.alarm if log is not None
+             else alarms(estimates, truth.t, summary["threshold"], summary["warmup"]))
+    files = {"trajectory.csv": trajectory_csv(truth, estimates, alarm,
+                                              None if log is None else log.phi1),
              "summary.json": (json.dumps(summary, indent=2) + "\n").encode()}
     if plots:
-        from .figures import estimation_figures
-        for name, png in estimation_figures(truth, estimates, summary, alarm).items():
+        from .figures import control_figures, estimation_figures
+        figures = estimation_figures(truth, estimates, summary, alarm)
+        if log is not None:
+            figures.update(control_figures(truth, log, summary, comparisons or {}))
+        for name, png in figures.items():
             files[f"figures/{name}"] = png
     return replace_folder(files, out_dir, _is_run_folder, "a simulation output folder")

@@ -2,7 +2,8 @@
 
 Inputs are seeded: ``samples`` random points drawn from each input's realistic range (see
 :mod:`hrftc_gen.registry`) and every sample of a 10 s closed-loop RK4 trajectory of the arm
-(:func:`reference_trajectory`). An output element agrees when
+(:func:`reference_trajectory`). The struct API of the controller (``hrftc_init``,
+``hrftc_step``) is driven along that trajectory, sample after sample, and compared too. An output element agrees when
 
     |C − symbolic| ≤ tolerance · max(1, |symbolic|)
 
@@ -26,6 +27,7 @@ from .build import compile_shared_library, default_build_dir, load_library
 from .codegen import MANIFEST
 from .config import config_from_dict
 from .errors import InputError
+from .controller import LOG_OUTPUTS, controller_trajectory
 from .model import A465, N_JOINTS
 from .registry import Emitted, registry
 
@@ -74,7 +76,10 @@ def reference_trajectory(arm: A465, duration: float = 10.0) -> dict[str, np.ndar
     steps = int(round(duration / Te))
     t = np.arange(steps + 1) * Te
     amplitude, frequency = np.array([1.0, 0.6, 0.8]), np.array([0.31, 0.47, 0.23])
-    theta_ref = amplitude * np.sin(2 * np.pi * np.outer(t, frequency))
+    phase = 2 * np.pi * np.outer(t, frequency)
+    theta_ref = amplitude * np.sin(phase)
+    omega_ref = amplitude * 2 * np.pi * frequency * np.cos(phase)
+    alpha_ref = -amplitude * (2 * np.pi * frequency) ** 2 * np.sin(phase)
     kp, kd = 40.0, 8.0
     x = np.full(2 * N_JOINTS, -0.5)
     xs, taus, rhos = [], [], []
@@ -87,7 +92,8 @@ def reference_trajectory(arm: A465, duration: float = 10.0) -> dict[str, np.ndar
     xs = np.array(xs)
     noise = np.random.default_rng(20161).normal(0.0, np.sqrt(1e-5), xs.shape)
     return {"x": xs, "theta": xs[:, :N_JOINTS].copy(), "omega": xs[:, N_JOINTS:].copy(),
-            "tau": np.array(taus), "rho": np.array(rhos), "y": xs + noise}
+            "tau": np.array(taus), "rho": np.array(rhos), "y": xs + noise,
+            "theta_ref": theta_ref, "omega_ref": omega_ref, "alpha_ref": alpha_ref}
 
 
 def sample_inputs(entry: Emitted, rng: np.random.Generator, samples: int,
@@ -162,6 +168,47 @@ def compare(entry: Emitted, inputs: list[np.ndarray], c_out: list[np.ndarray],
     return FunctionReport(entry.name, n, max_abs, max_rel, max_rel <= tolerance, worst)
 
 
+def verify_struct_api(library: ctypes.CDLL, entry: Emitted, trajectory: dict,
+                      tolerance: float) -> FunctionReport:
+    """Drive ``hrftc_init`` and ``hrftc_step`` (the struct API over the flat controller step)
+    along the reference run and compare every state and output with the symbolic step."""
+    step = entry.controller
+    suffix = step.name.removeprefix("controller_step")
+    double = ctypes.c_double
+    State = type("State", (ctypes.Structure,),
+                 {"_fields_": [(f.name, double * f.size) for f in step.layout]})
+    Output = type("Output", (ctypes.Structure,), {"_fields_": [
+        (name, double * size) for name, size in (("tau", N_JOINTS),) + LOG_OUTPUTS]})
+    init, advance = getattr(library, "hrftc_init" + suffix), getattr(library, "hrftc_step" + suffix)
+    init.restype = advance.restype = ctypes.c_int
+    init.argtypes = [ctypes.c_void_p, ctypes.c_void_p] + [double] * 5 + [ctypes.c_int]
+    advance.argtypes = [ctypes.c_void_p] * 6
+    run = controller_trajectory(step, trajectory)
+    steps = len(run["y"])
+    inputs = [np.ascontiguousarray(run[name]) for name in step.function.name_in()]
+    symbolic = evaluate_symbolic(step.function, inputs)
+    state, out = State(), Output()
+    y0 = np.ascontiguousarray(run["y"][0])
+    status = np.zeros(steps, dtype=int)
+    status_init = init(ctypes.byref(state), y0.ctypes.data, 10.0, 1e-10, 0.01, 0.04, 2.0, 0)
+    c_out = [np.zeros_like(block) for block in symbolic]
+    for k in range(steps):
+        if status_init != 0:
+            status[k] = status_init
+            break
+        args = [np.ascontiguousarray(block[k]) for block in inputs[1:]]
+        status[k] = advance(ctypes.byref(state), *[a.ctypes.data for a in args],
+                            ctypes.byref(out))
+        c_out[0][k] = np.concatenate([np.ctypeslib.as_array(getattr(state, f.name))
+                                      for f in step.layout])
+        for i, (name, _) in enumerate((("tau", N_JOINTS),) + LOG_OUTPUTS):
+            c_out[i + 1][k] = np.ctypeslib.as_array(getattr(out, name))
+    named = Emitted(step.function, entry.group, entry.summary)
+    report = compare(named, inputs, c_out, status, symbolic, tolerance)
+    return FunctionReport(f"hrftc_step{suffix}", report.samples, report.max_abs_diff,
+                          report.max_rel_diff, report.passed, report.worst)
+
+
 def read_manifest(folder: Path) -> dict:
     path = folder / MANIFEST
     try:
@@ -199,6 +246,8 @@ def verify_folder(folder: str | Path, samples: int = 1000, seed: int = 0,
             c_out, status = evaluate_c(library, entry.function, inputs)
             symbolic = evaluate_symbolic(entry.function, inputs)
             rows.append(compare(entry, inputs, c_out, status, symbolic, tolerance))
+            if entry.controller is not None:
+                rows.append(verify_struct_api(library, entry, trajectory, tolerance))
     return VerifyReport(str(folder), path.name, tolerance, samples,
                         len(next(iter(trajectory.values()))), config.discretisation.Te,
                         tuple(rows))
@@ -209,9 +258,9 @@ def format_report(report: VerifyReport) -> str:
     lines = [f"verify {report.folder}: {report.random_samples} random points and the samples of"
              f" a {duration:g} s trajectory per function,"
              f" pass when |C - symbolic| <= {report.tolerance:g} * max(1, |symbolic|)",
-             f"{'function':<20} {'samples':>8} {'max abs diff':>13} {'max rel diff':>13}  pass"]
+             f"{'function':<24} {'samples':>8} {'max abs diff':>13} {'max rel diff':>13}  pass"]
     for row in report.functions:
-        lines.append(f"{row.name:<20} {row.samples:>8} {row.max_abs_diff:>13.3e}"
+        lines.append(f"{row.name:<24} {row.samples:>8} {row.max_abs_diff:>13.3e}"
                      f" {row.max_rel_diff:>13.3e}  {'yes' if row.passed else 'NO'}")
     failed = [row for row in report.functions if not row.passed]
     for row in failed:

@@ -72,7 +72,7 @@ def test_simulate_cli_writes_csv_summary_and_figures(tmp_path, capsys):
     assert main(["simulate", "--scenario", "paper-table2", "--estimator", "ajukf",
                  "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "paper-table2: ajukf on the c backend" in printed
+    assert "paper-table2: feedforward with ajukf on the c backend" in printed
     summary = json.loads((out / "summary.json").read_text())
     for key in ("scenario", "backend", "controller", "estimator", "actuators", "tracking_rms",
                 "max_abs_tau"):

@@ -15,7 +15,7 @@ extern "C" {
   #define _CASADI_NAMESPACE_CONCAT(NS, ID) NS ## ID
   #define CASADI_PREFIX(ID) CASADI_NAMESPACE_CONCAT(CODEGEN_PREFIX, ID)
 #else
-  #define CASADI_PREFIX(ID) hrftc_estimation_casadi_ ## ID
+  #define CASADI_PREFIX(ID) hrftc_controller_casadi_ ## ID
 #endif
 
 #include <math.h>
@@ -29,15 +29,39 @@ extern "C" {
 #endif
 
 /* Add prefix to internal symbols */
+#define casadi_clear CASADI_PREFIX(clear)
+#define casadi_copy CASADI_PREFIX(copy)
 #define casadi_f0 CASADI_PREFIX(f0)
 #define casadi_f1 CASADI_PREFIX(f1)
+#define casadi_f10 CASADI_PREFIX(f10)
+#define casadi_f11 CASADI_PREFIX(f11)
+#define casadi_f12 CASADI_PREFIX(f12)
+#define casadi_f13 CASADI_PREFIX(f13)
+#define casadi_f14 CASADI_PREFIX(f14)
+#define casadi_f15 CASADI_PREFIX(f15)
+#define casadi_f16 CASADI_PREFIX(f16)
+#define casadi_f17 CASADI_PREFIX(f17)
+#define casadi_f18 CASADI_PREFIX(f18)
+#define casadi_f19 CASADI_PREFIX(f19)
 #define casadi_f2 CASADI_PREFIX(f2)
+#define casadi_f20 CASADI_PREFIX(f20)
+#define casadi_f21 CASADI_PREFIX(f21)
+#define casadi_f22 CASADI_PREFIX(f22)
+#define casadi_f23 CASADI_PREFIX(f23)
 #define casadi_f3 CASADI_PREFIX(f3)
+#define casadi_f4 CASADI_PREFIX(f4)
+#define casadi_f5 CASADI_PREFIX(f5)
+#define casadi_f6 CASADI_PREFIX(f6)
+#define casadi_f7 CASADI_PREFIX(f7)
+#define casadi_f8 CASADI_PREFIX(f8)
+#define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_fabs CASADI_PREFIX(fabs)
+#define casadi_fill CASADI_PREFIX(fill)
 #define casadi_fmax CASADI_PREFIX(fmax)
 #define casadi_fmin CASADI_PREFIX(fmin)
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
+#define casadi_s10 CASADI_PREFIX(s10)
 #define casadi_s2 CASADI_PREFIX(s2)
 #define casadi_s3 CASADI_PREFIX(s3)
 #define casadi_s4 CASADI_PREFIX(s4)
@@ -45,7 +69,10 @@ extern "C" {
 #define casadi_s6 CASADI_PREFIX(s6)
 #define casadi_s7 CASADI_PREFIX(s7)
 #define casadi_s8 CASADI_PREFIX(s8)
+#define casadi_s9 CASADI_PREFIX(s9)
+#define casadi_sign CASADI_PREFIX(sign)
 #define casadi_sq CASADI_PREFIX(sq)
+#define casadi_zeros CASADI_PREFIX(zeros)
 
 casadi_real casadi_sq(casadi_real x) { return x*x;}
 
@@ -67,6 +94,17 @@ casadi_real casadi_fmax(casadi_real x, casadi_real y) {
 #endif
 }
 
+void casadi_copy(const casadi_real* x, casadi_int n, casadi_real* y) {
+  casadi_int i;
+  if (y) {
+    if (x) {
+      for (i=0; i<n; ++i) *y++ = *x++;
+    } else {
+      for (i=0; i<n; ++i) *y++ = 0.;
+    }
+  }
+}
+
 casadi_real casadi_fmin(casadi_real x, casadi_real y) {
 /* Pre-c99 compatibility */
 #if __STDC_VERSION__ < 199901L
@@ -76,14 +114,30 @@ casadi_real casadi_fmin(casadi_real x, casadi_real y) {
 #endif
 }
 
+casadi_real casadi_sign(casadi_real x) { return x<0 ? -1 : x>0 ? 1 : x;}
+
+void casadi_clear(casadi_real* x, casadi_int n) {
+  casadi_int i;
+  if (x) {
+    for (i=0; i<n; ++i) *x++ = 0;
+  }
+}
+
+void casadi_fill(casadi_real* x, casadi_int n, casadi_real alpha) {
+  casadi_int i;
+  if (x) {
+    for (i=0; i<n; ++i) *x++ = alpha;
+  }
+}
+
 /* Configuration this file was compiled with */
-void hrftc_estimation_casadi_casadi_version(int* major, int* minor, int* patch) {
+void hrftc_controller_casadi_casadi_version(int* major, int* minor, int* patch) {
   *major = 3;
   *minor = 8;
   *patch = 2;
 }
-int hrftc_estimation_casadi_casadi_int_size(void) { return (int) sizeof(casadi_int); }
-int hrftc_estimation_casadi_casadi_real_size(void) { return (int) sizeof(casadi_real); }
+int hrftc_controller_casadi_casadi_int_size(void) { return (int) sizeof(casadi_int); }
+int hrftc_controller_casadi_casadi_real_size(void) { return (int) sizeof(casadi_real); }
 
 static const casadi_int casadi_s0[3] = {6, 1, 1};
 static const casadi_int casadi_s1[3] = {6, 6, 1};
@@ -94,9 +148,14 @@ static const casadi_int casadi_s5[3] = {24, 1, 1};
 static const casadi_int casadi_s6[3] = {9, 1, 1};
 static const casadi_int casadi_s7[3] = {9, 9, 1};
 static const casadi_int casadi_s8[3] = {84, 1, 1};
+static const casadi_int casadi_s9[3] = {310, 1, 1};
+static const casadi_int casadi_s10[3] = {227, 1, 1};
 
-/* hrftc_casadi_ukf_step:(x_hat[6],P[6x6],Q_hat[6x6],R_hat[6x6],stats,k,tau[3],y[6])->(x_hat_next[6],P_next[6x6],Q_hat_next[6x6],R_hat_next[6x6],stats_next,k_next,nis,guards[2],jumps[3]) */
-static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static const casadi_real casadi_zeros[310] = 
+  {0.};
+
+/* ukf_step:(x_hat[6],P[6x6],Q_hat[6x6],R_hat[6x6],stats,k,tau[3],y[6])->(x_hat_next[6],P_next[6x6],Q_hat_next[6x6],R_hat_next[6x6],stats_next,k_next,nis,guards[2],jumps[3]) */
+static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
   casadi_real a024, a025, a026, a027, a028, a029, a030, a031, a032, a033, a034, a035;
@@ -11359,6 +11418,67 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   return 0;
 }
 
+/* hrftc_casadi_ukf_step:(x_hat[6],P[6x6],Q_hat[6x6],R_hat[6x6],stats,k,tau[3],y[6])->(x_hat_next[6],P_next[6x6],Q_hat_next[6x6],R_hat_next[6x6],stats_next,k_next,nis,guards[2],jumps[3]) */
+static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real **res1=res+9, *w00=w+420, w04, w05, *w06=w+426, *w07=w+429, *w08=w+435, *w09=w+441, *w10=w+477, *w11=w+513, w12, w13;
+  casadi_real w14, *w15=w+549, *w16=w+551;
+  const casadi_real **arg1=arg+8, *wr01, *wr02, *wr03;
+  /* #0: @0 = input[0][0] */
+  casadi_copy(arg[0], 6, w00);
+  /* #1: @1 = input[1][0] */
+  wr01 = arg[1] ? arg[1] : casadi_zeros;
+  /* #2: @2 = input[2][0] */
+  wr02 = arg[2] ? arg[2] : casadi_zeros;
+  /* #3: @3 = input[3][0] */
+  wr03 = arg[3] ? arg[3] : casadi_zeros;
+  /* #4: @4 = input[4][0] */
+  w04 = arg[4] ? arg[4][0] : 0;
+  /* #5: @5 = input[5][0] */
+  w05 = arg[5] ? arg[5][0] : 0;
+  /* #6: @6 = input[6][0] */
+  casadi_copy(arg[6], 3, w06);
+  /* #7: @7 = input[7][0] */
+  casadi_copy(arg[7], 6, w07);
+  /* #8: {@8, @9, @10, @11, @12, @13, @14, @15, @16} = ukf_step(@0, @1, @2, @3, @4, @5, @6, @7) */
+  arg1[0]=w00;
+  arg1[1]=wr01;
+  arg1[2]=wr02;
+  arg1[3]=wr03;
+  arg1[4]=(&w04);
+  arg1[5]=(&w05);
+  arg1[6]=w06;
+  arg1[7]=w07;
+  res1[0]=w08;
+  res1[1]=w09;
+  res1[2]=w10;
+  res1[3]=w11;
+  res1[4]=(&w12);
+  res1[5]=(&w13);
+  res1[6]=(&w14);
+  res1[7]=w15;
+  res1[8]=w16;
+  if (casadi_f1(arg1, res1, iw, w, 0)) return 1;
+  /* #9: output[0][0] = @8 */
+  casadi_copy(w08, 6, res[0]);
+  /* #10: output[1][0] = @9 */
+  casadi_copy(w09, 36, res[1]);
+  /* #11: output[2][0] = @10 */
+  casadi_copy(w10, 36, res[2]);
+  /* #12: output[3][0] = @11 */
+  casadi_copy(w11, 36, res[3]);
+  /* #13: output[4][0] = @12 */
+  if (res[4]) res[4][0] = w12;
+  /* #14: output[5][0] = @13 */
+  if (res[5]) res[5][0] = w13;
+  /* #15: output[6][0] = @14 */
+  if (res[6]) res[6][0] = w14;
+  /* #16: output[7][0] = @15 */
+  casadi_copy(w15, 2, res[7]);
+  /* #17: output[8][0] = @16 */
+  casadi_copy(w16, 3, res[8]);
+  return 0;
+}
+
 int hrftc_casadi_ukf_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
   return casadi_f0(arg, res, iw, w, mem);
 }
@@ -11445,23 +11565,23 @@ const casadi_int* hrftc_casadi_ukf_step_sparsity_out(casadi_int i) {
 }
 
 int hrftc_casadi_ukf_step_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 8;
-  if (sz_res) *sz_res = 9;
+  if (sz_arg) *sz_arg = 16;
+  if (sz_res) *sz_res = 18;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 0;
+  if (sz_w) *sz_w = 554;
   return 0;
 }
 
 int hrftc_casadi_ukf_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 8*sizeof(const casadi_real*);
-  if (sz_res) *sz_res = 9*sizeof(casadi_real*);
+  if (sz_arg) *sz_arg = 16*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 18*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  if (sz_w) *sz_w = 554*sizeof(casadi_real);
   return 0;
 }
 
-/* hrftc_casadi_aukf_step:(x_hat[6],P[6x6],Q_hat[6x6],R_hat[6x6],stats[24],k,tau[3],y[6])->(x_hat_next[6],P_next[6x6],Q_hat_next[6x6],R_hat_next[6x6],stats_next[24],k_next,nis,guards[2],jumps[3]) */
-static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* aukf_step:(x_hat[6],P[6x6],Q_hat[6x6],R_hat[6x6],stats[24],k,tau[3],y[6])->(x_hat_next[6],P_next[6x6],Q_hat_next[6x6],R_hat_next[6x6],stats_next[24],k_next,nis,guards[2],jumps[3]) */
+static int casadi_f3(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
   casadi_real a024, a025, a026, a027, a028, a029, a030, a031, a032, a033, a034, a035;
@@ -23504,8 +23624,69 @@ static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   return 0;
 }
 
+/* hrftc_casadi_aukf_step:(x_hat[6],P[6x6],Q_hat[6x6],R_hat[6x6],stats[24],k,tau[3],y[6])->(x_hat_next[6],P_next[6x6],Q_hat_next[6x6],R_hat_next[6x6],stats_next[24],k_next,nis,guards[2],jumps[3]) */
+static int casadi_f2(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real **res1=res+9, *w00=w+420, w05, *w06=w+426, *w07=w+429, *w08=w+435, *w09=w+441, *w10=w+477, *w11=w+513, *w12=w+549, w13, w14;
+  casadi_real *w15=w+573, *w16=w+575;
+  const casadi_real **arg1=arg+8, *wr01, *wr02, *wr03, *wr04;
+  /* #0: @0 = input[0][0] */
+  casadi_copy(arg[0], 6, w00);
+  /* #1: @1 = input[1][0] */
+  wr01 = arg[1] ? arg[1] : casadi_zeros;
+  /* #2: @2 = input[2][0] */
+  wr02 = arg[2] ? arg[2] : casadi_zeros;
+  /* #3: @3 = input[3][0] */
+  wr03 = arg[3] ? arg[3] : casadi_zeros;
+  /* #4: @4 = input[4][0] */
+  wr04 = arg[4] ? arg[4] : casadi_zeros;
+  /* #5: @5 = input[5][0] */
+  w05 = arg[5] ? arg[5][0] : 0;
+  /* #6: @6 = input[6][0] */
+  casadi_copy(arg[6], 3, w06);
+  /* #7: @7 = input[7][0] */
+  casadi_copy(arg[7], 6, w07);
+  /* #8: {@8, @9, @10, @11, @12, @13, @14, @15, @16} = aukf_step(@0, @1, @2, @3, @4, @5, @6, @7) */
+  arg1[0]=w00;
+  arg1[1]=wr01;
+  arg1[2]=wr02;
+  arg1[3]=wr03;
+  arg1[4]=wr04;
+  arg1[5]=(&w05);
+  arg1[6]=w06;
+  arg1[7]=w07;
+  res1[0]=w08;
+  res1[1]=w09;
+  res1[2]=w10;
+  res1[3]=w11;
+  res1[4]=w12;
+  res1[5]=(&w13);
+  res1[6]=(&w14);
+  res1[7]=w15;
+  res1[8]=w16;
+  if (casadi_f3(arg1, res1, iw, w, 0)) return 1;
+  /* #9: output[0][0] = @8 */
+  casadi_copy(w08, 6, res[0]);
+  /* #10: output[1][0] = @9 */
+  casadi_copy(w09, 36, res[1]);
+  /* #11: output[2][0] = @10 */
+  casadi_copy(w10, 36, res[2]);
+  /* #12: output[3][0] = @11 */
+  casadi_copy(w11, 36, res[3]);
+  /* #13: output[4][0] = @12 */
+  casadi_copy(w12, 24, res[4]);
+  /* #14: output[5][0] = @13 */
+  if (res[5]) res[5][0] = w13;
+  /* #15: output[6][0] = @14 */
+  if (res[6]) res[6][0] = w14;
+  /* #16: output[7][0] = @15 */
+  casadi_copy(w15, 2, res[7]);
+  /* #17: output[8][0] = @16 */
+  casadi_copy(w16, 3, res[8]);
+  return 0;
+}
+
 int hrftc_casadi_aukf_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f1(arg, res, iw, w, mem);
+  return casadi_f2(arg, res, iw, w, mem);
 }
 
 int hrftc_casadi_aukf_step_checkout(void) {
@@ -23590,23 +23771,23 @@ const casadi_int* hrftc_casadi_aukf_step_sparsity_out(casadi_int i) {
 }
 
 int hrftc_casadi_aukf_step_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 8;
-  if (sz_res) *sz_res = 9;
+  if (sz_arg) *sz_arg = 16;
+  if (sz_res) *sz_res = 18;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 0;
+  if (sz_w) *sz_w = 578;
   return 0;
 }
 
 int hrftc_casadi_aukf_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 8*sizeof(const casadi_real*);
-  if (sz_res) *sz_res = 9*sizeof(casadi_real*);
+  if (sz_arg) *sz_arg = 16*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 18*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  if (sz_w) *sz_w = 578*sizeof(casadi_real);
   return 0;
 }
 
-/* hrftc_casadi_jukf_step:(x_hat[9],P[9x9],Q_hat[9x9],R_hat[6x6],stats,k,tau[3],y[6])->(x_hat_next[9],P_next[9x9],Q_hat_next[9x9],R_hat_next[6x6],stats_next,k_next,nis,guards[2],jumps[3]) */
-static int casadi_f2(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* jukf_step:(x_hat[9],P[9x9],Q_hat[9x9],R_hat[6x6],stats,k,tau[3],y[6])->(x_hat_next[9],P_next[9x9],Q_hat_next[9x9],R_hat_next[6x6],stats_next,k_next,nis,guards[2],jumps[3]) */
+static int casadi_f5(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
   casadi_real a024, a025, a026, a027, a028, a029, a030, a031, a032, a033, a034, a035;
@@ -43506,8 +43687,69 @@ static int casadi_f2(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   return 0;
 }
 
+/* hrftc_casadi_jukf_step:(x_hat[9],P[9x9],Q_hat[9x9],R_hat[6x6],stats,k,tau[3],y[6])->(x_hat_next[9],P_next[9x9],Q_hat_next[9x9],R_hat_next[6x6],stats_next,k_next,nis,guards[2],jumps[3]) */
+static int casadi_f4(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real **res1=res+9, w04, w05, *w06=w+651, *w07=w+654, *w08=w+660, *w09=w+669, *w10=w+750, *w11=w+831, w12, w13, w14;
+  casadi_real *w15=w+867, *w16=w+869;
+  const casadi_real **arg1=arg+8, *wr00, *wr01, *wr02, *wr03;
+  /* #0: @0 = input[0][0] */
+  wr00 = arg[0] ? arg[0] : casadi_zeros;
+  /* #1: @1 = input[1][0] */
+  wr01 = arg[1] ? arg[1] : casadi_zeros;
+  /* #2: @2 = input[2][0] */
+  wr02 = arg[2] ? arg[2] : casadi_zeros;
+  /* #3: @3 = input[3][0] */
+  wr03 = arg[3] ? arg[3] : casadi_zeros;
+  /* #4: @4 = input[4][0] */
+  w04 = arg[4] ? arg[4][0] : 0;
+  /* #5: @5 = input[5][0] */
+  w05 = arg[5] ? arg[5][0] : 0;
+  /* #6: @6 = input[6][0] */
+  casadi_copy(arg[6], 3, w06);
+  /* #7: @7 = input[7][0] */
+  casadi_copy(arg[7], 6, w07);
+  /* #8: {@8, @9, @10, @11, @12, @13, @14, @15, @16} = jukf_step(@0, @1, @2, @3, @4, @5, @6, @7) */
+  arg1[0]=wr00;
+  arg1[1]=wr01;
+  arg1[2]=wr02;
+  arg1[3]=wr03;
+  arg1[4]=(&w04);
+  arg1[5]=(&w05);
+  arg1[6]=w06;
+  arg1[7]=w07;
+  res1[0]=w08;
+  res1[1]=w09;
+  res1[2]=w10;
+  res1[3]=w11;
+  res1[4]=(&w12);
+  res1[5]=(&w13);
+  res1[6]=(&w14);
+  res1[7]=w15;
+  res1[8]=w16;
+  if (casadi_f5(arg1, res1, iw, w, 0)) return 1;
+  /* #9: output[0][0] = @8 */
+  casadi_copy(w08, 9, res[0]);
+  /* #10: output[1][0] = @9 */
+  casadi_copy(w09, 81, res[1]);
+  /* #11: output[2][0] = @10 */
+  casadi_copy(w10, 81, res[2]);
+  /* #12: output[3][0] = @11 */
+  casadi_copy(w11, 36, res[3]);
+  /* #13: output[4][0] = @12 */
+  if (res[4]) res[4][0] = w12;
+  /* #14: output[5][0] = @13 */
+  if (res[5]) res[5][0] = w13;
+  /* #15: output[6][0] = @14 */
+  if (res[6]) res[6][0] = w14;
+  /* #16: output[7][0] = @15 */
+  casadi_copy(w15, 2, res[7]);
+  /* #17: output[8][0] = @16 */
+  casadi_copy(w16, 3, res[8]);
+  return 0;
+}
+
 int hrftc_casadi_jukf_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f2(arg, res, iw, w, mem);
+  return casadi_f4(arg, res, iw, w, mem);
 }
 
 int hrftc_casadi_jukf_step_checkout(void) {
@@ -43592,23 +43834,23 @@ const casadi_int* hrftc_casadi_jukf_step_sparsity_out(casadi_int i) {
 }
 
 int hrftc_casadi_jukf_step_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 8;
-  if (sz_res) *sz_res = 9;
+  if (sz_arg) *sz_arg = 16;
+  if (sz_res) *sz_res = 18;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 0;
+  if (sz_w) *sz_w = 872;
   return 0;
 }
 
 int hrftc_casadi_jukf_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 8*sizeof(const casadi_real*);
-  if (sz_res) *sz_res = 9*sizeof(casadi_real*);
+  if (sz_arg) *sz_arg = 16*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 18*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  if (sz_w) *sz_w = 872*sizeof(casadi_real);
   return 0;
 }
 
-/* hrftc_casadi_ajukf_step:(x_hat[9],P[9x9],Q_hat[9x9],R_hat[6x6],stats[84],k,tau[3],y[6])->(x_hat_next[9],P_next[9x9],Q_hat_next[9x9],R_hat_next[6x6],stats_next[84],k_next,nis,guards[2],jumps[3]) */
-static int casadi_f3(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* ajukf_step:(x_hat[9],P[9x9],Q_hat[9x9],R_hat[6x6],stats[84],k,tau[3],y[6])->(x_hat_next[9],P_next[9x9],Q_hat_next[9x9],R_hat_next[6x6],stats_next[84],k_next,nis,guards[2],jumps[3]) */
+static int casadi_f7(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
   casadi_real a024, a025, a026, a027, a028, a029, a030, a031, a032, a033, a034, a035;
@@ -71654,8 +71896,69 @@ static int casadi_f3(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   return 0;
 }
 
+/* hrftc_casadi_ajukf_step:(x_hat[9],P[9x9],Q_hat[9x9],R_hat[6x6],stats[84],k,tau[3],y[6])->(x_hat_next[9],P_next[9x9],Q_hat_next[9x9],R_hat_next[6x6],stats_next[84],k_next,nis,guards[2],jumps[3]) */
+static int casadi_f6(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real **res1=res+9, w05, *w06=w+777, *w07=w+780, *w08=w+786, *w09=w+795, *w10=w+876, *w11=w+957, *w12=w+993, w13, w14, *w15=w+1077;
+  casadi_real *w16=w+1079;
+  const casadi_real **arg1=arg+8, *wr00, *wr01, *wr02, *wr03, *wr04;
+  /* #0: @0 = input[0][0] */
+  wr00 = arg[0] ? arg[0] : casadi_zeros;
+  /* #1: @1 = input[1][0] */
+  wr01 = arg[1] ? arg[1] : casadi_zeros;
+  /* #2: @2 = input[2][0] */
+  wr02 = arg[2] ? arg[2] : casadi_zeros;
+  /* #3: @3 = input[3][0] */
+  wr03 = arg[3] ? arg[3] : casadi_zeros;
+  /* #4: @4 = input[4][0] */
+  wr04 = arg[4] ? arg[4] : casadi_zeros;
+  /* #5: @5 = input[5][0] */
+  w05 = arg[5] ? arg[5][0] : 0;
+  /* #6: @6 = input[6][0] */
+  casadi_copy(arg[6], 3, w06);
+  /* #7: @7 = input[7][0] */
+  casadi_copy(arg[7], 6, w07);
+  /* #8: {@8, @9, @10, @11, @12, @13, @14, @15, @16} = ajukf_step(@0, @1, @2, @3, @4, @5, @6, @7) */
+  arg1[0]=wr00;
+  arg1[1]=wr01;
+  arg1[2]=wr02;
+  arg1[3]=wr03;
+  arg1[4]=wr04;
+  arg1[5]=(&w05);
+  arg1[6]=w06;
+  arg1[7]=w07;
+  res1[0]=w08;
+  res1[1]=w09;
+  res1[2]=w10;
+  res1[3]=w11;
+  res1[4]=w12;
+  res1[5]=(&w13);
+  res1[6]=(&w14);
+  res1[7]=w15;
+  res1[8]=w16;
+  if (casadi_f7(arg1, res1, iw, w, 0)) return 1;
+  /* #9: output[0][0] = @8 */
+  casadi_copy(w08, 9, res[0]);
+  /* #10: output[1][0] = @9 */
+  casadi_copy(w09, 81, res[1]);
+  /* #11: output[2][0] = @10 */
+  casadi_copy(w10, 81, res[2]);
+  /* #12: output[3][0] = @11 */
+  casadi_copy(w11, 36, res[3]);
+  /* #13: output[4][0] = @12 */
+  casadi_copy(w12, 84, res[4]);
+  /* #14: output[5][0] = @13 */
+  if (res[5]) res[5][0] = w13;
+  /* #15: output[6][0] = @14 */
+  if (res[6]) res[6][0] = w14;
+  /* #16: output[7][0] = @15 */
+  casadi_copy(w15, 2, res[7]);
+  /* #17: output[8][0] = @16 */
+  casadi_copy(w16, 3, res[8]);
+  return 0;
+}
+
 int hrftc_casadi_ajukf_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f3(arg, res, iw, w, mem);
+  return casadi_f6(arg, res, iw, w, mem);
 }
 
 int hrftc_casadi_ajukf_step_checkout(void) {
@@ -71740,18 +72043,2559 @@ const casadi_int* hrftc_casadi_ajukf_step_sparsity_out(casadi_int i) {
 }
 
 int hrftc_casadi_ajukf_step_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 8;
-  if (sz_res) *sz_res = 9;
+  if (sz_arg) *sz_arg = 16;
+  if (sz_res) *sz_res = 18;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 0;
+  if (sz_w) *sz_w = 1082;
   return 0;
 }
 
 int hrftc_casadi_ajukf_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 8*sizeof(const casadi_real*);
-  if (sz_res) *sz_res = 9*sizeof(casadi_real*);
+  if (sz_arg) *sz_arg = 16*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 18*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  if (sz_w) *sz_w = 1082*sizeof(casadi_real);
+  return 0;
+}
+
+/* feedback_linearisation:(theta[3],omega[3],v[3],rho[3])->(tau[3]) */
+static int casadi_f9(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22;
+  a00=5.3270000000000006e-01;
+  a01=1.0940000000000000e-01;
+  a02=arg[0]? arg[0][1] : 0;
+  a03=sin(a02);
+  a04=casadi_sq(a03);
+  a04=(a01*a04);
+  a00=(a00+a04);
+  a04=2.2900000000000000e-02;
+  a05=cos(a02);
+  a06=casadi_sq(a05);
+  a04=(a04*a06);
+  a00=(a00+a04);
+  a04=5.9100000000000000e-02;
+  a06=arg[0]? arg[0][2] : 0;
+  a07=sin(a06);
+  a08=casadi_sq(a07);
+  a08=(a04*a08);
+  a00=(a00+a08);
+  a08=-5.4000000000000003e-03;
+  a09=cos(a06);
+  a10=casadi_sq(a09);
+  a08=(a08*a10);
+  a00=(a00+a08);
+  a08=3.0200000000000001e-02;
+  a08=(a08*a03);
+  a08=(a08*a07);
+  a00=(a00+a08);
+  a08=arg[2]? arg[2][0] : 0;
+  a00=(a00*a08);
+  a08=sin(a02);
+  a01=(a01*a08);
+  a10=cos(a02);
+  a01=(a01*a10);
+  a11=1.5100000000000001e-02;
+  a12=(a11*a10);
+  a13=sin(a06);
+  a12=(a12*a13);
+  a01=(a01+a12);
+  a12=arg[1]? arg[1][0] : 0;
+  a01=(a01*a12);
+  a14=arg[1]? arg[1][1] : 0;
+  a01=(a01*a14);
+  a11=(a11*a08);
+  a15=cos(a06);
+  a11=(a11*a15);
+  a04=(a04*a13);
+  a04=(a04*a15);
+  a11=(a11+a04);
+  a11=(a11*a12);
+  a04=arg[1]? arg[1][2] : 0;
+  a11=(a11*a04);
+  a01=(a01+a11);
+  a00=(a00+a01);
+  a01=1.;
+  a11=9.4999999999999996e-01;
+  a16=0.;
+  a17=arg[3]? arg[3][0] : 0;
+  a17=casadi_fmax(a16,a17);
+  a17=casadi_fmin(a11,a17);
+  a17=(a01-a17);
+  a00=(a00/a17);
+  if (res[0]!=0) res[0][0]=a00;
+  a00=1.9910000000000000e-01;
+  a17=7.5500000000000003e-03;
+  a05=(a05*a09);
+  a03=(a03*a07);
+  a05=(a05+a03);
+  a03=(a17*a05);
+  a00=(a00+a03);
+  a03=arg[2]? arg[2][1] : 0;
+  a00=(a00*a03);
+  a07=6.0299999999999999e-02;
+  a09=(a17*a05);
+  a07=(a07+a09);
+  a09=arg[2]? arg[2][2] : 0;
+  a07=(a07*a09);
+  a00=(a00+a07);
+  a07=-7.5500000000000003e-03;
+  a18=(a08*a15);
+  a19=(a10*a13);
+  a18=(a18-a19);
+  a19=(a07*a18);
+  a19=(a19*a14);
+  a20=7.7410000000000001e-01;
+  a19=(a19+a20);
+  a19=(a19*a14);
+  a20=4.6899999999999997e-01;
+  a20=(a20*a08);
+  a20=(a20*a10);
+  a21=1.4620000000000000e-01;
+  a22=(a21*a13);
+  a22=(a22*a15);
+  a20=(a20+a22);
+  a22=(a08*a15);
+  a10=(a10*a13);
+  a22=(a22+a10);
+  a22=(a17*a22);
+  a20=(a20+a22);
+  a20=(a20*a12);
+  a20=(a20*a12);
+  a19=(a19-a20);
+  a20=(a17*a18);
+  a20=(a20*a04);
+  a20=(a20*a04);
+  a19=(a19+a20);
+  a00=(a00+a19);
+  a19=-5.1000000000000004e-03;
+  a02=sin(a02);
+  a19=(a19*a02);
+  a02=9.7000000000000003e-03;
+  a06=sin(a06);
+  a20=(a02*a06);
+  a19=(a19+a20);
+  a00=(a00+a19);
+  a19=arg[3]? arg[3][1] : 0;
+  a19=casadi_fmax(a16,a19);
+  a19=casadi_fmin(a11,a19);
+  a19=(a01-a19);
+  a00=(a00/a19);
+  if (res[0]!=0) res[0][1]=a00;
+  a00=9.0600000000000000e-02;
+  a05=(a17*a05);
+  a00=(a00+a05);
+  a00=(a00*a03);
+  a03=1.0330000000000000e-01;
+  a03=(a03*a09);
+  a00=(a00+a03);
+  a07=(a07*a18);
+  a07=(a07*a14);
+  a07=(a07*a14);
+  a21=(a21*a13);
+  a21=(a21*a15);
+  a17=(a17*a08);
+  a17=(a17*a15);
+  a21=(a21+a17);
+  a21=(a21*a12);
+  a21=(a21*a12);
+  a07=(a07-a21);
+  a21=7.2180000000000000e-01;
+  a21=(a21*a04);
+  a07=(a07+a21);
+  a00=(a00+a07);
+  a02=(a02*a06);
+  a00=(a00+a02);
+  a02=arg[3]? arg[3][2] : 0;
+  a16=casadi_fmax(a16,a02);
+  a11=casadi_fmin(a11,a16);
+  a01=(a01-a11);
+  a00=(a00/a01);
+  if (res[0]!=0) res[0][2]=a00;
+  return 0;
+}
+
+/* hrftc_casadi_feedback_linearisation:(theta[3],omega[3],v[3],rho[3])->(tau[3]) */
+static int casadi_f8(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real **res1=res+1, *w0=w+23, *w1=w+26, *w2=w+29, *w3=w+32, *w4=w+35;
+  const casadi_real **arg1=arg+4;
+  /* #0: @0 = input[0][0] */
+  casadi_copy(arg[0], 3, w0);
+  /* #1: @1 = input[1][0] */
+  casadi_copy(arg[1], 3, w1);
+  /* #2: @2 = input[2][0] */
+  casadi_copy(arg[2], 3, w2);
+  /* #3: @3 = input[3][0] */
+  casadi_copy(arg[3], 3, w3);
+  /* #4: @4 = feedback_linearisation(@0, @1, @2, @3) */
+  arg1[0]=w0;
+  arg1[1]=w1;
+  arg1[2]=w2;
+  arg1[3]=w3;
+  res1[0]=w4;
+  if (casadi_f9(arg1, res1, iw, w, 0)) return 1;
+  /* #5: output[0][0] = @4 */
+  casadi_copy(w4, 3, res[0]);
+  return 0;
+}
+
+int hrftc_casadi_feedback_linearisation(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f8(arg, res, iw, w, mem);
+}
+
+int hrftc_casadi_feedback_linearisation_checkout(void) {
+  return 0;
+}
+
+void hrftc_casadi_feedback_linearisation_release(int mem) {
+}
+
+void hrftc_casadi_feedback_linearisation_incref(void) {
+}
+
+void hrftc_casadi_feedback_linearisation_decref(void) {
+}
+
+casadi_int hrftc_casadi_feedback_linearisation_n_in(void) { return 4;}
+
+casadi_int hrftc_casadi_feedback_linearisation_n_out(void) { return 1;}
+
+casadi_real hrftc_casadi_feedback_linearisation_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_feedback_linearisation_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "theta";
+    case 1: return "omega";
+    case 2: return "v";
+    case 3: return "rho";
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_feedback_linearisation_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "tau";
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_feedback_linearisation_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s3;
+    case 1: return casadi_s3;
+    case 2: return casadi_s3;
+    case 3: return casadi_s3;
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_feedback_linearisation_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s3;
+    default: return 0;
+  }
+}
+
+int hrftc_casadi_feedback_linearisation_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 8;
+  if (sz_res) *sz_res = 2;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 38;
+  return 0;
+}
+
+int hrftc_casadi_feedback_linearisation_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 8*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 2*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 38*sizeof(casadi_real);
+  return 0;
+}
+
+/* hinf_law:(xc[9],e[3],edot[3])->(xc_next[9],v_fb[3]) */
+static int casadi_f11(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
+  casadi_real a24, a25, a26, a27;
+  a00=9.9030604018714452e-01;
+  a01=arg[0]? arg[0][0] : 0;
+  a02=(a00*a01);
+  a03=2.2522150785737381e-04;
+  a04=arg[0]? arg[0][1] : 0;
+  a05=(a03*a04);
+  a02=(a02+a05);
+  a05=-1.9185399518933454e-06;
+  a06=arg[0]? arg[0][2] : 0;
+  a07=(a05*a06);
+  a02=(a02+a07);
+  a07=9.6918062886556019e-03;
+  a08=arg[1]? arg[1][0] : 0;
+  a09=(a07*a08);
+  a10=7.6915568637013205e-04;
+  a11=arg[2]? arg[2][0] : 0;
+  a12=(a10*a11);
+  a09=(a09+a12);
+  a02=(a02+a09);
+  if (res[0]!=0) res[0][0]=a02;
+  a02=-9.6081345085452435e-02;
+  a09=(a02*a01);
+  a12=9.6142429415039654e-01;
+  a13=(a12*a04);
+  a09=(a09+a13);
+  a13=-3.0814666149972230e-02;
+  a14=(a13*a06);
+  a09=(a09+a14);
+  a14=7.4956625666298099e-02;
+  a15=(a14*a08);
+  a16=3.1771100423499565e-02;
+  a17=(a16*a11);
+  a15=(a15+a17);
+  a09=(a09+a15);
+  if (res[0]!=0) res[0][1]=a09;
+  a09=1.6086171721215416e-06;
+  a15=(a09*a01);
+  a17=-3.7354027535686628e-08;
+  a18=(a17*a04);
+  a15=(a15+a18);
+  a18=9.9998341723875384e-01;
+  a19=(a18*a06);
+  a15=(a15+a19);
+  a19=1.0006307971717797e-03;
+  a20=(a19*a08);
+  a21=3.8287010425723273e-08;
+  a22=(a21*a11);
+  a20=(a20+a22);
+  a15=(a15+a20);
+  if (res[0]!=0) res[0][2]=a15;
+  a15=arg[0]? arg[0][3] : 0;
+  a20=(a00*a15);
+  a22=arg[0]? arg[0][4] : 0;
+  a23=(a03*a22);
+  a20=(a20+a23);
+  a23=arg[0]? arg[0][5] : 0;
+  a24=(a05*a23);
+  a20=(a20+a24);
+  a24=arg[1]? arg[1][1] : 0;
+  a25=(a07*a24);
+  a26=arg[2]? arg[2][1] : 0;
+  a27=(a10*a26);
+  a25=(a25+a27);
+  a20=(a20+a25);
+  if (res[0]!=0) res[0][3]=a20;
+  a20=(a02*a15);
+  a25=(a12*a22);
+  a20=(a20+a25);
+  a25=(a13*a23);
+  a20=(a20+a25);
+  a25=(a14*a24);
+  a27=(a16*a26);
+  a25=(a25+a27);
+  a20=(a20+a25);
+  if (res[0]!=0) res[0][4]=a20;
+  a20=(a09*a15);
+  a25=(a17*a22);
+  a20=(a20+a25);
+  a25=(a18*a23);
+  a20=(a20+a25);
+  a25=(a19*a24);
+  a27=(a21*a26);
+  a25=(a25+a27);
+  a20=(a20+a25);
+  if (res[0]!=0) res[0][5]=a20;
+  a20=arg[0]? arg[0][6] : 0;
+  a00=(a00*a20);
+  a25=arg[0]? arg[0][7] : 0;
+  a03=(a03*a25);
+  a00=(a00+a03);
+  a03=arg[0]? arg[0][8] : 0;
+  a05=(a05*a03);
+  a00=(a00+a05);
+  a05=arg[1]? arg[1][2] : 0;
+  a07=(a07*a05);
+  a27=arg[2]? arg[2][2] : 0;
+  a10=(a10*a27);
+  a07=(a07+a10);
+  a00=(a00+a07);
+  if (res[0]!=0) res[0][6]=a00;
+  a02=(a02*a20);
+  a12=(a12*a25);
+  a02=(a02+a12);
+  a13=(a13*a03);
+  a02=(a02+a13);
+  a14=(a14*a05);
+  a16=(a16*a27);
+  a14=(a14+a16);
+  a02=(a02+a14);
+  if (res[0]!=0) res[0][7]=a02;
+  a09=(a09*a20);
+  a17=(a17*a25);
+  a09=(a09+a17);
+  a18=(a18*a03);
+  a09=(a09+a18);
+  a19=(a19*a05);
+  a21=(a21*a27);
+  a19=(a19+a21);
+  a09=(a09+a19);
+  if (res[0]!=0) res[0][8]=a09;
+  a09=-2.1090476826454630e+01;
+  a01=(a09*a01);
+  a19=-6.7589881986447011e+00;
+  a04=(a19*a04);
+  a01=(a01+a04);
+  a04=-3.1322430755774395e+01;
+  a06=(a04*a06);
+  a01=(a01+a06);
+  a06=-3.7824095644249128e-01;
+  a08=(a06*a08);
+  a21=-1.1772159470658004e-01;
+  a11=(a21*a11);
+  a08=(a08+a11);
+  a01=(a01+a08);
+  if (res[1]!=0) res[1][0]=a01;
+  a15=(a09*a15);
+  a22=(a19*a22);
+  a15=(a15+a22);
+  a23=(a04*a23);
+  a15=(a15+a23);
+  a24=(a06*a24);
+  a26=(a21*a26);
+  a24=(a24+a26);
+  a15=(a15+a24);
+  if (res[1]!=0) res[1][1]=a15;
+  a09=(a09*a20);
+  a19=(a19*a25);
+  a09=(a09+a19);
+  a04=(a04*a03);
+  a09=(a09+a04);
+  a06=(a06*a05);
+  a21=(a21*a27);
+  a06=(a06+a21);
+  a09=(a09+a06);
+  if (res[1]!=0) res[1][2]=a09;
+  return 0;
+}
+
+/* hrftc_casadi_hinf_law:(xc[9],e[3],edot[3])->(xc_next[9],v_fb[3]) */
+static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real **res1=res+2, *w1=w+28, *w2=w+31, *w3=w+34, *w4=w+43;
+  const casadi_real **arg1=arg+3, *wr0;
+  /* #0: @0 = input[0][0] */
+  wr0 = arg[0] ? arg[0] : casadi_zeros;
+  /* #1: @1 = input[1][0] */
+  casadi_copy(arg[1], 3, w1);
+  /* #2: @2 = input[2][0] */
+  casadi_copy(arg[2], 3, w2);
+  /* #3: {@3, @4} = hinf_law(@0, @1, @2) */
+  arg1[0]=wr0;
+  arg1[1]=w1;
+  arg1[2]=w2;
+  res1[0]=w3;
+  res1[1]=w4;
+  if (casadi_f11(arg1, res1, iw, w, 0)) return 1;
+  /* #4: output[0][0] = @3 */
+  casadi_copy(w3, 9, res[0]);
+  /* #5: output[1][0] = @4 */
+  casadi_copy(w4, 3, res[1]);
+  return 0;
+}
+
+int hrftc_casadi_hinf_law(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f10(arg, res, iw, w, mem);
+}
+
+int hrftc_casadi_hinf_law_checkout(void) {
+  return 0;
+}
+
+void hrftc_casadi_hinf_law_release(int mem) {
+}
+
+void hrftc_casadi_hinf_law_incref(void) {
+}
+
+void hrftc_casadi_hinf_law_decref(void) {
+}
+
+casadi_int hrftc_casadi_hinf_law_n_in(void) { return 3;}
+
+casadi_int hrftc_casadi_hinf_law_n_out(void) { return 2;}
+
+casadi_real hrftc_casadi_hinf_law_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_hinf_law_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "xc";
+    case 1: return "e";
+    case 2: return "edot";
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_hinf_law_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "xc_next";
+    case 1: return "v_fb";
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_hinf_law_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s6;
+    case 1: return casadi_s3;
+    case 2: return casadi_s3;
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_hinf_law_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s6;
+    case 1: return casadi_s3;
+    default: return 0;
+  }
+}
+
+int hrftc_casadi_hinf_law_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 6;
+  if (sz_res) *sz_res = 4;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 46;
+  return 0;
+}
+
+int hrftc_casadi_hinf_law_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 6*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 4*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 46*sizeof(casadi_real);
+  return 0;
+}
+
+/* ntsm_law:(e[3],edot[3],alpha_ref[3])->(v[3]) */
+static int casadi_f13(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  a00=arg[2]? arg[2][0] : 0;
+  a01=6.;
+  a02=arg[1]? arg[1][0] : 0;
+  a03=casadi_sign(a02);
+  a04=casadi_fabs(a02);
+  a05=3.3333333333333326e-01;
+  a04=pow(a04,a05);
+  a03=(a03*a04);
+  a03=(a01*a03);
+  a00=(a00-a03);
+  a03=40.;
+  a04=1.;
+  a06=-1.;
+  a07=arg[0]? arg[0][0] : 0;
+  a08=casadi_sign(a02);
+  a02=casadi_fabs(a02);
+  a09=1.6666666666666667e+00;
+  a02=pow(a02,a09);
+  a08=(a08*a02);
+  a02=10.;
+  a08=(a08/a02);
+  a07=(a07+a08);
+  a08=5.0000000000000003e-02;
+  a07=(a07/a08);
+  a07=casadi_fmax(a06,a07);
+  a07=casadi_fmin(a04,a07);
+  a07=(a03*a07);
+  a00=(a00-a07);
+  if (res[0]!=0) res[0][0]=a00;
+  a00=arg[2]? arg[2][1] : 0;
+  a07=arg[1]? arg[1][1] : 0;
+  a10=casadi_sign(a07);
+  a11=casadi_fabs(a07);
+  a11=pow(a11,a05);
+  a10=(a10*a11);
+  a10=(a01*a10);
+  a00=(a00-a10);
+  a10=arg[0]? arg[0][1] : 0;
+  a11=casadi_sign(a07);
+  a07=casadi_fabs(a07);
+  a07=pow(a07,a09);
+  a11=(a11*a07);
+  a11=(a11/a02);
+  a10=(a10+a11);
+  a10=(a10/a08);
+  a10=casadi_fmax(a06,a10);
+  a10=casadi_fmin(a04,a10);
+  a10=(a03*a10);
+  a00=(a00-a10);
+  if (res[0]!=0) res[0][1]=a00;
+  a00=arg[2]? arg[2][2] : 0;
+  a10=arg[1]? arg[1][2] : 0;
+  a11=casadi_sign(a10);
+  a07=casadi_fabs(a10);
+  a07=pow(a07,a05);
+  a11=(a11*a07);
+  a01=(a01*a11);
+  a00=(a00-a01);
+  a01=arg[0]? arg[0][2] : 0;
+  a11=casadi_sign(a10);
+  a10=casadi_fabs(a10);
+  a10=pow(a10,a09);
+  a11=(a11*a10);
+  a11=(a11/a02);
+  a01=(a01+a11);
+  a01=(a01/a08);
+  a06=casadi_fmax(a06,a01);
+  a04=casadi_fmin(a04,a06);
+  a03=(a03*a04);
+  a00=(a00-a03);
+  if (res[0]!=0) res[0][2]=a00;
+  return 0;
+}
+
+/* hrftc_casadi_ntsm_law:(e[3],edot[3],alpha_ref[3])->(v[3]) */
+static int casadi_f12(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real **res1=res+1, *w0=w+12, *w1=w+15, *w2=w+18, *w3=w+21;
+  const casadi_real **arg1=arg+3;
+  /* #0: @0 = input[0][0] */
+  casadi_copy(arg[0], 3, w0);
+  /* #1: @1 = input[1][0] */
+  casadi_copy(arg[1], 3, w1);
+  /* #2: @2 = input[2][0] */
+  casadi_copy(arg[2], 3, w2);
+  /* #3: @3 = ntsm_law(@0, @1, @2) */
+  arg1[0]=w0;
+  arg1[1]=w1;
+  arg1[2]=w2;
+  res1[0]=w3;
+  if (casadi_f13(arg1, res1, iw, w, 0)) return 1;
+  /* #4: output[0][0] = @3 */
+  casadi_copy(w3, 3, res[0]);
+  return 0;
+}
+
+int hrftc_casadi_ntsm_law(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f12(arg, res, iw, w, mem);
+}
+
+int hrftc_casadi_ntsm_law_checkout(void) {
+  return 0;
+}
+
+void hrftc_casadi_ntsm_law_release(int mem) {
+}
+
+void hrftc_casadi_ntsm_law_incref(void) {
+}
+
+void hrftc_casadi_ntsm_law_decref(void) {
+}
+
+casadi_int hrftc_casadi_ntsm_law_n_in(void) { return 3;}
+
+casadi_int hrftc_casadi_ntsm_law_n_out(void) { return 1;}
+
+casadi_real hrftc_casadi_ntsm_law_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_ntsm_law_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "e";
+    case 1: return "edot";
+    case 2: return "alpha_ref";
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_ntsm_law_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "v";
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_ntsm_law_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s3;
+    case 1: return casadi_s3;
+    case 2: return casadi_s3;
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_ntsm_law_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s3;
+    default: return 0;
+  }
+}
+
+int hrftc_casadi_ntsm_law_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 6;
+  if (sz_res) *sz_res = 2;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 24;
+  return 0;
+}
+
+int hrftc_casadi_ntsm_law_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 6*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 2*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 24*sizeof(casadi_real);
+  return 0;
+}
+
+/* smc_law:(e[3],edot[3],alpha_ref[3])->(v[3]) */
+static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a0, a1, a2, a3, a4, a5, a6;
+  a0=arg[2]? arg[2][0] : 0;
+  a1=20.;
+  a2=arg[1]? arg[1][0] : 0;
+  a3=(a1*a2);
+  a0=(a0-a3);
+  a3=40.;
+  a4=1.;
+  a5=-1.;
+  a6=arg[0]? arg[0][0] : 0;
+  a6=(a1*a6);
+  a2=(a2+a6);
+  a2=(2.*a2);
+  a2=casadi_fmax(a5,a2);
+  a2=casadi_fmin(a4,a2);
+  a2=(a3*a2);
+  a0=(a0-a2);
+  if (res[0]!=0) res[0][0]=a0;
+  a0=arg[2]? arg[2][1] : 0;
+  a2=arg[1]? arg[1][1] : 0;
+  a6=(a1*a2);
+  a0=(a0-a6);
+  a6=arg[0]? arg[0][1] : 0;
+  a6=(a1*a6);
+  a2=(a2+a6);
+  a2=(2.*a2);
+  a2=casadi_fmax(a5,a2);
+  a2=casadi_fmin(a4,a2);
+  a2=(a3*a2);
+  a0=(a0-a2);
+  if (res[0]!=0) res[0][1]=a0;
+  a0=arg[2]? arg[2][2] : 0;
+  a2=arg[1]? arg[1][2] : 0;
+  a6=(a1*a2);
+  a0=(a0-a6);
+  a6=arg[0]? arg[0][2] : 0;
+  a1=(a1*a6);
+  a2=(a2+a1);
+  a2=(2.*a2);
+  a5=casadi_fmax(a5,a2);
+  a4=casadi_fmin(a4,a5);
+  a3=(a3*a4);
+  a0=(a0-a3);
+  if (res[0]!=0) res[0][2]=a0;
+  return 0;
+}
+
+/* hrftc_casadi_smc_law:(e[3],edot[3],alpha_ref[3])->(v[3]) */
+static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real **res1=res+1, *w0=w+7, *w1=w+10, *w2=w+13, *w3=w+16;
+  const casadi_real **arg1=arg+3;
+  /* #0: @0 = input[0][0] */
+  casadi_copy(arg[0], 3, w0);
+  /* #1: @1 = input[1][0] */
+  casadi_copy(arg[1], 3, w1);
+  /* #2: @2 = input[2][0] */
+  casadi_copy(arg[2], 3, w2);
+  /* #3: @3 = smc_law(@0, @1, @2) */
+  arg1[0]=w0;
+  arg1[1]=w1;
+  arg1[2]=w2;
+  res1[0]=w3;
+  if (casadi_f15(arg1, res1, iw, w, 0)) return 1;
+  /* #4: output[0][0] = @3 */
+  casadi_copy(w3, 3, res[0]);
+  return 0;
+}
+
+int hrftc_casadi_smc_law(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f14(arg, res, iw, w, mem);
+}
+
+int hrftc_casadi_smc_law_checkout(void) {
+  return 0;
+}
+
+void hrftc_casadi_smc_law_release(int mem) {
+}
+
+void hrftc_casadi_smc_law_incref(void) {
+}
+
+void hrftc_casadi_smc_law_decref(void) {
+}
+
+casadi_int hrftc_casadi_smc_law_n_in(void) { return 3;}
+
+casadi_int hrftc_casadi_smc_law_n_out(void) { return 1;}
+
+casadi_real hrftc_casadi_smc_law_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_smc_law_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "e";
+    case 1: return "edot";
+    case 2: return "alpha_ref";
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_smc_law_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "v";
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_smc_law_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s3;
+    case 1: return casadi_s3;
+    case 2: return casadi_s3;
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_smc_law_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s3;
+    default: return 0;
+  }
+}
+
+int hrftc_casadi_smc_law_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 6;
+  if (sz_res) *sz_res = 2;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 19;
+  return 0;
+}
+
+int hrftc_casadi_smc_law_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 6*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 2*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 19*sizeof(casadi_real);
+  return 0;
+}
+
+/* fuzzy_switch:(residual[3],held[3],armed,threshold)->(held_next[3],membership[3],phi1) */
+static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a0, a1, a2, a3, a4, a5, a6, a7;
+  a0=arg[2]? arg[2][0] : 0;
+  a1=arg[0]? arg[0][0] : 0;
+  a2=0.;
+  a1=casadi_fmax(a1,a2);
+  a1=(a0*a1);
+  a3=arg[1]? arg[1][0] : 0;
+  a4=2.0000000000000002e-05;
+  a3=(a3-a4);
+  a3=casadi_fmax(a2,a3);
+  a1=casadi_fmax(a1,a3);
+  if (res[0]!=0) res[0][0]=a1;
+  a3=arg[0]? arg[0][1] : 0;
+  a3=casadi_fmax(a3,a2);
+  a3=(a0*a3);
+  a5=arg[1]? arg[1][1] : 0;
+  a5=(a5-a4);
+  a5=casadi_fmax(a2,a5);
+  a3=casadi_fmax(a3,a5);
+  if (res[0]!=0) res[0][1]=a3;
+  a5=arg[0]? arg[0][2] : 0;
+  a5=casadi_fmax(a5,a2);
+  a0=(a0*a5);
+  a5=arg[1]? arg[1][2] : 0;
+  a5=(a5-a4);
+  a5=casadi_fmax(a2,a5);
+  a0=casadi_fmax(a0,a5);
+  if (res[0]!=0) res[0][2]=a0;
+  a5=1.;
+  a4=arg[3]? arg[3][0] : 0;
+  a1=(a1-a4);
+  a1=(a1/a4);
+  a1=casadi_fmax(a2,a1);
+  a1=casadi_fmin(a5,a1);
+  a6=casadi_sq(a1);
+  a7=3.;
+  a1=(2.*a1);
+  a1=(a7-a1);
+  a6=(a6*a1);
+  a6=(a5-a6);
+  if (res[1]!=0) res[1][0]=a6;
+  a3=(a3-a4);
+  a3=(a3/a4);
+  a3=casadi_fmax(a2,a3);
+  a3=casadi_fmin(a5,a3);
+  a1=casadi_sq(a3);
+  a3=(2.*a3);
+  a3=(a7-a3);
+  a1=(a1*a3);
+  a1=(a5-a1);
+  if (res[1]!=0) res[1][1]=a1;
+  a0=(a0-a4);
+  a0=(a0/a4);
+  a2=casadi_fmax(a2,a0);
+  a2=casadi_fmin(a5,a2);
+  a0=casadi_sq(a2);
+  a2=(2.*a2);
+  a7=(a7-a2);
+  a0=(a0*a7);
+  a5=(a5-a0);
+  if (res[1]!=0) res[1][2]=a5;
+  a6=casadi_fmin(a6,a1);
+  a6=casadi_fmin(a6,a5);
+  if (res[2]!=0) res[2][0]=a6;
+  return 0;
+}
+
+/* hrftc_casadi_fuzzy_switch:(residual[3],held[3],armed,threshold)->(held_next[3],membership[3],phi1) */
+static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real **res1=res+3, *w0=w+8, *w1=w+11, w2, w3, *w4=w+14, *w5=w+17, w6;
+  const casadi_real **arg1=arg+4;
+  /* #0: @0 = input[0][0] */
+  casadi_copy(arg[0], 3, w0);
+  /* #1: @1 = input[1][0] */
+  casadi_copy(arg[1], 3, w1);
+  /* #2: @2 = input[2][0] */
+  w2 = arg[2] ? arg[2][0] : 0;
+  /* #3: @3 = input[3][0] */
+  w3 = arg[3] ? arg[3][0] : 0;
+  /* #4: {@4, @5, @6} = fuzzy_switch(@0, @1, @2, @3) */
+  arg1[0]=w0;
+  arg1[1]=w1;
+  arg1[2]=(&w2);
+  arg1[3]=(&w3);
+  res1[0]=w4;
+  res1[1]=w5;
+  res1[2]=(&w6);
+  if (casadi_f17(arg1, res1, iw, w, 0)) return 1;
+  /* #5: output[0][0] = @4 */
+  casadi_copy(w4, 3, res[0]);
+  /* #6: output[1][0] = @5 */
+  casadi_copy(w5, 3, res[1]);
+  /* #7: output[2][0] = @6 */
+  if (res[2]) res[2][0] = w6;
+  return 0;
+}
+
+int hrftc_casadi_fuzzy_switch(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f16(arg, res, iw, w, mem);
+}
+
+int hrftc_casadi_fuzzy_switch_checkout(void) {
+  return 0;
+}
+
+void hrftc_casadi_fuzzy_switch_release(int mem) {
+}
+
+void hrftc_casadi_fuzzy_switch_incref(void) {
+}
+
+void hrftc_casadi_fuzzy_switch_decref(void) {
+}
+
+casadi_int hrftc_casadi_fuzzy_switch_n_in(void) { return 4;}
+
+casadi_int hrftc_casadi_fuzzy_switch_n_out(void) { return 3;}
+
+casadi_real hrftc_casadi_fuzzy_switch_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_fuzzy_switch_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "residual";
+    case 1: return "held";
+    case 2: return "armed";
+    case 3: return "threshold";
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_fuzzy_switch_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "held_next";
+    case 1: return "membership";
+    case 2: return "phi1";
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_fuzzy_switch_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s3;
+    case 1: return casadi_s3;
+    case 2: return casadi_s2;
+    case 3: return casadi_s2;
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_fuzzy_switch_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s3;
+    case 1: return casadi_s3;
+    case 2: return casadi_s2;
+    default: return 0;
+  }
+}
+
+int hrftc_casadi_fuzzy_switch_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 8;
+  if (sz_res) *sz_res = 6;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 20;
+  return 0;
+}
+
+int hrftc_casadi_fuzzy_switch_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 8*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 6*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 20*sizeof(casadi_real);
+  return 0;
+}
+
+/* controller_init:(x_hat0[6],P0,Q0,R0,threshold,warmup,law)->(state[310]) */
+static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a0, a1;
+  a0=arg[0]? arg[0][0] : 0;
+  if (res[0]!=0) res[0][0]=a0;
+  a0=arg[0]? arg[0][1] : 0;
+  if (res[0]!=0) res[0][1]=a0;
+  a0=arg[0]? arg[0][2] : 0;
+  if (res[0]!=0) res[0][2]=a0;
+  a0=arg[0]? arg[0][3] : 0;
+  if (res[0]!=0) res[0][3]=a0;
+  a0=arg[0]? arg[0][4] : 0;
+  if (res[0]!=0) res[0][4]=a0;
+  a0=arg[0]? arg[0][5] : 0;
+  if (res[0]!=0) res[0][5]=a0;
+  a0=0.;
+  if (res[0]!=0) res[0][6]=a0;
+  if (res[0]!=0) res[0][7]=a0;
+  if (res[0]!=0) res[0][8]=a0;
+  a1=arg[1]? arg[1][0] : 0;
+  if (res[0]!=0) res[0][9]=a1;
+  if (res[0]!=0) res[0][10]=a0;
+  if (res[0]!=0) res[0][11]=a0;
+  if (res[0]!=0) res[0][12]=a0;
+  if (res[0]!=0) res[0][13]=a0;
+  if (res[0]!=0) res[0][14]=a0;
+  if (res[0]!=0) res[0][15]=a0;
+  if (res[0]!=0) res[0][16]=a0;
+  if (res[0]!=0) res[0][17]=a0;
+  if (res[0]!=0) res[0][18]=a0;
+  if (res[0]!=0) res[0][19]=a1;
+  if (res[0]!=0) res[0][20]=a0;
+  if (res[0]!=0) res[0][21]=a0;
+  if (res[0]!=0) res[0][22]=a0;
+  if (res[0]!=0) res[0][23]=a0;
+  if (res[0]!=0) res[0][24]=a0;
+  if (res[0]!=0) res[0][25]=a0;
+  if (res[0]!=0) res[0][26]=a0;
+  if (res[0]!=0) res[0][27]=a0;
+  if (res[0]!=0) res[0][28]=a0;
+  if (res[0]!=0) res[0][29]=a1;
+  if (res[0]!=0) res[0][30]=a0;
+  if (res[0]!=0) res[0][31]=a0;
+  if (res[0]!=0) res[0][32]=a0;
+  if (res[0]!=0) res[0][33]=a0;
+  if (res[0]!=0) res[0][34]=a0;
+  if (res[0]!=0) res[0][35]=a0;
+  if (res[0]!=0) res[0][36]=a0;
+  if (res[0]!=0) res[0][37]=a0;
+  if (res[0]!=0) res[0][38]=a0;
+  if (res[0]!=0) res[0][39]=a1;
+  if (res[0]!=0) res[0][40]=a0;
+  if (res[0]!=0) res[0][41]=a0;
+  if (res[0]!=0) res[0][42]=a0;
+  if (res[0]!=0) res[0][43]=a0;
+  if (res[0]!=0) res[0][44]=a0;
+  if (res[0]!=0) res[0][45]=a0;
+  if (res[0]!=0) res[0][46]=a0;
+  if (res[0]!=0) res[0][47]=a0;
+  if (res[0]!=0) res[0][48]=a0;
+  if (res[0]!=0) res[0][49]=a1;
+  if (res[0]!=0) res[0][50]=a0;
+  if (res[0]!=0) res[0][51]=a0;
+  if (res[0]!=0) res[0][52]=a0;
+  if (res[0]!=0) res[0][53]=a0;
+  if (res[0]!=0) res[0][54]=a0;
+  if (res[0]!=0) res[0][55]=a0;
+  if (res[0]!=0) res[0][56]=a0;
+  if (res[0]!=0) res[0][57]=a0;
+  if (res[0]!=0) res[0][58]=a0;
+  if (res[0]!=0) res[0][59]=a1;
+  if (res[0]!=0) res[0][60]=a0;
+  if (res[0]!=0) res[0][61]=a0;
+  if (res[0]!=0) res[0][62]=a0;
+  if (res[0]!=0) res[0][63]=a0;
+  if (res[0]!=0) res[0][64]=a0;
+  if (res[0]!=0) res[0][65]=a0;
+  if (res[0]!=0) res[0][66]=a0;
+  if (res[0]!=0) res[0][67]=a0;
+  if (res[0]!=0) res[0][68]=a0;
+  if (res[0]!=0) res[0][69]=a1;
+  if (res[0]!=0) res[0][70]=a0;
+  if (res[0]!=0) res[0][71]=a0;
+  if (res[0]!=0) res[0][72]=a0;
+  if (res[0]!=0) res[0][73]=a0;
+  if (res[0]!=0) res[0][74]=a0;
+  if (res[0]!=0) res[0][75]=a0;
+  if (res[0]!=0) res[0][76]=a0;
+  if (res[0]!=0) res[0][77]=a0;
+  if (res[0]!=0) res[0][78]=a0;
+  if (res[0]!=0) res[0][79]=a1;
+  if (res[0]!=0) res[0][80]=a0;
+  if (res[0]!=0) res[0][81]=a0;
+  if (res[0]!=0) res[0][82]=a0;
+  if (res[0]!=0) res[0][83]=a0;
+  if (res[0]!=0) res[0][84]=a0;
+  if (res[0]!=0) res[0][85]=a0;
+  if (res[0]!=0) res[0][86]=a0;
+  if (res[0]!=0) res[0][87]=a0;
+  if (res[0]!=0) res[0][88]=a0;
+  if (res[0]!=0) res[0][89]=a1;
+  a1=arg[2]? arg[2][0] : 0;
+  if (res[0]!=0) res[0][90]=a1;
+  if (res[0]!=0) res[0][91]=a0;
+  if (res[0]!=0) res[0][92]=a0;
+  if (res[0]!=0) res[0][93]=a0;
+  if (res[0]!=0) res[0][94]=a0;
+  if (res[0]!=0) res[0][95]=a0;
+  if (res[0]!=0) res[0][96]=a0;
+  if (res[0]!=0) res[0][97]=a0;
+  if (res[0]!=0) res[0][98]=a0;
+  if (res[0]!=0) res[0][99]=a0;
+  if (res[0]!=0) res[0][100]=a1;
+  if (res[0]!=0) res[0][101]=a0;
+  if (res[0]!=0) res[0][102]=a0;
+  if (res[0]!=0) res[0][103]=a0;
+  if (res[0]!=0) res[0][104]=a0;
+  if (res[0]!=0) res[0][105]=a0;
+  if (res[0]!=0) res[0][106]=a0;
+  if (res[0]!=0) res[0][107]=a0;
+  if (res[0]!=0) res[0][108]=a0;
+  if (res[0]!=0) res[0][109]=a0;
+  if (res[0]!=0) res[0][110]=a1;
+  if (res[0]!=0) res[0][111]=a0;
+  if (res[0]!=0) res[0][112]=a0;
+  if (res[0]!=0) res[0][113]=a0;
+  if (res[0]!=0) res[0][114]=a0;
+  if (res[0]!=0) res[0][115]=a0;
+  if (res[0]!=0) res[0][116]=a0;
+  if (res[0]!=0) res[0][117]=a0;
+  if (res[0]!=0) res[0][118]=a0;
+  if (res[0]!=0) res[0][119]=a0;
+  if (res[0]!=0) res[0][120]=a1;
+  if (res[0]!=0) res[0][121]=a0;
+  if (res[0]!=0) res[0][122]=a0;
+  if (res[0]!=0) res[0][123]=a0;
+  if (res[0]!=0) res[0][124]=a0;
+  if (res[0]!=0) res[0][125]=a0;
+  if (res[0]!=0) res[0][126]=a0;
+  if (res[0]!=0) res[0][127]=a0;
+  if (res[0]!=0) res[0][128]=a0;
+  if (res[0]!=0) res[0][129]=a0;
+  if (res[0]!=0) res[0][130]=a1;
+  if (res[0]!=0) res[0][131]=a0;
+  if (res[0]!=0) res[0][132]=a0;
+  if (res[0]!=0) res[0][133]=a0;
+  if (res[0]!=0) res[0][134]=a0;
+  if (res[0]!=0) res[0][135]=a0;
+  if (res[0]!=0) res[0][136]=a0;
+  if (res[0]!=0) res[0][137]=a0;
+  if (res[0]!=0) res[0][138]=a0;
+  if (res[0]!=0) res[0][139]=a0;
+  if (res[0]!=0) res[0][140]=a1;
+  if (res[0]!=0) res[0][141]=a0;
+  if (res[0]!=0) res[0][142]=a0;
+  if (res[0]!=0) res[0][143]=a0;
+  if (res[0]!=0) res[0][144]=a0;
+  if (res[0]!=0) res[0][145]=a0;
+  if (res[0]!=0) res[0][146]=a0;
+  if (res[0]!=0) res[0][147]=a0;
+  if (res[0]!=0) res[0][148]=a0;
+  if (res[0]!=0) res[0][149]=a0;
+  if (res[0]!=0) res[0][150]=a1;
+  if (res[0]!=0) res[0][151]=a0;
+  if (res[0]!=0) res[0][152]=a0;
+  if (res[0]!=0) res[0][153]=a0;
+  if (res[0]!=0) res[0][154]=a0;
+  if (res[0]!=0) res[0][155]=a0;
+  if (res[0]!=0) res[0][156]=a0;
+  if (res[0]!=0) res[0][157]=a0;
+  if (res[0]!=0) res[0][158]=a0;
+  if (res[0]!=0) res[0][159]=a0;
+  if (res[0]!=0) res[0][160]=a1;
+  if (res[0]!=0) res[0][161]=a0;
+  if (res[0]!=0) res[0][162]=a0;
+  if (res[0]!=0) res[0][163]=a0;
+  if (res[0]!=0) res[0][164]=a0;
+  if (res[0]!=0) res[0][165]=a0;
+  if (res[0]!=0) res[0][166]=a0;
+  if (res[0]!=0) res[0][167]=a0;
+  if (res[0]!=0) res[0][168]=a0;
+  if (res[0]!=0) res[0][169]=a0;
+  if (res[0]!=0) res[0][170]=a1;
+  a1=arg[3]? arg[3][0] : 0;
+  if (res[0]!=0) res[0][171]=a1;
+  if (res[0]!=0) res[0][172]=a0;
+  if (res[0]!=0) res[0][173]=a0;
+  if (res[0]!=0) res[0][174]=a0;
+  if (res[0]!=0) res[0][175]=a0;
+  if (res[0]!=0) res[0][176]=a0;
+  if (res[0]!=0) res[0][177]=a0;
+  if (res[0]!=0) res[0][178]=a1;
+  if (res[0]!=0) res[0][179]=a0;
+  if (res[0]!=0) res[0][180]=a0;
+  if (res[0]!=0) res[0][181]=a0;
+  if (res[0]!=0) res[0][182]=a0;
+  if (res[0]!=0) res[0][183]=a0;
+  if (res[0]!=0) res[0][184]=a0;
+  if (res[0]!=0) res[0][185]=a1;
+  if (res[0]!=0) res[0][186]=a0;
+  if (res[0]!=0) res[0][187]=a0;
+  if (res[0]!=0) res[0][188]=a0;
+  if (res[0]!=0) res[0][189]=a0;
+  if (res[0]!=0) res[0][190]=a0;
+  if (res[0]!=0) res[0][191]=a0;
+  if (res[0]!=0) res[0][192]=a1;
+  if (res[0]!=0) res[0][193]=a0;
+  if (res[0]!=0) res[0][194]=a0;
+  if (res[0]!=0) res[0][195]=a0;
+  if (res[0]!=0) res[0][196]=a0;
+  if (res[0]!=0) res[0][197]=a0;
+  if (res[0]!=0) res[0][198]=a0;
+  if (res[0]!=0) res[0][199]=a1;
+  if (res[0]!=0) res[0][200]=a0;
+  if (res[0]!=0) res[0][201]=a0;
+  if (res[0]!=0) res[0][202]=a0;
+  if (res[0]!=0) res[0][203]=a0;
+  if (res[0]!=0) res[0][204]=a0;
+  if (res[0]!=0) res[0][205]=a0;
+  if (res[0]!=0) res[0][206]=a1;
+  if (res[0]!=0) res[0][207]=a0;
+  if (res[0]!=0) res[0][208]=a0;
+  if (res[0]!=0) res[0][209]=a0;
+  if (res[0]!=0) res[0][210]=a0;
+  if (res[0]!=0) res[0][211]=a0;
+  if (res[0]!=0) res[0][212]=a0;
+  if (res[0]!=0) res[0][213]=a0;
+  if (res[0]!=0) res[0][214]=a0;
+  if (res[0]!=0) res[0][215]=a0;
+  if (res[0]!=0) res[0][216]=a0;
+  if (res[0]!=0) res[0][217]=a0;
+  if (res[0]!=0) res[0][218]=a0;
+  if (res[0]!=0) res[0][219]=a0;
+  if (res[0]!=0) res[0][220]=a0;
+  if (res[0]!=0) res[0][221]=a0;
+  if (res[0]!=0) res[0][222]=a0;
+  if (res[0]!=0) res[0][223]=a0;
+  if (res[0]!=0) res[0][224]=a0;
+  if (res[0]!=0) res[0][225]=a0;
+  if (res[0]!=0) res[0][226]=a0;
+  if (res[0]!=0) res[0][227]=a0;
+  if (res[0]!=0) res[0][228]=a0;
+  if (res[0]!=0) res[0][229]=a0;
+  if (res[0]!=0) res[0][230]=a0;
+  if (res[0]!=0) res[0][231]=a0;
+  if (res[0]!=0) res[0][232]=a0;
+  if (res[0]!=0) res[0][233]=a0;
+  if (res[0]!=0) res[0][234]=a0;
+  if (res[0]!=0) res[0][235]=a0;
+  if (res[0]!=0) res[0][236]=a0;
+  if (res[0]!=0) res[0][237]=a0;
+  if (res[0]!=0) res[0][238]=a0;
+  if (res[0]!=0) res[0][239]=a0;
+  if (res[0]!=0) res[0][240]=a0;
+  if (res[0]!=0) res[0][241]=a0;
+  if (res[0]!=0) res[0][242]=a0;
+  if (res[0]!=0) res[0][243]=a0;
+  if (res[0]!=0) res[0][244]=a0;
+  if (res[0]!=0) res[0][245]=a0;
+  if (res[0]!=0) res[0][246]=a0;
+  if (res[0]!=0) res[0][247]=a0;
+  if (res[0]!=0) res[0][248]=a0;
+  if (res[0]!=0) res[0][249]=a0;
+  if (res[0]!=0) res[0][250]=a0;
+  if (res[0]!=0) res[0][251]=a0;
+  if (res[0]!=0) res[0][252]=a0;
+  if (res[0]!=0) res[0][253]=a0;
+  if (res[0]!=0) res[0][254]=a0;
+  if (res[0]!=0) res[0][255]=a0;
+  if (res[0]!=0) res[0][256]=a0;
+  if (res[0]!=0) res[0][257]=a0;
+  if (res[0]!=0) res[0][258]=a0;
+  if (res[0]!=0) res[0][259]=a0;
+  if (res[0]!=0) res[0][260]=a0;
+  if (res[0]!=0) res[0][261]=a0;
+  if (res[0]!=0) res[0][262]=a0;
+  if (res[0]!=0) res[0][263]=a0;
+  if (res[0]!=0) res[0][264]=a0;
+  if (res[0]!=0) res[0][265]=a0;
+  if (res[0]!=0) res[0][266]=a0;
+  if (res[0]!=0) res[0][267]=a0;
+  if (res[0]!=0) res[0][268]=a0;
+  if (res[0]!=0) res[0][269]=a0;
+  if (res[0]!=0) res[0][270]=a0;
+  if (res[0]!=0) res[0][271]=a0;
+  if (res[0]!=0) res[0][272]=a0;
+  if (res[0]!=0) res[0][273]=a0;
+  if (res[0]!=0) res[0][274]=a0;
+  if (res[0]!=0) res[0][275]=a0;
+  if (res[0]!=0) res[0][276]=a0;
+  if (res[0]!=0) res[0][277]=a0;
+  if (res[0]!=0) res[0][278]=a0;
+  if (res[0]!=0) res[0][279]=a0;
+  if (res[0]!=0) res[0][280]=a0;
+  if (res[0]!=0) res[0][281]=a0;
+  if (res[0]!=0) res[0][282]=a0;
+  if (res[0]!=0) res[0][283]=a0;
+  if (res[0]!=0) res[0][284]=a0;
+  if (res[0]!=0) res[0][285]=a0;
+  if (res[0]!=0) res[0][286]=a0;
+  if (res[0]!=0) res[0][287]=a0;
+  if (res[0]!=0) res[0][288]=a0;
+  if (res[0]!=0) res[0][289]=a0;
+  if (res[0]!=0) res[0][290]=a0;
+  if (res[0]!=0) res[0][291]=a0;
+  if (res[0]!=0) res[0][292]=a0;
+  if (res[0]!=0) res[0][293]=a0;
+  if (res[0]!=0) res[0][294]=a0;
+  if (res[0]!=0) res[0][295]=a0;
+  if (res[0]!=0) res[0][296]=a0;
+  if (res[0]!=0) res[0][297]=a0;
+  if (res[0]!=0) res[0][298]=a0;
+  if (res[0]!=0) res[0][299]=a0;
+  if (res[0]!=0) res[0][300]=a0;
+  if (res[0]!=0) res[0][301]=a0;
+  if (res[0]!=0) res[0][302]=a0;
+  if (res[0]!=0) res[0][303]=a0;
+  if (res[0]!=0) res[0][304]=a0;
+  if (res[0]!=0) res[0][305]=a0;
+  if (res[0]!=0) res[0][306]=a0;
+  a0=arg[4]? arg[4][0] : 0;
+  if (res[0]!=0) res[0][307]=a0;
+  a0=arg[5]? arg[5][0] : 0;
+  if (res[0]!=0) res[0][308]=a0;
+  a0=arg[6]? arg[6][0] : 0;
+  if (res[0]!=0) res[0][309]=a0;
+  return 0;
+}
+
+/* hrftc_casadi_controller_init:(x_hat0[6],P0,Q0,R0,threshold,warmup,law)->(state[310]) */
+static int casadi_f18(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real **res1=res+1, *w0=w+2, w1, w2, w3, w4, w5, w6, *w7=w+8;
+  const casadi_real **arg1=arg+7;
+  /* #0: @0 = input[0][0] */
+  casadi_copy(arg[0], 6, w0);
+  /* #1: @1 = input[1][0] */
+  w1 = arg[1] ? arg[1][0] : 0;
+  /* #2: @2 = input[2][0] */
+  w2 = arg[2] ? arg[2][0] : 0;
+  /* #3: @3 = input[3][0] */
+  w3 = arg[3] ? arg[3][0] : 0;
+  /* #4: @4 = input[4][0] */
+  w4 = arg[4] ? arg[4][0] : 0;
+  /* #5: @5 = input[5][0] */
+  w5 = arg[5] ? arg[5][0] : 0;
+  /* #6: @6 = input[6][0] */
+  w6 = arg[6] ? arg[6][0] : 0;
+  /* #7: @7 = controller_init(@0, @1, @2, @3, @4, @5, @6) */
+  arg1[0]=w0;
+  arg1[1]=(&w1);
+  arg1[2]=(&w2);
+  arg1[3]=(&w3);
+  arg1[4]=(&w4);
+  arg1[5]=(&w5);
+  arg1[6]=(&w6);
+  res1[0]=w7;
+  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
+  /* #8: output[0][0] = @7 */
+  casadi_copy(w7, 310, res[0]);
+  return 0;
+}
+
+int hrftc_casadi_controller_init(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f18(arg, res, iw, w, mem);
+}
+
+int hrftc_casadi_controller_init_checkout(void) {
+  return 0;
+}
+
+void hrftc_casadi_controller_init_release(int mem) {
+}
+
+void hrftc_casadi_controller_init_incref(void) {
+}
+
+void hrftc_casadi_controller_init_decref(void) {
+}
+
+casadi_int hrftc_casadi_controller_init_n_in(void) { return 7;}
+
+casadi_int hrftc_casadi_controller_init_n_out(void) { return 1;}
+
+casadi_real hrftc_casadi_controller_init_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_controller_init_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "x_hat0";
+    case 1: return "P0";
+    case 2: return "Q0";
+    case 3: return "R0";
+    case 4: return "threshold";
+    case 5: return "warmup";
+    case 6: return "law";
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_controller_init_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "state";
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_controller_init_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    case 1: return casadi_s2;
+    case 2: return casadi_s2;
+    case 3: return casadi_s2;
+    case 4: return casadi_s2;
+    case 5: return casadi_s2;
+    case 6: return casadi_s2;
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_controller_init_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s9;
+    default: return 0;
+  }
+}
+
+int hrftc_casadi_controller_init_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 14;
+  if (sz_res) *sz_res = 2;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 318;
+  return 0;
+}
+
+int hrftc_casadi_controller_init_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 14*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 2*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 318*sizeof(casadi_real);
+  return 0;
+}
+
+/* hrftc_casadi_controller_step:(state[310],y[6],theta_ref[3],omega_ref[3],alpha_ref[3])->(state_next[310],tau[3],x_hat[6],rho_hat[3],residual[3],alarm[3],phi1,active_law,nis,guards[2],jumps[3]) */
+static int casadi_f20(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_int i;
+  casadi_real **res1=res+11, *rr, w06, *w07=w+777, *w08=w+780, *w09=w+786, *w10=w+795, *w11=w+876, *w12=w+957, *w13=w+993, w14, w15;
+  casadi_real *w16=w+1077, *w17=w+1079, w18, *w19=w+1082, w20, w21, w22, w23, *w24=w+1085, *w25=w+1088, w26, *w27=w+1091;
+  casadi_real *w28=w+1094, *w29=w+1097, *w30=w+1100, *w31=w+1103, *w32=w+1112, *w33=w+1115, *w34=w+1118;
+  const casadi_real **arg1=arg+5, *cr, *cs, *wr00, *wr01, *wr02, *wr03, *wr04, *wr05, *wr07, *wr19;
+  /* #0: @0 = input[0][0] */
+  wr00 = arg[0] ? arg[0] : casadi_zeros;
+  /* #1: @1 = @0[:9] */
+  wr01 = wr00+0;
+  /* #2: @2 = @0[9:90] */
+  wr02 = wr00+9;
+  /* #3: @2 = reshape(@2) */
+  /* #4: @3 = @0[90:171] */
+  wr03 = wr00+90;
+  /* #5: @3 = reshape(@3) */
+  /* #6: @4 = @0[171:207] */
+  wr04 = wr00+171;
+  /* #7: @4 = reshape(@4) */
+  /* #8: @5 = @0[207:291] */
+  wr05 = wr00+207;
+  /* #9: @6 = @0[291] */
+  w06 = wr00[291];
+  /* #10: @7 = @0[292:295] */
+  wr07 = wr00+292;
+  /* #11: @8 = input[1][0] */
+  casadi_copy(arg[1], 6, w08);
+  /* #12: {@9, @10, @11, @12, @13, @14, @15, @16, @17} = ajukf_step(@1, @2, @3, @4, @5, @6, @7, @8) */
+  arg1[0]=wr01;
+  arg1[1]=wr02;
+  arg1[2]=wr03;
+  arg1[3]=wr04;
+  arg1[4]=wr05;
+  arg1[5]=(&w06);
+  arg1[6]=wr07;
+  arg1[7]=w08;
+  res1[0]=w09;
+  res1[1]=w10;
+  res1[2]=w11;
+  res1[3]=w12;
+  res1[4]=w13;
+  res1[5]=(&w14);
+  res1[6]=(&w15);
+  res1[7]=w16;
+  res1[8]=w17;
+  if (casadi_f7(arg1, res1, iw, w, 0)) return 1;
+  /* #13: output[0][0] = @9 */
+  casadi_copy(w09, 9, res[0]);
+  /* #14: output[0][1] = @10 */
+  if (res[0]) casadi_copy(w10, 81, res[0]+9);
+  /* #15: output[0][2] = @11 */
+  if (res[0]) casadi_copy(w11, 81, res[0]+90);
+  /* #16: output[0][3] = @12 */
+  if (res[0]) casadi_copy(w12, 36, res[0]+171);
+  /* #17: output[0][4] = @13 */
+  if (res[0]) casadi_copy(w13, 84, res[0]+207);
+  /* #18: output[0][5] = @14 */
+  if (res[0]) res[0][291] = w14;
+  /* #19: @6 = 0 */
+  w06 = 0.;
+  /* #20: @18 = @0[309] */
+  w18 = wr00[309];
+  /* #21: @6 = (@6==@18) */
+  w06  = (w06==w18);
+  /* #22: @7 = @9[6:9] */
+  for (rr=w07, cs=w09+6; cs!=w09+9; cs+=1) *rr++ = *cs;
+  /* #23: @19 = @0[304:307] */
+  wr19 = wr00+304;
+  /* #24: @20 = @0[308] */
+  w20 = wr00[308];
+  /* #25: @21 = 1e-12 */
+  w21 = 9.9999999999999998e-13;
+  /* #26: @21 = (@20-@21) */
+  w21  = (w20-w21);
+  /* #27: @22 = 0.001 */
+  w22 = 1.0000000000000000e-03;
+  /* #28: @23 = 1 */
+  w23 = 1.;
+  /* #29: @14 = (@14-@23) */
+  w14 -= w23;
+  /* #30: @22 = (@22*@14) */
+  w22 *= w14;
+  /* #31: @21 = (@21<=@22) */
+  w21  = (w21<=w22);
+  /* #32: @22 = @0[307] */
+  w22 = wr00[307];
+  /* #33: {@24, @25, @14} = fuzzy_switch(@7, @19, @21, @22) */
+  arg1[0]=w07;
+  arg1[1]=wr19;
+  arg1[2]=(&w21);
+  arg1[3]=(&w22);
+  res1[0]=w24;
+  res1[1]=w25;
+  res1[2]=(&w14);
+  if (casadi_f17(arg1, res1, iw, w, 0)) return 1;
+  /* #34: @14 = (@6?@14:0) */
+  w14  = (w06?w14:0);
+  /* #35: @6 = (!@6) */
+  w06 = (! w06 );
+  /* #36: @23 = 1 */
+  w23 = 1.;
+  /* #37: @23 = (@23==@18) */
+  w23  = (w23==w18);
+  /* #38: @26 = 1 */
+  w26 = 1.;
+  /* #39: @23 = (@23?@26:0) */
+  w23  = (w23?w26:0);
+  /* #40: @6 = (@6?@23:0) */
+  w06  = (w06?w23:0);
+  /* #41: @14 = (@14+@6) */
+  w14 += w06;
+  /* #42: @19 = @9[:3] */
+  for (rr=w19, cs=w09+0; cs!=w09+3; cs+=1) *rr++ = *cs;
+  /* #43: @27 = @9[3:6] */
+  for (rr=w27, cs=w09+3; cs!=w09+6; cs+=1) *rr++ = *cs;
+  /* #44: @28 = input[4][0] */
+  casadi_copy(arg[4], 3, w28);
+  /* #45: @1 = @0[295:304] */
+  wr01 = wr00+295;
+  /* #46: @29 = input[2][0] */
+  casadi_copy(arg[2], 3, w29);
+  /* #47: @29 = (@19-@29) */
+  for (i=0, rr=w29, cr=w19, cs=w29; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
+  /* #48: @30 = input[3][0] */
+  casadi_copy(arg[3], 3, w30);
+  /* #49: @30 = (@27-@30) */
+  for (i=0, rr=w30, cr=w27, cs=w30; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
+  /* #50: {@31, @32} = hinf_law(@1, @29, @30) */
+  arg1[0]=wr01;
+  arg1[1]=w29;
+  arg1[2]=w30;
+  res1[0]=w31;
+  res1[1]=w32;
+  if (casadi_f11(arg1, res1, iw, w, 0)) return 1;
+  /* #51: @32 = (@28+@32) */
+  for (i=0, rr=w32, cr=w28, cs=w32; i<3; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  /* #52: @33 = zeros(3x1) */
+  casadi_clear(w33, 3);
+  /* #53: @34 = feedback_linearisation(@19, @27, @32, @33) */
+  arg1[0]=w19;
+  arg1[1]=w27;
+  arg1[2]=w32;
+  arg1[3]=w33;
+  res1[0]=w34;
+  if (casadi_f9(arg1, res1, iw, w, 0)) return 1;
+  /* #54: @34 = (@14*@34) */
+  for (i=0, rr=w34, cs=w34; i<3; ++i) (*rr++)  = (w14*(*cs++));
+  /* #55: @6 = 1 */
+  w06 = 1.;
+  /* #56: @6 = (@6-@14) */
+  w06 -= w14;
+  /* #57: @23 = 3 */
+  w23 = 3.;
+  /* #58: @23 = (@23==@18) */
+  w23  = (w23==w18);
+  /* #59: @32 = smc_law(@29, @30, @28) */
+  arg1[0]=w29;
+  arg1[1]=w30;
+  arg1[2]=w28;
+  res1[0]=w32;
+  if (casadi_f15(arg1, res1, iw, w, 0)) return 1;
+  /* #60: @32 = (@23?@32:0) */
+  for (i=0, rr=w32, cs=w32; i<3; ++i) (*rr++)  = (w23?cs[i]:0);
+  /* #61: @23 = (!@23) */
+  w23 = (! w23 );
+  /* #62: @33 = ntsm_law(@29, @30, @28) */
+  arg1[0]=w29;
+  arg1[1]=w30;
+  arg1[2]=w28;
+  res1[0]=w33;
+  if (casadi_f13(arg1, res1, iw, w, 0)) return 1;
+  /* #63: @33 = (@23?@33:0) */
+  for (i=0, rr=w33, cs=w33; i<3; ++i) (*rr++)  = (w23?cs[i]:0);
+  /* #64: @32 = (@32+@33) */
+  for (i=0, rr=w32, cs=w33; i<3; ++i) (*rr++) += (*cs++);
+  /* #65: @33 = ones(3x1) */
+  casadi_fill(w33, 3, 1.);
+  /* #66: @33 = (@33-@25) */
+  for (i=0, rr=w33, cs=w25; i<3; ++i) (*rr++) -= (*cs++);
+  /* #67: @33 = (@33*@7) */
+  for (i=0, rr=w33, cs=w07; i<3; ++i) (*rr++) *= (*cs++);
+  /* #68: @25 = feedback_linearisation(@19, @27, @32, @33) */
+  arg1[0]=w19;
+  arg1[1]=w27;
+  arg1[2]=w32;
+  arg1[3]=w33;
+  res1[0]=w25;
+  if (casadi_f9(arg1, res1, iw, w, 0)) return 1;
+  /* #69: @25 = (@6*@25) */
+  for (i=0, rr=w25, cs=w25; i<3; ++i) (*rr++)  = (w06*(*cs++));
+  /* #70: @34 = (@34+@25) */
+  for (i=0, rr=w34, cs=w25; i<3; ++i) (*rr++) += (*cs++);
+  /* #71: output[0][6] = @34 */
+  if (res[0]) casadi_copy(w34, 3, res[0]+292);
+  /* #72: output[0][7] = @31 */
+  if (res[0]) casadi_copy(w31, 9, res[0]+295);
+  /* #73: output[0][8] = @24 */
+  if (res[0]) casadi_copy(w24, 3, res[0]+304);
+  /* #74: output[0][9] = @22 */
+  if (res[0]) res[0][307] = w22;
+  /* #75: output[0][10] = @20 */
+  if (res[0]) res[0][308] = w20;
+  /* #76: output[0][11] = @18 */
+  if (res[0]) res[0][309] = w18;
+  /* #77: output[1][0] = @34 */
+  casadi_copy(w34, 3, res[1]);
+  /* #78: @8 = @9[:6] */
+  for (rr=w08, cs=w09+0; cs!=w09+6; cs+=1) *rr++ = *cs;
+  /* #79: output[2][0] = @8 */
+  casadi_copy(w08, 6, res[2]);
+  /* #80: output[3][0] = @7 */
+  casadi_copy(w07, 3, res[3]);
+  /* #81: output[4][0] = @7 */
+  casadi_copy(w07, 3, res[4]);
+  /* #82: @7 = (@22<@7) */
+  for (i=0, rr=w07, cs=w07; i<3; ++i) (*rr++)  = (w22<(*cs++));
+  /* #83: @7 = (@21*@7) */
+  for (i=0, rr=w07, cs=w07; i<3; ++i) (*rr++)  = (w21*(*cs++));
+  /* #84: output[5][0] = @7 */
+  casadi_copy(w07, 3, res[5]);
+  /* #85: output[6][0] = @14 */
+  if (res[6]) res[6][0] = w14;
+  /* #86: @21 = 1 */
+  w21 = 1.;
+  /* #87: @21 = (@21<=@14) */
+  w21  = (w21<=w14);
+  /* #88: @21 = (!@21) */
+  w21 = (! w21 );
+  /* #89: @22 = 0 */
+  w22 = 0.;
+  /* #90: @14 = (@14<=@22) */
+  w14  = (w14<=w22);
+  /* #91: @22 = 1 */
+  w22 = 1.;
+  /* #92: @22 = (@14?@22:0) */
+  w22  = (w14?w22:0);
+  /* #93: @14 = (!@14) */
+  w14 = (! w14 );
+  /* #94: @18 = 2 */
+  w18 = 2.;
+  /* #95: @14 = (@14?@18:0) */
+  w14  = (w14?w18:0);
+  /* #96: @22 = (@22+@14) */
+  w22 += w14;
+  /* #97: @21 = (@21?@22:0) */
+  w21  = (w21?w22:0);
+  /* #98: output[7][0] = @21 */
+  if (res[7]) res[7][0] = w21;
+  /* #99: output[8][0] = @15 */
+  if (res[8]) res[8][0] = w15;
+  /* #100: output[9][0] = @16 */
+  casadi_copy(w16, 2, res[9]);
+  /* #101: output[10][0] = @17 */
+  casadi_copy(w17, 3, res[10]);
+  return 0;
+}
+
+int hrftc_casadi_controller_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f20(arg, res, iw, w, mem);
+}
+
+int hrftc_casadi_controller_step_checkout(void) {
+  return 0;
+}
+
+void hrftc_casadi_controller_step_release(int mem) {
+}
+
+void hrftc_casadi_controller_step_incref(void) {
+}
+
+void hrftc_casadi_controller_step_decref(void) {
+}
+
+casadi_int hrftc_casadi_controller_step_n_in(void) { return 5;}
+
+casadi_int hrftc_casadi_controller_step_n_out(void) { return 11;}
+
+casadi_real hrftc_casadi_controller_step_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_controller_step_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "state";
+    case 1: return "y";
+    case 2: return "theta_ref";
+    case 3: return "omega_ref";
+    case 4: return "alpha_ref";
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_controller_step_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "state_next";
+    case 1: return "tau";
+    case 2: return "x_hat";
+    case 3: return "rho_hat";
+    case 4: return "residual";
+    case 5: return "alarm";
+    case 6: return "phi1";
+    case 7: return "active_law";
+    case 8: return "nis";
+    case 9: return "guards";
+    case 10: return "jumps";
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_controller_step_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s9;
+    case 1: return casadi_s0;
+    case 2: return casadi_s3;
+    case 3: return casadi_s3;
+    case 4: return casadi_s3;
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_controller_step_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s9;
+    case 1: return casadi_s3;
+    case 2: return casadi_s0;
+    case 3: return casadi_s3;
+    case 4: return casadi_s3;
+    case 5: return casadi_s3;
+    case 6: return casadi_s2;
+    case 7: return casadi_s2;
+    case 8: return casadi_s2;
+    case 9: return casadi_s4;
+    case 10: return casadi_s3;
+    default: return 0;
+  }
+}
+
+int hrftc_casadi_controller_step_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 13;
+  if (sz_res) *sz_res = 20;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 1121;
+  return 0;
+}
+
+int hrftc_casadi_controller_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 13*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 20*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 1121*sizeof(casadi_real);
+  return 0;
+}
+
+/* controller_init_jukf:(x_hat0[6],P0,Q0,R0,threshold,warmup,law)->(state[227]) */
+static int casadi_f22(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a0, a1;
+  a0=arg[0]? arg[0][0] : 0;
+  if (res[0]!=0) res[0][0]=a0;
+  a0=arg[0]? arg[0][1] : 0;
+  if (res[0]!=0) res[0][1]=a0;
+  a0=arg[0]? arg[0][2] : 0;
+  if (res[0]!=0) res[0][2]=a0;
+  a0=arg[0]? arg[0][3] : 0;
+  if (res[0]!=0) res[0][3]=a0;
+  a0=arg[0]? arg[0][4] : 0;
+  if (res[0]!=0) res[0][4]=a0;
+  a0=arg[0]? arg[0][5] : 0;
+  if (res[0]!=0) res[0][5]=a0;
+  a0=0.;
+  if (res[0]!=0) res[0][6]=a0;
+  if (res[0]!=0) res[0][7]=a0;
+  if (res[0]!=0) res[0][8]=a0;
+  a1=arg[1]? arg[1][0] : 0;
+  if (res[0]!=0) res[0][9]=a1;
+  if (res[0]!=0) res[0][10]=a0;
+  if (res[0]!=0) res[0][11]=a0;
+  if (res[0]!=0) res[0][12]=a0;
+  if (res[0]!=0) res[0][13]=a0;
+  if (res[0]!=0) res[0][14]=a0;
+  if (res[0]!=0) res[0][15]=a0;
+  if (res[0]!=0) res[0][16]=a0;
+  if (res[0]!=0) res[0][17]=a0;
+  if (res[0]!=0) res[0][18]=a0;
+  if (res[0]!=0) res[0][19]=a1;
+  if (res[0]!=0) res[0][20]=a0;
+  if (res[0]!=0) res[0][21]=a0;
+  if (res[0]!=0) res[0][22]=a0;
+  if (res[0]!=0) res[0][23]=a0;
+  if (res[0]!=0) res[0][24]=a0;
+  if (res[0]!=0) res[0][25]=a0;
+  if (res[0]!=0) res[0][26]=a0;
+  if (res[0]!=0) res[0][27]=a0;
+  if (res[0]!=0) res[0][28]=a0;
+  if (res[0]!=0) res[0][29]=a1;
+  if (res[0]!=0) res[0][30]=a0;
+  if (res[0]!=0) res[0][31]=a0;
+  if (res[0]!=0) res[0][32]=a0;
+  if (res[0]!=0) res[0][33]=a0;
+  if (res[0]!=0) res[0][34]=a0;
+  if (res[0]!=0) res[0][35]=a0;
+  if (res[0]!=0) res[0][36]=a0;
+  if (res[0]!=0) res[0][37]=a0;
+  if (res[0]!=0) res[0][38]=a0;
+  if (res[0]!=0) res[0][39]=a1;
+  if (res[0]!=0) res[0][40]=a0;
+  if (res[0]!=0) res[0][41]=a0;
+  if (res[0]!=0) res[0][42]=a0;
+  if (res[0]!=0) res[0][43]=a0;
+  if (res[0]!=0) res[0][44]=a0;
+  if (res[0]!=0) res[0][45]=a0;
+  if (res[0]!=0) res[0][46]=a0;
+  if (res[0]!=0) res[0][47]=a0;
+  if (res[0]!=0) res[0][48]=a0;
+  if (res[0]!=0) res[0][49]=a1;
+  if (res[0]!=0) res[0][50]=a0;
+  if (res[0]!=0) res[0][51]=a0;
+  if (res[0]!=0) res[0][52]=a0;
+  if (res[0]!=0) res[0][53]=a0;
+  if (res[0]!=0) res[0][54]=a0;
+  if (res[0]!=0) res[0][55]=a0;
+  if (res[0]!=0) res[0][56]=a0;
+  if (res[0]!=0) res[0][57]=a0;
+  if (res[0]!=0) res[0][58]=a0;
+  if (res[0]!=0) res[0][59]=a1;
+  if (res[0]!=0) res[0][60]=a0;
+  if (res[0]!=0) res[0][61]=a0;
+  if (res[0]!=0) res[0][62]=a0;
+  if (res[0]!=0) res[0][63]=a0;
+  if (res[0]!=0) res[0][64]=a0;
+  if (res[0]!=0) res[0][65]=a0;
+  if (res[0]!=0) res[0][66]=a0;
+  if (res[0]!=0) res[0][67]=a0;
+  if (res[0]!=0) res[0][68]=a0;
+  if (res[0]!=0) res[0][69]=a1;
+  if (res[0]!=0) res[0][70]=a0;
+  if (res[0]!=0) res[0][71]=a0;
+  if (res[0]!=0) res[0][72]=a0;
+  if (res[0]!=0) res[0][73]=a0;
+  if (res[0]!=0) res[0][74]=a0;
+  if (res[0]!=0) res[0][75]=a0;
+  if (res[0]!=0) res[0][76]=a0;
+  if (res[0]!=0) res[0][77]=a0;
+  if (res[0]!=0) res[0][78]=a0;
+  if (res[0]!=0) res[0][79]=a1;
+  if (res[0]!=0) res[0][80]=a0;
+  if (res[0]!=0) res[0][81]=a0;
+  if (res[0]!=0) res[0][82]=a0;
+  if (res[0]!=0) res[0][83]=a0;
+  if (res[0]!=0) res[0][84]=a0;
+  if (res[0]!=0) res[0][85]=a0;
+  if (res[0]!=0) res[0][86]=a0;
+  if (res[0]!=0) res[0][87]=a0;
+  if (res[0]!=0) res[0][88]=a0;
+  if (res[0]!=0) res[0][89]=a1;
+  a1=arg[2]? arg[2][0] : 0;
+  if (res[0]!=0) res[0][90]=a1;
+  if (res[0]!=0) res[0][91]=a0;
+  if (res[0]!=0) res[0][92]=a0;
+  if (res[0]!=0) res[0][93]=a0;
+  if (res[0]!=0) res[0][94]=a0;
+  if (res[0]!=0) res[0][95]=a0;
+  if (res[0]!=0) res[0][96]=a0;
+  if (res[0]!=0) res[0][97]=a0;
+  if (res[0]!=0) res[0][98]=a0;
+  if (res[0]!=0) res[0][99]=a0;
+  if (res[0]!=0) res[0][100]=a1;
+  if (res[0]!=0) res[0][101]=a0;
+  if (res[0]!=0) res[0][102]=a0;
+  if (res[0]!=0) res[0][103]=a0;
+  if (res[0]!=0) res[0][104]=a0;
+  if (res[0]!=0) res[0][105]=a0;
+  if (res[0]!=0) res[0][106]=a0;
+  if (res[0]!=0) res[0][107]=a0;
+  if (res[0]!=0) res[0][108]=a0;
+  if (res[0]!=0) res[0][109]=a0;
+  if (res[0]!=0) res[0][110]=a1;
+  if (res[0]!=0) res[0][111]=a0;
+  if (res[0]!=0) res[0][112]=a0;
+  if (res[0]!=0) res[0][113]=a0;
+  if (res[0]!=0) res[0][114]=a0;
+  if (res[0]!=0) res[0][115]=a0;
+  if (res[0]!=0) res[0][116]=a0;
+  if (res[0]!=0) res[0][117]=a0;
+  if (res[0]!=0) res[0][118]=a0;
+  if (res[0]!=0) res[0][119]=a0;
+  if (res[0]!=0) res[0][120]=a1;
+  if (res[0]!=0) res[0][121]=a0;
+  if (res[0]!=0) res[0][122]=a0;
+  if (res[0]!=0) res[0][123]=a0;
+  if (res[0]!=0) res[0][124]=a0;
+  if (res[0]!=0) res[0][125]=a0;
+  if (res[0]!=0) res[0][126]=a0;
+  if (res[0]!=0) res[0][127]=a0;
+  if (res[0]!=0) res[0][128]=a0;
+  if (res[0]!=0) res[0][129]=a0;
+  if (res[0]!=0) res[0][130]=a1;
+  if (res[0]!=0) res[0][131]=a0;
+  if (res[0]!=0) res[0][132]=a0;
+  if (res[0]!=0) res[0][133]=a0;
+  if (res[0]!=0) res[0][134]=a0;
+  if (res[0]!=0) res[0][135]=a0;
+  if (res[0]!=0) res[0][136]=a0;
+  if (res[0]!=0) res[0][137]=a0;
+  if (res[0]!=0) res[0][138]=a0;
+  if (res[0]!=0) res[0][139]=a0;
+  if (res[0]!=0) res[0][140]=a1;
+  if (res[0]!=0) res[0][141]=a0;
+  if (res[0]!=0) res[0][142]=a0;
+  if (res[0]!=0) res[0][143]=a0;
+  if (res[0]!=0) res[0][144]=a0;
+  if (res[0]!=0) res[0][145]=a0;
+  if (res[0]!=0) res[0][146]=a0;
+  if (res[0]!=0) res[0][147]=a0;
+  if (res[0]!=0) res[0][148]=a0;
+  if (res[0]!=0) res[0][149]=a0;
+  if (res[0]!=0) res[0][150]=a1;
+  if (res[0]!=0) res[0][151]=a0;
+  if (res[0]!=0) res[0][152]=a0;
+  if (res[0]!=0) res[0][153]=a0;
+  if (res[0]!=0) res[0][154]=a0;
+  if (res[0]!=0) res[0][155]=a0;
+  if (res[0]!=0) res[0][156]=a0;
+  if (res[0]!=0) res[0][157]=a0;
+  if (res[0]!=0) res[0][158]=a0;
+  if (res[0]!=0) res[0][159]=a0;
+  if (res[0]!=0) res[0][160]=a1;
+  if (res[0]!=0) res[0][161]=a0;
+  if (res[0]!=0) res[0][162]=a0;
+  if (res[0]!=0) res[0][163]=a0;
+  if (res[0]!=0) res[0][164]=a0;
+  if (res[0]!=0) res[0][165]=a0;
+  if (res[0]!=0) res[0][166]=a0;
+  if (res[0]!=0) res[0][167]=a0;
+  if (res[0]!=0) res[0][168]=a0;
+  if (res[0]!=0) res[0][169]=a0;
+  if (res[0]!=0) res[0][170]=a1;
+  a1=arg[3]? arg[3][0] : 0;
+  if (res[0]!=0) res[0][171]=a1;
+  if (res[0]!=0) res[0][172]=a0;
+  if (res[0]!=0) res[0][173]=a0;
+  if (res[0]!=0) res[0][174]=a0;
+  if (res[0]!=0) res[0][175]=a0;
+  if (res[0]!=0) res[0][176]=a0;
+  if (res[0]!=0) res[0][177]=a0;
+  if (res[0]!=0) res[0][178]=a1;
+  if (res[0]!=0) res[0][179]=a0;
+  if (res[0]!=0) res[0][180]=a0;
+  if (res[0]!=0) res[0][181]=a0;
+  if (res[0]!=0) res[0][182]=a0;
+  if (res[0]!=0) res[0][183]=a0;
+  if (res[0]!=0) res[0][184]=a0;
+  if (res[0]!=0) res[0][185]=a1;
+  if (res[0]!=0) res[0][186]=a0;
+  if (res[0]!=0) res[0][187]=a0;
+  if (res[0]!=0) res[0][188]=a0;
+  if (res[0]!=0) res[0][189]=a0;
+  if (res[0]!=0) res[0][190]=a0;
+  if (res[0]!=0) res[0][191]=a0;
+  if (res[0]!=0) res[0][192]=a1;
+  if (res[0]!=0) res[0][193]=a0;
+  if (res[0]!=0) res[0][194]=a0;
+  if (res[0]!=0) res[0][195]=a0;
+  if (res[0]!=0) res[0][196]=a0;
+  if (res[0]!=0) res[0][197]=a0;
+  if (res[0]!=0) res[0][198]=a0;
+  if (res[0]!=0) res[0][199]=a1;
+  if (res[0]!=0) res[0][200]=a0;
+  if (res[0]!=0) res[0][201]=a0;
+  if (res[0]!=0) res[0][202]=a0;
+  if (res[0]!=0) res[0][203]=a0;
+  if (res[0]!=0) res[0][204]=a0;
+  if (res[0]!=0) res[0][205]=a0;
+  if (res[0]!=0) res[0][206]=a1;
+  if (res[0]!=0) res[0][207]=a0;
+  if (res[0]!=0) res[0][208]=a0;
+  if (res[0]!=0) res[0][209]=a0;
+  if (res[0]!=0) res[0][210]=a0;
+  if (res[0]!=0) res[0][211]=a0;
+  if (res[0]!=0) res[0][212]=a0;
+  if (res[0]!=0) res[0][213]=a0;
+  if (res[0]!=0) res[0][214]=a0;
+  if (res[0]!=0) res[0][215]=a0;
+  if (res[0]!=0) res[0][216]=a0;
+  if (res[0]!=0) res[0][217]=a0;
+  if (res[0]!=0) res[0][218]=a0;
+  if (res[0]!=0) res[0][219]=a0;
+  if (res[0]!=0) res[0][220]=a0;
+  if (res[0]!=0) res[0][221]=a0;
+  if (res[0]!=0) res[0][222]=a0;
+  if (res[0]!=0) res[0][223]=a0;
+  a0=arg[4]? arg[4][0] : 0;
+  if (res[0]!=0) res[0][224]=a0;
+  a0=arg[5]? arg[5][0] : 0;
+  if (res[0]!=0) res[0][225]=a0;
+  a0=arg[6]? arg[6][0] : 0;
+  if (res[0]!=0) res[0][226]=a0;
+  return 0;
+}
+
+/* hrftc_casadi_controller_init_jukf:(x_hat0[6],P0,Q0,R0,threshold,warmup,law)->(state[227]) */
+static int casadi_f21(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real **res1=res+1, *w0=w+2, w1, w2, w3, w4, w5, w6, *w7=w+8;
+  const casadi_real **arg1=arg+7;
+  /* #0: @0 = input[0][0] */
+  casadi_copy(arg[0], 6, w0);
+  /* #1: @1 = input[1][0] */
+  w1 = arg[1] ? arg[1][0] : 0;
+  /* #2: @2 = input[2][0] */
+  w2 = arg[2] ? arg[2][0] : 0;
+  /* #3: @3 = input[3][0] */
+  w3 = arg[3] ? arg[3][0] : 0;
+  /* #4: @4 = input[4][0] */
+  w4 = arg[4] ? arg[4][0] : 0;
+  /* #5: @5 = input[5][0] */
+  w5 = arg[5] ? arg[5][0] : 0;
+  /* #6: @6 = input[6][0] */
+  w6 = arg[6] ? arg[6][0] : 0;
+  /* #7: @7 = controller_init_jukf(@0, @1, @2, @3, @4, @5, @6) */
+  arg1[0]=w0;
+  arg1[1]=(&w1);
+  arg1[2]=(&w2);
+  arg1[3]=(&w3);
+  arg1[4]=(&w4);
+  arg1[5]=(&w5);
+  arg1[6]=(&w6);
+  res1[0]=w7;
+  if (casadi_f22(arg1, res1, iw, w, 0)) return 1;
+  /* #8: output[0][0] = @7 */
+  casadi_copy(w7, 227, res[0]);
+  return 0;
+}
+
+int hrftc_casadi_controller_init_jukf(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f21(arg, res, iw, w, mem);
+}
+
+int hrftc_casadi_controller_init_jukf_checkout(void) {
+  return 0;
+}
+
+void hrftc_casadi_controller_init_jukf_release(int mem) {
+}
+
+void hrftc_casadi_controller_init_jukf_incref(void) {
+}
+
+void hrftc_casadi_controller_init_jukf_decref(void) {
+}
+
+casadi_int hrftc_casadi_controller_init_jukf_n_in(void) { return 7;}
+
+casadi_int hrftc_casadi_controller_init_jukf_n_out(void) { return 1;}
+
+casadi_real hrftc_casadi_controller_init_jukf_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_controller_init_jukf_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "x_hat0";
+    case 1: return "P0";
+    case 2: return "Q0";
+    case 3: return "R0";
+    case 4: return "threshold";
+    case 5: return "warmup";
+    case 6: return "law";
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_controller_init_jukf_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "state";
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_controller_init_jukf_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    case 1: return casadi_s2;
+    case 2: return casadi_s2;
+    case 3: return casadi_s2;
+    case 4: return casadi_s2;
+    case 5: return casadi_s2;
+    case 6: return casadi_s2;
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_controller_init_jukf_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s10;
+    default: return 0;
+  }
+}
+
+int hrftc_casadi_controller_init_jukf_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 14;
+  if (sz_res) *sz_res = 2;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 235;
+  return 0;
+}
+
+int hrftc_casadi_controller_init_jukf_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 14*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 2*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 235*sizeof(casadi_real);
+  return 0;
+}
+
+/* hrftc_casadi_controller_step_jukf:(state[227],y[6],theta_ref[3],omega_ref[3],alpha_ref[3])->(state_next[227],tau[3],x_hat[6],rho_hat[3],residual[3],alarm[3],phi1,active_law,nis,guards[2],jumps[3]) */
+static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_int i;
+  casadi_real **res1=res+11, *rr, w05, w06, *w07=w+651, *w08=w+654, *w09=w+660, *w10=w+669, *w11=w+750, *w12=w+831, w13, w14;
+  casadi_real w15, *w16=w+867, *w17=w+869, *w18=w+872, w19, w20, w21, *w22=w+875, *w23=w+878, w24, *w25=w+881, *w26=w+884;
+  casadi_real *w27=w+887, *w28=w+890, *w29=w+893, *w30=w+902, *w31=w+905, *w32=w+908;
+  const casadi_real **arg1=arg+5, *cr, *cs, *wr00, *wr01, *wr02, *wr03, *wr04, *wr07, *wr18;
+  /* #0: @0 = input[0][0] */
+  wr00 = arg[0] ? arg[0] : casadi_zeros;
+  /* #1: @1 = @0[:9] */
+  wr01 = wr00+0;
+  /* #2: @2 = @0[9:90] */
+  wr02 = wr00+9;
+  /* #3: @2 = reshape(@2) */
+  /* #4: @3 = @0[90:171] */
+  wr03 = wr00+90;
+  /* #5: @3 = reshape(@3) */
+  /* #6: @4 = @0[171:207] */
+  wr04 = wr00+171;
+  /* #7: @4 = reshape(@4) */
+  /* #8: @5 = @0[207] */
+  w05 = wr00[207];
+  /* #9: @6 = @0[208] */
+  w06 = wr00[208];
+  /* #10: @7 = @0[209:212] */
+  wr07 = wr00+209;
+  /* #11: @8 = input[1][0] */
+  casadi_copy(arg[1], 6, w08);
+  /* #12: {@9, @10, @11, @12, @13, @14, @15, @16, @17} = jukf_step(@1, @2, @3, @4, @5, @6, @7, @8) */
+  arg1[0]=wr01;
+  arg1[1]=wr02;
+  arg1[2]=wr03;
+  arg1[3]=wr04;
+  arg1[4]=(&w05);
+  arg1[5]=(&w06);
+  arg1[6]=wr07;
+  arg1[7]=w08;
+  res1[0]=w09;
+  res1[1]=w10;
+  res1[2]=w11;
+  res1[3]=w12;
+  res1[4]=(&w13);
+  res1[5]=(&w14);
+  res1[6]=(&w15);
+  res1[7]=w16;
+  res1[8]=w17;
+  if (casadi_f5(arg1, res1, iw, w, 0)) return 1;
+  /* #13: output[0][0] = @9 */
+  casadi_copy(w09, 9, res[0]);
+  /* #14: output[0][1] = @10 */
+  if (res[0]) casadi_copy(w10, 81, res[0]+9);
+  /* #15: output[0][2] = @11 */
+  if (res[0]) casadi_copy(w11, 81, res[0]+90);
+  /* #16: output[0][3] = @12 */
+  if (res[0]) casadi_copy(w12, 36, res[0]+171);
+  /* #17: output[0][4] = @13 */
+  if (res[0]) res[0][207] = w13;
+  /* #18: output[0][5] = @14 */
+  if (res[0]) res[0][208] = w14;
+  /* #19: @13 = 0 */
+  w13 = 0.;
+  /* #20: @5 = @0[226] */
+  w05 = wr00[226];
+  /* #21: @13 = (@13==@5) */
+  w13  = (w13==w05);
+  /* #22: @7 = @9[6:9] */
+  for (rr=w07, cs=w09+6; cs!=w09+9; cs+=1) *rr++ = *cs;
+  /* #23: @18 = @0[221:224] */
+  wr18 = wr00+221;
+  /* #24: @6 = @0[225] */
+  w06 = wr00[225];
+  /* #25: @19 = 1e-12 */
+  w19 = 9.9999999999999998e-13;
+  /* #26: @19 = (@6-@19) */
+  w19  = (w06-w19);
+  /* #27: @20 = 0.001 */
+  w20 = 1.0000000000000000e-03;
+  /* #28: @21 = 1 */
+  w21 = 1.;
+  /* #29: @14 = (@14-@21) */
+  w14 -= w21;
+  /* #30: @20 = (@20*@14) */
+  w20 *= w14;
+  /* #31: @19 = (@19<=@20) */
+  w19  = (w19<=w20);
+  /* #32: @20 = @0[224] */
+  w20 = wr00[224];
+  /* #33: {@22, @23, @14} = fuzzy_switch(@7, @18, @19, @20) */
+  arg1[0]=w07;
+  arg1[1]=wr18;
+  arg1[2]=(&w19);
+  arg1[3]=(&w20);
+  res1[0]=w22;
+  res1[1]=w23;
+  res1[2]=(&w14);
+  if (casadi_f17(arg1, res1, iw, w, 0)) return 1;
+  /* #34: @14 = (@13?@14:0) */
+  w14  = (w13?w14:0);
+  /* #35: @13 = (!@13) */
+  w13 = (! w13 );
+  /* #36: @21 = 1 */
+  w21 = 1.;
+  /* #37: @21 = (@21==@5) */
+  w21  = (w21==w05);
+  /* #38: @24 = 1 */
+  w24 = 1.;
+  /* #39: @21 = (@21?@24:0) */
+  w21  = (w21?w24:0);
+  /* #40: @13 = (@13?@21:0) */
+  w13  = (w13?w21:0);
+  /* #41: @14 = (@14+@13) */
+  w14 += w13;
+  /* #42: @18 = @9[:3] */
+  for (rr=w18, cs=w09+0; cs!=w09+3; cs+=1) *rr++ = *cs;
+  /* #43: @25 = @9[3:6] */
+  for (rr=w25, cs=w09+3; cs!=w09+6; cs+=1) *rr++ = *cs;
+  /* #44: @26 = input[4][0] */
+  casadi_copy(arg[4], 3, w26);
+  /* #45: @1 = @0[212:221] */
+  wr01 = wr00+212;
+  /* #46: @27 = input[2][0] */
+  casadi_copy(arg[2], 3, w27);
+  /* #47: @27 = (@18-@27) */
+  for (i=0, rr=w27, cr=w18, cs=w27; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
+  /* #48: @28 = input[3][0] */
+  casadi_copy(arg[3], 3, w28);
+  /* #49: @28 = (@25-@28) */
+  for (i=0, rr=w28, cr=w25, cs=w28; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
+  /* #50: {@29, @30} = hinf_law(@1, @27, @28) */
+  arg1[0]=wr01;
+  arg1[1]=w27;
+  arg1[2]=w28;
+  res1[0]=w29;
+  res1[1]=w30;
+  if (casadi_f11(arg1, res1, iw, w, 0)) return 1;
+  /* #51: @30 = (@26+@30) */
+  for (i=0, rr=w30, cr=w26, cs=w30; i<3; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  /* #52: @31 = zeros(3x1) */
+  casadi_clear(w31, 3);
+  /* #53: @32 = feedback_linearisation(@18, @25, @30, @31) */
+  arg1[0]=w18;
+  arg1[1]=w25;
+  arg1[2]=w30;
+  arg1[3]=w31;
+  res1[0]=w32;
+  if (casadi_f9(arg1, res1, iw, w, 0)) return 1;
+  /* #54: @32 = (@14*@32) */
+  for (i=0, rr=w32, cs=w32; i<3; ++i) (*rr++)  = (w14*(*cs++));
+  /* #55: @13 = 1 */
+  w13 = 1.;
+  /* #56: @13 = (@13-@14) */
+  w13 -= w14;
+  /* #57: @21 = 3 */
+  w21 = 3.;
+  /* #58: @21 = (@21==@5) */
+  w21  = (w21==w05);
+  /* #59: @30 = smc_law(@27, @28, @26) */
+  arg1[0]=w27;
+  arg1[1]=w28;
+  arg1[2]=w26;
+  res1[0]=w30;
+  if (casadi_f15(arg1, res1, iw, w, 0)) return 1;
+  /* #60: @30 = (@21?@30:0) */
+  for (i=0, rr=w30, cs=w30; i<3; ++i) (*rr++)  = (w21?cs[i]:0);
+  /* #61: @21 = (!@21) */
+  w21 = (! w21 );
+  /* #62: @31 = ntsm_law(@27, @28, @26) */
+  arg1[0]=w27;
+  arg1[1]=w28;
+  arg1[2]=w26;
+  res1[0]=w31;
+  if (casadi_f13(arg1, res1, iw, w, 0)) return 1;
+  /* #63: @31 = (@21?@31:0) */
+  for (i=0, rr=w31, cs=w31; i<3; ++i) (*rr++)  = (w21?cs[i]:0);
+  /* #64: @30 = (@30+@31) */
+  for (i=0, rr=w30, cs=w31; i<3; ++i) (*rr++) += (*cs++);
+  /* #65: @31 = ones(3x1) */
+  casadi_fill(w31, 3, 1.);
+  /* #66: @31 = (@31-@23) */
+  for (i=0, rr=w31, cs=w23; i<3; ++i) (*rr++) -= (*cs++);
+  /* #67: @31 = (@31*@7) */
+  for (i=0, rr=w31, cs=w07; i<3; ++i) (*rr++) *= (*cs++);
+  /* #68: @23 = feedback_linearisation(@18, @25, @30, @31) */
+  arg1[0]=w18;
+  arg1[1]=w25;
+  arg1[2]=w30;
+  arg1[3]=w31;
+  res1[0]=w23;
+  if (casadi_f9(arg1, res1, iw, w, 0)) return 1;
+  /* #69: @23 = (@13*@23) */
+  for (i=0, rr=w23, cs=w23; i<3; ++i) (*rr++)  = (w13*(*cs++));
+  /* #70: @32 = (@32+@23) */
+  for (i=0, rr=w32, cs=w23; i<3; ++i) (*rr++) += (*cs++);
+  /* #71: output[0][6] = @32 */
+  if (res[0]) casadi_copy(w32, 3, res[0]+209);
+  /* #72: output[0][7] = @29 */
+  if (res[0]) casadi_copy(w29, 9, res[0]+212);
+  /* #73: output[0][8] = @22 */
+  if (res[0]) casadi_copy(w22, 3, res[0]+221);
+  /* #74: output[0][9] = @20 */
+  if (res[0]) res[0][224] = w20;
+  /* #75: output[0][10] = @6 */
+  if (res[0]) res[0][225] = w06;
+  /* #76: output[0][11] = @5 */
+  if (res[0]) res[0][226] = w05;
+  /* #77: output[1][0] = @32 */
+  casadi_copy(w32, 3, res[1]);
+  /* #78: @8 = @9[:6] */
+  for (rr=w08, cs=w09+0; cs!=w09+6; cs+=1) *rr++ = *cs;
+  /* #79: output[2][0] = @8 */
+  casadi_copy(w08, 6, res[2]);
+  /* #80: output[3][0] = @7 */
+  casadi_copy(w07, 3, res[3]);
+  /* #81: output[4][0] = @7 */
+  casadi_copy(w07, 3, res[4]);
+  /* #82: @7 = (@20<@7) */
+  for (i=0, rr=w07, cs=w07; i<3; ++i) (*rr++)  = (w20<(*cs++));
+  /* #83: @7 = (@19*@7) */
+  for (i=0, rr=w07, cs=w07; i<3; ++i) (*rr++)  = (w19*(*cs++));
+  /* #84: output[5][0] = @7 */
+  casadi_copy(w07, 3, res[5]);
+  /* #85: output[6][0] = @14 */
+  if (res[6]) res[6][0] = w14;
+  /* #86: @19 = 1 */
+  w19 = 1.;
+  /* #87: @19 = (@19<=@14) */
+  w19  = (w19<=w14);
+  /* #88: @19 = (!@19) */
+  w19 = (! w19 );
+  /* #89: @20 = 0 */
+  w20 = 0.;
+  /* #90: @14 = (@14<=@20) */
+  w14  = (w14<=w20);
+  /* #91: @20 = 1 */
+  w20 = 1.;
+  /* #92: @20 = (@14?@20:0) */
+  w20  = (w14?w20:0);
+  /* #93: @14 = (!@14) */
+  w14 = (! w14 );
+  /* #94: @5 = 2 */
+  w05 = 2.;
+  /* #95: @14 = (@14?@5:0) */
+  w14  = (w14?w05:0);
+  /* #96: @20 = (@20+@14) */
+  w20 += w14;
+  /* #97: @19 = (@19?@20:0) */
+  w19  = (w19?w20:0);
+  /* #98: output[7][0] = @19 */
+  if (res[7]) res[7][0] = w19;
+  /* #99: output[8][0] = @15 */
+  if (res[8]) res[8][0] = w15;
+  /* #100: output[9][0] = @16 */
+  casadi_copy(w16, 2, res[9]);
+  /* #101: output[10][0] = @17 */
+  casadi_copy(w17, 3, res[10]);
+  return 0;
+}
+
+int hrftc_casadi_controller_step_jukf(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f23(arg, res, iw, w, mem);
+}
+
+int hrftc_casadi_controller_step_jukf_checkout(void) {
+  return 0;
+}
+
+void hrftc_casadi_controller_step_jukf_release(int mem) {
+}
+
+void hrftc_casadi_controller_step_jukf_incref(void) {
+}
+
+void hrftc_casadi_controller_step_jukf_decref(void) {
+}
+
+casadi_int hrftc_casadi_controller_step_jukf_n_in(void) { return 5;}
+
+casadi_int hrftc_casadi_controller_step_jukf_n_out(void) { return 11;}
+
+casadi_real hrftc_casadi_controller_step_jukf_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_controller_step_jukf_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "state";
+    case 1: return "y";
+    case 2: return "theta_ref";
+    case 3: return "omega_ref";
+    case 4: return "alpha_ref";
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_controller_step_jukf_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "state_next";
+    case 1: return "tau";
+    case 2: return "x_hat";
+    case 3: return "rho_hat";
+    case 4: return "residual";
+    case 5: return "alarm";
+    case 6: return "phi1";
+    case 7: return "active_law";
+    case 8: return "nis";
+    case 9: return "guards";
+    case 10: return "jumps";
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_controller_step_jukf_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s10;
+    case 1: return casadi_s0;
+    case 2: return casadi_s3;
+    case 3: return casadi_s3;
+    case 4: return casadi_s3;
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_controller_step_jukf_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s10;
+    case 1: return casadi_s3;
+    case 2: return casadi_s0;
+    case 3: return casadi_s3;
+    case 4: return casadi_s3;
+    case 5: return casadi_s3;
+    case 6: return casadi_s2;
+    case 7: return casadi_s2;
+    case 8: return casadi_s2;
+    case 9: return casadi_s4;
+    case 10: return casadi_s3;
+    default: return 0;
+  }
+}
+
+int hrftc_casadi_controller_step_jukf_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 13;
+  if (sz_res) *sz_res = 20;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 911;
+  return 0;
+}
+
+int hrftc_casadi_controller_step_jukf_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 13*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 20*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 911*sizeof(casadi_real);
   return 0;
 }
 

@@ -1,0 +1,279 @@
+"""The control laws of the hybrid robust fault-tolerant controller (MODEL.md §3; paper §3).
+
+Every law is a CasADi Function of the estimated state, the reference and its own state; the
+assembly into one step per sample is :mod:`hrftc_gen.controller`.
+
+- **Feedback linearisation** (§3.4, step 4): ``τ = (I − ρ̃)⁻¹ (D(θ) v + C(θ, ω) ω + g(θ))``
+  turns each joint into the double integrator ``θ̈ = v``; ρ̃ is the loss the law compensates
+  (0 for the H∞ law, which is designed for the healthy arm). ρ̃ is clipped to
+  [0, ``loss_bound``], so the compensation never amplifies a torque more than
+  1 / (1 − loss_bound) (20× at the default 0.95) whatever ρ̂ the filter hands over.
+- **H∞** (eqs. 27–32): one SISO design for the double integrator of a joint, by
+  python-control's ``hinfsyn`` (SLICOT SB10AD, whose γ-iteration gives the optimum γopt),
+  then SLICOT SB10FD's central controller at γ = ``gamma_margin`` · γopt, whose closed-loop
+  ‖Tzw‖∞ is checked below γ with python-control, and Tustin-discretised at Te. See
+  :func:`design_hinf` for the generalised plant and its weights.
+- **NTSMC** (eqs. 34, 35, 40) and the **SM-FTC** comparator: one builder,
+  :meth:`ControlLaws.sliding_mode_law`, on the tracking error e = θ − θd:
+  ``s = e + (1/β) ė^(p/q)`` (terminal) or ``s = ė + λ e`` (linear), the fractional power read
+  as ``z^a := sign(z)|z|^a`` so it is defined at negative z, the sign function replaced by a
+  saturation with boundary layer φ.
+- **Fuzzy switch** (eqs. 25, 26): per actuator the membership of "residual is normal", φ1 its
+  minimum over the actuators, φ2 = 1 − φ1. See :meth:`ControlLaws.fuzzy_switch` for why it
+  cannot chatter.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from dataclasses import dataclass
+from functools import cached_property
+
+import casadi as ca
+import numpy as np
+
+from .errors import InputError
+from .model import A465, N_JOINTS
+
+#: The laws a controller step can run, by their CLI names; the index is the C enum value.
+LAWS = ("hrftc", "hinf", "ntsm-ftc", "smc-ftc")
+
+
+@dataclass(frozen=True)
+class ControlOptions:
+    """Weights and gains of the laws (the generator config's ``[control]`` section)."""
+
+    # H∞ weights (see design_hinf): performance W_p(s) = (s/M + ωb) / (s + ωb A) on e,
+    # constant weights on the effort, the disturbance and the two measurement errors.
+    hinf_bandwidth: float = 3.0          # ωb, rad/s: the tracking bandwidth asked for
+    hinf_peak: float = 2.0               # M: allowed peak of the sensitivity
+    hinf_steady_error: float = 0.01      # A: allowed low-frequency sensitivity
+    hinf_effort: float = 0.1             # weight on the acceleration command v
+    hinf_disturbance: float = 1.0        # rad/s²: size of the acceleration disturbance
+    hinf_noise_position: float = 3e-3    # rad: error of the estimated angle (AJUKF's, measured)
+    hinf_noise_velocity: float = 3e-2    # rad/s: error of the estimated velocity
+    hinf_gamma_margin: float = 1.2       # γ = margin · γopt
+    # NTSMC, eq. (34): s = e + (1/β) ė^(p/q), gain l + η, boundary layer φ.
+    ntsm_p: int = 5
+    ntsm_q: int = 3
+    ntsm_beta: float = 10.0
+    ntsm_gain: float = 40.0              # rad/s²
+    ntsm_boundary: float = 0.05
+    # SM-FTC: s = ė + λ e.
+    smc_lambda: float = 20.0             # 1/s
+    smc_gain: float = 40.0               # rad/s²
+    smc_boundary: float = 0.5            # rad/s
+    loss_bound: float = 0.95             # largest ρ̂ compensated
+    # Switch: membership falls from 1 at the threshold to 0 at (1 + band) · threshold.
+    switch_band: float = 1.0
+    switch_recovery_rate: float = 0.02   # 1/s: how fast a held residual may fall
+
+
+@dataclass(frozen=True)
+class HinfDesign:
+    """The per-joint H∞ controller and where it came from (written into the manifest)."""
+
+    gamma_opt: float
+    gamma: float
+    closed_loop_norm: float
+    phase_margin_deg: float
+    crossover_rad_s: float
+    gain_reduction_margin: float  # the loop stays stable for gains down to this factor
+    continuous: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    discrete: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    Te: float
+
+    @property
+    def order(self) -> int:
+        return self.discrete[0].shape[0]
+
+    def provenance(self, options: ControlOptions) -> dict:
+        Ad, Bd, Cd, Dd = self.discrete
+        return {
+            "method": "python-control hinfsyn (SLICOT SB10AD) for gamma_opt; SLICOT SB10FD at "
+                      "gamma; closed-loop norm by python-control; Tustin at Te",
+            "weights": {name: value for name, value in dataclasses.asdict(options).items()
+                        if name.startswith("hinf_")},
+            "gamma_opt": self.gamma_opt, "gamma": self.gamma,
+            "closed_loop_hinf_norm": self.closed_loop_norm,
+            "phase_margin_deg": self.phase_margin_deg, "crossover_rad_s": self.crossover_rad_s,
+            "gain_reduction_margin": self.gain_reduction_margin,
+            "Te": self.Te, "discretisation": "tustin",
+            "Ad": Ad.tolist(), "Bd": Bd.tolist(), "Cd": Cd.tolist(), "Dd": Dd.tolist(),
+        }
+
+
+def generalised_plant(o: ControlOptions):
+    """The generalised plant of one joint, θ̈ = v + d after feedback linearisation.
+
+    States [e, ė, xw] (xw: the performance weight's state), exogenous inputs
+    w = [d, n_θ, n_ω] (acceleration disturbance standing for faults and model error, errors of
+    the estimated angle and velocity), control u = v_fb, performance outputs
+    z = [W_p e, w_u u], measurements y = [e + w_nθ n_θ, ė + w_nω n_ω].
+    """
+    import control
+
+    wb, M, A = o.hinf_bandwidth, o.hinf_peak, o.hinf_steady_error
+    a = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 0.0], [1.0, 0.0, -wb * A]])
+    b1 = np.array([[0.0, 0.0, 0.0], [o.hinf_disturbance, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    b2 = np.array([[0.0], [1.0], [0.0]])
+    c1 = np.array([[1.0 / M, 0.0, wb * (1.0 - A / M)], [0.0, 0.0, 0.0]])
+    d12 = np.array([[0.0], [o.hinf_effort]])
+    c2 = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    d21 = np.array([[0.0, o.hinf_noise_position, 0.0], [0.0, 0.0, o.hinf_noise_velocity]])
+    return control.ss(a, np.hstack([b1, b2]), np.vstack([c1, c2]),
+                      np.block([[np.zeros((2, 3)), d12], [d21, np.zeros((2, 1))]]))
+
+
+def design_hinf(options: ControlOptions, Te: float, where: str = "config") -> HinfDesign:
+    """Synthesise, check and discretise the per-joint H∞ controller (eqs. 27–32).
+
+    Weights for which no controller exists, or whose controller fails the checks, are an
+    :class:`InputError` naming ``where`` (the config file) and the ``[control]`` keys."""
+    import control
+    import slycot
+
+    P = generalised_plant(options)
+    n, m, p = P.nstates, P.ninputs, P.noutputs
+    where = f"{where}: control.hinf_*"
+    try:
+        _, _, gamma_opt, _ = control.hinfsyn(P, 2, 1)
+        gamma = options.hinf_gamma_margin * float(gamma_opt)
+        Ak, Bk, Ck, Dk, _ = slycot.sb10fd(n, m, p, 1, 2, gamma, P.A, P.B, P.C, P.D)
+    except (ValueError, ArithmeticError, slycot.exceptions.SlycotError) as error:
+        message = " ".join(str(error).split())
+        raise InputError(f"{where}: expected weights for which an H-infinity controller exists,"
+                         f" SLICOT says: {message}") from None
+    K = control.ss(Ak, Bk, Ck, Dk)
+    closed_loop = P.lft(K)
+    if np.max(np.linalg.eigvals(closed_loop.A).real) >= 0:
+        raise InputError(f"{where}: the synthesised controller does not stabilise the loop")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the weights' slow pole sits near the imaginary axis
+        norm = float(control.norm(closed_loop, "inf"))
+        joint = control.ss([[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0]], np.eye(2), np.zeros((2, 1)))
+        gain_margin, phase_margin, _, crossover = control.margin(-(K * joint))
+    if not norm < gamma:
+        raise InputError(f"{where}: closed-loop norm {norm:.4g} is not below gamma {gamma:.4g}")
+    Kd = control.c2d(K, Te, "tustin")
+    return HinfDesign(float(gamma_opt), gamma, norm, float(phase_margin), float(crossover),
+                      float(gain_margin), (Ak, Bk, Ck, Dk),
+                      tuple(np.asarray(M, dtype=float) for M in (Kd.A, Kd.B, Kd.C, Kd.D)), Te)
+
+
+def signed_power(z: ca.SX, exponent: float) -> ca.SX:
+    """``sign(z)|z|^a``: the real fractional power of eq. (34), defined for negative z."""
+    return ca.sign(z) * ca.fabs(z) ** exponent
+
+
+def saturation(z: ca.SX) -> ca.SX:
+    """sat(z): z clipped to [−1, 1], the boundary-layer replacement of sign(z)."""
+    return ca.fmin(1.0, ca.fmax(-1.0, z))
+
+
+def smoothstep(z: ca.SX) -> ca.SX:
+    """0 below 0, 1 above 1, 3z² − 2z³ between: continuous with its derivative."""
+    u = ca.fmin(1.0, ca.fmax(0.0, z))
+    return u * u * (3.0 - 2.0 * u)
+
+
+class ControlLaws:
+    """The laws of §3 for ``arm``, each a cached CasADi Function (dense column vectors)."""
+
+    def __init__(self, arm: A465, options: ControlOptions | None = None):
+        self.arm = arm
+        self.options = options if options is not None else ControlOptions()
+
+    @cached_property
+    def hinf(self) -> HinfDesign:
+        return design_hinf(self.options, self.arm.Te)
+
+    @cached_property
+    def feedback_linearisation(self) -> ca.Function:
+        """(theta, omega, v, rho) -> tau = (I − ρ̃)⁻¹ (D v + C ω + g), ρ̃ = clip(ρ, 0, bound)."""
+        theta, omega = ca.SX.sym("theta", N_JOINTS), ca.SX.sym("omega", N_JOINTS)
+        v, rho = ca.SX.sym("v", N_JOINTS), ca.SX.sym("rho", N_JOINTS)
+        healthy = self.arm.inverse_dynamics(theta, omega, v)
+        kept = 1.0 - ca.fmin(self.options.loss_bound, ca.fmax(0.0, rho))
+        return ca.Function("feedback_linearisation", [theta, omega, v, rho], [healthy / kept],
+                           ["theta", "omega", "v", "rho"], ["tau"])
+
+    @cached_property
+    def hinf_law(self) -> ca.Function:
+        """(xc, e, edot) -> (xc_next, v_fb): the discrete H∞ controller of each joint."""
+        Ad, Bd, Cd, Dd = (ca.DM(M) for M in self.hinf.discrete)
+        order = self.hinf.order
+        xc = ca.SX.sym("xc", order * N_JOINTS)
+        e, edot = ca.SX.sym("e", N_JOINTS), ca.SX.sym("edot", N_JOINTS)
+        xc_next, v = [], []
+        for j in range(N_JOINTS):
+            xj, yj = xc[j * order:(j + 1) * order], ca.vertcat(e[j], edot[j])
+            xc_next.append(Ad @ xj + Bd @ yj)
+            v.append(Cd @ xj + Dd @ yj)
+        return ca.Function("hinf_law", [xc, e, edot], [ca.vertcat(*xc_next), ca.vertcat(*v)],
+                           ["xc", "e", "edot"], ["xc_next", "v_fb"])
+
+    def sliding_mode_law(self, surface: str) -> ca.Function:
+        """(e, edot, alpha_ref) -> v, the acceleration the sliding-mode law asks for.
+
+        ``surface="terminal"`` is the NTSMC of eqs. (34), (35), (40) with b(x) = D⁻¹:
+        ``v = θ̈d − β (q/p) ė^(2 − p/q) − (l + η) sat(s/φ)``; ``surface="linear"`` is the
+        conventional SMC, ``v = θ̈d − λ ė − k sat(s/φ)``. Feeding v through
+        :attr:`feedback_linearisation` with ρ̂ gives the fault-tolerant torque of eq. (40).
+        """
+        o = self.options
+        e, edot = ca.SX.sym("e", N_JOINTS), ca.SX.sym("edot", N_JOINTS)
+        alpha_ref = ca.SX.sym("alpha_ref", N_JOINTS)
+        if surface == "terminal":
+            ratio = o.ntsm_p / o.ntsm_q
+            s = e + signed_power(edot, ratio) / o.ntsm_beta
+            v = (alpha_ref - o.ntsm_beta / ratio * signed_power(edot, 2.0 - ratio)
+                 - o.ntsm_gain * saturation(s / o.ntsm_boundary))
+            name = "ntsm_law"
+        elif surface == "linear":
+            s = edot + o.smc_lambda * e
+            v = alpha_ref - o.smc_lambda * edot - o.smc_gain * saturation(s / o.smc_boundary)
+            name = "smc_law"
+        else:
+            raise ValueError(f"unknown sliding surface {surface!r}")
+        return ca.Function(name, [e, edot, alpha_ref], [ca.densify(v)],
+                           ["e", "edot", "alpha_ref"], ["v"])
+
+    @cached_property
+    def ntsm_law(self) -> ca.Function:
+        return self.sliding_mode_law("terminal")
+
+    @cached_property
+    def smc_law(self) -> ca.Function:
+        return self.sliding_mode_law("linear")
+
+    @cached_property
+    def fuzzy_switch(self) -> ca.Function:
+        """(residual, held, armed, threshold) -> (held_next, membership, phi1), eqs. (25), (26).
+
+        The residual of actuator j is ρ̂j. What the membership reads is a *held* residual,
+        ``h(k) = max(armed · ε(k), h(k−1) − r Te)``: it follows a rise at once but falls at
+        most at the recovery rate r. The membership of "normal" is
+        ``μ = 1 − smoothstep((h − T) / (b T))`` (T the detection threshold, b the band): 1 up to
+        the threshold, so the switch never moves without an alarm, 0 from (1 + b) T on, C¹ in
+        between. φ1 = min_j μj and φ2 = 1 − φ1 are defined for every input (no rule weights
+        to normalise). After a recovery φ1 climbs back to 1 in b T / r seconds (5 s at the
+        defaults), monotonically: noise on ρ̂ can delay the return but not make φ1 oscillate,
+        since h never falls faster than r. ``armed`` is 0 during the detector's warm-up.
+        """
+        o = self.options
+        residual, held = ca.SX.sym("residual", N_JOINTS), ca.SX.sym("held", N_JOINTS)
+        armed, threshold = ca.SX.sym("armed"), ca.SX.sym("threshold")
+        held_next = ca.fmax(armed * ca.fmax(residual, 0.0),
+                            ca.fmax(0.0, held - o.switch_recovery_rate * self.arm.Te))
+        membership = 1.0 - smoothstep((held_next - threshold) / (o.switch_band * threshold))
+        phi1 = ca.mmin(membership)
+        return ca.Function("fuzzy_switch", [residual, held, armed, threshold],
+                           [held_next, membership, phi1],
+                           ["residual", "held", "armed", "threshold"],
+                           ["held_next", "membership", "phi1"])
+
+    def functions(self) -> tuple[ca.Function, ...]:
+        return (self.feedback_linearisation, self.hinf_law, self.ntsm_law, self.smc_law,
+                self.fuzzy_switch)

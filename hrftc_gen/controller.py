@@ -1,0 +1,191 @@
+"""The whole controller for one sample: filter, detector, switch and laws in one Function.
+
+One call per sample k takes the measurement y(k) and the reference (θd, θ̇d, θ̈d at k) and
+returns the torque τ(k) to hold over the next sample:
+
+1. the filter step (AJUKF or JUKF) with τ(k−1) and y(k) gives x̂(k), ρ̂(k);
+2. the detector: residual εj = ρ̂j, alarm when εj > threshold once the warm-up is over;
+3. the fuzzy switch gives φ1 from the held residuals (:meth:`ControlLaws.fuzzy_switch`);
+4. τ = φ1 τH∞ + φ2 τFTC (eq. 26): τH∞ linearises the healthy arm for θ̈d + vH∞,
+   τFTC linearises and compensates ρ̃ (eq. 40) for the sliding-mode law's v. ρ̃j is ρ̂j
+   weighted by 1 − μj, the membership of "actuator j is faulty", so only diagnosed losses
+   are compensated and a healthy actuator's ρ̂ noise never reaches the torque.
+
+The state (filter, H∞ states, held residuals, last torque, and the settings fixed at init) is
+one flat vector in the Functions and a struct of named arrays in C; :attr:`ControllerStep.layout`
+is the one description both follow. The first step predicts from the initial estimate with
+τ = 0 over one sample, then takes y(0): every step is the same computation.
+
+The law is a run-time setting (``law``, an index into :data:`~hrftc_gen.control.LAWS`):
+``hrftc`` switches, ``hinf`` holds φ1 = 1, ``ntsm-ftc`` and ``smc-ftc`` hold φ1 = 0 with the
+terminal or the linear sliding surface.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import casadi as ca
+import numpy as np
+
+from .control import LAWS, ControlLaws
+from .estimation import N_MEASUREMENTS, FilterStep
+from .model import N_JOINTS, N_STATES
+
+#: The step's logged outputs after the next state and the torque, with their sizes.
+LOG_OUTPUTS = (("x_hat", N_STATES), ("rho_hat", N_JOINTS), ("residual", N_JOINTS),
+               ("alarm", N_JOINTS), ("phi1", 1), ("active_law", 1), ("nis", 1),
+               ("guards", 2), ("jumps", N_JOINTS))
+
+#: Values of the ``active_law`` output.
+ACTIVE_HINF, ACTIVE_FTC, ACTIVE_BLEND = 0.0, 1.0, 2.0
+
+
+@dataclass(frozen=True)
+class Field:
+    name: str
+    size: int
+    doc: str
+
+
+@dataclass(frozen=True)
+class ControllerStep:
+    """The controller step around ``filter`` (a joint filter: it must estimate ρ)."""
+
+    filter: FilterStep
+    laws: ControlLaws
+    name: str  # of the step Function; the init Function is ``name`` with "step" -> "init"
+
+    def __post_init__(self):
+        if not self.filter.options.joint:
+            raise ValueError(f"{self.filter.name}: the controller needs a filter that estimates ρ")
+
+    @property
+    def init_name(self) -> str:
+        return self.name.replace("step", "init")
+
+    @cached_property
+    def layout(self) -> tuple[Field, ...]:
+        n, order = self.filter.n, self.laws.hinf.order
+        return (
+            Field("x_hat", n, "filter estimate [theta; omega; rho]"),
+            Field("P", n * n, "its covariance, column-major"),
+            Field("Q_hat", n * n, "estimated process noise covariance"),
+            Field("R_hat", N_MEASUREMENTS * N_MEASUREMENTS, "estimated measurement noise covariance"),
+            Field("stats", self.filter.n_stats, "the filter's adaptation memory"),
+            Field("k", 1, "filter steps taken"),
+            Field("tau", N_JOINTS, "torque of the last step, applied until the next"),
+            Field("xc", order * N_JOINTS, "H-infinity controller states, per joint"),
+            Field("held", N_JOINTS, "held residuals the switch reads"),
+            Field("threshold", 1, "detection threshold on the residual rho_hat_j"),
+            Field("warmup", 1, "s: no alarm before this time"),
+            Field("law", 1, "0 hrftc, 1 hinf, 2 ntsm-ftc, 3 smc-ftc"),
+        )
+
+    @property
+    def size(self) -> int:
+        return sum(f.size for f in self.layout)
+
+    def offsets(self) -> dict[str, slice]:
+        out, start = {}, 0
+        for f in self.layout:
+            out[f.name] = slice(start, start + f.size)
+            start += f.size
+        return out
+
+    def split(self, state):
+        """The named parts of a flat state (CasADi or numpy)."""
+        return {name: state[part] for name, part in self.offsets().items()}
+
+    @cached_property
+    def init(self) -> ca.Function:
+        """(x_hat0, P0, Q0, R0, threshold, warmup, law) -> state: the filter starts at
+        [x_hat0; 0] with P0 I, Q0 I, R0 I, every other state at 0."""
+        n = self.filter.n
+        x0 = ca.SX.sym("x_hat0", N_STATES)
+        P0, Q0, R0 = ca.SX.sym("P0"), ca.SX.sym("Q0"), ca.SX.sym("R0")
+        threshold, warmup, law = ca.SX.sym("threshold"), ca.SX.sym("warmup"), ca.SX.sym("law")
+        parts = {
+            "x_hat": ca.vertcat(x0, ca.SX.zeros(n - N_STATES)),
+            "P": ca.vec(P0 * ca.SX.eye(n)), "Q_hat": ca.vec(Q0 * ca.SX.eye(n)),
+            "R_hat": ca.vec(R0 * ca.SX.eye(N_MEASUREMENTS)),
+            "threshold": threshold, "warmup": warmup, "law": law,
+        }
+        state = ca.vertcat(*[parts.get(f.name, ca.SX.zeros(f.size)) for f in self.layout])
+        return ca.Function(self.init_name, [x0, P0, Q0, R0, threshold, warmup, law],
+                           [ca.densify(state)],
+                           ["x_hat0", "P0", "Q0", "R0", "threshold", "warmup", "law"], ["state"])
+
+    @cached_property
+    def function(self) -> ca.Function:
+        """(state, y, theta_ref, omega_ref, alpha_ref) -> (state_next, tau, logs...)."""
+        n, m, laws = self.filter.n, N_MEASUREMENTS, self.laws
+        state = ca.MX.sym("state", self.size)
+        y = ca.MX.sym("y", m)
+        theta_ref, omega_ref, alpha_ref = (ca.MX.sym(name, N_JOINTS)
+                                           for name in ("theta_ref", "omega_ref", "alpha_ref"))
+        s = self.split(state)
+        P, Q_hat = ca.reshape(s["P"], n, n), ca.reshape(s["Q_hat"], n, n)
+        R_hat = ca.reshape(s["R_hat"], m, m)
+        (x_hat, P_next, Q_next, R_next, stats, k, nis, guards, jumps) = self.filter.function(
+            s["x_hat"], P, Q_hat, R_hat, s["stats"], s["k"], s["tau"], y)
+
+        theta, omega, rho_hat = x_hat[:N_JOINTS], x_hat[N_JOINTS:N_STATES], x_hat[N_STATES:]
+        t = (k - 1) * self.filter.arm.Te  # the first step estimates x(0)
+        armed = t >= s["warmup"] - 1e-12
+        alarm = armed * (rho_hat > s["threshold"])
+        held, membership, phi1_switch = laws.fuzzy_switch(rho_hat, s["held"], armed,
+                                                          s["threshold"])
+        law = s["law"]
+        phi1 = ca.if_else(law == 0, phi1_switch, ca.if_else(law == 1, 1.0, 0.0))
+
+        e, edot = theta - theta_ref, omega - omega_ref
+        xc, v_hinf = laws.hinf_law(s["xc"], e, edot)
+        v_ftc = ca.if_else(law == 3, laws.smc_law(e, edot, alpha_ref),
+                           laws.ntsm_law(e, edot, alpha_ref))
+        compensated = (1.0 - membership) * rho_hat
+        tau_hinf = laws.feedback_linearisation(theta, omega, alpha_ref + v_hinf,
+                                               ca.MX.zeros(N_JOINTS))
+        tau_ftc = laws.feedback_linearisation(theta, omega, v_ftc, compensated)
+        tau = phi1 * tau_hinf + (1.0 - phi1) * tau_ftc
+        active = ca.if_else(phi1 >= 1.0, ACTIVE_HINF,
+                            ca.if_else(phi1 <= 0.0, ACTIVE_FTC, ACTIVE_BLEND))
+
+        parts = {"x_hat": x_hat, "P": ca.vec(P_next), "Q_hat": ca.vec(Q_next),
+                 "R_hat": ca.vec(R_next), "stats": stats, "k": k, "tau": tau, "xc": xc,
+                 "held": held}
+        state_next = ca.vertcat(*[parts.get(f.name, s[f.name]) for f in self.layout])
+        logs = {"x_hat": x_hat[:N_STATES], "rho_hat": rho_hat, "residual": rho_hat,
+                "alarm": alarm, "phi1": phi1, "active_law": active, "nis": nis,
+                "guards": guards, "jumps": jumps}
+        return ca.Function(
+            self.name, [state, y, theta_ref, omega_ref, alpha_ref],
+            [state_next, tau] + [logs[name] for name, _ in LOG_OUTPUTS],
+            ["state", "y", "theta_ref", "omega_ref", "alpha_ref"],
+            ["state_next", "tau"] + [name for name, _ in LOG_OUTPUTS])
+
+    def initial_state(self, x_hat0, P0: float, Q0: float, R0: float, threshold: float,
+                      warmup: float, law: str) -> np.ndarray:
+        """The init Function evaluated in Python (the symbolic twin of ``hrftc_init``)."""
+        return np.asarray(self.init(x_hat0, P0, Q0, R0, threshold, warmup,
+                                    LAWS.index(law))).ravel()
+
+
+def controller_trajectory(step: ControllerStep, run: dict[str, np.ndarray], *,
+                          threshold: float = 0.04, law: str = "hrftc") -> dict[str, np.ndarray]:
+    """The step's inputs at every sample of a run (verify's): measurements ``run["y"]`` and
+    references ``run["theta_ref"]``, ``run["omega_ref"]``, ``run["alpha_ref"]``, each (N, size),
+    from the paper's unknown-noise start at x̂0 = y(0). The states come from the step itself,
+    in one CasADi ``mapaccum``; the torques it returns are not applied (the run is given)."""
+    f = step.function
+    state = ca.MX.sym("state", step.size)
+    drive = ca.MX.sym("drive", N_MEASUREMENTS + 3 * N_JOINTS)
+    refs = ca.vertsplit(drive, [0, N_MEASUREMENTS, N_MEASUREMENTS + N_JOINTS,
+                                N_MEASUREMENTS + 2 * N_JOINTS, N_MEASUREMENTS + 3 * N_JOINTS])
+    advance = ca.Function("advance", [state, drive], [f(state, *refs)[0]])
+    signals = np.hstack([run["y"], run["theta_ref"], run["omega_ref"], run["alpha_ref"]])
+    start = step.initial_state(run["y"][0], 10.0, 1e-10, 0.01, threshold, 2.0, law)
+    states = np.asarray(advance.mapaccum(len(signals) - 1)(start, signals[:-1].T)).T
+    return {"state": np.vstack([start, states]), "y": run["y"], "theta_ref": run["theta_ref"],
+            "omega_ref": run["omega_ref"], "alpha_ref": run["alpha_ref"]}
