@@ -379,7 +379,7 @@ int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], c
   const casadi_real* cas_arg[8];
   casadi_real* cas_res[6];
   casadi_int cas_iw[1];
-  casadi_real cas_w[23];
+  casadi_real cas_w[24];
   hrftc_real tmp_held_next[3];
   hrftc_real tmp_membership[3];
   hrftc_real tmp_phi1[1];

@@ -72321,52 +72321,52 @@ static int casadi_f11(const casadi_real** arg, casadi_real** res, casadi_int* iw
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
   casadi_real a24, a25, a26, a27;
-  a00=9.9030604018714452e-01;
+  a00=9.9030604019004498e-01;
   a01=arg[0]? arg[0][0] : 0;
   a02=(a00*a01);
-  a03=2.2522150785737381e-04;
+  a03=2.2522150929642112e-04;
   a04=arg[0]? arg[0][1] : 0;
   a05=(a03*a04);
   a02=(a02+a05);
-  a05=-1.9185399518933454e-06;
+  a05=-1.9185677489028292e-06;
   a06=arg[0]? arg[0][2] : 0;
   a07=(a05*a06);
   a02=(a02+a07);
-  a07=9.6918062886556019e-03;
+  a07=9.6918062841961274e-03;
   a08=arg[1]? arg[1][0] : 0;
   a09=(a07*a08);
-  a10=7.6915568637013205e-04;
+  a10=7.6915568637444436e-04;
   a11=arg[2]? arg[2][0] : 0;
   a12=(a10*a11);
   a09=(a09+a12);
   a02=(a02+a09);
   if (res[0]!=0) res[0][0]=a02;
-  a02=-9.6081345085452435e-02;
+  a02=-9.6081311050653345e-02;
   a09=(a02*a01);
-  a12=9.6142429415039654e-01;
+  a12=9.6142430651212429e-01;
   a13=(a12*a04);
   a09=(a09+a13);
-  a13=-3.0814666149972230e-02;
+  a13=-3.0814620895480913e-02;
   a14=(a13*a06);
   a09=(a09+a14);
-  a14=7.4956625666298099e-02;
+  a14=7.4956626329770223e-02;
   a15=(a14*a08);
-  a16=3.1771100423499565e-02;
+  a16=3.1771100636777148e-02;
   a17=(a16*a11);
   a15=(a15+a17);
   a09=(a09+a15);
   if (res[0]!=0) res[0][1]=a09;
-  a09=1.6086171721215416e-06;
+  a09=1.6086539895459149e-06;
   a15=(a09*a01);
-  a17=-3.7354027535686628e-08;
+  a17=-3.7354989677421362e-08;
   a18=(a17*a04);
   a15=(a15+a18);
-  a18=9.9998341723875384e-01;
+  a18=9.9998341685566861e-01;
   a19=(a18*a06);
   a15=(a15+a19);
-  a19=1.0006307971717797e-03;
+  a19=1.0006306960007850e-03;
   a20=(a19*a08);
-  a21=3.8287010425723273e-08;
+  a21=3.8287994050506917e-08;
   a22=(a21*a11);
   a20=(a20+a22);
   a15=(a15+a20);
@@ -72441,17 +72441,17 @@ static int casadi_f11(const casadi_real** arg, casadi_real** res, casadi_int* iw
   a19=(a19+a21);
   a09=(a09+a19);
   if (res[0]!=0) res[0][8]=a09;
-  a09=-2.1090476826454630e+01;
+  a09=-2.1090442214589103e+01;
   a01=(a09*a01);
-  a19=-6.7589881986447011e+00;
+  a19=-6.7589756366580493e+00;
   a04=(a19*a04);
   a01=(a01+a04);
-  a04=-3.1322430755774395e+01;
+  a04=-3.1322384606389775e+01;
   a06=(a04*a06);
   a01=(a01+a06);
-  a06=-3.7824095644249128e-01;
+  a06=-3.7824028016882977e-01;
   a08=(a06*a08);
-  a21=-1.1772159470658004e-01;
+  a21=-1.1772137769230040e-01;
   a11=(a21*a11);
   a08=(a08+a11);
   a01=(a01+a08);
@@ -72900,7 +72900,7 @@ int hrftc_casadi_smc_law_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casa
 
 /* fuzzy_switch:(residual[3],held[3],armed,threshold)->(held_next[3],membership[3],phi1) */
 static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
-  casadi_real a0, a1, a2, a3, a4, a5, a6, a7;
+  casadi_real a0, a1, a2, a3, a4, a5, a6, a7, a8;
   a0=arg[2]? arg[2][0] : 0;
   a1=arg[0]? arg[0][0] : 0;
   a2=0.;
@@ -72931,45 +72931,47 @@ static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw
   a5=1.;
   a4=arg[3]? arg[3][0] : 0;
   a1=(a1-a4);
-  a1=(a1/a4);
+  a6=9.9999999999999998e-13;
+  a6=casadi_fmax(a4,a6);
+  a1=(a1/a6);
   a1=casadi_fmax(a2,a1);
   a1=casadi_fmin(a5,a1);
-  a6=casadi_sq(a1);
-  a7=3.;
+  a7=casadi_sq(a1);
+  a8=3.;
   a1=(2.*a1);
-  a1=(a7-a1);
-  a6=(a6*a1);
-  a6=(a5-a6);
-  if (res[1]!=0) res[1][0]=a6;
+  a1=(a8-a1);
+  a7=(a7*a1);
+  a7=(a5-a7);
+  if (res[1]!=0) res[1][0]=a7;
   a3=(a3-a4);
-  a3=(a3/a4);
+  a3=(a3/a6);
   a3=casadi_fmax(a2,a3);
   a3=casadi_fmin(a5,a3);
   a1=casadi_sq(a3);
   a3=(2.*a3);
-  a3=(a7-a3);
+  a3=(a8-a3);
   a1=(a1*a3);
   a1=(a5-a1);
   if (res[1]!=0) res[1][1]=a1;
   a0=(a0-a4);
-  a0=(a0/a4);
+  a0=(a0/a6);
   a2=casadi_fmax(a2,a0);
   a2=casadi_fmin(a5,a2);
   a0=casadi_sq(a2);
   a2=(2.*a2);
-  a7=(a7-a2);
-  a0=(a0*a7);
+  a8=(a8-a2);
+  a0=(a0*a8);
   a5=(a5-a0);
   if (res[1]!=0) res[1][2]=a5;
-  a6=casadi_fmin(a6,a1);
-  a6=casadi_fmin(a6,a5);
-  if (res[2]!=0) res[2][0]=a6;
+  a7=casadi_fmin(a7,a1);
+  a7=casadi_fmin(a7,a5);
+  if (res[2]!=0) res[2][0]=a7;
   return 0;
 }
 
 /* hrftc_casadi_fuzzy_switch:(residual[3],held[3],armed,threshold)->(held_next[3],membership[3],phi1) */
 static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
-  casadi_real **res1=res+3, *w0=w+8, *w1=w+11, w2, w3, *w4=w+14, *w5=w+17, w6;
+  casadi_real **res1=res+3, *w0=w+9, *w1=w+12, w2, w3, *w4=w+15, *w5=w+18, w6;
   const casadi_real **arg1=arg+4;
   /* #0: @0 = input[0][0] */
   casadi_copy(arg[0], 3, w0);
@@ -73066,7 +73068,7 @@ int hrftc_casadi_fuzzy_switch_work(casadi_int *sz_arg, casadi_int* sz_res, casad
   if (sz_arg) *sz_arg = 8;
   if (sz_res) *sz_res = 6;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 20;
+  if (sz_w) *sz_w = 21;
   return 0;
 }
 
@@ -73074,7 +73076,7 @@ int hrftc_casadi_fuzzy_switch_work_bytes(casadi_int *sz_arg, casadi_int* sz_res,
   if (sz_arg) *sz_arg = 8*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 6*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 20*sizeof(casadi_real);
+  if (sz_w) *sz_w = 21*sizeof(casadi_real);
   return 0;
 }
 

@@ -8,10 +8,10 @@ assembly into one step per sample is :mod:`hrftc_gen.controller`.
   (0 for the H∞ law, which is designed for the healthy arm). ρ̃ is clipped to
   [0, ``loss_bound``], so the compensation never amplifies a torque more than
   1 / (1 − loss_bound) (20× at the default 0.95) whatever ρ̂ the filter hands over.
-- **H∞** (eqs. 27–32): one SISO design for the double integrator of a joint, by
-  python-control's ``hinfsyn`` (SLICOT SB10AD, whose γ-iteration gives the optimum γopt),
-  then SLICOT SB10FD's central controller at γ = ``gamma_margin`` · γopt, whose closed-loop
-  ‖Tzw‖∞ is checked below γ with python-control, and Tustin-discretised at Te. See
+- **H∞** (eqs. 27–32): one design for the double integrator of a joint: a bounded
+  γ-iteration (bisection with SLICOT SB10FD, through slycot, python-control's backend) to the
+  optimum γopt, then SB10FD's central controller at γ = ``gamma_margin`` · γopt, whose
+  closed-loop ‖Tzw‖∞ is checked below γ with python-control, Tustin-discretised at Te. See
   :func:`design_hinf` for the generalised plant and its weights.
 - **NTSMC** (eqs. 34, 35, 40) and the **SM-FTC** comparator: one builder,
   :meth:`ControlLaws.sliding_mode_law`, on the tracking error e = θ − θd:
@@ -91,8 +91,9 @@ class HinfDesign:
     def provenance(self, options: ControlOptions) -> dict:
         Ad, Bd, Cd, Dd = self.discrete
         return {
-            "method": "python-control hinfsyn (SLICOT SB10AD) for gamma_opt; SLICOT SB10FD at "
-                      "gamma; closed-loop norm by python-control; Tustin at Te",
+            "method": "gamma-iteration by bisection with SLICOT SB10FD (slycot) to gamma_opt; "
+                      "SB10FD central controller at gamma; closed-loop norm by python-control; "
+                      "Tustin at Te",
             "weights": {name: value for name, value in dataclasses.asdict(options).items()
                         if name.startswith("hinf_")},
             "gamma_opt": self.gamma_opt, "gamma": self.gamma,
@@ -126,25 +127,62 @@ def generalised_plant(o: ControlOptions):
                       np.block([[np.zeros((2, 3)), d12], [d21, np.zeros((2, 1))]]))
 
 
+GAMMA_CEILING = 1e8     # no controller below this γ: the weights are infeasible
+GAMMA_TOLERANCE = 1e-4  # relative width at which the γ-iteration stops
+
+
+def _suboptimal_controller(P, gamma: float):
+    """SLICOT SB10FD's central controller for γ, or None when none exists at that γ."""
+    import slycot
+
+    try:
+        return slycot.sb10fd(P.nstates, P.ninputs, P.noutputs, 1, 2, gamma, P.A, P.B, P.C, P.D)[:4]
+    except slycot.exceptions.SlycotArithmeticError as error:
+        if "gamma" in str(error).lower() or "riccati" in str(error).lower():
+            return None  # not admissible at this γ: the iteration goes up
+        raise
+
+
+def optimal_gamma(P, where: str) -> float:
+    """γ-iteration: bisection on γ with SB10FD's admissibility test, bounded in steps.
+
+    (python-control's ``hinfsyn`` runs SB10AD's own iteration from γ = 1e100, which for some
+    weights takes minutes; this loop is at most ~80 calls of a few milliseconds each.)"""
+    import slycot
+
+    try:
+        high = 1.0
+        while _suboptimal_controller(P, high) is None:
+            high *= 10.0
+            if high > GAMMA_CEILING:
+                raise InputError(f"{where}: expected weights for which an H-infinity controller"
+                                 f" exists, found none with gamma up to {GAMMA_CEILING:g}")
+        low = 0.0
+        while high - low > GAMMA_TOLERANCE * high:
+            middle = 0.5 * (low + high)
+            if _suboptimal_controller(P, middle) is None:
+                low = middle
+            else:
+                high = middle
+    except slycot.exceptions.SlycotError as error:
+        message = " ".join(str(error).split())
+        raise InputError(f"{where}: expected weights for which an H-infinity controller exists,"
+                         f" SLICOT says: {message}") from None
+    return high
+
+
 def design_hinf(options: ControlOptions, Te: float, where: str = "config") -> HinfDesign:
     """Synthesise, check and discretise the per-joint H∞ controller (eqs. 27–32).
 
     Weights for which no controller exists, or whose controller fails the checks, are an
     :class:`InputError` naming ``where`` (the config file) and the ``[control]`` keys."""
     import control
-    import slycot
 
     P = generalised_plant(options)
-    n, m, p = P.nstates, P.ninputs, P.noutputs
     where = f"{where}: control.hinf_*"
-    try:
-        _, _, gamma_opt, _ = control.hinfsyn(P, 2, 1)
-        gamma = options.hinf_gamma_margin * float(gamma_opt)
-        Ak, Bk, Ck, Dk, _ = slycot.sb10fd(n, m, p, 1, 2, gamma, P.A, P.B, P.C, P.D)
-    except (ValueError, ArithmeticError, slycot.exceptions.SlycotError) as error:
-        message = " ".join(str(error).split())
-        raise InputError(f"{where}: expected weights for which an H-infinity controller exists,"
-                         f" SLICOT says: {message}") from None
+    gamma_opt = optimal_gamma(P, where)
+    gamma = options.hinf_gamma_margin * gamma_opt
+    Ak, Bk, Ck, Dk = _suboptimal_controller(P, gamma)
     K = control.ss(Ak, Bk, Ck, Dk)
     closed_loop = P.lft(K)
     if np.max(np.linalg.eigvals(closed_loop.A).real) >= 0:
@@ -267,7 +305,9 @@ class ControlLaws:
         armed, threshold = ca.SX.sym("armed"), ca.SX.sym("threshold")
         held_next = ca.fmax(armed * ca.fmax(residual, 0.0),
                             ca.fmax(0.0, held - o.switch_recovery_rate * self.arm.Te))
-        membership = 1.0 - smoothstep((held_next - threshold) / (o.switch_band * threshold))
+        # The floor keeps μ defined for a zero threshold (hrftc_init refuses one anyway).
+        width = ca.fmax(o.switch_band * threshold, 1e-12)
+        membership = 1.0 - smoothstep((held_next - threshold) / width)
         phi1 = ca.mmin(membership)
         return ca.Function("fuzzy_switch", [residual, held, armed, threshold],
                            [held_next, membership, phi1],
