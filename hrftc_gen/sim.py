@@ -180,12 +180,8 @@ def simulate_closed_loop(engine, config: GeneratorConfig, scenario: Scenario, la
                         + np.sqrt(q[k]) * w[k])
     truth = Truth(t, x, y, tau, rho, theta_d, q, r)
 
-    def block(name, *shape):
-        return states[:, parts[name]].reshape(steps + 1, *shape, order="F") if shape \
-            else states[:, parts[name]]
-
     estimates = Estimates(
-        block("x_hat"), states[:, parts["P"]].reshape(-1, n, n).transpose(0, 2, 1),
+        states[:, parts["x_hat"]], states[:, parts["P"]].reshape(-1, n, n).transpose(0, 2, 1),
         states[:, parts["Q_hat"]].reshape(-1, n, n).transpose(0, 2, 1),
         states[:, parts["R_hat"]].reshape(-1, 6, 6).transpose(0, 2, 1),
         logs["nis"][:, 0], logs["guards"], logs["jumps"])

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from hrftc_gen.config import config_from_dict
-from hrftc_gen.control import ControlLaws, ControlOptions, design_hinf
+from hrftc_gen.control import ControlLaws, ControlOptions
 from hrftc_gen.errors import InputError
 
 
