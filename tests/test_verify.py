@@ -26,7 +26,10 @@ def test_verify_json_report(committed_generated, capsys):
     assert set(rows) >= {"mass_matrix", "bias", "dynamics", "plant_step", "dynamics_jac_x",
                          "dynamics_jac_tau", "dynamics_jac_rho"}
     for row in rows.values():
-        assert row["samples"] in (50 + 10001, 50 + 10000)  # a filter's run has no step 0
+        if row["name"].startswith("hrftc_step"):  # the struct API: along the trajectory only
+            assert row["samples"] == 10001
+        else:
+            assert row["samples"] in (50 + 10001, 50 + 10000)  # a filter's run has no step 0
         assert row["max_rel_diff"] <= TOLERANCE
 
 
@@ -34,7 +37,7 @@ def _perturb_first_literal_of(folder, function):
     """Change one constant inside one generated function's body by one part in a billion."""
     path = folder / "hrftc_model_casadi.inc"
     text = path.read_text()
-    start = text.index(f"/* hrftc_casadi_{function}:")
+    start = text.index(f"/* {function}:(")  # the body; hrftc_casadi_<name> only calls it
     literal = re.compile(r"=(-?\d\.\d{16}e[+-]\d\d);").search(text, start)
     changed = repr(float(literal.group(1)) * (1 + 1e-9))
     path.write_text(text[:literal.start(1)] + changed + text[literal.end(1):])
