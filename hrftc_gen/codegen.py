@@ -32,7 +32,7 @@ import jinja2
 from . import __version__
 from .config import GeneratorConfig
 from .control import LAWS
-from .controller import LOG_OUTPUTS
+from .controller import STRUCT_OUTPUTS
 from .files import replace_folder
 from .model import N_JOINTS, N_STATES
 from .registry import Emitted, registry
@@ -132,9 +132,9 @@ def controller_api(entries: tuple[Emitted, ...]) -> list[dict]:
             "init": f"hrftc_init{suffix}", "step": f"hrftc_step{suffix}",
             "flat_init": f"hrftc_{step.init_name}", "flat_step": f"hrftc_{step.name}",
             "state_size": step.size,
-            "fields": [{"name": f.name, "size": f.size, "doc": f.doc} for f in step.layout],
-            "outputs": [{"name": "tau", "size": N_JOINTS}]
-                       + [{"name": n, "size": size} for n, size in LOG_OUTPUTS],
+            "fields": [{"name": f.name, "size": f.size, "doc": f.doc,
+                        "offset": step.offsets()[f.name].start} for f in step.layout],
+            "outputs": [{"name": n, "size": size} for n, size in STRUCT_OUTPUTS],
         })
     return api
 

@@ -38,6 +38,9 @@ LOG_OUTPUTS = (("x_hat", N_STATES), ("rho_hat", N_JOINTS), ("residual", N_JOINTS
                ("alarm", N_JOINTS), ("phi1", 1), ("active_law", 1), ("nis", 1),
                ("guards", 2), ("jumps", N_JOINTS))
 
+#: What the C struct ``hrftc_output`` holds: the torque, then the logs.
+STRUCT_OUTPUTS = (("tau", N_JOINTS),) + LOG_OUTPUTS
+
 #: Values of the ``active_law`` output.
 ACTIVE_HINF, ACTIVE_FTC, ACTIVE_BLEND = 0.0, 1.0, 2.0
 
@@ -172,8 +175,12 @@ class ControllerStep:
                                     LAWS.index(law))).ravel()
 
 
-def controller_trajectory(step: ControllerStep, run: dict[str, np.ndarray], *,
-                          threshold: float = 0.04, law: str = "hrftc") -> dict[str, np.ndarray]:
+#: How verify's run starts the controller (after x̂0 = y(0)): P0, Q0, R0 (the paper's
+#: unknown-noise start), threshold, warm-up; the law is hrftc (code 0).
+TRAJECTORY_START = (10.0, 1e-10, 0.01, 0.04, 2.0)
+
+
+def controller_trajectory(step: ControllerStep, run: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The step's inputs at every sample of a run (verify's): measurements ``run["y"]`` and
     references ``run["theta_ref"]``, ``run["omega_ref"]``, ``run["alpha_ref"]``, each (N, size),
     from the paper's unknown-noise start at x̂0 = y(0). The states come from the step itself,
@@ -185,7 +192,7 @@ def controller_trajectory(step: ControllerStep, run: dict[str, np.ndarray], *,
                                 N_MEASUREMENTS + 2 * N_JOINTS, N_MEASUREMENTS + 3 * N_JOINTS])
     advance = ca.Function("advance", [state, drive], [f(state, *refs)[0]])
     signals = np.hstack([run["y"], run["theta_ref"], run["omega_ref"], run["alpha_ref"]])
-    start = step.initial_state(run["y"][0], 10.0, 1e-10, 0.01, threshold, 2.0, law)
+    start = step.initial_state(run["y"][0], *TRAJECTORY_START, "hrftc")
     states = np.asarray(advance.mapaccum(len(signals) - 1)(start, signals[:-1].T)).T
     return {"state": np.vstack([start, states]), "y": run["y"], "theta_ref": run["theta_ref"],
             "omega_ref": run["omega_ref"], "alpha_ref": run["alpha_ref"]}

@@ -27,7 +27,7 @@ from .build import compile_shared_library, default_build_dir, load_library
 from .codegen import MANIFEST
 from .config import config_from_dict
 from .errors import InputError
-from .controller import LOG_OUTPUTS, controller_trajectory
+from .controller import STRUCT_OUTPUTS, TRAJECTORY_START
 from .model import A465, N_JOINTS
 from .registry import Emitted, registry
 
@@ -168,29 +168,29 @@ def compare(entry: Emitted, inputs: list[np.ndarray], c_out: list[np.ndarray],
     return FunctionReport(entry.name, n, max_abs, max_rel, max_rel <= tolerance, worst)
 
 
-def verify_struct_api(library: ctypes.CDLL, entry: Emitted, trajectory: dict,
-                      tolerance: float) -> FunctionReport:
+def verify_struct_api(library: ctypes.CDLL, entry: Emitted, inputs: list[np.ndarray],
+                      symbolic: list[np.ndarray], tolerance: float) -> FunctionReport:
     """Drive ``hrftc_init`` and ``hrftc_step`` (the struct API over the flat controller step)
-    along the reference run and compare every state and output with the symbolic step."""
+    along the reference run and compare every state and output with the symbolic step.
+
+    ``inputs`` and ``symbolic`` are the flat step's inputs and symbolic outputs along that run
+    (from :func:`controller_trajectory`, started as ``hrftc_init`` is below)."""
     step = entry.controller
     suffix = step.name.removeprefix("controller_step")
     double = ctypes.c_double
     State = type("State", (ctypes.Structure,),
                  {"_fields_": [(f.name, double * f.size) for f in step.layout]})
-    Output = type("Output", (ctypes.Structure,), {"_fields_": [
-        (name, double * size) for name, size in (("tau", N_JOINTS),) + LOG_OUTPUTS]})
+    Output = type("Output", (ctypes.Structure,),
+                  {"_fields_": [(name, double * size) for name, size in STRUCT_OUTPUTS]})
     init, advance = getattr(library, "hrftc_init" + suffix), getattr(library, "hrftc_step" + suffix)
     init.restype = advance.restype = ctypes.c_int
     init.argtypes = [ctypes.c_void_p, ctypes.c_void_p] + [double] * 5 + [ctypes.c_int]
     advance.argtypes = [ctypes.c_void_p] * 6
-    run = controller_trajectory(step, trajectory)
-    steps = len(run["y"])
-    inputs = [np.ascontiguousarray(run[name]) for name in step.function.name_in()]
-    symbolic = evaluate_symbolic(step.function, inputs)
+    steps = len(inputs[0])
     state, out = State(), Output()
-    y0 = np.ascontiguousarray(run["y"][0])
+    y0 = np.ascontiguousarray(inputs[1][0])
     status = np.zeros(steps, dtype=int)
-    status_init = init(ctypes.byref(state), y0.ctypes.data, 10.0, 1e-10, 0.01, 0.04, 2.0, 0)
+    status_init = init(ctypes.byref(state), y0.ctypes.data, *TRAJECTORY_START, 0)
     c_out = [np.zeros_like(block) for block in symbolic]
     for k in range(steps):
         if status_init != 0:
@@ -201,10 +201,9 @@ def verify_struct_api(library: ctypes.CDLL, entry: Emitted, trajectory: dict,
                             ctypes.byref(out))
         c_out[0][k] = np.concatenate([np.ctypeslib.as_array(getattr(state, f.name))
                                       for f in step.layout])
-        for i, (name, _) in enumerate((("tau", N_JOINTS),) + LOG_OUTPUTS):
+        for i, (name, _) in enumerate(STRUCT_OUTPUTS):
             c_out[i + 1][k] = np.ctypeslib.as_array(getattr(out, name))
-    named = Emitted(step.function, entry.group, entry.summary)
-    report = compare(named, inputs, c_out, status, symbolic, tolerance)
+    report = compare(entry, inputs, c_out, status, symbolic, tolerance)
     return FunctionReport(f"hrftc_step{suffix}", report.samples, report.max_abs_diff,
                           report.max_rel_diff, report.passed, report.worst)
 
@@ -246,8 +245,9 @@ def verify_folder(folder: str | Path, samples: int = 1000, seed: int = 0,
             c_out, status = evaluate_c(library, entry.function, inputs)
             symbolic = evaluate_symbolic(entry.function, inputs)
             rows.append(compare(entry, inputs, c_out, status, symbolic, tolerance))
-            if entry.controller is not None:
-                rows.append(verify_struct_api(library, entry, trajectory, tolerance))
+            if entry.controller is not None:  # the rows after the random ones: the run
+                rows.append(verify_struct_api(library, entry, [b[samples:] for b in inputs],
+                                              [b[samples:] for b in symbolic], tolerance))
     return VerifyReport(str(folder), path.name, tolerance, samples,
                         len(next(iter(trajectory.values()))), config.discretisation.Te,
                         tuple(rows))
