@@ -27,7 +27,29 @@ hrftc_step.o: hrftc_step.c hrftc.h hrftc_internal.h
 hrftc_example: example_main.c hrftc.h libhrftc.a
 	$(CC) $(CFLAGS) example_main.c libhrftc.a $(LDLIBS) -o $@
 
-clean:
-	rm -f $(OBJECTS) libhrftc.a hrftc_example
+# The fuzz driver (fuzz_main.c) on a build with the address and undefined-behaviour sanitizers:
+# `make fuzz` runs FUZZ_CALLS calls per entry point from FUZZ_SEED; any finding fails it.
+SOURCES = hrftc_common.c hrftc_model.c hrftc_controller.c hrftc_step.c
+SANITIZE = -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer
+FUZZ_CFLAGS ?= -std=c99 -O1 -g1 -Wall -Wextra
+FUZZ_SEED ?= 1
+FUZZ_CALLS ?= 2000
+FUZZ_SECONDS ?= 60
 
-.PHONY: all clean
+hrftc_fuzz: fuzz_main.c $(SOURCES) hrftc.h hrftc_internal.h hrftc_model_casadi.inc hrftc_controller_casadi.inc
+	$(CC) $(FUZZ_CFLAGS) $(SANITIZE) fuzz_main.c $(SOURCES) $(LDLIBS) -o $@
+
+fuzz: hrftc_fuzz
+	./hrftc_fuzz $(FUZZ_SEED) $(FUZZ_CALLS)
+
+# The same checks under libFuzzer (needs clang), for FUZZ_SECONDS.
+hrftc_libfuzzer: fuzz_main.c $(SOURCES) hrftc.h hrftc_internal.h
+	clang $(FUZZ_CFLAGS) -DHRFTC_LIBFUZZER -fsanitize=fuzzer,address,undefined fuzz_main.c $(SOURCES) $(LDLIBS) -o $@
+
+libfuzzer: hrftc_libfuzzer
+	./hrftc_libfuzzer -max_total_time=$(FUZZ_SECONDS)
+
+clean:
+	rm -f $(OBJECTS) libhrftc.a hrftc_example hrftc_fuzz hrftc_libfuzzer
+
+.PHONY: all clean fuzz libfuzzer

@@ -5,6 +5,15 @@
  * Every entry point returns an int status: HRFTC_OK (0) or a negative HRFTC_ERR_* code.
  * On any error nothing is written to the outputs, so a caller's buffers (and state) keep
  * what they held. Inputs and outputs may alias (e.g. x and x_next of hrftc_plant_step).
+ *
+ * The input contract: every input is checked before any arithmetic. NaN or +-Inf gives
+ * HRFTC_ERR_NONFINITE_INPUT, a value outside the range listed with each function below
+ * HRFTC_ERR_INPUT_RANGE (the ranges catch corrupted values, not unusual ones: an angle within
+ * +-1e4 rad, a velocity within +-1e3 rad/s, a torque within +-1e4, a covariance with entries within
+ * +-1e6 and a diagonal >= 0).
+ * One exception: in a measurement y, NaN marks a channel the sensor did not deliver at this
+ * sample (a dropout); the filter then updates on the other channels. A result that would hold
+ * NaN or Inf gives HRFTC_ERR_NONFINITE_OUTPUT. hrftc_step (below) adds a safe torque.
  * Matrices are dense and column-major: element (i, j) of an r-by-c matrix M is M[i + r*j].
  * No entry point allocates memory; only the controller (hrftc_step, below) has a state, in a
  * struct the caller owns.
@@ -27,6 +36,7 @@ typedef double hrftc_real;
 #define HRFTC_ERR_NONFINITE_OUTPUT (-3)  /* the result would hold NaN or Inf */
 #define HRFTC_ERR_EVALUATION (-4)  /* the generated maths reported a failure */
 #define HRFTC_ERR_INVALID_SETTING (-5)  /* a setting is outside its range */
+#define HRFTC_ERR_INPUT_RANGE (-6)  /* an input is outside its accepted range */
 
 /* A one-line English description of a status code (never NULL). */
 const char* hrftc_status_string(int status);
@@ -37,43 +47,43 @@ const char* hrftc_status_string(int status);
 #define HRFTC_TE 0.001  /* s */
 
 /* hrftc_mass_matrix: mass matrix D(theta), eq. (43).
- *   in  theta    [3]
+ *   in  theta    [3]: in [-10000, 10000]
  *   out D        [3x3] column-major
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_MASS_MATRIX_THETA_SIZE 3
 #define HRFTC_MASS_MATRIX_D_SIZE 9
 int hrftc_mass_matrix(const hrftc_real theta[3], hrftc_real D[9]);
 
 /* hrftc_coriolis_matrix: Coriolis and viscous matrix C(theta, omega), eq. (43).
- *   in  theta    [3]
- *   in  omega    [3]
+ *   in  theta    [3]: in [-10000, 10000]
+ *   in  omega    [3]: in [-1000, 1000]
  *   out C        [3x3] column-major
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_CORIOLIS_MATRIX_THETA_SIZE 3
 #define HRFTC_CORIOLIS_MATRIX_OMEGA_SIZE 3
 #define HRFTC_CORIOLIS_MATRIX_C_SIZE 9
 int hrftc_coriolis_matrix(const hrftc_real theta[3], const hrftc_real omega[3], hrftc_real C[9]);
 
 /* hrftc_bias: bias torque C(theta, omega) omega + g(theta), eq. (43).
- *   in  theta    [3]
- *   in  omega    [3]
+ *   in  theta    [3]: in [-10000, 10000]
+ *   in  omega    [3]: in [-1000, 1000]
  *   out h        [3]
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_BIAS_THETA_SIZE 3
 #define HRFTC_BIAS_OMEGA_SIZE 3
 #define HRFTC_BIAS_H_SIZE 3
 int hrftc_bias(const hrftc_real theta[3], const hrftc_real omega[3], hrftc_real h[3]);
 
 /* hrftc_dynamics: continuous dynamics xdot = f(x, tau, rho), eqs. (42), (21).
- *   in  x        [6]
- *   in  tau      [3]
- *   in  rho      [3]
+ *   in  x        [6]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]
+ *   in  tau      [3]: in [-10000, 10000]
+ *   in  rho      [3]: in [-1000, 1000]
  *   out xdot     [6]
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_DYNAMICS_X_SIZE 6
 #define HRFTC_DYNAMICS_TAU_SIZE 3
 #define HRFTC_DYNAMICS_RHO_SIZE 3
@@ -81,12 +91,12 @@ int hrftc_bias(const hrftc_real theta[3], const hrftc_real omega[3], hrftc_real 
 int hrftc_dynamics(const hrftc_real x[6], const hrftc_real tau[3], const hrftc_real rho[3], hrftc_real xdot[6]);
 
 /* hrftc_plant_step: one RK4 sample of Te: x(k+1) from x(k), tau and rho held.
- *   in  x        [6]
- *   in  tau      [3]
- *   in  rho      [3]
+ *   in  x        [6]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]
+ *   in  tau      [3]: in [-10000, 10000]
+ *   in  rho      [3]: in [-1000, 1000]
  *   out x_next   [6]
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_PLANT_STEP_X_SIZE 6
 #define HRFTC_PLANT_STEP_TAU_SIZE 3
 #define HRFTC_PLANT_STEP_RHO_SIZE 3
@@ -94,12 +104,12 @@ int hrftc_dynamics(const hrftc_real x[6], const hrftc_real tau[3], const hrftc_r
 int hrftc_plant_step(const hrftc_real x[6], const hrftc_real tau[3], const hrftc_real rho[3], hrftc_real x_next[6]);
 
 /* hrftc_dynamics_jac_x: Jacobian df/dx of the continuous dynamics.
- *   in  x        [6]
- *   in  tau      [3]
- *   in  rho      [3]
+ *   in  x        [6]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]
+ *   in  tau      [3]: in [-10000, 10000]
+ *   in  rho      [3]: in [-1000, 1000]
  *   out A        [6x6] column-major
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_DYNAMICS_JAC_X_X_SIZE 6
 #define HRFTC_DYNAMICS_JAC_X_TAU_SIZE 3
 #define HRFTC_DYNAMICS_JAC_X_RHO_SIZE 3
@@ -107,12 +117,12 @@ int hrftc_plant_step(const hrftc_real x[6], const hrftc_real tau[3], const hrftc
 int hrftc_dynamics_jac_x(const hrftc_real x[6], const hrftc_real tau[3], const hrftc_real rho[3], hrftc_real A[36]);
 
 /* hrftc_dynamics_jac_tau: Jacobian df/dtau of the continuous dynamics.
- *   in  x        [6]
- *   in  tau      [3]
- *   in  rho      [3]
+ *   in  x        [6]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]
+ *   in  tau      [3]: in [-10000, 10000]
+ *   in  rho      [3]: in [-1000, 1000]
  *   out B        [6x3] column-major
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_DYNAMICS_JAC_TAU_X_SIZE 6
 #define HRFTC_DYNAMICS_JAC_TAU_TAU_SIZE 3
 #define HRFTC_DYNAMICS_JAC_TAU_RHO_SIZE 3
@@ -120,12 +130,12 @@ int hrftc_dynamics_jac_x(const hrftc_real x[6], const hrftc_real tau[3], const h
 int hrftc_dynamics_jac_tau(const hrftc_real x[6], const hrftc_real tau[3], const hrftc_real rho[3], hrftc_real B[18]);
 
 /* hrftc_dynamics_jac_rho: Jacobian df/drho of the continuous dynamics.
- *   in  x        [6]
- *   in  tau      [3]
- *   in  rho      [3]
+ *   in  x        [6]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]
+ *   in  tau      [3]: in [-10000, 10000]
+ *   in  rho      [3]: in [-1000, 1000]
  *   out F        [6x3] column-major
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_DYNAMICS_JAC_RHO_X_SIZE 6
 #define HRFTC_DYNAMICS_JAC_RHO_TAU_SIZE 3
 #define HRFTC_DYNAMICS_JAC_RHO_RHO_SIZE 3
@@ -133,12 +143,12 @@ int hrftc_dynamics_jac_tau(const hrftc_real x[6], const hrftc_real tau[3], const
 int hrftc_dynamics_jac_rho(const hrftc_real x[6], const hrftc_real tau[3], const hrftc_real rho[3], hrftc_real F[18]);
 
 /* hrftc_inverse_dynamics: inverse dynamics tau = D(theta) alpha + C(theta, omega) omega + g(theta).
- *   in  theta    [3]
- *   in  omega    [3]
- *   in  alpha    [3]
+ *   in  theta    [3]: in [-10000, 10000]
+ *   in  omega    [3]: in [-1000, 1000]
+ *   in  alpha    [3]: in [-10000, 10000]
  *   out tau      [3]
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_INVERSE_DYNAMICS_THETA_SIZE 3
 #define HRFTC_INVERSE_DYNAMICS_OMEGA_SIZE 3
 #define HRFTC_INVERSE_DYNAMICS_ALPHA_SIZE 3
@@ -146,30 +156,32 @@ int hrftc_dynamics_jac_rho(const hrftc_real x[6], const hrftc_real tau[3], const
 int hrftc_inverse_dynamics(const hrftc_real theta[3], const hrftc_real omega[3], const hrftc_real alpha[3], hrftc_real tau[3]);
 
 /* hrftc_ukf_step: one UKF step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k).
- *   in  x_hat    [6]
- *   in  P        [6x6] column-major
- *   in  Q_hat    [6x6] column-major
- *   in  R_hat    [6x6] column-major
- *   in  stats    [1]
- *   in  k        [1]
- *   in  tau      [3]
- *   in  y        [6]
+ *   in  x_hat    [6]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]
+ *   in  P        [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
+ *   in  Q_hat    [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
+ *   in  R_hat    [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
+ *   in  stats    [18]: in [-1e+12, 1e+12]
+ *   in  k        [1]: in [0, 1e+15]
+ *   in  tau      [3]: in [-10000, 10000]
+ *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
+ *       (not measured)
  *   out x_hat_next [6]
  *   out P_next   [6x6] column-major
  *   out Q_hat_next [6x6] column-major
  *   out R_hat_next [6x6] column-major
- *   out stats_next [1]
+ *   out stats_next [18]
  *   out k_next   [1]
  *   out nis      [1]
  *   out guards   [2]
  *   out jumps    [3]
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ *   out gated    [6]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_UKF_STEP_X_HAT_SIZE 6
 #define HRFTC_UKF_STEP_P_SIZE 36
 #define HRFTC_UKF_STEP_Q_HAT_SIZE 36
 #define HRFTC_UKF_STEP_R_HAT_SIZE 36
-#define HRFTC_UKF_STEP_STATS_SIZE 1
+#define HRFTC_UKF_STEP_STATS_SIZE 18
 #define HRFTC_UKF_STEP_K_SIZE 1
 #define HRFTC_UKF_STEP_TAU_SIZE 3
 #define HRFTC_UKF_STEP_Y_SIZE 6
@@ -177,38 +189,41 @@ int hrftc_inverse_dynamics(const hrftc_real theta[3], const hrftc_real omega[3],
 #define HRFTC_UKF_STEP_P_NEXT_SIZE 36
 #define HRFTC_UKF_STEP_Q_HAT_NEXT_SIZE 36
 #define HRFTC_UKF_STEP_R_HAT_NEXT_SIZE 36
-#define HRFTC_UKF_STEP_STATS_NEXT_SIZE 1
+#define HRFTC_UKF_STEP_STATS_NEXT_SIZE 18
 #define HRFTC_UKF_STEP_K_NEXT_SIZE 1
 #define HRFTC_UKF_STEP_NIS_SIZE 1
 #define HRFTC_UKF_STEP_GUARDS_SIZE 2
 #define HRFTC_UKF_STEP_JUMPS_SIZE 3
-int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[1], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[1], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3]);
+#define HRFTC_UKF_STEP_GATED_SIZE 6
+int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[18], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[18], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]);
 
 /* hrftc_aukf_step: one AUKF step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k).
- *   in  x_hat    [6]
- *   in  P        [6x6] column-major
- *   in  Q_hat    [6x6] column-major
- *   in  R_hat    [6x6] column-major
- *   in  stats    [24]
- *   in  k        [1]
- *   in  tau      [3]
- *   in  y        [6]
+ *   in  x_hat    [6]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]
+ *   in  P        [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
+ *   in  Q_hat    [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
+ *   in  R_hat    [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
+ *   in  stats    [46]: in [-1e+12, 1e+12]
+ *   in  k        [1]: in [0, 1e+15]
+ *   in  tau      [3]: in [-10000, 10000]
+ *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
+ *       (not measured)
  *   out x_hat_next [6]
  *   out P_next   [6x6] column-major
  *   out Q_hat_next [6x6] column-major
  *   out R_hat_next [6x6] column-major
- *   out stats_next [24]
+ *   out stats_next [46]
  *   out k_next   [1]
  *   out nis      [1]
  *   out guards   [2]
  *   out jumps    [3]
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ *   out gated    [6]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_AUKF_STEP_X_HAT_SIZE 6
 #define HRFTC_AUKF_STEP_P_SIZE 36
 #define HRFTC_AUKF_STEP_Q_HAT_SIZE 36
 #define HRFTC_AUKF_STEP_R_HAT_SIZE 36
-#define HRFTC_AUKF_STEP_STATS_SIZE 24
+#define HRFTC_AUKF_STEP_STATS_SIZE 46
 #define HRFTC_AUKF_STEP_K_SIZE 1
 #define HRFTC_AUKF_STEP_TAU_SIZE 3
 #define HRFTC_AUKF_STEP_Y_SIZE 6
@@ -216,38 +231,41 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
 #define HRFTC_AUKF_STEP_P_NEXT_SIZE 36
 #define HRFTC_AUKF_STEP_Q_HAT_NEXT_SIZE 36
 #define HRFTC_AUKF_STEP_R_HAT_NEXT_SIZE 36
-#define HRFTC_AUKF_STEP_STATS_NEXT_SIZE 24
+#define HRFTC_AUKF_STEP_STATS_NEXT_SIZE 46
 #define HRFTC_AUKF_STEP_K_NEXT_SIZE 1
 #define HRFTC_AUKF_STEP_NIS_SIZE 1
 #define HRFTC_AUKF_STEP_GUARDS_SIZE 2
 #define HRFTC_AUKF_STEP_JUMPS_SIZE 3
-int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[24], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[24], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3]);
+#define HRFTC_AUKF_STEP_GATED_SIZE 6
+int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[46], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[46], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]);
 
 /* hrftc_jukf_step: one JUKF step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k).
- *   in  x_hat    [9]
- *   in  P        [9x9] column-major
- *   in  Q_hat    [9x9] column-major
- *   in  R_hat    [6x6] column-major
- *   in  stats    [1]
- *   in  k        [1]
- *   in  tau      [3]
- *   in  y        [6]
+ *   in  x_hat    [9]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]
+ *   in  P        [9x9] column-major: in [-1e+06, 1e+06], diagonal >= 0
+ *   in  Q_hat    [9x9] column-major: in [-1e+06, 1e+06], diagonal >= 0
+ *   in  R_hat    [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
+ *   in  stats    [18]: in [-1e+12, 1e+12]
+ *   in  k        [1]: in [0, 1e+15]
+ *   in  tau      [3]: in [-10000, 10000]
+ *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
+ *       (not measured)
  *   out x_hat_next [9]
  *   out P_next   [9x9] column-major
  *   out Q_hat_next [9x9] column-major
  *   out R_hat_next [6x6] column-major
- *   out stats_next [1]
+ *   out stats_next [18]
  *   out k_next   [1]
  *   out nis      [1]
  *   out guards   [2]
  *   out jumps    [3]
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ *   out gated    [6]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_JUKF_STEP_X_HAT_SIZE 9
 #define HRFTC_JUKF_STEP_P_SIZE 81
 #define HRFTC_JUKF_STEP_Q_HAT_SIZE 81
 #define HRFTC_JUKF_STEP_R_HAT_SIZE 36
-#define HRFTC_JUKF_STEP_STATS_SIZE 1
+#define HRFTC_JUKF_STEP_STATS_SIZE 18
 #define HRFTC_JUKF_STEP_K_SIZE 1
 #define HRFTC_JUKF_STEP_TAU_SIZE 3
 #define HRFTC_JUKF_STEP_Y_SIZE 6
@@ -255,38 +273,41 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
 #define HRFTC_JUKF_STEP_P_NEXT_SIZE 81
 #define HRFTC_JUKF_STEP_Q_HAT_NEXT_SIZE 81
 #define HRFTC_JUKF_STEP_R_HAT_NEXT_SIZE 36
-#define HRFTC_JUKF_STEP_STATS_NEXT_SIZE 1
+#define HRFTC_JUKF_STEP_STATS_NEXT_SIZE 18
 #define HRFTC_JUKF_STEP_K_NEXT_SIZE 1
 #define HRFTC_JUKF_STEP_NIS_SIZE 1
 #define HRFTC_JUKF_STEP_GUARDS_SIZE 2
 #define HRFTC_JUKF_STEP_JUMPS_SIZE 3
-int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[1], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[1], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3]);
+#define HRFTC_JUKF_STEP_GATED_SIZE 6
+int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[18], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[18], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]);
 
 /* hrftc_ajukf_step: one AJUKF step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k).
- *   in  x_hat    [9]
- *   in  P        [9x9] column-major
- *   in  Q_hat    [9x9] column-major
- *   in  R_hat    [6x6] column-major
- *   in  stats    [84]
- *   in  k        [1]
- *   in  tau      [3]
- *   in  y        [6]
+ *   in  x_hat    [9]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]
+ *   in  P        [9x9] column-major: in [-1e+06, 1e+06], diagonal >= 0
+ *   in  Q_hat    [9x9] column-major: in [-1e+06, 1e+06], diagonal >= 0
+ *   in  R_hat    [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
+ *   in  stats    [100]: in [-1e+12, 1e+12]
+ *   in  k        [1]: in [0, 1e+15]
+ *   in  tau      [3]: in [-10000, 10000]
+ *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
+ *       (not measured)
  *   out x_hat_next [9]
  *   out P_next   [9x9] column-major
  *   out Q_hat_next [9x9] column-major
  *   out R_hat_next [6x6] column-major
- *   out stats_next [84]
+ *   out stats_next [100]
  *   out k_next   [1]
  *   out nis      [1]
  *   out guards   [2]
  *   out jumps    [3]
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ *   out gated    [6]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_AJUKF_STEP_X_HAT_SIZE 9
 #define HRFTC_AJUKF_STEP_P_SIZE 81
 #define HRFTC_AJUKF_STEP_Q_HAT_SIZE 81
 #define HRFTC_AJUKF_STEP_R_HAT_SIZE 36
-#define HRFTC_AJUKF_STEP_STATS_SIZE 84
+#define HRFTC_AJUKF_STEP_STATS_SIZE 100
 #define HRFTC_AJUKF_STEP_K_SIZE 1
 #define HRFTC_AJUKF_STEP_TAU_SIZE 3
 #define HRFTC_AJUKF_STEP_Y_SIZE 6
@@ -294,21 +315,22 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
 #define HRFTC_AJUKF_STEP_P_NEXT_SIZE 81
 #define HRFTC_AJUKF_STEP_Q_HAT_NEXT_SIZE 81
 #define HRFTC_AJUKF_STEP_R_HAT_NEXT_SIZE 36
-#define HRFTC_AJUKF_STEP_STATS_NEXT_SIZE 84
+#define HRFTC_AJUKF_STEP_STATS_NEXT_SIZE 100
 #define HRFTC_AJUKF_STEP_K_NEXT_SIZE 1
 #define HRFTC_AJUKF_STEP_NIS_SIZE 1
 #define HRFTC_AJUKF_STEP_GUARDS_SIZE 2
 #define HRFTC_AJUKF_STEP_JUMPS_SIZE 3
-int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[84], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[84], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3]);
+#define HRFTC_AJUKF_STEP_GATED_SIZE 6
+int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[100], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[100], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]);
 
 /* hrftc_feedback_linearisation: feedback linearisation with loss compensation, tau = (D v + C omega + g)/(1 - rho).
- *   in  theta    [3]
- *   in  omega    [3]
- *   in  v        [3]
- *   in  rho      [3]
+ *   in  theta    [3]: in [-10000, 10000]
+ *   in  omega    [3]: in [-1000, 1000]
+ *   in  v        [3]: in [-10000, 10000]
+ *   in  rho      [3]: in [-1000, 1000]
  *   out tau      [3]
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_FEEDBACK_LINEARISATION_THETA_SIZE 3
 #define HRFTC_FEEDBACK_LINEARISATION_OMEGA_SIZE 3
 #define HRFTC_FEEDBACK_LINEARISATION_V_SIZE 3
@@ -317,13 +339,13 @@ int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hr
 int hrftc_feedback_linearisation(const hrftc_real theta[3], const hrftc_real omega[3], const hrftc_real v[3], const hrftc_real rho[3], hrftc_real tau[3]);
 
 /* hrftc_hinf_law: one sample of the per-joint discrete H-infinity controller (eqs. 27-32).
- *   in  xc       [9]
- *   in  e        [3]
- *   in  edot     [3]
+ *   in  xc       [9]: in [-1e+12, 1e+12]
+ *   in  e        [3]: in [-20000, 20000]
+ *   in  edot     [3]: in [-20000, 20000]
  *   out xc_next  [9]
  *   out v_fb     [3]
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_HINF_LAW_XC_SIZE 9
 #define HRFTC_HINF_LAW_E_SIZE 3
 #define HRFTC_HINF_LAW_EDOT_SIZE 3
@@ -332,12 +354,12 @@ int hrftc_feedback_linearisation(const hrftc_real theta[3], const hrftc_real ome
 int hrftc_hinf_law(const hrftc_real xc[9], const hrftc_real e[3], const hrftc_real edot[3], hrftc_real xc_next[9], hrftc_real v_fb[3]);
 
 /* hrftc_ntsm_law: acceleration asked by the non-singular terminal sliding mode law (eqs. 34, 40).
- *   in  e        [3]
- *   in  edot     [3]
- *   in  alpha_ref [3]
+ *   in  e        [3]: in [-20000, 20000]
+ *   in  edot     [3]: in [-20000, 20000]
+ *   in  alpha_ref [3]: in [-10000, 10000]
  *   out v        [3]
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_NTSM_LAW_E_SIZE 3
 #define HRFTC_NTSM_LAW_EDOT_SIZE 3
 #define HRFTC_NTSM_LAW_ALPHA_REF_SIZE 3
@@ -345,12 +367,12 @@ int hrftc_hinf_law(const hrftc_real xc[9], const hrftc_real e[3], const hrftc_re
 int hrftc_ntsm_law(const hrftc_real e[3], const hrftc_real edot[3], const hrftc_real alpha_ref[3], hrftc_real v[3]);
 
 /* hrftc_smc_law: acceleration asked by the linear sliding mode law (the SM-FTC comparator).
- *   in  e        [3]
- *   in  edot     [3]
- *   in  alpha_ref [3]
+ *   in  e        [3]: in [-20000, 20000]
+ *   in  edot     [3]: in [-20000, 20000]
+ *   in  alpha_ref [3]: in [-10000, 10000]
  *   out v        [3]
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_SMC_LAW_E_SIZE 3
 #define HRFTC_SMC_LAW_EDOT_SIZE 3
 #define HRFTC_SMC_LAW_ALPHA_REF_SIZE 3
@@ -358,15 +380,15 @@ int hrftc_ntsm_law(const hrftc_real e[3], const hrftc_real edot[3], const hrftc_
 int hrftc_smc_law(const hrftc_real e[3], const hrftc_real edot[3], const hrftc_real alpha_ref[3], hrftc_real v[3]);
 
 /* hrftc_fuzzy_switch: fuzzy switch: held residuals, memberships of 'normal', phi1 (eqs. 25, 26).
- *   in  residual [3]
- *   in  held     [3]
- *   in  armed    [1]
- *   in  threshold [1]
+ *   in  residual [3]: in [-1000, 1000]
+ *   in  held     [3]: in [-1000, 1000]
+ *   in  armed    [1]: one of 0, 1
+ *   in  threshold [1]: in [1e-300, 1]
  *   out held_next [3]
  *   out membership [3]
  *   out phi1     [1]
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_FUZZY_SWITCH_RESIDUAL_SIZE 3
 #define HRFTC_FUZZY_SWITCH_HELD_SIZE 3
 #define HRFTC_FUZZY_SWITCH_ARMED_SIZE 1
@@ -377,16 +399,16 @@ int hrftc_smc_law(const hrftc_real e[3], const hrftc_real edot[3], const hrftc_r
 int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], const hrftc_real armed[1], const hrftc_real threshold[1], hrftc_real held_next[3], hrftc_real membership[3], hrftc_real phi1[1]);
 
 /* hrftc_controller_init: the state of controller_step at start: filter at [x_hat0; 0], P0 I, Q0 I, R0 I.
- *   in  x_hat0   [6]
- *   in  P0       [1]
- *   in  Q0       [1]
- *   in  R0       [1]
- *   in  threshold [1]
- *   in  warmup   [1]
- *   in  law      [1]
- *   out state    [310]
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ *   in  x_hat0   [6]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]
+ *   in  P0       [1]: in [1e-300, 1e+06]
+ *   in  Q0       [1]: in [1e-300, 1e+06]
+ *   in  R0       [1]: in [1e-300, 1e+06]
+ *   in  threshold [1]: in [1e-300, 1]
+ *   in  warmup   [1]: in [0, 1e+06]
+ *   in  law      [1]: one of 0, 1, 2, 3
+ *   out state    [332]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_CONTROLLER_INIT_X_HAT0_SIZE 6
 #define HRFTC_CONTROLLER_INIT_P0_SIZE 1
 #define HRFTC_CONTROLLER_INIT_Q0_SIZE 1
@@ -394,16 +416,22 @@ int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], c
 #define HRFTC_CONTROLLER_INIT_THRESHOLD_SIZE 1
 #define HRFTC_CONTROLLER_INIT_WARMUP_SIZE 1
 #define HRFTC_CONTROLLER_INIT_LAW_SIZE 1
-#define HRFTC_CONTROLLER_INIT_STATE_SIZE 310
-int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[310]);
+#define HRFTC_CONTROLLER_INIT_STATE_SIZE 332
+int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[332]);
 
 /* hrftc_controller_step: the whole controller for one sample (AJUKF, detector, switch, laws).
- *   in  state    [310]
- *   in  y        [6]
- *   in  theta_ref [3]
- *   in  omega_ref [3]
- *   in  alpha_ref [3]
- *   out state_next [310]
+ *   in  state    [332]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
+ *       in [-1e+06, 1e+06], diagonal >= 0; [90:171] in [-1e+06, 1e+06], diagonal >= 0;
+ *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:307] in [-1e+12, 1e+12];
+ *       [307:308] in [0, 1e+15]; [308:311] in [-10000, 10000]; [311:320] in [-1e+12,
+ *       1e+12]; [320:323] in [-1000, 1000]; [323:324] in [1e-300, 1]; [324:325] in [0,
+ *       1e+06]; [325:326] one of 0, 1, 2, 3; [326:332] in [0, 1e+15]
+ *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
+ *       (not measured)
+ *   in  theta_ref [3]: in [-10000, 10000]
+ *   in  omega_ref [3]: in [-1000, 1000]
+ *   in  alpha_ref [3]: in [-10000, 10000]
+ *   out state_next [332]
  *   out tau      [3]
  *   out x_hat    [6]
  *   out rho_hat  [3]
@@ -414,14 +442,16 @@ int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], co
  *   out nis      [1]
  *   out guards   [2]
  *   out jumps    [3]
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
-#define HRFTC_CONTROLLER_STEP_STATE_SIZE 310
+ *   out gated    [6]
+ *   out gate_count [6]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
+#define HRFTC_CONTROLLER_STEP_STATE_SIZE 332
 #define HRFTC_CONTROLLER_STEP_Y_SIZE 6
 #define HRFTC_CONTROLLER_STEP_THETA_REF_SIZE 3
 #define HRFTC_CONTROLLER_STEP_OMEGA_REF_SIZE 3
 #define HRFTC_CONTROLLER_STEP_ALPHA_REF_SIZE 3
-#define HRFTC_CONTROLLER_STEP_STATE_NEXT_SIZE 310
+#define HRFTC_CONTROLLER_STEP_STATE_NEXT_SIZE 332
 #define HRFTC_CONTROLLER_STEP_TAU_SIZE 3
 #define HRFTC_CONTROLLER_STEP_X_HAT_SIZE 6
 #define HRFTC_CONTROLLER_STEP_RHO_HAT_SIZE 3
@@ -432,19 +462,35 @@ int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], co
 #define HRFTC_CONTROLLER_STEP_NIS_SIZE 1
 #define HRFTC_CONTROLLER_STEP_GUARDS_SIZE 2
 #define HRFTC_CONTROLLER_STEP_JUMPS_SIZE 3
-int hrftc_controller_step(const hrftc_real state[310], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[310], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3]);
+#define HRFTC_CONTROLLER_STEP_GATED_SIZE 6
+#define HRFTC_CONTROLLER_STEP_GATE_COUNT_SIZE 6
+int hrftc_controller_step(const hrftc_real state[332], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[332], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]);
+
+/* hrftc_controller_hold: the safe torque hrftc_step holds on a rejected call: gravity compensation of the diagnosed arm.
+ *   in  state    [332]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
+ *       in [-1e+06, 1e+06], diagonal >= 0; [90:171] in [-1e+06, 1e+06], diagonal >= 0;
+ *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:307] in [-1e+12, 1e+12];
+ *       [307:308] in [0, 1e+15]; [308:311] in [-10000, 10000]; [311:320] in [-1e+12,
+ *       1e+12]; [320:323] in [-1000, 1000]; [323:324] in [1e-300, 1]; [324:325] in [0,
+ *       1e+06]; [325:326] one of 0, 1, 2, 3; [326:332] in [0, 1e+15]
+ *   out tau      [3]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
+#define HRFTC_CONTROLLER_HOLD_STATE_SIZE 332
+#define HRFTC_CONTROLLER_HOLD_TAU_SIZE 3
+int hrftc_controller_hold(const hrftc_real state[332], hrftc_real tau[3]);
 
 /* hrftc_controller_init_jukf: the state of controller_step_jukf at start: filter at [x_hat0; 0], P0 I, Q0 I, R0 I.
- *   in  x_hat0   [6]
- *   in  P0       [1]
- *   in  Q0       [1]
- *   in  R0       [1]
- *   in  threshold [1]
- *   in  warmup   [1]
- *   in  law      [1]
- *   out state    [227]
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
+ *   in  x_hat0   [6]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]
+ *   in  P0       [1]: in [1e-300, 1e+06]
+ *   in  Q0       [1]: in [1e-300, 1e+06]
+ *   in  R0       [1]: in [1e-300, 1e+06]
+ *   in  threshold [1]: in [1e-300, 1]
+ *   in  warmup   [1]: in [0, 1e+06]
+ *   in  law      [1]: one of 0, 1, 2, 3
+ *   out state    [250]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_CONTROLLER_INIT_JUKF_X_HAT0_SIZE 6
 #define HRFTC_CONTROLLER_INIT_JUKF_P0_SIZE 1
 #define HRFTC_CONTROLLER_INIT_JUKF_Q0_SIZE 1
@@ -452,16 +498,22 @@ int hrftc_controller_step(const hrftc_real state[310], const hrftc_real y[6], co
 #define HRFTC_CONTROLLER_INIT_JUKF_THRESHOLD_SIZE 1
 #define HRFTC_CONTROLLER_INIT_JUKF_WARMUP_SIZE 1
 #define HRFTC_CONTROLLER_INIT_JUKF_LAW_SIZE 1
-#define HRFTC_CONTROLLER_INIT_JUKF_STATE_SIZE 227
-int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[227]);
+#define HRFTC_CONTROLLER_INIT_JUKF_STATE_SIZE 250
+int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[250]);
 
 /* hrftc_controller_step_jukf: the whole controller for one sample (JUKF, detector, switch, laws).
- *   in  state    [227]
- *   in  y        [6]
- *   in  theta_ref [3]
- *   in  omega_ref [3]
- *   in  alpha_ref [3]
- *   out state_next [227]
+ *   in  state    [250]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
+ *       in [-1e+06, 1e+06], diagonal >= 0; [90:171] in [-1e+06, 1e+06], diagonal >= 0;
+ *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:225] in [-1e+12, 1e+12];
+ *       [225:226] in [0, 1e+15]; [226:229] in [-10000, 10000]; [229:238] in [-1e+12,
+ *       1e+12]; [238:241] in [-1000, 1000]; [241:242] in [1e-300, 1]; [242:243] in [0,
+ *       1e+06]; [243:244] one of 0, 1, 2, 3; [244:250] in [0, 1e+15]
+ *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
+ *       (not measured)
+ *   in  theta_ref [3]: in [-10000, 10000]
+ *   in  omega_ref [3]: in [-1000, 1000]
+ *   in  alpha_ref [3]: in [-10000, 10000]
+ *   out state_next [250]
  *   out tau      [3]
  *   out x_hat    [6]
  *   out rho_hat  [3]
@@ -472,14 +524,16 @@ int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1
  *   out nis      [1]
  *   out guards   [2]
  *   out jumps    [3]
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT or HRFTC_ERR_NONFINITE_OUTPUT
- * (outputs untouched), or HRFTC_OK. */
-#define HRFTC_CONTROLLER_STEP_JUKF_STATE_SIZE 227
+ *   out gated    [6]
+ *   out gate_count [6]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
+#define HRFTC_CONTROLLER_STEP_JUKF_STATE_SIZE 250
 #define HRFTC_CONTROLLER_STEP_JUKF_Y_SIZE 6
 #define HRFTC_CONTROLLER_STEP_JUKF_THETA_REF_SIZE 3
 #define HRFTC_CONTROLLER_STEP_JUKF_OMEGA_REF_SIZE 3
 #define HRFTC_CONTROLLER_STEP_JUKF_ALPHA_REF_SIZE 3
-#define HRFTC_CONTROLLER_STEP_JUKF_STATE_NEXT_SIZE 227
+#define HRFTC_CONTROLLER_STEP_JUKF_STATE_NEXT_SIZE 250
 #define HRFTC_CONTROLLER_STEP_JUKF_TAU_SIZE 3
 #define HRFTC_CONTROLLER_STEP_JUKF_X_HAT_SIZE 6
 #define HRFTC_CONTROLLER_STEP_JUKF_RHO_HAT_SIZE 3
@@ -490,15 +544,45 @@ int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1
 #define HRFTC_CONTROLLER_STEP_JUKF_NIS_SIZE 1
 #define HRFTC_CONTROLLER_STEP_JUKF_GUARDS_SIZE 2
 #define HRFTC_CONTROLLER_STEP_JUKF_JUMPS_SIZE 3
-int hrftc_controller_step_jukf(const hrftc_real state[227], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[227], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3]);
+#define HRFTC_CONTROLLER_STEP_JUKF_GATED_SIZE 6
+#define HRFTC_CONTROLLER_STEP_JUKF_GATE_COUNT_SIZE 6
+int hrftc_controller_step_jukf(const hrftc_real state[250], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[250], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]);
+
+/* hrftc_controller_hold_jukf: the safe torque hrftc_step_jukf holds on a rejected call: gravity compensation of the diagnosed arm.
+ *   in  state    [250]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
+ *       in [-1e+06, 1e+06], diagonal >= 0; [90:171] in [-1e+06, 1e+06], diagonal >= 0;
+ *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:225] in [-1e+12, 1e+12];
+ *       [225:226] in [0, 1e+15]; [226:229] in [-10000, 10000]; [229:238] in [-1e+12,
+ *       1e+12]; [238:241] in [-1000, 1000]; [241:242] in [1e-300, 1]; [242:243] in [0,
+ *       1e+06]; [243:244] one of 0, 1, 2, 3; [244:250] in [0, 1e+15]
+ *   out tau      [3]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
+#define HRFTC_CONTROLLER_HOLD_JUKF_STATE_SIZE 250
+#define HRFTC_CONTROLLER_HOLD_JUKF_TAU_SIZE 3
+int hrftc_controller_hold_jukf(const hrftc_real state[250], hrftc_real tau[3]);
 
 
 /* ---- The controller: one call per sample (hrftc_step) -------------------------------------
  *
  * hrftc_step takes the measurement y(k) = [theta; omega] and the reference at sample k and
  * returns the torque to apply until sample k+1: filter, fault detector, fuzzy switch and laws in
- * one call. The state lives in a struct the caller owns; hrftc_init sets it. On any error the
- * state and the output are left as they were. The law is chosen at init:
+ * one call. The state lives in a struct the caller owns; hrftc_init sets it. The law is chosen
+ * at init (below).
+ *
+ * Sensor glitches: a measurement channel that is NaN (not delivered), or whose normalised
+ * innovation squared is beyond the filter's gate (a spike, a stuck or offset sensor), is left
+ * out of that sample's update; out->gated says which (0 used, 1 gated, 2 not delivered) and
+ * out->gate_count counts, per channel, the samples left out since init.
+ *
+ * A rejected call (any other bad input: an Inf or out-of-range measurement, a bad reference, a
+ * corrupted state) returns the negative status and leaves every member of the state but
+ * `rejections` bit for bit as it was. It writes out->tau = the safe torque, gravity
+ * compensation at the last accepted estimate with the diagnosed losses compensated (zero if
+ * even the state is unusable), and out->rejections = state->rejections = the number of calls
+ * rejected in a row (an accepted call resets both to 0); the other members of out keep their
+ * values. The caller decides how many rejections in a row to tolerate before stopping the arm.
+ * Only a NULL pointer writes nothing.
  */
 #define HRFTC_LAW_HRFTC 0  /* --controller hrftc */
 #define HRFTC_LAW_HINF 1  /* --controller hinf */
@@ -516,7 +600,7 @@ typedef struct {
   hrftc_real P[81];  /* its covariance, column-major */
   hrftc_real Q_hat[81];  /* estimated process noise covariance */
   hrftc_real R_hat[36];  /* estimated measurement noise covariance */
-  hrftc_real stats[84];  /* the filter's adaptation memory */
+  hrftc_real stats[100];  /* the filter's adaptation memory */
   hrftc_real k[1];  /* filter steps taken */
   hrftc_real tau[3];  /* torque of the last step, applied until the next */
   hrftc_real xc[9];  /* H-infinity controller states, per joint */
@@ -524,6 +608,8 @@ typedef struct {
   hrftc_real threshold[1];  /* detection threshold on the residual rho_hat_j */
   hrftc_real warmup[1];  /* s: no alarm before this time */
   hrftc_real law[1];  /* 0 hrftc, 1 hinf, 2 ntsm-ftc, 3 smc-ftc */
+  hrftc_real gate_count[6];  /* samples each measurement channel was left out (gated or not delivered) */
+  unsigned long rejections;  /* calls rejected in a row; the only member a rejected call writes */
 } hrftc_state;
 
 /* What hrftc_step returns for one sample. */
@@ -538,16 +624,21 @@ typedef struct {
   hrftc_real nis[1];
   hrftc_real guards[2];
   hrftc_real jumps[3];
+  hrftc_real gated[6];
+  hrftc_real gate_count[6];
+  unsigned long rejections;  /* calls rejected in a row, this one included (0: accepted) */
 } hrftc_output;
 
 /* Start the controller: filter estimate [x_hat0; 0] with covariance P0 I, noise estimates
- * Q0 I and R0 I (all > 0), alarm when rho_hat_j > threshold (> 0) after warmup (>= 0) s, and
- * law one of HRFTC_LAW_*. Returns HRFTC_ERR_INVALID_SETTING for anything out of range. */
+ * Q0 I and R0 I (all in (0, 1e6]), alarm when rho_hat_j > threshold (in (0, 1]) after warmup
+ * (in [0, 1e6]) s, and law one of HRFTC_LAW_*; x_hat0 as the x of hrftc_plant_step. Returns
+ * HRFTC_ERR_INVALID_SETTING (state untouched) for anything out of range. */
 int hrftc_init(hrftc_state* state, const hrftc_real x_hat0[HRFTC_N_STATES], hrftc_real P0,
     hrftc_real Q0, hrftc_real R0, hrftc_real threshold, hrftc_real warmup, int law);
 
 /* One sample: y = [theta; omega] measured at k, the reference's angle, velocity and
- * acceleration at k. Writes out->tau (torque to hold over the next sample) and the logs. */
+ * acceleration at k. Writes out->tau (torque to hold over the next sample) and the logs.
+ * Rejected input: see above (a negative status, the safe torque, the rejection count). */
 int hrftc_step(hrftc_state* state, const hrftc_real y[HRFTC_N_STATES],
     const hrftc_real theta_ref[HRFTC_N_JOINTS], const hrftc_real omega_ref[HRFTC_N_JOINTS],
     const hrftc_real alpha_ref[HRFTC_N_JOINTS], hrftc_output* out);
@@ -558,7 +649,7 @@ typedef struct {
   hrftc_real P[81];  /* its covariance, column-major */
   hrftc_real Q_hat[81];  /* estimated process noise covariance */
   hrftc_real R_hat[36];  /* estimated measurement noise covariance */
-  hrftc_real stats[1];  /* the filter's adaptation memory */
+  hrftc_real stats[18];  /* the filter's adaptation memory */
   hrftc_real k[1];  /* filter steps taken */
   hrftc_real tau[3];  /* torque of the last step, applied until the next */
   hrftc_real xc[9];  /* H-infinity controller states, per joint */
@@ -566,6 +657,8 @@ typedef struct {
   hrftc_real threshold[1];  /* detection threshold on the residual rho_hat_j */
   hrftc_real warmup[1];  /* s: no alarm before this time */
   hrftc_real law[1];  /* 0 hrftc, 1 hinf, 2 ntsm-ftc, 3 smc-ftc */
+  hrftc_real gate_count[6];  /* samples each measurement channel was left out (gated or not delivered) */
+  unsigned long rejections;  /* calls rejected in a row; the only member a rejected call writes */
 } hrftc_jukf_state;
 
 /* What hrftc_step_jukf returns for one sample. */
@@ -580,16 +673,21 @@ typedef struct {
   hrftc_real nis[1];
   hrftc_real guards[2];
   hrftc_real jumps[3];
+  hrftc_real gated[6];
+  hrftc_real gate_count[6];
+  unsigned long rejections;  /* calls rejected in a row, this one included (0: accepted) */
 } hrftc_jukf_output;
 
 /* Start the controller: filter estimate [x_hat0; 0] with covariance P0 I, noise estimates
- * Q0 I and R0 I (all > 0), alarm when rho_hat_j > threshold (> 0) after warmup (>= 0) s, and
- * law one of HRFTC_LAW_*. Returns HRFTC_ERR_INVALID_SETTING for anything out of range. */
+ * Q0 I and R0 I (all in (0, 1e6]), alarm when rho_hat_j > threshold (in (0, 1]) after warmup
+ * (in [0, 1e6]) s, and law one of HRFTC_LAW_*; x_hat0 as the x of hrftc_plant_step. Returns
+ * HRFTC_ERR_INVALID_SETTING (state untouched) for anything out of range. */
 int hrftc_init_jukf(hrftc_jukf_state* state, const hrftc_real x_hat0[HRFTC_N_STATES], hrftc_real P0,
     hrftc_real Q0, hrftc_real R0, hrftc_real threshold, hrftc_real warmup, int law);
 
 /* One sample: y = [theta; omega] measured at k, the reference's angle, velocity and
- * acceleration at k. Writes out->tau (torque to hold over the next sample) and the logs. */
+ * acceleration at k. Writes out->tau (torque to hold over the next sample) and the logs.
+ * Rejected input: see above (a negative status, the safe torque, the rejection count). */
 int hrftc_step_jukf(hrftc_jukf_state* state, const hrftc_real y[HRFTC_N_STATES],
     const hrftc_real theta_ref[HRFTC_N_JOINTS], const hrftc_real omega_ref[HRFTC_N_JOINTS],
     const hrftc_real alpha_ref[HRFTC_N_JOINTS], hrftc_jukf_output* out);

@@ -11,6 +11,7 @@ const char* hrftc_status_string(int status) {
     case HRFTC_ERR_NONFINITE_OUTPUT: return "the result would hold NaN or Inf";
     case HRFTC_ERR_EVALUATION: return "the generated maths reported a failure";
     case HRFTC_ERR_INVALID_SETTING: return "a setting is outside its range";
+    case HRFTC_ERR_INPUT_RANGE: return "an input is outside its accepted range";
     default: return "unknown status code";
   }
 }
@@ -21,4 +22,46 @@ int hrftc_all_finite(const hrftc_real* values, int n) {
     if (!isfinite(values[i])) return 0;
   }
   return 1;
+}
+
+/* The worse of two statuses: a non-finite input over one out of range over HRFTC_OK. */
+static int hrftc_worse(int status, int found) {
+  if (status == HRFTC_ERR_NONFINITE_INPUT || found == HRFTC_ERR_NONFINITE_INPUT) {
+    return HRFTC_ERR_NONFINITE_INPUT;
+  }
+  return status != HRFTC_OK ? status : found;
+}
+
+int hrftc_check_range(const hrftc_real* values, int n, hrftc_real low, hrftc_real high,
+                      int nan_is_missing, int status) {
+  int i, found = HRFTC_OK;
+  for (i = 0; i < n; ++i) {
+    if (isnan(values[i])) {
+      if (!nan_is_missing) return HRFTC_ERR_NONFINITE_INPUT;
+    } else if (isinf(values[i])) {
+      return HRFTC_ERR_NONFINITE_INPUT;
+    } else if (values[i] < low || values[i] > high) {
+      found = HRFTC_ERR_INPUT_RANGE;
+    }
+  }
+  return hrftc_worse(status, found);
+}
+
+int hrftc_check_diagonal(const hrftc_real* matrix, int n, int status) {
+  int i;
+  for (i = 0; i < n; ++i) {
+    if (!(matrix[i + n * i] >= 0)) return hrftc_worse(status, HRFTC_ERR_INPUT_RANGE);
+  }
+  return status;
+}
+
+int hrftc_check_choices(const hrftc_real* values, int n, const hrftc_real* choices, int count,
+                        int status) {
+  int i, c, listed;
+  for (i = 0; i < n; ++i) {
+    listed = 0;
+    for (c = 0; c < count; ++c) listed |= values[i] == choices[c];
+    if (!listed) return hrftc_worse(status, HRFTC_ERR_INPUT_RANGE);
+  }
+  return status;
 }

@@ -8,4 +8,14 @@
 /* 1 when all n values are finite (no NaN, no +-Inf), else 0. */
 int hrftc_all_finite(const hrftc_real* values, int n);
 
+/* The input checks of the entry points. Each folds what it finds into `status` (the status so
+ * far) and returns the result: HRFTC_ERR_NONFINITE_INPUT for NaN (unless nan_is_missing) or
+ * +-Inf, else HRFTC_ERR_INPUT_RANGE for a value outside [low, high] (a diagonal entry < 0, a
+ * value that is none of the choices), else `status`. */
+int hrftc_check_range(const hrftc_real* values, int n, hrftc_real low, hrftc_real high,
+                      int nan_is_missing, int status);
+int hrftc_check_diagonal(const hrftc_real* matrix, int n, int status);
+int hrftc_check_choices(const hrftc_real* values, int n, const hrftc_real* choices, int count,
+                        int status);
+
 #endif /* HRFTC_INTERNAL_H */

@@ -9,7 +9,7 @@ The output folder (``generated/`` by default) holds, for each registry group ``G
 
 and once: ``hrftc.h`` (the public API), ``hrftc_internal.h``, ``hrftc_common.c``,
 ``hrftc_step.c`` (the struct API ``hrftc_init``/``hrftc_step`` over the flat controller
-steps), ``example_main.c``, ``Makefile``, ``CMakeLists.txt`` and ``manifest.json``
+steps), ``example_main.c``, ``fuzz_main.c`` (the sanitized fuzz driver of ``make fuzz``), ``Makefile``, ``CMakeLists.txt`` and ``manifest.json``
 (generator and CasADi versions, the resolved configuration and its hash, the H∞ design's
 provenance and matrices, the controller state's layout, the templates' hash, every file's
 hash). Nothing depends on the time or the machine, so generating twice gives the same bytes.
@@ -55,7 +55,31 @@ STATUSES = (
     Status("HRFTC_ERR_NONFINITE_OUTPUT", -3, "the result would hold NaN or Inf"),
     Status("HRFTC_ERR_EVALUATION", -4, "the generated maths reported a failure"),
     Status("HRFTC_ERR_INVALID_SETTING", -5, "a setting is outside its range"),
+    Status("HRFTC_ERR_INPUT_RANGE", -6, "an input is outside its accepted range"),
 )
+
+
+def _c_real(value: float) -> str:
+    """A double literal C reads back to the same value."""
+    text = repr(float(value))
+    return text if any(c in text for c in ".en") else text + ".0"
+
+
+def input_checks(entry: Emitted, name: str) -> tuple[list[dict], str]:
+    """The C checks of input ``name`` (one per segment of its contract) and their description
+    for the header."""
+    checks, words, start = [], [], 0
+    segments = entry.contract(name)
+    for size, accepted in segments:
+        checks.append({"offset": start, "size": size, "low": _c_real(accepted.low),
+                       "high": _c_real(accepted.high),
+                       "nan_is_missing": int(accepted.nan_is_missing), "square": accepted.square,
+                       "choices": [_c_real(c) for c in accepted.choices],
+                       "loss": int(accepted.kind == "loss")})
+        where = f"[{start}:{start + size}] " if len(segments) > 1 else ""
+        words.append(where + accepted.describe())
+        start += size
+    return checks, "; ".join(words)
 
 
 def template_root() -> Traversable:
@@ -105,11 +129,14 @@ def function_spec(entry: Emitted) -> dict:
     def io(names, sizes):
         return [{"name": name, "size": rows * cols, "shape": _shape(rows, cols)}
                 for name, (rows, cols) in zip(names, sizes)]
+    inputs = io(f.name_in(), [f.size_in(i) for i in range(f.n_in())])
+    for arg in inputs:
+        arg["checks"], arg["accepts"] = input_checks(entry, arg["name"])
     return {
         "name": f.name(),
         "summary": entry.summary,
         "maths_symbol": MATHS_PREFIX + f.name(),
-        "inputs": io(f.name_in(), [f.size_in(i) for i in range(f.n_in())]),
+        "inputs": inputs,
         "outputs": io(f.name_out(), [f.size_out(i) for i in range(f.n_out())]),
         # C99 has no zero-length arrays.
         "sz_arg": max(1, maths.sz_arg()), "sz_res": max(1, maths.sz_res()),
@@ -131,6 +158,7 @@ def controller_api(entries: tuple[Emitted, ...]) -> list[dict]:
             "state_type": f"hrftc{suffix}_state", "output_type": f"hrftc{suffix}_output",
             "init": f"hrftc_init{suffix}", "step": f"hrftc_step{suffix}",
             "flat_init": f"hrftc_{step.init_name}", "flat_step": f"hrftc_{step.name}",
+            "flat_hold": f"hrftc_{step.hold_name}",
             "state_size": step.size,
             "fields": [{"name": f.name, "size": f.size, "doc": f.doc,
                         "offset": step.offsets()[f.name].start} for f in step.layout],
@@ -182,8 +210,11 @@ def render(config: GeneratorConfig) -> dict[str, bytes]:
     }
 
     files: dict[str, str] = {}
+    sizes = [arg["size"] for spec in specs.values() for arg in spec["inputs"] + spec["outputs"]]
+    context["max_values"] = max(sizes)
+    context["max_args"] = max(max(len(spec["inputs"]), len(spec["outputs"])) for spec in specs.values())
     for target in ("hrftc.h", "hrftc_internal.h", "hrftc_common.c", "hrftc_step.c",
-                   "example_main.c", "Makefile", "CMakeLists.txt"):
+                   "example_main.c", "fuzz_main.c", "Makefile", "CMakeLists.txt"):
         files[target] = env.get_template(f"{target}.j2").render(context)
     for group, members in groups.items():
         maths_file = f"hrftc_{group}_casadi.inc"

@@ -37,7 +37,7 @@ SECTIONS = ("parameters", "discretisation", "filter", "control")
 #: Filter options a config may set (the variant switches `joint`, `adaptive` are not options).
 FILTER_KEYS = ("alpha", "beta", "kappa", "forgetting", "noise_floor", "jump_memories",
                "jump_threshold", "jump_coupling", "jump_nis_tolerance", "jump_slack",
-               "jump_isolation", "pivot_floor")
+               "jump_isolation", "pivot_floor", "gate_bound", "gate_patience", "stale_check")
 
 
 @dataclass(frozen=True)
@@ -54,6 +54,7 @@ class GeneratorConfig:
         filter_options = {name: value for name, value in dataclasses.asdict(self.filter).items()
                           if name in FILTER_KEYS}
         filter_options["jump_memories"] = list(self.filter.jump_memories)
+        filter_options["gate_patience"] = list(self.filter.gate_patience)
         return {"parameters": self.parameters.as_dict(),
                 "discretisation": dataclasses.asdict(self.discretisation),
                 "filter": filter_options,
@@ -102,7 +103,11 @@ def config_from_dict(data: dict, where: str) -> GeneratorConfig:
         jump_slack=section.number("jump_slack", d.jump_slack, low=0.0, high=10.0),
         jump_isolation=section.number("jump_isolation", d.jump_isolation, low=0.0),
         pivot_floor=section.number("pivot_floor", d.pivot_floor, low=0.0, low_open=True,
-                                   high=1e-3))
+                                   high=1e-3),
+        gate_bound=section.number("gate_bound", d.gate_bound, low=1.0),
+        gate_patience=section.integers("gate_patience", d.gate_patience, size=6, low=0,
+                                       high=10 ** 9),
+        stale_check=section.boolean("stale_check", d.stale_check))
     config = GeneratorConfig(parameters, discretisation, filter_options,
                              _control_options(root.sub("control")))
     _check_mass_matrix_invertible(config, where)

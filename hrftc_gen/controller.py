@@ -36,7 +36,8 @@ from .model import N_JOINTS, N_STATES
 #: The step's logged outputs after the next state and the torque, with their sizes.
 LOG_OUTPUTS = (("x_hat", N_STATES), ("rho_hat", N_JOINTS), ("residual", N_JOINTS),
                ("alarm", N_JOINTS), ("phi1", 1), ("active_law", 1), ("nis", 1),
-               ("guards", 2), ("jumps", N_JOINTS))
+               ("guards", 2), ("jumps", N_JOINTS), ("gated", N_MEASUREMENTS),
+               ("gate_count", N_MEASUREMENTS))
 
 #: What the C struct ``hrftc_output`` holds: the torque, then the logs.
 STRUCT_OUTPUTS = (("tau", N_JOINTS),) + LOG_OUTPUTS
@@ -84,6 +85,8 @@ class ControllerStep:
             Field("threshold", 1, "detection threshold on the residual rho_hat_j"),
             Field("warmup", 1, "s: no alarm before this time"),
             Field("law", 1, "0 hrftc, 1 hinf, 2 ntsm-ftc, 3 smc-ftc"),
+            Field("gate_count", N_MEASUREMENTS,
+                  "samples each measurement channel was left out (gated or not delivered)"),
         )
 
     @property
@@ -131,8 +134,8 @@ class ControllerStep:
         s = self.split(state)
         P, Q_hat = ca.reshape(s["P"], n, n), ca.reshape(s["Q_hat"], n, n)
         R_hat = ca.reshape(s["R_hat"], m, m)
-        (x_hat, P_next, Q_next, R_next, stats, k, nis, guards, jumps) = self.filter.function(
-            s["x_hat"], P, Q_hat, R_hat, s["stats"], s["k"], s["tau"], y)
+        (x_hat, P_next, Q_next, R_next, stats, k, nis, guards, jumps, gated
+         ) = self.filter.function(s["x_hat"], P, Q_hat, R_hat, s["stats"], s["k"], s["tau"], y)
 
         theta, omega, rho_hat = x_hat[:N_JOINTS], x_hat[N_JOINTS:N_STATES], x_hat[N_STATES:]
         t = (k - 1) * self.filter.arm.Te  # the first step estimates x(0)
@@ -157,16 +160,42 @@ class ControllerStep:
 
         parts = {"x_hat": x_hat, "P": ca.vec(P_next), "Q_hat": ca.vec(Q_next),
                  "R_hat": ca.vec(R_next), "stats": stats, "k": k, "tau": tau, "xc": xc,
-                 "held": held}
+                 "held": held, "gate_count": s["gate_count"] + (gated > 0)}
         state_next = ca.vertcat(*[parts.get(f.name, s[f.name]) for f in self.layout])
         logs = {"x_hat": x_hat[:N_STATES], "rho_hat": rho_hat, "residual": rho_hat,
                 "alarm": alarm, "phi1": phi1, "active_law": active, "nis": nis,
-                "guards": guards, "jumps": jumps}
+                "guards": guards, "jumps": jumps, "gated": gated,
+                "gate_count": parts["gate_count"]}
         return ca.Function(
             self.name, [state, y, theta_ref, omega_ref, alpha_ref],
             [state_next, tau] + [logs[name] for name, _ in LOG_OUTPUTS],
             ["state", "y", "theta_ref", "omega_ref", "alpha_ref"],
             ["state_next", "tau"] + [name for name, _ in LOG_OUTPUTS])
+
+    @property
+    def hold_name(self) -> str:
+        return self.name.replace("step", "hold")
+
+    @cached_property
+    def hold(self) -> ca.Function:
+        """state -> tau: the safe torque ``hrftc_step`` holds while it rejects its input.
+
+        Gravity compensation at the last accepted estimate, g(θ̂) / (1 − ρ̃), with ρ̃ the losses
+        the switch has diagnosed (none under the hinf law, which never compensates): the arm is
+        held up, a faulty actuator too, and its friction brings it to rest. Holding the last
+        torque would keep pushing along a trajectory the controller no longer follows; zero
+        torque would let the arm fall.
+        """
+        n, laws = self.filter.n, self.laws
+        state = ca.MX.sym("state", self.size)
+        s = self.split(state)
+        theta, rho_hat = s["x_hat"][:N_JOINTS], s["x_hat"][N_STATES:n]
+        _, membership, _ = laws.fuzzy_switch(ca.MX.zeros(N_JOINTS), s["held"], 0.0,
+                                             s["threshold"])
+        diagnosed = ca.if_else(s["law"] == 1, ca.MX.zeros(N_JOINTS), (1.0 - membership) * rho_hat)
+        tau = laws.feedback_linearisation(theta, ca.MX.zeros(N_JOINTS), ca.MX.zeros(N_JOINTS),
+                                          diagnosed)
+        return ca.Function(self.hold_name, [state], [tau], ["state"], ["tau"])
 
     def initial_state(self, x_hat0, P0: float, Q0: float, R0: float, threshold: float,
                       warmup: float, law: str) -> np.ndarray:

@@ -28,6 +28,12 @@ How the covariances stay symmetric positive definite (the printed algorithm does
    |diagonal entry| is raised to it, and the step's ``guards`` output counts the pivots raised
    (P's, then Pyy's), so a guard is never silent. Every covariance is symmetrised as it is formed.
 
+6. *Sensor glitches.* A channel that was not delivered (NaN, beyond its limit, or a stale
+   exact repeat of its last reading) or whose normalised innovation squared ξi²/Pyy,ii exceeds
+   ``gate_bound`` (scaled like the jump test's evidence when every channel's innovations are
+   inflated at once: a noise change is not a glitch) is left out of the update, the noise
+   moments and the loss-jump evidence; ``gated`` reports it (:meth:`FilterStep._gate`).
+
 The AJUKF follows a fault's step in ρ with a likelihood-ratio test for a jump of the losses
 (:meth:`FilterStep._loss_jump`); ``docs/estimation.md`` gives the reasons and the numbers.
 """
@@ -40,10 +46,10 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
+from .contract import measurement_limits
 from .model import A465, N_JOINTS, N_STATES
 
 N_MEASUREMENTS = N_STATES  # y = [θ; ω] + v
-N_NOISE_STATS = 4 * N_MEASUREMENTS  # y(k−1), r(k−1), E[r²], E[r r(k−1)]: the noise estimator
 
 
 @dataclass(frozen=True)
@@ -64,6 +70,11 @@ class FilterOptions:
     jump_slack: float = 0.2       # a jump must land ρ̂j in (−slack, 1 + slack)
     jump_isolation: float = 10.0  # statistic by which a jump must beat an overlapping rival's
     pivot_floor: float = 1e-14  # relative floor on Cholesky pivots (point 5)
+    gate_bound: float = 25.0    # χ²(1) level of a channel's NIS above which it is an outlier
+    # Samples in a row a channel may be gated (θ, then ω channels): a loss shows first as a
+    # burst of velocity innovations, which the filter must see, so ω is not gated (NaN only).
+    gate_patience: tuple[int, ...] = (1000,) * N_JOINTS + (0,) * N_JOINTS
+    stale_check: bool = True    # a channel repeating its last reading exactly is not delivered
 
     @property
     def n(self) -> int:
@@ -166,15 +177,34 @@ class FilterStep:
     def n(self) -> int:
         return self.options.n
 
+    @cached_property
+    def stats_layout(self) -> tuple[tuple[str, int], ...]:
+        """The parts of the filter's memory ``stats``, in order, with their sizes."""
+        m, nj = N_MEASUREMENTS, N_JOINTS
+        parts = [("channel_nis", m),   # recent mean of each channel's NIS (the gate's scale)
+                 ("outlier_run", m),   # samples in a row each channel has been an outlier
+                 ("y_last", m)]        # what each channel delivered last (stale-data check)
+        if self.options.adaptive:
+            parts += [("y_prev", m), ("r_prev", m), ("r2_mean", m), ("r_lag_mean", m),
+                      ("moment_counts", 2),  # samples averaged into r2_mean, r_lag_mean
+                      ("usable", 2)]         # y_prev, r_prev came from fully used samples
+            if self.options.joint:
+                parts.append(("signature", N_STATES * nj))
+                for w in range(len(self.options.jump_memories)):
+                    parts += [(f"evidence{w}", nj), (f"information{w}", nj * nj)]
+        return tuple(parts)
+
     @property
     def n_stats(self) -> int:
-        """Size of the adaptation's memory: noise moments, and the loss-jump test (AJUKF)."""
-        if not self.options.adaptive:
-            return 1  # C has no empty arrays; unused
-        windows = len(self.options.jump_memories)
-        jump = (N_STATES * N_JOINTS + windows * (N_JOINTS + N_JOINTS ** 2)  # Σ; G, J per window
-                + N_MEASUREMENTS)                                          # channels' NIS
-        return N_NOISE_STATS + (jump if self.options.joint else 0)
+        """Size of the filter's memory: the gate's, the noise moments', the loss-jump test's."""
+        return sum(size for _, size in self.stats_layout)
+
+    def split_stats(self, stats) -> dict:
+        out, start = {}, 0
+        for name, size in self.stats_layout:
+            out[name] = stats[start:start + size]
+            start += size
+        return out
 
     def transition(self, X: ca.SX, tau: ca.SX) -> ca.SX:
         """One sample of the filter's model: the plant with ρ held, ρ a random walk (eq. 23)."""
@@ -185,12 +215,14 @@ class FilterStep:
 
     @cached_property
     def function(self) -> ca.Function:
-        """The step: (x̂, P, Q̂, R̂, stats, k, τ(k−1), y(k)) -> the same at k, NIS, guards."""
+        """The step: (x̂, P, Q̂, R̂, stats, k, τ(k−1), y(k)) -> the same at k, NIS, guards,
+        jumps, gated. ``y`` may hold NaN: a channel not delivered at this sample."""
         o, n, m = self.options, self.n, N_MEASUREMENTS
         x_hat, P = ca.SX.sym("x_hat", n), ca.SX.sym("P", n, n)
         Q_hat, R_hat = ca.SX.sym("Q_hat", n, n), ca.SX.sym("R_hat", m, m)
         stats = ca.SX.sym("stats", self.n_stats)
         k, tau, y = ca.SX.sym("k"), ca.SX.sym("tau", N_JOINTS), ca.SX.sym("y", m)
+        memory = self.split_stats(stats)
         W0m, W0c, Wi = o.weights
         H = ca.horzcat(ca.SX.eye(m), ca.SX.zeros(m, n - m))
 
@@ -205,11 +237,22 @@ class FilterStep:
         x_pred = gamma0 + mean_offset
         P_pred = symmetrise(P_gamma) + Q_hat
 
-        # Measurement update (eqs. 8-11): linear measurement, Cholesky gain, Joseph form.
-        Pyy = symmetrise(H @ P_pred @ H.T + R_hat)
+        # Measurement update (eqs. 8-11) on the channels the gate lets through: linear
+        # measurement, Cholesky gain, Joseph form.
+        Pyy_all = symmetrise(H @ P_pred @ H.T + R_hat)
+        finite = ca.fabs(y) <= ca.DM(measurement_limits(N_JOINTS, N_JOINTS))  # false for NaN
+        # A reading repeated exactly is stale (a stuck sensor or a frozen bus): a noisy sensor
+        # never repeats itself to the last bit. Quantised sensors set stale_check = False.
+        fresh = ca.logic_not(ca.logic_and(k >= 1, y == memory["y_last"])) if o.stale_check else 1
+        delivered = ca.logic_and(finite, fresh)
+        xi_all = ca.if_else(delivered, y - H @ x_pred, 0)
+        used, gated, inflation, gate_memory = self._gate(memory, delivered, xi_all, Pyy_all)
+        gate_memory = ca.vertcat(gate_memory, ca.if_else(finite, y, memory["y_last"]))
+        U = ca.diag(used)
+        xi = used * xi_all
+        Pyy = U @ Pyy_all @ U + ca.diag(1 - used)  # a left-out channel: decoupled, ξ = 0
         Lyy, raised_yy = guarded_cholesky(Pyy, o.pivot_floor)
-        K = cholesky_solve(Lyy, (P_pred @ H.T).T).T
-        xi = y - H @ x_pred
+        K = cholesky_solve(Lyy, U @ (P_pred @ H.T).T).T  # zero columns for left-out channels
         x_new = x_pred + K @ xi
         I_KH = ca.SX.eye(n) - K @ H
         P_new = symmetrise(I_KH @ P_pred @ I_KH.T + K @ R_hat @ K.T)
@@ -217,57 +260,98 @@ class FilterStep:
 
         k_new = k + 1
         jumps = ca.SX.zeros(N_JOINTS)
+        stats_new = [gate_memory]
         if o.adaptive:
-            Q_new, R_new, noise_stats = self._noise_update(Q_hat, R_hat, stats[:N_NOISE_STATS],
-                                                           k_new, tau, y, x_hat)
-            stats_new = noise_stats
+            Q_new, R_new, noise_memory = self._noise_update(Q_hat, R_hat, memory, used, tau, y,
+                                                            x_hat)
+            stats_new.append(noise_memory)
             if o.joint:
-                x_new, P_new, jump_stats, jumps = self._loss_jump(
-                    stats[N_NOISE_STATS:], x_hat, gamma0, K, Lyy, xi, x_new, P_new)
-                stats_new = ca.vertcat(noise_stats, jump_stats)
+                x_new, P_new, jump_memory, jumps = self._loss_jump(
+                    memory, x_hat, gamma0, K, Lyy, U, xi, inflation, x_new, P_new)
+                stats_new.append(jump_memory)
         else:
-            Q_new, R_new, stats_new = Q_hat, R_hat, stats
+            Q_new, R_new = Q_hat, R_hat
 
         return ca.Function(
             self.name, [x_hat, P, Q_hat, R_hat, stats, k, tau, y],
-            [ca.densify(v) for v in (x_new, P_new, Q_new, R_new, stats_new, k_new, nis,
-                                     ca.vertcat(raised_P, raised_yy), jumps)],
+            [ca.densify(v) for v in (x_new, P_new, Q_new, R_new, ca.vertcat(*stats_new), k_new,
+                                     nis, ca.vertcat(raised_P, raised_yy), jumps, gated)],
             ["x_hat", "P", "Q_hat", "R_hat", "stats", "k", "tau", "y"],
             ["x_hat_next", "P_next", "Q_hat_next", "R_hat_next", "stats_next", "k_next", "nis",
-             "guards", "jumps"])
+             "guards", "jumps", "gated"])
 
-    def _noise_update(self, Q_hat, R_hat, stats, k, tau, y, x_hat):
+    def _gate(self, memory, delivered, xi, Pyy):
+        """Which channels the update uses: the innovation consistency gate.
+
+        A delivered channel is an outlier when its normalised innovation squared ξi²/Pyy,ii
+        exceeds ``gate_bound`` times the inflation: the median over channels of their recent
+        mean NIS, or of this sample's if larger (≥ 1; divided by ``jump_nis_tolerance``). A
+        change of the noise inflates every channel at once and raises the median, so it is not
+        gated (and the noise estimate follows it); a spike, a stuck value or an offset in one
+        sensor leaves the median where it was. An outlier is left out for at most
+        ``gate_patience`` samples in a row: a loss of effectiveness shows first as a burst of
+        large velocity innovations, which the filter must see (the position channels' patience
+        is long: a loss moves a position only by Te²/2 per sample). Returns the used channels
+        (1/0), ``gated`` (0 used, 1 left out by the gate, 2 not delivered: NaN, beyond its limit
+        or a stale repeat), the inflation, and the gate's channel NIS and outlier runs for the
+        next sample.
+        """
+        o, parts = self.options, memory
+        ratio = xi ** 2 / ca.diag(Pyy)
+        inflation = ca.fmax(1, ca.fmax(median_value(parts["channel_nis"]), median_value(ratio))
+                            / o.jump_nis_tolerance)
+        outlier = ca.logic_and(delivered, ratio > o.gate_bound * inflation)
+        run = parts["outlier_run"]
+        patience = ca.DM(o.gate_patience)
+        gated_out = ca.logic_and(outlier, run < patience)
+        used = ca.if_else(ca.logic_and(delivered, ca.logic_not(gated_out)), 1, 0)
+        gated = ca.if_else(delivered, ca.if_else(gated_out, 1, 0), 2)
+        channel_nis = ca.if_else(used, 0.9 * parts["channel_nis"] + 0.1 * ratio,
+                                 parts["channel_nis"])
+        run_new = ca.if_else(outlier, run + 1, ca.if_else(delivered, 0, run))
+        return used, gated, inflation, ca.vertcat(channel_nis, run_new)
+
+    def _noise_update(self, Q_hat, R_hat, memory, used, tau, y, x_hat):
         """Q̂, R̂ of x and y by covariance matching on the measurements' one-step residuals.
 
         With every state measured, rk = yk − f(yk−1, τk−1, ρ̂k−1) ≈ wk−1 + vk − F vk−1, so per
         channel E[rk²] ≈ Q + 2R and E[rk rk−1] ≈ −R (F = I + O(Te)): both noises are identified
-        from two moments of the measurements alone, exponentially weighted by Γk (Algorithm 1's
-        forgetting factor). No filter quantity enters, so no feedback can drive Q̂ → 0 while R̂
-        grows, which Algorithm 1's simultaneous Sage-Husa update does here. Each diagonal entry is
-        floored at ``noise_floor``. The losses' block of Q̂ is kept as it is: their changes are
-        handled by :meth:`_loss_jump`.
+        from two moments of the measurements alone, exponentially weighted by Algorithm 1's
+        forgetting factor Γn = (1 − ϱ)/(1 − ϱⁿ), n the samples averaged so far. No filter
+        quantity enters, so no feedback can drive Q̂ → 0 while R̂ grows, which Algorithm 1's
+        simultaneous Sage-Husa update does here. A residual needs two fully used samples (f
+        couples the channels), and the lag moment two residuals in a row; samples with a channel
+        left out are skipped, so a glitch never enters the noise estimate. Each diagonal entry
+        is floored at ``noise_floor``; until both moments exist the prior Q̂, R̂ are kept. The
+        losses' block of Q̂ is kept as it is: their changes are handled by :meth:`_loss_jump`.
         """
-        o, m = self.options, N_MEASUREMENTS
-        y_prev, r_prev = stats[:m], stats[m:2 * m]
-        c0, c1 = stats[2 * m:3 * m], stats[3 * m:4 * m]
+        o, parts = self.options, memory
         rho_hat = x_hat[N_STATES:] if o.joint else ca.SX.zeros(N_JOINTS)
-        r = y - self.arm.plant_step_expr(y_prev, tau, rho_hat)
-        Gamma = (1 - o.forgetting) / (1 - o.forgetting ** k)
-        first = k <= 1   # no previous measurement yet
-        second = k <= 2  # no previous residual yet
-        c0_new = ca.if_else(first, c0, (1 - Gamma) * c0 + Gamma * r ** 2)
-        c1_new = ca.if_else(second, c1, (1 - Gamma) * c1 + Gamma * r * r_prev)
-        R_diag = ca.fmax(o.noise_floor, -c1_new)
-        Q_diag = ca.fmax(o.noise_floor, c0_new - 2 * R_diag)
-        # Until both moments exist, keep the prior Q̂, R̂.
-        R_diag = ca.if_else(second, ca.diag(R_hat), R_diag)
-        Q_diag = ca.if_else(second, ca.diag(Q_hat)[:N_STATES], Q_diag)
+        all_used = ca.mmin(used)  # 1 when no channel is left out
+        y_prev_ok, r_prev_ok = parts["usable"][0], parts["usable"][1]
+        r_ok = ca.logic_and(all_used, y_prev_ok)
+        lag_ok = ca.logic_and(r_ok, r_prev_ok)
+        y_safe = ca.if_else(all_used, y, parts["y_prev"])  # never let a NaN into the memory
+        r = ca.if_else(r_ok, y_safe - self.arm.plant_step_expr(parts["y_prev"], tau, rho_hat), 0)
+        n0, n1 = parts["moment_counts"][0] + r_ok, parts["moment_counts"][1] + lag_ok
+
+        def average(mean, value, count, ok):
+            Gamma = (1 - o.forgetting) / (1 - o.forgetting ** ca.fmax(count, 1))
+            return ca.if_else(ok, (1 - Gamma) * mean + Gamma * value, mean)
+
+        c0 = average(parts["r2_mean"], r ** 2, n0, r_ok)
+        c1 = average(parts["r_lag_mean"], r * parts["r_prev"], n1, lag_ok)
+        known = n1 >= 1
+        R_diag = ca.if_else(known, ca.fmax(o.noise_floor, -c1), ca.diag(R_hat))
+        Q_diag = ca.if_else(known, ca.fmax(o.noise_floor, c0 - 2 * R_diag),
+                            ca.diag(Q_hat)[:N_STATES])
         if o.joint:
             Q_diag = ca.vertcat(Q_diag, ca.diag(Q_hat)[N_STATES:])
-        stats_new = ca.vertcat(y, ca.if_else(first, r_prev, r), c0_new, c1_new)
-        return ca.diag(Q_diag), ca.diag(R_diag), stats_new
+        memory_new = ca.vertcat(y_safe, ca.if_else(r_ok, r, parts["r_prev"]), c0, c1, n0, n1,
+                                all_used, r_ok)
+        return ca.diag(Q_diag), ca.diag(R_diag), memory_new
 
-    def _loss_jump(self, stats, x_hat, gamma0, K, Lyy, xi, x_new, P_new):
+    def _loss_jump(self, memory, x_hat, gamma0, K, Lyy, U, xi, inflation, x_new, P_new):
         """Generalised likelihood-ratio test for a jump in ρ, and the jump when it is accepted.
 
         Eq. (22) models ρ as a slow random walk, which cannot follow a fault's step, and the
@@ -286,17 +370,20 @@ class FilterStep:
         and their evidence is cleared with the accepted one's, so a fault of joint 2 is not
         blamed on joint 3 next; a decoupled actuator (joint 1) is tested on what is left. An
         accepted jump corrects ρ̂j and x̂ (by Σ νj) and raises P's entry for ρj to 1/Jjj
-        (adding a positive semidefinite term keeps P positive definite).
+        (adding a positive semidefinite term keeps P positive definite). Channels the gate left
+        out (``U`` = diag(used)) add neither evidence nor information.
+
+        A jump of the noise itself (Q̂ lags it by about a second) inflates the innovations of
+        every channel, a loss mostly those of its own joint: evidence and information are
+        divided by the gate's ``inflation`` (the median channel NIS when above
+        ``jump_nis_tolerance``), so the statistic stays χ²-scaled while the noise estimate
+        catches up, and a fault, which leaves most channels quiet, is not slowed.
         """
         o, nx, nj = self.options, N_STATES, N_JOINTS
         nw = len(o.jump_memories)
-        sig = ca.reshape(stats[:nx * nj], nx, nj)
-        offset = nx * nj
-        evidence, info = [], []
-        for _ in range(nw):
-            evidence.append(stats[offset:offset + nj])
-            info.append(ca.reshape(stats[offset + nj:offset + nj + nj * nj], nj, nj))
-            offset += nj + nj * nj
+        sig = ca.reshape(memory["signature"], nx, nj)
+        evidence = [memory[f"evidence{w}"] for w in range(nw)]
+        info = [ca.reshape(memory[f"information{w}"], nj, nj) for w in range(nw)]
         rho = x_hat[nx:]
         # A and B of the central sigma point's propagation γ0 = f(x̂, τ, ρ̂), which the time
         # update computed already.
@@ -304,18 +391,8 @@ class FilterStep:
         A, B = AB[:, :nx], AB[:, nx:]
         Kx = K[:nx, :]
         sig_pred = A @ sig + B                       # Σ⁻ at this sample (Σ is stored after update)
-        white = forward_substitution(Lyy, sig_pred)  # Lyy⁻¹ Σ⁻
+        white = forward_substitution(Lyy, U @ sig_pred)  # Lyy⁻¹ Σ⁻ on the used channels
         white_xi = forward_substitution(Lyy, xi)
-        # A jump of the noise itself (Q̂ lags it by about a second) inflates the innovations of
-        # every channel, a loss mostly those of its own joint. The evidence and information are
-        # divided by the median over channels of their recent mean squared whitened innovation,
-        # or of this sample's if larger (when above ``jump_nis_tolerance``): the statistic stays
-        # χ²-scaled while the noise
-        # estimate catches up, and a fault, which leaves most channels quiet, is not slowed.
-        # The sample's own median counts too, so the first sample of a noise jump is scaled.
-        channel_nis = 0.9 * stats[-N_MEASUREMENTS:] + 0.1 * white_xi ** 2
-        inflation = ca.fmax(1, ca.fmax(median_value(channel_nis), median_value(white_xi ** 2))
-                            / o.jump_nis_tolerance)
         g, I = white.T @ white_xi / inflation, white.T @ white / inflation
         evidence = [lam * G + g for lam, G in zip(o.jump_memories, evidence)]
         info = [symmetrise(lam * J + I) for lam, J in zip(o.jump_memories, info)]
@@ -365,8 +442,7 @@ class FilterStep:
         jump = accept * nu
         x_new = x_new + ca.vertcat(sig_new @ jump, jump)
         P_new = P_new + ca.diag(ca.vertcat(ca.SX.zeros(nx), accept * ca.fmax(0, var - ca.diag(P_new)[nx:])))
-        packed = ([ca.vec(sig_new)] + [ca.vertcat(G, ca.vec(J)) for G, J in zip(evidence, info)]
-                  + [channel_nis])
+        packed = [ca.vec(sig_new)] + [ca.vertcat(G, ca.vec(J)) for G, J in zip(evidence, info)]
         return x_new, P_new, ca.vertcat(*packed), accept
 
 

@@ -2,8 +2,8 @@
 
 `generate`, `verify` and the tests all loop over :func:`registry`; adding a Function to the
 generated code is one :class:`Emitted` entry here, nothing else. Each entry says which C
-source it goes to, what it is (for the header's comments) and from what range `verify`
-draws each of its inputs.
+source it goes to, what it is (for the header's comments), from what range `verify`
+draws each of its inputs, and what values the C accepts for each (:mod:`hrftc_gen.contract`).
 """
 
 from __future__ import annotations
@@ -14,7 +14,9 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from . import contract as accepted
 from .config import GeneratorConfig
+from .contract import Accepted
 from .control import LAWS, ControlLaws
 from .controller import ControllerStep, controller_trajectory
 from .estimation import VARIANTS, filter_step, filter_trajectory
@@ -80,6 +82,29 @@ class Stacked:
         return np.hstack([part.sample(rng, count) for part in self.parts])
 
 
+#: What the C accepts for each named signal (DESIGN.md: bad input never corrupts); an input
+#: made of parts is a tuple of (size, Accepted) segments.
+Contract = tuple[tuple[int, Accepted], ...]
+X = ((N_JOINTS, accepted.ANGLES), (N_JOINTS, accepted.VELOCITIES))
+ERROR_LIMIT = 2 * accepted.ANGLE_LIMIT  # a difference of two angles (or velocities)
+CONTROLLER_MEMORY = Accepted(-accepted.MEMORY_LIMIT, accepted.MEMORY_LIMIT)
+SIGNAL_CONTRACTS: dict[str, Accepted | Contract] = {
+    "theta": accepted.ANGLES, "theta_ref": accepted.ANGLES,
+    "omega": accepted.VELOCITIES, "omega_ref": accepted.VELOCITIES,
+    "x": X, "x_hat0": X, "y": accepted.measurements(N_JOINTS, N_JOINTS),
+    "tau": accepted.TORQUES, "rho": accepted.LOSSES, "residual": accepted.LOSSES,
+    "held": accepted.LOSSES,
+    "alpha": accepted.ACCELERATIONS, "alpha_ref": accepted.ACCELERATIONS,
+    "v": accepted.ACCELERATIONS,
+    "e": Accepted(-ERROR_LIMIT, ERROR_LIMIT), "edot": Accepted(-ERROR_LIMIT, ERROR_LIMIT),
+    "xc": CONTROLLER_MEMORY, "armed": accepted.FLAG, "threshold": accepted.THRESHOLD,
+    "stats": accepted.MEMORY, "k": accepted.COUNT, "gate_count": accepted.COUNT,
+    "P0": accepted.POSITIVE_VARIANCE, "Q0": accepted.POSITIVE_VARIANCE,
+    "R0": accepted.POSITIVE_VARIANCE, "warmup": accepted.WARMUP,
+    "law": accepted.law_choice(len(LAWS)),
+}
+
+
 @dataclass(frozen=True)
 class Emitted:
     """One Function emitted as C: ``hrftc_<name>`` in ``hrftc_<group>`` sources."""
@@ -93,6 +118,8 @@ class Emitted:
     along: Callable[[dict], dict] | None = field(default=None, compare=False)
     #: Set on a controller step: its state layout gives the C struct API (hrftc_step & co).
     controller: ControllerStep | None = field(default=None, compare=False)
+    #: What the C accepts for inputs whose name alone does not say (see SIGNAL_CONTRACTS).
+    accepts: dict[str, Accepted | Contract] = field(default_factory=dict, compare=False)
 
     @property
     def name(self) -> str:
@@ -103,6 +130,34 @@ class Emitted:
             return self.domains.get(input_name) or SIGNAL_DOMAINS[input_name]
         except KeyError:
             raise KeyError(f"{self.name}: no sampling range for input '{input_name}'") from None
+
+    def contract(self, input_name: str) -> Contract:
+        """What the C accepts for ``input_name``: (size, Accepted) segments covering it."""
+        f = self.function
+        size = f.numel_in(f.name_in().index(input_name))
+        return signal_contract(input_name, size, self.accepts.get(input_name), self.name)
+
+
+def signal_contract(name: str, size: int, spec: Accepted | Contract | None = None,
+                    where: str = "") -> Contract:
+    """``spec`` (or the named signal's contract) as segments covering ``size`` values."""
+    spec = spec or SIGNAL_CONTRACTS.get(name)
+    if spec is None:
+        raise KeyError(f"{where}: no accepted range for input '{name}'")
+    segments = ((size, spec),) if isinstance(spec, Accepted) else spec
+    assert sum(n for n, _ in segments) == size, (where, name)
+    return segments
+
+
+def _remembered(compute: Callable[[dict], dict]) -> Callable[[dict], dict]:
+    """``compute`` evaluated once per run dict (the controller's run feeds two entries)."""
+    last: dict = {}
+
+    def along(run: dict) -> dict:
+        if last.get("run") is not run:
+            last.update(run=run, value=compute(run))
+        return last["value"]
+    return along
 
 
 def registry(config: GeneratorConfig) -> tuple[Emitted, ...]:
@@ -147,12 +202,20 @@ def _filter_domains(step) -> dict:
             "y": Box(ANGLES.low + VELOCITIES.low, ANGLES.high + VELOCITIES.high)}
 
 
+def _filter_contracts(step) -> dict[str, Contract]:
+    n = step.n
+    return {"x_hat": X + ((n - 6, accepted.LOSSES),) if n > 6 else X,
+            "P": accepted.covariance(n), "Q_hat": accepted.covariance(n),
+            "R_hat": accepted.covariance(6)}
+
+
 def _filter_entry(step) -> Emitted:
     variant = step.name.removesuffix("_step")
     return Emitted(
         step.function, "controller",
         f"one {variant.upper()} step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k)",
-        _filter_domains(step), along=lambda run: filter_trajectory(step, run["tau"], run["y"]))
+        _filter_domains(step), along=lambda run: filter_trajectory(step, run["tau"], run["y"]),
+        accepts=_filter_contracts(step))
 
 
 def _law_entries(laws: ControlLaws) -> tuple[Emitted, ...]:
@@ -178,14 +241,20 @@ def _law_entries(laws: ControlLaws) -> tuple[Emitted, ...]:
     )
 
 
-def _controller_entries(step: ControllerStep) -> tuple[Emitted, Emitted]:
+def _controller_entries(step: ControllerStep) -> tuple[Emitted, Emitted, Emitted]:
     filter_domains = _filter_domains(step.filter)
     order = step.laws.hinf.order
     parts = {"tau": SIGNAL_DOMAINS["tau"],
              "xc": Box((-1.0,) * order * N_JOINTS, (1.0,) * order * N_JOINTS),
              "held": Box((0.0,) * N_JOINTS, (0.5,) * N_JOINTS), "threshold": THRESHOLDS,
-             "warmup": Box((0.0,), (3.0,)), "law": Choice(tuple(range(len(LAWS))))}
+             "warmup": Box((0.0,), (3.0,)), "law": Choice(tuple(range(len(LAWS)))),
+             "gate_count": Box((0.0,) * 6, (1e4,) * 6)}
     state = Stacked(tuple(filter_domains.get(f.name) or parts[f.name] for f in step.layout))
+    filter_contracts = _filter_contracts(step.filter)
+    state_contract = {"state": tuple(
+        segment for f in step.layout
+        for segment in signal_contract(f.name, f.size, filter_contracts.get(f.name), step.name))}
+    trajectory = _remembered(lambda run: controller_trajectory(step, run))
     references = {"theta_ref": ANGLES, "omega_ref": VELOCITIES, "alpha_ref": SIGNAL_DOMAINS["alpha"]}
     init = Emitted(step.init, "controller",
                    f"the state of {step.name} at start: filter at [x_hat0; 0], P0 I, Q0 I, R0 I",
@@ -197,5 +266,11 @@ def _controller_entries(step: ControllerStep) -> tuple[Emitted, Emitted]:
     run = Emitted(step.function, "controller",
                   f"the whole controller for one sample ({variant}, detector, switch, laws)",
                   {"state": state, "y": filter_domains["y"], **references},
-                  along=lambda run: controller_trajectory(step, run), controller=step)
-    return init, run
+                  along=trajectory, controller=step,
+                  accepts=state_contract)
+    hold = Emitted(step.hold, "controller",
+                   f"the safe torque hrftc_step{step.name.removeprefix('controller_step')} holds"
+                   " on a rejected call: gravity compensation of the diagnosed arm",
+                   {"state": state}, along=trajectory,
+                   accepts=state_contract)
+    return init, run, hold

@@ -27,6 +27,13 @@
     [detector]
     threshold = 0.05           # alarm when ρ̂j exceeds it (default: the calibrated one)
     warmup = 2.0               # s during which the filter converges and no alarm is raised
+    [[sensors]]                # sensor glitches (beyond the paper, which has none)
+    kind = "spike"             # "spike": add `size`; "stuck": hold the value read at `time`;
+                               # "dropout": deliver NaN (nothing)
+    channel = 2                # 1-based in y = [θ1, θ2, θ3, ω1, ω2, ω3]
+    time = 2.5                 # s
+    duration = 0.05            # s (0.05: 50 samples at Te = 1 ms)
+    size = 0.0316              # spike only: rad or rad/s added (here 10σ of R = 1e-5)
 
 The reference is smooth (a finite sum of sines) and, with ``harmonics`` > 1, keeps its
 acceleration, and so the torque, away from zero most of the time: a loss is only observable
@@ -45,7 +52,8 @@ from .errors import InputError
 from .model import N_JOINTS, N_STATES
 from .tomlfile import TableReader, load_toml
 
-PACKAGED = ("paper-table2", "paper-table4", "paper-unknown-noise", "paper-varying-noise")
+PACKAGED = ("paper-table2", "paper-table4", "paper-unknown-noise", "paper-varying-noise",
+            "paper-table2-glitches")
 
 
 @dataclass(frozen=True)
@@ -104,6 +112,44 @@ class Detector:
     warmup: float = 2.0
 
 
+SENSOR_KINDS = ("spike", "stuck", "dropout")
+
+
+@dataclass(frozen=True)
+class SensorEvent:
+    kind: str     # one of SENSOR_KINDS
+    channel: int  # 1-based in y = [θ; ω]
+    time: float
+    duration: float
+    size: float = 0.0  # spike only
+
+    def active(self, t: float) -> bool:
+        return self.time - 1e-12 <= t < self.time + self.duration - 1e-12
+
+
+class Sensors:
+    """What the sensors deliver: y(k) = x(k) + v(k), then the scenario's glitches, sample by
+    sample (a stuck sensor repeats what it delivered when it stuck)."""
+
+    def __init__(self, events: tuple[SensorEvent, ...]):
+        self.events = events
+        self.stuck: dict[int, float] = {}
+
+    def read(self, t: float, y: np.ndarray) -> np.ndarray:
+        out = np.array(y, dtype=float)
+        for i, event in enumerate(self.events):
+            c = event.channel - 1
+            if not event.active(t):
+                self.stuck.pop(i, None)
+            elif event.kind == "spike":
+                out[c] += event.size
+            elif event.kind == "stuck":
+                out[c] = self.stuck.setdefault(i, out[c])
+            else:
+                out[c] = np.nan
+        return out
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str
@@ -116,6 +162,7 @@ class Scenario:
     faults: tuple[Fault, ...] = ()
     filter: FilterStart = field(default_factory=FilterStart)
     detector: Detector = field(default_factory=Detector)
+    sensors: tuple[SensorEvent, ...] = ()
 
     def losses(self, t: np.ndarray) -> np.ndarray:
         """True ρ at times ``t``, shape (len(t), 3)."""
@@ -140,7 +187,7 @@ class Scenario:
 
 
 TOP_KEYS = ("name", "description", "duration", "seed", "plant", "reference", "noise", "faults",
-            "filter", "detector")
+            "filter", "detector", "sensors")
 
 
 def scenario_from_dict(data: dict, where: str) -> Scenario:
@@ -190,8 +237,10 @@ def scenario_from_dict(data: dict, where: str) -> Scenario:
     threshold = (det.number("threshold", 0.0, low=0.0, low_open=True, high=1.0)
                  if "threshold" in det.table else None)
     detector = Detector(threshold, det.number("warmup", Detector.warmup, low=0.0, high=duration))
+    sensors = tuple(_sensor_event(TableReader(entry, where, f"sensors[{i}]."), duration)
+                    for i, entry in enumerate(_array_of_tables(root, "sensors", [])))
     return Scenario(name, description, duration, seed, x0, reference, noise, faults,
-                    filter_start, detector)
+                    filter_start, detector, sensors)
 
 
 def _array_of_tables(root: TableReader, name: str, default: list) -> list:
@@ -220,6 +269,25 @@ def _fault(table: TableReader, duration: float) -> Fault:
     if loss >= 1.0:
         raise table.fail("loss", "a number in [0, 1)")
     return Fault(actuator, time, loss)
+
+
+def _sensor_event(table: TableReader, duration: float) -> SensorEvent:
+    table.reject_unknown(("kind", "channel", "time", "duration", "size"))
+    for key in ("kind", "channel", "time", "duration"):
+        if key not in table.table:
+            raise InputError(f"{table.where}: {table.key(key)}: missing (every sensor event needs"
+                             " kind, channel, time and duration)")
+    kind = table.table["kind"]
+    if kind not in SENSOR_KINDS:
+        raise table.fail("kind", "one of " + ", ".join(f'"{k}"' for k in SENSOR_KINDS))
+    if kind == "spike" and "size" not in table.table:
+        raise InputError(f"{table.where}: {table.key('size')}: missing (a spike needs a size)")
+    if kind != "spike" and "size" in table.table:
+        raise InputError(f"{table.where}: {table.key('size')}: only a spike has a size")
+    return SensorEvent(kind, table.integer("channel", 1, low=1, high=N_STATES),
+                       table.number("time", 0.0, low=0.0, high=duration),
+                       table.number("duration", 0.0, low=0.0, low_open=True, high=duration),
+                       table.number("size", 0.0, low=-100.0, high=100.0))
 
 
 def packaged_path(name: str):

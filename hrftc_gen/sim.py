@@ -6,8 +6,8 @@ inverse-dynamics torque of the reference, τ = D(θd) θ̈d + C(θd, θ̇d) θ̇
 Closed loop (``--controller hrftc|hinf|ntsm-ftc|smc-ftc``): the generated controller step
 (:mod:`hrftc_gen.controller`) is called once per sample on y(k) and returns τ(k).
 
-Timing: x(k+1) = plant_step(x(k), τ(k), ρ(k)) + w(k), y(k) = x(k) + v(k); the filter's step k
-takes τ(k−1) and y(k) and returns the estimate of x(k).
+Timing: x(k+1) = plant_step(x(k), τ(k), ρ(k)) + w(k), y(k) = x(k) + v(k) (then the scenario's
+sensor glitches); the filter's step k takes τ(k−1) and y(k) and returns the estimate of x(k).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from .controller import LOG_OUTPUTS, ControllerStep
 from .estimation import VARIANTS, filter_step
 from .files import check_replaceable, replace_folder
 from .model import N_JOINTS, N_STATES
-from .scenario import Scenario
+from .scenario import Scenario, Sensors
 
 ESTIMATORS = tuple(VARIANTS)
 CONTROLLERS = ("feedforward",) + LAWS
@@ -37,7 +37,7 @@ CLOSED_LOOP_ESTIMATORS = tuple(name for name, o in VARIANTS.items() if o.joint)
 class Truth:
     t: np.ndarray          # (N+1,)
     x: np.ndarray          # (N+1, 6) true state
-    y: np.ndarray          # (N+1, 6) measurement
+    y: np.ndarray          # (N+1, 6) measurement as delivered (NaN: a dropout)
     tau: np.ndarray        # (N+1, 3) applied torque (τ(N) unused)
     rho: np.ndarray        # (N+1, 3) true loss
     theta_ref: np.ndarray  # (N+1, 3)
@@ -56,6 +56,7 @@ class Estimates:
     nis: np.ndarray     # (N+1,), nan at k = 0
     guards: np.ndarray  # (N+1, 2) Cholesky pivots raised (P, Pyy)
     jumps: np.ndarray   # (N+1, 3) loss jumps accepted
+    gated: np.ndarray   # (N+1, 6) per channel: 0 used, 1 gated, 2 not delivered
 
 
 def noise_draws(steps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -79,7 +80,8 @@ def simulate_open_loop(engine, scenario: Scenario, Te: float) -> Truth:
     x[0] = scenario.x0
     for k in range(steps):
         x[k + 1] = engine.evaluate("plant_step", x[k], tau[k], rho[k])[0] + np.sqrt(q[k]) * w[k]
-    y = x + np.sqrt(r)[:, None] * v
+    sensors = Sensors(scenario.sensors)
+    y = np.array([sensors.read(t[k], x[k] + np.sqrt(r[k]) * v[k]) for k in range(steps + 1)])
     return Truth(t, x, y, tau, rho, theta_d, q, r)
 
 
@@ -100,6 +102,7 @@ def run_filter(engine, config: GeneratorConfig, estimator: str, scenario: Scenar
     state = initial_filter_state(scenario, n, step.n_stats)
     x_hat, P, Q, R = (np.empty((steps + 1, *shape)) for shape in ((n,), (n, n), (n, n), (6, 6)))
     nis, guards, jumps = np.full(steps + 1, np.nan), np.zeros((steps + 1, 2)), np.zeros((steps + 1, 3))
+    gated = np.zeros((steps + 1, N_STATES))
 
     def record(k, s):
         x_hat[k] = s[0]
@@ -116,7 +119,8 @@ def run_filter(engine, config: GeneratorConfig, estimator: str, scenario: Scenar
         nis[k] = out[6][0]
         guards[k] = out[7]
         jumps[k] = out[8]
-    return Estimates(x_hat, P, Q, R, nis, guards, jumps)
+        gated[k] = out[9]
+    return Estimates(x_hat, P, Q, R, nis, guards, jumps, gated)
 
 
 def run_estimation(engine, config: GeneratorConfig, scenario: Scenario, estimator: str, *,
@@ -145,6 +149,35 @@ def controller_step(config: GeneratorConfig, estimator: str) -> ControllerStep:
                           ControlLaws(arm, config.control), CONTROLLER_STEPS[estimator])
 
 
+class ClosedLoop:
+    """The arm and the controller step of ``step`` running ``law``, advanced one sample at a
+    time (:meth:`sample`): what a simulation records and what a soak only watches."""
+
+    def __init__(self, engine, step: ControllerStep, scenario: Scenario, law: str,
+                 threshold: float):
+        self.engine, self.step = engine, step
+        start = scenario.filter
+        (self.state,) = engine.evaluate(step.init_name, np.asarray(start.x0), [start.P0],
+                                        [start.Q0], [start.R0], [threshold],
+                                        [scenario.detector.warmup], [float(LAWS.index(law))])
+        self.x = np.array(scenario.x0, dtype=float)
+        self.sensors = Sensors(scenario.sensors)
+
+    def sample(self, t: float, references, rho, process: float, measurement: float, w, v):
+        """Sample k at time ``t``: measure x(k), run the controller on the reference's angle,
+        velocity and acceleration, then move the arm to x(k+1) under the torque with losses
+        ``rho`` and process noise √process·w (``w`` None: the last sample, no move). Returns
+        (x(k), y(k), the controller's outputs)."""
+        x = self.x
+        y = self.sensors.read(t, x + np.sqrt(measurement) * v)
+        out = self.engine.evaluate(self.step.name, self.state, y, *references)
+        self.state = out[0]
+        if w is not None:
+            self.x = (self.engine.evaluate("plant_step", x, out[1], rho)[0]
+                      + np.sqrt(process) * w)
+        return x, y, out
+
+
 def simulate_closed_loop(engine, config: GeneratorConfig, scenario: Scenario, law: str,
                          estimator: str, threshold: float
                          ) -> tuple[Truth, Estimates, ControllerLog]:
@@ -157,34 +190,26 @@ def simulate_closed_loop(engine, config: GeneratorConfig, scenario: Scenario, la
     rho = scenario.losses(t)
     q, r = scenario.noise_levels(t)
     w, v = noise_draws(steps, scenario.seed)
-    start = scenario.filter
-    (state,) = engine.evaluate(step.init_name, np.asarray(start.x0), [start.P0], [start.Q0],
-                               [start.R0], [threshold], [scenario.detector.warmup],
-                               [float(LAWS.index(law))])
+    loop = ClosedLoop(engine, step, scenario, law, threshold)
     parts = step.offsets()
     x = np.empty((steps + 1, N_STATES))
     y = np.empty((steps + 1, N_STATES))
     tau = np.zeros((steps + 1, N_JOINTS))
     states = np.empty((steps + 1, step.size))
     logs = {name: np.empty((steps + 1, size)) for name, size in LOG_OUTPUTS}
-    x[0] = scenario.x0
     for k in range(steps + 1):
-        y[k] = x[k] + np.sqrt(r[k]) * v[k]
-        out = engine.evaluate(step.name, state, y[k], theta_d[k], omega_d[k], alpha_d[k])
-        state, tau[k] = out[0], out[1]
-        states[k] = state
+        x[k], y[k], out = loop.sample(t[k], (theta_d[k], omega_d[k], alpha_d[k]), rho[k], q[k],
+                                      r[k], w[k] if k < steps else None, v[k])
+        states[k], tau[k] = out[0], out[1]
         for (name, _), value in zip(LOG_OUTPUTS, out[2:]):
             logs[name][k] = value
-        if k < steps:
-            x[k + 1] = (engine.evaluate("plant_step", x[k], tau[k], rho[k])[0]
-                        + np.sqrt(q[k]) * w[k])
     truth = Truth(t, x, y, tau, rho, theta_d, q, r)
 
     estimates = Estimates(
         states[:, parts["x_hat"]], states[:, parts["P"]].reshape(-1, n, n).transpose(0, 2, 1),
         states[:, parts["Q_hat"]].reshape(-1, n, n).transpose(0, 2, 1),
         states[:, parts["R_hat"]].reshape(-1, 6, 6).transpose(0, 2, 1),
-        logs["nis"][:, 0], logs["guards"], logs["jumps"])
+        logs["nis"][:, 0], logs["guards"], logs["jumps"], logs["gated"])
     return truth, estimates, ControllerLog(logs["phi1"][:, 0], logs["active_law"][:, 0],
                                            logs["alarm"] > 0.5)
 
@@ -323,6 +348,10 @@ def summarize(scenario: Scenario, truth: Truth, estimates: Estimates, *, backend
             "R_hat_positive_definite": bool(finite and positive_definite(estimates.R_hat).all()),
             "guards": {"cholesky_P": int(estimates.guards[:, 0].sum()),
                        "cholesky_Pyy": int(estimates.guards[:, 1].sum())},
+            # Per measurement channel θ1..θ3, ω1..ω3: samples the innovation gate left out,
+            # samples the sensor delivered nothing.
+            "gated": [int(v) for v in np.sum(estimates.gated == 1, axis=0)],
+            "not_delivered": [int(v) for v in np.sum(estimates.gated == 2, axis=0)],
             "loss_jumps": [[round(float(v), 9) for v in t[np.flatnonzero(estimates.jumps[:, j])]]
                            for j in range(N_JOINTS)],
         },

@@ -101,3 +101,23 @@ class TableReader:
         if not ok:
             raise self.fail(name, expected)
         return tuple(float(v) for v in value)
+
+    def integers(self, name: str, default: tuple[int, ...], *, size: int, low: int,
+                 high: int) -> tuple[int, ...]:
+        """A list of ``size`` integers, each in low..high."""
+        if name not in self.table:
+            return tuple(default)
+        value = self.table[name]
+        ok = isinstance(value, list) and len(value) == size and all(
+            isinstance(v, int) and not isinstance(v, bool) and low <= v <= high for v in value)
+        if not ok:
+            raise self.fail(name, f"a list of {size} integers each in {low}..{high}")
+        return tuple(value)
+
+    def boolean(self, name: str, default: bool) -> bool:
+        if name not in self.table:
+            return default
+        value = self.table[name]
+        if not isinstance(value, bool):
+            raise self.fail(name, "true or false")
+        return value

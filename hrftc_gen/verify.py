@@ -15,6 +15,7 @@ worst one was.
 from __future__ import annotations
 
 import ctypes
+import hashlib
 import json
 import tempfile
 from dataclasses import asdict, dataclass
@@ -168,6 +169,17 @@ def compare(entry: Emitted, inputs: list[np.ndarray], c_out: list[np.ndarray],
     return FunctionReport(entry.name, n, max_abs, max_rel, max_rel <= tolerance, worst)
 
 
+def struct_types(step) -> tuple[type, type]:
+    """ctypes twins of the C structs of ``step``'s struct API (``hrftc_state``,
+    ``hrftc_output``): the named arrays of the layout, then the count of rejections."""
+    double, count = ctypes.c_double, ("rejections", ctypes.c_ulong)
+    state = type("State", (ctypes.Structure,),
+                 {"_fields_": [(f.name, double * f.size) for f in step.layout] + [count]})
+    output = type("Output", (ctypes.Structure,),
+                  {"_fields_": [(name, double * size) for name, size in STRUCT_OUTPUTS] + [count]})
+    return state, output
+
+
 def verify_struct_api(library: ctypes.CDLL, entry: Emitted, inputs: list[np.ndarray],
                       symbolic: list[np.ndarray], tolerance: float) -> FunctionReport:
     """Drive ``hrftc_init`` and ``hrftc_step`` (the struct API over the flat controller step)
@@ -178,10 +190,7 @@ def verify_struct_api(library: ctypes.CDLL, entry: Emitted, inputs: list[np.ndar
     step = entry.controller
     suffix = step.name.removeprefix("controller_step")
     double = ctypes.c_double
-    State = type("State", (ctypes.Structure,),
-                 {"_fields_": [(f.name, double * f.size) for f in step.layout]})
-    Output = type("Output", (ctypes.Structure,),
-                  {"_fields_": [(name, double * size) for name, size in STRUCT_OUTPUTS]})
+    State, Output = struct_types(step)
     init, advance = getattr(library, "hrftc_init" + suffix), getattr(library, "hrftc_step" + suffix)
     init.restype = advance.restype = ctypes.c_int
     init.argtypes = [ctypes.c_void_p, ctypes.c_void_p] + [double] * 5 + [ctypes.c_int]
@@ -222,12 +231,33 @@ def read_manifest(folder: Path) -> dict:
     return manifest
 
 
+def check_unedited(folder: Path, manifest: dict) -> None:
+    """Every file the manifest lists is there with the bytes it was generated with: C edited by
+    hand is refused before it is compiled (build products such as *.o may sit beside it)."""
+    files = manifest.get("files")
+    if not isinstance(files, dict) or not files:
+        raise InputError(f"{folder / MANIFEST}: lists no files; regenerate with `hrftc-gen generate`")
+    for name, digest in sorted(files.items()):
+        path = folder / name
+        try:
+            actual = hashlib.sha256(path.read_bytes()).hexdigest()
+        except FileNotFoundError:
+            raise InputError(f"{path}: missing (listed in {MANIFEST}); regenerate with"
+                             " `hrftc-gen generate`") from None
+        except OSError as exc:
+            raise InputError(f"{path}: cannot read it ({exc.strerror})") from None
+        if actual != digest:
+            raise InputError(f"{path}: edited since it was generated (its sha256 differs from"
+                             f" {MANIFEST}'s); regenerate with `hrftc-gen generate`")
+
+
 def verify_folder(folder: str | Path, samples: int = 1000, seed: int = 0,
                   tolerance: float = TOLERANCE, build_dir: str | Path | None = None,
                   trajectory_duration: float = 10.0) -> VerifyReport:
     """Compile ``folder``, then compare every registered Function with its generated C."""
     folder = Path(folder)
     manifest = read_manifest(folder)
+    check_unedited(folder, manifest)
     config = config_from_dict(manifest.get("config", {}), f"{folder / MANIFEST}: config")
     entries = registry(config)
     listed = [f.get("name") for f in manifest.get("functions", [])]

@@ -91,7 +91,7 @@ def test_no_mutable_global_state_and_all_symbols_prefixed(committed_generated, t
                                                          require_tool):
     nm = require_tool("nm")
     for obj in _compile_objects(committed_generated, tmp_path):
-        if obj.stem == "example_main":
+        if obj.stem.endswith("_main"):  # the example and fuzz programs, not the library
             continue
         table = subprocess.run([nm, str(obj)], capture_output=True, text=True, check=True).stdout
         for line in table.splitlines():

@@ -1,0 +1,100 @@
+"""The input contract of the generated entry points: what value each input may take.
+
+A value outside its range is not a state the arm or the filter can be in (an angle of 1e6 rad,
+a negative variance, a loss of 50): the C rejects it with ``HRFTC_ERR_INPUT_RANGE`` before any
+arithmetic, and leaves the caller's outputs and state as they were. The ranges are generous on
+purpose: they catch corrupted and absurd values, not unusual ones, and everything a run of the
+filter or the controller can produce stays well inside them (the soak checks that).
+
+One :class:`Accepted` per named signal; an input made of parts (the controller's state) is a
+sequence of ``(size, Accepted)`` segments. The filter reads :func:`measurement_limits` too: a
+measurement channel beyond its limit, or NaN, is a channel the sensor did not deliver.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+ANGLE_LIMIT = 1e4              # rad: joint 1 may turn freely in an open-loop simulation
+VELOCITY_LIMIT = 1e3           # rad/s: the A465's joints move at a few rad/s
+ACCELERATION_LIMIT = 1e4       # rad/s²
+TORQUE_LIMIT = 1e4             # in the identified model's units (a run peaks near 120)
+LOSS_LOW, LOSS_HIGH = -1e3, 1e3  # estimates leave [0, 1] (by ±11 as a filter converges from P0 = 10)
+COVARIANCE_LIMIT = 1e6         # largest |entry| of a covariance
+MEMORY_LIMIT = 1e12            # |entry| of the filter's adaptation memory (moments, evidence)
+COUNT_LIMIT = 1e15             # steps counted in a double, exactly (< 2⁵³)
+
+
+@dataclass(frozen=True)
+class Accepted:
+    """Each element within [low, high]; ``square`` = n > 0: an n×n covariance, column-major,
+    whose diagonal must also be ≥ 0; ``choices``: only these exact values (a mode, a flag)."""
+
+    low: float
+    high: float
+    square: int = 0
+    choices: tuple[float, ...] = ()
+    nan_is_missing: bool = False  # a measurement: NaN marks a channel not delivered
+    kind: str = ""  # what the values are, for the fuzz driver's adversarial values ("loss")
+
+    def describe(self) -> str:
+        if self.choices:
+            return "one of " + ", ".join(f"{c:g}" for c in self.choices)
+        text = f"in [{self.low:g}, {self.high:g}]"
+        if self.square:
+            text += ", diagonal >= 0"
+        if self.nan_is_missing:
+            text += " or NaN (not measured)"
+        return text
+
+
+ANGLES = Accepted(-ANGLE_LIMIT, ANGLE_LIMIT)
+VELOCITIES = Accepted(-VELOCITY_LIMIT, VELOCITY_LIMIT)
+ACCELERATIONS = Accepted(-ACCELERATION_LIMIT, ACCELERATION_LIMIT)
+TORQUES = Accepted(-TORQUE_LIMIT, TORQUE_LIMIT)
+LOSSES = Accepted(LOSS_LOW, LOSS_HIGH, kind="loss")
+MEMORY = Accepted(-MEMORY_LIMIT, MEMORY_LIMIT)
+COUNT = Accepted(0.0, COUNT_LIMIT)
+POSITIVE_VARIANCE = Accepted(1e-300, COVARIANCE_LIMIT)
+THRESHOLD = Accepted(1e-300, 1.0)
+WARMUP = Accepted(0.0, 1e6)  # s
+FLAG = Accepted(0.0, 1.0, choices=(0.0, 1.0))
+
+
+def covariance(n: int) -> Accepted:
+    return Accepted(-COVARIANCE_LIMIT, COVARIANCE_LIMIT, square=n)
+
+
+def law_choice(count: int) -> Accepted:
+    return Accepted(0.0, count - 1.0, choices=tuple(float(i) for i in range(count)))
+
+
+def measurement_limits(angles: int, velocities: int) -> tuple[float, ...]:
+    return (ANGLE_LIMIT,) * angles + (VELOCITY_LIMIT,) * velocities
+
+
+def measurements(angles: int, velocities: int) -> tuple[tuple[int, Accepted], ...]:
+    missing = {"nan_is_missing": True}
+    return ((angles, Accepted(ANGLES.low, ANGLES.high, **missing)),
+            (velocities, Accepted(VELOCITIES.low, VELOCITIES.high, **missing)))
+
+
+def first_violation(segments, values) -> str | None:
+    """Where ``values`` breaks the contract ``segments`` ((size, Accepted) pairs), or None."""
+    import math
+    start = 0
+    for size, accepted in segments:
+        part = [float(v) for v in values[start:start + size]]
+        for i, v in enumerate(part):
+            where = f"[{start + i}] = {v!r}: expected {accepted.describe()}"
+            if math.isnan(v) and accepted.nan_is_missing:
+                continue
+            if not math.isfinite(v) or not accepted.low <= v <= accepted.high:
+                return where
+            if accepted.choices and v not in accepted.choices:
+                return where
+        for i in range(accepted.square):
+            if not part[i + accepted.square * i] >= 0:
+                return f"[{start + i * (accepted.square + 1)}]: a negative variance"
+        start += size
+    return None

@@ -1,0 +1,117 @@
+"""Issue 5, point 2: sensor spikes, stuck values and dropouts neither move ρ̂ nor raise an alarm."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from hrftc_gen.calibrate import load_threshold
+from hrftc_gen.errors import InputError
+from hrftc_gen.scenario import SensorEvent, Sensors, load_scenario, scenario_from_dict
+from hrftc_gen.sim import run_closed_loop, run_estimation, simulate_closed_loop
+
+GLITCHES = "paper-table2-glitches"
+
+
+def _assert_paper_figures_hold(summary):
+    """The AJUKF issue's figures: every fault within 50 ms, every loss within 0.01, no false
+    alarm."""
+    for actuator in summary["actuators"]:
+        assert not actuator["false_alarm"], actuator
+        assert actuator["detection_delay"] is not None, actuator
+        assert 0 <= actuator["detection_delay"] <= 0.050, actuator
+        assert abs(actuator["estimated_loss"] - actuator["fault_loss"]) <= 0.01, actuator
+
+
+def test_the_packaged_glitches_are_the_issues():
+    scenario = load_scenario(GLITCHES)
+    assert replace(scenario, name="paper-table2", description="", sensors=()) == replace(
+        load_scenario("paper-table2"), description="")
+    spike, dropout = scenario.sensors
+    sigma = np.sqrt(scenario.noise[0].measurement)
+    assert (spike.kind, spike.channel, round(spike.duration / 1e-3)) == ("spike", 2, 50)
+    assert spike.size == pytest.approx(10 * sigma, rel=1e-5)
+    assert (dropout.kind, dropout.channel, dropout.duration) == ("dropout", 4, 0.1)
+
+
+@pytest.mark.parametrize("controller", ["hrftc", "feedforward"])
+def test_spike_and_dropout_on_paper_table2(c_engine, default_config, controller):
+    scenario = load_scenario(GLITCHES)
+    if controller == "feedforward":
+        *_, summary = run_estimation(c_engine, default_config, scenario, "ajukf", backend="c",
+                                     threshold=load_threshold())
+    else:
+        *_, summary = run_closed_loop(c_engine, default_config, scenario, "hrftc", "ajukf",
+                                      backend="c", threshold=load_threshold())
+    _assert_paper_figures_hold(summary)
+    health = summary["health"]
+    assert health["not_delivered"] == [0, 0, 0, 100, 0, 0]  # the dropout, sample for sample
+    assert health["gated"][1] >= 1 and sum(health["gated"]) == health["gated"][1]
+    assert health["P_positive_definite"] and health["finite"]
+
+
+def test_a_spike_moves_neither_the_losses_nor_the_alarms(c_engine, default_config):
+    """Before any fault: ρ̂ with the glitches stays within 0.005 of ρ̂ without them."""
+    threshold = load_threshold()
+    clean = replace(load_scenario("paper-table2"), faults=(), duration=3.0)
+    glitchy = replace(clean, sensors=load_scenario(GLITCHES).sensors[:1])
+    _, a, log_a = simulate_closed_loop(c_engine, default_config, clean, "hrftc", "ajukf", threshold)
+    _, b, log_b = simulate_closed_loop(c_engine, default_config, glitchy, "hrftc", "ajukf",
+                                       threshold)
+    assert np.max(np.abs(a.x_hat[:, 6:] - b.x_hat[:, 6:])) <= 0.005
+    assert not log_a.alarm.any() and not log_b.alarm.any()
+    assert np.all(log_b.phi1 == 1.0)
+
+
+def test_stuck_and_repeated_readings_are_not_delivered(c_engine, default_config):
+    """A stuck velocity sensor repeats its reading: the filter counts it as not delivered
+    (from the second sample on) instead of reading a loss into it."""
+    scenario = replace(load_scenario("paper-table2"), faults=(), duration=4.0,
+                       sensors=(SensorEvent("stuck", 5, 2.5, 0.08),))
+    *_, summary = run_closed_loop(c_engine, default_config, scenario, "hrftc", "ajukf",
+                                  backend="c", threshold=load_threshold())
+    assert summary["health"]["not_delivered"] == [0, 0, 0, 0, 79, 0]
+    assert summary["health"]["loss_jumps"] == [[], [], []]
+    assert not any(a["false_alarm"] for a in summary["actuators"])
+
+
+def test_symbolic_and_c_treat_missing_channels_alike(c_engine, symbolic_engine, default_config):
+    scenario = replace(load_scenario(GLITCHES), duration=0.3,
+                       sensors=(SensorEvent("dropout", 1, 0.1, 0.05),
+                                SensorEvent("spike", 6, 0.2, 0.01, 0.5)))
+    runs = [simulate_closed_loop(engine, default_config, scenario, "hrftc", "ajukf", 0.04)
+            for engine in (c_engine, symbolic_engine)]
+    assert np.isnan(runs[0][0].y[100:150, 0]).all()
+    assert np.array_equal(runs[0][1].gated, runs[1][1].gated)
+    assert (runs[0][1].gated[100:150, 0] == 2).all()
+    for a, b in ((runs[0][0].tau, runs[1][0].tau), (runs[0][1].x_hat, runs[1][1].x_hat)):
+        assert np.max(np.abs(a - b)) <= 1e-9
+
+
+def test_sensors_apply_the_events_sample_by_sample():
+    sensors = Sensors((SensorEvent("spike", 1, 0.0, 0.002, 1.0),
+                       SensorEvent("stuck", 2, 0.001, 0.002),
+                       SensorEvent("dropout", 3, 0.002, 0.001)))
+    reads = [sensors.read(k * 1e-3, np.full(6, float(k))) for k in range(4)]
+    assert [r[0] for r in reads] == [1.0, 2.0, 2.0, 3.0]
+    assert [r[1] for r in reads] == [0.0, 1.0, 1.0, 3.0]
+    assert np.isnan(reads[2][2]) and not np.isnan(reads[1][2]) and not np.isnan(reads[3][2])
+
+
+@pytest.mark.parametrize("event, fragment", [
+    ({"kind": "glitch", "channel": 1, "time": 1.0, "duration": 0.1},
+     "sensors[0].kind: expected one of \"spike\", \"stuck\", \"dropout\""),
+    ({"kind": "spike", "channel": 7, "time": 1.0, "duration": 0.1, "size": 1.0},
+     "sensors[0].channel: expected an integer in 1..6"),
+    ({"kind": "spike", "channel": 1, "time": 1.0, "duration": 0.1}, "sensors[0].size: missing"),
+    ({"kind": "dropout", "channel": 1, "time": 1.0, "duration": 0.1, "size": 1.0},
+     "sensors[0].size: only a spike has a size"),
+    ({"kind": "dropout", "channel": 1, "time": 1.0}, "sensors[0].duration: missing"),
+    ({"kind": "dropout", "channel": 1, "time": 1.0, "duration": 0.0},
+     "sensors[0].duration: expected a finite number > 0"),
+    ({"kind": "stuck", "channel": 1, "time": 99.0, "duration": 0.1}, "sensors[0].time"),
+])
+def test_bad_sensor_events_are_one_line_errors(event, fragment):
+    with pytest.raises(InputError) as error:
+        scenario_from_dict({"sensors": [event]}, "bad.toml")
+    assert fragment in str(error.value) and "\n" not in str(error.value)
