@@ -112,8 +112,11 @@ def _calibrate(args: argparse.Namespace) -> int:
 
     from .calibrate import calibrate, validate
     from .config import load_config
+    from .files import check_writable_file, write_file
 
     config = load_config(args.config)
+    out = Path(args.out)
+    check_writable_file(out)
     result = calibrate(args.runs, args.false_alarm_rate, margin=args.margin,
                        estimator=args.estimator, backend=args.backend, config=config,
                        workers=args.workers)
@@ -121,13 +124,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         result["validation"] = validate(args.validate, result["threshold"],
                                         estimator=args.estimator, backend=args.backend,
                                         config=config, workers=args.workers)
-    out = Path(args.out)
-    try:
-        partial = out.with_name(out.name + ".partial")
-        partial.write_text(json.dumps(result, indent=2) + "\n")
-        partial.replace(out)
-    except OSError as exc:
-        raise InputError(f"{out}: cannot write there ({exc.strerror})") from None
+    write_file(out, (json.dumps(result, indent=2) + "\n").encode())
     peaks = result["peak_residual"]
     print(f"{result['runs']} fault-free runs over {len(result['settings'])} noise settings:"
           f" peak residual max {peaks['max']:.4g},"
@@ -143,6 +140,58 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _soak(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .backends import engine_for
+    from .calibrate import load_threshold
+    from .config import load_config
+    from .files import check_writable_file, write_file
+    from .soak import soak
+
+    config = load_config(args.config)
+    threshold = load_threshold(args.detector)
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        check_writable_file(out)
+    engine = engine_for(args.backend, config)
+
+    def progress(done: int, total: int) -> None:
+        if sys.stderr.isatty():
+            print(f"\r{100 * done / total:5.1f} % of {total} steps", end="", file=sys.stderr)
+
+    report = soak(engine, config, args.duration, args.seed, threshold=threshold,
+                  law=args.controller, estimator=args.estimator, progress=progress)
+    if sys.stderr.isatty():
+        print(file=sys.stderr)
+    text = json.dumps(report, indent=2) + "\n"
+    if out is not None:
+        write_file(out, text.encode())
+    if args.json:
+        print(text, end="")
+    else:
+        print(format_soak(report))
+    healthy = report["nonfinite_samples"] == 0 and report["P"]["positive_definite"]
+    return 0 if healthy else 1
+
+
+def format_soak(r: dict) -> str:
+    g, e = r["guards"], r["events"]
+    return "\n".join([
+        f"soak {r['duration']:g} s (seed {r['seed']}, {r['law']} with {r['estimator']}):"
+        f" {r['steps']} steps in {r['wall_time_s']:g} s; {e['faults']} loss changes,"
+        f" {e['noise_changes']} noise changes, {e['sensor_glitches']} sensor glitches",
+        f"non-finite samples {r['nonfinite_samples']}; P positive definite"
+        f" {r['P']['positive_definite']} (least eigenvalue {r['P']['min_eigenvalue']:.3g})",
+        f"guards: Cholesky pivots raised P {g['cholesky_P']}, Pyy {g['cholesky_Pyy']};"
+        f" samples gated per channel {g['gated']}, not delivered {g['not_delivered']}",
+        f"max |rho_hat - rho| {r['loss_error_after_settling']['max']:.4f} once settled"
+        f" ({r['loss_error_after_settling']['settle']:g} s after a change); tracking error max"
+        f" {r['tracking_error']['max']:.4f} rad, RMS {r['tracking_error']['rms']:.4f} rad;"
+        f" alarm samples on healthy actuators {r['alarm_samples_on_healthy_actuators']}",
+    ])
+
+
 def _probability(text: str) -> float:
     try:
         value = float(text)
@@ -150,6 +199,16 @@ def _probability(text: str) -> float:
         value = -1.0
     if not 0 < value < 1:
         raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text!r}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = 0.0
+    if not 0 < value <= 1e6:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds in (0, 1e6], got {text!r}")
     return value
 
 
@@ -223,6 +282,20 @@ def parser() -> argparse.ArgumentParser:
     cal.add_argument("--out", metavar="FILE", default="detector.json",
                      help="where to write the threshold and its statistics")
     cal.set_defaults(run=_calibrate)
+
+    soak_ = commands.add_parser("soak", help="a long closed-loop run under random faults, noise"
+                                             " changes and sensor glitches, checked for health")
+    soak_.add_argument("--duration", metavar="S", type=_positive_float, default=3600.0,
+                       help="simulated seconds (default 3600: 3.6 million steps)")
+    soak_.add_argument("--seed", type=int, default=1, help="draws the events and the noise")
+    soak_.add_argument("--controller", choices=CONTROLLERS[1:], default="hrftc")
+    soak_.add_argument("--estimator", choices=("ajukf", "jukf"), default="ajukf")
+    soak_.add_argument("--backend", choices=("c", "symbolic"), default="c")
+    soak_.add_argument("--config", metavar="FILE", help="generator config (as for generate)")
+    soak_.add_argument("--detector", metavar="FILE", help="threshold file from `calibrate`")
+    soak_.add_argument("--json", action="store_true", help="print the report as JSON")
+    soak_.add_argument("--out", metavar="FILE", help="also write the JSON report there")
+    soak_.set_defaults(run=_soak)
     return top
 
 

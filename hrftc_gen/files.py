@@ -11,8 +11,42 @@ from pathlib import Path
 from .errors import InputError
 
 
+def check_writable(target: Path) -> None:
+    """Raise unless ``target`` (a file or folder to be written) could be created: its nearest
+    existing ancestor must be a folder this process may write in. Checked before a long run,
+    so that a typo in ``--out`` costs nothing."""
+    ancestor = target.resolve().parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise InputError(f"{target}: cannot write there ({ancestor} is a file, not a folder)")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise InputError(f"{target}: cannot write there ({ancestor} is not writable)")
+
+
+def check_writable_file(target: Path) -> None:
+    """:func:`check_writable` for a file, which must not be a folder."""
+    if target.is_dir():
+        raise InputError(f"{target}: is a folder, expected a file name")
+    check_writable(target)
+
+
+def write_file(target: Path, data: bytes) -> None:
+    """Write ``target`` whole or not at all (a sibling partial file, then a rename)."""
+    check_writable_file(target)
+    partial = target.with_name(target.name + f".{os.getpid()}.partial")
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        partial.write_bytes(data)
+        partial.replace(target)
+    except OSError as exc:
+        partial.unlink(missing_ok=True)
+        raise InputError(f"{target}: cannot write there ({exc.strerror})") from None
+
+
 def check_replaceable(out_dir: Path, is_ours: Callable[[Path], bool], what: str) -> None:
     """Raise unless ``out_dir`` is absent, empty, or ``is_ours`` (so it may be replaced)."""
+    check_writable(out_dir)
     if out_dir.exists() and not (out_dir.is_dir() and (not any(out_dir.iterdir())
                                                         or is_ours(out_dir))):
         raise InputError(f"{out_dir}: refusing to replace a folder that is not {what}"

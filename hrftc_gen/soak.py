@@ -1,0 +1,154 @@
+"""Soak: the closed loop for a long time under random faults, noise changes and sensor glitches,
+watched for numerical health rather than recorded (an hour is 3.6 million samples).
+
+The run is a scenario drawn from a seed (:func:`soak_scenario`), advanced by the same
+:class:`~hrftc_gen.sim.ClosedLoop` as ``simulate``, in chunks whose noise is drawn chunk by
+chunk. What is kept: counts of the guards by kind and of the gated and missing measurement
+channels, the least eigenvalue of P and its asymmetry (checked every ``check_every`` samples),
+any non-finite value, the loss estimates' error once they have settled, the tracking error, the
+alarms on healthy actuators.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import GeneratorConfig
+from .controller import LOG_OUTPUTS
+from .model import N_JOINTS, N_STATES
+from .scenario import Fault, NoisePhase, Scenario, SensorEvent
+from .sim import ClosedLoop, controller_step
+
+#: ρ̂ is judged this long after the last change of its actuator's loss or of the noise (s), and
+#: after the detector's warm-up.
+SETTLE = 1.0
+LOG_INDEX = {name: i + 2 for i, (name, _) in enumerate(LOG_OUTPUTS)}
+
+
+@dataclass(frozen=True)
+class SoakPlan:
+    """How often things happen in a soak (mean times between events, s) and how large."""
+
+    fault_every: float = 40.0     # a loss appears (size in `losses`) or is repaired
+    losses: tuple[float, float] = (0.2, 0.9)
+    noise_every: float = 60.0     # both noise levels change, log-uniformly in `noise_levels`
+    noise_levels: tuple[float, float] = (3e-6, 3e-5)
+    glitch_every: float = 5.0     # a sensor spike, stuck value or dropout on a random channel
+    glitch_longest: float = 0.1   # s
+    spike_sigmas: float = 10.0    # a spike's size, in σ of the measurement noise in force
+
+
+def soak_scenario(duration: float, seed: int, plan: SoakPlan = SoakPlan()) -> Scenario:
+    """A scenario of ``duration`` s whose faults, noise phases and sensor glitches are drawn from
+    ``seed``: the paper-table2 reference and start, no event in the first 3 s (warm-up)."""
+    rng = np.random.default_rng([seed, 5])
+    faults, noise, sensors = [], [NoisePhase(0.0, 1e-5, 1e-5)], []
+    loss = [0.0] * N_JOINTS
+    t = 3.0 + rng.exponential(plan.fault_every)
+    while t < duration:
+        j = int(rng.integers(N_JOINTS))
+        loss[j] = 0.0 if loss[j] > 0 and rng.random() < 0.5 else float(rng.uniform(*plan.losses))
+        faults.append(Fault(j + 1, round(t, 3), loss[j]))
+        t += rng.exponential(plan.fault_every)
+    t = 3.0 + rng.exponential(plan.noise_every)
+    while t < duration:
+        low, high = np.log10(plan.noise_levels)
+        noise.append(NoisePhase(round(t, 3), float(10 ** rng.uniform(low, high)),
+                                float(10 ** rng.uniform(low, high))))
+        t += rng.exponential(plan.noise_every)
+    levels = {p.start: p.measurement for p in noise}
+    t = 3.0 + rng.exponential(plan.glitch_every)
+    while t < duration:
+        kind = ("spike", "stuck", "dropout")[int(rng.integers(3))]
+        length = round(float(rng.uniform(0.001, plan.glitch_longest)), 3)
+        sigma = np.sqrt(levels[max(s for s in levels if s <= t)])
+        size = float(plan.spike_sigmas * sigma * rng.choice((-1.0, 1.0))) if kind == "spike" else 0.0
+        sensors.append(SensorEvent(kind, int(rng.integers(N_STATES)) + 1, round(t, 3), length, size))
+        t += rng.exponential(plan.glitch_every)
+    return Scenario(name=f"soak-{seed}", description=f"{duration:g} s of random events",
+                    duration=duration, seed=seed, faults=tuple(faults), noise=tuple(noise),
+                    sensors=tuple(sensors))
+
+
+def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, threshold: float,
+         law: str = "hrftc", estimator: str = "ajukf", chunk: float = 10.0,
+         check_every: int = 100, progress=None) -> dict:
+    """Run the soak and return its report (plain values, for JSON)."""
+    scenario = soak_scenario(duration, seed)
+    step = controller_step(config, estimator)
+    Te, n = config.discretisation.Te, step.filter.n
+    parts = step.offsets()
+    loop = ClosedLoop(engine, step, scenario, law, threshold)
+    rng = np.random.default_rng([seed, 7])
+    steps = int(round(duration / Te))
+    per_chunk = max(1, int(round(chunk / Te)))
+    changes = [sorted({0.0} | {f.time for f in scenario.faults if f.actuator == j + 1})
+               for j in range(N_JOINTS)]
+    noise_changes = sorted(p.start for p in scenario.noise)
+    guards = np.zeros(2)
+    gated, missing = np.zeros(N_STATES, dtype=int), np.zeros(N_STATES, dtype=int)
+    nonfinite = 0
+    min_eig, max_asym = np.inf, 0.0
+    worst_loss, worst_loss_at = 0.0, None
+    worst_tracking, squares, counted = 0.0, 0.0, 0
+    healthy_alarms = 0
+    started = time.perf_counter()
+    for first in range(0, steps + 1, per_chunk):
+        k = np.arange(first, min(first + per_chunk, steps + 1))
+        t = k * Te
+        refs = scenario.reference.evaluate(t)
+        rho = scenario.losses(t)
+        q, r = scenario.noise_levels(t)
+        w, v = rng.standard_normal((len(k), N_STATES)), rng.standard_normal((len(k), N_STATES))
+        for i, ti in enumerate(t):
+            x, _, out = loop.sample(ti, (refs[0][i], refs[1][i], refs[2][i]), rho[i], q[i], r[i],
+                                    w[i] if k[i] < steps else None, v[i])
+            state = out[0]
+            if not (np.all(np.isfinite(state)) and np.all(np.isfinite(out[1]))):
+                nonfinite += 1
+                continue
+            guards += out[LOG_INDEX["guards"]]
+            flags = out[LOG_INDEX["gated"]]
+            gated += flags == 1
+            missing += flags == 2
+            if k[i] % check_every == 0:
+                P = state[parts["P"]].reshape(n, n, order="F")
+                max_asym = max(max_asym, float(np.abs(P - P.T).max() / np.abs(P).max()))
+                min_eig = min(min_eig, float(np.linalg.eigvalsh(0.5 * (P + P.T))[0]))
+            rho_hat = out[LOG_INDEX["rho_hat"]]
+            alarm = out[LOG_INDEX["alarm"]] > 0.5
+            for j in range(N_JOINTS):
+                last = max(c for c in changes[j] if c <= ti + 1e-12)
+                since = max(last, max(c for c in noise_changes if c <= ti + 1e-12))
+                settled = ti >= max(since + SETTLE, scenario.detector.warmup)
+                if settled and abs(rho_hat[j] - rho[i, j]) > worst_loss:
+                    worst_loss, worst_loss_at = float(abs(rho_hat[j] - rho[i, j])), float(ti)
+                if alarm[j] and rho[i, j] == 0.0 and ti >= last + SETTLE:
+                    healthy_alarms += 1
+            if ti >= scenario.detector.warmup:
+                e = x[:N_JOINTS] - refs[0][i]
+                worst_tracking = max(worst_tracking, float(np.abs(e).max()))
+                squares += float(e @ e)
+                counted += N_JOINTS
+        if progress is not None:
+            progress(min(first + per_chunk, steps + 1), steps + 1)
+    return {
+        "duration": duration, "seed": seed, "law": law, "estimator": estimator,
+        "threshold": threshold, "steps": steps + 1,
+        "wall_time_s": round(time.perf_counter() - started, 1),
+        "events": {"faults": len(scenario.faults), "noise_changes": len(scenario.noise) - 1,
+                   "sensor_glitches": len(scenario.sensors)},
+        "nonfinite_samples": nonfinite,
+        "guards": {"cholesky_P": int(guards[0]), "cholesky_Pyy": int(guards[1]),
+                   "gated": [int(g) for g in gated], "not_delivered": [int(m) for m in missing]},
+        "P": {"min_eigenvalue": min_eig, "max_relative_asymmetry": max_asym,
+              "positive_definite": bool(min_eig > 0 and nonfinite == 0),
+              "checked_every": check_every},
+        "loss_error_after_settling": {"max": worst_loss, "at": worst_loss_at, "settle": SETTLE},
+        "tracking_error": {"max": worst_tracking,
+                           "rms": float(np.sqrt(squares / counted)) if counted else None},
+        "alarm_samples_on_healthy_actuators": healthy_alarms,
+    }
