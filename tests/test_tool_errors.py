@@ -1,0 +1,145 @@
+"""Issue 5, point 5: every bad input the tool is given is one line, a non-zero exit, and
+nothing (half-)written. Bad scenario and config keys, values and types, unwritable outputs,
+a missing C compiler; a hand-edited generated/ is in test_verify.py."""
+
+import dataclasses
+
+import pytest
+
+from hrftc_gen.cli import main
+from hrftc_gen.config import FILTER_KEYS, config_from_dict
+from hrftc_gen.control import ControlOptions
+from hrftc_gen.errors import InputError
+from hrftc_gen.model import A465Parameters
+from hrftc_gen.scenario import scenario_from_dict
+
+# Every key of a scenario file, with a value of the wrong type for it (a table's keys are
+# reached through a one-entry array for [[noise]], [[faults]], [[sensors]]).
+SCENARIO_KEYS = {
+    "name": 5, "description": 1.0, "duration": "ten", "seed": 1.5,
+    "plant.x0": "zero",
+    "reference.offset": 0.0, "reference.amplitude": [0.8, 0.8], "reference.frequency": "fast",
+    "reference.phase": [True, 0.0, 0.0], "reference.harmonics": 2.5,
+    "noise.start": "now", "noise.process": [1e-5], "noise.measurement": "low",
+    "faults.actuator": "two", "faults.time": [3.0], "faults.loss": "half",
+    "filter.x0": 0.0, "filter.P0": "ten", "filter.Q0": [1.0], "filter.R0": True,
+    "detector.threshold": "low", "detector.warmup": [2.0],
+    "sensors.kind": 1, "sensors.channel": "theta1", "sensors.time": "then",
+    "sensors.duration": [0.1], "sensors.size": "big",
+}
+ARRAYS = {"noise": {"start": 0.0}, "faults": {"actuator": 1, "time": 1.0, "loss": 0.2},
+          "sensors": {"kind": "spike", "channel": 1, "time": 1.0, "duration": 0.1, "size": 1.0}}
+
+
+def _scenario_with(key: str, value) -> tuple[dict, str]:
+    table, _, leaf = key.rpartition(".")
+    if not table:
+        return {key: value}, key
+    if table in ARRAYS:
+        return {table: [{**ARRAYS[table], leaf: value}]}, f"{table}[0].{leaf}"
+    return {table: {leaf: value}}, key
+
+
+@pytest.mark.parametrize("key", sorted(SCENARIO_KEYS))
+def test_every_scenario_key_refuses_a_wrong_type(key):
+    data, shown = _scenario_with(key, SCENARIO_KEYS[key])
+    with pytest.raises(InputError) as error:
+        scenario_from_dict(data, "s.toml")
+    message = str(error.value)
+    assert message.startswith(f"s.toml: {shown}: ") and "expected" in message
+    assert "\n" not in message
+
+
+@pytest.mark.parametrize("key", sorted(k for k, v in SCENARIO_KEYS.items()
+                                       if k not in ("name", "description", "sensors.kind")))
+def test_every_numeric_scenario_key_refuses_nan_and_inf(key):
+    for bad in (float("nan"), float("inf")):
+        value = [bad] * 6 if key.endswith(("x0",)) else (
+            [bad] * 3 if key.startswith("reference.") and key != "reference.harmonics" else bad)
+        data, shown = _scenario_with(key, value)
+        with pytest.raises(InputError, match=rf"^s\.toml: {shown.replace('[', '.').replace(']', '.')}"):
+            scenario_from_dict(data, "s.toml")
+
+
+@pytest.mark.parametrize("table", ["plant", "reference", "filter", "detector", "noise", "faults",
+                                   "sensors", ""])
+def test_every_scenario_table_refuses_an_unknown_key(table):
+    if not table:
+        data, shown = {"typo": 1}, "typo"
+    elif table in ARRAYS:
+        data, shown = {table: [{**ARRAYS[table], "typo": 1}]}, f"{table}[0].typo"
+    else:
+        data, shown = {table: {"typo": 1}}, f"{table}.typo"
+    with pytest.raises(InputError, match=rf"unknown key '{shown.replace('[', '.').replace(']', '.')}'"):
+        scenario_from_dict(data, "s.toml")
+
+
+CONFIG_KEYS = ([f"parameters.{name}" for name in A465Parameters.names()]
+               + ["discretisation.Te", "discretisation.substeps"]
+               + [f"filter.{name}" for name in FILTER_KEYS]
+               + [f"control.{f.name}" for f in dataclasses.fields(ControlOptions)])
+
+
+@pytest.mark.parametrize("key", CONFIG_KEYS)
+def test_every_config_key_refuses_a_wrong_type_and_nan(key):
+    section, name = key.split(".")
+    for bad in ("text", float("nan")):
+        value = [bad] if name == "jump_memories" else bad
+        with pytest.raises(InputError) as error:
+            config_from_dict({section: {name: value}}, "c.toml")
+        assert str(error.value).startswith("c.toml: ") and name in str(error.value)
+        assert "\n" not in str(error.value)
+
+
+@pytest.mark.parametrize("key, value", [
+    ("filter.alpha", 0.0), ("filter.forgetting", 1.0), ("filter.jump_memories", [1.5]),
+    ("filter.gate_bound", 0.5), ("filter.gate_patience", [1, 2]), ("filter.pivot_floor", 0.1),
+    ("discretisation.Te", 1.0), ("discretisation.substeps", 0), ("control.loss_bound", 1.0),
+    ("control.ntsm_p", 4), ("control.hinf_peak", 1.0), ("control.smc_gain", -1.0),
+])
+def test_config_values_out_of_range(key, value):
+    section, name = key.split(".")
+    with pytest.raises(InputError, match=rf"^c\.toml: .*{name}"):
+        config_from_dict({section: {name: value}}, "c.toml")
+
+
+@pytest.fixture
+def blocked(tmp_path):
+    """A path under a regular file: nothing can be written there (even as root)."""
+    (tmp_path / "a_file").write_text("")
+    return tmp_path / "a_file" / "out"
+
+
+@pytest.mark.parametrize("argv", [
+    ["generate", "--out", "{out}"],
+    ["simulate", "--scenario", "paper-table2", "--no-plots", "--out", "{out}"],
+    ["calibrate", "--runs", "1", "--out", "{out}/detector.json"],
+    ["soak", "--duration", "1", "--out", "{out}/soak.json"],
+])
+def test_unwritable_output_is_refused_before_any_work(tmp_path, blocked, capsys, argv):
+    argv = [a.replace("{out}", str(blocked)) for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "cannot write there" in err and "is a file, not a folder" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
+def test_an_output_file_that_is_a_folder_is_refused(tmp_path, capsys):
+    assert main(["soak", "--duration", "1", "--out", str(tmp_path)]) == 2
+    assert "is a folder, expected a file name" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [
+    ["verify", "--out", "{generated}", "--samples", "5"],
+    ["simulate", "--scenario", "paper-table2", "--no-plots", "--out", "{tmp}/run"],
+])
+def test_a_missing_c_compiler_is_one_line_and_exit_3(tmp_path, committed_generated, monkeypatch,
+                                                      capsys, argv):
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    monkeypatch.setenv("HRFTC_GEN_BUILD_CACHE", str(tmp_path / "cache"))
+    argv = [a.replace("{generated}", str(committed_generated)).replace("{tmp}", str(tmp_path))
+            for a in argv]
+    assert main(argv) == 3
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no C compiler" in err and "no-such-cc" in err
+    assert not (tmp_path / "run").exists()
