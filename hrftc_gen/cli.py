@@ -94,6 +94,9 @@ def format_run(summary: dict) -> str:
                    " 3 sigma of the measurement noise")
     lines.append(f"health: finite {h['finite']}, P positive definite {h['P_positive_definite']},"
                  f" Cholesky guards fired {h['guards']['cholesky_P'] + h['guards']['cholesky_Pyy']}")
+    if any(h["gated"]) or any(h["not_delivered"]):
+        lines.append(f"measurement channels theta1..omega3: samples gated {h['gated']},"
+                     f" not delivered {h['not_delivered']}")
     control = summary.get("control")
     if control:
         lines.append(f"tracking RMS after the warm-up {control['tracking_rms_after_warmup']:.4f}"

@@ -129,22 +129,28 @@ class SensorEvent:
 
 class Sensors:
     """What the sensors deliver: y(k) = x(k) + v(k), then the scenario's glitches, sample by
-    sample (a stuck sensor repeats what it delivered when it stuck)."""
+    sample, at increasing times (a stuck sensor repeats what it delivered when it stuck;
+    overlapping events on one channel apply in the file's order)."""
 
     def __init__(self, events: tuple[SensorEvent, ...]):
         self.events = events
-        self.stuck: dict[int, float] = {}
+        self.pending = sorted(range(len(events)), key=lambda i: events[i].time, reverse=True)
+        self.active: dict[int, float | None] = {}  # event index -> stuck value (once read)
 
     def read(self, t: float, y: np.ndarray) -> np.ndarray:
+        while self.pending and self.events[self.pending[-1]].time - 1e-12 <= t:
+            self.active[self.pending.pop()] = None
         out = np.array(y, dtype=float)
-        for i, event in enumerate(self.events):
-            c = event.channel - 1
+        for i in sorted(self.active):
+            event, c = self.events[i], self.events[i].channel - 1
             if not event.active(t):
-                self.stuck.pop(i, None)
+                del self.active[i]
             elif event.kind == "spike":
                 out[c] += event.size
             elif event.kind == "stuck":
-                out[c] = self.stuck.setdefault(i, out[c])
+                if self.active[i] is None:
+                    self.active[i] = out[c]
+                out[c] = self.active[i]
             else:
                 out[c] = np.nan
         return out

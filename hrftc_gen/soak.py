@@ -85,9 +85,9 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
     rng = np.random.default_rng([seed, 7])
     steps = int(round(duration / Te))
     per_chunk = max(1, int(round(chunk / Te)))
-    changes = [sorted({0.0} | {f.time for f in scenario.faults if f.actuator == j + 1})
+    changes = [np.array(sorted({0.0} | {f.time for f in scenario.faults if f.actuator == j + 1}))
                for j in range(N_JOINTS)]
-    noise_changes = sorted(p.start for p in scenario.noise)
+    noise_changes = np.array(sorted(p.start for p in scenario.noise))
     guards = np.zeros(2)
     gated, missing = np.zeros(N_STATES, dtype=int), np.zeros(N_STATES, dtype=int)
     nonfinite = 0
@@ -103,9 +103,12 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
         rho = scenario.losses(t)
         q, r = scenario.noise_levels(t)
         w, v = rng.standard_normal((len(k), N_STATES)), rng.standard_normal((len(k), N_STATES))
+        x = np.empty((len(k), N_STATES))
+        rho_hat = np.full((len(k), N_JOINTS), np.nan)
+        alarm = np.zeros((len(k), N_JOINTS), dtype=bool)
         for i, ti in enumerate(t):
-            x, _, out = loop.sample(ti, (refs[0][i], refs[1][i], refs[2][i]), rho[i], q[i], r[i],
-                                    w[i] if k[i] < steps else None, v[i])
+            x[i], _, out = loop.sample(ti, (refs[0][i], refs[1][i], refs[2][i]), rho[i], q[i],
+                                       r[i], w[i] if k[i] < steps else None, v[i])
             state = out[0]
             if not (np.all(np.isfinite(state)) and np.all(np.isfinite(out[1]))):
                 nonfinite += 1
@@ -118,21 +121,25 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
                 P = state[parts["P"]].reshape(n, n, order="F")
                 max_asym = max(max_asym, float(np.abs(P - P.T).max() / np.abs(P).max()))
                 min_eig = min(min_eig, float(np.linalg.eigvalsh(0.5 * (P + P.T))[0]))
-            rho_hat = out[LOG_INDEX["rho_hat"]]
-            alarm = out[LOG_INDEX["alarm"]] > 0.5
-            for j in range(N_JOINTS):
-                last = max(c for c in changes[j] if c <= ti + 1e-12)
-                since = max(last, max(c for c in noise_changes if c <= ti + 1e-12))
-                settled = ti >= max(since + SETTLE, scenario.detector.warmup)
-                if settled and abs(rho_hat[j] - rho[i, j]) > worst_loss:
-                    worst_loss, worst_loss_at = float(abs(rho_hat[j] - rho[i, j])), float(ti)
-                if alarm[j] and rho[i, j] == 0.0 and ti >= last + SETTLE:
-                    healthy_alarms += 1
-            if ti >= scenario.detector.warmup:
-                e = x[:N_JOINTS] - refs[0][i]
-                worst_tracking = max(worst_tracking, float(np.abs(e).max()))
-                squares += float(e @ e)
-                counted += N_JOINTS
+            rho_hat[i] = out[LOG_INDEX["rho_hat"]]
+            alarm[i] = out[LOG_INDEX["alarm"]] > 0.5
+        # ρ̂j is judged from SETTLE after the last change of ρj or of the noise, past the warm-up.
+        noise_since = noise_changes[np.searchsorted(noise_changes, t + 1e-12, side="right") - 1]
+        for j in range(N_JOINTS):
+            since = changes[j][np.searchsorted(changes[j], t + 1e-12, side="right") - 1]
+            settled = t >= np.maximum(np.maximum(since, noise_since) + SETTLE,
+                                      scenario.detector.warmup)
+            error = np.where(settled, np.abs(rho_hat[:, j] - rho[:, j]), 0.0)
+            if np.nanmax(error, initial=0.0) > worst_loss:
+                at = int(np.nanargmax(error))
+                worst_loss, worst_loss_at = float(error[at]), float(t[at])
+            healthy_alarms += int(np.sum(alarm[:, j] & (rho[:, j] == 0.0) & (t >= since + SETTLE)))
+        tracked = t >= scenario.detector.warmup
+        e = x[tracked, :N_JOINTS] - refs[0][tracked]
+        if e.size:
+            worst_tracking = max(worst_tracking, float(np.abs(e).max()))
+            squares += float(np.sum(e ** 2))
+            counted += e.size
         if progress is not None:
             progress(min(first + per_chunk, steps + 1), steps + 1)
     return {
