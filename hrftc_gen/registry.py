@@ -204,7 +204,7 @@ def _filter_domains(step) -> dict:
 
 def _filter_contracts(step) -> dict[str, Contract]:
     n = step.n
-    return {"x_hat": X + ((n - 6, accepted.LOSSES),) if n > 6 else X,
+    return {"x_hat": (X + ((n - 6, accepted.LOSSES),)) if n > 6 else X,
             "P": accepted.covariance(n), "Q_hat": accepted.covariance(n),
             "R_hat": accepted.covariance(6)}
 
