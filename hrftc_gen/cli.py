@@ -150,7 +150,7 @@ def _soak(args: argparse.Namespace) -> int:
     from .calibrate import load_threshold
     from .config import load_config
     from .files import check_writable_file, write_file
-    from .soak import soak
+    from .soak import SoakPlan, soak
 
     config = load_config(args.config)
     threshold = load_threshold(args.detector)
@@ -164,7 +164,8 @@ def _soak(args: argparse.Namespace) -> int:
             print(f"\r{100 * done / total:5.1f} % of {total} steps", end="", file=sys.stderr)
 
     report = soak(engine, config, args.duration, args.seed, threshold=threshold,
-                  law=args.controller, estimator=args.estimator, progress=progress)
+                  law=args.controller, estimator=args.estimator,
+                  plan=SoakPlan(velocity_spikes=not args.no_velocity_spikes), progress=progress)
     if sys.stderr.isatty():
         print(file=sys.stderr)
     text = json.dumps(report, indent=2) + "\n"
@@ -181,7 +182,8 @@ def _soak(args: argparse.Namespace) -> int:
 def format_soak(r: dict) -> str:
     g, e = r["guards"], r["events"]
     return "\n".join([
-        f"soak {r['duration']:g} s (seed {r['seed']}, {r['law']} with {r['estimator']}):"
+        f"soak {r['duration']:g} s (seed {r['seed']}, {r['law']} with {r['estimator']}"
+        f"{'' if r['velocity_spikes'] else ', no velocity spikes'}):"
         f" {r['steps']} steps in {r['wall_time_s']:g} s; {e['faults']} loss changes,"
         f" {e['noise_changes']} noise changes, {e['sensor_glitches']} sensor glitches",
         f"non-finite samples {r['nonfinite_samples']}; P positive definite"
@@ -296,6 +298,9 @@ def parser() -> argparse.ArgumentParser:
     soak_.add_argument("--backend", choices=("c", "symbolic"), default="c")
     soak_.add_argument("--config", metavar="FILE", help="generator config (as for generate)")
     soak_.add_argument("--detector", metavar="FILE", help="threshold file from `calibrate`")
+    soak_.add_argument("--no-velocity-spikes", action="store_true",
+                       help="spikes on the angle sensors only (a velocity spike within a"
+                            " loss's reach reads as a loss jump)")
     soak_.add_argument("--json", action="store_true", help="print the report as JSON")
     soak_.add_argument("--out", metavar="FILE", help="also write the JSON report there")
     soak_.set_defaults(run=_soak)

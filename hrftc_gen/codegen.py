@@ -33,7 +33,7 @@ from . import __version__
 from .config import GeneratorConfig
 from .control import LAWS
 from .controller import STRUCT_OUTPUTS
-from .files import replace_folder
+from .files import check_replaceable, replace_folder
 from .model import N_JOINTS, N_STATES
 from .registry import Emitted, registry
 
@@ -253,10 +253,14 @@ def _is_generated_folder(path: Path) -> bool:
 
 def write_folder(files: dict[str, bytes], out_dir: str | Path) -> Path:
     """Replace ``out_dir`` by exactly ``files``, all or nothing (see :func:`replace_folder`)."""
-    return replace_folder(files, out_dir, _is_generated_folder,
-                          f"hrftc-gen output (with a hrftc-gen {MANIFEST})")
+    return replace_folder(files, out_dir, _is_generated_folder, GENERATED_WHAT)
+
+
+GENERATED_WHAT = f"hrftc-gen output (with a hrftc-gen {MANIFEST})"
 
 
 def generate(config: GeneratorConfig, out_dir: str | Path) -> Path:
-    """Render everything for ``config`` and write it to ``out_dir``."""
+    """Render everything for ``config`` and write it to ``out_dir`` (checked first: rendering
+    takes seconds)."""
+    check_replaceable(Path(out_dir), _is_generated_folder, GENERATED_WHAT)
     return write_folder(render(config), out_dir)

@@ -39,6 +39,9 @@ class SoakPlan:
     glitch_every: float = 5.0     # a sensor spike, stuck value or dropout on a random channel
     glitch_longest: float = 0.1   # s
     spike_sigmas: float = 10.0    # a spike's size, in σ of the measurement noise in force
+    # Velocity spikes within a loss's reach look like a loss jump to the filter (its first sign
+    # is a burst of velocity innovations): False draws spikes on the angle channels only.
+    velocity_spikes: bool = True
 
 
 def soak_scenario(duration: float, seed: int, plan: SoakPlan = SoakPlan()) -> Scenario:
@@ -66,7 +69,10 @@ def soak_scenario(duration: float, seed: int, plan: SoakPlan = SoakPlan()) -> Sc
         length = round(float(rng.uniform(0.001, plan.glitch_longest)), 3)
         sigma = np.sqrt(levels[max(s for s in levels if s <= t)])
         size = float(plan.spike_sigmas * sigma * rng.choice((-1.0, 1.0))) if kind == "spike" else 0.0
-        sensors.append(SensorEvent(kind, int(rng.integers(N_STATES)) + 1, round(t, 3), length, size))
+        channel = int(rng.integers(N_STATES)) + 1
+        if kind == "spike" and not plan.velocity_spikes and channel > N_JOINTS:
+            channel -= N_JOINTS  # the same draws, moved to the joint's angle
+        sensors.append(SensorEvent(kind, channel, round(t, 3), length, size))
         t += rng.exponential(plan.glitch_every)
     return Scenario(name=f"soak-{seed}", description=f"{duration:g} s of random events",
                     duration=duration, seed=seed, faults=tuple(faults), noise=tuple(noise),
@@ -74,10 +80,10 @@ def soak_scenario(duration: float, seed: int, plan: SoakPlan = SoakPlan()) -> Sc
 
 
 def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, threshold: float,
-         law: str = "hrftc", estimator: str = "ajukf", chunk: float = 10.0,
-         check_every: int = 100, progress=None) -> dict:
+         law: str = "hrftc", estimator: str = "ajukf", plan: SoakPlan = SoakPlan(),
+         chunk: float = 10.0, check_every: int = 100, progress=None) -> dict:
     """Run the soak and return its report (plain values, for JSON)."""
-    scenario = soak_scenario(duration, seed)
+    scenario = soak_scenario(duration, seed, plan)
     step = controller_step(config, estimator)
     Te, n = config.discretisation.Te, step.filter.n
     parts = step.offsets()
@@ -144,6 +150,7 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
             progress(min(first + per_chunk, steps + 1), steps + 1)
     return {
         "duration": duration, "seed": seed, "law": law, "estimator": estimator,
+        "velocity_spikes": plan.velocity_spikes,
         "threshold": threshold, "steps": steps + 1,
         "wall_time_s": round(time.perf_counter() - started, 1),
         "events": {"faults": len(scenario.faults), "noise_changes": len(scenario.noise) - 1,

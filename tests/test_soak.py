@@ -6,7 +6,7 @@ import pytest
 
 from hrftc_gen.calibrate import load_threshold
 from hrftc_gen.cli import main
-from hrftc_gen.soak import soak, soak_scenario
+from hrftc_gen.soak import SoakPlan, soak, soak_scenario
 
 
 def test_soak_scenario_has_every_kind_of_event():
@@ -41,3 +41,12 @@ def test_soak_cli_writes_its_report(tmp_path, capsys):
     report = json.loads(out.read_text())
     assert report["steps"] == 2001 and report["nonfinite_samples"] == 0
     assert [p.name for p in tmp_path.iterdir()] == ["soak.json"]
+
+
+def test_soak_without_velocity_spikes_moves_them_to_the_angles():
+    every = soak_scenario(600.0, 1)
+    angles_only = soak_scenario(600.0, 1, SoakPlan(velocity_spikes=False))
+    assert len(every.sensors) == len(angles_only.sensors)
+    assert any(e.kind == "spike" and e.channel > 3 for e in every.sensors)
+    assert all(e.channel <= 3 for e in angles_only.sensors if e.kind == "spike")
+    assert [e.time for e in every.sensors] == [e.time for e in angles_only.sensors]
