@@ -165,7 +165,9 @@ def _soak(args: argparse.Namespace) -> int:
 
     report = soak(engine, config, args.duration, args.seed, threshold=threshold,
                   law=args.controller, estimator=args.estimator,
-                  plan=SoakPlan(velocity_spikes=not args.no_velocity_spikes), progress=progress)
+                  plan=SoakPlan(noise_levels=(SoakPlan.noise_levels[0], args.noise_max),
+                                velocity_spikes=not args.no_velocity_spikes),
+                  progress=progress)
     if sys.stderr.isatty():
         print(file=sys.stderr)
     text = json.dumps(report, indent=2) + "\n"
@@ -183,7 +185,8 @@ def format_soak(r: dict) -> str:
     g, e = r["guards"], r["events"]
     return "\n".join([
         f"soak {r['duration']:g} s (seed {r['seed']}, {r['law']} with {r['estimator']}"
-        f"{'' if r['velocity_spikes'] else ', no velocity spikes'}):"
+        f"{'' if r['velocity_spikes'] else ', no velocity spikes'}, noise up to"
+        f" {r['noise_levels'][1]:g}):"
         f" {r['steps']} steps in {r['wall_time_s']:g} s; {e['faults']} loss changes,"
         f" {e['noise_changes']} noise changes, {e['sensor_glitches']} sensor glitches",
         f"non-finite samples {r['nonfinite_samples']}; P positive definite"
@@ -214,6 +217,16 @@ def _positive_float(text: str) -> float:
         value = 0.0
     if not 0 < value <= 1e6:
         raise argparse.ArgumentTypeError(f"expected a number of seconds in (0, 1e6], got {text!r}")
+    return value
+
+
+def _noise_level(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = 0.0
+    if not 1e-6 <= value <= 1e-2:
+        raise argparse.ArgumentTypeError(f"expected a variance in [1e-6, 1e-2], got {text!r}")
     return value
 
 
@@ -298,6 +311,9 @@ def parser() -> argparse.ArgumentParser:
     soak_.add_argument("--backend", choices=("c", "symbolic"), default="c")
     soak_.add_argument("--config", metavar="FILE", help="generator config (as for generate)")
     soak_.add_argument("--detector", metavar="FILE", help="threshold file from `calibrate`")
+    soak_.add_argument("--noise-max", metavar="V", type=_noise_level, default=1e-5,
+                       help="largest process and measurement noise variance drawn (default"
+                            " 1e-5, the paper's, for which the threshold is calibrated)")
     soak_.add_argument("--no-velocity-spikes", action="store_true",
                        help="spikes on the angle sensors only (a velocity spike within a"
                             " loss's reach reads as a loss jump)")

@@ -35,7 +35,8 @@ class SoakPlan:
     fault_every: float = 40.0     # a loss appears (size in `losses`) or is repaired
     losses: tuple[float, float] = (0.2, 0.9)
     noise_every: float = 60.0     # both noise levels change, log-uniformly in `noise_levels`
-    noise_levels: tuple[float, float] = (3e-6, 3e-5)
+    noise_levels: tuple[float, float] = (1e-6, 1e-5)  # up to the paper's, which calibrated the
+                                                      # detector's threshold
     glitch_every: float = 5.0     # a sensor spike, stuck value or dropout on a random channel
     glitch_longest: float = 0.1   # s
     spike_sigmas: float = 10.0    # a spike's size, in σ of the measurement noise in force
@@ -150,7 +151,7 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
             progress(min(first + per_chunk, steps + 1), steps + 1)
     return {
         "duration": duration, "seed": seed, "law": law, "estimator": estimator,
-        "velocity_spikes": plan.velocity_spikes,
+        "velocity_spikes": plan.velocity_spikes, "noise_levels": list(plan.noise_levels),
         "threshold": threshold, "steps": steps + 1,
         "wall_time_s": round(time.perf_counter() - started, 1),
         "events": {"faults": len(scenario.faults), "noise_changes": len(scenario.noise) - 1,

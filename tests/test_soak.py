@@ -37,7 +37,7 @@ def test_soak_cli_writes_its_report(tmp_path, capsys):
     out = tmp_path / "soak.json"
     assert main(["soak", "--duration", "2", "--seed", "4", "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "soak 2 s (seed 4, hrftc with ajukf): 2001 steps" in text
+    assert "soak 2 s (seed 4, hrftc with ajukf, noise up to 1e-05): 2001 steps" in text
     report = json.loads(out.read_text())
     assert report["steps"] == 2001 and report["nonfinite_samples"] == 0
     assert [p.name for p in tmp_path.iterdir()] == ["soak.json"]
