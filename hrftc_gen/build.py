@@ -10,6 +10,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -39,12 +40,20 @@ def library_sources(folder: str | Path) -> list[Path]:
     return sources
 
 
-def _headers_sha256(folder: Path) -> bytes:
-    digest = hashlib.sha256()
-    for path in sorted(folder.iterdir()):
-        if path.suffix in (".h", ".inc"):
-            digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
-    return digest.digest()
+LOCAL_INCLUDE = re.compile(rb'^\s*#\s*include\s+"([^"]+)"', re.MULTILINE)
+
+
+def _included_files(folder: Path, source: Path) -> list[Path]:
+    """The folder's files ``source`` includes, directly or through them (sorted)."""
+    seen: set[Path] = set()
+    pending = [source]
+    while pending:
+        for name in LOCAL_INCLUDE.findall(pending.pop().read_bytes()):
+            path = folder / name.decode()
+            if path.is_file() and path not in seen:
+                seen.add(path)
+                pending.append(path)
+    return sorted(seen)
 
 
 def default_build_dir() -> Path | None:
@@ -57,19 +66,21 @@ def compile_shared_library(folder: str | Path, build_dir: str | Path,
                            flags: tuple[str, ...] = STRICT_FLAGS) -> Path:
     """Compile ``folder``'s library sources into ``build_dir/libhrftc_<hash>.so``.
 
-    Each object is named after the hash of its source, the headers and the flags, and the
-    library after the hash of its objects, so an unchanged source is not compiled again and
-    a changed one always gives a new library name.
+    Each object is named after the hash of its source, the files it includes and the flags,
+    and the library after the hash of its objects, so an unchanged source is not compiled again
+    (editing the model's maths does not recompile the controller) and a changed one always
+    gives a new library name.
     """
     folder, build_dir = Path(folder), Path(build_dir)
     sources = library_sources(folder)
     build_dir.mkdir(parents=True, exist_ok=True)
     compiler = find_compiler()
-    common = hashlib.sha256(" ".join(flags).encode() + b"\0" + _headers_sha256(folder))
+    common = hashlib.sha256(" ".join(flags).encode() + b"\0")
     objects = []
-    for source in sources:
+    for source in sources:  # an object's name hashes its source and what that includes
         digest = common.copy()
-        digest.update(source.read_bytes())
+        for path in [source] + _included_files(folder, source):
+            digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
         obj = build_dir / f"{source.stem}_{digest.hexdigest()[:16]}.o"
         if not obj.exists():
             _run(folder, [compiler, *flags, "-fPIC", "-c", str(source), "-o"], obj)
