@@ -26,7 +26,7 @@
 
 #include "hrftc.h"
 
-#define MAX_VALUES 332
+#define MAX_VALUES 338
 #define MAX_ARGS 13
 
 typedef struct {
@@ -236,7 +236,7 @@ static const segment segments_ukf_step_R_hat[] = {
   {0, 36, -1000000.0, 1000000.0, 0, 6, 0, 0, NULL},
 };
 static const segment segments_ukf_step_stats[] = {
-  {0, 18, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
+  {0, 24, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_ukf_step_k[] = {
   {0, 1, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
@@ -253,12 +253,12 @@ static const argument inputs_ukf_step[] = {
   {"P", 36, 1, segments_ukf_step_P},
   {"Q_hat", 36, 1, segments_ukf_step_Q_hat},
   {"R_hat", 36, 1, segments_ukf_step_R_hat},
-  {"stats", 18, 1, segments_ukf_step_stats},
+  {"stats", 24, 1, segments_ukf_step_stats},
   {"k", 1, 1, segments_ukf_step_k},
   {"tau", 3, 1, segments_ukf_step_tau},
   {"y", 6, 2, segments_ukf_step_y},
 };
-static const int outputs_ukf_step[] = {6, 36, 36, 36, 18, 1, 1, 2, 3, 6};
+static const int outputs_ukf_step[] = {6, 36, 36, 36, 24, 1, 1, 2, 3, 6};
 static int call_ukf_step(hrftc_real* const* in, hrftc_real* const* out) {
   return hrftc_ukf_step(in[0], in[1], in[2], in[3], in[4], in[5], in[6], in[7], out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9]);
 }
@@ -278,7 +278,7 @@ static const segment segments_aukf_step_R_hat[] = {
   {0, 36, -1000000.0, 1000000.0, 0, 6, 0, 0, NULL},
 };
 static const segment segments_aukf_step_stats[] = {
-  {0, 46, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
+  {0, 52, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_aukf_step_k[] = {
   {0, 1, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
@@ -295,12 +295,12 @@ static const argument inputs_aukf_step[] = {
   {"P", 36, 1, segments_aukf_step_P},
   {"Q_hat", 36, 1, segments_aukf_step_Q_hat},
   {"R_hat", 36, 1, segments_aukf_step_R_hat},
-  {"stats", 46, 1, segments_aukf_step_stats},
+  {"stats", 52, 1, segments_aukf_step_stats},
   {"k", 1, 1, segments_aukf_step_k},
   {"tau", 3, 1, segments_aukf_step_tau},
   {"y", 6, 2, segments_aukf_step_y},
 };
-static const int outputs_aukf_step[] = {6, 36, 36, 36, 46, 1, 1, 2, 3, 6};
+static const int outputs_aukf_step[] = {6, 36, 36, 36, 52, 1, 1, 2, 3, 6};
 static int call_aukf_step(hrftc_real* const* in, hrftc_real* const* out) {
   return hrftc_aukf_step(in[0], in[1], in[2], in[3], in[4], in[5], in[6], in[7], out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9]);
 }
@@ -321,7 +321,7 @@ static const segment segments_jukf_step_R_hat[] = {
   {0, 36, -1000000.0, 1000000.0, 0, 6, 0, 0, NULL},
 };
 static const segment segments_jukf_step_stats[] = {
-  {0, 18, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
+  {0, 24, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_jukf_step_k[] = {
   {0, 1, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
@@ -338,12 +338,12 @@ static const argument inputs_jukf_step[] = {
   {"P", 81, 1, segments_jukf_step_P},
   {"Q_hat", 81, 1, segments_jukf_step_Q_hat},
   {"R_hat", 36, 1, segments_jukf_step_R_hat},
-  {"stats", 18, 1, segments_jukf_step_stats},
+  {"stats", 24, 1, segments_jukf_step_stats},
   {"k", 1, 1, segments_jukf_step_k},
   {"tau", 3, 1, segments_jukf_step_tau},
   {"y", 6, 2, segments_jukf_step_y},
 };
-static const int outputs_jukf_step[] = {9, 81, 81, 36, 18, 1, 1, 2, 3, 6};
+static const int outputs_jukf_step[] = {9, 81, 81, 36, 24, 1, 1, 2, 3, 6};
 static int call_jukf_step(hrftc_real* const* in, hrftc_real* const* out) {
   return hrftc_jukf_step(in[0], in[1], in[2], in[3], in[4], in[5], in[6], in[7], out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9]);
 }
@@ -364,7 +364,7 @@ static const segment segments_ajukf_step_R_hat[] = {
   {0, 36, -1000000.0, 1000000.0, 0, 6, 0, 0, NULL},
 };
 static const segment segments_ajukf_step_stats[] = {
-  {0, 100, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
+  {0, 106, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_ajukf_step_k[] = {
   {0, 1, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
@@ -381,12 +381,12 @@ static const argument inputs_ajukf_step[] = {
   {"P", 81, 1, segments_ajukf_step_P},
   {"Q_hat", 81, 1, segments_ajukf_step_Q_hat},
   {"R_hat", 36, 1, segments_ajukf_step_R_hat},
-  {"stats", 100, 1, segments_ajukf_step_stats},
+  {"stats", 106, 1, segments_ajukf_step_stats},
   {"k", 1, 1, segments_ajukf_step_k},
   {"tau", 3, 1, segments_ajukf_step_tau},
   {"y", 6, 2, segments_ajukf_step_y},
 };
-static const int outputs_ajukf_step[] = {9, 81, 81, 36, 100, 1, 1, 2, 3, 6};
+static const int outputs_ajukf_step[] = {9, 81, 81, 36, 106, 1, 1, 2, 3, 6};
 static int call_ajukf_step(hrftc_real* const* in, hrftc_real* const* out) {
   return hrftc_ajukf_step(in[0], in[1], in[2], in[3], in[4], in[5], in[6], in[7], out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9]);
 }
@@ -533,7 +533,7 @@ static const argument inputs_controller_init[] = {
   {"warmup", 1, 1, segments_controller_init_warmup},
   {"law", 1, 1, segments_controller_init_law},
 };
-static const int outputs_controller_init[] = {332};
+static const int outputs_controller_init[] = {338};
 static int call_controller_init(hrftc_real* const* in, hrftc_real* const* out) {
   return hrftc_controller_init(in[0], in[1], in[2], in[3], in[4], in[5], in[6], out[0]);
 }
@@ -547,15 +547,15 @@ static const segment segments_controller_step_state[] = {
   {9, 81, -1000000.0, 1000000.0, 0, 9, 0, 0, NULL},
   {90, 81, -1000000.0, 1000000.0, 0, 9, 0, 0, NULL},
   {171, 36, -1000000.0, 1000000.0, 0, 6, 0, 0, NULL},
-  {207, 100, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
-  {307, 1, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
-  {308, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
-  {311, 9, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
-  {320, 3, -1000.0, 1000.0, 0, 0, 1, 0, NULL},
-  {323, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
-  {324, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
-  {325, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_step_state_13},
-  {326, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
+  {207, 106, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
+  {313, 1, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
+  {314, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
+  {317, 9, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
+  {326, 3, -1000.0, 1000.0, 0, 0, 1, 0, NULL},
+  {329, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
+  {330, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
+  {331, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_step_state_13},
+  {332, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_step_y[] = {
   {0, 3, -10000.0, 10000.0, 1, 0, 0, 0, NULL},
@@ -571,13 +571,13 @@ static const segment segments_controller_step_alpha_ref[] = {
   {0, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
 };
 static const argument inputs_controller_step[] = {
-  {"state", 332, 15, segments_controller_step_state},
+  {"state", 338, 15, segments_controller_step_state},
   {"y", 6, 2, segments_controller_step_y},
   {"theta_ref", 3, 1, segments_controller_step_theta_ref},
   {"omega_ref", 3, 1, segments_controller_step_omega_ref},
   {"alpha_ref", 3, 1, segments_controller_step_alpha_ref},
 };
-static const int outputs_controller_step[] = {332, 3, 6, 3, 3, 3, 1, 1, 1, 2, 3, 6, 6};
+static const int outputs_controller_step[] = {338, 3, 6, 3, 3, 3, 1, 1, 1, 2, 3, 6, 6};
 static int call_controller_step(hrftc_real* const* in, hrftc_real* const* out) {
   return hrftc_controller_step(in[0], in[1], in[2], in[3], in[4], out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9], out[10], out[11], out[12]);
 }
@@ -591,18 +591,18 @@ static const segment segments_controller_hold_state[] = {
   {9, 81, -1000000.0, 1000000.0, 0, 9, 0, 0, NULL},
   {90, 81, -1000000.0, 1000000.0, 0, 9, 0, 0, NULL},
   {171, 36, -1000000.0, 1000000.0, 0, 6, 0, 0, NULL},
-  {207, 100, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
-  {307, 1, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
-  {308, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
-  {311, 9, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
-  {320, 3, -1000.0, 1000.0, 0, 0, 1, 0, NULL},
-  {323, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
-  {324, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
-  {325, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_hold_state_13},
-  {326, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
+  {207, 106, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
+  {313, 1, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
+  {314, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
+  {317, 9, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
+  {326, 3, -1000.0, 1000.0, 0, 0, 1, 0, NULL},
+  {329, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
+  {330, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
+  {331, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_hold_state_13},
+  {332, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
 };
 static const argument inputs_controller_hold[] = {
-  {"state", 332, 15, segments_controller_hold_state},
+  {"state", 338, 15, segments_controller_hold_state},
 };
 static const int outputs_controller_hold[] = {3};
 static int call_controller_hold(hrftc_real* const* in, hrftc_real* const* out) {
@@ -642,7 +642,7 @@ static const argument inputs_controller_init_jukf[] = {
   {"warmup", 1, 1, segments_controller_init_jukf_warmup},
   {"law", 1, 1, segments_controller_init_jukf_law},
 };
-static const int outputs_controller_init_jukf[] = {250};
+static const int outputs_controller_init_jukf[] = {256};
 static int call_controller_init_jukf(hrftc_real* const* in, hrftc_real* const* out) {
   return hrftc_controller_init_jukf(in[0], in[1], in[2], in[3], in[4], in[5], in[6], out[0]);
 }
@@ -656,15 +656,15 @@ static const segment segments_controller_step_jukf_state[] = {
   {9, 81, -1000000.0, 1000000.0, 0, 9, 0, 0, NULL},
   {90, 81, -1000000.0, 1000000.0, 0, 9, 0, 0, NULL},
   {171, 36, -1000000.0, 1000000.0, 0, 6, 0, 0, NULL},
-  {207, 18, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
-  {225, 1, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
-  {226, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
-  {229, 9, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
-  {238, 3, -1000.0, 1000.0, 0, 0, 1, 0, NULL},
-  {241, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
-  {242, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
-  {243, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_step_jukf_state_13},
-  {244, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
+  {207, 24, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
+  {231, 1, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
+  {232, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
+  {235, 9, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
+  {244, 3, -1000.0, 1000.0, 0, 0, 1, 0, NULL},
+  {247, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
+  {248, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
+  {249, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_step_jukf_state_13},
+  {250, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_step_jukf_y[] = {
   {0, 3, -10000.0, 10000.0, 1, 0, 0, 0, NULL},
@@ -680,13 +680,13 @@ static const segment segments_controller_step_jukf_alpha_ref[] = {
   {0, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
 };
 static const argument inputs_controller_step_jukf[] = {
-  {"state", 250, 15, segments_controller_step_jukf_state},
+  {"state", 256, 15, segments_controller_step_jukf_state},
   {"y", 6, 2, segments_controller_step_jukf_y},
   {"theta_ref", 3, 1, segments_controller_step_jukf_theta_ref},
   {"omega_ref", 3, 1, segments_controller_step_jukf_omega_ref},
   {"alpha_ref", 3, 1, segments_controller_step_jukf_alpha_ref},
 };
-static const int outputs_controller_step_jukf[] = {250, 3, 6, 3, 3, 3, 1, 1, 1, 2, 3, 6, 6};
+static const int outputs_controller_step_jukf[] = {256, 3, 6, 3, 3, 3, 1, 1, 1, 2, 3, 6, 6};
 static int call_controller_step_jukf(hrftc_real* const* in, hrftc_real* const* out) {
   return hrftc_controller_step_jukf(in[0], in[1], in[2], in[3], in[4], out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9], out[10], out[11], out[12]);
 }
@@ -700,18 +700,18 @@ static const segment segments_controller_hold_jukf_state[] = {
   {9, 81, -1000000.0, 1000000.0, 0, 9, 0, 0, NULL},
   {90, 81, -1000000.0, 1000000.0, 0, 9, 0, 0, NULL},
   {171, 36, -1000000.0, 1000000.0, 0, 6, 0, 0, NULL},
-  {207, 18, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
-  {225, 1, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
-  {226, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
-  {229, 9, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
-  {238, 3, -1000.0, 1000.0, 0, 0, 1, 0, NULL},
-  {241, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
-  {242, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
-  {243, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_hold_jukf_state_13},
-  {244, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
+  {207, 24, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
+  {231, 1, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
+  {232, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
+  {235, 9, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
+  {244, 3, -1000.0, 1000.0, 0, 0, 1, 0, NULL},
+  {247, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
+  {248, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
+  {249, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_hold_jukf_state_13},
+  {250, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
 };
 static const argument inputs_controller_hold_jukf[] = {
-  {"state", 250, 15, segments_controller_hold_jukf_state},
+  {"state", 256, 15, segments_controller_hold_jukf_state},
 };
 static const int outputs_controller_hold_jukf[] = {3};
 static int call_controller_hold_jukf(hrftc_real* const* in, hrftc_real* const* out) {
@@ -1136,8 +1136,8 @@ static void fuzz_struct_api(long calls, tally* t_init, tally* t_step, long* by_s
       case S_Y_HUGE: y[below(HRFTC_N_STATES)] = 1e200; break;
       case S_REF_NAN: ref[below(3)][below(HRFTC_N_JOINTS)] = NAN; break;
       case S_REF_HUGE: ref[below(3)][below(HRFTC_N_JOINTS)] = -1e30; break;
-      case S_STATE_NAN: ((hrftc_real*)&state)[below(332)] = NAN; break;
-      case S_STATE_HUGE: ((hrftc_real*)&state)[below(332)] = 1e200; break;
+      case S_STATE_NAN: ((hrftc_real*)&state)[below(338)] = NAN; break;
+      case S_STATE_HUGE: ((hrftc_real*)&state)[below(338)] = 1e200; break;
       case S_STATE_LAW: state.law[0] = 7.0; break;
       case S_STATE_NEGATIVE_P: state.P[0] = -1.0; break;
       default: break;
@@ -1249,8 +1249,8 @@ static void fuzz_struct_api_jukf(long calls, tally* t_init, tally* t_step, long*
       case S_Y_HUGE: y[below(HRFTC_N_STATES)] = 1e200; break;
       case S_REF_NAN: ref[below(3)][below(HRFTC_N_JOINTS)] = NAN; break;
       case S_REF_HUGE: ref[below(3)][below(HRFTC_N_JOINTS)] = -1e30; break;
-      case S_STATE_NAN: ((hrftc_real*)&state)[below(250)] = NAN; break;
-      case S_STATE_HUGE: ((hrftc_real*)&state)[below(250)] = 1e200; break;
+      case S_STATE_NAN: ((hrftc_real*)&state)[below(256)] = NAN; break;
+      case S_STATE_HUGE: ((hrftc_real*)&state)[below(256)] = 1e200; break;
       case S_STATE_LAW: state.law[0] = 7.0; break;
       case S_STATE_NEGATIVE_P: state.P[0] = -1.0; break;
       default: break;

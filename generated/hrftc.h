@@ -160,7 +160,7 @@ int hrftc_inverse_dynamics(const hrftc_real theta[3], const hrftc_real omega[3],
  *   in  P        [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
  *   in  Q_hat    [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
  *   in  R_hat    [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
- *   in  stats    [18]: in [-1e+12, 1e+12]
+ *   in  stats    [24]: in [-1e+12, 1e+12]
  *   in  k        [1]: in [0, 1e+15]
  *   in  tau      [3]: in [-10000, 10000]
  *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
@@ -169,7 +169,7 @@ int hrftc_inverse_dynamics(const hrftc_real theta[3], const hrftc_real omega[3],
  *   out P_next   [6x6] column-major
  *   out Q_hat_next [6x6] column-major
  *   out R_hat_next [6x6] column-major
- *   out stats_next [18]
+ *   out stats_next [24]
  *   out k_next   [1]
  *   out nis      [1]
  *   out guards   [2]
@@ -181,7 +181,7 @@ int hrftc_inverse_dynamics(const hrftc_real theta[3], const hrftc_real omega[3],
 #define HRFTC_UKF_STEP_P_SIZE 36
 #define HRFTC_UKF_STEP_Q_HAT_SIZE 36
 #define HRFTC_UKF_STEP_R_HAT_SIZE 36
-#define HRFTC_UKF_STEP_STATS_SIZE 18
+#define HRFTC_UKF_STEP_STATS_SIZE 24
 #define HRFTC_UKF_STEP_K_SIZE 1
 #define HRFTC_UKF_STEP_TAU_SIZE 3
 #define HRFTC_UKF_STEP_Y_SIZE 6
@@ -189,20 +189,20 @@ int hrftc_inverse_dynamics(const hrftc_real theta[3], const hrftc_real omega[3],
 #define HRFTC_UKF_STEP_P_NEXT_SIZE 36
 #define HRFTC_UKF_STEP_Q_HAT_NEXT_SIZE 36
 #define HRFTC_UKF_STEP_R_HAT_NEXT_SIZE 36
-#define HRFTC_UKF_STEP_STATS_NEXT_SIZE 18
+#define HRFTC_UKF_STEP_STATS_NEXT_SIZE 24
 #define HRFTC_UKF_STEP_K_NEXT_SIZE 1
 #define HRFTC_UKF_STEP_NIS_SIZE 1
 #define HRFTC_UKF_STEP_GUARDS_SIZE 2
 #define HRFTC_UKF_STEP_JUMPS_SIZE 3
 #define HRFTC_UKF_STEP_GATED_SIZE 6
-int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[18], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[18], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]);
+int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[24], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[24], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]);
 
 /* hrftc_aukf_step: one AUKF step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k).
  *   in  x_hat    [6]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]
  *   in  P        [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
  *   in  Q_hat    [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
  *   in  R_hat    [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
- *   in  stats    [46]: in [-1e+12, 1e+12]
+ *   in  stats    [52]: in [-1e+12, 1e+12]
  *   in  k        [1]: in [0, 1e+15]
  *   in  tau      [3]: in [-10000, 10000]
  *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
@@ -211,7 +211,7 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
  *   out P_next   [6x6] column-major
  *   out Q_hat_next [6x6] column-major
  *   out R_hat_next [6x6] column-major
- *   out stats_next [46]
+ *   out stats_next [52]
  *   out k_next   [1]
  *   out nis      [1]
  *   out guards   [2]
@@ -223,7 +223,7 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
 #define HRFTC_AUKF_STEP_P_SIZE 36
 #define HRFTC_AUKF_STEP_Q_HAT_SIZE 36
 #define HRFTC_AUKF_STEP_R_HAT_SIZE 36
-#define HRFTC_AUKF_STEP_STATS_SIZE 46
+#define HRFTC_AUKF_STEP_STATS_SIZE 52
 #define HRFTC_AUKF_STEP_K_SIZE 1
 #define HRFTC_AUKF_STEP_TAU_SIZE 3
 #define HRFTC_AUKF_STEP_Y_SIZE 6
@@ -231,20 +231,20 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
 #define HRFTC_AUKF_STEP_P_NEXT_SIZE 36
 #define HRFTC_AUKF_STEP_Q_HAT_NEXT_SIZE 36
 #define HRFTC_AUKF_STEP_R_HAT_NEXT_SIZE 36
-#define HRFTC_AUKF_STEP_STATS_NEXT_SIZE 46
+#define HRFTC_AUKF_STEP_STATS_NEXT_SIZE 52
 #define HRFTC_AUKF_STEP_K_NEXT_SIZE 1
 #define HRFTC_AUKF_STEP_NIS_SIZE 1
 #define HRFTC_AUKF_STEP_GUARDS_SIZE 2
 #define HRFTC_AUKF_STEP_JUMPS_SIZE 3
 #define HRFTC_AUKF_STEP_GATED_SIZE 6
-int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[46], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[46], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]);
+int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[52], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[52], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]);
 
 /* hrftc_jukf_step: one JUKF step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k).
  *   in  x_hat    [9]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]
  *   in  P        [9x9] column-major: in [-1e+06, 1e+06], diagonal >= 0
  *   in  Q_hat    [9x9] column-major: in [-1e+06, 1e+06], diagonal >= 0
  *   in  R_hat    [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
- *   in  stats    [18]: in [-1e+12, 1e+12]
+ *   in  stats    [24]: in [-1e+12, 1e+12]
  *   in  k        [1]: in [0, 1e+15]
  *   in  tau      [3]: in [-10000, 10000]
  *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
@@ -253,7 +253,7 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
  *   out P_next   [9x9] column-major
  *   out Q_hat_next [9x9] column-major
  *   out R_hat_next [6x6] column-major
- *   out stats_next [18]
+ *   out stats_next [24]
  *   out k_next   [1]
  *   out nis      [1]
  *   out guards   [2]
@@ -265,7 +265,7 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
 #define HRFTC_JUKF_STEP_P_SIZE 81
 #define HRFTC_JUKF_STEP_Q_HAT_SIZE 81
 #define HRFTC_JUKF_STEP_R_HAT_SIZE 36
-#define HRFTC_JUKF_STEP_STATS_SIZE 18
+#define HRFTC_JUKF_STEP_STATS_SIZE 24
 #define HRFTC_JUKF_STEP_K_SIZE 1
 #define HRFTC_JUKF_STEP_TAU_SIZE 3
 #define HRFTC_JUKF_STEP_Y_SIZE 6
@@ -273,20 +273,20 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
 #define HRFTC_JUKF_STEP_P_NEXT_SIZE 81
 #define HRFTC_JUKF_STEP_Q_HAT_NEXT_SIZE 81
 #define HRFTC_JUKF_STEP_R_HAT_NEXT_SIZE 36
-#define HRFTC_JUKF_STEP_STATS_NEXT_SIZE 18
+#define HRFTC_JUKF_STEP_STATS_NEXT_SIZE 24
 #define HRFTC_JUKF_STEP_K_NEXT_SIZE 1
 #define HRFTC_JUKF_STEP_NIS_SIZE 1
 #define HRFTC_JUKF_STEP_GUARDS_SIZE 2
 #define HRFTC_JUKF_STEP_JUMPS_SIZE 3
 #define HRFTC_JUKF_STEP_GATED_SIZE 6
-int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[18], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[18], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]);
+int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[24], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[24], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]);
 
 /* hrftc_ajukf_step: one AJUKF step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k).
  *   in  x_hat    [9]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]
  *   in  P        [9x9] column-major: in [-1e+06, 1e+06], diagonal >= 0
  *   in  Q_hat    [9x9] column-major: in [-1e+06, 1e+06], diagonal >= 0
  *   in  R_hat    [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
- *   in  stats    [100]: in [-1e+12, 1e+12]
+ *   in  stats    [106]: in [-1e+12, 1e+12]
  *   in  k        [1]: in [0, 1e+15]
  *   in  tau      [3]: in [-10000, 10000]
  *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
@@ -295,7 +295,7 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
  *   out P_next   [9x9] column-major
  *   out Q_hat_next [9x9] column-major
  *   out R_hat_next [6x6] column-major
- *   out stats_next [100]
+ *   out stats_next [106]
  *   out k_next   [1]
  *   out nis      [1]
  *   out guards   [2]
@@ -307,7 +307,7 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
 #define HRFTC_AJUKF_STEP_P_SIZE 81
 #define HRFTC_AJUKF_STEP_Q_HAT_SIZE 81
 #define HRFTC_AJUKF_STEP_R_HAT_SIZE 36
-#define HRFTC_AJUKF_STEP_STATS_SIZE 100
+#define HRFTC_AJUKF_STEP_STATS_SIZE 106
 #define HRFTC_AJUKF_STEP_K_SIZE 1
 #define HRFTC_AJUKF_STEP_TAU_SIZE 3
 #define HRFTC_AJUKF_STEP_Y_SIZE 6
@@ -315,13 +315,13 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
 #define HRFTC_AJUKF_STEP_P_NEXT_SIZE 81
 #define HRFTC_AJUKF_STEP_Q_HAT_NEXT_SIZE 81
 #define HRFTC_AJUKF_STEP_R_HAT_NEXT_SIZE 36
-#define HRFTC_AJUKF_STEP_STATS_NEXT_SIZE 100
+#define HRFTC_AJUKF_STEP_STATS_NEXT_SIZE 106
 #define HRFTC_AJUKF_STEP_K_NEXT_SIZE 1
 #define HRFTC_AJUKF_STEP_NIS_SIZE 1
 #define HRFTC_AJUKF_STEP_GUARDS_SIZE 2
 #define HRFTC_AJUKF_STEP_JUMPS_SIZE 3
 #define HRFTC_AJUKF_STEP_GATED_SIZE 6
-int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[100], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[100], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]);
+int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[106], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[106], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]);
 
 /* hrftc_feedback_linearisation: feedback linearisation with loss compensation, tau = (D v + C omega + g)/(1 - rho).
  *   in  theta    [3]: in [-10000, 10000]
@@ -406,7 +406,7 @@ int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], c
  *   in  threshold [1]: in [1e-300, 1]
  *   in  warmup   [1]: in [0, 1e+06]
  *   in  law      [1]: one of 0, 1, 2, 3
- *   out state    [332]
+ *   out state    [338]
  * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
  * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_CONTROLLER_INIT_X_HAT0_SIZE 6
@@ -416,22 +416,22 @@ int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], c
 #define HRFTC_CONTROLLER_INIT_THRESHOLD_SIZE 1
 #define HRFTC_CONTROLLER_INIT_WARMUP_SIZE 1
 #define HRFTC_CONTROLLER_INIT_LAW_SIZE 1
-#define HRFTC_CONTROLLER_INIT_STATE_SIZE 332
-int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[332]);
+#define HRFTC_CONTROLLER_INIT_STATE_SIZE 338
+int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[338]);
 
 /* hrftc_controller_step: the whole controller for one sample (AJUKF, detector, switch, laws).
- *   in  state    [332]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
+ *   in  state    [338]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
  *       in [-1e+06, 1e+06], diagonal >= 0; [90:171] in [-1e+06, 1e+06], diagonal >= 0;
- *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:307] in [-1e+12, 1e+12];
- *       [307:308] in [0, 1e+15]; [308:311] in [-10000, 10000]; [311:320] in [-1e+12,
- *       1e+12]; [320:323] in [-1000, 1000]; [323:324] in [1e-300, 1]; [324:325] in [0,
- *       1e+06]; [325:326] one of 0, 1, 2, 3; [326:332] in [0, 1e+15]
+ *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:313] in [-1e+12, 1e+12];
+ *       [313:314] in [0, 1e+15]; [314:317] in [-10000, 10000]; [317:326] in [-1e+12,
+ *       1e+12]; [326:329] in [-1000, 1000]; [329:330] in [1e-300, 1]; [330:331] in [0,
+ *       1e+06]; [331:332] one of 0, 1, 2, 3; [332:338] in [0, 1e+15]
  *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
  *       (not measured)
  *   in  theta_ref [3]: in [-10000, 10000]
  *   in  omega_ref [3]: in [-1000, 1000]
  *   in  alpha_ref [3]: in [-10000, 10000]
- *   out state_next [332]
+ *   out state_next [338]
  *   out tau      [3]
  *   out x_hat    [6]
  *   out rho_hat  [3]
@@ -446,12 +446,12 @@ int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], co
  *   out gate_count [6]
  * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
  * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
-#define HRFTC_CONTROLLER_STEP_STATE_SIZE 332
+#define HRFTC_CONTROLLER_STEP_STATE_SIZE 338
 #define HRFTC_CONTROLLER_STEP_Y_SIZE 6
 #define HRFTC_CONTROLLER_STEP_THETA_REF_SIZE 3
 #define HRFTC_CONTROLLER_STEP_OMEGA_REF_SIZE 3
 #define HRFTC_CONTROLLER_STEP_ALPHA_REF_SIZE 3
-#define HRFTC_CONTROLLER_STEP_STATE_NEXT_SIZE 332
+#define HRFTC_CONTROLLER_STEP_STATE_NEXT_SIZE 338
 #define HRFTC_CONTROLLER_STEP_TAU_SIZE 3
 #define HRFTC_CONTROLLER_STEP_X_HAT_SIZE 6
 #define HRFTC_CONTROLLER_STEP_RHO_HAT_SIZE 3
@@ -464,21 +464,21 @@ int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], co
 #define HRFTC_CONTROLLER_STEP_JUMPS_SIZE 3
 #define HRFTC_CONTROLLER_STEP_GATED_SIZE 6
 #define HRFTC_CONTROLLER_STEP_GATE_COUNT_SIZE 6
-int hrftc_controller_step(const hrftc_real state[332], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[332], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]);
+int hrftc_controller_step(const hrftc_real state[338], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[338], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]);
 
 /* hrftc_controller_hold: the safe torque hrftc_step holds on a rejected call: gravity compensation of the diagnosed arm.
- *   in  state    [332]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
+ *   in  state    [338]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
  *       in [-1e+06, 1e+06], diagonal >= 0; [90:171] in [-1e+06, 1e+06], diagonal >= 0;
- *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:307] in [-1e+12, 1e+12];
- *       [307:308] in [0, 1e+15]; [308:311] in [-10000, 10000]; [311:320] in [-1e+12,
- *       1e+12]; [320:323] in [-1000, 1000]; [323:324] in [1e-300, 1]; [324:325] in [0,
- *       1e+06]; [325:326] one of 0, 1, 2, 3; [326:332] in [0, 1e+15]
+ *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:313] in [-1e+12, 1e+12];
+ *       [313:314] in [0, 1e+15]; [314:317] in [-10000, 10000]; [317:326] in [-1e+12,
+ *       1e+12]; [326:329] in [-1000, 1000]; [329:330] in [1e-300, 1]; [330:331] in [0,
+ *       1e+06]; [331:332] one of 0, 1, 2, 3; [332:338] in [0, 1e+15]
  *   out tau      [3]
  * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
  * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
-#define HRFTC_CONTROLLER_HOLD_STATE_SIZE 332
+#define HRFTC_CONTROLLER_HOLD_STATE_SIZE 338
 #define HRFTC_CONTROLLER_HOLD_TAU_SIZE 3
-int hrftc_controller_hold(const hrftc_real state[332], hrftc_real tau[3]);
+int hrftc_controller_hold(const hrftc_real state[338], hrftc_real tau[3]);
 
 /* hrftc_controller_init_jukf: the state of controller_step_jukf at start: filter at [x_hat0; 0], P0 I, Q0 I, R0 I.
  *   in  x_hat0   [6]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]
@@ -488,7 +488,7 @@ int hrftc_controller_hold(const hrftc_real state[332], hrftc_real tau[3]);
  *   in  threshold [1]: in [1e-300, 1]
  *   in  warmup   [1]: in [0, 1e+06]
  *   in  law      [1]: one of 0, 1, 2, 3
- *   out state    [250]
+ *   out state    [256]
  * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
  * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_CONTROLLER_INIT_JUKF_X_HAT0_SIZE 6
@@ -498,22 +498,22 @@ int hrftc_controller_hold(const hrftc_real state[332], hrftc_real tau[3]);
 #define HRFTC_CONTROLLER_INIT_JUKF_THRESHOLD_SIZE 1
 #define HRFTC_CONTROLLER_INIT_JUKF_WARMUP_SIZE 1
 #define HRFTC_CONTROLLER_INIT_JUKF_LAW_SIZE 1
-#define HRFTC_CONTROLLER_INIT_JUKF_STATE_SIZE 250
-int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[250]);
+#define HRFTC_CONTROLLER_INIT_JUKF_STATE_SIZE 256
+int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[256]);
 
 /* hrftc_controller_step_jukf: the whole controller for one sample (JUKF, detector, switch, laws).
- *   in  state    [250]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
+ *   in  state    [256]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
  *       in [-1e+06, 1e+06], diagonal >= 0; [90:171] in [-1e+06, 1e+06], diagonal >= 0;
- *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:225] in [-1e+12, 1e+12];
- *       [225:226] in [0, 1e+15]; [226:229] in [-10000, 10000]; [229:238] in [-1e+12,
- *       1e+12]; [238:241] in [-1000, 1000]; [241:242] in [1e-300, 1]; [242:243] in [0,
- *       1e+06]; [243:244] one of 0, 1, 2, 3; [244:250] in [0, 1e+15]
+ *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:231] in [-1e+12, 1e+12];
+ *       [231:232] in [0, 1e+15]; [232:235] in [-10000, 10000]; [235:244] in [-1e+12,
+ *       1e+12]; [244:247] in [-1000, 1000]; [247:248] in [1e-300, 1]; [248:249] in [0,
+ *       1e+06]; [249:250] one of 0, 1, 2, 3; [250:256] in [0, 1e+15]
  *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
  *       (not measured)
  *   in  theta_ref [3]: in [-10000, 10000]
  *   in  omega_ref [3]: in [-1000, 1000]
  *   in  alpha_ref [3]: in [-10000, 10000]
- *   out state_next [250]
+ *   out state_next [256]
  *   out tau      [3]
  *   out x_hat    [6]
  *   out rho_hat  [3]
@@ -528,12 +528,12 @@ int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1
  *   out gate_count [6]
  * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
  * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
-#define HRFTC_CONTROLLER_STEP_JUKF_STATE_SIZE 250
+#define HRFTC_CONTROLLER_STEP_JUKF_STATE_SIZE 256
 #define HRFTC_CONTROLLER_STEP_JUKF_Y_SIZE 6
 #define HRFTC_CONTROLLER_STEP_JUKF_THETA_REF_SIZE 3
 #define HRFTC_CONTROLLER_STEP_JUKF_OMEGA_REF_SIZE 3
 #define HRFTC_CONTROLLER_STEP_JUKF_ALPHA_REF_SIZE 3
-#define HRFTC_CONTROLLER_STEP_JUKF_STATE_NEXT_SIZE 250
+#define HRFTC_CONTROLLER_STEP_JUKF_STATE_NEXT_SIZE 256
 #define HRFTC_CONTROLLER_STEP_JUKF_TAU_SIZE 3
 #define HRFTC_CONTROLLER_STEP_JUKF_X_HAT_SIZE 6
 #define HRFTC_CONTROLLER_STEP_JUKF_RHO_HAT_SIZE 3
@@ -546,21 +546,21 @@ int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1
 #define HRFTC_CONTROLLER_STEP_JUKF_JUMPS_SIZE 3
 #define HRFTC_CONTROLLER_STEP_JUKF_GATED_SIZE 6
 #define HRFTC_CONTROLLER_STEP_JUKF_GATE_COUNT_SIZE 6
-int hrftc_controller_step_jukf(const hrftc_real state[250], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[250], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]);
+int hrftc_controller_step_jukf(const hrftc_real state[256], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[256], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]);
 
 /* hrftc_controller_hold_jukf: the safe torque hrftc_step_jukf holds on a rejected call: gravity compensation of the diagnosed arm.
- *   in  state    [250]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
+ *   in  state    [256]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
  *       in [-1e+06, 1e+06], diagonal >= 0; [90:171] in [-1e+06, 1e+06], diagonal >= 0;
- *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:225] in [-1e+12, 1e+12];
- *       [225:226] in [0, 1e+15]; [226:229] in [-10000, 10000]; [229:238] in [-1e+12,
- *       1e+12]; [238:241] in [-1000, 1000]; [241:242] in [1e-300, 1]; [242:243] in [0,
- *       1e+06]; [243:244] one of 0, 1, 2, 3; [244:250] in [0, 1e+15]
+ *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:231] in [-1e+12, 1e+12];
+ *       [231:232] in [0, 1e+15]; [232:235] in [-10000, 10000]; [235:244] in [-1e+12,
+ *       1e+12]; [244:247] in [-1000, 1000]; [247:248] in [1e-300, 1]; [248:249] in [0,
+ *       1e+06]; [249:250] one of 0, 1, 2, 3; [250:256] in [0, 1e+15]
  *   out tau      [3]
  * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
  * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
-#define HRFTC_CONTROLLER_HOLD_JUKF_STATE_SIZE 250
+#define HRFTC_CONTROLLER_HOLD_JUKF_STATE_SIZE 256
 #define HRFTC_CONTROLLER_HOLD_JUKF_TAU_SIZE 3
-int hrftc_controller_hold_jukf(const hrftc_real state[250], hrftc_real tau[3]);
+int hrftc_controller_hold_jukf(const hrftc_real state[256], hrftc_real tau[3]);
 
 
 /* ---- The controller: one call per sample (hrftc_step) -------------------------------------
@@ -600,7 +600,7 @@ typedef struct {
   hrftc_real P[81];  /* its covariance, column-major */
   hrftc_real Q_hat[81];  /* estimated process noise covariance */
   hrftc_real R_hat[36];  /* estimated measurement noise covariance */
-  hrftc_real stats[100];  /* the filter's adaptation memory */
+  hrftc_real stats[106];  /* the filter's adaptation memory */
   hrftc_real k[1];  /* filter steps taken */
   hrftc_real tau[3];  /* torque of the last step, applied until the next */
   hrftc_real xc[9];  /* H-infinity controller states, per joint */
@@ -649,7 +649,7 @@ typedef struct {
   hrftc_real P[81];  /* its covariance, column-major */
   hrftc_real Q_hat[81];  /* estimated process noise covariance */
   hrftc_real R_hat[36];  /* estimated measurement noise covariance */
-  hrftc_real stats[18];  /* the filter's adaptation memory */
+  hrftc_real stats[24];  /* the filter's adaptation memory */
   hrftc_real k[1];  /* filter steps taken */
   hrftc_real tau[3];  /* torque of the last step, applied until the next */
   hrftc_real xc[9];  /* H-infinity controller states, per joint */

@@ -18,16 +18,16 @@
 #pragma GCC diagnostic pop
 #endif
 
-int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[18], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[18], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]) {
+int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[24], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[24], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]) {
   const casadi_real* cas_arg[16];
   casadi_real* cas_res[20];
   casadi_int cas_iw[1];
-  casadi_real cas_w[725];
+  casadi_real cas_w[737];
   hrftc_real tmp_x_hat_next[6];
   hrftc_real tmp_P_next[36];
   hrftc_real tmp_Q_hat_next[36];
   hrftc_real tmp_R_hat_next[36];
-  hrftc_real tmp_stats_next[18];
+  hrftc_real tmp_stats_next[24];
   hrftc_real tmp_k_next[1];
   hrftc_real tmp_nis[1];
   hrftc_real tmp_guards[2];
@@ -43,7 +43,7 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
   bad = hrftc_check_diagonal(Q_hat + 0, 6, bad);
   bad = hrftc_check_range(R_hat + 0, 36, -1000000.0, 1000000.0, 0, bad);
   bad = hrftc_check_diagonal(R_hat + 0, 6, bad);
-  bad = hrftc_check_range(stats + 0, 18, -1000000000000.0, 1000000000000.0, 0, bad);
+  bad = hrftc_check_range(stats + 0, 24, -1000000000000.0, 1000000000000.0, 0, bad);
   bad = hrftc_check_range(k + 0, 1, 0.0, 1000000000000000.0, 0, bad);
   bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
   bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
@@ -72,7 +72,7 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
   if (!hrftc_all_finite(tmp_P_next, 36)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_Q_hat_next, 36)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_R_hat_next, 36)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  if (!hrftc_all_finite(tmp_stats_next, 18)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_stats_next, 24)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_k_next, 1)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_nis, 1)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_guards, 2)) return HRFTC_ERR_NONFINITE_OUTPUT;
@@ -82,7 +82,7 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
   for (i = 0; i < 36; ++i) P_next[i] = tmp_P_next[i];
   for (i = 0; i < 36; ++i) Q_hat_next[i] = tmp_Q_hat_next[i];
   for (i = 0; i < 36; ++i) R_hat_next[i] = tmp_R_hat_next[i];
-  for (i = 0; i < 18; ++i) stats_next[i] = tmp_stats_next[i];
+  for (i = 0; i < 24; ++i) stats_next[i] = tmp_stats_next[i];
   for (i = 0; i < 1; ++i) k_next[i] = tmp_k_next[i];
   for (i = 0; i < 1; ++i) nis[i] = tmp_nis[i];
   for (i = 0; i < 2; ++i) guards[i] = tmp_guards[i];
@@ -91,16 +91,16 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
   return HRFTC_OK;
 }
 
-int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[46], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[46], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]) {
+int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[52], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[52], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]) {
   const casadi_real* cas_arg[16];
   casadi_real* cas_res[20];
   casadi_int cas_iw[1];
-  casadi_real cas_w[783];
+  casadi_real cas_w[795];
   hrftc_real tmp_x_hat_next[6];
   hrftc_real tmp_P_next[36];
   hrftc_real tmp_Q_hat_next[36];
   hrftc_real tmp_R_hat_next[36];
-  hrftc_real tmp_stats_next[46];
+  hrftc_real tmp_stats_next[52];
   hrftc_real tmp_k_next[1];
   hrftc_real tmp_nis[1];
   hrftc_real tmp_guards[2];
@@ -116,7 +116,7 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
   bad = hrftc_check_diagonal(Q_hat + 0, 6, bad);
   bad = hrftc_check_range(R_hat + 0, 36, -1000000.0, 1000000.0, 0, bad);
   bad = hrftc_check_diagonal(R_hat + 0, 6, bad);
-  bad = hrftc_check_range(stats + 0, 46, -1000000000000.0, 1000000000000.0, 0, bad);
+  bad = hrftc_check_range(stats + 0, 52, -1000000000000.0, 1000000000000.0, 0, bad);
   bad = hrftc_check_range(k + 0, 1, 0.0, 1000000000000000.0, 0, bad);
   bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
   bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
@@ -145,7 +145,7 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
   if (!hrftc_all_finite(tmp_P_next, 36)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_Q_hat_next, 36)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_R_hat_next, 36)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  if (!hrftc_all_finite(tmp_stats_next, 46)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_stats_next, 52)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_k_next, 1)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_nis, 1)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_guards, 2)) return HRFTC_ERR_NONFINITE_OUTPUT;
@@ -155,7 +155,7 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
   for (i = 0; i < 36; ++i) P_next[i] = tmp_P_next[i];
   for (i = 0; i < 36; ++i) Q_hat_next[i] = tmp_Q_hat_next[i];
   for (i = 0; i < 36; ++i) R_hat_next[i] = tmp_R_hat_next[i];
-  for (i = 0; i < 46; ++i) stats_next[i] = tmp_stats_next[i];
+  for (i = 0; i < 52; ++i) stats_next[i] = tmp_stats_next[i];
   for (i = 0; i < 1; ++i) k_next[i] = tmp_k_next[i];
   for (i = 0; i < 1; ++i) nis[i] = tmp_nis[i];
   for (i = 0; i < 2; ++i) guards[i] = tmp_guards[i];
@@ -164,16 +164,16 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
   return HRFTC_OK;
 }
 
-int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[18], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[18], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]) {
+int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[24], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[24], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]) {
   const casadi_real* cas_arg[16];
   casadi_real* cas_res[20];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1140];
+  casadi_real cas_w[1152];
   hrftc_real tmp_x_hat_next[9];
   hrftc_real tmp_P_next[81];
   hrftc_real tmp_Q_hat_next[81];
   hrftc_real tmp_R_hat_next[36];
-  hrftc_real tmp_stats_next[18];
+  hrftc_real tmp_stats_next[24];
   hrftc_real tmp_k_next[1];
   hrftc_real tmp_nis[1];
   hrftc_real tmp_guards[2];
@@ -190,7 +190,7 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
   bad = hrftc_check_diagonal(Q_hat + 0, 9, bad);
   bad = hrftc_check_range(R_hat + 0, 36, -1000000.0, 1000000.0, 0, bad);
   bad = hrftc_check_diagonal(R_hat + 0, 6, bad);
-  bad = hrftc_check_range(stats + 0, 18, -1000000000000.0, 1000000000000.0, 0, bad);
+  bad = hrftc_check_range(stats + 0, 24, -1000000000000.0, 1000000000000.0, 0, bad);
   bad = hrftc_check_range(k + 0, 1, 0.0, 1000000000000000.0, 0, bad);
   bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
   bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
@@ -219,7 +219,7 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
   if (!hrftc_all_finite(tmp_P_next, 81)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_Q_hat_next, 81)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_R_hat_next, 36)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  if (!hrftc_all_finite(tmp_stats_next, 18)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_stats_next, 24)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_k_next, 1)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_nis, 1)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_guards, 2)) return HRFTC_ERR_NONFINITE_OUTPUT;
@@ -229,7 +229,7 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
   for (i = 0; i < 81; ++i) P_next[i] = tmp_P_next[i];
   for (i = 0; i < 81; ++i) Q_hat_next[i] = tmp_Q_hat_next[i];
   for (i = 0; i < 36; ++i) R_hat_next[i] = tmp_R_hat_next[i];
-  for (i = 0; i < 18; ++i) stats_next[i] = tmp_stats_next[i];
+  for (i = 0; i < 24; ++i) stats_next[i] = tmp_stats_next[i];
   for (i = 0; i < 1; ++i) k_next[i] = tmp_k_next[i];
   for (i = 0; i < 1; ++i) nis[i] = tmp_nis[i];
   for (i = 0; i < 2; ++i) guards[i] = tmp_guards[i];
@@ -238,16 +238,16 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
   return HRFTC_OK;
 }
 
-int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[100], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[100], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]) {
+int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[106], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[106], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]) {
   const casadi_real* cas_arg[16];
   casadi_real* cas_res[20];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1469];
+  casadi_real cas_w[1481];
   hrftc_real tmp_x_hat_next[9];
   hrftc_real tmp_P_next[81];
   hrftc_real tmp_Q_hat_next[81];
   hrftc_real tmp_R_hat_next[36];
-  hrftc_real tmp_stats_next[100];
+  hrftc_real tmp_stats_next[106];
   hrftc_real tmp_k_next[1];
   hrftc_real tmp_nis[1];
   hrftc_real tmp_guards[2];
@@ -264,7 +264,7 @@ int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hr
   bad = hrftc_check_diagonal(Q_hat + 0, 9, bad);
   bad = hrftc_check_range(R_hat + 0, 36, -1000000.0, 1000000.0, 0, bad);
   bad = hrftc_check_diagonal(R_hat + 0, 6, bad);
-  bad = hrftc_check_range(stats + 0, 100, -1000000000000.0, 1000000000000.0, 0, bad);
+  bad = hrftc_check_range(stats + 0, 106, -1000000000000.0, 1000000000000.0, 0, bad);
   bad = hrftc_check_range(k + 0, 1, 0.0, 1000000000000000.0, 0, bad);
   bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
   bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
@@ -293,7 +293,7 @@ int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hr
   if (!hrftc_all_finite(tmp_P_next, 81)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_Q_hat_next, 81)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_R_hat_next, 36)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  if (!hrftc_all_finite(tmp_stats_next, 100)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_stats_next, 106)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_k_next, 1)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_nis, 1)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_guards, 2)) return HRFTC_ERR_NONFINITE_OUTPUT;
@@ -303,7 +303,7 @@ int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hr
   for (i = 0; i < 81; ++i) P_next[i] = tmp_P_next[i];
   for (i = 0; i < 81; ++i) Q_hat_next[i] = tmp_Q_hat_next[i];
   for (i = 0; i < 36; ++i) R_hat_next[i] = tmp_R_hat_next[i];
-  for (i = 0; i < 100; ++i) stats_next[i] = tmp_stats_next[i];
+  for (i = 0; i < 106; ++i) stats_next[i] = tmp_stats_next[i];
   for (i = 0; i < 1; ++i) k_next[i] = tmp_k_next[i];
   for (i = 0; i < 1; ++i) nis[i] = tmp_nis[i];
   for (i = 0; i < 2; ++i) guards[i] = tmp_guards[i];
@@ -439,12 +439,12 @@ int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], c
   return HRFTC_OK;
 }
 
-int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[332]) {
+int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[338]) {
   const casadi_real* cas_arg[14];
   casadi_real* cas_res[2];
   casadi_int cas_iw[1];
-  casadi_real cas_w[346];
-  hrftc_real tmp_state[332];
+  casadi_real cas_w[352];
+  hrftc_real tmp_state[338];
   int i, bad = HRFTC_OK;
   if (!x_hat0 || !P0 || !Q0 || !R0 || !threshold || !warmup || !law || !state) return HRFTC_ERR_NULL_POINTER;
   bad = hrftc_check_range(x_hat0 + 0, 3, -10000.0, 10000.0, 0, bad);
@@ -466,17 +466,17 @@ int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], co
   cas_arg[6] = law;
   cas_res[0] = tmp_state;
   if (hrftc_casadi_controller_init(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
-  if (!hrftc_all_finite(tmp_state, 332)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 332; ++i) state[i] = tmp_state[i];
+  if (!hrftc_all_finite(tmp_state, 338)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  for (i = 0; i < 338; ++i) state[i] = tmp_state[i];
   return HRFTC_OK;
 }
 
-int hrftc_controller_step(const hrftc_real state[332], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[332], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]) {
+int hrftc_controller_step(const hrftc_real state[338], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[338], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]) {
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[23];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1852];
-  hrftc_real tmp_state_next[332];
+  casadi_real cas_w[1870];
+  hrftc_real tmp_state_next[338];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];
   hrftc_real tmp_rho_hat[3];
@@ -500,16 +500,16 @@ int hrftc_controller_step(const hrftc_real state[332], const hrftc_real y[6], co
   bad = hrftc_check_diagonal(state + 90, 9, bad);
   bad = hrftc_check_range(state + 171, 36, -1000000.0, 1000000.0, 0, bad);
   bad = hrftc_check_diagonal(state + 171, 6, bad);
-  bad = hrftc_check_range(state + 207, 100, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 307, 1, 0.0, 1000000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 308, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(state + 311, 9, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 320, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(state + 323, 1, 1e-300, 1.0, 0, bad);
-  bad = hrftc_check_range(state + 324, 1, 0.0, 1000000.0, 0, bad);
-  bad = hrftc_check_range(state + 325, 1, 0.0, 3.0, 0, bad);
-  bad = hrftc_check_choices(state + 325, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
-  bad = hrftc_check_range(state + 326, 6, 0.0, 1000000000000000.0, 0, bad);
+  bad = hrftc_check_range(state + 207, 106, -1000000000000.0, 1000000000000.0, 0, bad);
+  bad = hrftc_check_range(state + 313, 1, 0.0, 1000000000000000.0, 0, bad);
+  bad = hrftc_check_range(state + 314, 3, -10000.0, 10000.0, 0, bad);
+  bad = hrftc_check_range(state + 317, 9, -1000000000000.0, 1000000000000.0, 0, bad);
+  bad = hrftc_check_range(state + 326, 3, -1000.0, 1000.0, 0, bad);
+  bad = hrftc_check_range(state + 329, 1, 1e-300, 1.0, 0, bad);
+  bad = hrftc_check_range(state + 330, 1, 0.0, 1000000.0, 0, bad);
+  bad = hrftc_check_range(state + 331, 1, 0.0, 3.0, 0, bad);
+  bad = hrftc_check_choices(state + 331, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
+  bad = hrftc_check_range(state + 332, 6, 0.0, 1000000000000000.0, 0, bad);
   bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
   bad = hrftc_check_range(y + 3, 3, -1000.0, 1000.0, 1, bad);
   bad = hrftc_check_range(theta_ref + 0, 3, -10000.0, 10000.0, 0, bad);
@@ -535,7 +535,7 @@ int hrftc_controller_step(const hrftc_real state[332], const hrftc_real y[6], co
   cas_res[11] = tmp_gated;
   cas_res[12] = tmp_gate_count;
   if (hrftc_casadi_controller_step(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
-  if (!hrftc_all_finite(tmp_state_next, 332)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_state_next, 338)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_tau, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_x_hat, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_rho_hat, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
@@ -548,7 +548,7 @@ int hrftc_controller_step(const hrftc_real state[332], const hrftc_real y[6], co
   if (!hrftc_all_finite(tmp_jumps, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_gated, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_gate_count, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 332; ++i) state_next[i] = tmp_state_next[i];
+  for (i = 0; i < 338; ++i) state_next[i] = tmp_state_next[i];
   for (i = 0; i < 3; ++i) tau[i] = tmp_tau[i];
   for (i = 0; i < 6; ++i) x_hat[i] = tmp_x_hat[i];
   for (i = 0; i < 3; ++i) rho_hat[i] = tmp_rho_hat[i];
@@ -564,11 +564,11 @@ int hrftc_controller_step(const hrftc_real state[332], const hrftc_real y[6], co
   return HRFTC_OK;
 }
 
-int hrftc_controller_hold(const hrftc_real state[332], hrftc_real tau[3]) {
+int hrftc_controller_hold(const hrftc_real state[338], hrftc_real tau[3]) {
   const casadi_real* cas_arg[5];
   casadi_real* cas_res[4];
   casadi_int cas_iw[1];
-  casadi_real cas_w[379];
+  casadi_real cas_w[385];
   hrftc_real tmp_tau[3];
   int i, bad = HRFTC_OK;
   if (!state || !tau) return HRFTC_ERR_NULL_POINTER;
@@ -581,16 +581,16 @@ int hrftc_controller_hold(const hrftc_real state[332], hrftc_real tau[3]) {
   bad = hrftc_check_diagonal(state + 90, 9, bad);
   bad = hrftc_check_range(state + 171, 36, -1000000.0, 1000000.0, 0, bad);
   bad = hrftc_check_diagonal(state + 171, 6, bad);
-  bad = hrftc_check_range(state + 207, 100, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 307, 1, 0.0, 1000000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 308, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(state + 311, 9, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 320, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(state + 323, 1, 1e-300, 1.0, 0, bad);
-  bad = hrftc_check_range(state + 324, 1, 0.0, 1000000.0, 0, bad);
-  bad = hrftc_check_range(state + 325, 1, 0.0, 3.0, 0, bad);
-  bad = hrftc_check_choices(state + 325, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
-  bad = hrftc_check_range(state + 326, 6, 0.0, 1000000000000000.0, 0, bad);
+  bad = hrftc_check_range(state + 207, 106, -1000000000000.0, 1000000000000.0, 0, bad);
+  bad = hrftc_check_range(state + 313, 1, 0.0, 1000000000000000.0, 0, bad);
+  bad = hrftc_check_range(state + 314, 3, -10000.0, 10000.0, 0, bad);
+  bad = hrftc_check_range(state + 317, 9, -1000000000000.0, 1000000000000.0, 0, bad);
+  bad = hrftc_check_range(state + 326, 3, -1000.0, 1000.0, 0, bad);
+  bad = hrftc_check_range(state + 329, 1, 1e-300, 1.0, 0, bad);
+  bad = hrftc_check_range(state + 330, 1, 0.0, 1000000.0, 0, bad);
+  bad = hrftc_check_range(state + 331, 1, 0.0, 3.0, 0, bad);
+  bad = hrftc_check_choices(state + 331, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
+  bad = hrftc_check_range(state + 332, 6, 0.0, 1000000000000000.0, 0, bad);
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = state;
   cas_res[0] = tmp_tau;
@@ -600,12 +600,12 @@ int hrftc_controller_hold(const hrftc_real state[332], hrftc_real tau[3]) {
   return HRFTC_OK;
 }
 
-int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[250]) {
+int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[256]) {
   const casadi_real* cas_arg[14];
   casadi_real* cas_res[2];
   casadi_int cas_iw[1];
-  casadi_real cas_w[264];
-  hrftc_real tmp_state[250];
+  casadi_real cas_w[270];
+  hrftc_real tmp_state[256];
   int i, bad = HRFTC_OK;
   if (!x_hat0 || !P0 || !Q0 || !R0 || !threshold || !warmup || !law || !state) return HRFTC_ERR_NULL_POINTER;
   bad = hrftc_check_range(x_hat0 + 0, 3, -10000.0, 10000.0, 0, bad);
@@ -627,17 +627,17 @@ int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1
   cas_arg[6] = law;
   cas_res[0] = tmp_state;
   if (hrftc_casadi_controller_init_jukf(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
-  if (!hrftc_all_finite(tmp_state, 250)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 250; ++i) state[i] = tmp_state[i];
+  if (!hrftc_all_finite(tmp_state, 256)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  for (i = 0; i < 256; ++i) state[i] = tmp_state[i];
   return HRFTC_OK;
 }
 
-int hrftc_controller_step_jukf(const hrftc_real state[250], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[250], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]) {
+int hrftc_controller_step_jukf(const hrftc_real state[256], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[256], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]) {
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[23];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1441];
-  hrftc_real tmp_state_next[250];
+  casadi_real cas_w[1459];
+  hrftc_real tmp_state_next[256];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];
   hrftc_real tmp_rho_hat[3];
@@ -661,16 +661,16 @@ int hrftc_controller_step_jukf(const hrftc_real state[250], const hrftc_real y[6
   bad = hrftc_check_diagonal(state + 90, 9, bad);
   bad = hrftc_check_range(state + 171, 36, -1000000.0, 1000000.0, 0, bad);
   bad = hrftc_check_diagonal(state + 171, 6, bad);
-  bad = hrftc_check_range(state + 207, 18, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 225, 1, 0.0, 1000000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 226, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(state + 229, 9, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 238, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(state + 241, 1, 1e-300, 1.0, 0, bad);
-  bad = hrftc_check_range(state + 242, 1, 0.0, 1000000.0, 0, bad);
-  bad = hrftc_check_range(state + 243, 1, 0.0, 3.0, 0, bad);
-  bad = hrftc_check_choices(state + 243, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
-  bad = hrftc_check_range(state + 244, 6, 0.0, 1000000000000000.0, 0, bad);
+  bad = hrftc_check_range(state + 207, 24, -1000000000000.0, 1000000000000.0, 0, bad);
+  bad = hrftc_check_range(state + 231, 1, 0.0, 1000000000000000.0, 0, bad);
+  bad = hrftc_check_range(state + 232, 3, -10000.0, 10000.0, 0, bad);
+  bad = hrftc_check_range(state + 235, 9, -1000000000000.0, 1000000000000.0, 0, bad);
+  bad = hrftc_check_range(state + 244, 3, -1000.0, 1000.0, 0, bad);
+  bad = hrftc_check_range(state + 247, 1, 1e-300, 1.0, 0, bad);
+  bad = hrftc_check_range(state + 248, 1, 0.0, 1000000.0, 0, bad);
+  bad = hrftc_check_range(state + 249, 1, 0.0, 3.0, 0, bad);
+  bad = hrftc_check_choices(state + 249, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
+  bad = hrftc_check_range(state + 250, 6, 0.0, 1000000000000000.0, 0, bad);
   bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
   bad = hrftc_check_range(y + 3, 3, -1000.0, 1000.0, 1, bad);
   bad = hrftc_check_range(theta_ref + 0, 3, -10000.0, 10000.0, 0, bad);
@@ -696,7 +696,7 @@ int hrftc_controller_step_jukf(const hrftc_real state[250], const hrftc_real y[6
   cas_res[11] = tmp_gated;
   cas_res[12] = tmp_gate_count;
   if (hrftc_casadi_controller_step_jukf(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
-  if (!hrftc_all_finite(tmp_state_next, 250)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_state_next, 256)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_tau, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_x_hat, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_rho_hat, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
@@ -709,7 +709,7 @@ int hrftc_controller_step_jukf(const hrftc_real state[250], const hrftc_real y[6
   if (!hrftc_all_finite(tmp_jumps, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_gated, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_gate_count, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 250; ++i) state_next[i] = tmp_state_next[i];
+  for (i = 0; i < 256; ++i) state_next[i] = tmp_state_next[i];
   for (i = 0; i < 3; ++i) tau[i] = tmp_tau[i];
   for (i = 0; i < 6; ++i) x_hat[i] = tmp_x_hat[i];
   for (i = 0; i < 3; ++i) rho_hat[i] = tmp_rho_hat[i];
@@ -725,11 +725,11 @@ int hrftc_controller_step_jukf(const hrftc_real state[250], const hrftc_real y[6
   return HRFTC_OK;
 }
 
-int hrftc_controller_hold_jukf(const hrftc_real state[250], hrftc_real tau[3]) {
+int hrftc_controller_hold_jukf(const hrftc_real state[256], hrftc_real tau[3]) {
   const casadi_real* cas_arg[5];
   casadi_real* cas_res[4];
   casadi_int cas_iw[1];
-  casadi_real cas_w[297];
+  casadi_real cas_w[303];
   hrftc_real tmp_tau[3];
   int i, bad = HRFTC_OK;
   if (!state || !tau) return HRFTC_ERR_NULL_POINTER;
@@ -742,16 +742,16 @@ int hrftc_controller_hold_jukf(const hrftc_real state[250], hrftc_real tau[3]) {
   bad = hrftc_check_diagonal(state + 90, 9, bad);
   bad = hrftc_check_range(state + 171, 36, -1000000.0, 1000000.0, 0, bad);
   bad = hrftc_check_diagonal(state + 171, 6, bad);
-  bad = hrftc_check_range(state + 207, 18, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 225, 1, 0.0, 1000000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 226, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(state + 229, 9, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 238, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(state + 241, 1, 1e-300, 1.0, 0, bad);
-  bad = hrftc_check_range(state + 242, 1, 0.0, 1000000.0, 0, bad);
-  bad = hrftc_check_range(state + 243, 1, 0.0, 3.0, 0, bad);
-  bad = hrftc_check_choices(state + 243, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
-  bad = hrftc_check_range(state + 244, 6, 0.0, 1000000000000000.0, 0, bad);
+  bad = hrftc_check_range(state + 207, 24, -1000000000000.0, 1000000000000.0, 0, bad);
+  bad = hrftc_check_range(state + 231, 1, 0.0, 1000000000000000.0, 0, bad);
+  bad = hrftc_check_range(state + 232, 3, -10000.0, 10000.0, 0, bad);
+  bad = hrftc_check_range(state + 235, 9, -1000000000000.0, 1000000000000.0, 0, bad);
+  bad = hrftc_check_range(state + 244, 3, -1000.0, 1000.0, 0, bad);
+  bad = hrftc_check_range(state + 247, 1, 1e-300, 1.0, 0, bad);
+  bad = hrftc_check_range(state + 248, 1, 0.0, 1000000.0, 0, bad);
+  bad = hrftc_check_range(state + 249, 1, 0.0, 3.0, 0, bad);
+  bad = hrftc_check_choices(state + 249, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
+  bad = hrftc_check_range(state + 250, 6, 0.0, 1000000000000000.0, 0, bad);
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = state;
   cas_res[0] = tmp_tau;

@@ -183,6 +183,7 @@ class FilterStep:
         m, nj = N_MEASUREMENTS, N_JOINTS
         parts = [("channel_nis", m),   # recent mean of each channel's NIS (the gate's scale)
                  ("outlier_run", m),   # samples in a row each channel has been an outlier
+                 ("innovation_last", m),  # each channel's innovation when it was last used
                  ("y_last", m)]        # what each channel delivered last (stale-data check)
         if self.options.adaptive:
             parts += [("y_prev", m), ("r_prev", m), ("r2_mean", m), ("r_lag_mean", m),
@@ -283,9 +284,12 @@ class FilterStep:
     def _gate(self, memory, delivered, xi, Pyy):
         """Which channels the update uses: the innovation consistency gate.
 
-        A delivered channel is an outlier when its normalised innovation squared ξi²/Pyy,ii
-        exceeds ``gate_bound`` times the inflation: the median over channels of their recent
-        mean NIS, or of this sample's if larger (≥ 1; divided by ``jump_nis_tolerance``). A
+        A glitch makes the innovation jump; a filter that drifts from the arm makes it grow
+        over many samples, and must not be cut off from the channel that would correct it. So
+        what is tested is the innovation beyond the one of the channel's last used sample: a
+        delivered channel is an outlier when (|ξi| − |ξi,last|)², normalised by Pyy,ii, exceeds
+        ``gate_bound`` times the inflation: the median over channels of their recent mean NIS,
+        or of this sample's if larger (≥ 1; divided by ``jump_nis_tolerance``). A
         change of the noise inflates every channel at once and raises the median, so it is not
         gated (and the noise estimate follows it); a spike, a stuck value or an offset in one
         sensor leaves the median where it was. An outlier is left out for at most
@@ -293,14 +297,15 @@ class FilterStep:
         large velocity innovations, which the filter must see (the position channels' patience
         is long: a loss moves a position only by Te²/2 per sample). Returns the used channels
         (1/0), ``gated`` (0 used, 1 left out by the gate, 2 not delivered: NaN, beyond its limit
-        or a stale repeat), the inflation, and the gate's channel NIS and outlier runs for the
-        next sample.
+        or a stale repeat), the inflation, and the gate's channel NIS, outlier runs and
+        innovations for the next sample.
         """
         o, parts = self.options, memory
         ratio = xi ** 2 / ca.diag(Pyy)
         inflation = ca.fmax(1, ca.fmax(median_value(parts["channel_nis"]), median_value(ratio))
                             / o.jump_nis_tolerance)
-        outlier = ca.logic_and(delivered, ratio > o.gate_bound * inflation)
+        excess = ca.fmax(0, ca.fabs(xi) - ca.fabs(parts["innovation_last"]))
+        outlier = ca.logic_and(delivered, excess ** 2 > o.gate_bound * inflation * ca.diag(Pyy))
         run = parts["outlier_run"]
         patience = ca.DM(o.gate_patience)
         gated_out = ca.logic_and(outlier, run < patience)
@@ -309,7 +314,8 @@ class FilterStep:
         channel_nis = ca.if_else(used, 0.9 * parts["channel_nis"] + 0.1 * ratio,
                                  parts["channel_nis"])
         run_new = ca.if_else(outlier, run + 1, ca.if_else(delivered, 0, run))
-        return used, gated, inflation, ca.vertcat(channel_nis, run_new)
+        innovation_last = ca.if_else(used, xi, parts["innovation_last"])
+        return used, gated, inflation, ca.vertcat(channel_nis, run_new, innovation_last)
 
     def _noise_update(self, Q_hat, R_hat, memory, used, tau, y, x_hat):
         """Q̂, R̂ of x and y by covariance matching on the measurements' one-step residuals.
