@@ -29,10 +29,11 @@ How the covariances stay symmetric positive definite (the printed algorithm does
    (P's, then Pyy's), so a guard is never silent. Every covariance is symmetrised as it is formed.
 
 6. *Sensor glitches.* A channel that was not delivered (NaN, beyond its limit, or a stale
-   exact repeat of its last reading) or whose normalised innovation squared ξi²/Pyy,ii exceeds
-   ``gate_bound`` (scaled like the jump test's evidence when every channel's innovations are
-   inflated at once: a noise change is not a glitch) is left out of the update, the noise
-   moments and the loss-jump evidence; ``gated`` reports it (:meth:`FilterStep._gate`).
+   exact repeat of its last reading) or whose innovation jumped beyond its last used one by
+   more than ``gate_bound`` in normalised innovation squared (scaled like the jump test's
+   evidence when every channel's innovations are inflated at once: a noise change is not a
+   glitch) is left out of the update, the noise moments and the loss-jump evidence; ``gated``
+   reports it (:meth:`FilterStep._gate`).
 
 The AJUKF follows a fault's step in ρ with a likelihood-ratio test for a jump of the losses
 (:meth:`FilterStep._loss_jump`); ``docs/estimation.md`` gives the reasons and the numbers.
