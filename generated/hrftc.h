@@ -570,8 +570,9 @@ int hrftc_controller_hold_jukf(const hrftc_real state[256], hrftc_real tau[3]);
  * one call. The state lives in a struct the caller owns; hrftc_init sets it. The law is chosen
  * at init (below).
  *
- * Sensor glitches: a measurement channel that is NaN (not delivered), or whose normalised
- * innovation squared is beyond the filter's gate (a spike, a stuck or offset sensor), is left
+ * Sensor glitches: a measurement channel that is NaN or repeats its last reading exactly (not
+ * delivered: a dropout, a stuck sensor), or an angle whose innovation jumps beyond the filter's
+ * gate (a spike, an offset; velocities are never gated, a fault shows there first), is left
  * out of that sample's update; out->gated says which (0 used, 1 gated, 2 not delivered) and
  * out->gate_count counts, per channel, the samples left out since init.
  *
