@@ -200,44 +200,24 @@ def format_soak(r: dict) -> str:
     ])
 
 
-def _probability(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = -1.0
-    if not 0 < value < 1:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text!r}")
-    return value
+def _number(convert, inside, expected: str):
+    """An argparse type: ``convert(text)`` when ``inside`` holds for it, else "expected ...";
+    text that does not convert at all is refused the same way."""
+    def parse(text: str):
+        try:
+            value = convert(text)
+        except ValueError:
+            value = None
+        if value is None or not inside(value):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return value
+    return parse
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = 0.0
-    if not 0 < value <= 1e6:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds in (0, 1e6], got {text!r}")
-    return value
-
-
-def _noise_level(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = 0.0
-    if not 1e-6 <= value <= 1e-2:
-        raise argparse.ArgumentTypeError(f"expected a variance in [1e-6, 1e-2], got {text!r}")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
+_probability = _number(float, lambda v: 0 < v < 1, "a number in (0, 1)")
+_positive_float = _number(float, lambda v: 0 < v <= 1e6, "a number of seconds in (0, 1e6]")
+_noise_level = _number(float, lambda v: 1e-6 <= v <= 1e-2, "a variance in [1e-6, 1e-2]")
+_positive_int = _number(int, lambda v: v >= 1, "a positive integer")
 
 
 def parser() -> argparse.ArgumentParser:

@@ -251,12 +251,12 @@ def _is_generated_folder(path: Path) -> bool:
     return isinstance(manifest, dict) and manifest.get("generator") == "hrftc-gen"
 
 
+GENERATED_WHAT = f"hrftc-gen output (with a hrftc-gen {MANIFEST})"
+
+
 def write_folder(files: dict[str, bytes], out_dir: str | Path) -> Path:
     """Replace ``out_dir`` by exactly ``files``, all or nothing (see :func:`replace_folder`)."""
     return replace_folder(files, out_dir, _is_generated_folder, GENERATED_WHAT)
-
-
-GENERATED_WHAT = f"hrftc-gen output (with a hrftc-gen {MANIFEST})"
 
 
 def generate(config: GeneratorConfig, out_dir: str | Path) -> Path:
