@@ -77,24 +77,3 @@ def measurements(angles: int, velocities: int) -> tuple[tuple[int, Accepted], ..
     missing = {"nan_is_missing": True}
     return ((angles, Accepted(ANGLES.low, ANGLES.high, **missing)),
             (velocities, Accepted(VELOCITIES.low, VELOCITIES.high, **missing)))
-
-
-def first_violation(segments, values) -> str | None:
-    """Where ``values`` breaks the contract ``segments`` ((size, Accepted) pairs), or None."""
-    import math
-    start = 0
-    for size, accepted in segments:
-        part = [float(v) for v in values[start:start + size]]
-        for i, v in enumerate(part):
-            where = f"[{start + i}] = {v!r}: expected {accepted.describe()}"
-            if math.isnan(v) and accepted.nan_is_missing:
-                continue
-            if not math.isfinite(v) or not accepted.low <= v <= accepted.high:
-                return where
-            if accepted.choices and v not in accepted.choices:
-                return where
-        for i in range(accepted.square):
-            if not part[i + accepted.square * i] >= 0:
-                return f"[{start + i * (accepted.square + 1)}]: a negative variance"
-        start += size
-    return None

@@ -3,13 +3,13 @@ the sanitized fuzz driver."""
 
 import ctypes
 import json
+import math
 import re
 import subprocess
 
 import numpy as np
 import pytest
 
-from hrftc_gen.contract import first_violation
 from hrftc_gen.controller import TRAJECTORY_START
 from hrftc_gen.registry import registry
 from hrftc_gen.verify import struct_types
@@ -20,6 +20,27 @@ INPUT_RANGE, NONFINITE_INPUT = -6, -2
 @pytest.fixture(scope="module")
 def entries(default_config):
     return {e.name: e for e in registry(default_config)}
+
+
+def first_violation(segments, values) -> str | None:
+    """Where ``values`` breaks the contract ``segments`` ((size, Accepted) pairs), or None:
+    the contract read independently of the generated C's checks."""
+    start = 0
+    for size, accepted in segments:
+        part = [float(v) for v in values[start:start + size]]
+        for i, v in enumerate(part):
+            where = f"[{start + i}] = {v!r}: expected {accepted.describe()}"
+            if math.isnan(v) and accepted.nan_is_missing:
+                continue
+            if not math.isfinite(v) or not accepted.low <= v <= accepted.high:
+                return where
+            if accepted.choices and v not in accepted.choices:
+                return where
+        for i in range(accepted.square):
+            if not part[i + accepted.square * i] >= 0:
+                return f"[{start + i * (accepted.square + 1)}]: a negative variance"
+        start += size
+    return None
 
 
 def test_verify_draws_only_what_the_contract_accepts(entries):
