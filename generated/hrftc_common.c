@@ -16,14 +16,6 @@ const char* hrftc_status_string(int status) {
   }
 }
 
-int hrftc_all_finite(const hrftc_real* values, int n) {
-  int i;
-  for (i = 0; i < n; ++i) {
-    if (!isfinite(values[i])) return 0;
-  }
-  return 1;
-}
-
 /* The worse of two statuses: a non-finite input over one out of range over HRFTC_OK. */
 static int hrftc_worse(int status, int found) {
   if (status == HRFTC_ERR_NONFINITE_INPUT || found == HRFTC_ERR_NONFINITE_INPUT) {

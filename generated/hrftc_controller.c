@@ -3,6 +3,7 @@
  * maths CasADi generated into hrftc_controller_casadi.inc. Every input is checked against its accepted range
  * (hrftc.h) before any arithmetic; on any failure the outputs are not touched. */
 #include <math.h>
+#include <string.h>
 
 #include "hrftc_internal.h"
 
@@ -22,7 +23,7 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
   const casadi_real* cas_arg[16];
   casadi_real* cas_res[20];
   casadi_int cas_iw[1];
-  casadi_real cas_w[737];
+  casadi_real cas_w[693];
   hrftc_real tmp_x_hat_next[6];
   hrftc_real tmp_P_next[36];
   hrftc_real tmp_Q_hat_next[36];
@@ -33,21 +34,41 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
   hrftc_real tmp_guards[2];
   hrftc_real tmp_jumps[3];
   hrftc_real tmp_gated[6];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!x_hat || !P || !Q_hat || !R_hat || !stats || !k || !tau || !y || !x_hat_next || !P_next || !Q_hat_next || !R_hat_next || !stats_next || !k_next || !nis || !guards || !jumps || !gated) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(x_hat + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(x_hat + 3, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(P + 0, 36, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(x_hat + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(x_hat + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(x_hat + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(x_hat + 3, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(P + 0, 36, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(P + 0, 36, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(P + 0, 6, bad);
-  bad = hrftc_check_range(Q_hat + 0, 36, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(Q_hat + 0, 36, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(Q_hat + 0, 36, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(Q_hat + 0, 6, bad);
-  bad = hrftc_check_range(R_hat + 0, 36, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(R_hat + 0, 36, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(R_hat + 0, 36, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(R_hat + 0, 6, bad);
-  bad = hrftc_check_range(stats + 0, 24, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(k + 0, 1, 0.0, 1000000000000000.0, 0, bad);
-  bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
-  bad = hrftc_check_range(y + 3, 3, -1000.0, 1000.0, 1, bad);
+  if (!hrftc_all_inside(stats + 0, 24, -1000000000000.0, 1000000000000.0)) {
+    bad = hrftc_check_range(stats + 0, 24, -1000000000000.0, 1000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(k + 0, 1, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(k + 0, 1, 0.0, 1000000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(tau + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(y + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
+  }
+  if (!hrftc_all_inside(y + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(y + 3, 3, -1000.0, 1000.0, 1, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = x_hat;
   cas_arg[1] = P;
@@ -78,16 +99,16 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
   if (!hrftc_all_finite(tmp_guards, 2)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_jumps, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_gated, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 6; ++i) x_hat_next[i] = tmp_x_hat_next[i];
-  for (i = 0; i < 36; ++i) P_next[i] = tmp_P_next[i];
-  for (i = 0; i < 36; ++i) Q_hat_next[i] = tmp_Q_hat_next[i];
-  for (i = 0; i < 36; ++i) R_hat_next[i] = tmp_R_hat_next[i];
-  for (i = 0; i < 24; ++i) stats_next[i] = tmp_stats_next[i];
-  for (i = 0; i < 1; ++i) k_next[i] = tmp_k_next[i];
-  for (i = 0; i < 1; ++i) nis[i] = tmp_nis[i];
-  for (i = 0; i < 2; ++i) guards[i] = tmp_guards[i];
-  for (i = 0; i < 3; ++i) jumps[i] = tmp_jumps[i];
-  for (i = 0; i < 6; ++i) gated[i] = tmp_gated[i];
+  memcpy(x_hat_next, tmp_x_hat_next, sizeof tmp_x_hat_next);
+  memcpy(P_next, tmp_P_next, sizeof tmp_P_next);
+  memcpy(Q_hat_next, tmp_Q_hat_next, sizeof tmp_Q_hat_next);
+  memcpy(R_hat_next, tmp_R_hat_next, sizeof tmp_R_hat_next);
+  memcpy(stats_next, tmp_stats_next, sizeof tmp_stats_next);
+  memcpy(k_next, tmp_k_next, sizeof tmp_k_next);
+  memcpy(nis, tmp_nis, sizeof tmp_nis);
+  memcpy(guards, tmp_guards, sizeof tmp_guards);
+  memcpy(jumps, tmp_jumps, sizeof tmp_jumps);
+  memcpy(gated, tmp_gated, sizeof tmp_gated);
   return HRFTC_OK;
 }
 
@@ -95,7 +116,7 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
   const casadi_real* cas_arg[16];
   casadi_real* cas_res[20];
   casadi_int cas_iw[1];
-  casadi_real cas_w[795];
+  casadi_real cas_w[750];
   hrftc_real tmp_x_hat_next[6];
   hrftc_real tmp_P_next[36];
   hrftc_real tmp_Q_hat_next[36];
@@ -106,21 +127,41 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
   hrftc_real tmp_guards[2];
   hrftc_real tmp_jumps[3];
   hrftc_real tmp_gated[6];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!x_hat || !P || !Q_hat || !R_hat || !stats || !k || !tau || !y || !x_hat_next || !P_next || !Q_hat_next || !R_hat_next || !stats_next || !k_next || !nis || !guards || !jumps || !gated) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(x_hat + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(x_hat + 3, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(P + 0, 36, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(x_hat + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(x_hat + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(x_hat + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(x_hat + 3, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(P + 0, 36, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(P + 0, 36, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(P + 0, 6, bad);
-  bad = hrftc_check_range(Q_hat + 0, 36, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(Q_hat + 0, 36, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(Q_hat + 0, 36, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(Q_hat + 0, 6, bad);
-  bad = hrftc_check_range(R_hat + 0, 36, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(R_hat + 0, 36, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(R_hat + 0, 36, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(R_hat + 0, 6, bad);
-  bad = hrftc_check_range(stats + 0, 52, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(k + 0, 1, 0.0, 1000000000000000.0, 0, bad);
-  bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
-  bad = hrftc_check_range(y + 3, 3, -1000.0, 1000.0, 1, bad);
+  if (!hrftc_all_inside(stats + 0, 52, -1000000000000.0, 1000000000000.0)) {
+    bad = hrftc_check_range(stats + 0, 52, -1000000000000.0, 1000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(k + 0, 1, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(k + 0, 1, 0.0, 1000000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(tau + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(y + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
+  }
+  if (!hrftc_all_inside(y + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(y + 3, 3, -1000.0, 1000.0, 1, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = x_hat;
   cas_arg[1] = P;
@@ -151,16 +192,16 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
   if (!hrftc_all_finite(tmp_guards, 2)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_jumps, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_gated, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 6; ++i) x_hat_next[i] = tmp_x_hat_next[i];
-  for (i = 0; i < 36; ++i) P_next[i] = tmp_P_next[i];
-  for (i = 0; i < 36; ++i) Q_hat_next[i] = tmp_Q_hat_next[i];
-  for (i = 0; i < 36; ++i) R_hat_next[i] = tmp_R_hat_next[i];
-  for (i = 0; i < 52; ++i) stats_next[i] = tmp_stats_next[i];
-  for (i = 0; i < 1; ++i) k_next[i] = tmp_k_next[i];
-  for (i = 0; i < 1; ++i) nis[i] = tmp_nis[i];
-  for (i = 0; i < 2; ++i) guards[i] = tmp_guards[i];
-  for (i = 0; i < 3; ++i) jumps[i] = tmp_jumps[i];
-  for (i = 0; i < 6; ++i) gated[i] = tmp_gated[i];
+  memcpy(x_hat_next, tmp_x_hat_next, sizeof tmp_x_hat_next);
+  memcpy(P_next, tmp_P_next, sizeof tmp_P_next);
+  memcpy(Q_hat_next, tmp_Q_hat_next, sizeof tmp_Q_hat_next);
+  memcpy(R_hat_next, tmp_R_hat_next, sizeof tmp_R_hat_next);
+  memcpy(stats_next, tmp_stats_next, sizeof tmp_stats_next);
+  memcpy(k_next, tmp_k_next, sizeof tmp_k_next);
+  memcpy(nis, tmp_nis, sizeof tmp_nis);
+  memcpy(guards, tmp_guards, sizeof tmp_guards);
+  memcpy(jumps, tmp_jumps, sizeof tmp_jumps);
+  memcpy(gated, tmp_gated, sizeof tmp_gated);
   return HRFTC_OK;
 }
 
@@ -168,7 +209,7 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
   const casadi_real* cas_arg[16];
   casadi_real* cas_res[20];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1152];
+  casadi_real cas_w[1103];
   hrftc_real tmp_x_hat_next[9];
   hrftc_real tmp_P_next[81];
   hrftc_real tmp_Q_hat_next[81];
@@ -179,22 +220,44 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
   hrftc_real tmp_guards[2];
   hrftc_real tmp_jumps[3];
   hrftc_real tmp_gated[6];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!x_hat || !P || !Q_hat || !R_hat || !stats || !k || !tau || !y || !x_hat_next || !P_next || !Q_hat_next || !R_hat_next || !stats_next || !k_next || !nis || !guards || !jumps || !gated) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(x_hat + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(x_hat + 3, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(x_hat + 6, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(P + 0, 81, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(x_hat + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(x_hat + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(x_hat + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(x_hat + 3, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(x_hat + 6, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(x_hat + 6, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(P + 0, 81, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(P + 0, 81, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(P + 0, 9, bad);
-  bad = hrftc_check_range(Q_hat + 0, 81, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(Q_hat + 0, 81, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(Q_hat + 0, 81, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(Q_hat + 0, 9, bad);
-  bad = hrftc_check_range(R_hat + 0, 36, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(R_hat + 0, 36, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(R_hat + 0, 36, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(R_hat + 0, 6, bad);
-  bad = hrftc_check_range(stats + 0, 24, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(k + 0, 1, 0.0, 1000000000000000.0, 0, bad);
-  bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
-  bad = hrftc_check_range(y + 3, 3, -1000.0, 1000.0, 1, bad);
+  if (!hrftc_all_inside(stats + 0, 24, -1000000000000.0, 1000000000000.0)) {
+    bad = hrftc_check_range(stats + 0, 24, -1000000000000.0, 1000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(k + 0, 1, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(k + 0, 1, 0.0, 1000000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(tau + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(y + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
+  }
+  if (!hrftc_all_inside(y + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(y + 3, 3, -1000.0, 1000.0, 1, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = x_hat;
   cas_arg[1] = P;
@@ -225,16 +288,16 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
   if (!hrftc_all_finite(tmp_guards, 2)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_jumps, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_gated, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 9; ++i) x_hat_next[i] = tmp_x_hat_next[i];
-  for (i = 0; i < 81; ++i) P_next[i] = tmp_P_next[i];
-  for (i = 0; i < 81; ++i) Q_hat_next[i] = tmp_Q_hat_next[i];
-  for (i = 0; i < 36; ++i) R_hat_next[i] = tmp_R_hat_next[i];
-  for (i = 0; i < 24; ++i) stats_next[i] = tmp_stats_next[i];
-  for (i = 0; i < 1; ++i) k_next[i] = tmp_k_next[i];
-  for (i = 0; i < 1; ++i) nis[i] = tmp_nis[i];
-  for (i = 0; i < 2; ++i) guards[i] = tmp_guards[i];
-  for (i = 0; i < 3; ++i) jumps[i] = tmp_jumps[i];
-  for (i = 0; i < 6; ++i) gated[i] = tmp_gated[i];
+  memcpy(x_hat_next, tmp_x_hat_next, sizeof tmp_x_hat_next);
+  memcpy(P_next, tmp_P_next, sizeof tmp_P_next);
+  memcpy(Q_hat_next, tmp_Q_hat_next, sizeof tmp_Q_hat_next);
+  memcpy(R_hat_next, tmp_R_hat_next, sizeof tmp_R_hat_next);
+  memcpy(stats_next, tmp_stats_next, sizeof tmp_stats_next);
+  memcpy(k_next, tmp_k_next, sizeof tmp_k_next);
+  memcpy(nis, tmp_nis, sizeof tmp_nis);
+  memcpy(guards, tmp_guards, sizeof tmp_guards);
+  memcpy(jumps, tmp_jumps, sizeof tmp_jumps);
+  memcpy(gated, tmp_gated, sizeof tmp_gated);
   return HRFTC_OK;
 }
 
@@ -242,7 +305,7 @@ int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hr
   const casadi_real* cas_arg[16];
   casadi_real* cas_res[20];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1481];
+  casadi_real cas_w[1385];
   hrftc_real tmp_x_hat_next[9];
   hrftc_real tmp_P_next[81];
   hrftc_real tmp_Q_hat_next[81];
@@ -253,22 +316,44 @@ int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hr
   hrftc_real tmp_guards[2];
   hrftc_real tmp_jumps[3];
   hrftc_real tmp_gated[6];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!x_hat || !P || !Q_hat || !R_hat || !stats || !k || !tau || !y || !x_hat_next || !P_next || !Q_hat_next || !R_hat_next || !stats_next || !k_next || !nis || !guards || !jumps || !gated) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(x_hat + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(x_hat + 3, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(x_hat + 6, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(P + 0, 81, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(x_hat + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(x_hat + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(x_hat + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(x_hat + 3, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(x_hat + 6, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(x_hat + 6, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(P + 0, 81, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(P + 0, 81, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(P + 0, 9, bad);
-  bad = hrftc_check_range(Q_hat + 0, 81, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(Q_hat + 0, 81, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(Q_hat + 0, 81, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(Q_hat + 0, 9, bad);
-  bad = hrftc_check_range(R_hat + 0, 36, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(R_hat + 0, 36, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(R_hat + 0, 36, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(R_hat + 0, 6, bad);
-  bad = hrftc_check_range(stats + 0, 106, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(k + 0, 1, 0.0, 1000000000000000.0, 0, bad);
-  bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
-  bad = hrftc_check_range(y + 3, 3, -1000.0, 1000.0, 1, bad);
+  if (!hrftc_all_inside(stats + 0, 106, -1000000000000.0, 1000000000000.0)) {
+    bad = hrftc_check_range(stats + 0, 106, -1000000000000.0, 1000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(k + 0, 1, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(k + 0, 1, 0.0, 1000000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(tau + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(y + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
+  }
+  if (!hrftc_all_inside(y + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(y + 3, 3, -1000.0, 1000.0, 1, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = x_hat;
   cas_arg[1] = P;
@@ -299,16 +384,16 @@ int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hr
   if (!hrftc_all_finite(tmp_guards, 2)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_jumps, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_gated, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 9; ++i) x_hat_next[i] = tmp_x_hat_next[i];
-  for (i = 0; i < 81; ++i) P_next[i] = tmp_P_next[i];
-  for (i = 0; i < 81; ++i) Q_hat_next[i] = tmp_Q_hat_next[i];
-  for (i = 0; i < 36; ++i) R_hat_next[i] = tmp_R_hat_next[i];
-  for (i = 0; i < 106; ++i) stats_next[i] = tmp_stats_next[i];
-  for (i = 0; i < 1; ++i) k_next[i] = tmp_k_next[i];
-  for (i = 0; i < 1; ++i) nis[i] = tmp_nis[i];
-  for (i = 0; i < 2; ++i) guards[i] = tmp_guards[i];
-  for (i = 0; i < 3; ++i) jumps[i] = tmp_jumps[i];
-  for (i = 0; i < 6; ++i) gated[i] = tmp_gated[i];
+  memcpy(x_hat_next, tmp_x_hat_next, sizeof tmp_x_hat_next);
+  memcpy(P_next, tmp_P_next, sizeof tmp_P_next);
+  memcpy(Q_hat_next, tmp_Q_hat_next, sizeof tmp_Q_hat_next);
+  memcpy(R_hat_next, tmp_R_hat_next, sizeof tmp_R_hat_next);
+  memcpy(stats_next, tmp_stats_next, sizeof tmp_stats_next);
+  memcpy(k_next, tmp_k_next, sizeof tmp_k_next);
+  memcpy(nis, tmp_nis, sizeof tmp_nis);
+  memcpy(guards, tmp_guards, sizeof tmp_guards);
+  memcpy(jumps, tmp_jumps, sizeof tmp_jumps);
+  memcpy(gated, tmp_gated, sizeof tmp_gated);
   return HRFTC_OK;
 }
 
@@ -318,12 +403,20 @@ int hrftc_feedback_linearisation(const hrftc_real theta[3], const hrftc_real ome
   casadi_int cas_iw[1];
   casadi_real cas_w[38];
   hrftc_real tmp_tau[3];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!theta || !omega || !v || !rho || !tau) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(theta + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(omega + 0, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(v + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(rho + 0, 3, -1000.0, 1000.0, 0, bad);
+  if (!hrftc_all_inside(theta + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(theta + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(omega + 0, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(omega + 0, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(v + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(v + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(rho + 0, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(rho + 0, 3, -1000.0, 1000.0, 0, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = theta;
   cas_arg[1] = omega;
@@ -332,7 +425,7 @@ int hrftc_feedback_linearisation(const hrftc_real theta[3], const hrftc_real ome
   cas_res[0] = tmp_tau;
   if (hrftc_casadi_feedback_linearisation(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_tau, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 3; ++i) tau[i] = tmp_tau[i];
+  memcpy(tau, tmp_tau, sizeof tmp_tau);
   return HRFTC_OK;
 }
 
@@ -343,11 +436,17 @@ int hrftc_hinf_law(const hrftc_real xc[9], const hrftc_real e[3], const hrftc_re
   casadi_real cas_w[55];
   hrftc_real tmp_xc_next[9];
   hrftc_real tmp_v_fb[3];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!xc || !e || !edot || !xc_next || !v_fb) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(xc + 0, 9, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(e + 0, 3, -20000.0, 20000.0, 0, bad);
-  bad = hrftc_check_range(edot + 0, 3, -20000.0, 20000.0, 0, bad);
+  if (!hrftc_all_inside(xc + 0, 9, -1000000000000.0, 1000000000000.0)) {
+    bad = hrftc_check_range(xc + 0, 9, -1000000000000.0, 1000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(e + 0, 3, -20000.0, 20000.0)) {
+    bad = hrftc_check_range(e + 0, 3, -20000.0, 20000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(edot + 0, 3, -20000.0, 20000.0)) {
+    bad = hrftc_check_range(edot + 0, 3, -20000.0, 20000.0, 0, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = xc;
   cas_arg[1] = e;
@@ -357,8 +456,8 @@ int hrftc_hinf_law(const hrftc_real xc[9], const hrftc_real e[3], const hrftc_re
   if (hrftc_casadi_hinf_law(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_xc_next, 9)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_v_fb, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 9; ++i) xc_next[i] = tmp_xc_next[i];
-  for (i = 0; i < 3; ++i) v_fb[i] = tmp_v_fb[i];
+  memcpy(xc_next, tmp_xc_next, sizeof tmp_xc_next);
+  memcpy(v_fb, tmp_v_fb, sizeof tmp_v_fb);
   return HRFTC_OK;
 }
 
@@ -368,11 +467,17 @@ int hrftc_ntsm_law(const hrftc_real e[3], const hrftc_real edot[3], const hrftc_
   casadi_int cas_iw[1];
   casadi_real cas_w[24];
   hrftc_real tmp_v[3];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!e || !edot || !alpha_ref || !v) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(e + 0, 3, -20000.0, 20000.0, 0, bad);
-  bad = hrftc_check_range(edot + 0, 3, -20000.0, 20000.0, 0, bad);
-  bad = hrftc_check_range(alpha_ref + 0, 3, -10000.0, 10000.0, 0, bad);
+  if (!hrftc_all_inside(e + 0, 3, -20000.0, 20000.0)) {
+    bad = hrftc_check_range(e + 0, 3, -20000.0, 20000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(edot + 0, 3, -20000.0, 20000.0)) {
+    bad = hrftc_check_range(edot + 0, 3, -20000.0, 20000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(alpha_ref + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(alpha_ref + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = e;
   cas_arg[1] = edot;
@@ -380,7 +485,7 @@ int hrftc_ntsm_law(const hrftc_real e[3], const hrftc_real edot[3], const hrftc_
   cas_res[0] = tmp_v;
   if (hrftc_casadi_ntsm_law(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_v, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 3; ++i) v[i] = tmp_v[i];
+  memcpy(v, tmp_v, sizeof tmp_v);
   return HRFTC_OK;
 }
 
@@ -390,11 +495,17 @@ int hrftc_smc_law(const hrftc_real e[3], const hrftc_real edot[3], const hrftc_r
   casadi_int cas_iw[1];
   casadi_real cas_w[19];
   hrftc_real tmp_v[3];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!e || !edot || !alpha_ref || !v) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(e + 0, 3, -20000.0, 20000.0, 0, bad);
-  bad = hrftc_check_range(edot + 0, 3, -20000.0, 20000.0, 0, bad);
-  bad = hrftc_check_range(alpha_ref + 0, 3, -10000.0, 10000.0, 0, bad);
+  if (!hrftc_all_inside(e + 0, 3, -20000.0, 20000.0)) {
+    bad = hrftc_check_range(e + 0, 3, -20000.0, 20000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(edot + 0, 3, -20000.0, 20000.0)) {
+    bad = hrftc_check_range(edot + 0, 3, -20000.0, 20000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(alpha_ref + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(alpha_ref + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = e;
   cas_arg[1] = edot;
@@ -402,7 +513,7 @@ int hrftc_smc_law(const hrftc_real e[3], const hrftc_real edot[3], const hrftc_r
   cas_res[0] = tmp_v;
   if (hrftc_casadi_smc_law(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_v, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 3; ++i) v[i] = tmp_v[i];
+  memcpy(v, tmp_v, sizeof tmp_v);
   return HRFTC_OK;
 }
 
@@ -414,13 +525,21 @@ int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], c
   hrftc_real tmp_held_next[3];
   hrftc_real tmp_membership[3];
   hrftc_real tmp_phi1[1];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!residual || !held || !armed || !threshold || !held_next || !membership || !phi1) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(residual + 0, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(held + 0, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(armed + 0, 1, 0.0, 1.0, 0, bad);
+  if (!hrftc_all_inside(residual + 0, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(residual + 0, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(held + 0, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(held + 0, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(armed + 0, 1, 0.0, 1.0)) {
+    bad = hrftc_check_range(armed + 0, 1, 0.0, 1.0, 0, bad);
+  }
   bad = hrftc_check_choices(armed + 0, 1, (const hrftc_real[]){0.0, 1.0}, 2, bad);
-  bad = hrftc_check_range(threshold + 0, 1, 1e-300, 1.0, 0, bad);
+  if (!hrftc_all_inside(threshold + 0, 1, 1e-300, 1.0)) {
+    bad = hrftc_check_range(threshold + 0, 1, 1e-300, 1.0, 0, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = residual;
   cas_arg[1] = held;
@@ -433,9 +552,9 @@ int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], c
   if (!hrftc_all_finite(tmp_held_next, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_membership, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_phi1, 1)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 3; ++i) held_next[i] = tmp_held_next[i];
-  for (i = 0; i < 3; ++i) membership[i] = tmp_membership[i];
-  for (i = 0; i < 1; ++i) phi1[i] = tmp_phi1[i];
+  memcpy(held_next, tmp_held_next, sizeof tmp_held_next);
+  memcpy(membership, tmp_membership, sizeof tmp_membership);
+  memcpy(phi1, tmp_phi1, sizeof tmp_phi1);
   return HRFTC_OK;
 }
 
@@ -445,16 +564,32 @@ int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], co
   casadi_int cas_iw[1];
   casadi_real cas_w[352];
   hrftc_real tmp_state[338];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!x_hat0 || !P0 || !Q0 || !R0 || !threshold || !warmup || !law || !state) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(x_hat0 + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(x_hat0 + 3, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(P0 + 0, 1, 1e-300, 1000000.0, 0, bad);
-  bad = hrftc_check_range(Q0 + 0, 1, 1e-300, 1000000.0, 0, bad);
-  bad = hrftc_check_range(R0 + 0, 1, 1e-300, 1000000.0, 0, bad);
-  bad = hrftc_check_range(threshold + 0, 1, 1e-300, 1.0, 0, bad);
-  bad = hrftc_check_range(warmup + 0, 1, 0.0, 1000000.0, 0, bad);
-  bad = hrftc_check_range(law + 0, 1, 0.0, 3.0, 0, bad);
+  if (!hrftc_all_inside(x_hat0 + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(x_hat0 + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(x_hat0 + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(x_hat0 + 3, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(P0 + 0, 1, 1e-300, 1000000.0)) {
+    bad = hrftc_check_range(P0 + 0, 1, 1e-300, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(Q0 + 0, 1, 1e-300, 1000000.0)) {
+    bad = hrftc_check_range(Q0 + 0, 1, 1e-300, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(R0 + 0, 1, 1e-300, 1000000.0)) {
+    bad = hrftc_check_range(R0 + 0, 1, 1e-300, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(threshold + 0, 1, 1e-300, 1.0)) {
+    bad = hrftc_check_range(threshold + 0, 1, 1e-300, 1.0, 0, bad);
+  }
+  if (!hrftc_all_inside(warmup + 0, 1, 0.0, 1000000.0)) {
+    bad = hrftc_check_range(warmup + 0, 1, 0.0, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(law + 0, 1, 0.0, 3.0)) {
+    bad = hrftc_check_range(law + 0, 1, 0.0, 3.0, 0, bad);
+  }
   bad = hrftc_check_choices(law + 0, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = x_hat0;
@@ -467,7 +602,7 @@ int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], co
   cas_res[0] = tmp_state;
   if (hrftc_casadi_controller_init(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_state, 338)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 338; ++i) state[i] = tmp_state[i];
+  memcpy(state, tmp_state, sizeof tmp_state);
   return HRFTC_OK;
 }
 
@@ -475,7 +610,7 @@ int hrftc_controller_step(const hrftc_real state[338], const hrftc_real y[6], co
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[23];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1870];
+  casadi_real cas_w[1774];
   hrftc_real tmp_state_next[338];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];
@@ -489,32 +624,72 @@ int hrftc_controller_step(const hrftc_real state[338], const hrftc_real y[6], co
   hrftc_real tmp_jumps[3];
   hrftc_real tmp_gated[6];
   hrftc_real tmp_gate_count[6];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!state || !y || !theta_ref || !omega_ref || !alpha_ref || !state_next || !tau || !x_hat || !rho_hat || !residual || !alarm || !phi1 || !active_law || !nis || !guards || !jumps || !gated || !gate_count) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(state + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(state + 3, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(state + 6, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(state + 9, 81, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(state + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(state + 3, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 6, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(state + 6, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 9, 81, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 9, 81, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(state + 9, 9, bad);
-  bad = hrftc_check_range(state + 90, 81, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 90, 81, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 90, 81, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(state + 90, 9, bad);
-  bad = hrftc_check_range(state + 171, 36, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 171, 36, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 171, 36, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(state + 171, 6, bad);
-  bad = hrftc_check_range(state + 207, 106, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 313, 1, 0.0, 1000000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 314, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(state + 317, 9, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 326, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(state + 329, 1, 1e-300, 1.0, 0, bad);
-  bad = hrftc_check_range(state + 330, 1, 0.0, 1000000.0, 0, bad);
-  bad = hrftc_check_range(state + 331, 1, 0.0, 3.0, 0, bad);
+  if (!hrftc_all_inside(state + 207, 106, -1000000000000.0, 1000000000000.0)) {
+    bad = hrftc_check_range(state + 207, 106, -1000000000000.0, 1000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 313, 1, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(state + 313, 1, 0.0, 1000000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 314, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(state + 314, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 317, 9, -1000000000000.0, 1000000000000.0)) {
+    bad = hrftc_check_range(state + 317, 9, -1000000000000.0, 1000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 326, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(state + 326, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 329, 1, 1e-300, 1.0)) {
+    bad = hrftc_check_range(state + 329, 1, 1e-300, 1.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 330, 1, 0.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 330, 1, 0.0, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 331, 1, 0.0, 3.0)) {
+    bad = hrftc_check_range(state + 331, 1, 0.0, 3.0, 0, bad);
+  }
   bad = hrftc_check_choices(state + 331, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
-  bad = hrftc_check_range(state + 332, 6, 0.0, 1000000000000000.0, 0, bad);
-  bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
-  bad = hrftc_check_range(y + 3, 3, -1000.0, 1000.0, 1, bad);
-  bad = hrftc_check_range(theta_ref + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(omega_ref + 0, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(alpha_ref + 0, 3, -10000.0, 10000.0, 0, bad);
+  if (!hrftc_all_inside(state + 332, 6, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(state + 332, 6, 0.0, 1000000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(y + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
+  }
+  if (!hrftc_all_inside(y + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(y + 3, 3, -1000.0, 1000.0, 1, bad);
+  }
+  if (!hrftc_all_inside(theta_ref + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(theta_ref + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(omega_ref + 0, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(omega_ref + 0, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(alpha_ref + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(alpha_ref + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = state;
   cas_arg[1] = y;
@@ -548,19 +723,19 @@ int hrftc_controller_step(const hrftc_real state[338], const hrftc_real y[6], co
   if (!hrftc_all_finite(tmp_jumps, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_gated, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_gate_count, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 338; ++i) state_next[i] = tmp_state_next[i];
-  for (i = 0; i < 3; ++i) tau[i] = tmp_tau[i];
-  for (i = 0; i < 6; ++i) x_hat[i] = tmp_x_hat[i];
-  for (i = 0; i < 3; ++i) rho_hat[i] = tmp_rho_hat[i];
-  for (i = 0; i < 3; ++i) residual[i] = tmp_residual[i];
-  for (i = 0; i < 3; ++i) alarm[i] = tmp_alarm[i];
-  for (i = 0; i < 1; ++i) phi1[i] = tmp_phi1[i];
-  for (i = 0; i < 1; ++i) active_law[i] = tmp_active_law[i];
-  for (i = 0; i < 1; ++i) nis[i] = tmp_nis[i];
-  for (i = 0; i < 2; ++i) guards[i] = tmp_guards[i];
-  for (i = 0; i < 3; ++i) jumps[i] = tmp_jumps[i];
-  for (i = 0; i < 6; ++i) gated[i] = tmp_gated[i];
-  for (i = 0; i < 6; ++i) gate_count[i] = tmp_gate_count[i];
+  memcpy(state_next, tmp_state_next, sizeof tmp_state_next);
+  memcpy(tau, tmp_tau, sizeof tmp_tau);
+  memcpy(x_hat, tmp_x_hat, sizeof tmp_x_hat);
+  memcpy(rho_hat, tmp_rho_hat, sizeof tmp_rho_hat);
+  memcpy(residual, tmp_residual, sizeof tmp_residual);
+  memcpy(alarm, tmp_alarm, sizeof tmp_alarm);
+  memcpy(phi1, tmp_phi1, sizeof tmp_phi1);
+  memcpy(active_law, tmp_active_law, sizeof tmp_active_law);
+  memcpy(nis, tmp_nis, sizeof tmp_nis);
+  memcpy(guards, tmp_guards, sizeof tmp_guards);
+  memcpy(jumps, tmp_jumps, sizeof tmp_jumps);
+  memcpy(gated, tmp_gated, sizeof tmp_gated);
+  memcpy(gate_count, tmp_gate_count, sizeof tmp_gate_count);
   return HRFTC_OK;
 }
 
@@ -570,33 +745,63 @@ int hrftc_controller_hold(const hrftc_real state[338], hrftc_real tau[3]) {
   casadi_int cas_iw[1];
   casadi_real cas_w[385];
   hrftc_real tmp_tau[3];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!state || !tau) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(state + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(state + 3, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(state + 6, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(state + 9, 81, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(state + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(state + 3, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 6, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(state + 6, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 9, 81, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 9, 81, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(state + 9, 9, bad);
-  bad = hrftc_check_range(state + 90, 81, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 90, 81, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 90, 81, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(state + 90, 9, bad);
-  bad = hrftc_check_range(state + 171, 36, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 171, 36, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 171, 36, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(state + 171, 6, bad);
-  bad = hrftc_check_range(state + 207, 106, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 313, 1, 0.0, 1000000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 314, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(state + 317, 9, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 326, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(state + 329, 1, 1e-300, 1.0, 0, bad);
-  bad = hrftc_check_range(state + 330, 1, 0.0, 1000000.0, 0, bad);
-  bad = hrftc_check_range(state + 331, 1, 0.0, 3.0, 0, bad);
+  if (!hrftc_all_inside(state + 207, 106, -1000000000000.0, 1000000000000.0)) {
+    bad = hrftc_check_range(state + 207, 106, -1000000000000.0, 1000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 313, 1, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(state + 313, 1, 0.0, 1000000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 314, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(state + 314, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 317, 9, -1000000000000.0, 1000000000000.0)) {
+    bad = hrftc_check_range(state + 317, 9, -1000000000000.0, 1000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 326, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(state + 326, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 329, 1, 1e-300, 1.0)) {
+    bad = hrftc_check_range(state + 329, 1, 1e-300, 1.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 330, 1, 0.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 330, 1, 0.0, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 331, 1, 0.0, 3.0)) {
+    bad = hrftc_check_range(state + 331, 1, 0.0, 3.0, 0, bad);
+  }
   bad = hrftc_check_choices(state + 331, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
-  bad = hrftc_check_range(state + 332, 6, 0.0, 1000000000000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 332, 6, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(state + 332, 6, 0.0, 1000000000000000.0, 0, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = state;
   cas_res[0] = tmp_tau;
   if (hrftc_casadi_controller_hold(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_tau, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 3; ++i) tau[i] = tmp_tau[i];
+  memcpy(tau, tmp_tau, sizeof tmp_tau);
   return HRFTC_OK;
 }
 
@@ -606,16 +811,32 @@ int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1
   casadi_int cas_iw[1];
   casadi_real cas_w[270];
   hrftc_real tmp_state[256];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!x_hat0 || !P0 || !Q0 || !R0 || !threshold || !warmup || !law || !state) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(x_hat0 + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(x_hat0 + 3, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(P0 + 0, 1, 1e-300, 1000000.0, 0, bad);
-  bad = hrftc_check_range(Q0 + 0, 1, 1e-300, 1000000.0, 0, bad);
-  bad = hrftc_check_range(R0 + 0, 1, 1e-300, 1000000.0, 0, bad);
-  bad = hrftc_check_range(threshold + 0, 1, 1e-300, 1.0, 0, bad);
-  bad = hrftc_check_range(warmup + 0, 1, 0.0, 1000000.0, 0, bad);
-  bad = hrftc_check_range(law + 0, 1, 0.0, 3.0, 0, bad);
+  if (!hrftc_all_inside(x_hat0 + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(x_hat0 + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(x_hat0 + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(x_hat0 + 3, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(P0 + 0, 1, 1e-300, 1000000.0)) {
+    bad = hrftc_check_range(P0 + 0, 1, 1e-300, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(Q0 + 0, 1, 1e-300, 1000000.0)) {
+    bad = hrftc_check_range(Q0 + 0, 1, 1e-300, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(R0 + 0, 1, 1e-300, 1000000.0)) {
+    bad = hrftc_check_range(R0 + 0, 1, 1e-300, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(threshold + 0, 1, 1e-300, 1.0)) {
+    bad = hrftc_check_range(threshold + 0, 1, 1e-300, 1.0, 0, bad);
+  }
+  if (!hrftc_all_inside(warmup + 0, 1, 0.0, 1000000.0)) {
+    bad = hrftc_check_range(warmup + 0, 1, 0.0, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(law + 0, 1, 0.0, 3.0)) {
+    bad = hrftc_check_range(law + 0, 1, 0.0, 3.0, 0, bad);
+  }
   bad = hrftc_check_choices(law + 0, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = x_hat0;
@@ -628,7 +849,7 @@ int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1
   cas_res[0] = tmp_state;
   if (hrftc_casadi_controller_init_jukf(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_state, 256)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 256; ++i) state[i] = tmp_state[i];
+  memcpy(state, tmp_state, sizeof tmp_state);
   return HRFTC_OK;
 }
 
@@ -636,7 +857,7 @@ int hrftc_controller_step_jukf(const hrftc_real state[256], const hrftc_real y[6
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[23];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1459];
+  casadi_real cas_w[1410];
   hrftc_real tmp_state_next[256];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];
@@ -650,32 +871,72 @@ int hrftc_controller_step_jukf(const hrftc_real state[256], const hrftc_real y[6
   hrftc_real tmp_jumps[3];
   hrftc_real tmp_gated[6];
   hrftc_real tmp_gate_count[6];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!state || !y || !theta_ref || !omega_ref || !alpha_ref || !state_next || !tau || !x_hat || !rho_hat || !residual || !alarm || !phi1 || !active_law || !nis || !guards || !jumps || !gated || !gate_count) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(state + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(state + 3, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(state + 6, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(state + 9, 81, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(state + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(state + 3, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 6, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(state + 6, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 9, 81, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 9, 81, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(state + 9, 9, bad);
-  bad = hrftc_check_range(state + 90, 81, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 90, 81, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 90, 81, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(state + 90, 9, bad);
-  bad = hrftc_check_range(state + 171, 36, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 171, 36, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 171, 36, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(state + 171, 6, bad);
-  bad = hrftc_check_range(state + 207, 24, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 231, 1, 0.0, 1000000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 232, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(state + 235, 9, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 244, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(state + 247, 1, 1e-300, 1.0, 0, bad);
-  bad = hrftc_check_range(state + 248, 1, 0.0, 1000000.0, 0, bad);
-  bad = hrftc_check_range(state + 249, 1, 0.0, 3.0, 0, bad);
+  if (!hrftc_all_inside(state + 207, 24, -1000000000000.0, 1000000000000.0)) {
+    bad = hrftc_check_range(state + 207, 24, -1000000000000.0, 1000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 231, 1, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(state + 231, 1, 0.0, 1000000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 232, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(state + 232, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 235, 9, -1000000000000.0, 1000000000000.0)) {
+    bad = hrftc_check_range(state + 235, 9, -1000000000000.0, 1000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 244, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(state + 244, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 247, 1, 1e-300, 1.0)) {
+    bad = hrftc_check_range(state + 247, 1, 1e-300, 1.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 248, 1, 0.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 248, 1, 0.0, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 249, 1, 0.0, 3.0)) {
+    bad = hrftc_check_range(state + 249, 1, 0.0, 3.0, 0, bad);
+  }
   bad = hrftc_check_choices(state + 249, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
-  bad = hrftc_check_range(state + 250, 6, 0.0, 1000000000000000.0, 0, bad);
-  bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
-  bad = hrftc_check_range(y + 3, 3, -1000.0, 1000.0, 1, bad);
-  bad = hrftc_check_range(theta_ref + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(omega_ref + 0, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(alpha_ref + 0, 3, -10000.0, 10000.0, 0, bad);
+  if (!hrftc_all_inside(state + 250, 6, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(state + 250, 6, 0.0, 1000000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(y + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
+  }
+  if (!hrftc_all_inside(y + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(y + 3, 3, -1000.0, 1000.0, 1, bad);
+  }
+  if (!hrftc_all_inside(theta_ref + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(theta_ref + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(omega_ref + 0, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(omega_ref + 0, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(alpha_ref + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(alpha_ref + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = state;
   cas_arg[1] = y;
@@ -709,19 +970,19 @@ int hrftc_controller_step_jukf(const hrftc_real state[256], const hrftc_real y[6
   if (!hrftc_all_finite(tmp_jumps, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_gated, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_gate_count, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 256; ++i) state_next[i] = tmp_state_next[i];
-  for (i = 0; i < 3; ++i) tau[i] = tmp_tau[i];
-  for (i = 0; i < 6; ++i) x_hat[i] = tmp_x_hat[i];
-  for (i = 0; i < 3; ++i) rho_hat[i] = tmp_rho_hat[i];
-  for (i = 0; i < 3; ++i) residual[i] = tmp_residual[i];
-  for (i = 0; i < 3; ++i) alarm[i] = tmp_alarm[i];
-  for (i = 0; i < 1; ++i) phi1[i] = tmp_phi1[i];
-  for (i = 0; i < 1; ++i) active_law[i] = tmp_active_law[i];
-  for (i = 0; i < 1; ++i) nis[i] = tmp_nis[i];
-  for (i = 0; i < 2; ++i) guards[i] = tmp_guards[i];
-  for (i = 0; i < 3; ++i) jumps[i] = tmp_jumps[i];
-  for (i = 0; i < 6; ++i) gated[i] = tmp_gated[i];
-  for (i = 0; i < 6; ++i) gate_count[i] = tmp_gate_count[i];
+  memcpy(state_next, tmp_state_next, sizeof tmp_state_next);
+  memcpy(tau, tmp_tau, sizeof tmp_tau);
+  memcpy(x_hat, tmp_x_hat, sizeof tmp_x_hat);
+  memcpy(rho_hat, tmp_rho_hat, sizeof tmp_rho_hat);
+  memcpy(residual, tmp_residual, sizeof tmp_residual);
+  memcpy(alarm, tmp_alarm, sizeof tmp_alarm);
+  memcpy(phi1, tmp_phi1, sizeof tmp_phi1);
+  memcpy(active_law, tmp_active_law, sizeof tmp_active_law);
+  memcpy(nis, tmp_nis, sizeof tmp_nis);
+  memcpy(guards, tmp_guards, sizeof tmp_guards);
+  memcpy(jumps, tmp_jumps, sizeof tmp_jumps);
+  memcpy(gated, tmp_gated, sizeof tmp_gated);
+  memcpy(gate_count, tmp_gate_count, sizeof tmp_gate_count);
   return HRFTC_OK;
 }
 
@@ -731,32 +992,62 @@ int hrftc_controller_hold_jukf(const hrftc_real state[256], hrftc_real tau[3]) {
   casadi_int cas_iw[1];
   casadi_real cas_w[303];
   hrftc_real tmp_tau[3];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!state || !tau) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(state + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(state + 3, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(state + 6, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(state + 9, 81, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(state + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(state + 3, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 6, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(state + 6, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 9, 81, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 9, 81, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(state + 9, 9, bad);
-  bad = hrftc_check_range(state + 90, 81, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 90, 81, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 90, 81, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(state + 90, 9, bad);
-  bad = hrftc_check_range(state + 171, 36, -1000000.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 171, 36, -1000000.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 171, 36, -1000000.0, 1000000.0, 0, bad);
+  }
   bad = hrftc_check_diagonal(state + 171, 6, bad);
-  bad = hrftc_check_range(state + 207, 24, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 231, 1, 0.0, 1000000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 232, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(state + 235, 9, -1000000000000.0, 1000000000000.0, 0, bad);
-  bad = hrftc_check_range(state + 244, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(state + 247, 1, 1e-300, 1.0, 0, bad);
-  bad = hrftc_check_range(state + 248, 1, 0.0, 1000000.0, 0, bad);
-  bad = hrftc_check_range(state + 249, 1, 0.0, 3.0, 0, bad);
+  if (!hrftc_all_inside(state + 207, 24, -1000000000000.0, 1000000000000.0)) {
+    bad = hrftc_check_range(state + 207, 24, -1000000000000.0, 1000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 231, 1, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(state + 231, 1, 0.0, 1000000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 232, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(state + 232, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 235, 9, -1000000000000.0, 1000000000000.0)) {
+    bad = hrftc_check_range(state + 235, 9, -1000000000000.0, 1000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 244, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(state + 244, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 247, 1, 1e-300, 1.0)) {
+    bad = hrftc_check_range(state + 247, 1, 1e-300, 1.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 248, 1, 0.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 248, 1, 0.0, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 249, 1, 0.0, 3.0)) {
+    bad = hrftc_check_range(state + 249, 1, 0.0, 3.0, 0, bad);
+  }
   bad = hrftc_check_choices(state + 249, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
-  bad = hrftc_check_range(state + 250, 6, 0.0, 1000000000000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 250, 6, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(state + 250, 6, 0.0, 1000000000000000.0, 0, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = state;
   cas_res[0] = tmp_tau;
   if (hrftc_casadi_controller_hold_jukf(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_tau, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 3; ++i) tau[i] = tmp_tau[i];
+  memcpy(tau, tmp_tau, sizeof tmp_tau);
   return HRFTC_OK;
 }

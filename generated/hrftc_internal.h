@@ -3,10 +3,30 @@
 #ifndef HRFTC_INTERNAL_H
 #define HRFTC_INTERNAL_H
 
+#include <math.h>
+
 #include "hrftc.h"
 
-/* 1 when all n values are finite (no NaN, no +-Inf), else 0. */
-int hrftc_all_finite(const hrftc_real* values, int n);
+/* 1 when all n values are finite (no NaN, no +-Inf), else 0. Inline: the wrappers' sizes are
+ * constants the compiler sees. */
+static inline int hrftc_all_finite(const hrftc_real* values, int n) {
+  int i;
+  for (i = 0; i < n; ++i) {
+    if (!isfinite(values[i])) return 0;
+  }
+  return 1;
+}
+
+/* 1 when all n values lie in [low, high] (NaN and +-Inf do not): the common case of the input
+ * checks, tested the same way; only when it fails do the checks below tell the statuses apart. */
+static inline int hrftc_all_inside(const hrftc_real* values, int n, hrftc_real low,
+                                   hrftc_real high) {
+  int i;
+  for (i = 0; i < n; ++i) {
+    if (!(values[i] >= low && values[i] <= high)) return 0;
+  }
+  return 1;
+}
 
 /* The input checks of the entry points. Each folds what it finds into `status` (the status so
  * far) and returns the result: HRFTC_ERR_NONFINITE_INPUT for NaN (unless nan_is_missing) or

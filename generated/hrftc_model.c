@@ -3,6 +3,7 @@
  * maths CasADi generated into hrftc_model_casadi.inc. Every input is checked against its accepted range
  * (hrftc.h) before any arithmetic; on any failure the outputs are not touched. */
 #include <math.h>
+#include <string.h>
 
 #include "hrftc_internal.h"
 
@@ -24,15 +25,17 @@ int hrftc_mass_matrix(const hrftc_real theta[3], hrftc_real D[9]) {
   casadi_int cas_iw[1];
   casadi_real cas_w[19];
   hrftc_real tmp_D[9];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!theta || !D) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(theta + 0, 3, -10000.0, 10000.0, 0, bad);
+  if (!hrftc_all_inside(theta + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(theta + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = theta;
   cas_res[0] = tmp_D;
   if (hrftc_casadi_mass_matrix(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_D, 9)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 9; ++i) D[i] = tmp_D[i];
+  memcpy(D, tmp_D, sizeof tmp_D);
   return HRFTC_OK;
 }
 
@@ -42,17 +45,21 @@ int hrftc_coriolis_matrix(const hrftc_real theta[3], const hrftc_real omega[3], 
   casadi_int cas_iw[1];
   casadi_real cas_w[26];
   hrftc_real tmp_C[9];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!theta || !omega || !C) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(theta + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(omega + 0, 3, -1000.0, 1000.0, 0, bad);
+  if (!hrftc_all_inside(theta + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(theta + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(omega + 0, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(omega + 0, 3, -1000.0, 1000.0, 0, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = theta;
   cas_arg[1] = omega;
   cas_res[0] = tmp_C;
   if (hrftc_casadi_coriolis_matrix(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_C, 9)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 9; ++i) C[i] = tmp_C[i];
+  memcpy(C, tmp_C, sizeof tmp_C);
   return HRFTC_OK;
 }
 
@@ -62,17 +69,21 @@ int hrftc_bias(const hrftc_real theta[3], const hrftc_real omega[3], hrftc_real 
   casadi_int cas_iw[1];
   casadi_real cas_w[25];
   hrftc_real tmp_h[3];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!theta || !omega || !h) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(theta + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(omega + 0, 3, -1000.0, 1000.0, 0, bad);
+  if (!hrftc_all_inside(theta + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(theta + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(omega + 0, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(omega + 0, 3, -1000.0, 1000.0, 0, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = theta;
   cas_arg[1] = omega;
   cas_res[0] = tmp_h;
   if (hrftc_casadi_bias(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_h, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 3; ++i) h[i] = tmp_h[i];
+  memcpy(h, tmp_h, sizeof tmp_h);
   return HRFTC_OK;
 }
 
@@ -82,12 +93,20 @@ int hrftc_dynamics(const hrftc_real x[6], const hrftc_real tau[3], const hrftc_r
   casadi_int cas_iw[1];
   casadi_real cas_w[42];
   hrftc_real tmp_xdot[6];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!x || !tau || !rho || !xdot) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(x + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(x + 3, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(rho + 0, 3, -1000.0, 1000.0, 0, bad);
+  if (!hrftc_all_inside(x + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(x + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(x + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(x + 3, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(tau + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(rho + 0, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(rho + 0, 3, -1000.0, 1000.0, 0, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = x;
   cas_arg[1] = tau;
@@ -95,7 +114,7 @@ int hrftc_dynamics(const hrftc_real x[6], const hrftc_real tau[3], const hrftc_r
   cas_res[0] = tmp_xdot;
   if (hrftc_casadi_dynamics(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_xdot, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 6; ++i) xdot[i] = tmp_xdot[i];
+  memcpy(xdot, tmp_xdot, sizeof tmp_xdot);
   return HRFTC_OK;
 }
 
@@ -105,12 +124,20 @@ int hrftc_plant_step(const hrftc_real x[6], const hrftc_real tau[3], const hrftc
   casadi_int cas_iw[1];
   casadi_real cas_w[92];
   hrftc_real tmp_x_next[6];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!x || !tau || !rho || !x_next) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(x + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(x + 3, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(rho + 0, 3, -1000.0, 1000.0, 0, bad);
+  if (!hrftc_all_inside(x + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(x + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(x + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(x + 3, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(tau + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(rho + 0, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(rho + 0, 3, -1000.0, 1000.0, 0, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = x;
   cas_arg[1] = tau;
@@ -118,7 +145,7 @@ int hrftc_plant_step(const hrftc_real x[6], const hrftc_real tau[3], const hrftc
   cas_res[0] = tmp_x_next;
   if (hrftc_casadi_plant_step(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_x_next, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 6; ++i) x_next[i] = tmp_x_next[i];
+  memcpy(x_next, tmp_x_next, sizeof tmp_x_next);
   return HRFTC_OK;
 }
 
@@ -128,12 +155,20 @@ int hrftc_dynamics_jac_x(const hrftc_real x[6], const hrftc_real tau[3], const h
   casadi_int cas_iw[1];
   casadi_real cas_w[111];
   hrftc_real tmp_A[36];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!x || !tau || !rho || !A) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(x + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(x + 3, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(rho + 0, 3, -1000.0, 1000.0, 0, bad);
+  if (!hrftc_all_inside(x + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(x + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(x + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(x + 3, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(tau + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(rho + 0, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(rho + 0, 3, -1000.0, 1000.0, 0, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = x;
   cas_arg[1] = tau;
@@ -141,7 +176,7 @@ int hrftc_dynamics_jac_x(const hrftc_real x[6], const hrftc_real tau[3], const h
   cas_res[0] = tmp_A;
   if (hrftc_casadi_dynamics_jac_x(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_A, 36)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 36; ++i) A[i] = tmp_A[i];
+  memcpy(A, tmp_A, sizeof tmp_A);
   return HRFTC_OK;
 }
 
@@ -151,12 +186,20 @@ int hrftc_dynamics_jac_tau(const hrftc_real x[6], const hrftc_real tau[3], const
   casadi_int cas_iw[1];
   casadi_real cas_w[43];
   hrftc_real tmp_B[18];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!x || !tau || !rho || !B) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(x + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(x + 3, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(rho + 0, 3, -1000.0, 1000.0, 0, bad);
+  if (!hrftc_all_inside(x + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(x + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(x + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(x + 3, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(tau + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(rho + 0, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(rho + 0, 3, -1000.0, 1000.0, 0, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = x;
   cas_arg[1] = tau;
@@ -164,7 +207,7 @@ int hrftc_dynamics_jac_tau(const hrftc_real x[6], const hrftc_real tau[3], const
   cas_res[0] = tmp_B;
   if (hrftc_casadi_dynamics_jac_tau(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_B, 18)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 18; ++i) B[i] = tmp_B[i];
+  memcpy(B, tmp_B, sizeof tmp_B);
   return HRFTC_OK;
 }
 
@@ -174,12 +217,20 @@ int hrftc_dynamics_jac_rho(const hrftc_real x[6], const hrftc_real tau[3], const
   casadi_int cas_iw[1];
   casadi_real cas_w[43];
   hrftc_real tmp_F[18];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!x || !tau || !rho || !F) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(x + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(x + 3, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(rho + 0, 3, -1000.0, 1000.0, 0, bad);
+  if (!hrftc_all_inside(x + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(x + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(x + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(x + 3, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(tau + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(tau + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(rho + 0, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(rho + 0, 3, -1000.0, 1000.0, 0, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = x;
   cas_arg[1] = tau;
@@ -187,7 +238,7 @@ int hrftc_dynamics_jac_rho(const hrftc_real x[6], const hrftc_real tau[3], const
   cas_res[0] = tmp_F;
   if (hrftc_casadi_dynamics_jac_rho(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_F, 18)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 18; ++i) F[i] = tmp_F[i];
+  memcpy(F, tmp_F, sizeof tmp_F);
   return HRFTC_OK;
 }
 
@@ -197,11 +248,17 @@ int hrftc_inverse_dynamics(const hrftc_real theta[3], const hrftc_real omega[3],
   casadi_int cas_iw[1];
   casadi_real cas_w[32];
   hrftc_real tmp_tau[3];
-  int i, bad = HRFTC_OK;
+  int bad = HRFTC_OK;
   if (!theta || !omega || !alpha || !tau) return HRFTC_ERR_NULL_POINTER;
-  bad = hrftc_check_range(theta + 0, 3, -10000.0, 10000.0, 0, bad);
-  bad = hrftc_check_range(omega + 0, 3, -1000.0, 1000.0, 0, bad);
-  bad = hrftc_check_range(alpha + 0, 3, -10000.0, 10000.0, 0, bad);
+  if (!hrftc_all_inside(theta + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(theta + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(omega + 0, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(omega + 0, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(alpha + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(alpha + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = theta;
   cas_arg[1] = omega;
@@ -209,6 +266,6 @@ int hrftc_inverse_dynamics(const hrftc_real theta[3], const hrftc_real omega[3],
   cas_res[0] = tmp_tau;
   if (hrftc_casadi_inverse_dynamics(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_tau, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  for (i = 0; i < 3; ++i) tau[i] = tmp_tau[i];
+  memcpy(tau, tmp_tau, sizeof tmp_tau);
   return HRFTC_OK;
 }

@@ -76,6 +76,10 @@ class FilterOptions:
     # burst of velocity innovations, which the filter must see, so ω is not gated (NaN only).
     gate_patience: tuple[int, ...] = (1000,) * N_JOINTS + (0,) * N_JOINTS
     stale_check: bool = True    # a channel repeating its last reading exactly is not delivered
+    # Exploit the step's structure (only the lower triangle of each symmetric product, the
+    # loss signature by three directional derivatives instead of a Jacobian, common
+    # subexpressions merged); False gives the plain formulation it is verified against.
+    structured: bool = True
 
     @property
     def n(self) -> int:
@@ -105,6 +109,24 @@ VARIANTS: dict[str, FilterOptions] = {
 
 def symmetrise(M: ca.SX) -> ca.SX:
     return 0.5 * (M + M.T)
+
+
+def symmetric_product(A: ca.SX, B: ca.SX, S: ca.SX | None = None, *,
+                      structured: bool = True) -> ca.SX:
+    """The symmetric A S Bᵀ (S = I when None) of a product known to be symmetric (A = B, or a
+    Joseph form); ``structured`` forms its lower triangle only and mirrors it, else it is the
+    full product symmetrised."""
+    left = A if S is None else A @ S
+    if not structured:
+        return symmetrise(left @ B.T)
+    n = A.shape[0]
+    M = ca.SX.zeros(n, n)
+    for i in range(n):
+        for j in range(i + 1):
+            M[i, j] = ca.dot(left[i, :].T, B[j, :].T)
+            if i != j:
+                M[j, i] = M[i, j]
+    return M
 
 
 def guarded_cholesky(M: ca.SX, pivot_floor: float) -> tuple[ca.SX, ca.SX]:
@@ -235,13 +257,15 @@ class FilterStep:
         D = ca.horzcat(*[self.transition(x_hat + s * spread[:, j], tau) - gamma0
                          for s in (1, -1) for j in range(n)])
         mean_offset = Wi * ca.sum2(D)                         # x̄ − γ0 (W0m multiplies d0 = 0)
-        P_gamma = Wi * (D @ D.T) + (W0c - W0m - 1) * (mean_offset @ mean_offset.T)
+        P_gamma = (Wi * symmetric_product(D, D, structured=o.structured)
+                   + (W0c - W0m - 1) * symmetric_product(mean_offset, mean_offset,
+                                                         structured=o.structured))
         x_pred = gamma0 + mean_offset
-        P_pred = symmetrise(P_gamma) + Q_hat
+        P_pred = P_gamma + symmetrise(Q_hat)
 
         # Measurement update (eqs. 8-11) on the channels the gate lets through: linear
         # measurement, Cholesky gain, Joseph form.
-        Pyy_all = symmetrise(H @ P_pred @ H.T + R_hat)
+        Pyy_all = P_pred[:m, :m] + symmetrise(R_hat)  # H P⁻ Hᵀ + R̂
         finite = ca.fabs(y) <= ca.DM(measurement_limits(N_JOINTS, N_JOINTS))  # false for NaN
         # A reading repeated exactly is stale (a stuck sensor or a frozen bus): a noisy sensor
         # never repeats itself to the last bit. Quantised sensors set stale_check = False.
@@ -257,7 +281,8 @@ class FilterStep:
         K = cholesky_solve(Lyy, U @ (P_pred @ H.T).T).T  # zero columns for left-out channels
         x_new = x_pred + K @ xi
         I_KH = ca.SX.eye(n) - K @ H
-        P_new = symmetrise(I_KH @ P_pred @ I_KH.T + K @ R_hat @ K.T)
+        P_new = (symmetric_product(I_KH, I_KH, P_pred, structured=o.structured)
+                 + symmetric_product(K, K, symmetrise(R_hat), structured=o.structured))
         nis = ca.sumsqr(forward_substitution(Lyy, xi))
 
         k_new = k + 1
@@ -274,10 +299,12 @@ class FilterStep:
         else:
             Q_new, R_new = Q_hat, R_hat
 
+        outputs = [ca.densify(v) for v in (x_new, P_new, Q_new, R_new, ca.vertcat(*stats_new),
+                                           k_new, nis, ca.vertcat(raised_P, raised_yy), jumps,
+                                           gated)]
         return ca.Function(
             self.name, [x_hat, P, Q_hat, R_hat, stats, k, tau, y],
-            [ca.densify(v) for v in (x_new, P_new, Q_new, R_new, ca.vertcat(*stats_new), k_new,
-                                     nis, ca.vertcat(raised_P, raised_yy), jumps, gated)],
+            ca.cse(outputs) if o.structured else outputs,
             ["x_hat", "P", "Q_hat", "R_hat", "stats", "k", "tau", "y"],
             ["x_hat_next", "P_next", "Q_hat_next", "R_hat_next", "stats_next", "k_next", "nis",
              "guards", "jumps", "gated"])
@@ -392,12 +419,16 @@ class FilterStep:
         evidence = [memory[f"evidence{w}"] for w in range(nw)]
         info = [ca.reshape(memory[f"information{w}"], nj, nj) for w in range(nw)]
         rho = x_hat[nx:]
-        # A and B of the central sigma point's propagation γ0 = f(x̂, τ, ρ̂), which the time
-        # update computed already.
-        AB = ca.jacobian(gamma0[:nx], x_hat)
-        A, B = AB[:, :nx], AB[:, nx:]
+        # Σ⁻ = A Σ + B at this sample (Σ is stored after the update), A and B the Jacobians of
+        # the central sigma point's propagation γ0 = f(x̂, τ, ρ̂), which the time update computed
+        # already. Column j is the derivative of γ0 along [Σj; ej]: three forward directional
+        # derivatives instead of the nine columns of [A B].
+        directions = ca.vertcat(sig, ca.SX.eye(nj))
+        if o.structured:
+            sig_pred = ca.jtimes(gamma0[:nx], x_hat, directions)
+        else:
+            sig_pred = ca.jacobian(gamma0[:nx], x_hat) @ directions
         Kx = K[:nx, :]
-        sig_pred = A @ sig + B                       # Σ⁻ at this sample (Σ is stored after update)
         white = forward_substitution(Lyy, U @ sig_pred)  # Lyy⁻¹ Σ⁻ on the used channels
         white_xi = forward_substitution(Lyy, xi)
         g, I = white.T @ white_xi / inflation, white.T @ white / inflation

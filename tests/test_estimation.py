@@ -111,3 +111,28 @@ def test_nees_and_nis_inside_chi_square_bounds_with_known_noise(c_engine, defaul
         inside = np.mean((values >= low) & (values <= high))
         assert inside >= 0.9, (inside, values.mean())
         assert abs(values.mean() - dof) < 0.1 * dof
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_structured_step_equals_the_plain_formulation(default_config, arm, variant):
+    """Each structural shortcut (lower triangles of the symmetric products, the loss signature
+    by directional derivatives, merged subexpressions) computes the plain formulation's
+    numbers: on verify's random inputs and along its closed-loop trajectory, every output
+    within 1e-12 of the plain one, relative to that output's largest entry (normwise). The
+    NIS ξᵀ Pyy⁻¹ ξ is a quadratic form in an inverse: the last-bit differences of Pyy's entries
+    (one product against the mean of two) reach it multiplied by Pyy's condition number, and
+    it is held to 1e-11 (measured worst 1.3e-12)."""
+    from dataclasses import replace
+
+    from hrftc_gen.registry import registry
+    from hrftc_gen.verify import evaluate_symbolic, reference_trajectory, sample_inputs
+
+    entry = next(e for e in registry(default_config) if e.name == f"{variant}_step")
+    plain = filter_step(arm, variant, replace(default_config.filter, structured=False))
+    assert entry.function.n_instructions() < plain.function.n_instructions()
+    inputs = sample_inputs(entry, np.random.default_rng(3), 300, reference_trajectory(arm, 1.0))
+    for name, fast, slow in zip(entry.function.name_out(), evaluate_symbolic(entry.function, inputs),
+                                evaluate_symbolic(plain.function, inputs)):
+        scale = np.maximum(np.abs(slow).max(axis=1), 1e-300)
+        tolerance = 1e-11 if name == "nis" else 1e-12
+        assert np.all(np.abs(fast - slow).max(axis=1) <= tolerance * scale), name
