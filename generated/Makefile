@@ -27,6 +27,18 @@ hrftc_step.o: hrftc_step.c hrftc.h hrftc_internal.h
 hrftc_example: example_main.c hrftc.h libhrftc.a
 	$(CC) $(CFLAGS) example_main.c libhrftc.a $(LDLIBS) -o $@
 
+# The benchmark of every step (bench_main.c): `make bench` prints nanoseconds per call.
+hrftc_bench: bench_main.c hrftc.h libhrftc.a
+	$(CC) $(CFLAGS) bench_main.c libhrftc.a $(LDLIBS) -o $@
+
+bench: hrftc_bench
+	./hrftc_bench
+
+# The batch engine (hrftc_batch.h) for many runs on a host: POSIX threads, not in libhrftc.a.
+libhrftc_batch.a: $(OBJECTS) batch_engine.c hrftc_batch.h
+	$(CC) $(CFLAGS) -pthread -c batch_engine.c -o batch_engine.o
+	$(AR) rcs $@ $(OBJECTS) batch_engine.o
+
 # The fuzz driver (fuzz_main.c) on a build with the address and undefined-behaviour sanitizers:
 # `make fuzz` runs FUZZ_CALLS calls per entry point from FUZZ_SEED; any finding fails it.
 SOURCES = hrftc_common.c hrftc_model.c hrftc_controller.c hrftc_step.c
@@ -50,6 +62,6 @@ libfuzzer: hrftc_libfuzzer
 	./hrftc_libfuzzer -max_total_time=$(FUZZ_SECONDS)
 
 clean:
-	rm -f $(OBJECTS) libhrftc.a hrftc_example hrftc_fuzz hrftc_libfuzzer
+	rm -f $(OBJECTS) batch_engine.o libhrftc.a libhrftc_batch.a hrftc_example hrftc_bench hrftc_fuzz hrftc_libfuzzer
 
-.PHONY: all clean fuzz libfuzzer
+.PHONY: all bench clean fuzz libfuzzer

@@ -30,14 +30,19 @@ def find_compiler() -> str:
     return path
 
 
+#: The host-only source the shared library adds to the firmware's (POSIX threads).
+BATCH_SOURCE = "batch_engine.c"
+
+
 def library_sources(folder: str | Path) -> list[Path]:
-    """The C files of the library (every ``hrftc_*.c``; the example program is not one)."""
+    """The C files of the library (every ``hrftc_*.c``; the example program is not one), and the
+    batch engine's where the folder has it."""
     folder = Path(folder)
     sources = sorted(folder.glob("hrftc_*.c"))
     if not sources:
         raise InputError(f"{folder}: no generated C sources (hrftc_*.c) found;"
                          " run `hrftc-gen generate` first")
-    return sources
+    return sources + ([folder / BATCH_SOURCE] if (folder / BATCH_SOURCE).is_file() else [])
 
 
 LOCAL_INCLUDE = re.compile(rb'^\s*#\s*include\s+"([^"]+)"', re.MULTILINE)
@@ -82,13 +87,14 @@ def compile_shared_library(folder: str | Path, build_dir: str | Path,
         for path in [source] + _included_files(folder, source):
             digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
         obj = build_dir / f"{source.stem}_{digest.hexdigest()[:16]}.o"
+        threads = ["-pthread"] if source.name == BATCH_SOURCE else []
         if not obj.exists():
-            _run(folder, [compiler, *flags, "-fPIC", "-c", str(source), "-o"], obj)
+            _run(folder, [compiler, *flags, *threads, "-fPIC", "-c", str(source), "-o"], obj)
         objects.append(obj)
     name = hashlib.sha256(b"".join(o.name.encode() for o in objects)).hexdigest()[:16]
     target = build_dir / f"libhrftc_{name}.so"
     if not target.exists():
-        _run(folder, [compiler, "-shared", *map(str, objects), "-lm", "-o"], target)
+        _run(folder, [compiler, "-shared", *map(str, objects), "-pthread", "-lm", "-o"], target)
     return target
 
 

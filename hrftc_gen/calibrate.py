@@ -30,7 +30,8 @@ from .errors import InputError
 from .model import N_STATES
 from .scenario import PACKAGED, Scenario, load_scenario
 from .backends import engine_for
-from .sim import run_estimation
+from .batch import BatchEngine
+from .sim import Estimates, Truth, batch_estimations, run_estimation, summarize
 
 DETECTOR_FILE = "detector.json"
 CALIBRATION_SEED_BASE = 100_000   # calibration seeds: base + i; validation uses other seeds
@@ -81,20 +82,58 @@ def _init_worker(backend: str, config: GeneratorConfig) -> None:
     _worker["backend"] = backend
 
 
-def _run_one(job: tuple[Scenario, str, float]) -> dict:
-    scenario, estimator, threshold = job
-    engine, config = _worker["engine"], _worker["config"]
-    truth, estimates, summary = run_estimation(engine, config, scenario, estimator,
-                                               backend=_worker["backend"], threshold=threshold)
+def _summary(scenario: Scenario, estimator: str, threshold: float, backend: str,
+             truth: Truth, estimates: Estimates) -> dict:
+    summary = summarize(scenario, truth, estimates, backend=backend, controller="feedforward",
+                        estimator=estimator, threshold=threshold)
     after = truth.t >= scenario.detector.warmup
     summary["peak_residual"] = [float(v) for v in
                                 estimates.x_hat[after, N_STATES:].max(axis=0)]
     return summary
 
 
+def _run_one(job: tuple[Scenario, str, float]) -> dict:
+    scenario, estimator, threshold = job
+    engine, config = _worker["engine"], _worker["config"]
+    truth, estimates, _ = run_estimation(engine, config, scenario, estimator,
+                                         backend=_worker["backend"], threshold=threshold)
+    return _summary(scenario, estimator, threshold, _worker["backend"], truth, estimates)
+
+
+#: Runs the batch engine advances together per thread: enough to keep every core busy, few
+#: enough that the logs of a chunk (25 MB per 10 s AJUKF run) stay small.
+BATCH_RUNS_PER_THREAD = 2
+
+
+def _run_batched(jobs: list[tuple[Scenario, str, float]], config: GeneratorConfig,
+                 workers: int | None) -> list[dict]:
+    """The jobs in the batch engine's C loop, runs of one reference side by side on threads."""
+    batch = BatchEngine(config, threads=workers)
+    results: list[dict | None] = [None] * len(jobs)
+    groups: dict = {}
+    for i, (scenario, estimator, _) in enumerate(jobs):
+        if scenario.sensors:  # glitches are applied in Python, sample by sample
+            _init_worker("c", config)
+            results[i] = _run_one(jobs[i])
+            continue
+        groups.setdefault((estimator, scenario.reference, scenario.duration), []).append(i)
+    chunk = BATCH_RUNS_PER_THREAD * batch.threads
+    for (estimator, _, _), members in groups.items():
+        for start in range(0, len(members), chunk):
+            part = members[start:start + chunk]
+            runs = batch_estimations(batch, config, [jobs[i][0] for i in part], estimator)
+            for i, (truth, estimates) in zip(part, runs):
+                scenario, _, threshold = jobs[i]
+                results[i] = _summary(scenario, estimator, threshold, "c", truth, estimates)
+    return results
+
+
 def run_many(jobs: list[tuple[Scenario, str, float]], backend: str, config: GeneratorConfig,
              workers: int | None = None) -> list[dict]:
-    """Run the jobs on a process pool (one engine per process); results in job order."""
+    """Run the jobs, results in job order: in the batch engine on ``workers`` threads for the C
+    backend, else on a process pool (one engine per process)."""
+    if backend == "c":
+        return _run_batched(jobs, config, workers)
     workers = workers or min(len(jobs), os.cpu_count() or 1)
     if workers <= 1:
         _init_worker(backend, config)

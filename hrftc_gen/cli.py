@@ -32,7 +32,7 @@ def _verify(args: argparse.Namespace) -> int:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from .backends import engine_for
+    from .batch import simulation_engine
     from .calibrate import load_threshold
     from .config import load_config
     from .scenario import load_scenario
@@ -54,7 +54,7 @@ def _simulate(args: argparse.Namespace) -> int:
                          f" {', '.join(CLOSED_LOOP_ESTIMATORS)} with --controller"
                          f" {args.controller} (the controller needs the estimated losses)")
     check_run_folder(out)
-    engine = engine_for(args.backend, config)
+    engine = simulation_engine(args.backend, config)
     if not closed_loop:
         truth, estimates, summary = run_estimation(engine, config, scenario, args.estimator,
                                                    backend=args.backend, threshold=threshold)
@@ -275,7 +275,9 @@ def parser() -> argparse.ArgumentParser:
                      help="then run N fresh seeds of every packaged scenario at the threshold")
     cal.add_argument("--estimator", choices=("ajukf", "jukf"), default="ajukf")
     cal.add_argument("--backend", choices=("c", "symbolic"), default="c")
-    cal.add_argument("--workers", type=_positive_int, help="processes (default: all cores)")
+    cal.add_argument("--workers", type=_positive_int,
+                     help="threads of the batch engine (processes with --backend symbolic;"
+                          " default: all cores)")
     cal.add_argument("--config", metavar="FILE", help="generator config (as for generate)")
     cal.add_argument("--out", metavar="FILE", default="detector.json",
                      help="where to write the threshold and its statistics")

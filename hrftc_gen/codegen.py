@@ -33,6 +33,7 @@ from . import __version__
 from .config import GeneratorConfig
 from .control import LAWS
 from .controller import STRUCT_OUTPUTS
+from .estimation import VARIANTS
 from .files import check_replaceable, replace_folder
 from .model import N_JOINTS, N_STATES
 from .registry import Emitted, registry
@@ -167,6 +168,56 @@ def controller_api(entries: tuple[Emitted, ...]) -> list[dict]:
     return api
 
 
+def _parts(args: list[dict]) -> list[dict]:
+    """Each argument's offset in the flat array that holds them one after another."""
+    parts, offset = [], 0
+    for arg in args:
+        parts.append({"name": arg["name"], "size": arg["size"], "offset": offset})
+        offset += arg["size"]
+    return parts
+
+
+FILTER_STATE_INPUTS = 6  # x_hat, P, Q_hat, R_hat, stats, k: what a filter step hands on
+
+
+def batch_kind(entry: Emitted) -> str | None:
+    """The batch engine's loop around ``entry``: "filter" (the arm in open loop), "controller"
+    (closed loop), or None; with the number of inputs (and outputs) that are the step's state."""
+    if entry.controller is not None:
+        return "controller"
+    if entry.name.removesuffix("_step") in VARIANTS and entry.name.endswith("_step"):
+        return "filter"
+    return None
+
+
+def state_inputs(kind: str) -> int:
+    return 1 if kind == "controller" else FILTER_STATE_INPUTS
+
+
+def batch_loops(entries: tuple[Emitted, ...], specs: dict[str, dict]) -> list[dict]:
+    """What the batch engine's templates need of each loop: one per filter step (the arm in
+    open loop) and one per controller step (closed loop)."""
+    loops = []
+    for entry in entries:
+        spec, kind = specs[entry.name], batch_kind(entry)
+        if kind is None:
+            continue
+        count = state_inputs(kind)
+        state, outputs = spec["inputs"][:count], spec["outputs"][count:]
+        if kind == "controller":
+            drive, summary = 3 * N_JOINTS, f"closed loops around hrftc_{entry.name}"
+        else:
+            drive, summary = N_JOINTS, f"hrftc_{entry.name} on the arm in open loop"
+        state_parts, out_parts = _parts(state), _parts(outputs)
+        loops.append({"name": entry.name, "kind": kind, "step": f"hrftc_{entry.name}",
+                      "summary": summary, "drive_size": drive,
+                      "state_parts": state_parts, "out_parts": out_parts,
+                      "state_size": sum(p["size"] for p in state_parts),
+                      "out_size": sum(p["size"] for p in out_parts),
+                      "out_names": [p["name"] for p in out_parts]})
+    return loops
+
+
 def _casadi_source(group: str, entries: list[Emitted]) -> str:
     """CasADi's C for the group's Functions (written to a scratch folder, read back)."""
     name = f"hrftc_{group}_casadi"
@@ -213,7 +264,9 @@ def render(config: GeneratorConfig) -> dict[str, bytes]:
     sizes = [arg["size"] for spec in specs.values() for arg in spec["inputs"] + spec["outputs"]]
     context["max_values"] = max(sizes)
     context["max_args"] = max(max(len(spec["inputs"]), len(spec["outputs"])) for spec in specs.values())
+    context["batch_loops"] = batch_loops(entries, specs)
     for target in ("hrftc.h", "hrftc_internal.h", "hrftc_common.c", "hrftc_step.c",
+                   "hrftc_batch.h", "batch_engine.c", "bench_main.c",
                    "example_main.c", "fuzz_main.c", "Makefile", "CMakeLists.txt"):
         files[target] = env.get_template(f"{target}.j2").render(context)
     for group, members in groups.items():

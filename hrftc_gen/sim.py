@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .backends import EvaluationError
+from .batch import BatchEngine
 from .config import GeneratorConfig
 from .control import LAWS, ControlLaws
 from .controller import LOG_OUTPUTS, ControllerStep
@@ -65,17 +67,20 @@ def noise_draws(steps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return rng.standard_normal((steps, N_STATES)), rng.standard_normal((steps + 1, N_STATES))
 
 
+def feedforward_torque(engine, scenario: Scenario, t: np.ndarray) -> np.ndarray:
+    """τ(k) = D(θd) θ̈d + C(θd, θ̇d) θ̇d + g(θd) of the scenario's reference, (N+1, 3)."""
+    theta_d, omega_d, alpha_d = scenario.reference.evaluate(t)
+    return np.array([engine.evaluate("inverse_dynamics", theta_d[k], omega_d[k], alpha_d[k])[0]
+                     for k in range(len(t))])
+
+
 def simulate_open_loop(engine, scenario: Scenario, Te: float) -> Truth:
     """The arm under the feed-forward torque of the scenario's reference, with the true noise
     drawn from the scenario's seed."""
-    steps = int(round(scenario.duration / Te))
-    t = np.arange(steps + 1) * Te
-    theta_d, omega_d, alpha_d = scenario.reference.evaluate(t)
-    tau = np.array([engine.evaluate("inverse_dynamics", theta_d[k], omega_d[k], alpha_d[k])[0]
-                    for k in range(steps + 1)])
-    rho = scenario.losses(t)
-    q, r = scenario.noise_levels(t)
-    w, v = noise_draws(steps, scenario.seed)
+    t, rho, q, r, w, v = _true_signals(scenario, Te)
+    steps = len(t) - 1
+    theta_d = scenario.reference.evaluate(t)[0]
+    tau = feedforward_torque(engine, scenario, t)
     x = np.empty((steps + 1, N_STATES))
     x[0] = scenario.x0
     for k in range(steps):
@@ -125,12 +130,77 @@ def run_filter(engine, config: GeneratorConfig, estimator: str, scenario: Scenar
 
 def run_estimation(engine, config: GeneratorConfig, scenario: Scenario, estimator: str, *,
                    backend: str, threshold: float) -> tuple[Truth, Estimates, dict]:
-    """An estimation-only run of ``scenario``: the arm, the filter, and the run's summary."""
-    truth = simulate_open_loop(engine, scenario, config.discretisation.Te)
-    estimates = run_filter(engine, config, estimator, scenario, truth)
+    """An estimation-only run of ``scenario``: the arm, the filter, and the run's summary (in
+    the batch engine's C loop when ``engine`` is one and the sensors have no glitches)."""
+    if isinstance(engine, BatchEngine) and not scenario.sensors:
+        truth, estimates = batch_estimations(engine, config, [scenario], estimator)[0]
+    else:
+        engine = getattr(engine, "backend", engine)
+        truth = simulate_open_loop(engine, scenario, config.discretisation.Te)
+        estimates = run_filter(engine, config, estimator, scenario, truth)
     summary = summarize(scenario, truth, estimates, backend=backend, controller="feedforward",
                         estimator=estimator, threshold=threshold)
     return truth, estimates, summary
+
+
+def _true_signals(scenario: Scenario, Te: float):
+    """Time, losses, noise levels and standard normal draws of a run (as every path draws them)."""
+    steps = int(round(scenario.duration / Te))
+    t = np.arange(steps + 1) * Te
+    q, r = scenario.noise_levels(t)
+    w, v = noise_draws(steps, scenario.seed)
+    return t, scenario.losses(t), q, r, w, v
+
+
+def _filter_estimates(step, scenario: Scenario, states: np.ndarray, outputs: dict) -> Estimates:
+    """Estimates from a filter's flat states after steps 1..N and its other outputs."""
+    n = step.n
+    start = np.concatenate(initial_filter_state(scenario, n, step.n_stats))
+    states = np.vstack([start, states])
+    sizes = np.cumsum([0, n, n * n, n * n, 36])
+    x_hat = states[:, :n]
+    P, Q, R = (states[:, sizes[i]:sizes[i + 1]].reshape(-1, *shape).transpose(0, 2, 1)
+               for i, shape in ((1, (n, n)), (2, (n, n)), (3, (6, 6))))
+    def padded(name, fill):
+        value = outputs[name]
+        return np.vstack([np.full((1, value.shape[1]), fill), value])
+    return Estimates(x_hat, P, Q, R, padded("nis", np.nan)[:, 0], padded("guards", 0.0),
+                     padded("jumps", 0.0), padded("gated", 0.0))
+
+
+def batch_estimations(batch: BatchEngine, config: GeneratorConfig, scenarios: list[Scenario],
+                      estimator: str) -> list[tuple[Truth, Estimates]]:
+    """Estimation-only runs of ``scenarios`` (same duration, no sensor glitches) side by side in
+    the batch engine: the numbers of :func:`simulate_open_loop` and :func:`run_filter`."""
+    step = filter_step(config.plant(), estimator, config.filter)
+    loop, Te = batch.loops[step.name], config.discretisation.Te
+    signals = [_true_signals(s, Te) for s in scenarios]
+    torques: dict = {}  # the feed-forward torque of each distinct reference, computed once
+    for scenario, (t, *_rest) in zip(scenarios, signals):
+        key = (scenario.reference, len(t))
+        if key not in torques:
+            torques[key] = feedforward_torque(batch.backend, scenario, t)
+    drive = [torques[(s.reference, len(sig[0]))] for s, sig in zip(scenarios, signals)]
+    if any(not np.array_equal(d, drive[0]) for d in drive):
+        raise ValueError("batch_estimations: the runs must share one reference and duration")
+    state = np.stack([np.concatenate(initial_filter_state(s, step.n, step.n_stats))
+                      for s in scenarios])
+    x0 = np.array([s.x0 for s in scenarios], dtype=float)
+    rho = np.stack([sig[1][:-1] for sig in signals])
+    w = np.stack([np.sqrt(sig[2][:-1])[:, None] * sig[4] for sig in signals])
+    v = np.stack([np.sqrt(sig[3])[:, None] * sig[5] for sig in signals])
+    runs = batch.run(step.name, state, x0, drive[0][:-1], rho, w, v[:, 1:])
+    results = []
+    for i, (scenario, (t, losses, q, r, _, _)) in enumerate(zip(scenarios, signals)):
+        if runs.status[i] != 0:
+            raise EvaluationError(f"{scenario.name}: hrftc_{step.name} returned status"
+                                  f" {runs.status[i]} in the batch engine")
+        x = np.vstack([x0[i], runs.x_log[i]])
+        y = np.vstack([x0[i] + v[i, 0], runs.y_log[i]])
+        truth = Truth(t, x, y, drive[0], losses, scenario.reference.evaluate(t)[0], q, r)
+        results.append((truth, _filter_estimates(step, scenario, runs.state_log[i],
+                                                 loop.split_outputs(runs.out_log[i]))))
+    return results
 
 
 @dataclass
@@ -181,17 +251,17 @@ class ClosedLoop:
 def simulate_closed_loop(engine, config: GeneratorConfig, scenario: Scenario, law: str,
                          estimator: str, threshold: float
                          ) -> tuple[Truth, Estimates, ControllerLog]:
-    """The arm under the controller step of ``estimator`` running ``law``, sample by sample."""
+    """The arm under the controller step of ``estimator`` running ``law``, sample by sample
+    (in the batch engine's C loop when ``engine`` is one and the sensors have no glitches:
+    the same numbers)."""
+    if isinstance(engine, BatchEngine) and not scenario.sensors:
+        return batch_closed_loop(engine, config, scenario, law, estimator, threshold)
+    engine = getattr(engine, "backend", engine)
     step = controller_step(config, estimator)
-    Te, n = config.discretisation.Te, step.filter.n
-    steps = int(round(scenario.duration / Te))
-    t = np.arange(steps + 1) * Te
+    t, rho, q, r, w, v = _true_signals(scenario, config.discretisation.Te)
+    steps = len(t) - 1
     theta_d, omega_d, alpha_d = scenario.reference.evaluate(t)
-    rho = scenario.losses(t)
-    q, r = scenario.noise_levels(t)
-    w, v = noise_draws(steps, scenario.seed)
     loop = ClosedLoop(engine, step, scenario, law, threshold)
-    parts = step.offsets()
     x = np.empty((steps + 1, N_STATES))
     y = np.empty((steps + 1, N_STATES))
     tau = np.zeros((steps + 1, N_JOINTS))
@@ -203,8 +273,36 @@ def simulate_closed_loop(engine, config: GeneratorConfig, scenario: Scenario, la
         states[k], tau[k] = out[0], out[1]
         for (name, _), value in zip(LOG_OUTPUTS, out[2:]):
             logs[name][k] = value
-    truth = Truth(t, x, y, tau, rho, theta_d, q, r)
+    return _closed_loop_records(step, Truth(t, x, y, tau, rho, theta_d, q, r), states, logs)
 
+
+def batch_closed_loop(batch: BatchEngine, config: GeneratorConfig, scenario: Scenario, law: str,
+                      estimator: str, threshold: float
+                      ) -> tuple[Truth, Estimates, ControllerLog]:
+    """:func:`simulate_closed_loop` in the batch engine's C loop (one run)."""
+    step = controller_step(config, estimator)
+    t, rho, q, r, w, v = _true_signals(scenario, config.discretisation.Te)
+    theta_d, omega_d, alpha_d = scenario.reference.evaluate(t)
+    start = scenario.filter
+    (state,) = batch.backend.evaluate(step.init_name, np.asarray(start.x0), [start.P0],
+                                      [start.Q0], [start.R0], [threshold],
+                                      [scenario.detector.warmup], [float(LAWS.index(law))])
+    w_scaled = np.vstack([np.sqrt(q[:-1])[:, None] * w, np.zeros((1, N_STATES))])
+    runs = batch.run(step.name, state[None], np.asarray(scenario.x0, dtype=float)[None],
+                     np.hstack([theta_d, omega_d, alpha_d]), rho[None], w_scaled[None],
+                     (np.sqrt(r)[:, None] * v)[None])
+    if runs.status[0] != 0:
+        raise EvaluationError(f"{scenario.name}: hrftc_{step.name} returned status"
+                              f" {runs.status[0]} in the batch engine")
+    outputs = batch.loops[step.name].split_outputs(runs.out_log[0])
+    truth = Truth(t, runs.x_log[0], runs.y_log[0], outputs["tau"], rho, theta_d, q, r)
+    return _closed_loop_records(step, truth, runs.state_log[0],
+                                {name: outputs[name] for name, _ in LOG_OUTPUTS})
+
+
+def _closed_loop_records(step: ControllerStep, truth: Truth, states: np.ndarray,
+                         logs: dict) -> tuple[Truth, Estimates, ControllerLog]:
+    parts, n = step.offsets(), step.filter.n
     estimates = Estimates(
         states[:, parts["x_hat"]], states[:, parts["P"]].reshape(-1, n, n).transpose(0, 2, 1),
         states[:, parts["Q_hat"]].reshape(-1, n, n).transpose(0, 2, 1),

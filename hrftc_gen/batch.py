@@ -1,0 +1,131 @@
+"""The batch engine: many independent runs advanced by the generated C's own loop
+(``hrftc_batch.h``), spread over threads, with no Python between samples.
+
+A run is the arm with its noise and losses around one generated step: a filter step in open
+loop (the arm driven by a given torque), or a controller step in closed loop. The noise is drawn
+by the caller (numpy, from each run's seed, as the sample-by-sample simulation draws it), so a
+run gives the same numbers, bit for bit, whichever way it is run.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .backends import CBackend, EvaluationError, SymbolicBackend, compiled_library
+from .build import load_library
+from .codegen import batch_kind, state_inputs
+from .config import GeneratorConfig
+from .model import N_JOINTS, N_STATES
+from .registry import registry
+
+
+@dataclass
+class BatchRuns:
+    """What a block of runs left: the final states and, per run and sample, the logs."""
+
+    state: np.ndarray      # (runs, S) the step's state after the block
+    x: np.ndarray          # (runs, 6) the arm's state after the block
+    state_log: np.ndarray  # (runs, samples, S) the step's state after each sample
+    out_log: np.ndarray    # (runs, samples, O) the step's other outputs, concatenated
+    x_log: np.ndarray      # (runs, samples, 6) the arm's state as measured
+    y_log: np.ndarray      # (runs, samples, 6) the measurement
+    status: np.ndarray     # (runs,) 0, or the first status a call of the run returned
+
+
+@dataclass(frozen=True)
+class Loop:
+    name: str
+    kind: str          # "filter" (open loop) or "controller" (closed loop)
+    state_size: int
+    out_sizes: tuple[tuple[str, int], ...]
+
+    @property
+    def out_size(self) -> int:
+        return sum(size for _, size in self.out_sizes)
+
+    def split_outputs(self, out_log: np.ndarray) -> dict[str, np.ndarray]:
+        parts, start = {}, 0
+        for name, size in self.out_sizes:
+            parts[name] = out_log[..., start:start + size]
+            start += size
+        return parts
+
+
+def batch_loops(config: GeneratorConfig) -> dict[str, Loop]:
+    """The loops of the batch engine by step name, as the generated C declares them."""
+    loops = {}
+    for entry in registry(config):
+        f, kind = entry.function, batch_kind(entry)
+        if kind is None:
+            continue
+        count = state_inputs(kind)
+        loops[entry.name] = Loop(entry.name, kind, sum(f.numel_in(i) for i in range(count)),
+                                 tuple((f.name_out(i), f.numel_out(i))
+                                       for i in range(count, f.n_out())))
+    return loops
+
+
+def _pointer(array: np.ndarray | None):
+    return None if array is None else array.ctypes.data
+
+
+class BatchEngine:
+    """The batch loops of the compiled generated C (the same library the C backend loads)."""
+
+    def __init__(self, config: GeneratorConfig, library: Path | None = None,
+                 threads: int | None = None):
+        library = library or compiled_library(config)
+        self.library = load_library(library)
+        self.backend = CBackend(config, library)  # single calls: init, feed-forward torques
+        self.threads = threads or os.cpu_count() or 1
+        self.loops = batch_loops(config)
+        for name in self.loops:
+            c_function = getattr(self.library, f"hrftc_batch_{name}")
+            c_function.restype = ctypes.c_int
+            c_function.argtypes = ([ctypes.c_long, ctypes.c_long, ctypes.c_int]
+                                   + [ctypes.c_void_p] * 11)
+
+    def run(self, name: str, state: np.ndarray, x: np.ndarray, drive: np.ndarray,
+            rho: np.ndarray, w: np.ndarray, v: np.ndarray, *, logs: bool = True) -> BatchRuns:
+        """Advance ``state`` (runs, S) and the arm ``x`` (runs, 6) over ``drive`` (samples, d)
+        with losses ``rho`` (runs, samples, 3), scaled process and measurement noise ``w``,
+        ``v`` (runs, samples, 6); see hrftc_batch.h for the order within a sample."""
+        loop = self.loops[name]
+        runs, samples = rho.shape[0], rho.shape[1]
+        state = np.array(state, dtype=float, order="C").reshape(runs, loop.state_size)
+        x = np.array(x, dtype=float, order="C").reshape(runs, N_STATES)
+        inputs = [np.ascontiguousarray(a, dtype=float) for a in (drive, rho, w, v)]
+        expected = [(samples, 3 * N_JOINTS if loop.kind == "controller" else N_JOINTS),
+                    (runs, samples, N_JOINTS), (runs, samples, N_STATES), (runs, samples, N_STATES)]
+        for array, shape, what in zip(inputs, expected, ("drive", "rho", "w", "v")):
+            if array.shape != shape:
+                raise ValueError(f"hrftc_batch_{name}: {what} of shape {array.shape},"
+                                 f" expected {shape}")
+        shape = (runs, samples)
+        state_log = np.empty(shape + (loop.state_size,)) if logs else None
+        out_log = np.empty(shape + (loop.out_size,)) if logs else None
+        x_log = np.empty(shape + (N_STATES,)) if logs else None
+        y_log = np.empty(shape + (N_STATES,)) if logs else None
+        status = np.zeros(runs, dtype=np.intc)
+        code = getattr(self.library, f"hrftc_batch_{name}")(
+            runs, samples, self.threads, _pointer(state), _pointer(x),
+            *[_pointer(a) for a in inputs], _pointer(state_log), _pointer(out_log),
+            _pointer(x_log), _pointer(y_log), _pointer(status))
+        if code != 0:
+            raise EvaluationError(f"hrftc_batch_{name} returned status {code}")
+        return BatchRuns(state, x, state_log, out_log, x_log, y_log, status)
+
+
+def simulation_engine(kind: str, config: GeneratorConfig) -> BatchEngine | SymbolicBackend:
+    """What a simulation runs on: the batch engine's C loop for "c" (sample-by-sample C calls
+    where a scenario's sensor glitches need Python), the CasADi Functions for "symbolic"."""
+    if kind == "c":
+        return BatchEngine(config)
+    if kind == "symbolic":
+        return SymbolicBackend(config)
+    raise ValueError(f"unknown backend {kind!r}")
