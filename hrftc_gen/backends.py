@@ -49,14 +49,19 @@ def _cache_dir() -> Path:
     return base
 
 
-def compiled_library(config: GeneratorConfig) -> Path:
-    """The generated C for ``config``, compiled (kept in a cache keyed by the sources' hash)."""
+def rendered_folder(config: GeneratorConfig) -> Path:
+    """The generated C for ``config`` in the build cache (a folder keyed by the sources' hash)."""
     files = render(config)
     digest = hashlib.sha256(b"".join(name.encode() + b"\0" + data for name, data in files.items()))
     source_dir = _cache_dir() / f"src-{digest.hexdigest()[:16]}"
     if not (source_dir / "manifest.json").exists():
         replace_folder(files, source_dir, lambda _: True, "a build cache folder")
-    return compile_shared_library(source_dir, _cache_dir())
+    return source_dir
+
+
+def compiled_library(config: GeneratorConfig) -> Path:
+    """The generated C for ``config``, compiled (kept in the build cache)."""
+    return compile_shared_library(rendered_folder(config), _cache_dir())
 
 
 class CBackend:

@@ -15,8 +15,8 @@ def _generate(args: argparse.Namespace) -> int:
     from .config import load_config
 
     config = load_config(args.config)
-    out = generate(config, args.out)
-    print(f"wrote {out}/ (config {config.sha256()[:12]})")
+    out = generate(config, args.out, args.precision)
+    print(f"wrote {out}/ (config {config.sha256()[:12]}, {args.precision} precision)")
     return 0
 
 
@@ -29,6 +29,24 @@ def _verify(args: argparse.Namespace) -> int:
     else:
         print(format_report(report))
     return 0 if report.passed else 1
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .bench import bench, format_bench
+    from .config import load_config
+    from .files import check_writable_file, write_file
+
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        check_writable_file(out)
+    report = bench(load_config(args.config), quick=args.quick)
+    text = json.dumps(report, indent=2) + "\n"
+    print(text if args.json else format_bench(report), end="" if args.json else "\n")
+    if out is not None:
+        write_file(out, text.encode())
+    return 0
 
 
 def _simulate(args: argparse.Namespace) -> int:
@@ -231,6 +249,8 @@ def parser() -> argparse.ArgumentParser:
     gen = commands.add_parser("generate", help="emit the C sources (default into generated/)")
     gen.add_argument("--config", metavar="FILE", help="TOML file overriding the defaults")
     gen.add_argument("--out", metavar="DIR", default="generated", help="output folder")
+    gen.add_argument("--precision", choices=("double", "single"), default="double",
+                     help="hrftc_real of the emitted C (default double)")
     gen.set_defaults(run=_generate)
 
     ver = commands.add_parser("verify", help="compile the C and compare it with the symbolic"
@@ -282,6 +302,14 @@ def parser() -> argparse.ArgumentParser:
     cal.add_argument("--out", metavar="FILE", default="detector.json",
                      help="where to write the threshold and its statistics")
     cal.set_defaults(run=_calibrate)
+
+    ben = commands.add_parser("bench", help="per-step timings of the generated C, CasADi,"
+                                            " filterpy and numpy side by side; footprint")
+    ben.add_argument("--json", action="store_true", help="print the report as JSON")
+    ben.add_argument("--quick", action="store_true", help="fewer calls and trials (about a minute)")
+    ben.add_argument("--config", metavar="FILE", help="generator config (as for generate)")
+    ben.add_argument("--out", metavar="FILE", help="also write the JSON report there")
+    ben.set_defaults(run=_bench)
 
     soak_ = commands.add_parser("soak", help="a long closed-loop run under random faults, noise"
                                              " changes and sensor glitches, checked for health")

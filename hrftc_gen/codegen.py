@@ -34,6 +34,7 @@ from .config import GeneratorConfig
 from .control import LAWS
 from .controller import STRUCT_OUTPUTS
 from .estimation import VARIANTS
+from .errors import InputError
 from .files import check_replaceable, replace_folder
 from .model import N_JOINTS, N_STATES
 from .registry import Emitted, registry
@@ -230,8 +231,16 @@ def _casadi_source(group: str, entries: list[Emitted]) -> str:
         return Path(path).read_text(encoding="utf-8")
 
 
-def render(config: GeneratorConfig) -> dict[str, bytes]:
-    """Every file of the output folder, by name, in memory."""
+#: hrftc_real (CasADi's casadi_real) for each --precision.
+PRECISIONS = {"double": "double", "single": "float"}
+
+
+def render(config: GeneratorConfig, precision: str = "double") -> dict[str, bytes]:
+    """Every file of the output folder, by name, in memory; ``precision`` "single" makes
+    hrftc_real, and so every number of the maths, a float (the fuzz driver, whose oracle
+    works in double, is then left out)."""
+    if precision not in PRECISIONS:
+        raise InputError(f"--precision {precision}: expected one of {', '.join(PRECISIONS)}")
     entries = registry(config)
     groups: dict[str, list[Emitted]] = {}
     for entry in entries:
@@ -253,7 +262,7 @@ def render(config: GeneratorConfig) -> dict[str, bytes]:
     laws = next(e.controller.laws for e in entries if e.controller is not None)
     context = {
         "generator_version": __version__, "casadi_version": ca.__version__,
-        "real_type": "double", "statuses": STATUSES, "n_joints": N_JOINTS, "n_states": N_STATES,
+        "real_type": PRECISIONS[precision], "fuzz": precision == "double", "statuses": STATUSES, "n_joints": N_JOINTS, "n_states": N_STATES,
         "Te": repr(config.discretisation.Te), "functions": list(specs.values()),
         "sources": sources, "controllers": controllers,
         "laws": [{"macro": "HRFTC_LAW_" + law.upper().replace("-", "_"), "name": law, "code": i}
@@ -265,9 +274,9 @@ def render(config: GeneratorConfig) -> dict[str, bytes]:
     context["max_values"] = max(sizes)
     context["max_args"] = max(max(len(spec["inputs"]), len(spec["outputs"])) for spec in specs.values())
     context["batch_loops"] = batch_loops(entries, specs)
-    for target in ("hrftc.h", "hrftc_internal.h", "hrftc_common.c", "hrftc_step.c",
-                   "hrftc_batch.h", "batch_engine.c", "bench_main.c",
-                   "example_main.c", "fuzz_main.c", "Makefile", "CMakeLists.txt"):
+    targets = ["hrftc.h", "hrftc_internal.h", "hrftc_common.c", "hrftc_step.c", "hrftc_batch.h",
+               "batch_engine.c", "bench_main.c", "example_main.c", "Makefile", "CMakeLists.txt"]
+    for target in targets + (["fuzz_main.c"] if context["fuzz"] else []):
         files[target] = env.get_template(f"{target}.j2").render(context)
     for group, members in groups.items():
         maths_file = f"hrftc_{group}_casadi.inc"
@@ -281,6 +290,7 @@ def render(config: GeneratorConfig) -> dict[str, bytes]:
         "generator": "hrftc-gen",
         "generator_version": __version__,
         "casadi_version": ca.__version__,
+        "precision": precision,
         "config": config.as_dict(),
         "config_sha256": config.sha256(),
         "templates_sha256": templates_sha256(templates),
@@ -312,8 +322,8 @@ def write_folder(files: dict[str, bytes], out_dir: str | Path) -> Path:
     return replace_folder(files, out_dir, _is_generated_folder, GENERATED_WHAT)
 
 
-def generate(config: GeneratorConfig, out_dir: str | Path) -> Path:
+def generate(config: GeneratorConfig, out_dir: str | Path, precision: str = "double") -> Path:
     """Render everything for ``config`` and write it to ``out_dir`` (checked first: rendering
     takes seconds)."""
     check_replaceable(Path(out_dir), _is_generated_folder, GENERATED_WHAT)
-    return write_folder(render(config), out_dir)
+    return write_folder(render(config, precision), out_dir)

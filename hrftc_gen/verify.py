@@ -33,6 +33,10 @@ from .model import A465, N_JOINTS
 from .registry import Emitted, registry
 
 TOLERANCE = 1e-12
+#: numpy and ctypes types of hrftc_real, and the tolerance verify holds the C to, per precision
+#: (single: float's 6e-8 rounding, amplified by the filters' Cholesky factors and solves).
+PRECISIONS = {"double": (np.float64, ctypes.c_double, TOLERANCE),
+              "single": (np.float32, ctypes.c_float, 1e-2)}
 
 
 @dataclass(frozen=True)
@@ -130,21 +134,23 @@ def evaluate_symbolic(f: ca.Function, inputs: list[np.ndarray]) -> list[np.ndarr
     return results
 
 
-def evaluate_c(library: ctypes.CDLL, f: ca.Function,
-               inputs: list[np.ndarray]) -> tuple[list[np.ndarray], np.ndarray]:
-    """Call ``hrftc_<name>`` once per sample; returns the outputs and each call's status."""
+def evaluate_c(library: ctypes.CDLL, f: ca.Function, inputs: list[np.ndarray],
+               real: type = np.float64) -> tuple[list[np.ndarray], np.ndarray]:
+    """Call ``hrftc_<name>`` once per sample (hrftc_real being ``real``); returns the outputs
+    (as float64) and each call's status."""
     entry = getattr(library, "hrftc_" + f.name())
     entry.restype = ctypes.c_int
     entry.argtypes = [ctypes.c_void_p] * (f.n_in() + f.n_out())
     n = inputs[0].shape[0]
-    outputs = [np.zeros((n, f.numel_out(i))) for i in range(f.n_out())]
+    inputs = [np.ascontiguousarray(b, dtype=real) for b in inputs]
+    outputs = [np.zeros((n, f.numel_out(i)), dtype=real) for i in range(f.n_out())]
     blocks = inputs + outputs
     bases = [b.ctypes.data for b in blocks]
     strides = [b.strides[0] for b in blocks]
     status = np.empty(n, dtype=int)
     for k in range(n):
         status[k] = entry(*[base + k * stride for base, stride in zip(bases, strides)])
-    return outputs, status
+    return [o.astype(np.float64) for o in outputs], status
 
 
 def compare(entry: Emitted, inputs: list[np.ndarray], c_out: list[np.ndarray],
@@ -169,10 +175,11 @@ def compare(entry: Emitted, inputs: list[np.ndarray], c_out: list[np.ndarray],
     return FunctionReport(entry.name, n, max_abs, max_rel, max_rel <= tolerance, worst)
 
 
-def struct_types(step) -> tuple[type, type]:
+def struct_types(step, double: type = ctypes.c_double) -> tuple[type, type]:
     """ctypes twins of the C structs of ``step``'s struct API (``hrftc_state``,
-    ``hrftc_output``): the named arrays of the layout, then the count of rejections."""
-    double, count = ctypes.c_double, ("rejections", ctypes.c_ulong)
+    ``hrftc_output``; ``double`` the ctypes hrftc_real): the named arrays of the layout, then
+    the count of rejections."""
+    count = ("rejections", ctypes.c_ulong)
     state = type("State", (ctypes.Structure,),
                  {"_fields_": [(f.name, double * f.size) for f in step.layout] + [count]})
     output = type("Output", (ctypes.Structure,),
@@ -181,7 +188,8 @@ def struct_types(step) -> tuple[type, type]:
 
 
 def verify_struct_api(library: ctypes.CDLL, entry: Emitted, inputs: list[np.ndarray],
-                      symbolic: list[np.ndarray], tolerance: float) -> FunctionReport:
+                      symbolic: list[np.ndarray], tolerance: float,
+                      precision: str = "double") -> FunctionReport:
     """Drive ``hrftc_init`` and ``hrftc_step`` (the struct API over the flat controller step)
     along the reference run and compare every state and output with the symbolic step.
 
@@ -189,15 +197,15 @@ def verify_struct_api(library: ctypes.CDLL, entry: Emitted, inputs: list[np.ndar
     (from :func:`controller_trajectory`, started as ``hrftc_init`` is below)."""
     step = entry.controller
     suffix = step.name.removeprefix("controller_step")
-    double = ctypes.c_double
-    State, Output = struct_types(step)
+    real, double, _ = PRECISIONS[precision]
+    State, Output = struct_types(step, double)
     init, advance = getattr(library, "hrftc_init" + suffix), getattr(library, "hrftc_step" + suffix)
     init.restype = advance.restype = ctypes.c_int
     init.argtypes = [ctypes.c_void_p, ctypes.c_void_p] + [double] * 5 + [ctypes.c_int]
     advance.argtypes = [ctypes.c_void_p] * 6
     steps = len(inputs[0])
     state, out = State(), Output()
-    y0 = np.ascontiguousarray(inputs[1][0])
+    y0 = np.ascontiguousarray(inputs[1][0], dtype=real)
     status = np.zeros(steps, dtype=int)
     status_init = init(ctypes.byref(state), y0.ctypes.data, *TRAJECTORY_START, 0)
     c_out = [np.zeros_like(block) for block in symbolic]
@@ -205,7 +213,7 @@ def verify_struct_api(library: ctypes.CDLL, entry: Emitted, inputs: list[np.ndar
         if status_init != 0:
             status[k] = status_init
             break
-        args = [np.ascontiguousarray(block[k]) for block in inputs[1:]]
+        args = [np.ascontiguousarray(block[k], dtype=real) for block in inputs[1:]]
         status[k] = advance(ctypes.byref(state), *[a.ctypes.data for a in args],
                             ctypes.byref(out))
         c_out[0][k] = np.concatenate([np.ctypeslib.as_array(getattr(state, f.name))
@@ -252,12 +260,20 @@ def check_unedited(folder: Path, manifest: dict) -> None:
 
 
 def verify_folder(folder: str | Path, samples: int = 1000, seed: int = 0,
-                  tolerance: float = TOLERANCE, build_dir: str | Path | None = None,
+                  tolerance: float | None = None, build_dir: str | Path | None = None,
                   trajectory_duration: float = 10.0) -> VerifyReport:
-    """Compile ``folder``, then compare every registered Function with its generated C."""
+    """Compile ``folder``, then compare every registered Function with its generated C (in
+    the folder's precision: single-precision C is held to that precision's tolerance, against
+    the symbolic model evaluated on the same, rounded, inputs)."""
     folder = Path(folder)
     manifest = read_manifest(folder)
     check_unedited(folder, manifest)
+    precision = manifest.get("precision", "double")
+    if precision not in PRECISIONS:
+        raise InputError(f"{folder / MANIFEST}: precision {precision!r}: expected one of"
+                         f" {', '.join(PRECISIONS)}")
+    real, _, default_tolerance = PRECISIONS[precision]
+    tolerance = default_tolerance if tolerance is None else tolerance
     config = config_from_dict(manifest.get("config", {}), f"{folder / MANIFEST}: config")
     entries = registry(config)
     listed = [f.get("name") for f in manifest.get("functions", [])]
@@ -271,13 +287,15 @@ def verify_folder(folder: str | Path, samples: int = 1000, seed: int = 0,
         rng = np.random.default_rng(seed)
         rows = []
         for entry in entries:
-            inputs = sample_inputs(entry, rng, samples, trajectory)
-            c_out, status = evaluate_c(library, entry.function, inputs)
+            inputs = [b.astype(real).astype(np.float64)
+                      for b in sample_inputs(entry, rng, samples, trajectory)]
+            c_out, status = evaluate_c(library, entry.function, inputs, real)
             symbolic = evaluate_symbolic(entry.function, inputs)
             rows.append(compare(entry, inputs, c_out, status, symbolic, tolerance))
             if entry.controller is not None:  # the rows after the random ones: the run
                 rows.append(verify_struct_api(library, entry, [b[samples:] for b in inputs],
-                                              [b[samples:] for b in symbolic], tolerance))
+                                              [b[samples:] for b in symbolic], tolerance,
+                                              precision))
     return VerifyReport(str(folder), path.name, tolerance, samples,
                         len(next(iter(trajectory.values()))), config.discretisation.Te,
                         tuple(rows))

@@ -1,0 +1,356 @@
+"""``hrftc-gen bench``: what each step costs, side by side, measured in one run.
+
+- The generated C (``bench_main.c``, built at -O2 and at -O3 -march=native): every step replays
+  the same recorded closed loop; min and median over trials of the time per call.
+- Callgrind instructions per call of the -O2 build where valgrind is installed (the figure that
+  does not depend on the machine's load).
+- The same Functions through CasADi's virtual machine from Python, one call at a time and in
+  batch through ``Function.map`` (no Python between samples).
+- What a user would otherwise run on the same model: filterpy's UnscentedKalmanFilter (the
+  ``bench`` extra) and a vectorised numpy UKF, both on the joint state (the JUKF's model), the
+  plant evaluated by :mod:`hrftc_gen.numpy_model`; compared with the C JUKF step.
+- The batch engine: AJUKF filter steps per second over many open-loop runs on all cores.
+- Footprint: sizeof of the structs, the deepest stack of each entry point (gcc
+  ``-fcallgraph-info=su``), and the library's undefined symbols (no allocator among them: zero
+  heap use).
+- A 10 s closed loop (paper-table2, HRFTC + AJUKF) with each backend, wall time.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from .backends import SymbolicBackend, rendered_folder
+from .batch import BatchEngine
+from .build import BATCH_SOURCE, find_compiler, library_sources
+from .config import GeneratorConfig
+from .errors import BuildError
+from .estimation import filter_step, filter_trajectory
+from .model import N_JOINTS, N_STATES
+from .numpy_model import numpy_function
+from .registry import registry
+from .scenario import load_scenario
+from .sim import batch_estimations, simulate_closed_loop
+from .verify import reference_trajectory
+
+C_BUILDS = {"c -O2": ("-O2",), "c -O3 -march=native": ("-O3", "-march=native")}
+ALLOCATORS = ("malloc", "calloc", "realloc", "free", "aligned_alloc", "posix_memalign",
+              "valloc", "memalign", "reallocarray")
+
+
+def _timed(function, repeats: int, trials: int) -> tuple[float, float]:
+    """(min, median) over ``trials`` of the mean time in µs of ``repeats`` calls."""
+    times = []
+    for _ in range(trials):
+        start = time.perf_counter()
+        for _ in range(repeats):
+            function()
+        times.append((time.perf_counter() - start) / repeats * 1e6)
+    return float(np.min(times)), float(np.median(times))
+
+
+def _entry(name: str, impl: str, us: tuple[float, float], instructions: float | None = None):
+    return {"name": name, "impl": impl, "us_min": round(us[0], 4), "us_median": round(us[1], 4),
+            "instructions": None if instructions is None else round(instructions)}
+
+
+def _compile(folder: Path, build: Path, flags: tuple[str, ...], target: str) -> Path:
+    sources = [s for s in library_sources(folder) if s.name != BATCH_SOURCE]
+    out = build / target
+    result = subprocess.run([find_compiler(), "-std=c99", *flags, "-Wall", "-Wextra",
+                             str(folder / "bench_main.c"), *map(str, sources), "-lm", "-o",
+                             str(out)], capture_output=True, text=True, check=False)
+    if result.returncode != 0:
+        raise BuildError(f"compiling the benchmark failed: {result.stderr.strip()[:300]}")
+    return out
+
+
+def c_timings(folder: Path, build: Path, calls: int, trials: int) -> tuple[list[dict], Path]:
+    entries, o2 = [], None
+    for impl, flags in C_BUILDS.items():
+        program = _compile(folder, build, flags, "bench" + flags[0].replace("-", "_"))
+        o2 = o2 or program
+        lines = subprocess.run([str(program), str(calls), str(trials)], capture_output=True,
+                               text=True, check=True).stdout.splitlines()
+        for line in lines:
+            row = json.loads(line)
+            entries.append(_entry(row["name"], impl, (row["ns_min"] / 1e3, row["ns_median"] / 1e3)))
+    return entries, o2
+
+
+def callgrind_instructions(program: Path, names: list[str], calls: int) -> dict[str, float]:
+    """Instructions per call of each step under callgrind (the driver's run_<name> loop)."""
+    if shutil.which("valgrind") is None:
+        return {}
+    counts = {}
+    with tempfile.TemporaryDirectory(prefix="hrftc-callgrind-") as scratch:
+        for name in names:
+            out = Path(scratch) / f"{name}.out"
+            subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={out}",
+                            f"--toggle-collect=run_{name}", str(program), "--count", name,
+                            str(calls)], capture_output=True, check=True)
+            totals = re.search(r"^(?:summary|totals):\s+(\d+)", out.read_text(), re.MULTILINE)
+            counts[name] = int(totals.group(1)) / calls
+    return counts
+
+
+def footprint(folder: Path, build: Path, program: Path) -> dict:
+    """sizeof of the structs, deepest stack per entry point, undefined symbols of the library."""
+    sizes = json.loads(subprocess.run([str(program), "--sizes"], capture_output=True, text=True,
+                                      check=True).stdout)
+    frames, calls, undefined, defined = {}, {}, set(), set()
+    for source in library_sources(folder):
+        if source.name == BATCH_SOURCE:
+            continue
+        obj = build / (source.stem + ".o")
+        subprocess.run([find_compiler(), "-std=c99", "-O2", "-fcallgraph-info=su", "-c",
+                        str(source), "-o", str(obj)], cwd=build, capture_output=True, check=True)
+        graph = (build / (source.stem + ".ci")).read_text()
+        for title, size in re.findall(r'node: \{ title: "([^"]+)" label: "[^"]*?(\d+) bytes', graph):
+            frames[title] = int(size)
+        for src, dst in re.findall(r'edge: \{ sourcename: "([^"]+)" targetname: "([^"]+)"', graph):
+            calls.setdefault(src, set()).add(dst)
+        symbols = subprocess.run(["nm", "-u", str(obj)], capture_output=True, text=True,
+                                 check=True).stdout.split()
+        undefined.update(s for s in symbols if s != "U")
+        table = subprocess.run(["nm", "--defined-only", str(obj)], capture_output=True,
+                               text=True, check=True).stdout.split("\n")
+        defined.update(line.split()[-1] for line in table if line.strip())
+    undefined -= defined  # what the library needs from outside: libm and libc only
+
+    def deepest(name: str, seen: frozenset = frozenset()) -> int:
+        below = [deepest(c, seen | {name}) for c in calls.get(name, ()) if c not in seen]
+        return frames.get(name, 0) + max(below, default=0)
+
+    public = sorted(n for n in frames if n.startswith("hrftc_") and not n.startswith("hrftc_casadi")
+                    and n[len("hrftc_"):] not in ("check_range", "check_diagonal", "check_choices"))
+    heap = sorted(s for s in undefined if s.lstrip("_") in ALLOCATORS)
+    return {"sizeof": sizes["sizeof"], "real_bytes": sizes["real_bytes"],
+            "max_stack_bytes": {n: deepest(n) for n in public},
+            "undefined_symbols": sorted(undefined), "heap_functions_called": heap,
+            "zero_heap": not heap}
+
+
+def casadi_timings(config: GeneratorConfig, names: list[str], samples: int, trials: int
+                   ) -> list[dict]:
+    """Each Function through CasADi's VM from Python, call by call and through Function.map."""
+    arm = config.plant()
+    run = reference_trajectory(arm, samples * arm.Te)
+    functions = {e.name: e.function for e in registry(config)}
+    entries = []
+    for name in names:
+        f = functions[name]
+        if name == "plant_step":
+            args = [run["x"][:samples], run["tau"][:samples], run["rho"][:samples]]
+        else:
+            step = filter_step(arm, name.removesuffix("_step"), config.filter)
+            inputs = filter_trajectory(step, run["tau"], run["y"])
+            args = [inputs[n][:samples] for n in f.name_in()]
+        columns = [np.asarray(a, dtype=float).T for a in args]
+        one = [ca.DM(c[:, 0]) for c in columns]
+        shaped = [ca.reshape(v, *f.size_in(i)) for i, v in enumerate(one)]
+        entries.append(_entry(name, "casadi vm, per call", _timed(lambda: f.call(shaped), 20, trials)))
+        mapped = f.map(samples)
+        stacked = [np.hstack([c[:, j].reshape(f.size_in(i), order="F") for j in range(samples)])
+                   for i, c in enumerate(columns)]
+        us = _timed(lambda: mapped(*stacked), 1, trials)
+        entries.append(_entry(name, "casadi vm, Function.map", (us[0] / samples, us[1] / samples)))
+    return entries
+
+
+class NumpyJointUKF:
+    """The textbook UKF on the JUKF's joint state [x; ρ] (random-walk ρ, y = [θ; ω] + v, the
+    paper's α, β, κ), sigma points propagated all at once through the numpy plant."""
+
+    def __init__(self, config: GeneratorConfig):
+        step = filter_step(config.plant(), "jukf", config.filter)
+        self.options, self.n = step.options, step.n
+        f = config.plant().plant_step
+        inputs = f.sx_in()
+        self.plant = numpy_function(ca.Function("plant", inputs, ca.cse(f.call(inputs))))
+        w0m, w0c, wi = self.options.weights
+        self.Wm = np.full(2 * self.n + 1, wi)
+        self.Wc = self.Wm.copy()
+        self.Wm[0], self.Wc[0] = w0m, w0c
+        self.spread = self.options.spread
+
+    def transition(self, X: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        x, rho = X[:N_STATES], X[N_STATES:]
+        taus = np.broadcast_to(tau[:, None], (N_JOINTS, X.shape[1]))
+        return np.vstack([np.array(self.plant(x, taus, rho)[0]), rho])
+
+    def step(self, x, P, Q, R, tau, y):
+        L = np.linalg.cholesky(P)
+        sigma = np.hstack([x[:, None], x[:, None] + self.spread * L, x[:, None] - self.spread * L])
+        gamma = self.transition(sigma, tau)
+        x_pred = gamma @ self.Wm
+        d = gamma - x_pred[:, None]
+        P_pred = (self.Wc * d) @ d.T + Q
+        Pyy = P_pred[:N_STATES, :N_STATES] + R
+        Pxy = P_pred[:, :N_STATES]
+        K = np.linalg.solve(Pyy, Pxy.T).T
+        return x_pred + K @ (y - x_pred[:N_STATES]), P_pred - K @ Pyy @ K.T
+
+
+def comparator_timings(config: GeneratorConfig, steps: int, trials: int) -> list[dict]:
+    """filterpy's UKF (if installed) and the vectorised numpy UKF on the JUKF's model."""
+    arm = config.plant()
+    run = reference_trajectory(arm, (steps + 1) * arm.Te)
+    ukf = NumpyJointUKF(config)
+    n = ukf.n
+    x0, P0 = np.concatenate([run["y"][0], np.zeros(N_JOINTS)]), 10.0 * np.eye(n)
+    Q, R = 1e-10 * np.eye(n), 1e-2 * np.eye(N_STATES)
+
+    def numpy_run():
+        x, P = x0, P0
+        for k in range(1, steps + 1):
+            x, P = ukf.step(x, P, Q, R, run["tau"][k - 1], run["y"][k])
+
+    entries = [_entry("jukf_step", "numpy, vectorised", tuple(v / steps for v in
+                                                             _timed(numpy_run, 1, trials)))]
+    try:
+        from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+    except ImportError:
+        return entries
+    o = ukf.options
+    points = MerweScaledSigmaPoints(n, alpha=o.alpha, beta=o.beta, kappa=o.kappa)
+    plant = ukf.plant
+
+    def fx(x, dt, tau):
+        return np.concatenate([plant(x[:N_STATES], tau, x[N_STATES:])[0], x[N_STATES:]])
+
+    def filterpy_run():
+        f = UnscentedKalmanFilter(dim_x=n, dim_z=N_STATES, dt=arm.Te, hx=lambda x: x[:N_STATES],
+                                  fx=fx, points=points)
+        f.x, f.P, f.Q, f.R = x0.copy(), P0.copy(), Q, R
+        for k in range(1, steps + 1):
+            f.predict(tau=run["tau"][k - 1])
+            f.update(run["y"][k])
+
+    entries.append(_entry("jukf_step", "filterpy", tuple(v / steps for v in
+                                                        _timed(filterpy_run, 1, trials))))
+    return entries
+
+
+def batch_throughput(config: GeneratorConfig, runs: int, duration: float) -> dict:
+    """AJUKF filter steps per second of the batch engine over ``runs`` open-loop runs (no logs
+    kept beyond the engine's own), on all cores."""
+    batch = BatchEngine(config)
+    scenario = replace(load_scenario("paper-table2"), duration=duration, faults=())
+    scenarios = [replace(scenario, seed=1000 + i) for i in range(runs)]
+    batch_estimations(batch, config, scenarios[:1], "ajukf")  # warm: compiled, torques
+    step = filter_step(config.plant(), "ajukf", config.filter)
+    samples = int(round(duration / config.discretisation.Te))
+    state = np.tile(np.concatenate([np.zeros(step.n), (10 * np.eye(step.n)).ravel(),
+                                    (1e-10 * np.eye(step.n)).ravel(), (1e-2 * np.eye(6)).ravel(),
+                                    np.zeros(step.n_stats), [0.0]]), (runs, 1))
+    state[:, :N_STATES] = scenario.x0
+    rng = np.random.default_rng(0)
+    t = np.arange(samples) * config.discretisation.Te
+    theta, omega, alpha = scenario.reference.evaluate(t)
+    tau = np.array([batch.backend.evaluate("inverse_dynamics", theta[k], omega[k], alpha[k])[0]
+                    for k in range(samples)])
+    w = np.sqrt(1e-5) * rng.standard_normal((runs, samples, N_STATES))
+    v = np.sqrt(1e-5) * rng.standard_normal((runs, samples, N_STATES))
+    rho = np.zeros((runs, samples, N_JOINTS))
+    x0 = np.tile(np.asarray(scenario.x0, dtype=float), (runs, 1))
+    start = time.perf_counter()
+    result = batch.run(step.name, state, x0, tau, rho, w, v, logs=False)
+    seconds = time.perf_counter() - start
+    return {"runs": runs, "samples": samples, "threads": batch.threads,
+            "seconds": round(seconds, 4), "filter_steps_per_second": round(runs * samples / seconds),
+            "failed_runs": int(np.count_nonzero(result.status))}
+
+
+def closed_loop_timings(config: GeneratorConfig, duration: float) -> tuple[list[dict], dict]:
+    """paper-table2 closed loop (HRFTC, AJUKF) with each backend: wall time and agreement."""
+    scenario = replace(load_scenario("paper-table2"), duration=duration)
+    engines = {"c (batch engine loop)": BatchEngine(config),
+               "c (per-sample calls from Python)": None, "symbolic": SymbolicBackend(config)}
+    engines["c (per-sample calls from Python)"] = engines["c (batch engine loop)"].backend
+    entries, trajectories = [], {}
+    for impl, engine in engines.items():
+        start = time.perf_counter()
+        truth, _, _ = simulate_closed_loop(engine, config, scenario, "hrftc", "ajukf", 0.04)
+        seconds = time.perf_counter() - start
+        trajectories[impl] = truth.x
+        entries.append(_entry(f"closed loop {duration:g} s", impl, (seconds * 1e6, seconds * 1e6)))
+    reference = trajectories["symbolic"]
+    agreement = {impl: float(np.max(np.abs(x - reference))) for impl, x in trajectories.items()
+                 if impl != "symbolic"}
+    return entries, {"max_abs_state_difference_vs_symbolic": agreement}
+
+
+def bench(config: GeneratorConfig | None = None, quick: bool = False) -> dict:
+    config = config or GeneratorConfig()
+    calls, trials = (500, 5) if quick else (2000, 21)
+    names = ["plant_step", "ukf_step", "aukf_step", "jukf_step", "ajukf_step"]
+    folder = rendered_folder(config)
+    with tempfile.TemporaryDirectory(prefix="hrftc-bench-") as scratch:
+        build = Path(scratch)
+        entries, program = c_timings(folder, build, calls, trials)
+        steps = names + ["hrftc_step", "hrftc_step_jukf"]
+        instructions = callgrind_instructions(program, steps, 200 if quick else 1000)
+        for entry in entries:
+            if entry["impl"] == "c -O2":
+                entry["instructions"] = (round(instructions[entry["name"]])
+                                         if entry["name"] in instructions else None)
+        memory = footprint(folder, build, program)
+    entries += casadi_timings(config, names, 50 if quick else 200, 3 if quick else 7)
+    entries += comparator_timings(config, 20 if quick else 100, 2 if quick else 3)
+    loop_entries, agreement = closed_loop_timings(config, 2.0 if quick else 10.0)
+    entries += loop_entries
+    throughput = batch_throughput(config, 8 if quick else 64, 0.5 if quick else 2.0)
+
+    def us(name, impl):
+        return next(e["us_min"] for e in entries if e["name"] == name and e["impl"] == impl)
+
+    ratios = {}
+    for name in names:
+        ratios[f"{name}: casadi vm per call / c"] = us(name, "casadi vm, per call") / us(name, "c -O2")
+        ratios[f"{name}: Function.map / c"] = us(name, "casadi vm, Function.map") / us(name, "c -O2")
+    for impl in ("numpy, vectorised", "filterpy"):
+        if any(e["impl"] == impl for e in entries):
+            ratios[f"jukf_step: {impl} / c"] = us("jukf_step", impl) / us("jukf_step", "c -O2")
+    loop = f"closed loop {2.0 if quick else 10.0:g} s"
+    ratios[f"{loop}: symbolic / c"] = us(loop, "symbolic") / us(loop, "c (batch engine loop)")
+    ratios[f"{loop}: symbolic / c per-sample"] = (us(loop, "symbolic")
+                                                  / us(loop, "c (per-sample calls from Python)"))
+    return {"entries": entries, "ratios": {k: round(v, 2) for k, v in ratios.items()},
+            "footprint": memory, "batch": throughput, "closed_loop": agreement,
+            "quick": quick}
+
+
+def format_bench(report: dict) -> str:
+    lines = [f"{'step':<20} {'implementation':<34} {'min µs':>10} {'median µs':>10} {'instr':>8}"]
+    for e in report["entries"]:
+        instructions = "" if e["instructions"] is None else str(e["instructions"])
+        lines.append(f"{e['name']:<20} {e['impl']:<34} {e['us_min']:>10.3f} {e['us_median']:>10.3f}"
+                     f" {instructions:>8}")
+    lines.append("")
+    lines += [f"{name:<52} {value:>10.1f}" for name, value in report["ratios"].items()]
+    b = report["batch"]
+    lines += ["", f"batch engine: {b['filter_steps_per_second']:,} AJUKF filter steps/s "
+                  f"({b['runs']} runs x {b['samples']} samples on {b['threads']} threads)"]
+    f = report["footprint"]
+    lines.append("sizeof: " + ", ".join(f"{k} {v} B" for k, v in f["sizeof"].items()))
+    lines.append("max stack: " + ", ".join(f"{k} {v} B" for k, v in f["max_stack_bytes"].items()
+                                           if k in ("hrftc_step", "hrftc_step_jukf",
+                                                    "hrftc_ajukf_step", "hrftc_plant_step")))
+    lines.append("heap: " + ("none (no allocator among the library's undefined symbols: "
+                             + " ".join(f["undefined_symbols"]) + ")" if f["zero_heap"]
+                             else "calls " + " ".join(f["heap_functions_called"])))
+    agreement = report["closed_loop"]["max_abs_state_difference_vs_symbolic"]
+    lines.append("closed loop, max |x - x_symbolic|: "
+                 + ", ".join(f"{k} {v:.2e}" for k, v in agreement.items()))
+    return "\n".join(lines)

@@ -1,0 +1,97 @@
+"""The batch engine gives the sample-by-sample numbers; the benchmark's pieces measure what
+they say; single precision really is single."""
+
+import subprocess
+
+import numpy as np
+import pytest
+from dataclasses import replace
+
+from hrftc_gen.batch import BatchEngine
+from hrftc_gen.bench import NumpyJointUKF, footprint
+from hrftc_gen.codegen import render
+from hrftc_gen.numpy_model import numpy_function
+from hrftc_gen.scenario import load_scenario
+from hrftc_gen.sim import batch_estimations, run_estimation, simulate_closed_loop
+
+
+@pytest.fixture(scope="module")
+def batch(default_config):
+    return BatchEngine(default_config, threads=2)
+
+
+def test_batch_closed_loop_is_the_sample_by_sample_run_bit_for_bit(default_config, batch):
+    scenario = replace(load_scenario("paper-table2"), duration=3.5)
+    fast = simulate_closed_loop(batch, default_config, scenario, "hrftc", "ajukf", 0.04)
+    slow = simulate_closed_loop(batch.backend, default_config, scenario, "hrftc", "ajukf", 0.04)
+    for name in ("x", "y", "tau"):
+        assert np.array_equal(getattr(fast[0], name), getattr(slow[0], name)), name
+    for name in ("x_hat", "P", "Q_hat", "R_hat", "nis", "guards", "jumps", "gated"):
+        assert np.array_equal(getattr(fast[1], name), getattr(slow[1], name), equal_nan=True), name
+    assert np.array_equal(fast[2].phi1, slow[2].phi1)
+    assert fast[2].alarm[:, 0].any()  # the fault at 3 s was seen: the comparison covers it
+
+
+def test_batch_filter_runs_side_by_side_on_threads_match_one_at_a_time(default_config, batch):
+    base = replace(load_scenario("paper-table2"), duration=0.6)
+    scenarios = [replace(base, seed=s) for s in (1, 2, 3)]
+    together = batch_estimations(batch, default_config, scenarios, "ajukf")
+    for scenario, (truth, estimates) in zip(scenarios, together):
+        alone_truth, alone, _ = run_estimation(batch.backend, default_config, scenario, "ajukf",
+                                               backend="c", threshold=0.04)
+        assert np.array_equal(truth.x, alone_truth.x)
+        assert np.array_equal(estimates.x_hat, alone.x_hat)
+        assert np.array_equal(estimates.P, alone.P)
+
+
+def test_batch_engine_refuses_arrays_of_the_wrong_shape(batch):
+    with pytest.raises(ValueError, match=r"w of shape \(1, 5, 6\), expected \(1, 4, 6\)"):
+        batch.run("ajukf_step", np.zeros((1, 314)), np.zeros((1, 6)), np.zeros((4, 3)),
+                  np.zeros((1, 4, 3)), np.zeros((1, 5, 6)), np.zeros((1, 4, 6)))
+
+
+def test_numpy_model_is_the_casadi_function(arm):
+    rng = np.random.default_rng(0)
+    x, tau, rho = rng.normal(size=(6, 19)), rng.normal(size=(3, 19)), rng.uniform(size=(3, 19))
+    ours = np.array(numpy_function(arm.plant_step)(x, tau, rho)[0])
+    assert np.array_equal(ours, np.asarray(arm.plant_step.map(19)(x, tau, rho)))
+
+
+def test_numpy_ukf_comparator_is_a_working_filter(default_config):
+    """The comparator must be a real UKF: on a noise-free linear-measurement start it keeps the
+    covariance symmetric positive definite and pulls the estimate to the measurement."""
+    ukf = NumpyJointUKF(default_config)
+    x, P = np.zeros(9), 10.0 * np.eye(9)
+    y = np.full(6, 0.1)
+    for _ in range(20):
+        x, P = ukf.step(x, P, 1e-10 * np.eye(9), 1e-4 * np.eye(6), np.zeros(3), y)
+    assert np.all(np.linalg.eigvalsh(0.5 * (P + P.T)) > 0)
+    assert abs(x[0] - 0.1) < 1e-2
+
+
+def test_footprint_finds_no_allocator_and_reports_stack(committed_generated, tmp_path,
+                                                        require_tool):
+    require_tool("nm")
+    program = tmp_path / "bench"
+    sources = [str(p) for p in sorted(committed_generated.glob("hrftc_*.c"))]
+    subprocess.run(["cc", "-std=c99", "-O2", str(committed_generated / "bench_main.c"), *sources,
+                    "-lm", "-o", str(program)], check=True)
+    report = footprint(committed_generated, tmp_path, program)
+    assert report["zero_heap"] and not report["heap_functions_called"]
+    assert "sin" in report["undefined_symbols"] or "sincos" in report["undefined_symbols"]
+    assert report["max_stack_bytes"]["hrftc_step"] > report["sizeof"]["hrftc_output"]
+    assert report["sizeof"]["hrftc_state"] > 8 * 300
+
+
+def test_single_precision_emits_float(default_config, tmp_path):
+    single = render(default_config, "single")
+    assert b"typedef float hrftc_real;" in single["hrftc.h"]
+    assert b"typedef double hrftc_real;" in render(default_config)["hrftc.h"]
+    assert "fuzz_main.c" not in single  # its range oracle works in double
+    folder = tmp_path / "single"
+    folder.mkdir()
+    for name, data in single.items():
+        (folder / name).write_bytes(data)
+    subprocess.run(["make", "-s", "hrftc_example", "CFLAGS=-std=c99 -O2 -Wall -Wextra -Werror"],
+                   cwd=folder, check=True, capture_output=True)
+    assert subprocess.run(["./hrftc_example"], cwd=folder).returncode == 0
