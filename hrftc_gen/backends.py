@@ -69,8 +69,10 @@ class CBackend:
 
     name = "c"
 
-    def __init__(self, config: GeneratorConfig, library: Path | None = None):
+    def __init__(self, config: GeneratorConfig, library: Path | None = None,
+                 real: type = np.float64):
         self.library = load_library(library or compiled_library(config))
+        self.real = real  # numpy type of the library's hrftc_real (float32: --precision single)
         self.entries = {}
         for entry in registry(config):
             f = entry.function
@@ -82,15 +84,15 @@ class CBackend:
 
     def evaluate(self, name: str, *inputs: np.ndarray) -> list[np.ndarray]:
         c_function, sizes_in, sizes_out = self.entries[name]
-        args = [np.ascontiguousarray(v, dtype=float).ravel() for v in inputs]
+        args = [np.ascontiguousarray(v, dtype=self.real).ravel() for v in inputs]
         for arg, size in zip(args, sizes_in):
             if arg.size != size:
                 raise ValueError(f"hrftc_{name}: input of size {arg.size}, expected {size}")
-        outputs = [np.empty(size) for size in sizes_out]
+        outputs = [np.empty(size, dtype=self.real) for size in sizes_out]
         status = c_function(*[a.ctypes.data for a in args], *[o.ctypes.data for o in outputs])
         if status != 0:
             raise EvaluationError(f"hrftc_{name} returned status {status}")
-        return outputs
+        return [o.astype(np.float64) for o in outputs]
 
 
 def engine_for(kind: str, config: GeneratorConfig) -> SymbolicBackend | CBackend:
