@@ -35,6 +35,12 @@ How the covariances stay symmetric positive definite (the printed algorithm does
    glitch) is left out of the update, the noise moments and the loss-jump evidence; ``gated``
    reports it (:meth:`FilterStep._gate`).
 
+7. *Structure.* Only the lower triangle of each symmetric product (Σ Wi di diᵀ, the Joseph
+   form, K R̂ Kᵀ) is formed and mirrored, the loss signature Σ⁻ = A Σ + B is three forward
+   directional derivatives of γ0 instead of the Jacobian [A B], and CasADi's ``cse`` merges
+   the sigma points' shared subexpressions: 20.1k operations for the AJUKF instead of 28.9k.
+   ``structured = False`` gives the plain formulation it is tested equal to.
+
 The AJUKF follows a fault's step in ρ with a likelihood-ratio test for a jump of the losses
 (:meth:`FilterStep._loss_jump`); ``docs/estimation.md`` gives the reasons and the numbers.
 """
