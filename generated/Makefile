@@ -35,8 +35,11 @@ bench: hrftc_bench
 	./hrftc_bench
 
 # The batch engine (hrftc_batch.h) for many runs on a host: POSIX threads, not in libhrftc.a.
-libhrftc_batch.a: $(OBJECTS) batch_engine.c hrftc_batch.h
-	$(CC) $(CFLAGS) -pthread -c batch_engine.c -o batch_engine.o
+# Its lanes use this machine's vector instructions; add -DHRFTC_LIBMVEC (and link -lmvec) for
+# glibc's vector sin and cos.
+BATCH_CFLAGS ?= -march=native -ffp-contract=off -fno-math-errno
+libhrftc_batch.a: $(OBJECTS) batch_engine.c hrftc_batch.h hrftc_lanes.inc
+	$(CC) $(CFLAGS) $(BATCH_CFLAGS) -pthread -c batch_engine.c -o batch_engine.o
 	$(AR) rcs $@ $(OBJECTS) batch_engine.o
 
 # The fuzz driver (fuzz_main.c) on a build with the address and undefined-behaviour sanitizers:

@@ -8,7 +8,83 @@
 #include <stddef.h>
 #include <string.h>
 
+#include <math.h>
+
 #include "hrftc_batch.h"
+
+/* Runs a filter loop advances side by side, one per lane of every operation (structure of
+ * arrays, in GCC's vector extension: each operation one vector instruction where the machine
+ * has it; libm's functions lane by lane). */
+#ifndef HRFTC_LANES
+#if defined(__AVX512F__)
+#define HRFTC_LANES 8
+#else
+#define HRFTC_LANES 4
+#endif
+#endif
+#define HRFTC_REAL_IS_DOUBLE 1
+typedef hrftc_real hrftc_lane __attribute__((vector_size(HRFTC_LANES * sizeof(hrftc_real))));
+typedef __typeof__((hrftc_lane){0} < (hrftc_lane){0}) hrftc_lane_mask;
+
+static const hrftc_lane hrftc_lane_zero = {0};
+
+static inline hrftc_lane hrftc_lane_splat(hrftc_real value) {
+  hrftc_lane v;
+  int l;
+  for (l = 0; l < HRFTC_LANES; ++l) v[l] = value;
+  return v;
+}
+
+#define hrftc_lane_one hrftc_lane_splat(1.0)
+
+static inline hrftc_lane hrftc_lane_select(hrftc_lane_mask mask, hrftc_lane a, hrftc_lane b) {
+  return (hrftc_lane)(((hrftc_lane_mask)a & mask) | ((hrftc_lane_mask)b & ~mask));
+}
+
+static inline hrftc_lane hrftc_lane_bool(hrftc_lane_mask mask) {
+  return hrftc_lane_select(mask, hrftc_lane_one, hrftc_lane_zero);
+}
+
+#define HRFTC_LANE_FUNCTION(name, call)                       \
+  static inline hrftc_lane hrftc_lane_##name(hrftc_lane a) {  \
+    int l;                                                    \
+    for (l = 0; l < HRFTC_LANES; ++l) a[l] = call(a[l]);      \
+    return a;                                                 \
+  }
+/* sin and cos: glibc's vector versions (libmvec, within 4 ulp of libm's) where the build
+ * asks for them (HRFTC_LIBMVEC) and the lanes fill a vector register; else libm lane by lane,
+ * which gives every lane the bits of a call of the generated step. */
+#if defined(HRFTC_LIBMVEC) && HRFTC_REAL_IS_DOUBLE && HRFTC_LANES == 8 && defined(__AVX512F__)
+hrftc_lane _ZGVeN8v_sin(hrftc_lane);
+hrftc_lane _ZGVeN8v_cos(hrftc_lane);
+static inline hrftc_lane hrftc_lane_sin(hrftc_lane a) { return _ZGVeN8v_sin(a); }
+static inline hrftc_lane hrftc_lane_cos(hrftc_lane a) { return _ZGVeN8v_cos(a); }
+#elif defined(HRFTC_LIBMVEC) && HRFTC_REAL_IS_DOUBLE && HRFTC_LANES == 4 && defined(__AVX2__)
+hrftc_lane _ZGVdN4v_sin(hrftc_lane);
+hrftc_lane _ZGVdN4v_cos(hrftc_lane);
+static inline hrftc_lane hrftc_lane_sin(hrftc_lane a) { return _ZGVdN4v_sin(a); }
+static inline hrftc_lane hrftc_lane_cos(hrftc_lane a) { return _ZGVdN4v_cos(a); }
+#else
+HRFTC_LANE_FUNCTION(sin, sin)
+HRFTC_LANE_FUNCTION(cos, cos)
+#endif
+HRFTC_LANE_FUNCTION(tan, tan)
+HRFTC_LANE_FUNCTION(sqrt, sqrt)
+HRFTC_LANE_FUNCTION(exp, exp)
+HRFTC_LANE_FUNCTION(log, log)
+HRFTC_LANE_FUNCTION(fabs, fabs)
+
+static inline hrftc_lane hrftc_lane_pow(hrftc_lane a, hrftc_lane b) {
+  int l;
+  for (l = 0; l < HRFTC_LANES; ++l) a[l] = pow(a[l], b[l]);
+  return a;
+}
+
+#if defined(__GNUC__)
+/* Not every spelling is used by every step. */
+#pragma GCC diagnostic ignored "-Wunused-function"
+#endif
+#include "hrftc_lanes.inc"
 
 #define HRFTC_BATCH_MAX_THREADS 256
 
@@ -20,19 +96,20 @@ typedef struct {
   int* status;
 } hrftc_batch_share;
 
-/* One run of a share, in whichever thread holds the share. */
+/* Runs r .. r + stride - 1 of a share, in whichever thread holds the share. */
 typedef void (*hrftc_batch_run)(const hrftc_batch_share* share, long r);
 
 typedef struct {
   hrftc_batch_share share;
   hrftc_batch_run run;
+  long stride;  /* runs per call of run: 1, or HRFTC_LANES for the lane loops */
 } hrftc_batch_task;
 
 static void* hrftc_batch_worker(void* argument) {
   const hrftc_batch_task* task = (const hrftc_batch_task*)argument;
   long r;
-  for (r = task->share.first; r < task->share.last; ++r) {
-    if (task->share.status[r] == HRFTC_OK) task->run(&task->share, r);
+  for (r = task->share.first; r < task->share.last; r += task->stride) {
+    if (task->stride > 1 || task->share.status[r] == HRFTC_OK) task->run(&task->share, r);
   }
   return NULL;
 }
@@ -40,7 +117,7 @@ static void* hrftc_batch_worker(void* argument) {
 /* Split the runs into `threads` contiguous shares; a thread that cannot be started leaves
  * its share to the calling thread. */
 static void hrftc_batch_spread(const hrftc_batch_share* all, long runs, int threads,
-                               hrftc_batch_run run) {
+                               hrftc_batch_run run, long stride) {
   hrftc_batch_task tasks[HRFTC_BATCH_MAX_THREADS];
   pthread_t ids[HRFTC_BATCH_MAX_THREADS];
   int started[HRFTC_BATCH_MAX_THREADS];
@@ -53,6 +130,7 @@ static void hrftc_batch_spread(const hrftc_batch_share* all, long runs, int thre
     tasks[t].share.first = runs * t / threads;
     tasks[t].share.last = runs * (t + 1) / threads;
     tasks[t].run = run;
+    tasks[t].stride = stride;
     started[t] = t > 0 && pthread_create(&ids[t], NULL, hrftc_batch_worker, &tasks[t]) == 0;
   }
   for (t = 0; t < threads; ++t) {
@@ -71,34 +149,67 @@ static int hrftc_batch_check(long runs, long samples, hrftc_real* state, hrftc_r
   return HRFTC_OK;
 }
 
-/* hrftc_ukf_step on the arm in open loop, one run. */
-static void hrftc_batch_ukf_step_run(const hrftc_batch_share* s, long r) {
-  const long S = 139, O = 12, N = s->samples;
-  hrftc_real* state = s->state + r * S;
-  hrftc_real* x = s->x + r * 6;
-  hrftc_real y[6], out[12];
-  long k;
-  int i, status = HRFTC_OK;
-  for (k = 0; k < N; ++k) {
-    const long at = r * N + k;
-    const hrftc_real* rho = s->rho + at * 3;
-    const hrftc_real* w = s->w + at * 6;
-    const hrftc_real* v = s->v + at * 6;
-    const hrftc_real* drive = s->drive + k * 3;
-    status = hrftc_plant_step(x, drive, rho, x);
-    if (status != HRFTC_OK) break;
-    for (i = 0; i < 6; ++i) x[i] += w[i];
-    for (i = 0; i < 6; ++i) y[i] = x[i] + v[i];
-    status = hrftc_ukf_step(state + 0, state + 6, state + 42, state + 78, state + 114, state + 138, drive, y,
-state + 0, state + 6, state + 42, state + 78, state + 114, state + 138, out + 0, out + 1, out + 3, out + 6);
-    if (status != HRFTC_OK) break;
-    if (s->x_log) memcpy(s->x_log + at * 6, x, sizeof y);
-    if (s->y_log) memcpy(s->y_log + at * 6, y, sizeof y);
-    if (s->state_log) memcpy(s->state_log + at * S, state, (size_t)S * sizeof *state);
-    if (s->out_log) memcpy(s->out_log + at * O, out, sizeof out);
+/* hrftc_ukf_step on the arm in open loop: runs r .. r + HRFTC_LANES - 1 of the share (fewer at its end: the
+ * spare lanes repeat the last run and are not written back). A lane whose step gives a
+ * non-finite output stops: its status is set and its state kept as before that sample. */
+static void hrftc_batch_ukf_step_lanes(const hrftc_batch_share* s, long r) {
+  enum { S = 139, O = 12, N = 6, J = 3 };
+  hrftc_lane state[S], next[S], out[O], x[N], moved[N], y[N], tau[J], rho[J];
+  const hrftc_lane* const plant_in[3] = {x, tau, rho};
+  hrftc_lane* const plant_out[1] = {moved};
+  const hrftc_lane* const step_in[8] = {
+state + 0, state + 6, state + 42, state + 78, state + 114, state + 138, tau, y};
+  hrftc_lane* const step_out[10] = {
+next + 0, next + 6, next + 42, next + 78, next + 114, next + 138, out + 0, out + 1, out + 3, out + 6};
+  long run[HRFTC_LANES], k;
+  int live[HRFTC_LANES], i, j, l;
+  for (l = 0; l < HRFTC_LANES; ++l) {
+    run[l] = r + l < s->last ? r + l : s->last - 1;
+    live[l] = r + l < s->last && s->status[run[l]] == HRFTC_OK;
+    for (i = 0; i < S; ++i) state[i][l] = s->state[run[l] * S + i];
+    for (i = 0; i < N; ++i) x[i][l] = s->x[run[l] * N + i];
   }
-  s->status[r] = status;
-  (void)O;
+  for (k = 0; k < s->samples; ++k) {
+    for (l = 0; l < HRFTC_LANES; ++l) {
+      const long at = run[l] * s->samples + k;
+      for (j = 0; j < J; ++j) {
+        tau[j][l] = s->drive[k * J + j];
+        rho[j][l] = s->rho[at * J + j];
+      }
+    }
+    hrftc_lanes_plant_step(plant_in, plant_out);
+    for (i = 0; i < N; ++i) {
+      for (l = 0; l < HRFTC_LANES; ++l) {
+        const long at = run[l] * s->samples + k;
+        x[i][l] = moved[i][l] + s->w[at * N + i];
+        y[i][l] = x[i][l] + s->v[at * N + i];
+      }
+    }
+    hrftc_lanes_ukf_step(step_in, step_out);
+    for (l = 0; l < HRFTC_LANES; ++l) {
+      const long at = run[l] * s->samples + k;
+      int finite = 1;
+      if (!live[l]) continue;
+      for (i = 0; i < S; ++i) finite &= isfinite(next[i][l]) != 0;
+      for (i = 0; i < O; ++i) finite &= isfinite(out[i][l]) != 0;
+      for (i = 0; i < N; ++i) finite &= isfinite(x[i][l]) != 0;
+      if (!finite) {
+        live[l] = 0;
+        s->status[run[l]] = HRFTC_ERR_NONFINITE_OUTPUT;
+        continue;
+      }
+      for (i = 0; i < S; ++i) state[i][l] = next[i][l];
+      if (s->x_log) for (i = 0; i < N; ++i) s->x_log[at * N + i] = x[i][l];
+      if (s->y_log) for (i = 0; i < N; ++i) s->y_log[at * N + i] = y[i][l];
+      if (s->state_log) for (i = 0; i < S; ++i) s->state_log[at * S + i] = state[i][l];
+      if (s->out_log) for (i = 0; i < O; ++i) s->out_log[at * O + i] = out[i][l];
+    }
+  }
+  for (l = 0; l < HRFTC_LANES && r + l < s->last; ++l) {
+    if (!live[l]) continue;
+    for (i = 0; i < S; ++i) s->state[run[l] * S + i] = state[i][l];
+    for (i = 0; i < N; ++i) s->x[run[l] * N + i] = x[i][l];
+  }
 }
 
 int hrftc_batch_ukf_step(long runs, long samples, int threads, hrftc_real* state,
@@ -122,38 +233,73 @@ int hrftc_batch_ukf_step(long runs, long samples, int threads, hrftc_real* state
   all.x_log = x_log;
   all.y_log = y_log;
   all.status = status;
-  if (runs > 0 && samples > 0) hrftc_batch_spread(&all, runs, threads, hrftc_batch_ukf_step_run);
+  if (runs > 0 && samples > 0) {
+    hrftc_batch_spread(&all, runs, threads, hrftc_batch_ukf_step_lanes, HRFTC_LANES);
+  }
   return HRFTC_OK;
 }
 
-/* hrftc_aukf_step on the arm in open loop, one run. */
-static void hrftc_batch_aukf_step_run(const hrftc_batch_share* s, long r) {
-  const long S = 167, O = 12, N = s->samples;
-  hrftc_real* state = s->state + r * S;
-  hrftc_real* x = s->x + r * 6;
-  hrftc_real y[6], out[12];
-  long k;
-  int i, status = HRFTC_OK;
-  for (k = 0; k < N; ++k) {
-    const long at = r * N + k;
-    const hrftc_real* rho = s->rho + at * 3;
-    const hrftc_real* w = s->w + at * 6;
-    const hrftc_real* v = s->v + at * 6;
-    const hrftc_real* drive = s->drive + k * 3;
-    status = hrftc_plant_step(x, drive, rho, x);
-    if (status != HRFTC_OK) break;
-    for (i = 0; i < 6; ++i) x[i] += w[i];
-    for (i = 0; i < 6; ++i) y[i] = x[i] + v[i];
-    status = hrftc_aukf_step(state + 0, state + 6, state + 42, state + 78, state + 114, state + 166, drive, y,
-state + 0, state + 6, state + 42, state + 78, state + 114, state + 166, out + 0, out + 1, out + 3, out + 6);
-    if (status != HRFTC_OK) break;
-    if (s->x_log) memcpy(s->x_log + at * 6, x, sizeof y);
-    if (s->y_log) memcpy(s->y_log + at * 6, y, sizeof y);
-    if (s->state_log) memcpy(s->state_log + at * S, state, (size_t)S * sizeof *state);
-    if (s->out_log) memcpy(s->out_log + at * O, out, sizeof out);
+/* hrftc_aukf_step on the arm in open loop: runs r .. r + HRFTC_LANES - 1 of the share (fewer at its end: the
+ * spare lanes repeat the last run and are not written back). A lane whose step gives a
+ * non-finite output stops: its status is set and its state kept as before that sample. */
+static void hrftc_batch_aukf_step_lanes(const hrftc_batch_share* s, long r) {
+  enum { S = 167, O = 12, N = 6, J = 3 };
+  hrftc_lane state[S], next[S], out[O], x[N], moved[N], y[N], tau[J], rho[J];
+  const hrftc_lane* const plant_in[3] = {x, tau, rho};
+  hrftc_lane* const plant_out[1] = {moved};
+  const hrftc_lane* const step_in[8] = {
+state + 0, state + 6, state + 42, state + 78, state + 114, state + 166, tau, y};
+  hrftc_lane* const step_out[10] = {
+next + 0, next + 6, next + 42, next + 78, next + 114, next + 166, out + 0, out + 1, out + 3, out + 6};
+  long run[HRFTC_LANES], k;
+  int live[HRFTC_LANES], i, j, l;
+  for (l = 0; l < HRFTC_LANES; ++l) {
+    run[l] = r + l < s->last ? r + l : s->last - 1;
+    live[l] = r + l < s->last && s->status[run[l]] == HRFTC_OK;
+    for (i = 0; i < S; ++i) state[i][l] = s->state[run[l] * S + i];
+    for (i = 0; i < N; ++i) x[i][l] = s->x[run[l] * N + i];
   }
-  s->status[r] = status;
-  (void)O;
+  for (k = 0; k < s->samples; ++k) {
+    for (l = 0; l < HRFTC_LANES; ++l) {
+      const long at = run[l] * s->samples + k;
+      for (j = 0; j < J; ++j) {
+        tau[j][l] = s->drive[k * J + j];
+        rho[j][l] = s->rho[at * J + j];
+      }
+    }
+    hrftc_lanes_plant_step(plant_in, plant_out);
+    for (i = 0; i < N; ++i) {
+      for (l = 0; l < HRFTC_LANES; ++l) {
+        const long at = run[l] * s->samples + k;
+        x[i][l] = moved[i][l] + s->w[at * N + i];
+        y[i][l] = x[i][l] + s->v[at * N + i];
+      }
+    }
+    hrftc_lanes_aukf_step(step_in, step_out);
+    for (l = 0; l < HRFTC_LANES; ++l) {
+      const long at = run[l] * s->samples + k;
+      int finite = 1;
+      if (!live[l]) continue;
+      for (i = 0; i < S; ++i) finite &= isfinite(next[i][l]) != 0;
+      for (i = 0; i < O; ++i) finite &= isfinite(out[i][l]) != 0;
+      for (i = 0; i < N; ++i) finite &= isfinite(x[i][l]) != 0;
+      if (!finite) {
+        live[l] = 0;
+        s->status[run[l]] = HRFTC_ERR_NONFINITE_OUTPUT;
+        continue;
+      }
+      for (i = 0; i < S; ++i) state[i][l] = next[i][l];
+      if (s->x_log) for (i = 0; i < N; ++i) s->x_log[at * N + i] = x[i][l];
+      if (s->y_log) for (i = 0; i < N; ++i) s->y_log[at * N + i] = y[i][l];
+      if (s->state_log) for (i = 0; i < S; ++i) s->state_log[at * S + i] = state[i][l];
+      if (s->out_log) for (i = 0; i < O; ++i) s->out_log[at * O + i] = out[i][l];
+    }
+  }
+  for (l = 0; l < HRFTC_LANES && r + l < s->last; ++l) {
+    if (!live[l]) continue;
+    for (i = 0; i < S; ++i) s->state[run[l] * S + i] = state[i][l];
+    for (i = 0; i < N; ++i) s->x[run[l] * N + i] = x[i][l];
+  }
 }
 
 int hrftc_batch_aukf_step(long runs, long samples, int threads, hrftc_real* state,
@@ -177,38 +323,73 @@ int hrftc_batch_aukf_step(long runs, long samples, int threads, hrftc_real* stat
   all.x_log = x_log;
   all.y_log = y_log;
   all.status = status;
-  if (runs > 0 && samples > 0) hrftc_batch_spread(&all, runs, threads, hrftc_batch_aukf_step_run);
+  if (runs > 0 && samples > 0) {
+    hrftc_batch_spread(&all, runs, threads, hrftc_batch_aukf_step_lanes, HRFTC_LANES);
+  }
   return HRFTC_OK;
 }
 
-/* hrftc_jukf_step on the arm in open loop, one run. */
-static void hrftc_batch_jukf_step_run(const hrftc_batch_share* s, long r) {
-  const long S = 232, O = 12, N = s->samples;
-  hrftc_real* state = s->state + r * S;
-  hrftc_real* x = s->x + r * 6;
-  hrftc_real y[6], out[12];
-  long k;
-  int i, status = HRFTC_OK;
-  for (k = 0; k < N; ++k) {
-    const long at = r * N + k;
-    const hrftc_real* rho = s->rho + at * 3;
-    const hrftc_real* w = s->w + at * 6;
-    const hrftc_real* v = s->v + at * 6;
-    const hrftc_real* drive = s->drive + k * 3;
-    status = hrftc_plant_step(x, drive, rho, x);
-    if (status != HRFTC_OK) break;
-    for (i = 0; i < 6; ++i) x[i] += w[i];
-    for (i = 0; i < 6; ++i) y[i] = x[i] + v[i];
-    status = hrftc_jukf_step(state + 0, state + 9, state + 90, state + 171, state + 207, state + 231, drive, y,
-state + 0, state + 9, state + 90, state + 171, state + 207, state + 231, out + 0, out + 1, out + 3, out + 6);
-    if (status != HRFTC_OK) break;
-    if (s->x_log) memcpy(s->x_log + at * 6, x, sizeof y);
-    if (s->y_log) memcpy(s->y_log + at * 6, y, sizeof y);
-    if (s->state_log) memcpy(s->state_log + at * S, state, (size_t)S * sizeof *state);
-    if (s->out_log) memcpy(s->out_log + at * O, out, sizeof out);
+/* hrftc_jukf_step on the arm in open loop: runs r .. r + HRFTC_LANES - 1 of the share (fewer at its end: the
+ * spare lanes repeat the last run and are not written back). A lane whose step gives a
+ * non-finite output stops: its status is set and its state kept as before that sample. */
+static void hrftc_batch_jukf_step_lanes(const hrftc_batch_share* s, long r) {
+  enum { S = 232, O = 12, N = 6, J = 3 };
+  hrftc_lane state[S], next[S], out[O], x[N], moved[N], y[N], tau[J], rho[J];
+  const hrftc_lane* const plant_in[3] = {x, tau, rho};
+  hrftc_lane* const plant_out[1] = {moved};
+  const hrftc_lane* const step_in[8] = {
+state + 0, state + 9, state + 90, state + 171, state + 207, state + 231, tau, y};
+  hrftc_lane* const step_out[10] = {
+next + 0, next + 9, next + 90, next + 171, next + 207, next + 231, out + 0, out + 1, out + 3, out + 6};
+  long run[HRFTC_LANES], k;
+  int live[HRFTC_LANES], i, j, l;
+  for (l = 0; l < HRFTC_LANES; ++l) {
+    run[l] = r + l < s->last ? r + l : s->last - 1;
+    live[l] = r + l < s->last && s->status[run[l]] == HRFTC_OK;
+    for (i = 0; i < S; ++i) state[i][l] = s->state[run[l] * S + i];
+    for (i = 0; i < N; ++i) x[i][l] = s->x[run[l] * N + i];
   }
-  s->status[r] = status;
-  (void)O;
+  for (k = 0; k < s->samples; ++k) {
+    for (l = 0; l < HRFTC_LANES; ++l) {
+      const long at = run[l] * s->samples + k;
+      for (j = 0; j < J; ++j) {
+        tau[j][l] = s->drive[k * J + j];
+        rho[j][l] = s->rho[at * J + j];
+      }
+    }
+    hrftc_lanes_plant_step(plant_in, plant_out);
+    for (i = 0; i < N; ++i) {
+      for (l = 0; l < HRFTC_LANES; ++l) {
+        const long at = run[l] * s->samples + k;
+        x[i][l] = moved[i][l] + s->w[at * N + i];
+        y[i][l] = x[i][l] + s->v[at * N + i];
+      }
+    }
+    hrftc_lanes_jukf_step(step_in, step_out);
+    for (l = 0; l < HRFTC_LANES; ++l) {
+      const long at = run[l] * s->samples + k;
+      int finite = 1;
+      if (!live[l]) continue;
+      for (i = 0; i < S; ++i) finite &= isfinite(next[i][l]) != 0;
+      for (i = 0; i < O; ++i) finite &= isfinite(out[i][l]) != 0;
+      for (i = 0; i < N; ++i) finite &= isfinite(x[i][l]) != 0;
+      if (!finite) {
+        live[l] = 0;
+        s->status[run[l]] = HRFTC_ERR_NONFINITE_OUTPUT;
+        continue;
+      }
+      for (i = 0; i < S; ++i) state[i][l] = next[i][l];
+      if (s->x_log) for (i = 0; i < N; ++i) s->x_log[at * N + i] = x[i][l];
+      if (s->y_log) for (i = 0; i < N; ++i) s->y_log[at * N + i] = y[i][l];
+      if (s->state_log) for (i = 0; i < S; ++i) s->state_log[at * S + i] = state[i][l];
+      if (s->out_log) for (i = 0; i < O; ++i) s->out_log[at * O + i] = out[i][l];
+    }
+  }
+  for (l = 0; l < HRFTC_LANES && r + l < s->last; ++l) {
+    if (!live[l]) continue;
+    for (i = 0; i < S; ++i) s->state[run[l] * S + i] = state[i][l];
+    for (i = 0; i < N; ++i) s->x[run[l] * N + i] = x[i][l];
+  }
 }
 
 int hrftc_batch_jukf_step(long runs, long samples, int threads, hrftc_real* state,
@@ -232,38 +413,73 @@ int hrftc_batch_jukf_step(long runs, long samples, int threads, hrftc_real* stat
   all.x_log = x_log;
   all.y_log = y_log;
   all.status = status;
-  if (runs > 0 && samples > 0) hrftc_batch_spread(&all, runs, threads, hrftc_batch_jukf_step_run);
+  if (runs > 0 && samples > 0) {
+    hrftc_batch_spread(&all, runs, threads, hrftc_batch_jukf_step_lanes, HRFTC_LANES);
+  }
   return HRFTC_OK;
 }
 
-/* hrftc_ajukf_step on the arm in open loop, one run. */
-static void hrftc_batch_ajukf_step_run(const hrftc_batch_share* s, long r) {
-  const long S = 314, O = 12, N = s->samples;
-  hrftc_real* state = s->state + r * S;
-  hrftc_real* x = s->x + r * 6;
-  hrftc_real y[6], out[12];
-  long k;
-  int i, status = HRFTC_OK;
-  for (k = 0; k < N; ++k) {
-    const long at = r * N + k;
-    const hrftc_real* rho = s->rho + at * 3;
-    const hrftc_real* w = s->w + at * 6;
-    const hrftc_real* v = s->v + at * 6;
-    const hrftc_real* drive = s->drive + k * 3;
-    status = hrftc_plant_step(x, drive, rho, x);
-    if (status != HRFTC_OK) break;
-    for (i = 0; i < 6; ++i) x[i] += w[i];
-    for (i = 0; i < 6; ++i) y[i] = x[i] + v[i];
-    status = hrftc_ajukf_step(state + 0, state + 9, state + 90, state + 171, state + 207, state + 313, drive, y,
-state + 0, state + 9, state + 90, state + 171, state + 207, state + 313, out + 0, out + 1, out + 3, out + 6);
-    if (status != HRFTC_OK) break;
-    if (s->x_log) memcpy(s->x_log + at * 6, x, sizeof y);
-    if (s->y_log) memcpy(s->y_log + at * 6, y, sizeof y);
-    if (s->state_log) memcpy(s->state_log + at * S, state, (size_t)S * sizeof *state);
-    if (s->out_log) memcpy(s->out_log + at * O, out, sizeof out);
+/* hrftc_ajukf_step on the arm in open loop: runs r .. r + HRFTC_LANES - 1 of the share (fewer at its end: the
+ * spare lanes repeat the last run and are not written back). A lane whose step gives a
+ * non-finite output stops: its status is set and its state kept as before that sample. */
+static void hrftc_batch_ajukf_step_lanes(const hrftc_batch_share* s, long r) {
+  enum { S = 314, O = 12, N = 6, J = 3 };
+  hrftc_lane state[S], next[S], out[O], x[N], moved[N], y[N], tau[J], rho[J];
+  const hrftc_lane* const plant_in[3] = {x, tau, rho};
+  hrftc_lane* const plant_out[1] = {moved};
+  const hrftc_lane* const step_in[8] = {
+state + 0, state + 9, state + 90, state + 171, state + 207, state + 313, tau, y};
+  hrftc_lane* const step_out[10] = {
+next + 0, next + 9, next + 90, next + 171, next + 207, next + 313, out + 0, out + 1, out + 3, out + 6};
+  long run[HRFTC_LANES], k;
+  int live[HRFTC_LANES], i, j, l;
+  for (l = 0; l < HRFTC_LANES; ++l) {
+    run[l] = r + l < s->last ? r + l : s->last - 1;
+    live[l] = r + l < s->last && s->status[run[l]] == HRFTC_OK;
+    for (i = 0; i < S; ++i) state[i][l] = s->state[run[l] * S + i];
+    for (i = 0; i < N; ++i) x[i][l] = s->x[run[l] * N + i];
   }
-  s->status[r] = status;
-  (void)O;
+  for (k = 0; k < s->samples; ++k) {
+    for (l = 0; l < HRFTC_LANES; ++l) {
+      const long at = run[l] * s->samples + k;
+      for (j = 0; j < J; ++j) {
+        tau[j][l] = s->drive[k * J + j];
+        rho[j][l] = s->rho[at * J + j];
+      }
+    }
+    hrftc_lanes_plant_step(plant_in, plant_out);
+    for (i = 0; i < N; ++i) {
+      for (l = 0; l < HRFTC_LANES; ++l) {
+        const long at = run[l] * s->samples + k;
+        x[i][l] = moved[i][l] + s->w[at * N + i];
+        y[i][l] = x[i][l] + s->v[at * N + i];
+      }
+    }
+    hrftc_lanes_ajukf_step(step_in, step_out);
+    for (l = 0; l < HRFTC_LANES; ++l) {
+      const long at = run[l] * s->samples + k;
+      int finite = 1;
+      if (!live[l]) continue;
+      for (i = 0; i < S; ++i) finite &= isfinite(next[i][l]) != 0;
+      for (i = 0; i < O; ++i) finite &= isfinite(out[i][l]) != 0;
+      for (i = 0; i < N; ++i) finite &= isfinite(x[i][l]) != 0;
+      if (!finite) {
+        live[l] = 0;
+        s->status[run[l]] = HRFTC_ERR_NONFINITE_OUTPUT;
+        continue;
+      }
+      for (i = 0; i < S; ++i) state[i][l] = next[i][l];
+      if (s->x_log) for (i = 0; i < N; ++i) s->x_log[at * N + i] = x[i][l];
+      if (s->y_log) for (i = 0; i < N; ++i) s->y_log[at * N + i] = y[i][l];
+      if (s->state_log) for (i = 0; i < S; ++i) s->state_log[at * S + i] = state[i][l];
+      if (s->out_log) for (i = 0; i < O; ++i) s->out_log[at * O + i] = out[i][l];
+    }
+  }
+  for (l = 0; l < HRFTC_LANES && r + l < s->last; ++l) {
+    if (!live[l]) continue;
+    for (i = 0; i < S; ++i) s->state[run[l] * S + i] = state[i][l];
+    for (i = 0; i < N; ++i) s->x[run[l] * N + i] = x[i][l];
+  }
 }
 
 int hrftc_batch_ajukf_step(long runs, long samples, int threads, hrftc_real* state,
@@ -287,7 +503,9 @@ int hrftc_batch_ajukf_step(long runs, long samples, int threads, hrftc_real* sta
   all.x_log = x_log;
   all.y_log = y_log;
   all.status = status;
-  if (runs > 0 && samples > 0) hrftc_batch_spread(&all, runs, threads, hrftc_batch_ajukf_step_run);
+  if (runs > 0 && samples > 0) {
+    hrftc_batch_spread(&all, runs, threads, hrftc_batch_ajukf_step_lanes, HRFTC_LANES);
+  }
   return HRFTC_OK;
 }
 
@@ -318,7 +536,6 @@ out + 0, out + 3, out + 9, out + 12, out + 15, out + 18, out + 19, out + 20, out
     for (i = 0; i < 6; ++i) x[i] += w[i];
   }
   s->status[r] = status;
-  (void)O;
 }
 
 int hrftc_batch_controller_step(long runs, long samples, int threads, hrftc_real* state,
@@ -342,7 +559,7 @@ int hrftc_batch_controller_step(long runs, long samples, int threads, hrftc_real
   all.x_log = x_log;
   all.y_log = y_log;
   all.status = status;
-  if (runs > 0 && samples > 0) hrftc_batch_spread(&all, runs, threads, hrftc_batch_controller_step_run);
+  if (runs > 0 && samples > 0) hrftc_batch_spread(&all, runs, threads, hrftc_batch_controller_step_run, 1);
   return HRFTC_OK;
 }
 
@@ -373,7 +590,6 @@ out + 0, out + 3, out + 9, out + 12, out + 15, out + 18, out + 19, out + 20, out
     for (i = 0; i < 6; ++i) x[i] += w[i];
   }
   s->status[r] = status;
-  (void)O;
 }
 
 int hrftc_batch_controller_step_jukf(long runs, long samples, int threads, hrftc_real* state,
@@ -397,6 +613,6 @@ int hrftc_batch_controller_step_jukf(long runs, long samples, int threads, hrftc
   all.x_log = x_log;
   all.y_log = y_log;
   all.status = status;
-  if (runs > 0 && samples > 0) hrftc_batch_spread(&all, runs, threads, hrftc_batch_controller_step_jukf_run);
+  if (runs > 0 && samples > 0) hrftc_batch_spread(&all, runs, threads, hrftc_batch_controller_step_jukf_run, 1);
   return HRFTC_OK;
 }

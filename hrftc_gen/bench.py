@@ -8,7 +8,7 @@
   batch through ``Function.map`` (no Python between samples).
 - What a user would otherwise run on the same model: filterpy's UnscentedKalmanFilter (the
   ``bench`` extra) and a vectorised numpy UKF, both on the joint state (the JUKF's model), the
-  plant evaluated by :mod:`hrftc_gen.numpy_model`; compared with the C JUKF step.
+  plant evaluated by :mod:`hrftc_gen.sx_emit`; compared with the C JUKF step.
 - The batch engine: AJUKF filter steps per second over many open-loop runs on all cores.
 - Footprint: sizeof of the structs, the deepest stack of each entry point (gcc
   ``-fcallgraph-info=su``), and the library's undefined symbols (no allocator among them: zero
@@ -37,7 +37,7 @@ from .config import GeneratorConfig
 from .errors import BuildError
 from .estimation import filter_step, filter_trajectory
 from .model import N_JOINTS, N_STATES
-from .numpy_model import numpy_function
+from .sx_emit import numpy_function
 from .registry import registry
 from .scenario import load_scenario
 from .sim import batch_estimations, simulate_closed_loop

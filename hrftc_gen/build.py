@@ -8,6 +8,7 @@ source must mean a new name.
 from __future__ import annotations
 
 import ctypes
+import ctypes.util
 import hashlib
 import os
 import re
@@ -32,6 +33,14 @@ def find_compiler() -> str:
 
 #: The host-only source the shared library adds to the firmware's (POSIX threads).
 BATCH_SOURCE = "batch_engine.c"
+
+
+def batch_flags() -> tuple[str, ...]:
+    """How the host-only batch engine is compiled: threads, this machine's vector instructions
+    for its lanes, no FMA contraction (a lane does a call's arithmetic exactly) and no errno;
+    glibc's vector sin and cos (libmvec) where the system has them."""
+    flags = ("-pthread", "-march=native", "-ffp-contract=off", "-fno-math-errno")
+    return flags + (("-DHRFTC_LIBMVEC",) if ctypes.util.find_library("mvec") else ())
 
 
 def library_sources(folder: str | Path) -> list[Path]:
@@ -87,14 +96,16 @@ def compile_shared_library(folder: str | Path, build_dir: str | Path,
         for path in [source] + _included_files(folder, source):
             digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
         obj = build_dir / f"{source.stem}_{digest.hexdigest()[:16]}.o"
-        threads = ["-pthread"] if source.name == BATCH_SOURCE else []
+        threads = list(batch_flags()) if source.name == BATCH_SOURCE else []
         if not obj.exists():
             _run(folder, [compiler, *flags, *threads, "-fPIC", "-c", str(source), "-o"], obj)
         objects.append(obj)
     name = hashlib.sha256(b"".join(o.name.encode() for o in objects)).hexdigest()[:16]
     target = build_dir / f"libhrftc_{name}.so"
     if not target.exists():
-        _run(folder, [compiler, "-shared", *map(str, objects), "-pthread", "-lm", "-o"], target)
+        vector_maths = ["-lmvec"] if "-DHRFTC_LIBMVEC" in batch_flags() else []
+        _run(folder, [compiler, "-shared", *map(str, objects), "-pthread", *vector_maths, "-lm",
+                      "-o"], target)
     return target
 
 

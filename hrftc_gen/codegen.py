@@ -38,6 +38,7 @@ from .errors import InputError
 from .files import check_replaceable, replace_folder
 from .model import N_JOINTS, N_STATES
 from .registry import Emitted, registry
+from .sx_emit import lanes_c_source
 
 MANIFEST = "manifest.json"
 MATHS_PREFIX = "hrftc_casadi_"
@@ -219,6 +220,15 @@ def batch_loops(entries: tuple[Emitted, ...], specs: dict[str, dict]) -> list[di
     return loops
 
 
+def lanes_source(entries: tuple[Emitted, ...]) -> str:
+    """hrftc_lanes.inc: the plant step and every filter step over HRFTC_LANES runs at once."""
+    chosen = [e for e in entries if e.name == "plant_step" or batch_kind(e) == "filter"]
+    header = ("/* The batch engine's lane functions (hrftc_gen.sx_emit): CasADi's instruction list"
+              " of each step,\n * every instruction over HRFTC_LANES runs; included by"
+              " batch_engine.c only. */\n")
+    return header + "\n".join(lanes_c_source(e.function, f"hrftc_lanes_{e.name}") for e in chosen)
+
+
 def _casadi_source(group: str, entries: list[Emitted]) -> str:
     """CasADi's C for the group's Functions (written to a scratch folder, read back)."""
     name = f"hrftc_{group}_casadi"
@@ -278,6 +288,9 @@ def render(config: GeneratorConfig, precision: str = "double") -> dict[str, byte
                "batch_engine.c", "bench_main.c", "example_main.c", "Makefile", "CMakeLists.txt"]
     for target in targets + (["fuzz_main.c"] if context["fuzz"] else []):
         files[target] = env.get_template(f"{target}.j2").render(context)
+    files["hrftc_lanes.inc"] = (env.from_string('{% import "util.j2" as util with context %}'
+                                                '{{ util.do_not_edit() }}\n').render(context)
+                                + lanes_source(entries))
     for group, members in groups.items():
         maths_file = f"hrftc_{group}_casadi.inc"
         files[maths_file] = _casadi_source(group, members)

@@ -2,15 +2,15 @@
 they say; single precision really is single."""
 
 import subprocess
+from dataclasses import replace
 
 import numpy as np
 import pytest
-from dataclasses import replace
 
 from hrftc_gen.batch import BatchEngine
 from hrftc_gen.bench import NumpyJointUKF, footprint
 from hrftc_gen.codegen import render
-from hrftc_gen.numpy_model import numpy_function
+from hrftc_gen.sx_emit import numpy_function
 from hrftc_gen.scenario import load_scenario
 from hrftc_gen.sim import batch_estimations, run_estimation, simulate_closed_loop
 
@@ -32,16 +32,23 @@ def test_batch_closed_loop_is_the_sample_by_sample_run_bit_for_bit(default_confi
     assert fast[2].alarm[:, 0].any()  # the fault at 3 s was seen: the comparison covers it
 
 
-def test_batch_filter_runs_side_by_side_on_threads_match_one_at_a_time(default_config, batch):
-    base = replace(load_scenario("paper-table2"), duration=0.6)
-    scenarios = [replace(base, seed=s) for s in (1, 2, 3)]
+def test_batch_filter_lanes_match_the_generated_step_call_by_call(default_config, batch):
+    """Eleven runs (a full group of lanes and a partial one on each thread) through the lanes
+    of the batch engine against the per-sample C calls: the same numbers to rounding (libm's
+    sin and cos against glibc's vector ones, within 4 ulp; bit for bit without libmvec), the
+    same loss jumps and gating, through paper-table2's first fault."""
+    base = replace(load_scenario("paper-table2"), duration=3.3)
+    scenarios = [replace(base, seed=s) for s in range(1, 12)]
     together = batch_estimations(batch, default_config, scenarios, "ajukf")
     for scenario, (truth, estimates) in zip(scenarios, together):
         alone_truth, alone, _ = run_estimation(batch.backend, default_config, scenario, "ajukf",
                                                backend="c", threshold=0.04)
-        assert np.array_equal(truth.x, alone_truth.x)
-        assert np.array_equal(estimates.x_hat, alone.x_hat)
-        assert np.array_equal(estimates.P, alone.P)
+        assert np.max(np.abs(truth.x - alone_truth.x)) <= 1e-11
+        assert np.max(np.abs(estimates.x_hat - alone.x_hat)) <= 1e-10
+        assert np.max(np.abs(estimates.P - alone.P)) <= 1e-10
+        assert np.array_equal(estimates.jumps, alone.jumps)
+        assert np.array_equal(estimates.gated, alone.gated)
+        assert estimates.jumps[:, 0].any()  # the fault of joint 1 at 3 s is inside
 
 
 def test_batch_engine_refuses_arrays_of_the_wrong_shape(batch):
