@@ -16,7 +16,13 @@
  * logs: state_log [runs][samples][S] (after the step), out_log [runs][samples][O] (the step's
  * other outputs, concatenated in order), x_log and y_log [runs][samples][6] (x as measured).
  * status [runs]: 0, or the first status a call of the run returned, after which the run stops
- * (and is skipped by later blocks). Returns HRFTC_OK, or HRFTC_ERR_NULL_POINTER /
+ * (and is skipped by later blocks).
+ *
+ * The filter loops advance HRFTC_LANES runs at once through a vector form of the same
+ * arithmetic (batch_engine.c; with glibc's vector sin and cos, HRFTC_LIBMVEC, within rounding
+ * of the calls, else bit for bit). They check what comes out, not what goes in: a non-finite
+ * state or output stops the run with HRFTC_ERR_NONFINITE_OUTPUT and keeps its state as it was
+ * before that sample; the ranges hrftc.h states for each input are not checked again. Returns HRFTC_OK, or HRFTC_ERR_NULL_POINTER /
  * HRFTC_ERR_INVALID_SETTING (nothing run) for missing arrays or a negative count. */
 #ifndef HRFTC_BATCH_H
 #define HRFTC_BATCH_H

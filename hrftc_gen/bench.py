@@ -132,7 +132,7 @@ def footprint(folder: Path, build: Path, program: Path) -> dict:
         below = [deepest(c, seen | {name}) for c in calls.get(name, ()) if c not in seen]
         return frames.get(name, 0) + max(below, default=0)
 
-    public = sorted(n for n in frames if n.startswith("hrftc_") and not n.startswith("hrftc_casadi")
+    public = sorted(n for n in frames if n.startswith("hrftc_") and "_casadi" not in n
                     and n[len("hrftc_"):] not in ("check_range", "check_diagonal", "check_choices"))
     heap = sorted(s for s in undefined if s.lstrip("_") in ALLOCATORS)
     return {"sizeof": sizes["sizeof"], "real_bytes": sizes["real_bytes"],
