@@ -9,7 +9,10 @@ The output folder (``generated/`` by default) holds, for each registry group ``G
 
 and once: ``hrftc.h`` (the public API), ``hrftc_internal.h``, ``hrftc_common.c``,
 ``hrftc_step.c`` (the struct API ``hrftc_init``/``hrftc_step`` over the flat controller
-steps), ``example_main.c``, ``fuzz_main.c`` (the sanitized fuzz driver of ``make fuzz``), ``Makefile``, ``CMakeLists.txt`` and ``manifest.json``
+steps), ``example_main.c``, ``fuzz_main.c`` (the sanitized fuzz driver of ``make fuzz``),
+``bench_main.c`` (``make bench``), the host-only batch engine (``hrftc_batch.h``,
+``batch_engine.c`` and the lanes it runs, ``hrftc_lanes.inc``), ``Makefile``,
+``CMakeLists.txt`` and ``manifest.json``
 (generator and CasADi versions, the resolved configuration and its hash, the H∞ design's
 provenance and matrices, the controller state's layout, the templates' hash, every file's
 hash). Nothing depends on the time or the machine, so generating twice gives the same bytes.
