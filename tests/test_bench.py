@@ -76,15 +76,22 @@ def test_numpy_ukf_comparator_is_a_working_filter(default_config):
     assert abs(x[0] - 0.1) < 1e-2
 
 
-def test_footprint_finds_no_allocator_and_reports_stack(committed_generated, tmp_path,
-                                                        require_tool):
-    require_tool("nm")
-    program = tmp_path / "bench"
+@pytest.fixture(scope="module")
+def bench_program(committed_generated, tmp_path_factory):
+    """generated/bench_main.c built against the library at -O2."""
+    program = tmp_path_factory.mktemp("bench") / "bench"
     sources = [str(p) for p in sorted(committed_generated.glob("hrftc_*.c"))]
     subprocess.run(["cc", "-std=c99", "-O2", str(committed_generated / "bench_main.c"), *sources,
                     "-lm", "-o", str(program)], check=True)
-    report = footprint(committed_generated, tmp_path, program)
+    return program
+
+
+def test_footprint_finds_no_allocator_and_reports_stack(committed_generated, tmp_path,
+                                                        bench_program, require_tool):
+    require_tool("nm")
+    report = footprint(committed_generated, tmp_path, bench_program)
     assert report["zero_heap"] and not report["heap_functions_called"]
+    assert not any(name.startswith("hrftc_") for name in report["undefined_symbols"])
     assert "sin" in report["undefined_symbols"] or "sincos" in report["undefined_symbols"]
     assert report["max_stack_bytes"]["hrftc_step"] > report["sizeof"]["hrftc_output"]
     assert report["sizeof"]["hrftc_state"] > 8 * 300
@@ -102,3 +109,23 @@ def test_single_precision_emits_float(default_config, tmp_path):
     subprocess.run(["make", "-s", "hrftc_example", "CFLAGS=-std=c99 -O2 -Wall -Wextra -Werror"],
                    cwd=folder, check=True, capture_output=True)
     assert subprocess.run(["./hrftc_example"], cwd=folder).returncode == 0
+
+
+def test_benchmark_driver_times_and_counts_every_step(bench_program, require_tool):
+    """bench_main.c's table names every step, and callgrind's count of one plant step lies
+    where the machine-independent figure should (a few thousand instructions)."""
+    import json
+
+    from hrftc_gen.bench import callgrind_instructions
+
+    program = bench_program
+    rows = [json.loads(line) for line in subprocess.run(
+        [str(program), "50", "3"], capture_output=True, text=True, check=True).stdout.splitlines()]
+    assert [r["name"] for r in rows] == ["plant_step", "ukf_step", "aukf_step", "jukf_step",
+                                         "ajukf_step", "hrftc_step", "hrftc_step_jukf"]
+    assert all(0 < r["ns_min"] <= r["ns_median"] for r in rows)
+    assert subprocess.run([str(program), "--count", "no_such_step", "5"],
+                          capture_output=True).returncode == 2
+    require_tool("valgrind")
+    count = callgrind_instructions(program, ["plant_step"], 50)["plant_step"]
+    assert 1000 < count < 10000

@@ -115,6 +115,7 @@ def blocked(tmp_path):
     ["simulate", "--scenario", "paper-table2", "--no-plots", "--out", "{out}"],
     ["calibrate", "--runs", "1", "--out", "{out}/detector.json"],
     ["soak", "--duration", "1", "--out", "{out}/soak.json"],
+    ["bench", "--quick", "--out", "{out}/bench.json"],
 ])
 def test_unwritable_output_is_refused_before_any_work(tmp_path, blocked, capsys, argv):
     argv = [a.replace("{out}", str(blocked)) for a in argv]
