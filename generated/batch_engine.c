@@ -15,11 +15,13 @@
 /* Runs a filter loop advances side by side, one per lane of every operation (structure of
  * arrays, in GCC's vector extension: each operation one vector instruction where the machine
  * has it; libm's functions lane by lane). */
-#ifndef HRFTC_LANES
+#ifndef HRFTC_LANES  /* as many doubles as the widest vector register the build enables */
 #if defined(__AVX512F__)
 #define HRFTC_LANES 8
-#else
+#elif defined(__AVX__)
 #define HRFTC_LANES 4
+#else
+#define HRFTC_LANES 2
 #endif
 #endif
 #define HRFTC_REAL_IS_DOUBLE 1
@@ -64,6 +66,11 @@ hrftc_lane _ZGVdN4v_sin(hrftc_lane);
 hrftc_lane _ZGVdN4v_cos(hrftc_lane);
 static inline hrftc_lane hrftc_lane_sin(hrftc_lane a) { return _ZGVdN4v_sin(a); }
 static inline hrftc_lane hrftc_lane_cos(hrftc_lane a) { return _ZGVdN4v_cos(a); }
+#elif defined(HRFTC_LIBMVEC) && HRFTC_REAL_IS_DOUBLE && HRFTC_LANES == 2 && defined(__SSE2__)
+hrftc_lane _ZGVbN2v_sin(hrftc_lane);
+hrftc_lane _ZGVbN2v_cos(hrftc_lane);
+static inline hrftc_lane hrftc_lane_sin(hrftc_lane a) { return _ZGVbN2v_sin(a); }
+static inline hrftc_lane hrftc_lane_cos(hrftc_lane a) { return _ZGVbN2v_cos(a); }
 #else
 HRFTC_LANE_FUNCTION(sin, sin)
 HRFTC_LANE_FUNCTION(cos, cos)
