@@ -156,67 +156,34 @@ static int hrftc_batch_check(long runs, long samples, hrftc_real* state, hrftc_r
   return HRFTC_OK;
 }
 
-/* hrftc_ukf_step on the arm in open loop: runs r .. r + HRFTC_LANES - 1 of the share (fewer at its end: the
- * spare lanes repeat the last run and are not written back). A lane whose step gives a
- * non-finite output stops: its status is set and its state kept as before that sample. */
-static void hrftc_batch_ukf_step_lanes(const hrftc_batch_share* s, long r) {
-  enum { S = 139, O = 12, N = 6, J = 3 };
-  hrftc_lane state[S], next[S], out[O], x[N], moved[N], y[N], tau[J], rho[J];
-  const hrftc_lane* const plant_in[3] = {x, tau, rho};
-  hrftc_lane* const plant_out[1] = {moved};
-  const hrftc_lane* const step_in[8] = {
-state + 0, state + 6, state + 42, state + 78, state + 114, state + 138, tau, y};
-  hrftc_lane* const step_out[10] = {
-next + 0, next + 6, next + 42, next + 78, next + 114, next + 138, out + 0, out + 1, out + 3, out + 6};
-  long run[HRFTC_LANES], k;
-  int live[HRFTC_LANES], i, j, l;
-  for (l = 0; l < HRFTC_LANES; ++l) {
-    run[l] = r + l < s->last ? r + l : s->last - 1;
-    live[l] = r + l < s->last && s->status[run[l]] == HRFTC_OK;
-    for (i = 0; i < S; ++i) state[i][l] = s->state[run[l] * S + i];
-    for (i = 0; i < N; ++i) x[i][l] = s->x[run[l] * N + i];
+/* hrftc_ukf_step on the arm in open loop: one run, call by call of the checked entry points (the bits of a
+ * sample-by-sample simulation). */
+static void hrftc_batch_ukf_step_run(const hrftc_batch_share* s, long r) {
+  const long S = 139, O = 12, N = s->samples;
+  hrftc_real* state = s->state + r * S;
+  hrftc_real* x = s->x + r * 6;
+  hrftc_real y[6], out[12];
+  long k;
+  int i, status = HRFTC_OK;
+  for (k = 0; k < N; ++k) {
+    const long at = r * N + k;
+    const hrftc_real* rho = s->rho + at * 3;
+    const hrftc_real* w = s->w + at * 6;
+    const hrftc_real* v = s->v + at * 6;
+    const hrftc_real* drive = s->drive + k * 3;
+    status = hrftc_plant_step(x, drive, rho, x);
+    if (status != HRFTC_OK) break;
+    for (i = 0; i < 6; ++i) x[i] += w[i];
+    for (i = 0; i < 6; ++i) y[i] = x[i] + v[i];
+    status = hrftc_ukf_step(state + 0, state + 6, state + 42, state + 78, state + 114, state + 138, drive, y,
+state + 0, state + 6, state + 42, state + 78, state + 114, state + 138, out + 0, out + 1, out + 3, out + 6);
+    if (status != HRFTC_OK) break;
+    if (s->x_log) memcpy(s->x_log + at * 6, x, sizeof y);
+    if (s->y_log) memcpy(s->y_log + at * 6, y, sizeof y);
+    if (s->state_log) memcpy(s->state_log + at * S, state, (size_t)S * sizeof *state);
+    if (s->out_log) memcpy(s->out_log + at * O, out, sizeof out);
   }
-  for (k = 0; k < s->samples; ++k) {
-    for (l = 0; l < HRFTC_LANES; ++l) {
-      const long at = run[l] * s->samples + k;
-      for (j = 0; j < J; ++j) {
-        tau[j][l] = s->drive[k * J + j];
-        rho[j][l] = s->rho[at * J + j];
-      }
-    }
-    hrftc_lanes_plant_step(plant_in, plant_out);
-    for (i = 0; i < N; ++i) {
-      for (l = 0; l < HRFTC_LANES; ++l) {
-        const long at = run[l] * s->samples + k;
-        x[i][l] = moved[i][l] + s->w[at * N + i];
-        y[i][l] = x[i][l] + s->v[at * N + i];
-      }
-    }
-    hrftc_lanes_ukf_step(step_in, step_out);
-    for (l = 0; l < HRFTC_LANES; ++l) {
-      const long at = run[l] * s->samples + k;
-      int finite = 1;
-      if (!live[l]) continue;
-      for (i = 0; i < S; ++i) finite &= isfinite(next[i][l]) != 0;
-      for (i = 0; i < O; ++i) finite &= isfinite(out[i][l]) != 0;
-      for (i = 0; i < N; ++i) finite &= isfinite(x[i][l]) != 0;
-      if (!finite) {
-        live[l] = 0;
-        s->status[run[l]] = HRFTC_ERR_NONFINITE_OUTPUT;
-        continue;
-      }
-      for (i = 0; i < S; ++i) state[i][l] = next[i][l];
-      if (s->x_log) for (i = 0; i < N; ++i) s->x_log[at * N + i] = x[i][l];
-      if (s->y_log) for (i = 0; i < N; ++i) s->y_log[at * N + i] = y[i][l];
-      if (s->state_log) for (i = 0; i < S; ++i) s->state_log[at * S + i] = state[i][l];
-      if (s->out_log) for (i = 0; i < O; ++i) s->out_log[at * O + i] = out[i][l];
-    }
-  }
-  for (l = 0; l < HRFTC_LANES && r + l < s->last; ++l) {
-    if (!live[l]) continue;
-    for (i = 0; i < S; ++i) s->state[run[l] * S + i] = state[i][l];
-    for (i = 0; i < N; ++i) s->x[run[l] * N + i] = x[i][l];
-  }
+  s->status[r] = status;
 }
 
 int hrftc_batch_ukf_step(long runs, long samples, int threads, hrftc_real* state,
@@ -241,72 +208,39 @@ int hrftc_batch_ukf_step(long runs, long samples, int threads, hrftc_real* state
   all.y_log = y_log;
   all.status = status;
   if (runs > 0 && samples > 0) {
-    hrftc_batch_spread(&all, runs, threads, hrftc_batch_ukf_step_lanes, HRFTC_LANES);
+    hrftc_batch_spread(&all, runs, threads, hrftc_batch_ukf_step_run, 1);
   }
   return HRFTC_OK;
 }
 
-/* hrftc_aukf_step on the arm in open loop: runs r .. r + HRFTC_LANES - 1 of the share (fewer at its end: the
- * spare lanes repeat the last run and are not written back). A lane whose step gives a
- * non-finite output stops: its status is set and its state kept as before that sample. */
-static void hrftc_batch_aukf_step_lanes(const hrftc_batch_share* s, long r) {
-  enum { S = 167, O = 12, N = 6, J = 3 };
-  hrftc_lane state[S], next[S], out[O], x[N], moved[N], y[N], tau[J], rho[J];
-  const hrftc_lane* const plant_in[3] = {x, tau, rho};
-  hrftc_lane* const plant_out[1] = {moved};
-  const hrftc_lane* const step_in[8] = {
-state + 0, state + 6, state + 42, state + 78, state + 114, state + 166, tau, y};
-  hrftc_lane* const step_out[10] = {
-next + 0, next + 6, next + 42, next + 78, next + 114, next + 166, out + 0, out + 1, out + 3, out + 6};
-  long run[HRFTC_LANES], k;
-  int live[HRFTC_LANES], i, j, l;
-  for (l = 0; l < HRFTC_LANES; ++l) {
-    run[l] = r + l < s->last ? r + l : s->last - 1;
-    live[l] = r + l < s->last && s->status[run[l]] == HRFTC_OK;
-    for (i = 0; i < S; ++i) state[i][l] = s->state[run[l] * S + i];
-    for (i = 0; i < N; ++i) x[i][l] = s->x[run[l] * N + i];
+/* hrftc_aukf_step on the arm in open loop: one run, call by call of the checked entry points (the bits of a
+ * sample-by-sample simulation). */
+static void hrftc_batch_aukf_step_run(const hrftc_batch_share* s, long r) {
+  const long S = 167, O = 12, N = s->samples;
+  hrftc_real* state = s->state + r * S;
+  hrftc_real* x = s->x + r * 6;
+  hrftc_real y[6], out[12];
+  long k;
+  int i, status = HRFTC_OK;
+  for (k = 0; k < N; ++k) {
+    const long at = r * N + k;
+    const hrftc_real* rho = s->rho + at * 3;
+    const hrftc_real* w = s->w + at * 6;
+    const hrftc_real* v = s->v + at * 6;
+    const hrftc_real* drive = s->drive + k * 3;
+    status = hrftc_plant_step(x, drive, rho, x);
+    if (status != HRFTC_OK) break;
+    for (i = 0; i < 6; ++i) x[i] += w[i];
+    for (i = 0; i < 6; ++i) y[i] = x[i] + v[i];
+    status = hrftc_aukf_step(state + 0, state + 6, state + 42, state + 78, state + 114, state + 166, drive, y,
+state + 0, state + 6, state + 42, state + 78, state + 114, state + 166, out + 0, out + 1, out + 3, out + 6);
+    if (status != HRFTC_OK) break;
+    if (s->x_log) memcpy(s->x_log + at * 6, x, sizeof y);
+    if (s->y_log) memcpy(s->y_log + at * 6, y, sizeof y);
+    if (s->state_log) memcpy(s->state_log + at * S, state, (size_t)S * sizeof *state);
+    if (s->out_log) memcpy(s->out_log + at * O, out, sizeof out);
   }
-  for (k = 0; k < s->samples; ++k) {
-    for (l = 0; l < HRFTC_LANES; ++l) {
-      const long at = run[l] * s->samples + k;
-      for (j = 0; j < J; ++j) {
-        tau[j][l] = s->drive[k * J + j];
-        rho[j][l] = s->rho[at * J + j];
-      }
-    }
-    hrftc_lanes_plant_step(plant_in, plant_out);
-    for (i = 0; i < N; ++i) {
-      for (l = 0; l < HRFTC_LANES; ++l) {
-        const long at = run[l] * s->samples + k;
-        x[i][l] = moved[i][l] + s->w[at * N + i];
-        y[i][l] = x[i][l] + s->v[at * N + i];
-      }
-    }
-    hrftc_lanes_aukf_step(step_in, step_out);
-    for (l = 0; l < HRFTC_LANES; ++l) {
-      const long at = run[l] * s->samples + k;
-      int finite = 1;
-      if (!live[l]) continue;
-      for (i = 0; i < S; ++i) finite &= isfinite(next[i][l]) != 0;
-      for (i = 0; i < O; ++i) finite &= isfinite(out[i][l]) != 0;
-      for (i = 0; i < N; ++i) finite &= isfinite(x[i][l]) != 0;
-      if (!finite) {
-        live[l] = 0;
-        s->status[run[l]] = HRFTC_ERR_NONFINITE_OUTPUT;
-        continue;
-      }
-      for (i = 0; i < S; ++i) state[i][l] = next[i][l];
-      if (s->x_log) for (i = 0; i < N; ++i) s->x_log[at * N + i] = x[i][l];
-      if (s->y_log) for (i = 0; i < N; ++i) s->y_log[at * N + i] = y[i][l];
-      if (s->state_log) for (i = 0; i < S; ++i) s->state_log[at * S + i] = state[i][l];
-      if (s->out_log) for (i = 0; i < O; ++i) s->out_log[at * O + i] = out[i][l];
-    }
-  }
-  for (l = 0; l < HRFTC_LANES && r + l < s->last; ++l) {
-    if (!live[l]) continue;
-    for (i = 0; i < S; ++i) s->state[run[l] * S + i] = state[i][l];
-    for (i = 0; i < N; ++i) s->x[run[l] * N + i] = x[i][l];
-  }
+  s->status[r] = status;
 }
 
 int hrftc_batch_aukf_step(long runs, long samples, int threads, hrftc_real* state,
@@ -331,25 +265,55 @@ int hrftc_batch_aukf_step(long runs, long samples, int threads, hrftc_real* stat
   all.y_log = y_log;
   all.status = status;
   if (runs > 0 && samples > 0) {
-    hrftc_batch_spread(&all, runs, threads, hrftc_batch_aukf_step_lanes, HRFTC_LANES);
+    hrftc_batch_spread(&all, runs, threads, hrftc_batch_aukf_step_run, 1);
   }
   return HRFTC_OK;
 }
 
-/* hrftc_jukf_step on the arm in open loop: runs r .. r + HRFTC_LANES - 1 of the share (fewer at its end: the
- * spare lanes repeat the last run and are not written back). A lane whose step gives a
- * non-finite output stops: its status is set and its state kept as before that sample. */
-static void hrftc_batch_jukf_step_lanes(const hrftc_batch_share* s, long r) {
-  enum { S = 232, O = 12, N = 6, J = 3 };
-  hrftc_lane state[S], next[S], out[O], x[N], moved[N], y[N], tau[J], rho[J];
-  const hrftc_lane* const plant_in[3] = {x, tau, rho};
-  hrftc_lane* const plant_out[1] = {moved};
+/* hrftc_jukf_step on the arm in open loop: one run, call by call of the checked entry points (the bits of a
+ * sample-by-sample simulation). */
+static void hrftc_batch_jukf_step_run(const hrftc_batch_share* s, long r) {
+  const long S = 232, O = 12, N = s->samples;
+  hrftc_real* state = s->state + r * S;
+  hrftc_real* x = s->x + r * 6;
+  hrftc_real y[6], out[12];
+  long k;
+  int i, status = HRFTC_OK;
+  for (k = 0; k < N; ++k) {
+    const long at = r * N + k;
+    const hrftc_real* rho = s->rho + at * 3;
+    const hrftc_real* w = s->w + at * 6;
+    const hrftc_real* v = s->v + at * 6;
+    const hrftc_real* drive = s->drive + k * 3;
+    status = hrftc_plant_step(x, drive, rho, x);
+    if (status != HRFTC_OK) break;
+    for (i = 0; i < 6; ++i) x[i] += w[i];
+    for (i = 0; i < 6; ++i) y[i] = x[i] + v[i];
+    status = hrftc_jukf_step(state + 0, state + 9, state + 90, state + 171, state + 207, state + 231, drive, y,
+state + 0, state + 9, state + 90, state + 171, state + 207, state + 231, out + 0, out + 1, out + 3, out + 6);
+    if (status != HRFTC_OK) break;
+    if (s->x_log) memcpy(s->x_log + at * 6, x, sizeof y);
+    if (s->y_log) memcpy(s->y_log + at * 6, y, sizeof y);
+    if (s->state_log) memcpy(s->state_log + at * S, state, (size_t)S * sizeof *state);
+    if (s->out_log) memcpy(s->out_log + at * O, out, sizeof out);
+  }
+  s->status[r] = status;
+}
+
+/* hrftc_jukf_step on the arm in open loop: runs r .. r + HRFTC_LANES - 1 of the share side by side (fewer at
+ * its end: the spare lanes repeat the last run and are not written back). A lane whose state,
+ * outputs or arm turn non-finite stops: its status is set, its state kept as it was before. */
+static void hrftc_batch_jukf_step_group(const hrftc_batch_share* s, long r) {
+  enum { S = 232, O = 12, N = 6, J = 3, D = 3 };
+  hrftc_lane state[S], next[S], out[O], x[N], moved[N], y[N], drive[D], rho[J];
+  const hrftc_lane* const plant_in[3] = {x, drive, rho};
   const hrftc_lane* const step_in[8] = {
-state + 0, state + 9, state + 90, state + 171, state + 207, state + 231, tau, y};
+state + 0, state + 9, state + 90, state + 171, state + 207, state + 231, drive, y};
   hrftc_lane* const step_out[10] = {
 next + 0, next + 9, next + 90, next + 171, next + 207, next + 231, out + 0, out + 1, out + 3, out + 6};
+  hrftc_lane* const plant_out[1] = {moved};
   long run[HRFTC_LANES], k;
-  int live[HRFTC_LANES], i, j, l;
+  int live[HRFTC_LANES], i, l;
   for (l = 0; l < HRFTC_LANES; ++l) {
     run[l] = r + l < s->last ? r + l : s->last - 1;
     live[l] = r + l < s->last && s->status[run[l]] == HRFTC_OK;
@@ -359,10 +323,8 @@ next + 0, next + 9, next + 90, next + 171, next + 207, next + 231, out + 0, out 
   for (k = 0; k < s->samples; ++k) {
     for (l = 0; l < HRFTC_LANES; ++l) {
       const long at = run[l] * s->samples + k;
-      for (j = 0; j < J; ++j) {
-        tau[j][l] = s->drive[k * J + j];
-        rho[j][l] = s->rho[at * J + j];
-      }
+      for (i = 0; i < D; ++i) drive[i][l] = s->drive[k * D + i];
+      for (i = 0; i < J; ++i) rho[i][l] = s->rho[at * J + i];
     }
     hrftc_lanes_plant_step(plant_in, plant_out);
     for (i = 0; i < N; ++i) {
@@ -421,25 +383,82 @@ int hrftc_batch_jukf_step(long runs, long samples, int threads, hrftc_real* stat
   all.y_log = y_log;
   all.status = status;
   if (runs > 0 && samples > 0) {
-    hrftc_batch_spread(&all, runs, threads, hrftc_batch_jukf_step_lanes, HRFTC_LANES);
+    hrftc_batch_spread(&all, runs, threads, hrftc_batch_jukf_step_run, 1);
   }
   return HRFTC_OK;
 }
 
-/* hrftc_ajukf_step on the arm in open loop: runs r .. r + HRFTC_LANES - 1 of the share (fewer at its end: the
- * spare lanes repeat the last run and are not written back). A lane whose step gives a
- * non-finite output stops: its status is set and its state kept as before that sample. */
-static void hrftc_batch_ajukf_step_lanes(const hrftc_batch_share* s, long r) {
-  enum { S = 314, O = 12, N = 6, J = 3 };
-  hrftc_lane state[S], next[S], out[O], x[N], moved[N], y[N], tau[J], rho[J];
-  const hrftc_lane* const plant_in[3] = {x, tau, rho};
-  hrftc_lane* const plant_out[1] = {moved};
+int hrftc_batch_jukf_step_lanes(long runs, long samples, int threads, hrftc_real* state,
+    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
+    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
+    hrftc_real* y_log, int* status) {
+  hrftc_batch_share all;
+  const int bad = hrftc_batch_check(runs, samples, state, x, drive, rho, w, v, status);
+  if (bad != HRFTC_OK) return bad;
+  all.first = 0;
+  all.last = runs;
+  all.samples = samples;
+  all.state = state;
+  all.x = x;
+  all.drive = drive;
+  all.rho = rho;
+  all.w = w;
+  all.v = v;
+  all.state_log = state_log;
+  all.out_log = out_log;
+  all.x_log = x_log;
+  all.y_log = y_log;
+  all.status = status;
+  if (runs > 0 && samples > 0) {
+    hrftc_batch_spread(&all, runs, threads, hrftc_batch_jukf_step_group, HRFTC_LANES);
+  }
+  return HRFTC_OK;
+}
+
+/* hrftc_ajukf_step on the arm in open loop: one run, call by call of the checked entry points (the bits of a
+ * sample-by-sample simulation). */
+static void hrftc_batch_ajukf_step_run(const hrftc_batch_share* s, long r) {
+  const long S = 314, O = 12, N = s->samples;
+  hrftc_real* state = s->state + r * S;
+  hrftc_real* x = s->x + r * 6;
+  hrftc_real y[6], out[12];
+  long k;
+  int i, status = HRFTC_OK;
+  for (k = 0; k < N; ++k) {
+    const long at = r * N + k;
+    const hrftc_real* rho = s->rho + at * 3;
+    const hrftc_real* w = s->w + at * 6;
+    const hrftc_real* v = s->v + at * 6;
+    const hrftc_real* drive = s->drive + k * 3;
+    status = hrftc_plant_step(x, drive, rho, x);
+    if (status != HRFTC_OK) break;
+    for (i = 0; i < 6; ++i) x[i] += w[i];
+    for (i = 0; i < 6; ++i) y[i] = x[i] + v[i];
+    status = hrftc_ajukf_step(state + 0, state + 9, state + 90, state + 171, state + 207, state + 313, drive, y,
+state + 0, state + 9, state + 90, state + 171, state + 207, state + 313, out + 0, out + 1, out + 3, out + 6);
+    if (status != HRFTC_OK) break;
+    if (s->x_log) memcpy(s->x_log + at * 6, x, sizeof y);
+    if (s->y_log) memcpy(s->y_log + at * 6, y, sizeof y);
+    if (s->state_log) memcpy(s->state_log + at * S, state, (size_t)S * sizeof *state);
+    if (s->out_log) memcpy(s->out_log + at * O, out, sizeof out);
+  }
+  s->status[r] = status;
+}
+
+/* hrftc_ajukf_step on the arm in open loop: runs r .. r + HRFTC_LANES - 1 of the share side by side (fewer at
+ * its end: the spare lanes repeat the last run and are not written back). A lane whose state,
+ * outputs or arm turn non-finite stops: its status is set, its state kept as it was before. */
+static void hrftc_batch_ajukf_step_group(const hrftc_batch_share* s, long r) {
+  enum { S = 314, O = 12, N = 6, J = 3, D = 3 };
+  hrftc_lane state[S], next[S], out[O], x[N], moved[N], y[N], drive[D], rho[J];
+  const hrftc_lane* const plant_in[3] = {x, drive, rho};
   const hrftc_lane* const step_in[8] = {
-state + 0, state + 9, state + 90, state + 171, state + 207, state + 313, tau, y};
+state + 0, state + 9, state + 90, state + 171, state + 207, state + 313, drive, y};
   hrftc_lane* const step_out[10] = {
 next + 0, next + 9, next + 90, next + 171, next + 207, next + 313, out + 0, out + 1, out + 3, out + 6};
+  hrftc_lane* const plant_out[1] = {moved};
   long run[HRFTC_LANES], k;
-  int live[HRFTC_LANES], i, j, l;
+  int live[HRFTC_LANES], i, l;
   for (l = 0; l < HRFTC_LANES; ++l) {
     run[l] = r + l < s->last ? r + l : s->last - 1;
     live[l] = r + l < s->last && s->status[run[l]] == HRFTC_OK;
@@ -449,10 +468,8 @@ next + 0, next + 9, next + 90, next + 171, next + 207, next + 313, out + 0, out 
   for (k = 0; k < s->samples; ++k) {
     for (l = 0; l < HRFTC_LANES; ++l) {
       const long at = run[l] * s->samples + k;
-      for (j = 0; j < J; ++j) {
-        tau[j][l] = s->drive[k * J + j];
-        rho[j][l] = s->rho[at * J + j];
-      }
+      for (i = 0; i < D; ++i) drive[i][l] = s->drive[k * D + i];
+      for (i = 0; i < J; ++i) rho[i][l] = s->rho[at * J + i];
     }
     hrftc_lanes_plant_step(plant_in, plant_out);
     for (i = 0; i < N; ++i) {
@@ -511,12 +528,40 @@ int hrftc_batch_ajukf_step(long runs, long samples, int threads, hrftc_real* sta
   all.y_log = y_log;
   all.status = status;
   if (runs > 0 && samples > 0) {
-    hrftc_batch_spread(&all, runs, threads, hrftc_batch_ajukf_step_lanes, HRFTC_LANES);
+    hrftc_batch_spread(&all, runs, threads, hrftc_batch_ajukf_step_run, 1);
   }
   return HRFTC_OK;
 }
 
-/* closed loops around hrftc_controller_step, one run. */
+int hrftc_batch_ajukf_step_lanes(long runs, long samples, int threads, hrftc_real* state,
+    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
+    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
+    hrftc_real* y_log, int* status) {
+  hrftc_batch_share all;
+  const int bad = hrftc_batch_check(runs, samples, state, x, drive, rho, w, v, status);
+  if (bad != HRFTC_OK) return bad;
+  all.first = 0;
+  all.last = runs;
+  all.samples = samples;
+  all.state = state;
+  all.x = x;
+  all.drive = drive;
+  all.rho = rho;
+  all.w = w;
+  all.v = v;
+  all.state_log = state_log;
+  all.out_log = out_log;
+  all.x_log = x_log;
+  all.y_log = y_log;
+  all.status = status;
+  if (runs > 0 && samples > 0) {
+    hrftc_batch_spread(&all, runs, threads, hrftc_batch_ajukf_step_group, HRFTC_LANES);
+  }
+  return HRFTC_OK;
+}
+
+/* closed loops around hrftc_controller_step: one run, call by call of the checked entry points (the bits of a
+ * sample-by-sample simulation). */
 static void hrftc_batch_controller_step_run(const hrftc_batch_share* s, long r) {
   const long S = 338, O = 38, N = s->samples;
   hrftc_real* state = s->state + r * S;
@@ -545,6 +590,63 @@ out + 0, out + 3, out + 9, out + 12, out + 15, out + 18, out + 19, out + 20, out
   s->status[r] = status;
 }
 
+/* closed loops around hrftc_controller_step: runs r .. r + HRFTC_LANES - 1 of the share side by side (fewer at
+ * its end: the spare lanes repeat the last run and are not written back). A lane whose state,
+ * outputs or arm turn non-finite stops: its status is set, its state kept as it was before. */
+static void hrftc_batch_controller_step_group(const hrftc_batch_share* s, long r) {
+  enum { S = 338, O = 38, N = 6, J = 3, D = 9 };
+  hrftc_lane state[S], next[S], out[O], x[N], moved[N], y[N], drive[D], rho[J];
+  const hrftc_lane* const plant_in[3] = {x, out, rho};  /* out begins with tau */
+  const hrftc_lane* const step_in[5] = {state, y, drive, drive + J, drive + 2 * J};
+  hrftc_lane* const step_out[13] = {
+      next, out + 0, out + 3, out + 9, out + 12, out + 15, out + 18, out + 19, out + 20, out + 21, out + 23, out + 26, out + 32};
+  hrftc_lane* const plant_out[1] = {moved};
+  long run[HRFTC_LANES], k;
+  int live[HRFTC_LANES], i, l;
+  for (l = 0; l < HRFTC_LANES; ++l) {
+    run[l] = r + l < s->last ? r + l : s->last - 1;
+    live[l] = r + l < s->last && s->status[run[l]] == HRFTC_OK;
+    for (i = 0; i < S; ++i) state[i][l] = s->state[run[l] * S + i];
+    for (i = 0; i < N; ++i) x[i][l] = s->x[run[l] * N + i];
+  }
+  for (k = 0; k < s->samples; ++k) {
+    for (l = 0; l < HRFTC_LANES; ++l) {
+      const long at = run[l] * s->samples + k;
+      for (i = 0; i < D; ++i) drive[i][l] = s->drive[k * D + i];
+      for (i = 0; i < J; ++i) rho[i][l] = s->rho[at * J + i];
+    }
+    for (i = 0; i < N; ++i) {
+      for (l = 0; l < HRFTC_LANES; ++l) y[i][l] = x[i][l] + s->v[(run[l] * s->samples + k) * N + i];
+    }
+    hrftc_lanes_controller_step(step_in, step_out);
+    hrftc_lanes_plant_step(plant_in, plant_out);
+    for (l = 0; l < HRFTC_LANES; ++l) {
+      const long at = run[l] * s->samples + k;
+      int finite = 1;
+      if (!live[l]) continue;
+      for (i = 0; i < S; ++i) finite &= isfinite(next[i][l]) != 0;
+      for (i = 0; i < O; ++i) finite &= isfinite(out[i][l]) != 0;
+      for (i = 0; i < N; ++i) finite &= isfinite(moved[i][l]) != 0;
+      if (!finite) {
+        live[l] = 0;
+        s->status[run[l]] = HRFTC_ERR_NONFINITE_OUTPUT;
+        continue;
+      }
+      for (i = 0; i < S; ++i) state[i][l] = next[i][l];
+      if (s->x_log) for (i = 0; i < N; ++i) s->x_log[at * N + i] = x[i][l];
+      if (s->y_log) for (i = 0; i < N; ++i) s->y_log[at * N + i] = y[i][l];
+      if (s->state_log) for (i = 0; i < S; ++i) s->state_log[at * S + i] = state[i][l];
+      if (s->out_log) for (i = 0; i < O; ++i) s->out_log[at * O + i] = out[i][l];
+      for (i = 0; i < N; ++i) x[i][l] = moved[i][l] + s->w[at * N + i];
+    }
+  }
+  for (l = 0; l < HRFTC_LANES && r + l < s->last; ++l) {
+    if (!live[l]) continue;
+    for (i = 0; i < S; ++i) s->state[run[l] * S + i] = state[i][l];
+    for (i = 0; i < N; ++i) s->x[run[l] * N + i] = x[i][l];
+  }
+}
+
 int hrftc_batch_controller_step(long runs, long samples, int threads, hrftc_real* state,
     hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
     const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
@@ -566,11 +668,41 @@ int hrftc_batch_controller_step(long runs, long samples, int threads, hrftc_real
   all.x_log = x_log;
   all.y_log = y_log;
   all.status = status;
-  if (runs > 0 && samples > 0) hrftc_batch_spread(&all, runs, threads, hrftc_batch_controller_step_run, 1);
+  if (runs > 0 && samples > 0) {
+    hrftc_batch_spread(&all, runs, threads, hrftc_batch_controller_step_run, 1);
+  }
   return HRFTC_OK;
 }
 
-/* closed loops around hrftc_controller_step_jukf, one run. */
+int hrftc_batch_controller_step_lanes(long runs, long samples, int threads, hrftc_real* state,
+    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
+    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
+    hrftc_real* y_log, int* status) {
+  hrftc_batch_share all;
+  const int bad = hrftc_batch_check(runs, samples, state, x, drive, rho, w, v, status);
+  if (bad != HRFTC_OK) return bad;
+  all.first = 0;
+  all.last = runs;
+  all.samples = samples;
+  all.state = state;
+  all.x = x;
+  all.drive = drive;
+  all.rho = rho;
+  all.w = w;
+  all.v = v;
+  all.state_log = state_log;
+  all.out_log = out_log;
+  all.x_log = x_log;
+  all.y_log = y_log;
+  all.status = status;
+  if (runs > 0 && samples > 0) {
+    hrftc_batch_spread(&all, runs, threads, hrftc_batch_controller_step_group, HRFTC_LANES);
+  }
+  return HRFTC_OK;
+}
+
+/* closed loops around hrftc_controller_step_jukf: one run, call by call of the checked entry points (the bits of a
+ * sample-by-sample simulation). */
 static void hrftc_batch_controller_step_jukf_run(const hrftc_batch_share* s, long r) {
   const long S = 256, O = 38, N = s->samples;
   hrftc_real* state = s->state + r * S;
@@ -599,6 +731,63 @@ out + 0, out + 3, out + 9, out + 12, out + 15, out + 18, out + 19, out + 20, out
   s->status[r] = status;
 }
 
+/* closed loops around hrftc_controller_step_jukf: runs r .. r + HRFTC_LANES - 1 of the share side by side (fewer at
+ * its end: the spare lanes repeat the last run and are not written back). A lane whose state,
+ * outputs or arm turn non-finite stops: its status is set, its state kept as it was before. */
+static void hrftc_batch_controller_step_jukf_group(const hrftc_batch_share* s, long r) {
+  enum { S = 256, O = 38, N = 6, J = 3, D = 9 };
+  hrftc_lane state[S], next[S], out[O], x[N], moved[N], y[N], drive[D], rho[J];
+  const hrftc_lane* const plant_in[3] = {x, out, rho};  /* out begins with tau */
+  const hrftc_lane* const step_in[5] = {state, y, drive, drive + J, drive + 2 * J};
+  hrftc_lane* const step_out[13] = {
+      next, out + 0, out + 3, out + 9, out + 12, out + 15, out + 18, out + 19, out + 20, out + 21, out + 23, out + 26, out + 32};
+  hrftc_lane* const plant_out[1] = {moved};
+  long run[HRFTC_LANES], k;
+  int live[HRFTC_LANES], i, l;
+  for (l = 0; l < HRFTC_LANES; ++l) {
+    run[l] = r + l < s->last ? r + l : s->last - 1;
+    live[l] = r + l < s->last && s->status[run[l]] == HRFTC_OK;
+    for (i = 0; i < S; ++i) state[i][l] = s->state[run[l] * S + i];
+    for (i = 0; i < N; ++i) x[i][l] = s->x[run[l] * N + i];
+  }
+  for (k = 0; k < s->samples; ++k) {
+    for (l = 0; l < HRFTC_LANES; ++l) {
+      const long at = run[l] * s->samples + k;
+      for (i = 0; i < D; ++i) drive[i][l] = s->drive[k * D + i];
+      for (i = 0; i < J; ++i) rho[i][l] = s->rho[at * J + i];
+    }
+    for (i = 0; i < N; ++i) {
+      for (l = 0; l < HRFTC_LANES; ++l) y[i][l] = x[i][l] + s->v[(run[l] * s->samples + k) * N + i];
+    }
+    hrftc_lanes_controller_step_jukf(step_in, step_out);
+    hrftc_lanes_plant_step(plant_in, plant_out);
+    for (l = 0; l < HRFTC_LANES; ++l) {
+      const long at = run[l] * s->samples + k;
+      int finite = 1;
+      if (!live[l]) continue;
+      for (i = 0; i < S; ++i) finite &= isfinite(next[i][l]) != 0;
+      for (i = 0; i < O; ++i) finite &= isfinite(out[i][l]) != 0;
+      for (i = 0; i < N; ++i) finite &= isfinite(moved[i][l]) != 0;
+      if (!finite) {
+        live[l] = 0;
+        s->status[run[l]] = HRFTC_ERR_NONFINITE_OUTPUT;
+        continue;
+      }
+      for (i = 0; i < S; ++i) state[i][l] = next[i][l];
+      if (s->x_log) for (i = 0; i < N; ++i) s->x_log[at * N + i] = x[i][l];
+      if (s->y_log) for (i = 0; i < N; ++i) s->y_log[at * N + i] = y[i][l];
+      if (s->state_log) for (i = 0; i < S; ++i) s->state_log[at * S + i] = state[i][l];
+      if (s->out_log) for (i = 0; i < O; ++i) s->out_log[at * O + i] = out[i][l];
+      for (i = 0; i < N; ++i) x[i][l] = moved[i][l] + s->w[at * N + i];
+    }
+  }
+  for (l = 0; l < HRFTC_LANES && r + l < s->last; ++l) {
+    if (!live[l]) continue;
+    for (i = 0; i < S; ++i) s->state[run[l] * S + i] = state[i][l];
+    for (i = 0; i < N; ++i) s->x[run[l] * N + i] = x[i][l];
+  }
+}
+
 int hrftc_batch_controller_step_jukf(long runs, long samples, int threads, hrftc_real* state,
     hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
     const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
@@ -620,6 +809,35 @@ int hrftc_batch_controller_step_jukf(long runs, long samples, int threads, hrftc
   all.x_log = x_log;
   all.y_log = y_log;
   all.status = status;
-  if (runs > 0 && samples > 0) hrftc_batch_spread(&all, runs, threads, hrftc_batch_controller_step_jukf_run, 1);
+  if (runs > 0 && samples > 0) {
+    hrftc_batch_spread(&all, runs, threads, hrftc_batch_controller_step_jukf_run, 1);
+  }
+  return HRFTC_OK;
+}
+
+int hrftc_batch_controller_step_jukf_lanes(long runs, long samples, int threads, hrftc_real* state,
+    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
+    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
+    hrftc_real* y_log, int* status) {
+  hrftc_batch_share all;
+  const int bad = hrftc_batch_check(runs, samples, state, x, drive, rho, w, v, status);
+  if (bad != HRFTC_OK) return bad;
+  all.first = 0;
+  all.last = runs;
+  all.samples = samples;
+  all.state = state;
+  all.x = x;
+  all.drive = drive;
+  all.rho = rho;
+  all.w = w;
+  all.v = v;
+  all.state_log = state_log;
+  all.out_log = out_log;
+  all.x_log = x_log;
+  all.y_log = y_log;
+  all.status = status;
+  if (runs > 0 && samples > 0) {
+    hrftc_batch_spread(&all, runs, threads, hrftc_batch_controller_step_jukf_group, HRFTC_LANES);
+  }
   return HRFTC_OK;
 }

@@ -18,11 +18,14 @@
  * status [runs]: 0, or the first status a call of the run returned, after which the run stops
  * (and is skipped by later blocks).
  *
- * The filter loops advance HRFTC_LANES runs at once through a vector form of the same
- * arithmetic (batch_engine.c; with glibc's vector sin and cos, HRFTC_LIBMVEC, within rounding
- * of the calls, else bit for bit). They check what comes out, not what goes in: a non-finite
- * state or output stops the run with HRFTC_ERR_NONFINITE_OUTPUT and keeps its state as it was
- * before that sample; the ranges hrftc.h states for each input are not checked again. Returns HRFTC_OK, or HRFTC_ERR_NULL_POINTER /
+ * hrftc_batch_<step> runs each run call by call of the checked entry points: the bits of a
+ * sample-by-sample simulation. hrftc_batch_<step>_lanes (the controller steps and the joint
+ * filters) advances HRFTC_LANES runs at once through a vector form of the same arithmetic
+ * (batch_engine.c; with glibc's vector sin and cos, HRFTC_LIBMVEC, within rounding of the
+ * calls, else bit for bit), each lane independent of the others, so its results do not depend
+ * on how the runs are grouped either. It checks what comes out, not what goes in: a non-finite
+ * state, output or arm stops the run with HRFTC_ERR_NONFINITE_OUTPUT and keeps its state as it
+ * was before that sample; the ranges hrftc.h states for each input are not checked again. Returns HRFTC_OK, or HRFTC_ERR_NULL_POINTER /
  * HRFTC_ERR_INVALID_SETTING (nothing run) for missing arrays or a negative count. */
 #ifndef HRFTC_BATCH_H
 #define HRFTC_BATCH_H
@@ -56,11 +59,19 @@ int hrftc_batch_jukf_step(long runs, long samples, int threads, hrftc_real* stat
     hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
     const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
     hrftc_real* y_log, int* status);
+int hrftc_batch_jukf_step_lanes(long runs, long samples, int threads, hrftc_real* state,
+    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
+    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
+    hrftc_real* y_log, int* status);
 
 /* hrftc_ajukf_step on the arm in open loop: S = 314, O = 12 (nis, guards, jumps, gated). */
 #define HRFTC_BATCH_AJUKF_STEP_STATE_SIZE 314
 #define HRFTC_BATCH_AJUKF_STEP_OUT_SIZE 12
 int hrftc_batch_ajukf_step(long runs, long samples, int threads, hrftc_real* state,
+    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
+    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
+    hrftc_real* y_log, int* status);
+int hrftc_batch_ajukf_step_lanes(long runs, long samples, int threads, hrftc_real* state,
     hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
     const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
     hrftc_real* y_log, int* status);
@@ -72,11 +83,19 @@ int hrftc_batch_controller_step(long runs, long samples, int threads, hrftc_real
     hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
     const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
     hrftc_real* y_log, int* status);
+int hrftc_batch_controller_step_lanes(long runs, long samples, int threads, hrftc_real* state,
+    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
+    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
+    hrftc_real* y_log, int* status);
 
 /* closed loops around hrftc_controller_step_jukf: S = 256, O = 38 (tau, x_hat, rho_hat, residual, alarm, phi1, active_law, nis, guards, jumps, gated, gate_count). */
 #define HRFTC_BATCH_CONTROLLER_STEP_JUKF_STATE_SIZE 256
 #define HRFTC_BATCH_CONTROLLER_STEP_JUKF_OUT_SIZE 38
 int hrftc_batch_controller_step_jukf(long runs, long samples, int threads, hrftc_real* state,
+    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
+    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
+    hrftc_real* y_log, int* status);
+int hrftc_batch_controller_step_jukf_lanes(long runs, long samples, int threads, hrftc_real* state,
     hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
     const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
     hrftc_real* y_log, int* status);

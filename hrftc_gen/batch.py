@@ -18,7 +18,7 @@ import numpy as np
 
 from .backends import CBackend, EvaluationError, SymbolicBackend, compiled_library
 from .build import load_library
-from .codegen import batch_kind, state_inputs
+from .codegen import batch_kind, has_lanes, state_inputs
 from .config import GeneratorConfig
 from .model import N_JOINTS, N_STATES
 from .registry import registry
@@ -41,6 +41,7 @@ class BatchRuns:
 class Loop:
     name: str
     kind: str          # "filter" (open loop) or "controller" (closed loop)
+    lanes: bool        # has a vector loop (hrftc_batch_<name>_lanes)
     state_size: int
     out_sizes: tuple[tuple[str, int], ...]
 
@@ -64,7 +65,8 @@ def batch_loops(config: GeneratorConfig) -> dict[str, Loop]:
         if kind is None:
             continue
         count = state_inputs(kind)
-        loops[entry.name] = Loop(entry.name, kind, sum(f.numel_in(i) for i in range(count)),
+        loops[entry.name] = Loop(entry.name, kind, has_lanes(entry),
+                                 sum(f.numel_in(i) for i in range(count)),
                                  tuple((f.name_out(i), f.numel_out(i))
                                        for i in range(count, f.n_out())))
     return loops
@@ -84,17 +86,21 @@ class BatchEngine:
         self.backend = CBackend(config, library)  # single calls: init, feed-forward torques
         self.threads = threads or os.cpu_count() or 1
         self.loops = batch_loops(config)
-        for name in self.loops:
-            c_function = getattr(self.library, f"hrftc_batch_{name}")
-            c_function.restype = ctypes.c_int
-            c_function.argtypes = ([ctypes.c_long, ctypes.c_long, ctypes.c_int]
-                                   + [ctypes.c_void_p] * 11)
+        for name, loop in self.loops.items():
+            for suffix in ("", "_lanes") if loop.lanes else ("",):
+                c_function = getattr(self.library, f"hrftc_batch_{name}{suffix}")
+                c_function.restype = ctypes.c_int
+                c_function.argtypes = ([ctypes.c_long, ctypes.c_long, ctypes.c_int]
+                                       + [ctypes.c_void_p] * 11)
 
     def run(self, name: str, state: np.ndarray, x: np.ndarray, drive: np.ndarray,
-            rho: np.ndarray, w: np.ndarray, v: np.ndarray, *, logs: bool = True) -> BatchRuns:
+            rho: np.ndarray, w: np.ndarray, v: np.ndarray, *, logs: bool = True,
+            lanes: bool = False) -> BatchRuns:
         """Advance ``state`` (runs, S) and the arm ``x`` (runs, 6) over ``drive`` (samples, d)
         with losses ``rho`` (runs, samples, 3), scaled process and measurement noise ``w``,
-        ``v`` (runs, samples, 6); see hrftc_batch.h for the order within a sample."""
+        ``v`` (runs, samples, 6); see hrftc_batch.h for the order within a sample. ``lanes``:
+        the vector loop where the step has one (many runs: several times faster, equal to
+        the call-by-call loop to rounding), else call by call (the sample-by-sample bits)."""
         loop = self.loops[name]
         runs, samples = rho.shape[0], rho.shape[1]
         state = np.array(state, dtype=float, order="C").reshape(runs, loop.state_size)
@@ -112,7 +118,8 @@ class BatchEngine:
         x_log = np.empty(shape + (N_STATES,)) if logs else None
         y_log = np.empty(shape + (N_STATES,)) if logs else None
         status = np.zeros(runs, dtype=np.intc)
-        code = getattr(self.library, f"hrftc_batch_{name}")(
+        suffix = "_lanes" if lanes and loop.lanes else ""
+        code = getattr(self.library, f"hrftc_batch_{name}{suffix}")(
             runs, samples, self.threads, _pointer(state), _pointer(x),
             *[_pointer(a) for a in inputs], _pointer(state_log), _pointer(out_log),
             _pointer(x_log), _pointer(y_log), _pointer(status))

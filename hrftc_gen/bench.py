@@ -265,7 +265,7 @@ def batch_throughput(config: GeneratorConfig, runs: int, duration: float) -> dic
     rho = np.zeros((runs, samples, N_JOINTS))
     x0 = np.tile(np.asarray(scenario.x0, dtype=float), (runs, 1))
     start = time.perf_counter()
-    result = batch.run(step.name, state, x0, tau, rho, w, v, logs=False)
+    result = batch.run(step.name, state, x0, tau, rho, w, v, logs=False, lanes=True)
     seconds = time.perf_counter() - start
     return {"runs": runs, "samples": samples, "threads": batch.threads,
             "seconds": round(seconds, 4), "filter_steps_per_second": round(runs * samples / seconds),

@@ -100,9 +100,9 @@ def _run_one(job: tuple[Scenario, str, float]) -> dict:
     return _summary(scenario, estimator, threshold, _worker["backend"], truth, estimates)
 
 
-#: Runs the batch engine advances together per thread: enough to keep every core busy, few
-#: enough that the logs of a chunk (25 MB per 10 s AJUKF run) stay small.
-BATCH_RUNS_PER_THREAD = 2
+#: Runs the batch engine advances together per thread: a group of its vector lanes (8 with
+#: AVX-512), few enough that the logs of a chunk (25 MB per 10 s AJUKF run) stay small.
+BATCH_RUNS_PER_THREAD = 8
 
 
 def _run_batched(jobs: list[tuple[Scenario, str, float]], config: GeneratorConfig,
@@ -121,7 +121,8 @@ def _run_batched(jobs: list[tuple[Scenario, str, float]], config: GeneratorConfi
     for (estimator, _, _), members in groups.items():
         for start in range(0, len(members), chunk):
             part = members[start:start + chunk]
-            runs = batch_estimations(batch, config, [jobs[i][0] for i in part], estimator)
+            runs = batch_estimations(batch, config, [jobs[i][0] for i in part], estimator,
+                                     lanes=True)
             for i, (truth, estimates) in zip(part, runs):
                 scenario, _, threshold = jobs[i]
                 results[i] = _summary(scenario, estimator, threshold, "c", truth, estimates)

@@ -195,6 +195,14 @@ def batch_kind(entry: Emitted) -> str | None:
     return None
 
 
+def has_lanes(entry: Emitted) -> bool:
+    """Whether the batch engine has a vector loop for ``entry``: the controller steps and the
+    filters a closed loop can run (the others run call by call)."""
+    kind = batch_kind(entry)
+    return kind == "controller" or (kind == "filter"
+                                    and VARIANTS[entry.name.removesuffix("_step")].joint)
+
+
 def state_inputs(kind: str) -> int:
     return 1 if kind == "controller" else FILTER_STATE_INPUTS
 
@@ -215,6 +223,7 @@ def batch_loops(entries: tuple[Emitted, ...], specs: dict[str, dict]) -> list[di
             drive, summary = N_JOINTS, f"hrftc_{entry.name} on the arm in open loop"
         state_parts, out_parts = _parts(state), _parts(outputs)
         loops.append({"name": entry.name, "kind": kind, "step": f"hrftc_{entry.name}",
+                      "lanes": has_lanes(entry),
                       "summary": summary, "drive_size": drive,
                       "state_parts": state_parts, "out_parts": out_parts,
                       "state_size": sum(p["size"] for p in state_parts),
@@ -224,8 +233,9 @@ def batch_loops(entries: tuple[Emitted, ...], specs: dict[str, dict]) -> list[di
 
 
 def lanes_source(entries: tuple[Emitted, ...]) -> str:
-    """hrftc_lanes.inc: the plant step and every filter step over HRFTC_LANES runs at once."""
-    chosen = [e for e in entries if e.name == "plant_step" or batch_kind(e) == "filter"]
+    """hrftc_lanes.inc: the plant step and every step with a vector loop, over HRFTC_LANES runs
+    at once."""
+    chosen = [e for e in entries if e.name == "plant_step" or has_lanes(e)]
     header = ("/* The batch engine's lane functions (hrftc_gen.sx_emit): CasADi's instruction list"
               " of each step,\n * every instruction over HRFTC_LANES runs; included by"
               " batch_engine.c only. */\n")

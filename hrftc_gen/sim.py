@@ -169,9 +169,10 @@ def _filter_estimates(step, scenario: Scenario, states: np.ndarray, outputs: dic
 
 
 def batch_estimations(batch: BatchEngine, config: GeneratorConfig, scenarios: list[Scenario],
-                      estimator: str) -> list[tuple[Truth, Estimates]]:
+                      estimator: str, lanes: bool = False) -> list[tuple[Truth, Estimates]]:
     """Estimation-only runs of ``scenarios`` (same duration, no sensor glitches) side by side in
-    the batch engine: the numbers of :func:`simulate_open_loop` and :func:`run_filter`."""
+    the batch engine: the numbers of :func:`simulate_open_loop` and :func:`run_filter` (to
+    rounding with ``lanes``, the vector loop)."""
     step = filter_step(config.plant(), estimator, config.filter)
     loop, Te = batch.loops[step.name], config.discretisation.Te
     signals = [_true_signals(s, Te) for s in scenarios]
@@ -189,7 +190,7 @@ def batch_estimations(batch: BatchEngine, config: GeneratorConfig, scenarios: li
     rho = np.stack([sig[1][:-1] for sig in signals])
     w = np.stack([np.sqrt(sig[2][:-1])[:, None] * sig[4] for sig in signals])
     v = np.stack([np.sqrt(sig[3])[:, None] * sig[5] for sig in signals])
-    runs = batch.run(step.name, state, x0, drive[0][:-1], rho, w, v[:, 1:])
+    runs = batch.run(step.name, state, x0, drive[0][:-1], rho, w, v[:, 1:], lanes=lanes)
     results = []
     for i, (scenario, (t, losses, q, r, _, _)) in enumerate(zip(scenarios, signals)):
         if runs.status[i] != 0:
@@ -255,7 +256,7 @@ def simulate_closed_loop(engine, config: GeneratorConfig, scenario: Scenario, la
     (in the batch engine's C loop when ``engine`` is one and the sensors have no glitches:
     the same numbers)."""
     if isinstance(engine, BatchEngine) and not scenario.sensors:
-        return batch_closed_loop(engine, config, scenario, law, estimator, threshold)
+        return batch_closed_loops(engine, config, [scenario], law, estimator, threshold)[0]
     engine = getattr(engine, "backend", engine)
     step = controller_step(config, estimator)
     t, rho, q, r, w, v = _true_signals(scenario, config.discretisation.Te)
@@ -276,28 +277,43 @@ def simulate_closed_loop(engine, config: GeneratorConfig, scenario: Scenario, la
     return _closed_loop_records(step, Truth(t, x, y, tau, rho, theta_d, q, r), states, logs)
 
 
-def batch_closed_loop(batch: BatchEngine, config: GeneratorConfig, scenario: Scenario, law: str,
-                      estimator: str, threshold: float
-                      ) -> tuple[Truth, Estimates, ControllerLog]:
-    """:func:`simulate_closed_loop` in the batch engine's C loop (one run)."""
+def batch_closed_loops(batch: BatchEngine, config: GeneratorConfig, scenarios: list[Scenario],
+                       law: str, estimator: str, threshold: float, lanes: bool = False
+                       ) -> list[tuple[Truth, Estimates, ControllerLog]]:
+    """:func:`simulate_closed_loop` of ``scenarios`` (one reference and duration, no sensor
+    glitches) side by side in the batch engine: the same bits, or to rounding with ``lanes``
+    (the vector loop, several times faster for many runs)."""
     step = controller_step(config, estimator)
-    t, rho, q, r, w, v = _true_signals(scenario, config.discretisation.Te)
-    theta_d, omega_d, alpha_d = scenario.reference.evaluate(t)
-    start = scenario.filter
-    (state,) = batch.backend.evaluate(step.init_name, np.asarray(start.x0), [start.P0],
-                                      [start.Q0], [start.R0], [threshold],
-                                      [scenario.detector.warmup], [float(LAWS.index(law))])
-    w_scaled = np.vstack([np.sqrt(q[:-1])[:, None] * w, np.zeros((1, N_STATES))])
-    runs = batch.run(step.name, state[None], np.asarray(scenario.x0, dtype=float)[None],
-                     np.hstack([theta_d, omega_d, alpha_d]), rho[None], w_scaled[None],
-                     (np.sqrt(r)[:, None] * v)[None])
-    if runs.status[0] != 0:
-        raise EvaluationError(f"{scenario.name}: hrftc_{step.name} returned status"
-                              f" {runs.status[0]} in the batch engine")
-    outputs = batch.loops[step.name].split_outputs(runs.out_log[0])
-    truth = Truth(t, runs.x_log[0], runs.y_log[0], outputs["tau"], rho, theta_d, q, r)
-    return _closed_loop_records(step, truth, runs.state_log[0],
-                                {name: outputs[name] for name, _ in LOG_OUTPUTS})
+    signals = [_true_signals(s, config.discretisation.Te) for s in scenarios]
+    t = signals[0][0]
+    references = [np.hstack(s.reference.evaluate(t)) for s in scenarios]
+    if any(len(sig[0]) != len(t) or not np.array_equal(ref, references[0])
+           for sig, ref in zip(signals, references)):
+        raise ValueError("batch_closed_loops: the runs must share one reference and duration")
+    states = []
+    for scenario in scenarios:
+        start = scenario.filter
+        (state,) = batch.backend.evaluate(step.init_name, np.asarray(start.x0), [start.P0],
+                                          [start.Q0], [start.R0], [threshold],
+                                          [scenario.detector.warmup], [float(LAWS.index(law))])
+        states.append(state)
+    rho = np.stack([sig[1] for sig in signals])
+    w = np.stack([np.vstack([np.sqrt(sig[2][:-1])[:, None] * sig[4], np.zeros((1, N_STATES))])
+                  for sig in signals])
+    v = np.stack([np.sqrt(sig[3])[:, None] * sig[5] for sig in signals])
+    runs = batch.run(step.name, np.stack(states), np.array([s.x0 for s in scenarios], dtype=float),
+                     references[0], rho, w, v, lanes=lanes)
+    theta_d = references[0][:, :N_JOINTS]
+    results = []
+    for i, (scenario, (_, losses, q, r, _, _)) in enumerate(zip(scenarios, signals)):
+        if runs.status[i] != 0:
+            raise EvaluationError(f"{scenario.name}: hrftc_{step.name} returned status"
+                                  f" {runs.status[i]} in the batch engine")
+        outputs = batch.loops[step.name].split_outputs(runs.out_log[i])
+        truth = Truth(t, runs.x_log[i], runs.y_log[i], outputs["tau"], losses, theta_d, q, r)
+        results.append(_closed_loop_records(step, truth, runs.state_log[i],
+                                            {name: outputs[name] for name, _ in LOG_OUTPUTS}))
+    return results
 
 
 def _closed_loop_records(step: ControllerStep, truth: Truth, states: np.ndarray,

@@ -31,7 +31,7 @@ _UNARY = {ca.OP_NEG: "(-{0})", ca.OP_SQ: "({0} * {0})", ca.OP_TWICE: "(2.0 * {0}
           ca.OP_SIN: "np.sin({0})", ca.OP_COS: "np.cos({0})", ca.OP_TAN: "np.tan({0})",
           ca.OP_SQRT: "np.sqrt({0})", ca.OP_EXP: "np.exp({0})", ca.OP_LOG: "np.log({0})",
           ca.OP_FABS: "np.abs({0})", ca.OP_NOT: "1.0 * np.logical_not({0})",
-          ca.OP_INV: "(1.0 / {0})", ca.OP_ASSIGN: "{0}"}
+          ca.OP_INV: "(1.0 / {0})", ca.OP_SIGN: "np.sign({0})", ca.OP_ASSIGN: "{0}"}
 
 
 def numpy_source(f: ca.Function, name: str = "evaluate") -> str:
@@ -88,7 +88,10 @@ _C_UNARY = {ca.OP_NEG: "-{0}", ca.OP_SQ: "{0} * {0}", ca.OP_TWICE: "{0} + {0}",
             ca.OP_TAN: "hrftc_lane_tan({0})", ca.OP_SQRT: "hrftc_lane_sqrt({0})",
             ca.OP_EXP: "hrftc_lane_exp({0})", ca.OP_LOG: "hrftc_lane_log({0})",
             ca.OP_FABS: "hrftc_lane_fabs({0})", ca.OP_NOT: "hrftc_lane_bool({0} == hrftc_lane_zero)",
-            ca.OP_INV: "hrftc_lane_one / {0}", ca.OP_ASSIGN: "{0}"}
+            ca.OP_INV: "hrftc_lane_one / {0}", ca.OP_ASSIGN: "{0}",
+            # CasADi's casadi_sign: -1, 1, or x itself (0 and NaN).
+            ca.OP_SIGN: "hrftc_lane_select({0} < hrftc_lane_zero, -hrftc_lane_one,"
+                        " hrftc_lane_select({0} > hrftc_lane_zero, hrftc_lane_one, {0}))"}
 
 
 def _c_constant(value: float) -> str:

@@ -39,7 +39,7 @@ def test_batch_filter_lanes_match_the_generated_step_call_by_call(default_config
     same loss jumps and gating, through paper-table2's first fault."""
     base = replace(load_scenario("paper-table2"), duration=3.3)
     scenarios = [replace(base, seed=s) for s in range(1, 12)]
-    together = batch_estimations(batch, default_config, scenarios, "ajukf")
+    together = batch_estimations(batch, default_config, scenarios, "ajukf", lanes=True)
     for scenario, (truth, estimates) in zip(scenarios, together):
         alone_truth, alone, _ = run_estimation(batch.backend, default_config, scenario, "ajukf",
                                                backend="c", threshold=0.04)
@@ -49,6 +49,23 @@ def test_batch_filter_lanes_match_the_generated_step_call_by_call(default_config
         assert np.array_equal(estimates.jumps, alone.jumps)
         assert np.array_equal(estimates.gated, alone.gated)
         assert estimates.jumps[:, 0].any()  # the fault of joint 1 at 3 s is inside
+
+
+def test_batch_closed_loop_lanes_match_the_call_by_call_loop(default_config, batch):
+    """Nine closed loops (a full group of lanes and one more) through the vector loop against
+    the call-by-call one: the same trajectory and estimates to rounding, the same alarms and
+    switch, through paper-table2's first fault."""
+    from hrftc_gen.sim import batch_closed_loops
+
+    base = replace(load_scenario("paper-table2"), duration=3.3)
+    scenarios = [replace(base, seed=s) for s in range(1, 10)]
+    fast = batch_closed_loops(batch, default_config, scenarios, "hrftc", "ajukf", 0.04, lanes=True)
+    exact = batch_closed_loops(batch, default_config, scenarios, "hrftc", "ajukf", 0.04)
+    for (truth, estimates, log), (truth1, estimates1, log1) in zip(fast, exact):
+        assert np.max(np.abs(truth.x - truth1.x)) <= 1e-10
+        assert np.max(np.abs(estimates.x_hat - estimates1.x_hat)) <= 1e-9
+        assert np.array_equal(log.alarm, log1.alarm) and log.alarm[:, 0].any()
+        assert np.max(np.abs(log.phi1 - log1.phi1)) <= 1e-9
 
 
 def test_batch_engine_refuses_arrays_of_the_wrong_shape(batch):

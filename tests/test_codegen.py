@@ -83,14 +83,19 @@ def _compile_objects(folder, tmp_path):
     return objects
 
 
-def test_compiles_strict_c99_without_warnings(committed_generated, tmp_path):
-    assert len(_compile_objects(committed_generated, tmp_path)) >= 3
+@pytest.fixture(scope="module")
+def strict_objects(committed_generated, tmp_path_factory):
+    """Every .c of generated/ compiled once under the strict flags and -pedantic."""
+    return _compile_objects(committed_generated, tmp_path_factory.mktemp("strict"))
 
 
-def test_no_mutable_global_state_and_all_symbols_prefixed(committed_generated, tmp_path,
-                                                         require_tool):
+def test_compiles_strict_c99_without_warnings(strict_objects):
+    assert len(strict_objects) >= 3
+
+
+def test_no_mutable_global_state_and_all_symbols_prefixed(strict_objects, require_tool):
     nm = require_tool("nm")
-    for obj in _compile_objects(committed_generated, tmp_path):
+    for obj in strict_objects:
         if obj.stem.endswith("_main"):  # the example and fuzz programs, not the library
             continue
         table = subprocess.run([nm, str(obj)], capture_output=True, text=True, check=True).stdout
