@@ -267,9 +267,17 @@ def batch_throughput(config: GeneratorConfig, runs: int, duration: float) -> dic
     start = time.perf_counter()
     result = batch.run(step.name, state, x0, tau, rho, w, v, logs=False, lanes=True)
     seconds = time.perf_counter() - start
+    # The same runs in closed loop (HRFTC, AJUKF) tracking the reference.
+    (controller,) = batch.backend.evaluate("controller_init", np.asarray(scenario.x0), [10.0],
+                                           [1e-10], [1e-2], [0.04], [1.0], [0.0])
+    start = time.perf_counter()
+    closed = batch.run("controller_step", np.tile(controller, (runs, 1)), x0,
+                       np.hstack([theta, omega, alpha]), rho, w, v, logs=False, lanes=True)
+    closed_seconds = time.perf_counter() - start
     return {"runs": runs, "samples": samples, "threads": batch.threads,
             "seconds": round(seconds, 4), "filter_steps_per_second": round(runs * samples / seconds),
-            "failed_runs": int(np.count_nonzero(result.status))}
+            "closed_loop_steps_per_second": round(runs * samples / closed_seconds),
+            "failed_runs": int(np.count_nonzero(result.status) + np.count_nonzero(closed.status))}
 
 
 def closed_loop_timings(config: GeneratorConfig, duration: float) -> tuple[list[dict], dict]:
@@ -340,8 +348,9 @@ def format_bench(report: dict) -> str:
     lines.append("")
     lines += [f"{name:<52} {value:>10.1f}" for name, value in report["ratios"].items()]
     b = report["batch"]
-    lines += ["", f"batch engine: {b['filter_steps_per_second']:,} AJUKF filter steps/s "
-                  f"({b['runs']} runs x {b['samples']} samples on {b['threads']} threads)"]
+    lines += ["", f"batch engine: {b['filter_steps_per_second']:,} AJUKF filter steps/s, "
+                  f"{b['closed_loop_steps_per_second']:,} closed-loop HRFTC steps/s "
+                  f"({b['runs']} runs x {b['samples']} samples on {b['threads']} threads, lanes)"]
     f = report["footprint"]
     lines.append("sizeof: " + ", ".join(f"{k} {v} B" for k, v in f["sizeof"].items()))
     lines.append("max stack: " + ", ".join(f"{k} {v} B" for k, v in f["max_stack_bytes"].items()
