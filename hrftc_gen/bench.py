@@ -40,7 +40,7 @@ from .model import N_JOINTS, N_STATES
 from .sx_emit import numpy_function
 from .registry import registry
 from .scenario import load_scenario
-from .sim import batch_estimations, simulate_closed_loop
+from .sim import batch_estimations, controller_step, simulate_closed_loop
 from .verify import reference_trajectory
 
 C_BUILDS = {"c -O2": ("-O2",), "c -O3 -march=native": ("-O3", "-march=native")}
@@ -286,6 +286,7 @@ def closed_loop_timings(config: GeneratorConfig, duration: float) -> tuple[list[
     engines = {"c (batch engine loop)": BatchEngine(config),
                "c (per-sample calls from Python)": None, "symbolic": SymbolicBackend(config)}
     engines["c (per-sample calls from Python)"] = engines["c (batch engine loop)"].backend
+    controller_step(config, "ajukf")  # the H∞ design and the symbolic step: no backend's cost
     entries, trajectories = [], {}
     for impl, engine in engines.items():
         start = time.perf_counter()

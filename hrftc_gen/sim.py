@@ -12,6 +12,7 @@ sensor glitches); the filter's step k takes τ(k−1) and y(k) and returns the e
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 from dataclasses import dataclass
@@ -213,7 +214,10 @@ class ControllerLog:
     alarm: np.ndarray       # (N+1, 3) booleans
 
 
+@functools.lru_cache(maxsize=8)
 def controller_step(config: GeneratorConfig, estimator: str) -> ControllerStep:
+    """The controller step of ``estimator`` for ``config`` (built once: the H∞ synthesis and
+    the symbolic step take a while, and a config is immutable)."""
     from .registry import CONTROLLER_STEPS
     arm = config.plant()
     return ControllerStep(filter_step(arm, estimator, config.filter),
