@@ -286,14 +286,17 @@ def closed_loop_timings(config: GeneratorConfig, duration: float) -> tuple[list[
     engines = {"c (batch engine loop)": BatchEngine(config),
                "c (per-sample calls from Python)": None, "symbolic": SymbolicBackend(config)}
     engines["c (per-sample calls from Python)"] = engines["c (batch engine loop)"].backend
-    controller_step(config, "ajukf")  # the H∞ design and the symbolic step: no backend's cost
+    controller_step(config, "ajukf").offsets()  # the H∞ design: no backend's cost
     entries, trajectories = [], {}
     for impl, engine in engines.items():
-        start = time.perf_counter()
-        truth, _, _ = simulate_closed_loop(engine, config, scenario, "hrftc", "ajukf", 0.04)
-        seconds = time.perf_counter() - start
+        times = []
+        for _ in range(1 if impl == "symbolic" else 3):  # the symbolic run is long enough
+            start = time.perf_counter()
+            truth, _, _ = simulate_closed_loop(engine, config, scenario, "hrftc", "ajukf", 0.04)
+            times.append((time.perf_counter() - start) * 1e6)
         trajectories[impl] = truth.x
-        entries.append(_entry(f"closed loop {duration:g} s", impl, (seconds * 1e6, seconds * 1e6)))
+        entries.append(_entry(f"closed loop {duration:g} s", impl,
+                              (float(np.min(times)), float(np.median(times)))))
     reference = trajectories["symbolic"]
     agreement = {impl: float(np.max(np.abs(x - reference))) for impl, x in trajectories.items()
                  if impl != "symbolic"}
