@@ -32,7 +32,7 @@ import numpy as np
 
 from .backends import SymbolicBackend, rendered_folder
 from .batch import BatchEngine
-from .build import BATCH_SOURCE, find_compiler, library_sources
+from .build import find_compiler, library_sources
 from .config import GeneratorConfig
 from .errors import BuildError
 from .estimation import filter_step, filter_trajectory
@@ -65,7 +65,7 @@ def _entry(name: str, impl: str, us: tuple[float, float], instructions: float | 
 
 
 def _compile(folder: Path, build: Path, flags: tuple[str, ...], target: str) -> Path:
-    sources = [s for s in library_sources(folder) if s.name != BATCH_SOURCE]
+    sources = library_sources(folder, batch=False)
     out = build / target
     result = subprocess.run([find_compiler(), "-std=c99", *flags, "-Wall", "-Wextra",
                              str(folder / "bench_main.c"), *map(str, sources), "-lm", "-o",
@@ -109,9 +109,7 @@ def footprint(folder: Path, build: Path, program: Path) -> dict:
     sizes = json.loads(subprocess.run([str(program), "--sizes"], capture_output=True, text=True,
                                       check=True).stdout)
     frames, calls, undefined, defined = {}, {}, set(), set()
-    for source in library_sources(folder):
-        if source.name == BATCH_SOURCE:
-            continue
+    for source in library_sources(folder, batch=False):
         obj = build / (source.stem + ".o")
         subprocess.run([find_compiler(), "-std=c99", "-O2", "-fcallgraph-info=su", "-c",
                         str(source), "-o", str(obj)], cwd=build, capture_output=True, check=True)

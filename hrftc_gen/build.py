@@ -43,15 +43,15 @@ def batch_flags() -> tuple[str, ...]:
     return flags + (("-DHRFTC_LIBMVEC",) if ctypes.util.find_library("mvec") else ())
 
 
-def library_sources(folder: str | Path) -> list[Path]:
-    """The C files of the library (every ``hrftc_*.c``; the example program is not one), and the
-    batch engine's where the folder has it."""
+def library_sources(folder: str | Path, batch: bool = True) -> list[Path]:
+    """The C files of the library (every ``hrftc_*.c``; the example program is not one), and
+    (``batch``) the batch engine's where the folder has it."""
     folder = Path(folder)
     sources = sorted(folder.glob("hrftc_*.c"))
     if not sources:
         raise InputError(f"{folder}: no generated C sources (hrftc_*.c) found;"
                          " run `hrftc-gen generate` first")
-    return sources + ([folder / BATCH_SOURCE] if (folder / BATCH_SOURCE).is_file() else [])
+    return sources + ([folder / BATCH_SOURCE] if batch and (folder / BATCH_SOURCE).is_file() else [])
 
 
 LOCAL_INCLUDE = re.compile(rb'^\s*#\s*include\s+"([^"]+)"', re.MULTILINE)
@@ -77,7 +77,7 @@ def default_build_dir() -> Path | None:
 
 
 def compile_shared_library(folder: str | Path, build_dir: str | Path,
-                           flags: tuple[str, ...] = STRICT_FLAGS) -> Path:
+                           flags: tuple[str, ...] = STRICT_FLAGS, batch: bool = True) -> Path:
     """Compile ``folder``'s library sources into ``build_dir/libhrftc_<hash>.so``.
 
     Each object is named after the hash of its source, the files it includes and the flags,
@@ -86,7 +86,7 @@ def compile_shared_library(folder: str | Path, build_dir: str | Path,
     gives a new library name.
     """
     folder, build_dir = Path(folder), Path(build_dir)
-    sources = library_sources(folder)
+    sources = library_sources(folder, batch)
     build_dir.mkdir(parents=True, exist_ok=True)
     compiler = find_compiler()
     common = hashlib.sha256(" ".join(flags).encode() + b"\0")

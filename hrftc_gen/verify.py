@@ -281,7 +281,9 @@ def verify_folder(folder: str | Path, samples: int = 1000, seed: int = 0,
         raise InputError(f"{folder / MANIFEST}: lists functions {listed}, this hrftc-gen emits"
                          f" {[e.name for e in entries]}; regenerate with `hrftc-gen generate`")
     with tempfile.TemporaryDirectory(prefix="hrftc-verify-") as scratch:
-        path = compile_shared_library(folder, build_dir or default_build_dir() or scratch)
+        # The entry points verify compares; the host-only batch engine is tested on its own.
+        path = compile_shared_library(folder, build_dir or default_build_dir() or scratch,
+                                      batch=False)
         library = load_library(path)
         trajectory = reference_trajectory(config.plant(), trajectory_duration)
         rng = np.random.default_rng(seed)
