@@ -3,8 +3,10 @@
 
 A run is the arm with its noise and losses around one generated step: a filter step in open
 loop (the arm driven by a given torque), or a controller step in closed loop. The noise is drawn
-by the caller (numpy, from each run's seed, as the sample-by-sample simulation draws it), so a
-run gives the same numbers, bit for bit, whichever way it is run.
+by the caller (numpy, from each run's seed, as the sample-by-sample simulation draws it). Each
+step has a call-by-call loop, which gives a sample-by-sample simulation's numbers bit for bit,
+and (the controller steps and the joint filters) a vector loop over HRFTC_LANES runs at once,
+equal to it to rounding and several times faster for many runs.
 """
 
 from __future__ import annotations
