@@ -320,7 +320,7 @@ def bench(config: GeneratorConfig | None = None, quick: bool = False) -> dict:
     entries += comparator_timings(config, 20 if quick else 100, 2 if quick else 3)
     loop_entries, agreement = closed_loop_timings(config, 2.0 if quick else 10.0)
     entries += loop_entries
-    throughput = batch_throughput(config, 8 if quick else 64, 0.5 if quick else 2.0)
+    throughput = batch_throughput(config, 32 if quick else 64, 0.25 if quick else 2.0)
 
     def us(name, impl):
         return next(e["us_min"] for e in entries if e["name"] == name and e["impl"] == impl)
