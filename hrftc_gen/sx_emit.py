@@ -6,13 +6,15 @@
   the plant through it, so they run exactly the model the C was generated from.
 - C over lanes (:func:`lanes_c_source`): every instruction applied to HRFTC_LANES independent
   runs at once (structure of arrays), so the compiler turns each into vector instructions. The
-  batch engine's filter loops run on it; each operation is the one CasADi's C performs, in the
-  same order, so a lane computes the same bits as a call of the generated step.
+  batch engine's vector loops run on it; each operation is the one CasADi's C performs, in the
+  same order, so a lane computes the bits of a call of the generated step (to rounding where
+  sin and cos come from glibc's vector versions).
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Callable
 
 import casadi as ca
@@ -34,25 +36,54 @@ _UNARY = {ca.OP_NEG: "(-{0})", ca.OP_SQ: "({0} * {0})", ca.OP_TWICE: "(2.0 * {0}
           ca.OP_INV: "(1.0 / {0})", ca.OP_SIGN: "np.sign({0})", ca.OP_ASSIGN: "{0}"}
 
 
+@dataclass(frozen=True)
+class Spelling:
+    """How one language writes each kind of CasADi instruction (``{r}`` the result's work slot,
+    ``{i}``, ``{k}`` an input's index and nonzero, ``{j}`` an output's)."""
+
+    language: str
+    input: str
+    output: str
+    constant: Callable[[float], str]
+    binary: dict
+    unary: dict
+    indent: str
+    end: str = ""
+
+
+def _statements(f: ca.Function, spelling: Spelling) -> list[str]:
+    """f's instructions in order, one statement each, work slot n spelled ``wn``."""
+    lines = []
+    for k in range(f.n_instructions()):
+        op, result, args = f.instruction_id(k), f.instruction_output(k), f.instruction_input(k)
+        w = [f"w{a}" for a in args]
+        if op == ca.OP_INPUT:
+            text = spelling.input.format(r=f"w{result[0]}", i=args[0], k=args[1])
+        elif op == ca.OP_OUTPUT:
+            text = spelling.output.format(j=result[0], k=result[1], a=w[0])
+        elif op == ca.OP_CONST:
+            text = f"w{result[0]} = {spelling.constant(f.instruction_constant(k))}"
+        elif op in spelling.binary:
+            text = f"w{result[0]} = " + spelling.binary[op].format(w[0], w[1])
+        elif op in spelling.unary:
+            text = f"w{result[0]} = " + spelling.unary[op].format(w[0])
+        else:
+            raise NotImplementedError(f"{f.name()}: CasADi operation {op} has no"
+                                      f" {spelling.language} spelling")
+        lines.append(spelling.indent + text + spelling.end)
+    return lines
+
+
+NUMPY = Spelling("numpy", "{r} = inputs[{i}][{k}]", "out[{j}][{k}] = {a}",
+                 lambda value: repr(float(value)), _BINARY, _UNARY, "    ")
+
+
 def numpy_source(f: ca.Function, name: str = "evaluate") -> str:
     """Python source of ``def name(*inputs)`` returning f's outputs as lists of nonzeros."""
     f = _sx(f)
     lines = [f"def {name}(*inputs):",
              "    out = " + repr([[0.0] * f.nnz_out(i) for i in range(f.n_out())])]
-    for k in range(f.n_instructions()):
-        op, result, args = f.instruction_id(k), f.instruction_output(k), f.instruction_input(k)
-        if op == ca.OP_INPUT:
-            lines.append(f"    w{result[0]} = inputs[{args[0]}][{args[1]}]")
-        elif op == ca.OP_OUTPUT:
-            lines.append(f"    out[{result[0]}][{result[1]}] = w{args[0]}")
-        elif op == ca.OP_CONST:
-            lines.append(f"    w{result[0]} = {f.instruction_constant(k)!r}")
-        elif op in _BINARY:
-            lines.append(f"    w{result[0]} = " + _BINARY[op].format(f"w{args[0]}", f"w{args[1]}"))
-        elif op in _UNARY:
-            lines.append(f"    w{result[0]} = " + _UNARY[op].format(f"w{args[0]}"))
-        else:
-            raise NotImplementedError(f"{f.name()}: CasADi operation {op} has no numpy spelling")
+    lines += _statements(f, NUMPY)
     lines.append("    return out")
     return "\n".join(lines) + "\n"
 
@@ -103,6 +134,11 @@ def _c_constant(value: float) -> str:
     return repr(value)
 
 
+LANES_C = Spelling("C", "{r} = in[{i}][{k}]", "out[{j}][{k}] = {a}",
+                   lambda value: f"hrftc_lane_splat({_c_constant(value)})", _C_BINARY, _C_UNARY,
+                   "  ", ";")
+
+
 def lanes_c_source(f: ca.Function, name: str) -> str:
     """C of ``static void name(const hrftc_lane* const* in, hrftc_lane* const* out)``: input
     i's nonzero k is ``in[i][k]``, output j's ``out[j][k]``."""
@@ -115,21 +151,7 @@ def lanes_c_source(f: ca.Function, name: str) -> str:
     for start in range(0, slots, 12):
         lines.append("  hrftc_lane " + ", ".join(f"w{i}" for i in range(start, min(slots, start + 12)))
                      + ";")
-    for k in range(f.n_instructions()):
-        op, result, args = f.instruction_id(k), f.instruction_output(k), f.instruction_input(k)
-        w = [f"w{a}" for a in args]
-        if op == ca.OP_INPUT:
-            lines.append(f"  w{result[0]} = in[{args[0]}][{args[1]}];")
-        elif op == ca.OP_OUTPUT:
-            lines.append(f"  out[{result[0]}][{result[1]}] = w{args[0]};")
-        elif op == ca.OP_CONST:
-            lines.append(f"  w{result[0]} = hrftc_lane_splat({_c_constant(f.instruction_constant(k))});")
-        elif op in _C_BINARY:
-            lines.append(f"  w{result[0]} = " + _C_BINARY[op].format(w[0], w[1]) + ";")
-        elif op in _C_UNARY:
-            lines.append(f"  w{result[0]} = " + _C_UNARY[op].format(w[0]) + ";")
-        else:
-            raise NotImplementedError(f"{f.name()}: CasADi operation {op} has no C spelling")
+    lines += _statements(f, LANES_C)
     lines.append("}")
     return "\n".join(lines) + "\n"
 
