@@ -112,9 +112,10 @@ def _run_batched(jobs: list[tuple[Scenario, str, float]], config: GeneratorConfi
     results: list[dict | None] = [None] * len(jobs)
     groups: dict = {}
     for i, (scenario, estimator, _) in enumerate(jobs):
-        if scenario.sensors:  # glitches are applied in Python, sample by sample
-            _init_worker("c", config)
-            results[i] = _run_one(jobs[i])
+        if scenario.sensors:  # glitches are applied in Python: sample by sample, one run
+            truth, estimates, _ = run_estimation(batch, config, scenario, estimator, backend="c",
+                                                 threshold=jobs[i][2])
+            results[i] = _summary(scenario, estimator, jobs[i][2], "c", truth, estimates)
             continue
         groups.setdefault((estimator, scenario.reference, scenario.duration), []).append(i)
     chunk = BATCH_RUNS_PER_THREAD * batch.threads

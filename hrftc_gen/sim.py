@@ -169,6 +169,17 @@ def _filter_estimates(step, scenario: Scenario, states: np.ndarray, outputs: dic
                      padded("jumps", 0.0), padded("gated", 0.0))
 
 
+def _shared_signals(scenarios: list[Scenario], Te: float, who: str):
+    """Each run's true signals (:func:`_true_signals`), and the time and reference (θd, ωd,
+    αd side by side, (N+1, 9)) that a batch's runs must share."""
+    signals = [_true_signals(s, Te) for s in scenarios]
+    t = signals[0][0]
+    if any(s.reference != scenarios[0].reference or len(sig[0]) != len(t)
+           for s, sig in zip(scenarios, signals)):
+        raise ValueError(f"{who}: the runs must share one reference and duration")
+    return signals, t, np.hstack(scenarios[0].reference.evaluate(t))
+
+
 def batch_estimations(batch: BatchEngine, config: GeneratorConfig, scenarios: list[Scenario],
                       estimator: str, lanes: bool = False) -> list[tuple[Truth, Estimates]]:
     """Estimation-only runs of ``scenarios`` (same duration, no sensor glitches) side by side in
@@ -176,30 +187,23 @@ def batch_estimations(batch: BatchEngine, config: GeneratorConfig, scenarios: li
     rounding with ``lanes``, the vector loop)."""
     step = filter_step(config.plant(), estimator, config.filter)
     loop, Te = batch.loops[step.name], config.discretisation.Te
-    signals = [_true_signals(s, Te) for s in scenarios]
-    torques: dict = {}  # the feed-forward torque of each distinct reference, computed once
-    for scenario, (t, *_rest) in zip(scenarios, signals):
-        key = (scenario.reference, len(t))
-        if key not in torques:
-            torques[key] = feedforward_torque(batch.backend, scenario, t)
-    drive = [torques[(s.reference, len(sig[0]))] for s, sig in zip(scenarios, signals)]
-    if any(not np.array_equal(d, drive[0]) for d in drive):
-        raise ValueError("batch_estimations: the runs must share one reference and duration")
+    signals, t, reference = _shared_signals(scenarios, Te, "batch_estimations")
+    drive = feedforward_torque(batch.backend, scenarios[0], t)
     state = np.stack([np.concatenate(initial_filter_state(s, step.n, step.n_stats))
                       for s in scenarios])
     x0 = np.array([s.x0 for s in scenarios], dtype=float)
     rho = np.stack([sig[1][:-1] for sig in signals])
     w = np.stack([np.sqrt(sig[2][:-1])[:, None] * sig[4] for sig in signals])
     v = np.stack([np.sqrt(sig[3])[:, None] * sig[5] for sig in signals])
-    runs = batch.run(step.name, state, x0, drive[0][:-1], rho, w, v[:, 1:], lanes=lanes)
+    runs = batch.run(step.name, state, x0, drive[:-1], rho, w, v[:, 1:], lanes=lanes)
     results = []
-    for i, (scenario, (t, losses, q, r, _, _)) in enumerate(zip(scenarios, signals)):
+    for i, (scenario, (_, losses, q, r, _, _)) in enumerate(zip(scenarios, signals)):
         if runs.status[i] != 0:
             raise EvaluationError(f"{scenario.name}: hrftc_{step.name} returned status"
                                   f" {runs.status[i]} in the batch engine")
         x = np.vstack([x0[i], runs.x_log[i]])
         y = np.vstack([x0[i] + v[i, 0], runs.y_log[i]])
-        truth = Truth(t, x, y, drive[0], losses, scenario.reference.evaluate(t)[0], q, r)
+        truth = Truth(t, x, y, drive, losses, reference[:, :N_JOINTS], q, r)
         results.append((truth, _filter_estimates(step, scenario, runs.state_log[i],
                                                  loop.split_outputs(runs.out_log[i]))))
     return results
@@ -224,6 +228,17 @@ def controller_step(config: GeneratorConfig, estimator: str) -> ControllerStep:
                           ControlLaws(arm, config.control), CONTROLLER_STEPS[estimator])
 
 
+def start_controller(engine, step: ControllerStep, scenario: Scenario, law: str,
+                     threshold: float) -> np.ndarray:
+    """The controller's state at the start of ``scenario``: its filter start and warm-up,
+    ``threshold`` and ``law`` (the generated init step)."""
+    start = scenario.filter
+    (state,) = engine.evaluate(step.init_name, np.asarray(start.x0), [start.P0], [start.Q0],
+                               [start.R0], [threshold], [scenario.detector.warmup],
+                               [float(LAWS.index(law))])
+    return state
+
+
 class ClosedLoop:
     """The arm and the controller step of ``step`` running ``law``, advanced one sample at a
     time (:meth:`sample`): what a simulation records and what a soak only watches."""
@@ -231,10 +246,7 @@ class ClosedLoop:
     def __init__(self, engine, step: ControllerStep, scenario: Scenario, law: str,
                  threshold: float):
         self.engine, self.step = engine, step
-        start = scenario.filter
-        (self.state,) = engine.evaluate(step.init_name, np.asarray(start.x0), [start.P0],
-                                        [start.Q0], [start.R0], [threshold],
-                                        [scenario.detector.warmup], [float(LAWS.index(law))])
+        self.state = start_controller(engine, step, scenario, law, threshold)
         self.x = np.array(scenario.x0, dtype=float)
         self.sensors = Sensors(scenario.sensors)
 
@@ -288,26 +300,16 @@ def batch_closed_loops(batch: BatchEngine, config: GeneratorConfig, scenarios: l
     glitches) side by side in the batch engine: the same bits, or to rounding with ``lanes``
     (the vector loop, several times faster for many runs)."""
     step = controller_step(config, estimator)
-    signals = [_true_signals(s, config.discretisation.Te) for s in scenarios]
-    t = signals[0][0]
-    references = [np.hstack(s.reference.evaluate(t)) for s in scenarios]
-    if any(len(sig[0]) != len(t) or not np.array_equal(ref, references[0])
-           for sig, ref in zip(signals, references)):
-        raise ValueError("batch_closed_loops: the runs must share one reference and duration")
-    states = []
-    for scenario in scenarios:
-        start = scenario.filter
-        (state,) = batch.backend.evaluate(step.init_name, np.asarray(start.x0), [start.P0],
-                                          [start.Q0], [start.R0], [threshold],
-                                          [scenario.detector.warmup], [float(LAWS.index(law))])
-        states.append(state)
+    signals, t, reference = _shared_signals(scenarios, config.discretisation.Te,
+                                            "batch_closed_loops")
+    states = [start_controller(batch.backend, step, s, law, threshold) for s in scenarios]
     rho = np.stack([sig[1] for sig in signals])
     w = np.stack([np.vstack([np.sqrt(sig[2][:-1])[:, None] * sig[4], np.zeros((1, N_STATES))])
                   for sig in signals])
     v = np.stack([np.sqrt(sig[3])[:, None] * sig[5] for sig in signals])
     runs = batch.run(step.name, np.stack(states), np.array([s.x0 for s in scenarios], dtype=float),
-                     references[0], rho, w, v, lanes=lanes)
-    theta_d = references[0][:, :N_JOINTS]
+                     reference, rho, w, v, lanes=lanes)
+    theta_d = reference[:, :N_JOINTS]
     results = []
     for i, (scenario, (_, losses, q, r, _, _)) in enumerate(zip(scenarios, signals)):
         if runs.status[i] != 0:
