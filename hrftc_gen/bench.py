@@ -40,7 +40,8 @@ from .model import N_JOINTS, N_STATES
 from .sx_emit import numpy_function
 from .registry import registry
 from .scenario import load_scenario
-from .sim import batch_estimations, controller_step, simulate_closed_loop
+from .sim import (controller_step, feedforward_torque, initial_filter_state,
+                  simulate_closed_loop, start_controller)
 from .verify import reference_trajectory
 
 C_BUILDS = {"c -O2": ("-O2",), "c -O3 -march=native": ("-O3", "-march=native")}
@@ -242,22 +243,19 @@ def comparator_timings(config: GeneratorConfig, steps: int, trials: int) -> list
 
 def batch_throughput(config: GeneratorConfig, runs: int, duration: float) -> dict:
     """AJUKF filter steps per second of the batch engine over ``runs`` open-loop runs (no logs
-    kept beyond the engine's own), on all cores."""
+    kept beyond the engine's own), on all cores; then closed-loop steps over the same runs."""
     batch = BatchEngine(config)
-    scenario = replace(load_scenario("paper-table2"), duration=duration, faults=())
-    scenarios = [replace(scenario, seed=1000 + i) for i in range(runs)]
-    batch_estimations(batch, config, scenarios[:1], "ajukf")  # warm: compiled, torques
+    base = load_scenario("paper-table2")
+    # Fault-free, the filter started at the arm's state, alarms from 1 s.
+    scenario = replace(base, duration=duration, faults=(), filter=replace(base.filter, x0=base.x0),
+                       detector=replace(base.detector, warmup=1.0))
     step = filter_step(config.plant(), "ajukf", config.filter)
     samples = int(round(duration / config.discretisation.Te))
-    state = np.tile(np.concatenate([np.zeros(step.n), (10 * np.eye(step.n)).ravel(),
-                                    (1e-10 * np.eye(step.n)).ravel(), (1e-2 * np.eye(6)).ravel(),
-                                    np.zeros(step.n_stats), [0.0]]), (runs, 1))
-    state[:, :N_STATES] = scenario.x0
+    state = np.tile(np.concatenate(initial_filter_state(scenario, step.n, step.n_stats)),
+                    (runs, 1))
     rng = np.random.default_rng(0)
     t = np.arange(samples) * config.discretisation.Te
-    theta, omega, alpha = scenario.reference.evaluate(t)
-    tau = np.array([batch.backend.evaluate("inverse_dynamics", theta[k], omega[k], alpha[k])[0]
-                    for k in range(samples)])
+    tau = feedforward_torque(batch.backend, scenario, t)
     w = np.sqrt(1e-5) * rng.standard_normal((runs, samples, N_STATES))
     v = np.sqrt(1e-5) * rng.standard_normal((runs, samples, N_STATES))
     rho = np.zeros((runs, samples, N_JOINTS))
@@ -266,11 +264,12 @@ def batch_throughput(config: GeneratorConfig, runs: int, duration: float) -> dic
     result = batch.run(step.name, state, x0, tau, rho, w, v, logs=False, lanes=True)
     seconds = time.perf_counter() - start
     # The same runs in closed loop (HRFTC, AJUKF) tracking the reference.
-    (controller,) = batch.backend.evaluate("controller_init", np.asarray(scenario.x0), [10.0],
-                                           [1e-10], [1e-2], [0.04], [1.0], [0.0])
+    loop = controller_step(config, "ajukf")
+    controller = start_controller(batch.backend, loop, scenario, "hrftc", 0.04)
     start = time.perf_counter()
-    closed = batch.run("controller_step", np.tile(controller, (runs, 1)), x0,
-                       np.hstack([theta, omega, alpha]), rho, w, v, logs=False, lanes=True)
+    closed = batch.run(loop.name, np.tile(controller, (runs, 1)), x0,
+                       np.hstack(scenario.reference.evaluate(t)), rho, w, v, logs=False,
+                       lanes=True)
     closed_seconds = time.perf_counter() - start
     return {"runs": runs, "samples": samples, "threads": batch.threads,
             "seconds": round(seconds, 4), "filter_steps_per_second": round(runs * samples / seconds),
