@@ -65,21 +65,36 @@ def _entry(name: str, impl: str, us: tuple[float, float], instructions: float | 
             "instructions": None if instructions is None else round(instructions)}
 
 
-def _compile(folder: Path, build: Path, flags: tuple[str, ...], target: str) -> Path:
-    sources = library_sources(folder, batch=False)
-    out = build / target
-    result = subprocess.run([find_compiler(), "-std=c99", *flags, "-Wall", "-Wextra",
-                             str(folder / "bench_main.c"), *map(str, sources), "-lm", "-o",
-                             str(out)], capture_output=True, text=True, check=False)
+def _run_compiler(command: list[str]) -> None:
+    result = subprocess.run(command, capture_output=True, text=True, check=False)
     if result.returncode != 0:
         raise BuildError(f"compiling the benchmark failed: {result.stderr.strip()[:300]}")
-    return out
+
+
+def build_benchmark(folder: Path, build: Path, flags: tuple[str, ...], target: str,
+                    callgraph: bool = False) -> Path:
+    """``build/target/bench``: bench_main.c linked with the library compiled under ``flags``,
+    its objects beside it (with gcc's call graph and stack use, ``.ci``, when ``callgraph``)."""
+    out = build / target
+    out.mkdir(parents=True, exist_ok=True)
+    compiler = find_compiler()
+    common = [compiler, "-std=c99", *flags, "-Wall", "-Wextra"]
+    objects = []
+    for source in library_sources(folder, batch=False):
+        obj = out / (source.stem + ".o")
+        _run_compiler(common + (["-fcallgraph-info=su"] if callgraph else [])
+                      + ["-c", str(source), "-o", str(obj)])
+        objects.append(str(obj))
+    program = out / "bench"
+    _run_compiler(common + [str(folder / "bench_main.c"), *objects, "-lm", "-o", str(program)])
+    return program
 
 
 def c_timings(folder: Path, build: Path, calls: int, trials: int) -> tuple[list[dict], Path]:
     entries, o2 = [], None
     for impl, flags in C_BUILDS.items():
-        program = _compile(folder, build, flags, "bench" + flags[0].replace("-", "_"))
+        # The -O2 build's objects carry the call graph the footprint reads.
+        program = build_benchmark(folder, build, flags, flags[0].lstrip("-"), callgraph=o2 is None)
         o2 = o2 or program
         lines = subprocess.run([str(program), str(calls), str(trials)], capture_output=True,
                                text=True, check=True).stdout.splitlines()
@@ -105,16 +120,14 @@ def callgrind_instructions(program: Path, names: list[str], calls: int) -> dict[
     return counts
 
 
-def footprint(folder: Path, build: Path, program: Path) -> dict:
-    """sizeof of the structs, deepest stack per entry point, undefined symbols of the library."""
+def footprint(program: Path) -> dict:
+    """sizeof of the structs, deepest stack per entry point, undefined symbols of the library,
+    from a benchmark built with ``callgraph`` (:func:`build_benchmark`)."""
     sizes = json.loads(subprocess.run([str(program), "--sizes"], capture_output=True, text=True,
                                       check=True).stdout)
     frames, calls, undefined, defined = {}, {}, set(), set()
-    for source in library_sources(folder, batch=False):
-        obj = build / (source.stem + ".o")
-        subprocess.run([find_compiler(), "-std=c99", "-O2", "-fcallgraph-info=su", "-c",
-                        str(source), "-o", str(obj)], cwd=build, capture_output=True, check=True)
-        graph = (build / (source.stem + ".ci")).read_text()
+    for obj in sorted(program.parent.glob("*.o")):
+        graph = obj.with_suffix(".ci").read_text()
         for title, size in re.findall(r'node: \{ title: "([^"]+)" label: "[^"]*?(\d+) bytes', graph):
             frames[title] = int(size)
         for src, dst in re.findall(r'edge: \{ sourcename: "([^"]+)" targetname: "([^"]+)"', graph):
@@ -314,7 +327,7 @@ def bench(config: GeneratorConfig | None = None, quick: bool = False) -> dict:
             if entry["impl"] == "c -O2":
                 entry["instructions"] = (round(instructions[entry["name"]])
                                          if entry["name"] in instructions else None)
-        memory = footprint(folder, build, program)
+        memory = footprint(program)
     entries += casadi_timings(config, names, 50 if quick else 200, 3 if quick else 7)
     entries += comparator_timings(config, 20 if quick else 100, 2 if quick else 3)
     loop_entries, agreement = closed_loop_timings(config, 2.0 if quick else 10.0)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hrftc_gen.batch import BatchEngine
-from hrftc_gen.bench import NumpyJointUKF, footprint
+from hrftc_gen.bench import NumpyJointUKF, build_benchmark, footprint
 from hrftc_gen.codegen import render
 from hrftc_gen.sx_emit import numpy_function
 from hrftc_gen.scenario import load_scenario
@@ -95,18 +95,14 @@ def test_numpy_ukf_comparator_is_a_working_filter(default_config):
 
 @pytest.fixture(scope="module")
 def bench_program(committed_generated, tmp_path_factory):
-    """generated/bench_main.c built against the library at -O2."""
-    program = tmp_path_factory.mktemp("bench") / "bench"
-    sources = [str(p) for p in sorted(committed_generated.glob("hrftc_*.c"))]
-    subprocess.run(["cc", "-std=c99", "-O2", str(committed_generated / "bench_main.c"), *sources,
-                    "-lm", "-o", str(program)], check=True)
-    return program
+    """generated/bench_main.c built against the library at -O2, as the bench builds it."""
+    return build_benchmark(committed_generated, tmp_path_factory.mktemp("bench"), ("-O2",), "O2",
+                           callgraph=True)
 
 
-def test_footprint_finds_no_allocator_and_reports_stack(committed_generated, tmp_path,
-                                                        bench_program, require_tool):
+def test_footprint_finds_no_allocator_and_reports_stack(bench_program, require_tool):
     require_tool("nm")
-    report = footprint(committed_generated, tmp_path, bench_program)
+    report = footprint(bench_program)
     assert report["zero_heap"] and not report["heap_functions_called"]
     assert not any(name.startswith("hrftc_") for name in report["undefined_symbols"])
     assert "sin" in report["undefined_symbols"] or "sincos" in report["undefined_symbols"]
