@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import hashlib
 import os
 import re
@@ -35,10 +36,12 @@ def find_compiler() -> str:
 BATCH_SOURCE = "batch_engine.c"
 
 
+@functools.lru_cache(maxsize=1)
 def batch_flags() -> tuple[str, ...]:
     """How the host-only batch engine is compiled: threads, this machine's vector instructions
     for its lanes, no FMA contraction (a lane does a call's arithmetic exactly) and no errno;
-    glibc's vector sin and cos (libmvec) where the system has them."""
+    glibc's vector sin and cos (libmvec) where the system has them (looked up once: finding a
+    library runs ldconfig)."""
     flags = ("-pthread", "-march=native", "-ffp-contract=off", "-fno-math-errno")
     return flags + (("-DHRFTC_LIBMVEC",) if ctypes.util.find_library("mvec") else ())
 
