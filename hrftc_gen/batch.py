@@ -20,7 +20,7 @@ import numpy as np
 
 from .backends import CBackend, EvaluationError, SymbolicBackend, compiled_library
 from .build import load_library
-from .codegen import batch_kind, has_lanes, state_inputs
+from .codegen import batch_loops as codegen_batch_loops
 from .config import GeneratorConfig
 from .model import N_JOINTS, N_STATES
 from .registry import registry
@@ -61,17 +61,9 @@ class Loop:
 
 def batch_loops(config: GeneratorConfig) -> dict[str, Loop]:
     """The loops of the batch engine by step name, as the generated C declares them."""
-    loops = {}
-    for entry in registry(config):
-        f, kind = entry.function, batch_kind(entry)
-        if kind is None:
-            continue
-        count = state_inputs(kind)
-        loops[entry.name] = Loop(entry.name, kind, has_lanes(entry),
-                                 sum(f.numel_in(i) for i in range(count)),
-                                 tuple((f.name_out(i), f.numel_out(i))
-                                       for i in range(count, f.n_out())))
-    return loops
+    return {loop["name"]: Loop(loop["name"], loop["kind"], loop["lanes"], loop["state_size"],
+                               tuple((p["name"], p["size"]) for p in loop["out_parts"]))
+            for loop in codegen_batch_loops(registry(config))}
 
 
 def _pointer(array: np.ndarray | None):

@@ -173,12 +173,12 @@ def controller_api(entries: tuple[Emitted, ...]) -> list[dict]:
     return api
 
 
-def _parts(args: list[dict]) -> list[dict]:
+def _parts(names: list[str], sizes: list[int]) -> list[dict]:
     """Each argument's offset in the flat array that holds them one after another."""
     parts, offset = [], 0
-    for arg in args:
-        parts.append({"name": arg["name"], "size": arg["size"], "offset": offset})
-        offset += arg["size"]
+    for name, size in zip(names, sizes):
+        parts.append({"name": name, "size": size, "offset": offset})
+        offset += size
     return parts
 
 
@@ -207,21 +207,22 @@ def state_inputs(kind: str) -> int:
     return 1 if kind == "controller" else FILTER_STATE_INPUTS
 
 
-def batch_loops(entries: tuple[Emitted, ...], specs: dict[str, dict]) -> list[dict]:
-    """What the batch engine's templates need of each loop: one per filter step (the arm in
-    open loop) and one per controller step (closed loop)."""
+def batch_loops(entries: tuple[Emitted, ...]) -> list[dict]:
+    """The batch engine's loops, as its templates and :mod:`hrftc_gen.batch` read them: one per
+    filter step (the arm in open loop) and one per controller step (closed loop), with the
+    step's state and other outputs laid out flat."""
     loops = []
     for entry in entries:
-        spec, kind = specs[entry.name], batch_kind(entry)
+        f, kind = entry.function, batch_kind(entry)
         if kind is None:
             continue
         count = state_inputs(kind)
-        state, outputs = spec["inputs"][:count], spec["outputs"][count:]
+        state_parts = _parts(f.name_in()[:count], [f.numel_in(i) for i in range(count)])
+        out_parts = _parts(f.name_out()[count:], [f.numel_out(i) for i in range(count, f.n_out())])
         if kind == "controller":
             drive, summary = 3 * N_JOINTS, f"closed loops around hrftc_{entry.name}"
         else:
             drive, summary = N_JOINTS, f"hrftc_{entry.name} on the arm in open loop"
-        state_parts, out_parts = _parts(state), _parts(outputs)
         loops.append({"name": entry.name, "kind": kind, "step": f"hrftc_{entry.name}",
                       "lanes": has_lanes(entry),
                       "summary": summary, "drive_size": drive,
@@ -296,7 +297,7 @@ def render(config: GeneratorConfig, precision: str = "double") -> dict[str, byte
     sizes = [arg["size"] for spec in specs.values() for arg in spec["inputs"] + spec["outputs"]]
     context["max_values"] = max(sizes)
     context["max_args"] = max(max(len(spec["inputs"]), len(spec["outputs"])) for spec in specs.values())
-    context["batch_loops"] = batch_loops(entries, specs)
+    context["batch_loops"] = batch_loops(entries)
     targets = ["hrftc.h", "hrftc_internal.h", "hrftc_common.c", "hrftc_step.c", "hrftc_batch.h",
                "batch_engine.c", "bench_main.c", "example_main.c", "Makefile", "CMakeLists.txt"]
     for target in targets + (["fuzz_main.c"] if context["fuzz"] else []):
