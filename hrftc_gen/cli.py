@@ -31,21 +31,37 @@ def _verify(args: argparse.Namespace) -> int:
     return 0 if report.passed else 1
 
 
-def _bench(args: argparse.Namespace) -> int:
+def _report_file(args: argparse.Namespace):
+    """``--out FILE`` of a command that reports, checked before the command does its work."""
     from pathlib import Path
 
-    from .bench import bench, format_bench
-    from .config import load_config
-    from .files import check_writable_file, write_file
+    from .files import check_writable_file
 
     out = Path(args.out) if args.out else None
     if out is not None:
         check_writable_file(out)
-    report = bench(load_config(args.config), quick=args.quick)
+    return out
+
+
+def _report(report: dict, out, as_json: bool, formatted) -> None:
+    """Write ``report`` as JSON to ``out`` (if any); print it as JSON or as ``formatted`` text."""
+    from .files import write_file
+
     text = json.dumps(report, indent=2) + "\n"
-    print(text if args.json else format_bench(report), end="" if args.json else "\n")
     if out is not None:
         write_file(out, text.encode())
+    if as_json:
+        print(text, end="")
+    else:
+        print(formatted(report))
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from .bench import bench, format_bench
+    from .config import load_config
+
+    out = _report_file(args)
+    _report(bench(load_config(args.config), quick=args.quick), out, args.json, format_bench)
     return 0
 
 
@@ -162,19 +178,14 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 
 def _soak(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from .backends import engine_for
     from .calibrate import load_threshold
     from .config import load_config
-    from .files import check_writable_file, write_file
     from .soak import SoakPlan, soak
 
     config = load_config(args.config)
     threshold = load_threshold(args.detector)
-    out = Path(args.out) if args.out else None
-    if out is not None:
-        check_writable_file(out)
+    out = _report_file(args)
     engine = engine_for(args.backend, config)
 
     def progress(done: int, total: int) -> None:
@@ -188,13 +199,7 @@ def _soak(args: argparse.Namespace) -> int:
                   progress=progress)
     if sys.stderr.isatty():
         print(file=sys.stderr)
-    text = json.dumps(report, indent=2) + "\n"
-    if out is not None:
-        write_file(out, text.encode())
-    if args.json:
-        print(text, end="")
-    else:
-        print(format_soak(report))
+    _report(report, out, args.json, format_soak)
     healthy = report["nonfinite_samples"] == 0 and report["P"]["positive_definite"]
     return 0 if healthy else 1
 
