@@ -24,6 +24,13 @@ import casadi as ca
 
 N_JOINTS = 3
 N_STATES = 2 * N_JOINTS
+#: Explicit Runge-Kutta schemes by name: the rows of the Butcher matrix (one per stage), the
+#: weights' numerators and their common denominator (so RK4 is spelled as it is printed).
+INTEGRATORS: dict[str, tuple[tuple[tuple[float, ...], ...], tuple[float, ...], float]] = {
+    "euler": (((),), (1.0,), 1.0),
+    "heun": (((), (1.0,)), (1.0, 1.0), 2.0),
+    "rk4": (((), (0.5,), (0.0, 0.5), (0.0, 0.0, 1.0)), (1.0, 2.0, 2.0, 1.0), 6.0),
+}
 
 
 @dataclass(frozen=True)
@@ -178,16 +185,20 @@ class A465:
         return _function("dynamics", {"x": self._x, "tau": self._tau, "rho": self._rho},
                          {"xdot": self.dynamics_expr(self._x, self._tau, self._rho)})
 
-    def plant_step_expr(self, x: ca.SX, tau: ca.SX, rho: ca.SX) -> ca.SX:
-        """x(k+1) from x(k) by classical RK4 over Te with τ, ρ held (zero-order hold)."""
+    def plant_step_expr(self, x: ca.SX, tau: ca.SX, rho: ca.SX, integrator: str = "rk4") -> ca.SX:
+        """x(k+1) from x(k) over Te with τ, ρ held (zero-order hold), by ``integrator``'s
+        explicit Runge-Kutta scheme (:data:`INTEGRATORS`) in ``substeps`` steps."""
+        a, b, denominator = INTEGRATORS[integrator]
         n, Te = self.discretisation.substeps, self.discretisation.Te
         h = Te / n
         for _ in range(n):
-            k1 = self.dynamics_expr(x, tau, rho)
-            k2 = self.dynamics_expr(x + (h / 2) * k1, tau, rho)
-            k3 = self.dynamics_expr(x + (h / 2) * k2, tau, rho)
-            k4 = self.dynamics_expr(x + h * k3, tau, rho)
-            x = x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+            stages = []
+            for row in a:
+                shift = sum((h * coefficient * k for coefficient, k in zip(row, stages)
+                             if coefficient), ca.SX.zeros(x.shape))
+                stages.append(self.dynamics_expr(x + shift, tau, rho))
+            x = x + (h / denominator) * sum((weight * k for weight, k in zip(b, stages)),
+                                            ca.SX.zeros(x.shape))
         return x
 
     @cached_property

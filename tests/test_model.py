@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from hrftc_gen.model import A465, A465Parameters, Discretisation, N_JOINTS
+import casadi as ca
+
+from hrftc_gen.model import A465, INTEGRATORS, A465Parameters, Discretisation, N_JOINTS
 
 RNG_SEED = 20161
 
@@ -80,6 +82,30 @@ def test_substeps_refine_the_same_step():
     err_coarse = np.abs(_np(coarse.plant_step(x0, tau, rho)).ravel() - exact).max()
     err_fine = np.abs(_np(fine.plant_step(x0, tau, rho)).ravel() - exact).max()
     assert err_fine < err_coarse / 1000  # RK4 is fourth order: 10x smaller steps, 1e4x less error
+
+
+@pytest.mark.parametrize("integrator, order", [("euler", 1), ("heun", 2), ("rk4", 4)])
+def test_each_integrator_has_its_order(integrator, order):
+    """Halving the step divides the error over a fixed interval by 2^order."""
+    x0, tau, rho = -0.5 * np.ones(6), np.array([0.8, -0.3, 0.2]), np.array([0.1, 0.0, 0.3])
+    exact = solve_ivp(lambda _, x: _np(A465().dynamics(x, tau, rho)).ravel(), (0, 0.02), x0,
+                      method="DOP853", rtol=1e-13, atol=1e-14).y[:, -1]
+    errors = []
+    for substeps in (2, 4):
+        arm = A465(discretisation=Discretisation(Te=0.02, substeps=substeps))
+        x = ca.SX.sym("x", 6)
+        step = ca.Function("step", [x], [arm.plant_step_expr(x, tau, rho, integrator)])
+        errors.append(np.abs(_np(step(x0)).ravel() - exact).max())
+    assert 2 ** order * 0.8 < errors[0] / errors[1] < 2 ** order * 1.25
+
+
+def test_rk4_is_the_plant_default(arm):
+    x, tau, rho = ca.SX.sym("x", 6), ca.SX.sym("tau", 3), ca.SX.sym("rho", 3)
+    default = ca.Function("d", [x, tau, rho], [arm.plant_step_expr(x, tau, rho)])
+    assert set(INTEGRATORS) == {"euler", "heun", "rk4"}
+    assert default.n_instructions() == arm.plant_step.n_instructions()
+    args = (-0.5 * np.ones(6), np.array([0.8, -0.3, 0.2]), np.array([0.1, 0.0, 0.3]))
+    assert np.array_equal(_np(default(*args)), _np(arm.plant_step(*args)))
 
 
 @pytest.mark.parametrize("name, wrt", [("dynamics_jac_x", 0), ("dynamics_jac_tau", 1),
