@@ -7,21 +7,43 @@
 
 #include "hrftc.h"
 
-/* 1 when all n values are finite (no NaN, no +-Inf), else 0. Inline: the wrappers' sizes are
- * constants the compiler sees. */
+/* The checks' common case, every value passing, is tested by sums over four values per
+ * iteration, one branch at the end; a sum that says no is followed by the exact test. Inline:
+ * the wrappers' sizes and bounds are constants the compiler sees. */
+
+/* 1 when all n values are finite (no NaN, no +-Inf), else 0: v * 0 is +-0 for a finite v and
+ * NaN otherwise, so the sum of them is 0 exactly when all are finite. */
 static inline int hrftc_all_finite(const hrftc_real* values, int n) {
+  hrftc_real a = 0, b = 0, c = 0, d = 0;
   int i;
-  for (i = 0; i < n; ++i) {
-    if (!isfinite(values[i])) return 0;
+  for (i = 0; i + 4 <= n; i += 4) {
+    a += values[i] * 0;
+    b += values[i + 1] * 0;
+    c += values[i + 2] * 0;
+    d += values[i + 3] * 0;
   }
-  return 1;
+  for (; i < n; ++i) a += values[i] * 0;
+  return a + b + c + d == 0;
 }
 
-/* 1 when all n values lie in [low, high] (NaN and +-Inf do not): the common case of the input
- * checks, tested the same way; only when it fails do the checks below tell the statuses apart. */
+/* 1 when all n values lie in [low, high] (NaN and +-Inf do not), else 0; only when it fails do
+ * the checks below tell the statuses apart. For a symmetric range: a rounded sum of |v| is at
+ * least the largest |v| (and NaN or Inf when any value is), so sum <= high proves them all
+ * inside; a large but valid array fails the sum and passes the exact loop. */
 static inline int hrftc_all_inside(const hrftc_real* values, int n, hrftc_real low,
                                    hrftc_real high) {
   int i;
+  if (low == -high) {
+    hrftc_real a = 0, b = 0, c = 0, d = 0;
+    for (i = 0; i + 4 <= n; i += 4) {
+      a += fabs(values[i]);
+      b += fabs(values[i + 1]);
+      c += fabs(values[i + 2]);
+      d += fabs(values[i + 3]);
+    }
+    for (; i < n; ++i) a += fabs(values[i]);
+    if ((a + b) + (c + d) <= high) return 1;
+  }
   for (i = 0; i < n; ++i) {
     if (!(values[i] >= low && values[i] <= high)) return 0;
   }

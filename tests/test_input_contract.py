@@ -79,6 +79,12 @@ def test_flat_entry_points_refuse_out_of_range_and_keep_their_outputs(c_engine):
         arrays = [np.array(v, dtype=float) for v in (x, (1, 2, 3), rho, np.full(6, 7.0))]
         assert plant(*[a.ctypes.data for a in arrays]) == expected
         assert np.all(arrays[-1] == 7.0)
+    # The checks' fast path sums |v| over a segment: values each in range whose sum is not
+    # must still be accepted (by the exact test behind it).
+    arrays = [np.array(v, dtype=float) for v in ((9e3, -9e3, 9e3, 900, -900, 900), (1, 2, 3),
+                                                 (0, 0, 0), np.full(6, 7.0))]
+    assert plant(*[a.ctypes.data for a in arrays]) == 0
+    assert np.all(np.isfinite(arrays[-1])) and not np.all(arrays[-1] == 7.0)
 
 
 @pytest.fixture(scope="module")
