@@ -20,10 +20,10 @@
 #endif
 
 int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[24], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[24], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]) {
-  const casadi_real* cas_arg[16];
-  casadi_real* cas_res[20];
+  const casadi_real* cas_arg[8];
+  casadi_real* cas_res[10];
   casadi_int cas_iw[1];
-  casadi_real cas_w[693];
+  casadi_real cas_w[394];
   hrftc_real tmp_x_hat_next[6];
   hrftc_real tmp_P_next[36];
   hrftc_real tmp_Q_hat_next[36];
@@ -113,10 +113,10 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
 }
 
 int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[52], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[52], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]) {
-  const casadi_real* cas_arg[16];
-  casadi_real* cas_res[20];
+  const casadi_real* cas_arg[8];
+  casadi_real* cas_res[10];
   casadi_int cas_iw[1];
-  casadi_real cas_w[750];
+  casadi_real cas_w[395];
   hrftc_real tmp_x_hat_next[6];
   hrftc_real tmp_P_next[36];
   hrftc_real tmp_Q_hat_next[36];
@@ -206,10 +206,10 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
 }
 
 int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[24], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[24], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]) {
-  const casadi_real* cas_arg[16];
-  casadi_real* cas_res[20];
+  const casadi_real* cas_arg[8];
+  casadi_real* cas_res[10];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1103];
+  casadi_real cas_w[618];
   hrftc_real tmp_x_hat_next[9];
   hrftc_real tmp_P_next[81];
   hrftc_real tmp_Q_hat_next[81];
@@ -302,10 +302,10 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
 }
 
 int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[106], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[106], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]) {
-  const casadi_real* cas_arg[16];
-  casadi_real* cas_res[20];
+  const casadi_real* cas_arg[8];
+  casadi_real* cas_res[10];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1385];
+  casadi_real cas_w[736];
   hrftc_real tmp_x_hat_next[9];
   hrftc_real tmp_P_next[81];
   hrftc_real tmp_Q_hat_next[81];
@@ -398,10 +398,10 @@ int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hr
 }
 
 int hrftc_feedback_linearisation(const hrftc_real theta[3], const hrftc_real omega[3], const hrftc_real v[3], const hrftc_real rho[3], hrftc_real tau[3]) {
-  const casadi_real* cas_arg[8];
-  casadi_real* cas_res[2];
+  const casadi_real* cas_arg[4];
+  casadi_real* cas_res[1];
   casadi_int cas_iw[1];
-  casadi_real cas_w[38];
+  casadi_real cas_w[23];
   hrftc_real tmp_tau[3];
   int bad = HRFTC_OK;
   if (!theta || !omega || !v || !rho || !tau) return HRFTC_ERR_NULL_POINTER;
@@ -430,10 +430,10 @@ int hrftc_feedback_linearisation(const hrftc_real theta[3], const hrftc_real ome
 }
 
 int hrftc_hinf_law(const hrftc_real xc[9], const hrftc_real e[3], const hrftc_real edot[3], hrftc_real xc_next[9], hrftc_real v_fb[3]) {
-  const casadi_real* cas_arg[6];
-  casadi_real* cas_res[4];
+  const casadi_real* cas_arg[3];
+  casadi_real* cas_res[2];
   casadi_int cas_iw[1];
-  casadi_real cas_w[55];
+  casadi_real cas_w[28];
   hrftc_real tmp_xc_next[9];
   hrftc_real tmp_v_fb[3];
   int bad = HRFTC_OK;
@@ -462,10 +462,10 @@ int hrftc_hinf_law(const hrftc_real xc[9], const hrftc_real e[3], const hrftc_re
 }
 
 int hrftc_ntsm_law(const hrftc_real e[3], const hrftc_real edot[3], const hrftc_real alpha_ref[3], hrftc_real v[3]) {
-  const casadi_real* cas_arg[6];
-  casadi_real* cas_res[2];
+  const casadi_real* cas_arg[3];
+  casadi_real* cas_res[1];
   casadi_int cas_iw[1];
-  casadi_real cas_w[24];
+  casadi_real cas_w[12];
   hrftc_real tmp_v[3];
   int bad = HRFTC_OK;
   if (!e || !edot || !alpha_ref || !v) return HRFTC_ERR_NULL_POINTER;
@@ -490,10 +490,10 @@ int hrftc_ntsm_law(const hrftc_real e[3], const hrftc_real edot[3], const hrftc_
 }
 
 int hrftc_smc_law(const hrftc_real e[3], const hrftc_real edot[3], const hrftc_real alpha_ref[3], hrftc_real v[3]) {
-  const casadi_real* cas_arg[6];
-  casadi_real* cas_res[2];
+  const casadi_real* cas_arg[3];
+  casadi_real* cas_res[1];
   casadi_int cas_iw[1];
-  casadi_real cas_w[19];
+  casadi_real cas_w[7];
   hrftc_real tmp_v[3];
   int bad = HRFTC_OK;
   if (!e || !edot || !alpha_ref || !v) return HRFTC_ERR_NULL_POINTER;
@@ -518,10 +518,10 @@ int hrftc_smc_law(const hrftc_real e[3], const hrftc_real edot[3], const hrftc_r
 }
 
 int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], const hrftc_real armed[1], const hrftc_real threshold[1], hrftc_real held_next[3], hrftc_real membership[3], hrftc_real phi1[1]) {
-  const casadi_real* cas_arg[8];
-  casadi_real* cas_res[6];
+  const casadi_real* cas_arg[4];
+  casadi_real* cas_res[3];
   casadi_int cas_iw[1];
-  casadi_real cas_w[24];
+  casadi_real cas_w[9];
   hrftc_real tmp_held_next[3];
   hrftc_real tmp_membership[3];
   hrftc_real tmp_phi1[1];
@@ -559,10 +559,10 @@ int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], c
 }
 
 int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[338]) {
-  const casadi_real* cas_arg[14];
-  casadi_real* cas_res[2];
+  const casadi_real* cas_arg[7];
+  casadi_real* cas_res[1];
   casadi_int cas_iw[1];
-  casadi_real cas_w[352];
+  casadi_real cas_w[2];
   hrftc_real tmp_state[338];
   int bad = HRFTC_OK;
   if (!x_hat0 || !P0 || !Q0 || !R0 || !threshold || !warmup || !law || !state) return HRFTC_ERR_NULL_POINTER;
@@ -806,10 +806,10 @@ int hrftc_controller_hold(const hrftc_real state[338], hrftc_real tau[3]) {
 }
 
 int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[256]) {
-  const casadi_real* cas_arg[14];
-  casadi_real* cas_res[2];
+  const casadi_real* cas_arg[7];
+  casadi_real* cas_res[1];
   casadi_int cas_iw[1];
-  casadi_real cas_w[270];
+  casadi_real cas_w[2];
   hrftc_real tmp_state[256];
   int bad = HRFTC_OK;
   if (!x_hat0 || !P0 || !Q0 || !R0 || !threshold || !warmup || !law || !state) return HRFTC_ERR_NULL_POINTER;

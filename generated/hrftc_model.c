@@ -20,10 +20,10 @@
 #endif
 
 int hrftc_mass_matrix(const hrftc_real theta[3], hrftc_real D[9]) {
-  const casadi_real* cas_arg[2];
-  casadi_real* cas_res[2];
+  const casadi_real* cas_arg[1];
+  casadi_real* cas_res[1];
   casadi_int cas_iw[1];
-  casadi_real cas_w[19];
+  casadi_real cas_w[7];
   hrftc_real tmp_D[9];
   int bad = HRFTC_OK;
   if (!theta || !D) return HRFTC_ERR_NULL_POINTER;
@@ -40,10 +40,10 @@ int hrftc_mass_matrix(const hrftc_real theta[3], hrftc_real D[9]) {
 }
 
 int hrftc_coriolis_matrix(const hrftc_real theta[3], const hrftc_real omega[3], hrftc_real C[9]) {
-  const casadi_real* cas_arg[4];
-  casadi_real* cas_res[2];
+  const casadi_real* cas_arg[2];
+  casadi_real* cas_res[1];
   casadi_int cas_iw[1];
-  casadi_real cas_w[26];
+  casadi_real cas_w[11];
   hrftc_real tmp_C[9];
   int bad = HRFTC_OK;
   if (!theta || !omega || !C) return HRFTC_ERR_NULL_POINTER;
@@ -64,10 +64,10 @@ int hrftc_coriolis_matrix(const hrftc_real theta[3], const hrftc_real omega[3], 
 }
 
 int hrftc_bias(const hrftc_real theta[3], const hrftc_real omega[3], hrftc_real h[3]) {
-  const casadi_real* cas_arg[4];
-  casadi_real* cas_res[2];
+  const casadi_real* cas_arg[2];
+  casadi_real* cas_res[1];
   casadi_int cas_iw[1];
-  casadi_real cas_w[25];
+  casadi_real cas_w[16];
   hrftc_real tmp_h[3];
   int bad = HRFTC_OK;
   if (!theta || !omega || !h) return HRFTC_ERR_NULL_POINTER;
@@ -88,10 +88,10 @@ int hrftc_bias(const hrftc_real theta[3], const hrftc_real omega[3], hrftc_real 
 }
 
 int hrftc_dynamics(const hrftc_real x[6], const hrftc_real tau[3], const hrftc_real rho[3], hrftc_real xdot[6]) {
-  const casadi_real* cas_arg[6];
-  casadi_real* cas_res[2];
+  const casadi_real* cas_arg[3];
+  casadi_real* cas_res[1];
   casadi_int cas_iw[1];
-  casadi_real cas_w[42];
+  casadi_real cas_w[24];
   hrftc_real tmp_xdot[6];
   int bad = HRFTC_OK;
   if (!x || !tau || !rho || !xdot) return HRFTC_ERR_NULL_POINTER;
@@ -119,10 +119,10 @@ int hrftc_dynamics(const hrftc_real x[6], const hrftc_real tau[3], const hrftc_r
 }
 
 int hrftc_plant_step(const hrftc_real x[6], const hrftc_real tau[3], const hrftc_real rho[3], hrftc_real x_next[6]) {
-  const casadi_real* cas_arg[6];
-  casadi_real* cas_res[2];
+  const casadi_real* cas_arg[3];
+  casadi_real* cas_res[1];
   casadi_int cas_iw[1];
-  casadi_real cas_w[92];
+  casadi_real cas_w[74];
   hrftc_real tmp_x_next[6];
   int bad = HRFTC_OK;
   if (!x || !tau || !rho || !x_next) return HRFTC_ERR_NULL_POINTER;
@@ -150,10 +150,10 @@ int hrftc_plant_step(const hrftc_real x[6], const hrftc_real tau[3], const hrftc
 }
 
 int hrftc_dynamics_jac_x(const hrftc_real x[6], const hrftc_real tau[3], const hrftc_real rho[3], hrftc_real A[36]) {
-  const casadi_real* cas_arg[6];
-  casadi_real* cas_res[2];
+  const casadi_real* cas_arg[3];
+  casadi_real* cas_res[1];
   casadi_int cas_iw[1];
-  casadi_real cas_w[111];
+  casadi_real cas_w[63];
   hrftc_real tmp_A[36];
   int bad = HRFTC_OK;
   if (!x || !tau || !rho || !A) return HRFTC_ERR_NULL_POINTER;
@@ -181,10 +181,10 @@ int hrftc_dynamics_jac_x(const hrftc_real x[6], const hrftc_real tau[3], const h
 }
 
 int hrftc_dynamics_jac_tau(const hrftc_real x[6], const hrftc_real tau[3], const hrftc_real rho[3], hrftc_real B[18]) {
-  const casadi_real* cas_arg[6];
-  casadi_real* cas_res[2];
+  const casadi_real* cas_arg[3];
+  casadi_real* cas_res[1];
   casadi_int cas_iw[1];
-  casadi_real cas_w[43];
+  casadi_real cas_w[13];
   hrftc_real tmp_B[18];
   int bad = HRFTC_OK;
   if (!x || !tau || !rho || !B) return HRFTC_ERR_NULL_POINTER;
@@ -212,10 +212,10 @@ int hrftc_dynamics_jac_tau(const hrftc_real x[6], const hrftc_real tau[3], const
 }
 
 int hrftc_dynamics_jac_rho(const hrftc_real x[6], const hrftc_real tau[3], const hrftc_real rho[3], hrftc_real F[18]) {
-  const casadi_real* cas_arg[6];
-  casadi_real* cas_res[2];
+  const casadi_real* cas_arg[3];
+  casadi_real* cas_res[1];
   casadi_int cas_iw[1];
-  casadi_real cas_w[43];
+  casadi_real cas_w[13];
   hrftc_real tmp_F[18];
   int bad = HRFTC_OK;
   if (!x || !tau || !rho || !F) return HRFTC_ERR_NULL_POINTER;
@@ -243,10 +243,10 @@ int hrftc_dynamics_jac_rho(const hrftc_real x[6], const hrftc_real tau[3], const
 }
 
 int hrftc_inverse_dynamics(const hrftc_real theta[3], const hrftc_real omega[3], const hrftc_real alpha[3], hrftc_real tau[3]) {
-  const casadi_real* cas_arg[6];
-  casadi_real* cas_res[2];
+  const casadi_real* cas_arg[3];
+  casadi_real* cas_res[1];
   casadi_int cas_iw[1];
-  casadi_real cas_w[32];
+  casadi_real cas_w[20];
   hrftc_real tmp_tau[3];
   int bad = HRFTC_OK;
   if (!theta || !omega || !alpha || !tau) return HRFTC_ERR_NULL_POINTER;

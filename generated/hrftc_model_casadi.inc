@@ -29,17 +29,8 @@ extern "C" {
 #endif
 
 /* Add prefix to internal symbols */
-#define casadi_copy CASADI_PREFIX(copy)
 #define casadi_f0 CASADI_PREFIX(f0)
 #define casadi_f1 CASADI_PREFIX(f1)
-#define casadi_f10 CASADI_PREFIX(f10)
-#define casadi_f11 CASADI_PREFIX(f11)
-#define casadi_f12 CASADI_PREFIX(f12)
-#define casadi_f13 CASADI_PREFIX(f13)
-#define casadi_f14 CASADI_PREFIX(f14)
-#define casadi_f15 CASADI_PREFIX(f15)
-#define casadi_f16 CASADI_PREFIX(f16)
-#define casadi_f17 CASADI_PREFIX(f17)
 #define casadi_f2 CASADI_PREFIX(f2)
 #define casadi_f3 CASADI_PREFIX(f3)
 #define casadi_f4 CASADI_PREFIX(f4)
@@ -47,7 +38,6 @@ extern "C" {
 #define casadi_f6 CASADI_PREFIX(f6)
 #define casadi_f7 CASADI_PREFIX(f7)
 #define casadi_f8 CASADI_PREFIX(f8)
-#define casadi_f9 CASADI_PREFIX(f9)
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
 #define casadi_s2 CASADI_PREFIX(s2)
@@ -56,17 +46,6 @@ extern "C" {
 #define casadi_sq CASADI_PREFIX(sq)
 
 casadi_real casadi_sq(casadi_real x) { return x*x;}
-
-void casadi_copy(const casadi_real* x, casadi_int n, casadi_real* y) {
-  casadi_int i;
-  if (y) {
-    if (x) {
-      for (i=0; i<n; ++i) *y++ = *x++;
-    } else {
-      for (i=0; i<n; ++i) *y++ = 0.;
-    }
-  }
-}
 
 /* Configuration this file was compiled with */
 void hrftc_model_casadi_casadi_version(int* major, int* minor, int* patch) {
@@ -83,8 +62,8 @@ static const casadi_int casadi_s2[3] = {6, 1, 1};
 static const casadi_int casadi_s3[3] = {6, 6, 1};
 static const casadi_int casadi_s4[3] = {6, 3, 1};
 
-/* mass_matrix:(theta[3])->(D[3x3]) */
-static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* hrftc_casadi_mass_matrix:(theta[3])->(D[3x3]) */
+static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3, a4, a5, a6;
   a0=5.3270000000000006e-01;
   a1=1.0940000000000000e-01;
@@ -137,21 +116,6 @@ static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   if (res[0]!=0) res[0][7]=a0;
   a0=1.0330000000000000e-01;
   if (res[0]!=0) res[0][8]=a0;
-  return 0;
-}
-
-/* hrftc_casadi_mass_matrix:(theta[3])->(D[3x3]) */
-static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
-  casadi_real **res1=res+1, *w0=w+7, *w1=w+10;
-  const casadi_real **arg1=arg+1;
-  /* #0: @0 = input[0][0] */
-  casadi_copy(arg[0], 3, w0);
-  /* #1: @1 = mass_matrix(@0) */
-  arg1[0]=w0;
-  res1[0]=w1;
-  if (casadi_f1(arg1, res1, iw, w, 0)) return 1;
-  /* #2: output[0][0] = @1 */
-  casadi_copy(w1, 9, res[0]);
   return 0;
 }
 
@@ -211,23 +175,23 @@ const casadi_int* hrftc_casadi_mass_matrix_sparsity_out(casadi_int i) {
 }
 
 int hrftc_casadi_mass_matrix_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 2;
-  if (sz_res) *sz_res = 2;
+  if (sz_arg) *sz_arg = 1;
+  if (sz_res) *sz_res = 1;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 19;
+  if (sz_w) *sz_w = 0;
   return 0;
 }
 
 int hrftc_casadi_mass_matrix_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 2*sizeof(const casadi_real*);
-  if (sz_res) *sz_res = 2*sizeof(casadi_real*);
+  if (sz_arg) *sz_arg = 1*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 1*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 19*sizeof(casadi_real);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
   return 0;
 }
 
-/* coriolis_matrix:(theta[3],omega[3])->(C[3x3]) */
-static int casadi_f3(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* hrftc_casadi_coriolis_matrix:(theta[3],omega[3])->(C[3x3]) */
+static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10;
   a00=0.;
   if (res[0]!=0) res[0][0]=a00;
@@ -301,26 +265,8 @@ static int casadi_f3(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   return 0;
 }
 
-/* hrftc_casadi_coriolis_matrix:(theta[3],omega[3])->(C[3x3]) */
-static int casadi_f2(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
-  casadi_real **res1=res+1, *w0=w+11, *w1=w+14, *w2=w+17;
-  const casadi_real **arg1=arg+2;
-  /* #0: @0 = input[0][0] */
-  casadi_copy(arg[0], 3, w0);
-  /* #1: @1 = input[1][0] */
-  casadi_copy(arg[1], 3, w1);
-  /* #2: @2 = coriolis_matrix(@0, @1) */
-  arg1[0]=w0;
-  arg1[1]=w1;
-  res1[0]=w2;
-  if (casadi_f3(arg1, res1, iw, w, 0)) return 1;
-  /* #3: output[0][0] = @2 */
-  casadi_copy(w2, 9, res[0]);
-  return 0;
-}
-
 int hrftc_casadi_coriolis_matrix(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f2(arg, res, iw, w, mem);
+  return casadi_f1(arg, res, iw, w, mem);
 }
 
 int hrftc_casadi_coriolis_matrix_checkout(void) {
@@ -377,23 +323,23 @@ const casadi_int* hrftc_casadi_coriolis_matrix_sparsity_out(casadi_int i) {
 }
 
 int hrftc_casadi_coriolis_matrix_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 4;
-  if (sz_res) *sz_res = 2;
+  if (sz_arg) *sz_arg = 2;
+  if (sz_res) *sz_res = 1;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 26;
+  if (sz_w) *sz_w = 0;
   return 0;
 }
 
 int hrftc_casadi_coriolis_matrix_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 4*sizeof(const casadi_real*);
-  if (sz_res) *sz_res = 2*sizeof(casadi_real*);
+  if (sz_arg) *sz_arg = 2*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 1*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 26*sizeof(casadi_real);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
   return 0;
 }
 
-/* bias:(theta[3],omega[3])->(h[3]) */
-static int casadi_f5(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* hrftc_casadi_bias:(theta[3],omega[3])->(h[3]) */
+static int casadi_f2(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15;
   a00=1.0940000000000000e-01;
@@ -482,26 +428,8 @@ static int casadi_f5(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   return 0;
 }
 
-/* hrftc_casadi_bias:(theta[3],omega[3])->(h[3]) */
-static int casadi_f4(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
-  casadi_real **res1=res+1, *w0=w+16, *w1=w+19, *w2=w+22;
-  const casadi_real **arg1=arg+2;
-  /* #0: @0 = input[0][0] */
-  casadi_copy(arg[0], 3, w0);
-  /* #1: @1 = input[1][0] */
-  casadi_copy(arg[1], 3, w1);
-  /* #2: @2 = bias(@0, @1) */
-  arg1[0]=w0;
-  arg1[1]=w1;
-  res1[0]=w2;
-  if (casadi_f5(arg1, res1, iw, w, 0)) return 1;
-  /* #3: output[0][0] = @2 */
-  casadi_copy(w2, 3, res[0]);
-  return 0;
-}
-
 int hrftc_casadi_bias(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f4(arg, res, iw, w, mem);
+  return casadi_f2(arg, res, iw, w, mem);
 }
 
 int hrftc_casadi_bias_checkout(void) {
@@ -558,23 +486,23 @@ const casadi_int* hrftc_casadi_bias_sparsity_out(casadi_int i) {
 }
 
 int hrftc_casadi_bias_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 4;
-  if (sz_res) *sz_res = 2;
+  if (sz_arg) *sz_arg = 2;
+  if (sz_res) *sz_res = 1;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 25;
+  if (sz_w) *sz_w = 0;
   return 0;
 }
 
 int hrftc_casadi_bias_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 4*sizeof(const casadi_real*);
-  if (sz_res) *sz_res = 2*sizeof(casadi_real*);
+  if (sz_arg) *sz_arg = 2*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 1*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 25*sizeof(casadi_real);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
   return 0;
 }
 
-/* dynamics:(x[6],tau[3],rho[3])->(xdot[6]) */
-static int casadi_f7(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* hrftc_casadi_dynamics:(x[6],tau[3],rho[3])->(xdot[6]) */
+static int casadi_f3(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
   a00=arg[0]? arg[0][3] : 0;
@@ -741,29 +669,8 @@ static int casadi_f7(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   return 0;
 }
 
-/* hrftc_casadi_dynamics:(x[6],tau[3],rho[3])->(xdot[6]) */
-static int casadi_f6(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
-  casadi_real **res1=res+1, *w0=w+24, *w1=w+30, *w2=w+33, *w3=w+36;
-  const casadi_real **arg1=arg+3;
-  /* #0: @0 = input[0][0] */
-  casadi_copy(arg[0], 6, w0);
-  /* #1: @1 = input[1][0] */
-  casadi_copy(arg[1], 3, w1);
-  /* #2: @2 = input[2][0] */
-  casadi_copy(arg[2], 3, w2);
-  /* #3: @3 = dynamics(@0, @1, @2) */
-  arg1[0]=w0;
-  arg1[1]=w1;
-  arg1[2]=w2;
-  res1[0]=w3;
-  if (casadi_f7(arg1, res1, iw, w, 0)) return 1;
-  /* #4: output[0][0] = @3 */
-  casadi_copy(w3, 6, res[0]);
-  return 0;
-}
-
 int hrftc_casadi_dynamics(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f6(arg, res, iw, w, mem);
+  return casadi_f3(arg, res, iw, w, mem);
 }
 
 int hrftc_casadi_dynamics_checkout(void) {
@@ -822,23 +729,23 @@ const casadi_int* hrftc_casadi_dynamics_sparsity_out(casadi_int i) {
 }
 
 int hrftc_casadi_dynamics_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 6;
-  if (sz_res) *sz_res = 2;
+  if (sz_arg) *sz_arg = 3;
+  if (sz_res) *sz_res = 1;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 42;
+  if (sz_w) *sz_w = 0;
   return 0;
 }
 
 int hrftc_casadi_dynamics_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 6*sizeof(const casadi_real*);
-  if (sz_res) *sz_res = 2*sizeof(casadi_real*);
+  if (sz_arg) *sz_arg = 3*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 1*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 42*sizeof(casadi_real);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
   return 0;
 }
 
-/* plant_step:(x[6],tau[3],rho[3])->(x_next[6]) */
-static int casadi_f9(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* hrftc_casadi_plant_step:(x[6],tau[3],rho[3])->(x_next[6]) */
+static int casadi_f4(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
   casadi_real a24, a25, a26, a27, a28, a29, a30, a31, a32, a33, a34, a35;
@@ -1458,29 +1365,8 @@ static int casadi_f9(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   return 0;
 }
 
-/* hrftc_casadi_plant_step:(x[6],tau[3],rho[3])->(x_next[6]) */
-static int casadi_f8(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
-  casadi_real **res1=res+1, *w0=w+74, *w1=w+80, *w2=w+83, *w3=w+86;
-  const casadi_real **arg1=arg+3;
-  /* #0: @0 = input[0][0] */
-  casadi_copy(arg[0], 6, w0);
-  /* #1: @1 = input[1][0] */
-  casadi_copy(arg[1], 3, w1);
-  /* #2: @2 = input[2][0] */
-  casadi_copy(arg[2], 3, w2);
-  /* #3: @3 = plant_step(@0, @1, @2) */
-  arg1[0]=w0;
-  arg1[1]=w1;
-  arg1[2]=w2;
-  res1[0]=w3;
-  if (casadi_f9(arg1, res1, iw, w, 0)) return 1;
-  /* #4: output[0][0] = @3 */
-  casadi_copy(w3, 6, res[0]);
-  return 0;
-}
-
 int hrftc_casadi_plant_step(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f8(arg, res, iw, w, mem);
+  return casadi_f4(arg, res, iw, w, mem);
 }
 
 int hrftc_casadi_plant_step_checkout(void) {
@@ -1539,23 +1425,23 @@ const casadi_int* hrftc_casadi_plant_step_sparsity_out(casadi_int i) {
 }
 
 int hrftc_casadi_plant_step_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 6;
-  if (sz_res) *sz_res = 2;
+  if (sz_arg) *sz_arg = 3;
+  if (sz_res) *sz_res = 1;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 92;
+  if (sz_w) *sz_w = 0;
   return 0;
 }
 
 int hrftc_casadi_plant_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 6*sizeof(const casadi_real*);
-  if (sz_res) *sz_res = 2*sizeof(casadi_real*);
+  if (sz_arg) *sz_arg = 3*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 1*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 92*sizeof(casadi_real);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
   return 0;
 }
 
-/* dynamics_jac_x:(x[6],tau[3],rho[3])->(A[6x6]) */
-static int casadi_f11(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* hrftc_casadi_dynamics_jac_x:(x[6],tau[3],rho[3])->(A[6x6]) */
+static int casadi_f5(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
   casadi_real a24, a25, a26, a27, a28, a29, a30, a31, a32, a33, a34, a35;
@@ -2042,29 +1928,8 @@ static int casadi_f11(const casadi_real** arg, casadi_real** res, casadi_int* iw
   return 0;
 }
 
-/* hrftc_casadi_dynamics_jac_x:(x[6],tau[3],rho[3])->(A[6x6]) */
-static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
-  casadi_real **res1=res+1, *w0=w+63, *w1=w+69, *w2=w+72, *w3=w+75;
-  const casadi_real **arg1=arg+3;
-  /* #0: @0 = input[0][0] */
-  casadi_copy(arg[0], 6, w0);
-  /* #1: @1 = input[1][0] */
-  casadi_copy(arg[1], 3, w1);
-  /* #2: @2 = input[2][0] */
-  casadi_copy(arg[2], 3, w2);
-  /* #3: @3 = dynamics_jac_x(@0, @1, @2) */
-  arg1[0]=w0;
-  arg1[1]=w1;
-  arg1[2]=w2;
-  res1[0]=w3;
-  if (casadi_f11(arg1, res1, iw, w, 0)) return 1;
-  /* #4: output[0][0] = @3 */
-  casadi_copy(w3, 36, res[0]);
-  return 0;
-}
-
 int hrftc_casadi_dynamics_jac_x(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f10(arg, res, iw, w, mem);
+  return casadi_f5(arg, res, iw, w, mem);
 }
 
 int hrftc_casadi_dynamics_jac_x_checkout(void) {
@@ -2123,23 +1988,23 @@ const casadi_int* hrftc_casadi_dynamics_jac_x_sparsity_out(casadi_int i) {
 }
 
 int hrftc_casadi_dynamics_jac_x_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 6;
-  if (sz_res) *sz_res = 2;
+  if (sz_arg) *sz_arg = 3;
+  if (sz_res) *sz_res = 1;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 111;
+  if (sz_w) *sz_w = 0;
   return 0;
 }
 
 int hrftc_casadi_dynamics_jac_x_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 6*sizeof(const casadi_real*);
-  if (sz_res) *sz_res = 2*sizeof(casadi_real*);
+  if (sz_arg) *sz_arg = 3*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 1*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 111*sizeof(casadi_real);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
   return 0;
 }
 
-/* dynamics_jac_tau:(x[6],tau[3],rho[3])->(B[6x3]) */
-static int casadi_f13(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* hrftc_casadi_dynamics_jac_tau:(x[6],tau[3],rho[3])->(B[6x3]) */
+static int casadi_f6(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12;
   a00=0.;
@@ -2235,29 +2100,8 @@ static int casadi_f13(const casadi_real** arg, casadi_real** res, casadi_int* iw
   return 0;
 }
 
-/* hrftc_casadi_dynamics_jac_tau:(x[6],tau[3],rho[3])->(B[6x3]) */
-static int casadi_f12(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
-  casadi_real **res1=res+1, *w0=w+13, *w1=w+19, *w2=w+22, *w3=w+25;
-  const casadi_real **arg1=arg+3;
-  /* #0: @0 = input[0][0] */
-  casadi_copy(arg[0], 6, w0);
-  /* #1: @1 = input[1][0] */
-  casadi_copy(arg[1], 3, w1);
-  /* #2: @2 = input[2][0] */
-  casadi_copy(arg[2], 3, w2);
-  /* #3: @3 = dynamics_jac_tau(@0, @1, @2) */
-  arg1[0]=w0;
-  arg1[1]=w1;
-  arg1[2]=w2;
-  res1[0]=w3;
-  if (casadi_f13(arg1, res1, iw, w, 0)) return 1;
-  /* #4: output[0][0] = @3 */
-  casadi_copy(w3, 18, res[0]);
-  return 0;
-}
-
 int hrftc_casadi_dynamics_jac_tau(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f12(arg, res, iw, w, mem);
+  return casadi_f6(arg, res, iw, w, mem);
 }
 
 int hrftc_casadi_dynamics_jac_tau_checkout(void) {
@@ -2316,23 +2160,23 @@ const casadi_int* hrftc_casadi_dynamics_jac_tau_sparsity_out(casadi_int i) {
 }
 
 int hrftc_casadi_dynamics_jac_tau_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 6;
-  if (sz_res) *sz_res = 2;
+  if (sz_arg) *sz_arg = 3;
+  if (sz_res) *sz_res = 1;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 43;
+  if (sz_w) *sz_w = 0;
   return 0;
 }
 
 int hrftc_casadi_dynamics_jac_tau_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 6*sizeof(const casadi_real*);
-  if (sz_res) *sz_res = 2*sizeof(casadi_real*);
+  if (sz_arg) *sz_arg = 3*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 1*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 43*sizeof(casadi_real);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
   return 0;
 }
 
-/* dynamics_jac_rho:(x[6],tau[3],rho[3])->(F[6x3]) */
-static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* hrftc_casadi_dynamics_jac_rho:(x[6],tau[3],rho[3])->(F[6x3]) */
+static int casadi_f7(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12;
   a00=0.;
@@ -2425,29 +2269,8 @@ static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw
   return 0;
 }
 
-/* hrftc_casadi_dynamics_jac_rho:(x[6],tau[3],rho[3])->(F[6x3]) */
-static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
-  casadi_real **res1=res+1, *w0=w+13, *w1=w+19, *w2=w+22, *w3=w+25;
-  const casadi_real **arg1=arg+3;
-  /* #0: @0 = input[0][0] */
-  casadi_copy(arg[0], 6, w0);
-  /* #1: @1 = input[1][0] */
-  casadi_copy(arg[1], 3, w1);
-  /* #2: @2 = input[2][0] */
-  casadi_copy(arg[2], 3, w2);
-  /* #3: @3 = dynamics_jac_rho(@0, @1, @2) */
-  arg1[0]=w0;
-  arg1[1]=w1;
-  arg1[2]=w2;
-  res1[0]=w3;
-  if (casadi_f15(arg1, res1, iw, w, 0)) return 1;
-  /* #4: output[0][0] = @3 */
-  casadi_copy(w3, 18, res[0]);
-  return 0;
-}
-
 int hrftc_casadi_dynamics_jac_rho(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f14(arg, res, iw, w, mem);
+  return casadi_f7(arg, res, iw, w, mem);
 }
 
 int hrftc_casadi_dynamics_jac_rho_checkout(void) {
@@ -2506,23 +2329,23 @@ const casadi_int* hrftc_casadi_dynamics_jac_rho_sparsity_out(casadi_int i) {
 }
 
 int hrftc_casadi_dynamics_jac_rho_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 6;
-  if (sz_res) *sz_res = 2;
+  if (sz_arg) *sz_arg = 3;
+  if (sz_res) *sz_res = 1;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 43;
+  if (sz_w) *sz_w = 0;
   return 0;
 }
 
 int hrftc_casadi_dynamics_jac_rho_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 6*sizeof(const casadi_real*);
-  if (sz_res) *sz_res = 2*sizeof(casadi_real*);
+  if (sz_arg) *sz_arg = 3*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 1*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 43*sizeof(casadi_real);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
   return 0;
 }
 
-/* inverse_dynamics:(theta[3],omega[3],alpha[3])->(tau[3]) */
-static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* hrftc_casadi_inverse_dynamics:(theta[3],omega[3],alpha[3])->(tau[3]) */
+static int casadi_f8(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19;
   a00=5.3270000000000006e-01;
@@ -2660,29 +2483,8 @@ static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw
   return 0;
 }
 
-/* hrftc_casadi_inverse_dynamics:(theta[3],omega[3],alpha[3])->(tau[3]) */
-static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
-  casadi_real **res1=res+1, *w0=w+20, *w1=w+23, *w2=w+26, *w3=w+29;
-  const casadi_real **arg1=arg+3;
-  /* #0: @0 = input[0][0] */
-  casadi_copy(arg[0], 3, w0);
-  /* #1: @1 = input[1][0] */
-  casadi_copy(arg[1], 3, w1);
-  /* #2: @2 = input[2][0] */
-  casadi_copy(arg[2], 3, w2);
-  /* #3: @3 = inverse_dynamics(@0, @1, @2) */
-  arg1[0]=w0;
-  arg1[1]=w1;
-  arg1[2]=w2;
-  res1[0]=w3;
-  if (casadi_f17(arg1, res1, iw, w, 0)) return 1;
-  /* #4: output[0][0] = @3 */
-  casadi_copy(w3, 3, res[0]);
-  return 0;
-}
-
 int hrftc_casadi_inverse_dynamics(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f16(arg, res, iw, w, mem);
+  return casadi_f8(arg, res, iw, w, mem);
 }
 
 int hrftc_casadi_inverse_dynamics_checkout(void) {
@@ -2741,18 +2543,18 @@ const casadi_int* hrftc_casadi_inverse_dynamics_sparsity_out(casadi_int i) {
 }
 
 int hrftc_casadi_inverse_dynamics_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 6;
-  if (sz_res) *sz_res = 2;
+  if (sz_arg) *sz_arg = 3;
+  if (sz_res) *sz_res = 1;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 32;
+  if (sz_w) *sz_w = 0;
   return 0;
 }
 
 int hrftc_casadi_inverse_dynamics_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 6*sizeof(const casadi_real*);
-  if (sz_res) *sz_res = 2*sizeof(casadi_real*);
+  if (sz_arg) *sz_arg = 3*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 1*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 32*sizeof(casadi_real);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
   return 0;
 }
 

@@ -116,10 +116,15 @@ def templates_sha256(templates: dict[str, str]) -> str:
 def maths_function(entry: Emitted) -> ca.Function:
     """The registered Function under its C name in CasADi's calling convention.
 
-    The wrapper calls the registered Function rather than copying its expression, so a
-    Function that several others call (a filter step inside the controller steps) is emitted
-    once per group: CasADi's CodeGenerator adds each dependency once."""
+    An SX Function (the model's, a filter step) is the same expression graph under the new
+    name: a wrapper that called it would copy every output once more, ≈ 7 % of a filter
+    step. A controller step's call of its filter is emitted as a dependency of its own. Other
+    Functions are wrapped, calling the registered one."""
     f = entry.function
+    if f.is_a("SXFunction"):
+        inputs = f.sx_in()
+        return ca.Function(MATHS_PREFIX + f.name(), inputs, f.call(inputs), f.name_in(),
+                           f.name_out())
     inputs = f.mx_in()
     return ca.Function(MATHS_PREFIX + f.name(), inputs, f.call(inputs), f.name_in(), f.name_out())
 
