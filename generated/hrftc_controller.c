@@ -209,7 +209,7 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
   const casadi_real* cas_arg[8];
   casadi_real* cas_res[10];
   casadi_int cas_iw[1];
-  casadi_real cas_w[618];
+  casadi_real cas_w[594];
   hrftc_real tmp_x_hat_next[9];
   hrftc_real tmp_P_next[81];
   hrftc_real tmp_Q_hat_next[81];
@@ -305,7 +305,7 @@ int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hr
   const casadi_real* cas_arg[8];
   casadi_real* cas_res[10];
   casadi_int cas_iw[1];
-  casadi_real cas_w[736];
+  casadi_real cas_w[712];
   hrftc_real tmp_x_hat_next[9];
   hrftc_real tmp_P_next[81];
   hrftc_real tmp_Q_hat_next[81];
@@ -610,7 +610,7 @@ int hrftc_controller_step(const hrftc_real state[338], const hrftc_real y[6], co
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[23];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1774];
+  casadi_real cas_w[1750];
   hrftc_real tmp_state_next[338];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];
@@ -857,7 +857,7 @@ int hrftc_controller_step_jukf(const hrftc_real state[256], const hrftc_real y[6
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[23];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1410];
+  casadi_real cas_w[1386];
   hrftc_real tmp_state_next[256];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];

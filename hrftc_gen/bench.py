@@ -182,14 +182,17 @@ def casadi_timings(config: GeneratorConfig, names: list[str], samples: int, tria
 
 class NumpyJointUKF:
     """The textbook UKF on the JUKF's joint state [x; ρ] (random-walk ρ, y = [θ; ω] + v, the
-    paper's α, β, κ), sigma points propagated all at once through the numpy plant."""
+    paper's α, β, κ), sigma points propagated all at once through the filter's model of the
+    plant (its integrator), spelled in numpy."""
 
     def __init__(self, config: GeneratorConfig):
-        step = filter_step(config.plant(), "jukf", config.filter)
+        arm = config.plant()
+        step = filter_step(arm, "jukf", config.filter)
         self.options, self.n = step.options, step.n
-        f = config.plant().plant_step
-        inputs = f.sx_in()
-        self.plant = numpy_function(ca.Function("plant", inputs, ca.cse(f.call(inputs))))
+        x, tau, rho = (ca.SX.sym(name, size) for name, size in
+                       (("x", N_STATES), ("tau", N_JOINTS), ("rho", N_JOINTS)))
+        model = arm.plant_step_expr(x, tau, rho, self.options.integrator)
+        self.plant = numpy_function(ca.Function("plant", [x, tau, rho], [ca.cse(model)]))
         w0m, w0c, wi = self.options.weights
         self.Wm = np.full(2 * self.n + 1, wi)
         self.Wc = self.Wm.copy()

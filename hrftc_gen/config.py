@@ -8,6 +8,7 @@
     [filter]              # sigma-point filter options (hrftc_gen.estimation.FilterOptions)
     alpha = 0.15
     forgetting = 0.999
+    integrator = "rk4"    # the filter's model: "rk4", "heun" or "euler" (the plant is RK4)
     [control]             # weights and gains of the laws (hrftc_gen.control.ControlOptions)
     hinf_bandwidth = 8.0
     ntsm_gain = 40.0
@@ -30,14 +31,15 @@ import numpy as np
 from .errors import InputError
 from .control import ControlOptions, design_hinf
 from .estimation import FilterOptions
-from .model import A465, A465Parameters, Discretisation
+from .model import A465, INTEGRATORS, A465Parameters, Discretisation
 from .tomlfile import TableReader, load_toml
 
 SECTIONS = ("parameters", "discretisation", "filter", "control")
 #: Filter options a config may set (the variant switches `joint`, `adaptive` are not options).
 FILTER_KEYS = ("alpha", "beta", "kappa", "forgetting", "noise_floor", "jump_memories",
                "jump_threshold", "jump_coupling", "jump_nis_tolerance", "jump_slack",
-               "jump_isolation", "pivot_floor", "gate_bound", "gate_patience", "stale_check")
+               "jump_isolation", "pivot_floor", "gate_bound", "gate_patience", "stale_check",
+               "integrator")
 
 
 @dataclass(frozen=True)
@@ -107,7 +109,8 @@ def config_from_dict(data: dict, where: str) -> GeneratorConfig:
         gate_bound=section.number("gate_bound", d.gate_bound, low=1.0),
         gate_patience=section.integers("gate_patience", d.gate_patience, size=6, low=0,
                                        high=10 ** 9),
-        stale_check=section.boolean("stale_check", d.stale_check))
+        stale_check=section.boolean("stale_check", d.stale_check),
+        integrator=section.choice("integrator", d.integrator, tuple(INTEGRATORS)))
     config = GeneratorConfig(parameters, discretisation, filter_options,
                              _control_options(root.sub("control")))
     _check_mass_matrix_invertible(config, where)

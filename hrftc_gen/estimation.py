@@ -86,6 +86,9 @@ class FilterOptions:
     # loss signature by three directional derivatives instead of a Jacobian, common
     # subexpressions merged); False gives the plain formulation it is verified against.
     structured: bool = True
+    # The scheme by which the filter's model steps over Te (model.INTEGRATORS); the plant is
+    # always RK4.
+    integrator: str = "rk4"
 
     @property
     def n(self) -> int:
@@ -240,8 +243,8 @@ class FilterStep:
         """One sample of the filter's model: the plant with ρ held, ρ a random walk (eq. 23)."""
         if self.options.joint:
             x, rho = X[:N_STATES], X[N_STATES:]
-            return ca.vertcat(self.arm.plant_step_expr(x, tau, rho), rho)
-        return self.arm.plant_step_expr(X, tau, ca.SX.zeros(N_JOINTS))
+            return ca.vertcat(self.arm.plant_step_expr(x, tau, rho, self.options.integrator), rho)
+        return self.arm.plant_step_expr(X, tau, ca.SX.zeros(N_JOINTS), self.options.integrator)
 
     @cached_property
     def function(self) -> ca.Function:
@@ -262,10 +265,13 @@ class FilterStep:
         gamma0 = self.transition(x_hat, tau)
         D = ca.horzcat(*[self.transition(x_hat + s * spread[:, j], tau) - gamma0
                          for s in (1, -1) for j in range(n)])
-        mean_offset = Wi * ca.sum2(D)                         # x̄ − γ0 (W0m multiplies d0 = 0)
-        P_gamma = (Wi * symmetric_product(D, D, structured=o.structured)
-                   + (W0c - W0m - 1) * symmetric_product(mean_offset, mean_offset,
-                                                         structured=o.structured))
+        if o.structured:
+            mean_offset, P_gamma = self._unscented_moments(x_hat, tau, gamma0, spread, D)
+        else:
+            mean_offset = Wi * ca.sum2(D)                     # x̄ − γ0 (W0m multiplies d0 = 0)
+            P_gamma = (Wi * symmetric_product(D, D, structured=False)
+                       + (W0c - W0m - 1) * symmetric_product(mean_offset, mean_offset,
+                                                             structured=False))
         x_pred = gamma0 + mean_offset
         P_pred = P_gamma + symmetrise(Q_hat)
 
@@ -314,6 +320,47 @@ class FilterStep:
             ["x_hat", "P", "Q_hat", "R_hat", "stats", "k", "tau", "y"],
             ["x_hat_next", "P_next", "Q_hat_next", "R_hat_next", "stats_next", "k_next", "nis",
              "guards", "jumps", "gated"])
+
+    def _unscented_moments(self, x_hat, tau, gamma0, spread, D):
+        """x̄ − γ0 and P_γ of eqs. (4)-(5) from the sigma points' offsets D = [γ(x̂ ± Sj) − γ0],
+        S = spread, exploiting the rows of the model that are affine in the state (θ under
+        Euler, ρ always): for those the unscented transform is exact, so their offsets are
+        A Sj and their mean offset is 0, and only the rows of the nonlinear dynamics need the
+        sums over sigma points. The lower triangles are formed and mirrored. In exact
+        arithmetic this is the plain formulation's result.
+        """
+        o, n = self.options, self.n
+        W0m, W0c, Wi = o.weights
+        jacobian = ca.jacobian(gamma0, x_hat)
+        affine = [i for i in range(n)
+                  if not ca.depends_on(jacobian[i, :], ca.vertcat(x_hat, tau))]
+        curved = [i for i in range(n) if i not in affine]
+        A = ca.evalf(jacobian[affine, :]) if affine else ca.DM(0, n)
+        AS = A @ spread                                  # offsets of the affine rows, + side
+        plus, minus = D[curved, :n], D[curved, n:]
+        mean_curved = Wi * ca.sum2(D[curved, :])
+        # Each block of P_γ by rows (affine / curved) and columns: Wi Σ di djᵀ over the 2n
+        # points, the affine offsets being ±A Sj.
+        blocks = {("a", "a"): 2 * Wi * symmetric_product(AS, AS),
+                  ("c", "a"): Wi * (plus - minus) @ AS.T,
+                  ("c", "c"): (Wi * (symmetric_product(plus, plus) + symmetric_product(minus, minus))
+                               + (W0c - W0m - 1) * symmetric_product(mean_curved, mean_curved))}
+        index = {i: ("a", affine.index(i)) if i in affine else ("c", curved.index(i))
+                 for i in range(n)}
+        P_gamma = ca.SX.zeros(n, n)
+        for i in range(n):
+            for j in range(i + 1):
+                (bi, ri), (bj, rj) = index[i], index[j]
+                if (bi, bj) == ("a", "c"):
+                    value = blocks[("c", "a")][rj, ri]
+                else:
+                    value = blocks[(bi, bj)][ri, rj]
+                P_gamma[i, j] = value
+                P_gamma[j, i] = value
+        mean_offset = ca.SX.zeros(n)
+        for row, i in enumerate(curved):
+            mean_offset[i] = mean_curved[row]
+        return mean_offset, P_gamma
 
     def _gate(self, memory, delivered, xi, Pyy):
         """Which channels the update uses: the innovation consistency gate.
@@ -372,7 +419,8 @@ class FilterStep:
         r_ok = ca.logic_and(all_used, y_prev_ok)
         lag_ok = ca.logic_and(r_ok, r_prev_ok)
         y_safe = ca.if_else(all_used, y, parts["y_prev"])  # never let a NaN into the memory
-        r = ca.if_else(r_ok, y_safe - self.arm.plant_step_expr(parts["y_prev"], tau, rho_hat), 0)
+        r = ca.if_else(r_ok, y_safe - self.arm.plant_step_expr(parts["y_prev"], tau, rho_hat,
+                                                                   o.integrator), 0)
         n0, n1 = parts["moment_counts"][0] + r_ok, parts["moment_counts"][1] + lag_ok
 
         def average(mean, value, count, ok):

@@ -114,6 +114,14 @@ class TableReader:
             raise self.fail(name, f"a list of {size} integers each in {low}..{high}")
         return tuple(value)
 
+    def choice(self, name: str, default: str, allowed: tuple[str, ...] | list[str]) -> str:
+        """One of the strings in ``allowed``."""
+        if name not in self.table:
+            return default
+        if self.table[name] not in allowed:
+            raise self.fail(name, "one of " + ", ".join(repr(a) for a in allowed))
+        return self.table[name]
+
     def boolean(self, name: str, default: bool) -> bool:
         if name not in self.table:
             return default

@@ -34,6 +34,8 @@ def test_file_overrides_parameters_and_discretisation(tmp_path):
     ({"discretisation": {"substeps": 1.5}}, "discretisation.substeps: expected an integer in 1..100"),
     ({"discretisation": {"dt": 1e-3}}, "unknown key 'discretisation.dt' (expected one of: Te, substeps)"),
     ({"parameters": {"b16": -1.0}}, "mass matrix D(θ) is invertible"),
+    ({"filter": {"integrator": "rk45"}},
+     "filter.integrator: expected one of 'euler', 'heun', 'rk4', got 'rk45'"),
 ])
 def test_bad_config_is_one_line_naming_the_key(data, fragment):
     with pytest.raises(InputError) as error:

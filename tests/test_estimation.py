@@ -18,7 +18,7 @@ class LinearArm:
         self.A = np.eye(6) + 0.01 * rng.normal(size=(6, 6))
         self.B = 0.01 * rng.normal(size=(6, 3))
 
-    def plant_step_expr(self, x, tau, rho):
+    def plant_step_expr(self, x, tau, rho, integrator="rk4"):  # a linear map: no scheme
         return ca.DM(self.A) @ x + ca.DM(self.B) @ ((1 - rho) * tau)
 
 

@@ -40,7 +40,7 @@ def _perturb_first_literal_of(folder, function, *, rehash: bool):
     (then only the numerical comparison can tell)."""
     path = folder / "hrftc_model_casadi.inc"
     text = path.read_text()
-    start = text.index(f"/* {function}:(")  # the body; hrftc_casadi_<name> only calls it
+    start = text.index(f"/* hrftc_casadi_{function}:(")  # the body, under its C name
     literal = re.compile(r"=(-?\d\.\d{16}e[+-]\d\d);").search(text, start)
     changed = repr(float(literal.group(1)) * (1 + 1e-9))
     path.write_text(text[:literal.start(1)] + changed + text[literal.end(1):])
