@@ -12,6 +12,10 @@ travel with the threshold in the JSON file the detector reads.
 
 ``validate`` runs fresh seeds of every packaged scenario, faults included, at a threshold:
 false alarms, detection delays, loss errors and numerical health over all of them.
+
+``calibrate_campaign`` (``calibrate --campaign SPEC``) does the same on the noise a campaign
+spec draws (:mod:`hrftc_gen.campaign`): fault-free closed-loop runs give the threshold, the
+spec's faulty runs at it the detection delay it costs.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from .model import N_STATES
 from .scenario import PACKAGED, Scenario, load_scenario
 from .backends import engine_for
 from .batch import BatchEngine
+from .campaign import CampaignSpec, read_table, run_campaign
 from .sim import Estimates, Truth, batch_estimations, run_estimation, summarize
 
 DETECTOR_FILE = "detector.json"
@@ -156,6 +161,75 @@ def gumbel_quantile(location: float, scale: float, probability: float) -> float:
     return location - scale * np.log(-np.log(probability))
 
 
+def threshold_from_peaks(per_run: np.ndarray, false_alarm_rate: float, margin: float) -> dict:
+    """margin × the (1 − rate) quantile of per-run peak residuals: the larger of the empirical
+    quantile and the Gumbel fit's (which extrapolates beyond the runs there are)."""
+    empirical = float(np.quantile(per_run, 1 - false_alarm_rate))
+    location, scale = gumbel_fit(per_run)
+    extrapolated = gumbel_quantile(location, scale, 1 - false_alarm_rate)
+    quantile = max(empirical, extrapolated)
+    return {"threshold": margin * quantile, "false_alarm_rate": false_alarm_rate,
+            "margin": margin, "quantile_of_peaks": quantile, "empirical_quantile": empirical,
+            "gumbel": {"location": location, "scale": scale, "quantile": extrapolated}}
+
+
+def calibrate_campaign(spec: CampaignSpec, false_alarm_rate: float, out_dir: str | Path, *,
+                       margin: float = 1.5, config: GeneratorConfig | None = None,
+                       workers: int | None = None, scheduler: str | None = None,
+                       progress: bool = True) -> dict:
+    """The threshold from a campaign of fault-free runs, and the detection it buys.
+
+    The spec's draws without a fault (its grid and ranges less the fault's axes; the first
+    controller, with the detector out of reach: threshold 1) give each run's peak residual
+    after the warm-up; the threshold follows as in :func:`calibrate`. Then the spec's faulty
+    draws (its losses > 0) run at that threshold: the detection delays and false alarms it
+    costs. Both are campaigns in ``out_dir`` (``fault-free/``, ``faulty/``), resumable.
+    """
+    if not 0 < false_alarm_rate < 1:
+        raise InputError(f"--false-alarm-rate: expected a number in (0, 1), got {false_alarm_rate}")
+    config = config or GeneratorConfig()
+    out_dir = Path(out_dir)
+    fault_axes = ("actuator", "loss", "fault_time")
+    free = replace(spec, name=f"{spec.name}-fault-free", threshold=1.0,
+                   controllers=spec.controllers[:1], metrics=("false_alarm",),
+                   grid={**{k: v for k, v in spec.grid.items() if k not in fault_axes},
+                         "loss": (0.0,)},
+                   random={k: v for k, v in spec.random.items() if k not in fault_axes})
+    table = read_table(run_campaign(free, out_dir / "fault-free", config, workers=workers,
+                                    scheduler=scheduler, progress=progress))
+    result = {**threshold_from_peaks(table["peak_residual_healthy"], false_alarm_rate, margin),
+              "campaign": spec.name, "fault_free_runs": int(table["run"].size),
+              "peak_residual_max": float(np.max(table["peak_residual_healthy"])),
+              "generator_config_sha256": config.sha256(), "generator_version": __version__}
+    if result["threshold"] >= 1.0:
+        raise InputError(
+            f"{spec.name}: the fault-free runs' peak residual reaches"
+            f" {result['peak_residual_max']:.3g}, so {margin:g} x its"
+            f" {100 * (1 - false_alarm_rate):g} % quantile is {result['threshold']:.3g} >= 1:"
+            " no threshold below a total loss keeps the false-alarm rate on this noise"
+            " (expected a spec whose noise ranges the detector can be calibrated for; narrow"
+            " them, or calibrate band by band)")
+    losses = tuple(v for v in spec.grid.get("loss", (1.0,)) if v > 0)
+    if not losses and "loss" not in spec.random:
+        return result
+    faulty = replace(spec, name=f"{spec.name}-faulty", threshold=result["threshold"],
+                     controllers=spec.controllers[:1], metrics=("detection", "false_alarm"),
+                     grid={**spec.grid, "loss": losses} if "loss" in spec.grid else spec.grid)
+    table = read_table(run_campaign(faulty, out_dir / "faulty", config, workers=workers,
+                                    scheduler=scheduler, progress=progress))
+    delays = table["detection_delay"]
+    found = delays[np.isfinite(delays)]
+    result["faulty"] = {
+        "runs": int(delays.size), "missed": int(delays.size - found.size),
+        "detected_within_50ms": int(np.sum(found <= 0.050 + 1e-9)),
+        "delay_median": float(np.median(found)) if found.size else None,
+        "delay_p90": float(np.quantile(found, 0.9)) if found.size else None,
+        "delay_max": float(found.max()) if found.size else None,
+        "runs_with_false_alarm": int(np.sum(table["false_alarm"])),
+    }
+    return result
+
+
 def calibrate(runs: int, false_alarm_rate: float, *, margin: float = 1.5,
               estimator: str = "ajukf", backend: str = "c",
               config: GeneratorConfig | None = None, workers: int | None = None) -> dict:
@@ -169,20 +243,10 @@ def calibrate(runs: int, false_alarm_rate: float, *, margin: float = 1.5,
     results = run_many(jobs, backend, config, workers)
     peaks = np.array([r["peak_residual"] for r in results])  # (runs, actuators)
     per_run = peaks.max(axis=1)
-    empirical = float(np.quantile(per_run, 1 - false_alarm_rate))
-    location, scale = gumbel_fit(per_run)
-    extrapolated = gumbel_quantile(location, scale, 1 - false_alarm_rate)
-    quantile = max(empirical, extrapolated)
-    threshold = margin * quantile
     unhealthy = sum(not (r["health"]["finite"] and r["health"]["P_positive_definite"])
                     for r in results)
     return {
-        "threshold": threshold,
-        "false_alarm_rate": false_alarm_rate,
-        "margin": margin,
-        "quantile_of_peaks": quantile,
-        "empirical_quantile": empirical,
-        "gumbel": {"location": location, "scale": scale, "quantile": extrapolated},
+        **threshold_from_peaks(per_run, false_alarm_rate, margin),
         "estimator": estimator,
         "backend": backend,
         "runs": len(results),

@@ -154,6 +154,8 @@ def _calibrate(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     out = Path(args.out)
     check_writable_file(out)
+    if args.campaign:
+        return _calibrate_campaign(args, config, out)
     result = calibrate(args.runs, args.false_alarm_rate, margin=args.margin,
                        estimator=args.estimator, backend=args.backend, config=config,
                        workers=args.workers)
@@ -174,6 +176,34 @@ def _calibrate(args: argparse.Namespace) -> int:
               f" missed {row['missed_detections']}, max delay {row['max_detection_delay']},"
               f" max loss error {row['max_loss_error']}, not finite {row['runs_not_finite']},"
               f" not PD {row['runs_not_positive_definite']}")
+    return 0
+
+
+def _calibrate_campaign(args: argparse.Namespace, config, out) -> int:
+    from pathlib import Path
+
+    from .calibrate import calibrate_campaign
+    from .campaign import load_spec
+    from .files import write_file
+
+    spec = load_spec(args.campaign)
+    folder = Path(args.campaign_out or Path("results") / "campaigns" / f"{spec.name}-calibration")
+    result = calibrate_campaign(spec, args.false_alarm_rate, folder, margin=args.margin,
+                                config=config, workers=args.workers, scheduler=args.scheduler,
+                                progress=not args.no_progress)
+    write_file(out, (json.dumps(result, indent=2) + "\n").encode())
+    print(f"{result['fault_free_runs']} fault-free runs of {spec.name}: peak residual max"
+          f" {result['peak_residual_max']:.4g}, {100 * (1 - args.false_alarm_rate):g} % quantile"
+          f" {result['quantile_of_peaks']:.4g}; threshold = {args.margin:g} x quantile ="
+          f" {result['threshold']:.4g}; wrote {out}")
+    faulty = result.get("faulty")
+    if faulty:
+        delay = ("-" if faulty["delay_median"] is None else
+                 f"{1000 * faulty['delay_median']:.0f} / {1000 * faulty['delay_p90']:.0f} /"
+                 f" {1000 * faulty['delay_max']:.0f} ms")
+        print(f"  at it, {faulty['runs']} faulty runs: missed {faulty['missed']}, within 50 ms"
+              f" {faulty['detected_within_50ms']}, delay median / p90 / max {delay}, runs with"
+              f" a false alarm {faulty['runs_with_false_alarm']}")
     return 0
 
 
@@ -202,6 +232,38 @@ def _soak(args: argparse.Namespace) -> int:
     _report(report, out, args.json, format_soak)
     healthy = report["nonfinite_samples"] == 0 and report["P"]["positive_definite"]
     return 0 if healthy else 1
+
+
+def _campaign(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    if args.action:
+        if args.action[0] != "report" or len(args.action) != 2 or args.spec:
+            raise InputError("expected `campaign --spec FILE [options]` or"
+                             " `campaign report DIR`")
+        from .campaign_report import write_report
+
+        written = write_report(Path(args.action[1]))
+        print(f"wrote {written}")
+        return 0
+    if not args.spec:
+        raise InputError("--spec: expected a campaign spec (robustness-small or a .toml file)")
+    from .calibrate import load_threshold
+    from .campaign import load_spec, run_campaign
+    from .config import load_config
+
+    spec = load_spec(args.spec)
+    config = load_config(args.config)
+    if spec.threshold is None:
+        from dataclasses import replace
+        spec = replace(spec, threshold=load_threshold(args.detector))
+    out = Path(args.out or Path("results") / "campaigns" / spec.name)
+    print(f"campaign {spec.name}: {spec.runs} runs in {spec.chunks} chunks of {spec.chunk},"
+          f" into {out}/", file=sys.stderr)
+    table = run_campaign(spec, out, config, workers=args.workers, scheduler=args.scheduler,
+                         progress=not args.no_progress)
+    print(f"wrote {table} ({spec.runs} runs)")
+    return 0
 
 
 def format_soak(r: dict) -> str:
@@ -306,6 +368,16 @@ def parser() -> argparse.ArgumentParser:
     cal.add_argument("--config", metavar="FILE", help="generator config (as for generate)")
     cal.add_argument("--out", metavar="FILE", default="detector.json",
                      help="where to write the threshold and its statistics")
+    cal.add_argument("--campaign", metavar="NAME|FILE",
+                     help="calibrate on the noise of a campaign spec instead: its fault-free"
+                          " closed-loop runs give the threshold, its faulty runs the delay it"
+                          " costs (--runs, --validate, --backend do not apply)")
+    cal.add_argument("--campaign-out", metavar="DIR",
+                     help="the two campaigns' folder (default"
+                          " results/campaigns/<name>-calibration/)")
+    cal.add_argument("--scheduler", metavar="ADDRESS",
+                     help="with --campaign: run on this dask.distributed scheduler")
+    cal.add_argument("--no-progress", action="store_true", help="no progress bar")
     cal.set_defaults(run=_calibrate)
 
     ben = commands.add_parser("bench", help="per-step timings of the generated C, CasADi,"
@@ -335,6 +407,26 @@ def parser() -> argparse.ArgumentParser:
     soak_.add_argument("--json", action="store_true", help="print the report as JSON")
     soak_.add_argument("--out", metavar="FILE", help="also write the JSON report there")
     soak_.set_defaults(run=_soak)
+
+    camp = commands.add_parser(
+        "campaign", help="Monte-Carlo study over fault size, fault time and noise (one row per"
+                         " run); `campaign report DIR` draws its maps")
+    camp.add_argument("action", nargs="*", metavar="report DIR",
+                      help="draw the maps and the summary of a finished campaign folder")
+    camp.add_argument("--spec", metavar="NAME|FILE",
+                      help="a packaged spec (robustness-small) or a TOML file")
+    camp.add_argument("--out", metavar="DIR",
+                      help="campaign folder (default results/campaigns/<name>/); a folder of"
+                           " the same campaign is resumed")
+    camp.add_argument("--workers", type=_positive_int,
+                      help="local processes (default: all cores)")
+    camp.add_argument("--scheduler", metavar="ADDRESS",
+                      help="run the chunks on this dask.distributed scheduler instead")
+    camp.add_argument("--config", metavar="FILE", help="generator config (as for generate)")
+    camp.add_argument("--detector", metavar="FILE",
+                      help="threshold file from `calibrate` when the spec has no threshold")
+    camp.add_argument("--no-progress", action="store_true", help="no progress bar")
+    camp.set_defaults(run=_campaign)
     return top
 
 

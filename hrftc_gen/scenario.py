@@ -42,7 +42,6 @@ while its actuator pushes (MODEL.md §4), joint 1 above all, which feels no grav
 
 from __future__ import annotations
 
-import importlib.resources
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -50,7 +49,7 @@ import numpy as np
 
 from .errors import InputError
 from .model import N_JOINTS, N_STATES
-from .tomlfile import TableReader, load_toml
+from .tomlfile import TableReader, load_packaged_or_file
 
 PACKAGED = ("paper-table2", "paper-table4", "paper-unknown-noise", "paper-varying-noise",
             "paper-table2-glitches")
@@ -296,18 +295,7 @@ def _sensor_event(table: TableReader, duration: float) -> SensorEvent:
                        table.number("size", 0.0, low=-100.0, high=100.0))
 
 
-def packaged_path(name: str):
-    return importlib.resources.files("hrftc_gen") / "scenarios" / f"{name}.toml"
-
-
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """A packaged scenario by name (``paper-table2`` ...) or a TOML file by path."""
-    text = str(name_or_path)
-    if text in PACKAGED:
-        with importlib.resources.as_file(packaged_path(text)) as path:
-            return scenario_from_dict(load_toml(path), text)
-    path = Path(text)
-    if not path.suffix and not path.exists():
-        raise InputError(f"{text}: no such scenario (expected one of {', '.join(PACKAGED)}"
-                         " or a .toml file)")
-    return scenario_from_dict(load_toml(path), str(path))
+    return scenario_from_dict(*load_packaged_or_file(str(name_or_path), "scenarios", PACKAGED,
+                                                     "scenario"))

@@ -6,6 +6,7 @@ the expected form, so a typo never turns into a silent default.
 
 from __future__ import annotations
 
+import importlib.resources
 import math
 import sys
 from pathlib import Path
@@ -31,6 +32,21 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise InputError(f"{path}: is a folder, expected a TOML file") from None
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{path}: not valid TOML ({exc})") from None
+
+
+def load_packaged_or_file(text: str, folder: str, packaged: tuple[str, ...],
+                          what: str) -> tuple[dict[str, Any], str]:
+    """The TOML document named ``text``: a packaged one (``hrftc_gen/<folder>/<text>.toml``)
+    or a file, with the name its errors go by."""
+    if text in packaged:
+        resource = importlib.resources.files("hrftc_gen") / folder / f"{text}.toml"
+        with importlib.resources.as_file(resource) as path:
+            return load_toml(path), text
+    path = Path(text)
+    if not path.suffix and not path.exists():
+        raise InputError(f"{text}: no such {what} (expected one of {', '.join(packaged)}"
+                         " or a .toml file)")
+    return load_toml(path), str(path)
 
 
 class TableReader:

@@ -1,0 +1,497 @@
+"""Monte-Carlo campaigns: thousands of closed-loop runs over fault size, fault time and noise,
+one row per run (`hrftc-gen campaign --spec FILE`).
+
+A spec (TOML; ``robustness-small`` and ``paper-noise`` are packaged) names the base scenario, the axes of the study
+and what to run::
+
+    name = "robustness-small"
+    description = "..."
+    base = "paper-table2"      # scenario (packaged or a file): reference, x0, filter start; its
+                               # faults and noise are replaced by the draws below
+    duration = 6.0             # s per run (default: the base's)
+    warmup = 2.0               # s before the detector may alarm (default: the base's)
+    controllers = ["hrftc", "hinf"]   # every draw runs under each: paired comparisons
+    estimator = "ajukf"
+    threshold = 0.04           # detector threshold (default: the packaged calibration)
+    repeats = 20               # draws per grid point, each with its own noise and random values
+    seed = 1                   # of the draws: a run's values and noise follow from (seed, draw)
+    chunk = 32                 # runs per chunk: the unit of work, of writing and of resuming
+    metrics = ["detection", "estimation", "false_alarm", "tracking", "torque"]
+    [grid]                     # every combination of these values
+    actuator = [1, 2, 3]
+    loss = [0.0, 0.3, 0.6, 0.9]    # 0: no fault (the run measures false alarms)
+    [random]                   # per draw, uniform in [low, high] (noise variances: log-uniform)
+    fault_time = [3.0, 4.0]
+    measurement = [1e-6, 1e-4]
+    process = [1e-9, 1e-5]
+
+The axes are :data:`AXES`; one not named keeps its default (:data:`AXIS_DEFAULTS`; the fault
+time: halfway between the warm-up and the end). Runs are numbered draw by draw, each draw's
+runs controller by controller, the draws grid point by grid point; so a run's values depend on
+the spec alone, never on how the runs are scheduled. A chunk is one call of the batch engine's
+vector loop per controller (:func:`run_chunk`); chunks run on a local process pool or on a Dask
+cluster and each is written as its own file when done, so an interrupted campaign resumes with
+the chunks it has not written.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+import os
+import sys
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .backends import compiled_library
+from .batch import BatchEngine
+from .config import GeneratorConfig
+from .control import LAWS
+from .errors import InputError
+from .files import check_writable, write_file
+from .model import N_JOINTS
+from .scenario import Detector, Fault, NoisePhase, Scenario, load_scenario
+from .sim import CLOSED_LOOP_ESTIMATORS, ControllerLog, Estimates, Truth, batch_closed_loops
+from .tomlfile import TableReader, load_packaged_or_file
+
+PACKAGED_CAMPAIGNS = ("robustness-small", "paper-noise")
+AXES = ("actuator", "loss", "fault_time", "process", "measurement", "x0_offset")
+#: Defaults of axes a spec does not name (fault_time: see :meth:`CampaignSpec.default`).
+AXIS_DEFAULTS = {"actuator": 1, "loss": 0.0, "process": 1e-5, "measurement": 1e-5,
+                 "x0_offset": 0.0}
+LOG_UNIFORM = ("process", "measurement")  # variances spanning decades
+#: The metric groups a spec may collect, and the columns each adds to a row.
+METRICS = {
+    "detection": ("detected", "detection_delay", "peak_residual_fault_50ms"),
+    "estimation": ("estimated_loss", "estimation_error"),
+    "false_alarm": ("false_alarm", "peak_residual_healthy"),
+    "tracking": ("tracking_rms_before", "tracking_rms_after", "tracking_rms_second_after"),
+    "torque": ("peak_torque", "peak_torque_after"),
+}
+IDENTITY = ("run", "draw", "controller", "seed") + AXES
+TOP_KEYS = ("name", "description", "base", "duration", "warmup", "controllers", "estimator",
+            "threshold", "repeats", "seed", "chunk", "metrics", "grid", "random")
+MAX_RUNS = 100_000_000
+SPEC_FILE, TABLE_FILE, CHUNKS = "campaign.json", "runs.csv", "chunks"
+DETECTION_WINDOW = 0.05  # s: "detected within 50 ms" (MODEL.md §5's target)
+
+
+@dataclass(frozen=True)
+class CampaignSpec:
+    name: str
+    base: Scenario
+    base_name: str
+    controllers: tuple[str, ...]
+    estimator: str
+    threshold: float | None
+    repeats: int
+    seed: int
+    chunk: int
+    metrics: tuple[str, ...]
+    grid: dict[str, tuple[float, ...]] = field(default_factory=dict)
+    random: dict[str, tuple[float, float]] = field(default_factory=dict)
+    description: str = ""
+
+    @property
+    def grid_points(self) -> int:
+        return math.prod(len(values) for values in self.grid.values())
+
+    @property
+    def runs(self) -> int:
+        return self.grid_points * self.repeats * len(self.controllers)
+
+    @property
+    def chunks(self) -> int:
+        return -(-self.runs // self.chunk)
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        return IDENTITY + ("finite",) + tuple(c for m in self.metrics for c in METRICS[m])
+
+    def default(self, axis: str) -> float:
+        if axis == "fault_time":
+            return 0.5 * (self.base.detector.warmup + self.base.duration)
+        return AXIS_DEFAULTS[axis]
+
+    def as_dict(self) -> dict:
+        """The resolved spec (defaults filled in): what a campaign folder records."""
+        return {"name": self.name, "base": self.base_name, "duration": self.base.duration,
+                "warmup": self.base.detector.warmup, "controllers": list(self.controllers),
+                "estimator": self.estimator, "threshold": self.threshold,
+                "repeats": self.repeats, "seed": self.seed, "chunk": self.chunk,
+                "metrics": list(self.metrics),
+                "grid": {k: list(v) for k, v in self.grid.items()},
+                "random": {k: list(v) for k, v in self.random.items()},
+                "runs": self.runs, "chunks": self.chunks}
+
+    def values(self, draw: int) -> tuple[int, dict[str, float]]:
+        """The noise seed and the axes' values of ``draw`` (0-based)."""
+        point = np.unravel_index(draw // self.repeats, [len(v) for v in self.grid.values()])
+        values = {axis: self.default(axis) for axis in AXES}
+        values.update({axis: grid[i] for (axis, grid), i in zip(self.grid.items(), point)})
+        rng = np.random.default_rng([self.seed, draw])
+        noise_seed = int(rng.integers(2 ** 32))
+        for axis in AXES:  # a fixed order: the draws do not depend on the file's
+            if axis in self.random:
+                low, high = self.random[axis]
+                if axis in LOG_UNIFORM:
+                    values[axis] = float(np.exp(rng.uniform(np.log(low), np.log(high))))
+                else:
+                    values[axis] = float(rng.uniform(low, high))
+        values["actuator"] = int(round(values["actuator"]))
+        return noise_seed, values
+
+    def scenario(self, draw: int) -> tuple[Scenario, dict[str, float], int]:
+        seed, values = self.values(draw)
+        base = self.base
+        offset = values["x0_offset"]
+        x0 = tuple(v + offset for v in base.x0[:N_JOINTS]) + tuple(base.x0[N_JOINTS:])
+        faults = ((Fault(values["actuator"], values["fault_time"], values["loss"]),)
+                  if values["loss"] > 0 else ())
+        scenario = dataclasses.replace(
+            base, name=f"{self.name}#{draw}", seed=seed, x0=x0,
+            noise=(NoisePhase(0.0, values["process"], values["measurement"]),), faults=faults,
+            detector=Detector(self.threshold, base.detector.warmup), sensors=())
+        return scenario, values, seed
+
+    def runs_of_chunk(self, index: int) -> range:
+        return range(index * self.chunk, min((index + 1) * self.chunk, self.runs))
+
+
+def load_spec(name_or_path: str | Path) -> CampaignSpec:
+    """A packaged campaign spec by name or a TOML file by path, checked whole."""
+    return spec_from_dict(*load_packaged_or_file(str(name_or_path), "campaigns",
+                                                 PACKAGED_CAMPAIGNS, "campaign spec"))
+
+
+def _strings(root: TableReader, name: str, default: tuple[str, ...],
+             allowed: tuple[str, ...]) -> tuple[str, ...]:
+    if name not in root.table:
+        return default
+    value = root.table[name]
+    if (not isinstance(value, list) or not value or len(set(value)) != len(value)
+            or not all(v in allowed for v in value)):
+        raise root.fail(name, "a non-empty list of distinct names from "
+                        + ", ".join(repr(a) for a in allowed))
+    return tuple(value)
+
+
+def _axis_limits(axis: str, warmup: float, duration: float) -> tuple[float, float, str]:
+    """(low, high, what) of an axis's values."""
+    return {"actuator": (1, N_JOINTS, f"an actuator 1..{N_JOINTS}"),
+            "loss": (0.0, 0.999, "a loss in [0, 1)"),
+            "fault_time": (warmup, duration, f"a time in [{warmup:g}, {duration:g}] s (after"
+                           " the warm-up, before the end)"),
+            "process": (0.0, 1.0, "a variance in [0, 1]"),
+            "measurement": (1e-12, 1.0, "a variance in [1e-12, 1]"),
+            "x0_offset": (-1.0, 1.0, "an angle offset in [-1, 1] rad")}[axis]
+
+
+def spec_from_dict(data: dict, where: str) -> CampaignSpec:
+    root = TableReader(data, where)
+    root.reject_unknown(TOP_KEYS)
+    name = data.get("name", Path(where).stem)
+    if not isinstance(name, str) or not name or "/" in name:
+        raise root.fail("name", "a non-empty string without '/'")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        raise root.fail("description", "a string")
+    base_name = data.get("base", "paper-table2")
+    if not isinstance(base_name, str):
+        raise root.fail("base", "a scenario name or file")
+    base = load_scenario(base_name)
+    duration = root.number("duration", base.duration, low=0.0, low_open=True, high=3600.0)
+    warmup = root.number("warmup", base.detector.warmup, low=0.0, high=duration)
+    base = dataclasses.replace(base, duration=duration,
+                               detector=Detector(base.detector.threshold, warmup))
+    controllers = _strings(root, "controllers", ("hrftc",), LAWS)
+    estimator = root.choice("estimator", "ajukf", CLOSED_LOOP_ESTIMATORS)
+    threshold = (root.number("threshold", 0.0, low=0.0, low_open=True, high=1.0)
+                 if "threshold" in data else None)
+    repeats = root.integer("repeats", 1, low=1, high=MAX_RUNS)
+    seed = root.integer("seed", 1, low=0, high=2 ** 32 - 1)
+    chunk = root.integer("chunk", 32, low=1, high=4096)
+    metrics = _strings(root, "metrics", tuple(METRICS), tuple(METRICS))
+
+    grid_table, random_table = root.sub("grid"), root.sub("random")
+    grid_table.reject_unknown(AXES)
+    random_table.reject_unknown(AXES)
+    grid, random = {}, {}
+    for axis in AXES:
+        low, high, what = _axis_limits(axis, warmup, duration)
+        if axis in grid_table.table:
+            if axis in random_table.table:
+                raise InputError(f"{where}: {axis}: in both [grid] and [random] (expected one)")
+            values = grid_table.vector(axis, (), low=low, high=high, min_size=1,
+                                       max_size=10_000)
+            if axis == "actuator":
+                if any(v != int(v) for v in values):
+                    raise grid_table.fail(axis, "a list of actuators 1..3")
+                values = tuple(int(v) for v in values)
+            grid[axis] = values
+        elif axis in random_table.table:
+            if axis == "actuator":
+                raise random_table.fail(axis, "no random range (list the actuators in [grid])")
+            pair = random_table.vector(axis, (), size=2, low=low, high=high)
+            if pair[0] > pair[1]:
+                raise random_table.fail(axis, f"[low, high] with low <= high ({what})")
+            if axis in LOG_UNIFORM and pair[0] <= 0:
+                raise random_table.fail(axis, "[low, high] with low > 0 (drawn log-uniform)")
+            random[axis] = pair
+    if not warmup < duration:
+        raise root.fail("warmup", f"a warm-up shorter than the duration ({duration:g} s)")
+    spec = CampaignSpec(name, base, base_name, controllers, estimator, threshold, repeats, seed,
+                        chunk, metrics, grid, random, description)
+    if spec.runs > MAX_RUNS:
+        raise InputError(f"{where}: {spec.runs} runs: expected at most {MAX_RUNS}")
+    return spec
+
+
+# -- one chunk: the batch engine's vector loop, then a row per run ----------------------------
+
+
+_ENGINES: dict[str, BatchEngine] = {}  # per process: config hash -> engine (one thread)
+
+
+def _engine(config: GeneratorConfig) -> BatchEngine:
+    key = config.sha256()
+    if key not in _ENGINES:
+        _ENGINES[key] = BatchEngine(config, threads=1)
+    return _ENGINES[key]
+
+
+def run_chunk(spec: CampaignSpec, config: GeneratorConfig, index: int
+              ) -> tuple[int, list[dict]]:
+    """Chunk ``index`` of ``spec``: its runs side by side in the batch engine (one thread; the
+    parallelism is across chunks), one row per run in run order."""
+    if spec.threshold is None:
+        raise ValueError("run_chunk: the spec's threshold must be resolved")
+    engine = _engine(config)
+    runs = list(spec.runs_of_chunk(index))
+    rows: dict[int, dict] = {}
+    for c, law in enumerate(spec.controllers):
+        mine = [run for run in runs if run % len(spec.controllers) == c]
+        if not mine:
+            continue
+        draws = [spec.scenario(run // len(spec.controllers)) for run in mine]
+        results = batch_closed_loops(engine, config, [d[0] for d in draws], law, spec.estimator,
+                                     spec.threshold, lanes=True)
+        for run, (scenario, values, seed), result in zip(mine, draws, results):
+            row = {"run": run, "draw": run // len(spec.controllers), "controller": law,
+                   "seed": seed, **values}
+            if not scenario.faults:
+                row["fault_time"] = float("nan")  # drawn, but there is no fault
+            row.update(run_metrics(spec, scenario, values, *result))
+            rows[run] = row
+    return index, [rows[run] for run in runs]
+
+
+def run_metrics(spec: CampaignSpec, scenario: Scenario, values: dict, truth: Truth,
+                estimates: Estimates, log: ControllerLog) -> dict:
+    """The columns of :data:`METRICS` the spec collects for one run (NaN: does not apply)."""
+    t, j = truth.t, values["actuator"] - 1
+    warm = t >= scenario.detector.warmup - 1e-12
+    faulted = bool(scenario.faults)
+    onset = values["fault_time"] if faulted else np.inf
+    after = t >= onset - 1e-12
+    residual = estimates.x_hat[:, -N_JOINTS:]
+    nan = float("nan")
+    out: dict = {"finite": int(np.all(np.isfinite(estimates.x_hat)))}
+    if "detection" in spec.metrics:
+        hits = np.flatnonzero(log.alarm[:, j] & after) if faulted else np.array([], int)
+        window = after & (t < onset + DETECTION_WINDOW - 1e-12)
+        out["detected"] = int(hits.size > 0)
+        out["detection_delay"] = float(t[hits[0]] - onset) if hits.size else nan
+        out["peak_residual_fault_50ms"] = (float(residual[window, j].max()) if faulted
+                                           else nan)
+    if "estimation" in spec.metrics:
+        last = t >= t[-1] - 1.0 + 1e-12
+        estimate = float(np.mean(residual[last, j]))
+        out["estimated_loss"] = estimate
+        out["estimation_error"] = estimate - values["loss"]
+    if "false_alarm" in spec.metrics:
+        healthy = np.ones_like(log.alarm, dtype=bool)
+        if faulted:
+            healthy[after, j] = False  # the faulted actuator alarms rightly after its fault
+        out["false_alarm"] = int(np.any(log.alarm & healthy))
+        considered = healthy & warm[:, None]
+        out["peak_residual_healthy"] = float(np.where(considered, residual, -np.inf).max())
+    if "tracking" in spec.metrics:
+        error = truth.x[:, :N_JOINTS] - truth.theta_ref
+
+        def rms(mask):
+            return float(np.sqrt(np.mean(error[mask] ** 2))) if mask.any() else nan
+
+        out["tracking_rms_before"] = rms(warm & ~after)
+        out["tracking_rms_after"] = rms(after) if faulted else nan
+        out["tracking_rms_second_after"] = (rms(after & (t < onset + 1.0 - 1e-12)) if faulted
+                                            else nan)
+    if "torque" in spec.metrics:
+        tau = np.abs(truth.tau[:-1])
+        out["peak_torque"] = float(tau.max())
+        out["peak_torque_after"] = float(tau[after[:-1]].max()) if faulted else nan
+    return out
+
+
+# -- the table: a file per chunk, merged at the end -------------------------------------------
+
+
+def _cell(value) -> str:
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        return str(int(value))
+    if isinstance(value, str):
+        return value
+    value = float(value)
+    return "" if math.isnan(value) else repr(value)  # repr: the exact double back on reading
+
+
+def table_text(columns: tuple[str, ...], rows: list[dict], header: bool = True) -> str:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    if header:
+        writer.writerow(columns)
+    for row in rows:
+        writer.writerow([_cell(row[c]) for c in columns])
+    return buffer.getvalue()
+
+
+def read_table(path: str | Path) -> dict[str, np.ndarray]:
+    """A campaign table as columns: numbers as float arrays (empty cells NaN), text as is."""
+    with open(path, newline="") as handle:
+        reader = csv.reader(handle)
+        header = next(reader)
+        cells = list(zip(*reader)) or [()] * len(header)
+    table = {}
+    for name, column in zip(header, cells):
+        if name == "controller":
+            table[name] = np.array(column, dtype=str)
+        else:
+            table[name] = np.array([float(v) if v else np.nan for v in column], dtype=float)
+    return table
+
+
+def _chunk_path(out_dir: Path, index: int) -> Path:
+    return out_dir / CHUNKS / f"chunk-{index:06d}.csv"
+
+
+def _record(spec: CampaignSpec, config: GeneratorConfig) -> dict:
+    return {"spec": spec.as_dict(), "generator_config_sha256": config.sha256(),
+            "columns": list(spec.columns)}
+
+
+def prepare_folder(out_dir: Path, spec: CampaignSpec, config: GeneratorConfig) -> list[int]:
+    """Check ``out_dir`` (new, empty, or this campaign's) and return the chunks still to run.
+    Writes nothing: the first finished chunk creates the folder."""
+    check_writable(out_dir)
+    record = _record(spec, config)
+    if out_dir.exists():
+        if not out_dir.is_dir():
+            raise InputError(f"{out_dir}: is a file, expected a campaign folder")
+        mine = out_dir / SPEC_FILE
+        if mine.exists():
+            try:
+                theirs = json.loads(mine.read_text())
+            except (OSError, ValueError):
+                theirs = None
+            if {k: v for k, v in (theirs or {}).items() if k != "generator_version"} != record:
+                raise InputError(f"{out_dir}: holds another campaign (its {SPEC_FILE} differs"
+                                 " from this spec and config); expected a new folder or this"
+                                 " campaign's")
+        elif any(out_dir.iterdir()):
+            raise InputError(f"{out_dir}: refusing to write into a folder that is not a"
+                             " campaign's (expected an empty folder or one this command wrote)")
+    return [i for i in range(spec.chunks) if not _chunk_path(out_dir, i).exists()]
+
+
+def _write_chunk(out_dir: Path, spec: CampaignSpec, config: GeneratorConfig, index: int,
+                 rows: list[dict]) -> None:
+    if not (out_dir / SPEC_FILE).exists():
+        record = {**_record(spec, config), "generator_version": __version__}
+        write_file(out_dir / SPEC_FILE, (json.dumps(record, indent=2) + "\n").encode())
+    write_file(_chunk_path(out_dir, index), table_text(spec.columns, rows).encode())
+
+
+def merge_chunks(out_dir: Path, spec: CampaignSpec) -> Path:
+    """runs.csv: every chunk's rows in run order (written whole, once all chunks exist)."""
+    parts = []
+    for index in range(spec.chunks):
+        text = _chunk_path(out_dir, index).read_text()
+        parts.append(text.split("\n", 1)[1])
+    target = out_dir / TABLE_FILE
+    write_file(target, (table_text(spec.columns, [])
+                        + "".join(parts)).encode())
+    return target
+
+
+def _progress(total: int, done: int, enabled: bool):
+    from tqdm import tqdm
+    return tqdm(total=total, initial=done, unit="chunk", disable=not enabled,
+                file=sys.stderr, dynamic_ncols=True, smoothing=0.1)
+
+
+def run_campaign(spec: CampaignSpec, out_dir: str | Path, config: GeneratorConfig | None = None,
+                 *, workers: int | None = None, scheduler: str | None = None,
+                 progress: bool = True) -> Path:
+    """Run the chunks of ``spec`` not yet in ``out_dir``, writing each as it finishes, then the
+    table. ``scheduler``: a dask.distributed scheduler's address, else a local process pool of
+    ``workers`` processes (all cores by default; 1: in this process)."""
+    config = config or GeneratorConfig()
+    out_dir = Path(out_dir)
+    todo = prepare_folder(out_dir, spec, config)
+    bar = _progress(spec.chunks, spec.chunks - len(todo), progress)
+    try:
+        for index, rows in _chunks(spec, config, todo, workers, scheduler):
+            _write_chunk(out_dir, spec, config, index, rows)
+            bar.update(1)
+    finally:
+        bar.close()
+    return merge_chunks(out_dir, spec)
+
+
+def _chunks(spec, config, todo, workers, scheduler):
+    """(index, rows) of each chunk in ``todo`` as it finishes, wherever it runs."""
+    if not todo:
+        return
+    if scheduler is not None:
+        yield from _dask_chunks(spec, config, todo, scheduler)
+        return
+    workers = workers or os.cpu_count() or 1
+    if workers == 1 or len(todo) == 1:
+        for index in todo:
+            yield run_chunk(spec, config, index)
+        return
+    compiled_library(config)  # compile once, before the workers look for the library
+    with ProcessPoolExecutor(min(workers, len(todo))) as pool:
+        futures = [pool.submit(run_chunk, spec, config, index) for index in todo]
+        try:
+            for future in as_completed(futures):
+                yield future.result()
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
+
+
+def _dask_chunks(spec, config, todo, scheduler):
+    try:
+        from distributed import Client, as_completed as dask_completed
+    except ImportError:
+        raise InputError("--scheduler needs dask.distributed (pip install"
+                         " \"hrftc-gen[cluster]\")") from None
+    try:
+        client = Client(scheduler, timeout="10s")
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise InputError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
+    with client:
+        compiled_library(config)
+        futures = client.map(run_chunk, [spec] * len(todo), [config] * len(todo), todo,
+                             pure=False)
+        for future in dask_completed(futures):
+            yield future.result()
