@@ -15,6 +15,7 @@ import os
 import re
 import shutil
 import subprocess
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from .errors import BuildError, InputError
@@ -93,7 +94,7 @@ def compile_shared_library(folder: str | Path, build_dir: str | Path,
     build_dir.mkdir(parents=True, exist_ok=True)
     compiler = find_compiler()
     common = hashlib.sha256(" ".join(flags).encode() + b"\0")
-    objects = []
+    objects, commands = [], []
     for source in sources:  # an object's name hashes its source and what that includes
         digest = common.copy()
         for path in [source] + _included_files(folder, source):
@@ -101,8 +102,13 @@ def compile_shared_library(folder: str | Path, build_dir: str | Path,
         obj = build_dir / f"{source.stem}_{digest.hexdigest()[:16]}.o"
         threads = list(batch_flags()) if source.name == BATCH_SOURCE else []
         if not obj.exists():
-            _run(folder, [compiler, *flags, *threads, "-fPIC", "-c", str(source), "-o"], obj)
+            commands.append(([compiler, *flags, *threads, "-fPIC", "-c", str(source), "-o"], obj))
         objects.append(obj)
+    # The sources compile independently: one compiler per core (the controller's and the
+    # batch engine's are the long ones).
+    with ThreadPoolExecutor(max(1, min(len(commands), os.cpu_count() or 1))) as pool:
+        for done in [pool.submit(_run, folder, command, obj) for command, obj in commands]:
+            done.result()
     name = hashlib.sha256(b"".join(o.name.encode() for o in objects)).hexdigest()[:16]
     target = build_dir / f"libhrftc_{name}.so"
     if not target.exists():

@@ -3,8 +3,10 @@
 import difflib
 import hashlib
 import json
+import os
 import re
 import subprocess
+from concurrent.futures import ThreadPoolExecutor
 
 import casadi as ca
 import pytest
@@ -73,14 +75,16 @@ def test_no_heap_use(committed_generated):
 
 def _compile_objects(folder, tmp_path):
     cc = find_compiler()
-    objects = []
-    for source in sorted(folder.glob("*.c")):
+
+    def compiled(source):
         obj = tmp_path / (source.stem + ".o")
         result = subprocess.run([cc, *STRICT_FLAGS, "-pedantic", "-c", str(source), "-o", str(obj)],
                                 capture_output=True, text=True)
         assert result.returncode == 0 and not result.stderr, f"{source.name}:\n{result.stderr}"
-        objects.append(obj)
-    return objects
+        return obj
+
+    with ThreadPoolExecutor(os.cpu_count() or 1) as pool:  # independent compiles: every core
+        return list(pool.map(compiled, sorted(folder.glob("*.c"))))
 
 
 @pytest.fixture(scope="module")

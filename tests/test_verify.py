@@ -9,19 +9,18 @@ import pytest
 
 from hrftc_gen.cli import main
 from hrftc_gen.errors import InputError
-from hrftc_gen.verify import TOLERANCE, reference_trajectory, verify_folder
+from hrftc_gen.verify import TOLERANCE, format_report, reference_trajectory, verify_folder
 
 
-def test_verify_cli_passes_on_committed_code(committed_generated, capsys):
-    assert main(["verify", "--out", str(committed_generated)]) == 0
-    out = capsys.readouterr().out
-    assert "1000 random points and the samples of a 10 s trajectory" in out
-    assert re.search(r"all \d+ functions agree", out)
+@pytest.fixture(scope="module")
+def committed_report(committed_generated):
+    """verify of the committed folder, run once for the tests below (each run is the 10 s
+    trajectory through every function and its symbolic twin: the suite's costliest step)."""
+    return verify_folder(committed_generated, samples=50)
 
 
-def test_verify_json_report(committed_generated, capsys):
-    assert main(["verify", "--out", str(committed_generated), "--samples", "50", "--json"]) == 0
-    report = json.loads(capsys.readouterr().out)
+def test_verify_passes_on_committed_code(committed_report):
+    report = json.loads(json.dumps(committed_report.as_dict()))  # what --json prints
     assert report["passed"] is True and report["tolerance"] == TOLERANCE
     rows = {row["name"]: row for row in report["functions"]}
     assert set(rows) >= {"mass_matrix", "bias", "dynamics", "plant_step", "dynamics_jac_x",
@@ -32,6 +31,31 @@ def test_verify_json_report(committed_generated, capsys):
         else:
             assert row["samples"] in (50 + 10001, 50 + 10000)  # a filter's run has no step 0
         assert row["max_rel_diff"] <= TOLERANCE
+    text = format_report(committed_report)
+    assert "50 random points and the samples of a 10 s trajectory" in text
+    assert re.search(r"all \d+ functions agree", text)
+
+
+@pytest.mark.parametrize("as_json", [False, True])
+def test_verify_cli_prints_the_report_and_exits_0(committed_generated, committed_report,
+                                                  monkeypatch, capsys, as_json):
+    """The command's own layer (arguments, printing, exit code) on the report above: the
+    verification itself is the fixture's, not run again."""
+    calls = []
+
+    def verified(folder, samples, seed):
+        calls.append((folder, samples, seed))
+        return committed_report
+
+    monkeypatch.setattr("hrftc_gen.verify.verify_folder", verified)
+    argv = ["verify", "--out", str(committed_generated), "--samples", "50"]
+    assert main(argv + (["--json"] if as_json else [])) == 0
+    assert calls == [(str(committed_generated), 50, 0)]
+    out = capsys.readouterr().out
+    if as_json:
+        assert json.loads(out)["passed"] is True
+    else:
+        assert re.search(r"all \d+ functions agree", out)
 
 
 def _perturb_first_literal_of(folder, function, *, rehash: bool):
@@ -50,9 +74,9 @@ def _perturb_first_literal_of(folder, function, *, rehash: bool):
         (folder / "manifest.json").write_text(json.dumps(manifest))
 
 
-def test_verify_catches_a_perturbed_source(committed_generated, generated_copy, capsys):
+def test_verify_catches_a_perturbed_source(committed_report, generated_copy, capsys):
     # Same process as a passing run: a stale library under the same name would hide the change.
-    assert verify_folder(committed_generated, samples=20).passed
+    assert committed_report.passed
     _perturb_first_literal_of(generated_copy, "mass_matrix", rehash=True)
     report = verify_folder(generated_copy, samples=20)
     failed = {row.name for row in report.functions if not row.passed}
