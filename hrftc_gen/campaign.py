@@ -445,6 +445,8 @@ def run_campaign(spec: CampaignSpec, out_dir: str | Path, config: GeneratorConfi
     config = config or GeneratorConfig()
     out_dir = Path(out_dir)
     todo = prepare_folder(out_dir, spec, config)
+    for stale in out_dir.glob(f"{CHUNKS}/*.partial"):  # a chunk killed while being written
+        stale.unlink()
     bar = _progress(spec.chunks, spec.chunks - len(todo), progress)
     try:
         for index, rows in _chunks(spec, config, todo, workers, scheduler):

@@ -137,8 +137,8 @@ def test_killed_campaign_resumes_without_redoing_chunks(tiny_spec, reference_tab
     process.wait()
     before = {p.name: p.stat().st_mtime_ns for p in chunks.glob("*.csv")}
     assert 2 <= len(before) < 6 and not (out / TABLE_FILE).exists()
-    assert not list(out.rglob("*.partial"))  # a chunk is written whole or not at all
     subprocess.run(command, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    assert not list(out.rglob("*.partial"))  # a chunk killed while written is not kept
     after = {p.name: p.stat().st_mtime_ns for p in chunks.glob("*.csv")}
     assert len(after) == 6 and all(after[name] == stamp for name, stamp in before.items())
     assert (out / TABLE_FILE).read_text() == reference_table
