@@ -58,7 +58,8 @@ from .errors import InputError
 from .files import check_writable, write_file
 from .model import N_JOINTS
 from .scenario import Detector, Fault, NoisePhase, Scenario, load_scenario
-from .sim import CLOSED_LOOP_ESTIMATORS, ControllerLog, Estimates, Truth, batch_closed_loops
+from .sim import (CLOSED_LOOP_ESTIMATORS, ControllerLog, Estimates, Truth, actuator_outcomes,
+                  batch_closed_loops)
 from .tomlfile import TableReader, load_packaged_or_file
 
 PACKAGED_CAMPAIGNS = ("robustness-small", "paper-noise")
@@ -148,7 +149,8 @@ class CampaignSpec:
         values["actuator"] = int(round(values["actuator"]))
         return noise_seed, values
 
-    def scenario(self, draw: int) -> tuple[Scenario, dict[str, float], int]:
+    def scenario(self, draw: int) -> tuple[Scenario, dict[str, float]]:
+        """The run of ``draw`` (its noise seed is the scenario's) and the axes' values."""
         seed, values = self.values(draw)
         base = self.base
         offset = values["x0_offset"]
@@ -159,7 +161,7 @@ class CampaignSpec:
             base, name=f"{self.name}#{draw}", seed=seed, x0=x0,
             noise=(NoisePhase(0.0, values["process"], values["measurement"]),), faults=faults,
             detector=Detector(self.threshold, base.detector.warmup), sensors=())
-        return scenario, values, seed
+        return scenario, values
 
     def runs_of_chunk(self, index: int) -> range:
         return range(index * self.chunk, min((index + 1) * self.chunk, self.runs))
@@ -283,9 +285,9 @@ def run_chunk(spec: CampaignSpec, config: GeneratorConfig, index: int
         draws = [spec.scenario(run // len(spec.controllers)) for run in mine]
         results = batch_closed_loops(engine, config, [d[0] for d in draws], law, spec.estimator,
                                      spec.threshold, lanes=True)
-        for run, (scenario, values, seed), result in zip(mine, draws, results):
+        for run, (scenario, values), result in zip(mine, draws, results):
             row = {"run": run, "draw": run // len(spec.controllers), "controller": law,
-                   "seed": seed, **values}
+                   "seed": scenario.seed, **values}
             if not scenario.faults:
                 row["fault_time"] = float("nan")  # drawn, but there is no fault
             row.update(run_metrics(spec, scenario, values, *result))
@@ -302,25 +304,24 @@ def run_metrics(spec: CampaignSpec, scenario: Scenario, values: dict, truth: Tru
     onset = values["fault_time"] if faulted else np.inf
     after = t >= onset - 1e-12
     residual = estimates.x_hat[:, -N_JOINTS:]
+    outcomes = actuator_outcomes(scenario, t, log.alarm, estimates.x_hat)
+    _, detected, estimate, _ = outcomes[j]
     nan = float("nan")
     out: dict = {"finite": int(np.all(np.isfinite(estimates.x_hat)))}
     if "detection" in spec.metrics:
-        hits = np.flatnonzero(log.alarm[:, j] & after) if faulted else np.array([], int)
         window = after & (t < onset + DETECTION_WINDOW - 1e-12)
-        out["detected"] = int(hits.size > 0)
-        out["detection_delay"] = float(t[hits[0]] - onset) if hits.size else nan
+        out["detected"] = int(detected is not None)
+        out["detection_delay"] = detected - onset if detected is not None else nan
         out["peak_residual_fault_50ms"] = (float(residual[window, j].max()) if faulted
                                            else nan)
     if "estimation" in spec.metrics:
-        last = t >= t[-1] - 1.0 + 1e-12
-        estimate = float(np.mean(residual[last, j]))
         out["estimated_loss"] = estimate
         out["estimation_error"] = estimate - values["loss"]
     if "false_alarm" in spec.metrics:
+        out["false_alarm"] = int(any(false_alarm for *_, false_alarm in outcomes))
         healthy = np.ones_like(log.alarm, dtype=bool)
         if faulted:
-            healthy[after, j] = False  # the faulted actuator alarms rightly after its fault
-        out["false_alarm"] = int(np.any(log.alarm & healthy))
+            healthy[after, j] = False  # the faulted actuator's residual rises rightly
         considered = healthy & warm[:, None]
         out["peak_residual_healthy"] = float(np.where(considered, residual, -np.inf).max())
     if "tracking" in spec.metrics:

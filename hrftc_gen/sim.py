@@ -180,6 +180,14 @@ def _shared_signals(scenarios: list[Scenario], Te: float, who: str):
     return signals, t, np.hstack(scenarios[0].reference.evaluate(t))
 
 
+def _check_runs(runs, scenarios: list[Scenario], step_name: str) -> None:
+    """Raise for the first run whose step refused a sample in the batch engine."""
+    for scenario, status in zip(scenarios, runs.status):
+        if status != 0:
+            raise EvaluationError(f"{scenario.name}: hrftc_{step_name} returned status"
+                                  f" {status} in the batch engine")
+
+
 def batch_estimations(batch: BatchEngine, config: GeneratorConfig, scenarios: list[Scenario],
                       estimator: str, lanes: bool = False) -> list[tuple[Truth, Estimates]]:
     """Estimation-only runs of ``scenarios`` (same duration, no sensor glitches) side by side in
@@ -196,11 +204,9 @@ def batch_estimations(batch: BatchEngine, config: GeneratorConfig, scenarios: li
     w = np.stack([np.sqrt(sig[2][:-1])[:, None] * sig[4] for sig in signals])
     v = np.stack([np.sqrt(sig[3])[:, None] * sig[5] for sig in signals])
     runs = batch.run(step.name, state, x0, drive[:-1], rho, w, v[:, 1:], lanes=lanes)
+    _check_runs(runs, scenarios, step.name)
     results = []
     for i, (scenario, (_, losses, q, r, _, _)) in enumerate(zip(scenarios, signals)):
-        if runs.status[i] != 0:
-            raise EvaluationError(f"{scenario.name}: hrftc_{step.name} returned status"
-                                  f" {runs.status[i]} in the batch engine")
         x = np.vstack([x0[i], runs.x_log[i]])
         y = np.vstack([x0[i] + v[i, 0], runs.y_log[i]])
         truth = Truth(t, x, y, drive, losses, reference[:, :N_JOINTS], q, r)
@@ -309,12 +315,10 @@ def batch_closed_loops(batch: BatchEngine, config: GeneratorConfig, scenarios: l
     v = np.stack([np.sqrt(sig[3])[:, None] * sig[5] for sig in signals])
     runs = batch.run(step.name, np.stack(states), np.array([s.x0 for s in scenarios], dtype=float),
                      reference, rho, w, v, lanes=lanes)
+    _check_runs(runs, scenarios, step.name)
     theta_d = reference[:, :N_JOINTS]
     results = []
-    for i, (scenario, (_, losses, q, r, _, _)) in enumerate(zip(scenarios, signals)):
-        if runs.status[i] != 0:
-            raise EvaluationError(f"{scenario.name}: hrftc_{step.name} returned status"
-                                  f" {runs.status[i]} in the batch engine")
+    for i, (_, losses, q, r, _, _) in enumerate(signals):
         outputs = batch.loops[step.name].split_outputs(runs.out_log[i])
         truth = Truth(t, runs.x_log[i], runs.y_log[i], outputs["tau"], losses, theta_d, q, r)
         results.append(_closed_loop_records(step, truth, runs.state_log[i],
@@ -394,6 +398,25 @@ def noise_phase_table(scenario: Scenario, t: np.ndarray, position_error: np.ndar
     return rows
 
 
+def actuator_outcomes(scenario: Scenario, t: np.ndarray, alarm: np.ndarray,
+                      x_hat: np.ndarray) -> list[tuple]:
+    """Per actuator: (its first fault or None, the time of the first alarm at or after it or
+    None, the mean of ρ̂j over the last second or None without ρ̂, false alarm: an alarm
+    before the fault, or on a healthy actuator) — summary.json's fields, unrounded."""
+    joint = x_hat.shape[1] > N_STATES
+    last_second = t >= t[-1] - 1.0 + 1e-12
+    outcomes = []
+    for j in range(N_JOINTS):
+        fault = scenario.fault_of(j + 1)
+        onset = fault.time if fault else np.inf
+        after = np.flatnonzero(alarm[:, j] & (t >= onset - 1e-12))
+        before = alarm[:, j] & (t < onset - 1e-12)
+        outcomes.append((fault, float(t[after[0]]) if fault and after.size else None,
+                         float(np.mean(x_hat[last_second, N_STATES + j])) if joint else None,
+                         bool(before.any() or (not fault and alarm[:, j].any()))))
+    return outcomes
+
+
 def summarize(scenario: Scenario, truth: Truth, estimates: Estimates, *, backend: str,
               controller: str, estimator: str, threshold: float,
               alarm: np.ndarray | None = None) -> dict:
@@ -401,24 +424,18 @@ def summarize(scenario: Scenario, truth: Truth, estimates: Estimates, *, backend
     t = truth.t
     if alarm is None:
         alarm = alarms(estimates, t, threshold, scenario.detector.warmup)
-    joint = estimates.x_hat.shape[1] > N_STATES
-    last_second = t >= t[-1] - 1.0 + 1e-12
     actuators = []
-    for j in range(N_JOINTS):
-        fault = scenario.fault_of(j + 1)
-        onset = fault.time if fault else np.inf
-        after = np.flatnonzero(alarm[:, j] & (t >= onset - 1e-12))
-        before = alarm[:, j] & (t < onset - 1e-12)
+    for j, (fault, detected, estimate, false_alarm) in enumerate(
+            actuator_outcomes(scenario, t, alarm, estimates.x_hat)):
         actuators.append({
             "index": j + 1,
             "fault_time": fault.time if fault else None,
             "fault_loss": fault.loss if fault else None,
-            "detected_time": round(float(t[after[0]]), 9) if fault and after.size else None,
-            "detection_delay": (round(float(t[after[0]] - fault.time), 9)
-                                if fault and after.size else None),
-            "estimated_loss": (float(np.mean(estimates.x_hat[last_second, N_STATES + j]))
-                               if joint else None),
-            "false_alarm": bool(before.any() or (not fault and alarm[:, j].any())),
+            "detected_time": round(detected, 9) if detected is not None else None,
+            "detection_delay": (round(detected - fault.time, 9) if detected is not None
+                                else None),
+            "estimated_loss": estimate,
+            "false_alarm": false_alarm,
         })
     first_fault = min((f.time for f in scenario.faults), default=t[-1] + 1.0)
     error = truth.x[:, :N_JOINTS] - truth.theta_ref
