@@ -23,7 +23,7 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
   const casadi_real* cas_arg[8];
   casadi_real* cas_res[10];
   casadi_int cas_iw[1];
-  casadi_real cas_w[394];
+  casadi_real cas_w[355];
   hrftc_real tmp_x_hat_next[6];
   hrftc_real tmp_P_next[36];
   hrftc_real tmp_Q_hat_next[36];
@@ -116,7 +116,7 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
   const casadi_real* cas_arg[8];
   casadi_real* cas_res[10];
   casadi_int cas_iw[1];
-  casadi_real cas_w[395];
+  casadi_real cas_w[318];
   hrftc_real tmp_x_hat_next[6];
   hrftc_real tmp_P_next[36];
   hrftc_real tmp_Q_hat_next[36];
@@ -209,7 +209,7 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
   const casadi_real* cas_arg[8];
   casadi_real* cas_res[10];
   casadi_int cas_iw[1];
-  casadi_real cas_w[594];
+  casadi_real cas_w[502];
   hrftc_real tmp_x_hat_next[9];
   hrftc_real tmp_P_next[81];
   hrftc_real tmp_Q_hat_next[81];
@@ -305,7 +305,7 @@ int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hr
   const casadi_real* cas_arg[8];
   casadi_real* cas_res[10];
   casadi_int cas_iw[1];
-  casadi_real cas_w[712];
+  casadi_real cas_w[549];
   hrftc_real tmp_x_hat_next[9];
   hrftc_real tmp_P_next[81];
   hrftc_real tmp_Q_hat_next[81];
@@ -610,7 +610,7 @@ int hrftc_controller_step(const hrftc_real state[338], const hrftc_real y[6], co
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[23];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1750];
+  casadi_real cas_w[1587];
   hrftc_real tmp_state_next[338];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];
@@ -857,7 +857,7 @@ int hrftc_controller_step_jukf(const hrftc_real state[256], const hrftc_real y[6
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[23];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1386];
+  casadi_real cas_w[1294];
   hrftc_real tmp_state_next[256];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];

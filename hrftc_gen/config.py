@@ -39,7 +39,7 @@ SECTIONS = ("parameters", "discretisation", "filter", "control")
 FILTER_KEYS = ("alpha", "beta", "kappa", "forgetting", "noise_floor", "jump_memories",
                "jump_threshold", "jump_coupling", "jump_nis_tolerance", "jump_slack",
                "jump_isolation", "pivot_floor", "gate_bound", "gate_patience", "stale_check",
-               "integrator")
+               "integrator", "covariance_integrator")
 
 
 @dataclass(frozen=True)
@@ -110,7 +110,9 @@ def config_from_dict(data: dict, where: str) -> GeneratorConfig:
         gate_patience=section.integers("gate_patience", d.gate_patience, size=6, low=0,
                                        high=10 ** 9),
         stale_check=section.boolean("stale_check", d.stale_check),
-        integrator=section.choice("integrator", d.integrator, tuple(INTEGRATORS)))
+        integrator=section.choice("integrator", d.integrator, tuple(INTEGRATORS)),
+        covariance_integrator=section.choice("covariance_integrator", d.covariance_integrator,
+                                             tuple(INTEGRATORS)))
     config = GeneratorConfig(parameters, discretisation, filter_options,
                              _control_options(root.sub("control")))
     _check_mass_matrix_invertible(config, where)

@@ -86,9 +86,13 @@ class FilterOptions:
     # loss signature by three directional derivatives instead of a Jacobian, common
     # subexpressions merged); False gives the plain formulation it is verified against.
     structured: bool = True
-    # The scheme by which the filter's model steps over Te (model.INTEGRATORS); the plant is
+    # The scheme by which the filter's model steps over Te (model.INTEGRATORS): the central
+    # sigma point, so the predicted mean, and the noise matching's residual. The plant is
     # always RK4.
     integrator: str = "rk4"
+    # The scheme for the other sigma points' offsets from the central one, i.e. for the
+    # propagation of the spread (P) and the loss signature.
+    covariance_integrator: str = "euler"
 
     @property
     def n(self) -> int:
@@ -239,12 +243,20 @@ class FilterStep:
             start += size
         return out
 
-    def transition(self, X: ca.SX, tau: ca.SX) -> ca.SX:
-        """One sample of the filter's model: the plant with ρ held, ρ a random walk (eq. 23)."""
+    @cached_property
+    def sigma_order(self) -> list[int]:
+        """The states in the order P is factored: the arm's configuration angles first."""
+        first = list(self.arm.configuration_joints)
+        return first + [i for i in range(self.n) if i not in first]
+
+    def transition(self, X: ca.SX, tau: ca.SX, integrator: str | None = None) -> ca.SX:
+        """One sample of the filter's model: the plant with ρ held, ρ a random walk (eq. 23),
+        by ``integrator`` (default: the options')."""
+        integrator = integrator or self.options.integrator
         if self.options.joint:
             x, rho = X[:N_STATES], X[N_STATES:]
-            return ca.vertcat(self.arm.plant_step_expr(x, tau, rho, self.options.integrator), rho)
-        return self.arm.plant_step_expr(X, tau, ca.SX.zeros(N_JOINTS), self.options.integrator)
+            return ca.vertcat(self.arm.plant_step_expr(x, tau, rho, integrator), rho)
+        return self.arm.plant_step_expr(X, tau, ca.SX.zeros(N_JOINTS), integrator)
 
     @cached_property
     def function(self) -> ca.Function:
@@ -260,13 +272,21 @@ class FilterStep:
         H = ca.horzcat(ca.SX.eye(m), ca.SX.zeros(m, n - m))
 
         # Time update (eqs. 3-5): sigma points about x̂, propagated through the model.
-        L, raised_P = guarded_cholesky(symmetrise(P), o.pivot_floor)
-        spread = o.spread * L
+        # The Cholesky factor of P with the states the arm's configuration depends on first
+        # (θ2, θ3), so that only 4 of the 18 offset points move them and the rest share the
+        # central point's sines, cosines and mass matrix (any square root of P gives the UT).
+        order = self.sigma_order
+        L, raised_P = guarded_cholesky(symmetrise(P)[order, order], o.pivot_floor)
+        spread = o.spread * L[sorted(range(n), key=order.__getitem__), :]
         gamma0 = self.transition(x_hat, tau)
-        D = ca.horzcat(*[self.transition(x_hat + s * spread[:, j], tau) - gamma0
-                         for s in (1, -1) for j in range(n)])
+        # The offsets di = γi − γ0 by the spread's scheme, about its own central point (the
+        # same γ0 when the schemes are one).
+        centre = gamma0 if o.covariance_integrator == o.integrator else self.transition(
+            x_hat, tau, o.covariance_integrator)
+        D = ca.horzcat(*[self.transition(x_hat + s * spread[:, j], tau, o.covariance_integrator)
+                         - centre for s in (1, -1) for j in range(n)])
         if o.structured:
-            mean_offset, P_gamma = self._unscented_moments(x_hat, tau, gamma0, spread, D)
+            mean_offset, P_gamma = self._unscented_moments(x_hat, tau, centre, spread, D)
         else:
             mean_offset = Wi * ca.sum2(D)                     # x̄ − γ0 (W0m multiplies d0 = 0)
             P_gamma = (Wi * symmetric_product(D, D, structured=False)
@@ -306,7 +326,7 @@ class FilterStep:
             stats_new.append(noise_memory)
             if o.joint:
                 x_new, P_new, jump_memory, jumps = self._loss_jump(
-                    memory, x_hat, gamma0, K, Lyy, U, xi, inflation, x_new, P_new)
+                    memory, x_hat, centre, K, Lyy, U, xi, inflation, x_new, P_new)
                 stats_new.append(jump_memory)
         else:
             Q_new, R_new = Q_hat, R_hat
@@ -420,7 +440,7 @@ class FilterStep:
         lag_ok = ca.logic_and(r_ok, r_prev_ok)
         y_safe = ca.if_else(all_used, y, parts["y_prev"])  # never let a NaN into the memory
         r = ca.if_else(r_ok, y_safe - self.arm.plant_step_expr(parts["y_prev"], tau, rho_hat,
-                                                                   o.integrator), 0)
+                                                                   o.covariance_integrator), 0)
         n0, n1 = parts["moment_counts"][0] + r_ok, parts["moment_counts"][1] + lag_ok
 
         def average(mean, value, count, ok):
@@ -502,6 +522,7 @@ class FilterStep:
                 for value in row:
                     best = ca.fmax(best, value)
             found = ca.SX(0)  # one acceptance per pass: the first (window, actuator) at the best
+            accepted = ca.SX.zeros(nj)  # this pass's jump (one actuator at most)
             for w in range(nw):
                 for j in range(nj):
                     size = evidence[w][j] / (info[w][j, j] + 1e-300)
@@ -521,9 +542,11 @@ class FilterStep:
                     e_j[j] = pick
                     accept = accept + e_j
                     nu = nu + e_j * size
+                    accepted = accepted + e_j * size
                     var = var + e_j / (info[w][j, j] + 1e-300)
-                    # What this jump explains is no longer evidence for the others, in every window.
-                    evidence = [G - Jw[:, j] * (pick * size) for G, Jw in zip(evidence, info)]
+            # What this pass's jump explains is no longer evidence for the others, in every
+            # window (no decision of the pass depends on it: the pass accepts one at most).
+            evidence = [G - Jw @ accepted for G, Jw in zip(evidence, info)]
 
         coupled = ca.vertcat(*[ca.fmin(1, sum(accept[j] * overlap[i][j] for j in range(nj)))
                                for i in range(nj)])

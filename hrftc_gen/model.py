@@ -169,6 +169,16 @@ class A465:
         return _function("inverse_dynamics", {"theta": theta, "omega": omega, "alpha": alpha},
                          {"tau": tau})
 
+    @cached_property
+    def configuration_joints(self) -> tuple[int, ...]:
+        """The joints whose angles D, C and g depend on (θ2, θ3: joint 1 turns about the
+        vertical), 0-based."""
+        theta, omega = ca.SX.sym("theta", N_JOINTS), ca.SX.sym("omega", N_JOINTS)
+        p = self.parameters
+        terms = ca.vertcat(ca.vec(mass_matrix_expr(p, theta)),
+                           ca.vec(coriolis_matrix_expr(p, theta, omega)), gravity_expr(p, theta))
+        return tuple(i for i in range(N_JOINTS) if ca.depends_on(terms, theta[i]))
+
     # -- continuous and discrete dynamics -----------------------------------------------------
     def dynamics_expr(self, x: ca.SX, tau: ca.SX, rho: ca.SX) -> ca.SX:
         """ẋ = f(x, τ, ρ): D(θ) ω̇ + C(θ, ω) ω + g(θ) = (I − ρ) τ, eqs. (42), (21)."""

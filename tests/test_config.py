@@ -36,6 +36,8 @@ def test_file_overrides_parameters_and_discretisation(tmp_path):
     ({"parameters": {"b16": -1.0}}, "mass matrix D(θ) is invertible"),
     ({"filter": {"integrator": "rk45"}},
      "filter.integrator: expected one of 'euler', 'heun', 'rk4', got 'rk45'"),
+    ({"filter": {"covariance_integrator": "exact"}},
+     "filter.covariance_integrator: expected one of 'euler', 'heun', 'rk4', got 'exact'"),
 ])
 def test_bad_config_is_one_line_naming_the_key(data, fragment):
     with pytest.raises(InputError) as error:

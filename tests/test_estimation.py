@@ -6,12 +6,14 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from hrftc_gen.estimation import VARIANTS, FilterStep, filter_step
+from hrftc_gen.estimation import VARIANTS, FilterOptions, FilterStep, filter_step
 from hrftc_gen.model import N_STATES
 
 
 class LinearArm:
     """x(k+1) = A x(k) + B (1 − ρ) τ: the UKF must then be the Kalman filter."""
+
+    configuration_joints = ()  # no angle is special to a linear plant
 
     def __init__(self, seed=0):
         rng = np.random.default_rng(seed)
@@ -136,3 +138,26 @@ def test_structured_step_equals_the_plain_formulation(default_config, arm, varia
         scale = np.maximum(np.abs(slow).max(axis=1), 1e-300)
         tolerance = 1e-11 if name == "nis" else 1e-12
         assert np.all(np.abs(fast - slow).max(axis=1) <= tolerance * scale), name
+
+
+def test_the_mean_follows_the_integrator_and_the_spread_the_covariance_integrator(arm):
+    """The central sigma point (the predicted mean) is stepped by ``integrator``, the other
+    points' offsets from it by ``covariance_integrator``: with a small P the default (RK4 mean,
+    Euler spread) predicts the all-RK4 filter's mean to within the curvature term, while an
+    Euler mean is off by Te²/2 ω̇; its covariance is the all-RK4 one to O(Te)."""
+    rng = np.random.default_rng(5)
+    x_hat = np.concatenate([rng.uniform(-1, 1, 3), rng.uniform(-2, 2, 3), [0.1, 0.2, 0.3]])
+    P, Q, R = 1e-8 * np.eye(9), 1e-10 * np.eye(9), 1e-2 * np.eye(6)
+    tau, y = np.array([3.0, 20.0, 5.0]), np.full(6, np.nan)  # nothing measured: the prediction
+
+    def predicted(options):
+        out = _call(filter_step(arm, "jukf", options), x_hat, P, Q, R, tau, y)
+        return out[0].ravel(), out[1]
+
+    x_default, P_default = predicted(FilterOptions())
+    x_rk4, P_rk4 = predicted(FilterOptions(covariance_integrator="rk4"))
+    x_euler, _ = predicted(FilterOptions(integrator="euler", covariance_integrator="euler"))
+    assert FilterOptions().covariance_integrator == "euler" != FilterOptions().integrator
+    assert np.abs(x_default - x_rk4).max() < 1e-11
+    assert np.abs(x_euler - x_rk4).max() > 1e-7
+    assert 0 < np.abs(P_default - P_rk4).max() < 1e-2 * np.abs(P_rk4).max()
