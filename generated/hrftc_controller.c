@@ -116,7 +116,7 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
   const casadi_real* cas_arg[8];
   casadi_real* cas_res[10];
   casadi_int cas_iw[1];
-  casadi_real cas_w[318];
+  casadi_real cas_w[276];
   hrftc_real tmp_x_hat_next[6];
   hrftc_real tmp_P_next[36];
   hrftc_real tmp_Q_hat_next[36];
@@ -305,7 +305,7 @@ int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hr
   const casadi_real* cas_arg[8];
   casadi_real* cas_res[10];
   casadi_int cas_iw[1];
-  casadi_real cas_w[549];
+  casadi_real cas_w[463];
   hrftc_real tmp_x_hat_next[9];
   hrftc_real tmp_P_next[81];
   hrftc_real tmp_Q_hat_next[81];
@@ -610,7 +610,7 @@ int hrftc_controller_step(const hrftc_real state[338], const hrftc_real y[6], co
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[23];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1587];
+  casadi_real cas_w[1501];
   hrftc_real tmp_state_next[338];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];

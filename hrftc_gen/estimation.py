@@ -38,8 +38,16 @@ How the covariances stay symmetric positive definite (the printed algorithm does
 7. *Structure.* Only the lower triangle of each symmetric product (Σ Wi di diᵀ, the Joseph
    form, K R̂ Kᵀ) is formed and mirrored, the loss signature Σ⁻ = A Σ + B is three forward
    directional derivatives of γ0 instead of the Jacobian [A B], and CasADi's ``cse`` merges
-   the sigma points' shared subexpressions: 20.1k operations for the AJUKF instead of 28.9k.
+   the sigma points' shared subexpressions: 10.2k operations for the AJUKF instead of 16.0k.
    ``structured = False`` gives the plain formulation it is tested equal to.
+
+8. *Two schemes for the model.* The central sigma point, hence the predicted mean, steps by
+   ``integrator`` (RK4); the other points' offsets from it, the noise matching's residual and
+   the loss signature by ``covariance_integrator`` (Euler): they only feed second moments,
+   where Euler's O(Te) relative error is far below the noise, while an Euler mean is off by
+   Te²/2 ω̇ a sample, which the jump test reads as losses at high speed (docs/estimation.md).
+   P is factored with the configuration angles first, so most points share the centre's
+   trigonometry and mass matrix.
 
 The AJUKF follows a fault's step in ρ with a likelihood-ratio test for a jump of the losses
 (:meth:`FilterStep._loss_jump`); ``docs/estimation.md`` gives the reasons and the numbers.
@@ -293,11 +301,18 @@ class FilterStep:
                        + (W0c - W0m - 1) * symmetric_product(mean_offset, mean_offset,
                                                              structured=False))
         x_pred = gamma0 + mean_offset
-        P_pred = P_gamma + symmetrise(Q_hat)
+        # The adaptive variants' noise estimates are diagonal (one variance per channel, point
+        # 3): only the diagonals of the Q̂, R̂ handed in are read, and the products with them
+        # skip the zeros. The fixed Q, R of the UKF and JUKF are whatever the user gives.
+        if o.adaptive:
+            Q_used, R_used = ca.diag(ca.diag(Q_hat)), ca.diag(ca.diag(R_hat))
+        else:
+            Q_used, R_used = symmetrise(Q_hat), symmetrise(R_hat)
+        P_pred = P_gamma + Q_used
 
         # Measurement update (eqs. 8-11) on the channels the gate lets through: linear
         # measurement, Cholesky gain, Joseph form.
-        Pyy_all = P_pred[:m, :m] + symmetrise(R_hat)  # H P⁻ Hᵀ + R̂
+        Pyy_all = P_pred[:m, :m] + R_used  # H P⁻ Hᵀ + R̂
         finite = ca.fabs(y) <= ca.DM(measurement_limits(N_JOINTS, N_JOINTS))  # false for NaN
         # A reading repeated exactly is stale (a stuck sensor or a frozen bus): a noisy sensor
         # never repeats itself to the last bit. Quantised sensors set stale_check = False.
@@ -314,7 +329,7 @@ class FilterStep:
         x_new = x_pred + K @ xi
         I_KH = ca.SX.eye(n) - K @ H
         P_new = (symmetric_product(I_KH, I_KH, P_pred, structured=o.structured)
-                 + symmetric_product(K, K, symmetrise(R_hat), structured=o.structured))
+                 + symmetric_product(K, K, R_used, structured=o.structured))
         nis = ca.sumsqr(forward_substitution(Lyy, xi))
 
         k_new = k + 1
@@ -440,7 +455,7 @@ class FilterStep:
         lag_ok = ca.logic_and(r_ok, r_prev_ok)
         y_safe = ca.if_else(all_used, y, parts["y_prev"])  # never let a NaN into the memory
         r = ca.if_else(r_ok, y_safe - self.arm.plant_step_expr(parts["y_prev"], tau, rho_hat,
-                                                                   o.covariance_integrator), 0)
+                                                                   o.integrator), 0)
         n0, n1 = parts["moment_counts"][0] + r_ok, parts["moment_counts"][1] + lag_ok
 
         def average(mean, value, count, ok):
