@@ -8,7 +8,8 @@
     [filter]              # sigma-point filter options (hrftc_gen.estimation.FilterOptions)
     alpha = 0.15
     forgetting = 0.999
-    integrator = "rk4"    # the filter's model: "rk4", "heun" or "euler" (the plant is RK4)
+    integrator = "rk4"    # the filter's model for the mean: "rk4", "heun" or "euler"
+    covariance_integrator = "euler"  # ... for the sigma points' spread and the loss signature
     [control]             # weights and gains of the laws (hrftc_gen.control.ControlOptions)
     hinf_bandwidth = 8.0
     ntsm_gain = 40.0

@@ -38,14 +38,16 @@ How the covariances stay symmetric positive definite (the printed algorithm does
 7. *Structure.* Only the lower triangle of each symmetric product (Σ Wi di diᵀ, the Joseph
    form, K R̂ Kᵀ) is formed and mirrored, the loss signature Σ⁻ = A Σ + B is three forward
    directional derivatives of γ0 instead of the Jacobian [A B], and CasADi's ``cse`` merges
-   the sigma points' shared subexpressions: 10.2k operations for the AJUKF instead of 16.0k.
+   the sigma points' shared subexpressions: 9.6k operations for the AJUKF instead of 15.5k.
    ``structured = False`` gives the plain formulation it is tested equal to.
 
-8. *Two schemes for the model.* The central sigma point, hence the predicted mean, steps by
-   ``integrator`` (RK4); the other points' offsets from it, the noise matching's residual and
-   the loss signature by ``covariance_integrator`` (Euler): they only feed second moments,
-   where Euler's O(Te) relative error is far below the noise, while an Euler mean is off by
-   Te²/2 ω̇ a sample, which the jump test reads as losses at high speed (docs/estimation.md).
+8. *Two schemes for the model.* The one-step predictions, the central sigma point (hence the
+   predicted mean) and the noise matching's residual, step by ``integrator`` (RK4); the other
+   points' offsets from the centre and the loss signature by ``covariance_integrator``
+   (Euler): they only shape P and the jump test's statistic, where Euler's O(Te) relative
+   error is far below the noise, while an Euler prediction is off by Te²/2 ω̇ a sample, which
+   the jump test reads as losses at high speed and the noise matching as noise
+   (docs/estimation.md).
    P is factored with the configuration angles first, so most points share the centre's
    trigonometry and mass matrix.
 
@@ -94,12 +96,12 @@ class FilterOptions:
     # loss signature by three directional derivatives instead of a Jacobian, common
     # subexpressions merged); False gives the plain formulation it is verified against.
     structured: bool = True
-    # The scheme by which the filter's model steps over Te (model.INTEGRATORS): the central
-    # sigma point, so the predicted mean, and the noise matching's residual. The plant is
-    # always RK4.
+    # The scheme by which the filter's model predicts one sample ahead (model.INTEGRATORS):
+    # the central sigma point, so the predicted mean, and the noise matching's residual. The
+    # plant is always RK4.
     integrator: str = "rk4"
-    # The scheme for the other sigma points' offsets from the central one, i.e. for the
-    # propagation of the spread (P) and the loss signature.
+    # The scheme for the other sigma points' offsets from the central one (the propagation
+    # of P) and for the loss signature (point 8).
     covariance_integrator: str = "euler"
 
     @property

@@ -161,3 +161,19 @@ def test_the_mean_follows_the_integrator_and_the_spread_the_covariance_integrato
     assert np.abs(x_default - x_rk4).max() < 1e-11
     assert np.abs(x_euler - x_rk4).max() > 1e-7
     assert 0 < np.abs(P_default - P_rk4).max() < 1e-2 * np.abs(P_rk4).max()
+
+
+def test_adaptive_filters_read_only_the_diagonals_of_their_noise_estimates(arm):
+    """Q̂, R̂ of the AUKF and AJUKF are diagonal estimates (one variance a channel): a full
+    matrix handed in acts as its diagonal; the UKF's fixed Q, R are used whole."""
+    rng = np.random.default_rng(6)
+    x_hat = np.concatenate([rng.uniform(-1, 1, 3), rng.uniform(-2, 2, 3), [0.1, 0.2, 0.3]])
+    P, tau = _spd(rng, 9, 0.1), np.array([3.0, 20.0, 5.0])
+    Q, R = _spd(rng, 9, 0.01), _spd(rng, 6, 0.02)
+    y = x_hat[:6] + rng.normal(scale=0.05, size=6)
+    for variant, n, same in (("ajukf", 9, True), ("aukf", 6, True), ("ukf", 6, False)):
+        step = filter_step(arm, variant)
+        args = (x_hat[:n], P[:n, :n])
+        full = _call(step, *args, Q[:n, :n], R, tau, y)
+        diagonal = _call(step, *args, np.diag(np.diag(Q[:n, :n])), np.diag(np.diag(R)), tau, y)
+        assert all(np.array_equal(a, b) for a, b in zip(full, diagonal)) == same, variant
