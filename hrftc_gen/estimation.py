@@ -283,7 +283,7 @@ class FilterStep:
 
         # Time update (eqs. 3-5): sigma points about x̂, propagated through the model.
         # The Cholesky factor of P with the states the arm's configuration depends on first
-        # (θ2, θ3), so that only 4 of the 18 offset points move them and the rest share the
+        # (θ2, θ3), so that only 4 of the offset points move them and the rest share the
         # central point's sines, cosines and mass matrix (any square root of P gives the UT).
         order = self.sigma_order
         L, raised_P = guarded_cholesky(symmetrise(P)[order, order], o.pivot_floor)
