@@ -358,17 +358,18 @@ class FilterStep:
             ["x_hat_next", "P_next", "Q_hat_next", "R_hat_next", "stats_next", "k_next", "nis",
              "guards", "jumps", "gated"])
 
-    def _unscented_moments(self, x_hat, tau, gamma0, spread, D):
-        """x̄ − γ0 and P_γ of eqs. (4)-(5) from the sigma points' offsets D = [γ(x̂ ± Sj) − γ0],
-        S = spread, exploiting the rows of the model that are affine in the state (θ under
-        Euler, ρ always): for those the unscented transform is exact, so their offsets are
+    def _unscented_moments(self, x_hat, tau, centre, spread, D):
+        """x̄ − γ0 and P_γ of eqs. (4)-(5) from the sigma points' offsets D = [γ(x̂ ± Sj) − c],
+        S = spread, c = ``centre`` (x̂ stepped by the spread's scheme), exploiting the rows of
+        that scheme that are affine in the state (θ under Euler, ρ always): for those the
+        unscented transform is exact, so their offsets are
         A Sj and their mean offset is 0, and only the rows of the nonlinear dynamics need the
         sums over sigma points. The lower triangles are formed and mirrored. In exact
         arithmetic this is the plain formulation's result.
         """
         o, n = self.options, self.n
         W0m, W0c, Wi = o.weights
-        jacobian = ca.jacobian(gamma0, x_hat)
+        jacobian = ca.jacobian(centre, x_hat)
         affine = [i for i in range(n)
                   if not ca.depends_on(jacobian[i, :], ca.vertcat(x_hat, tau))]
         curved = [i for i in range(n) if i not in affine]
@@ -476,7 +477,7 @@ class FilterStep:
                                 all_used, r_ok)
         return ca.diag(Q_diag), ca.diag(R_diag), memory_new
 
-    def _loss_jump(self, memory, x_hat, gamma0, K, Lyy, U, xi, inflation, x_new, P_new):
+    def _loss_jump(self, memory, x_hat, centre, K, Lyy, U, xi, inflation, x_new, P_new):
         """Generalised likelihood-ratio test for a jump in ρ, and the jump when it is accepted.
 
         Eq. (22) models ρ as a slow random walk, which cannot follow a fault's step, and the
@@ -511,14 +512,14 @@ class FilterStep:
         info = [ca.reshape(memory[f"information{w}"], nj, nj) for w in range(nw)]
         rho = x_hat[nx:]
         # Σ⁻ = A Σ + B at this sample (Σ is stored after the update), A and B the Jacobians of
-        # the central sigma point's propagation γ0 = f(x̂, τ, ρ̂), which the time update computed
-        # already. Column j is the derivative of γ0 along [Σj; ej]: three forward directional
-        # derivatives instead of the nine columns of [A B].
+        # ``centre``, x̂ stepped by the spread's scheme, which the time update computed already.
+        # Column j is its derivative along [Σj; ej]: three forward directional derivatives
+        # instead of the nine columns of [A B].
         directions = ca.vertcat(sig, ca.SX.eye(nj))
         if o.structured:
-            sig_pred = ca.jtimes(gamma0[:nx], x_hat, directions)
+            sig_pred = ca.jtimes(centre[:nx], x_hat, directions)
         else:
-            sig_pred = ca.jacobian(gamma0[:nx], x_hat) @ directions
+            sig_pred = ca.jacobian(centre[:nx], x_hat) @ directions
         Kx = K[:nx, :]
         white = forward_substitution(Lyy, U @ sig_pred)  # Lyy⁻¹ Σ⁻ on the used channels
         white_xi = forward_substitution(Lyy, xi)
@@ -558,12 +559,12 @@ class FilterStep:
                     e_j = ca.SX.zeros(nj)
                     e_j[j] = pick
                     accept = accept + e_j
-                    nu = nu + e_j * size
                     accepted = accepted + e_j * size
                     var = var + e_j / (info[w][j, j] + 1e-300)
             # What this pass's jump explains is no longer evidence for the others, in every
             # window (no decision of the pass depends on it: the pass accepts one at most).
             evidence = [G - Jw @ accepted for G, Jw in zip(evidence, info)]
+            nu = nu + accepted
 
         coupled = ca.vertcat(*[ca.fmin(1, sum(accept[j] * overlap[i][j] for j in range(nj)))
                                for i in range(nj)])
