@@ -121,11 +121,7 @@ def maths_function(entry: Emitted) -> ca.Function:
     step. A controller step's call of its filter is emitted as a dependency of its own. Other
     Functions are wrapped, calling the registered one."""
     f = entry.function
-    if f.is_a("SXFunction"):
-        inputs = f.sx_in()
-        return ca.Function(MATHS_PREFIX + f.name(), inputs, f.call(inputs), f.name_in(),
-                           f.name_out())
-    inputs = f.mx_in()
+    inputs = f.sx_in() if f.is_a("SXFunction") else f.mx_in()
     return ca.Function(MATHS_PREFIX + f.name(), inputs, f.call(inputs), f.name_in(), f.name_out())
 
 
