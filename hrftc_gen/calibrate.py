@@ -35,7 +35,7 @@ from .model import N_STATES
 from .scenario import PACKAGED, Scenario, load_scenario
 from .backends import engine_for
 from .batch import BatchEngine
-from .campaign import CampaignSpec, read_table, run_campaign
+from .campaign import DETECTION_WINDOW, CampaignSpec, read_table, run_campaign
 from .sim import Estimates, Truth, batch_estimations, run_estimation, summarize
 
 DETECTOR_FILE = "detector.json"
@@ -221,7 +221,7 @@ def calibrate_campaign(spec: CampaignSpec, false_alarm_rate: float, out_dir: str
     found = delays[np.isfinite(delays)]
     result["faulty"] = {
         "runs": int(delays.size), "missed": int(delays.size - found.size),
-        "detected_within_50ms": int(np.sum(found <= 0.050 + 1e-9)),
+        "detected_within_50ms": int(np.sum(found <= DETECTION_WINDOW + 1e-9)),
         "delay_median": float(np.median(found)) if found.size else None,
         "delay_p90": float(np.quantile(found, 0.9)) if found.size else None,
         "delay_max": float(found.max()) if found.size else None,
@@ -290,7 +290,8 @@ def validate(runs: int, threshold: float, *, estimator: str = "ajukf", backend: 
             "missed_detections": int(np.sum(np.isinf(delays))) if delays else 0,
             "max_detection_delay": float(np.max(delays)) if delays else None,
             "faults": len(delays),
-            "detected_within_50ms": int(np.sum(np.array(delays) <= 0.050)) if delays else 0,
+            "detected_within_50ms": (int(np.sum(np.array(delays) <= DETECTION_WINDOW))
+                                     if delays else 0),
             "mean_detection_delay": (float(np.mean([d for d in delays if np.isfinite(d)]))
                                      if delays and np.isfinite(delays).any() else None),
             "max_loss_error": float(np.max(errors)) if errors else None,
