@@ -6,9 +6,12 @@
   does not depend on the machine's load).
 - The same Functions through CasADi's virtual machine from Python, one call at a time and in
   batch through ``Function.map`` (no Python between samples).
-- What a user would otherwise run on the same model: filterpy's UnscentedKalmanFilter (the
-  ``bench`` extra) and a vectorised numpy UKF, both on the joint state (the JUKF's model), the
-  plant evaluated by :mod:`hrftc_gen.sx_emit`; compared with the C JUKF step.
+- What a user would otherwise run on the same model, on the joint state (the JUKF's model),
+  compared with the C JUKF step: filterpy's UnscentedKalmanFilter (the ``bench`` extra) with
+  the arm written by hand in numpy (:class:`HandWrittenA465`, what a filterpy user has), and
+  again with the plant emitted from the CasADi model by :mod:`hrftc_gen.sx_emit` (the fastest
+  Python model there is: it isolates filterpy's own cost); a vectorised numpy UKF with the
+  emitted plant over all sigma points at once.
 - The batch engine: AJUKF filter steps per second over many open-loop runs on all cores.
 - Footprint: sizeof of the structs, the deepest stack of each entry point (gcc
   ``-fcallgraph-info=su``), and the library's undefined symbols (no allocator among them: zero
@@ -36,7 +39,7 @@ from .build import find_compiler, library_sources
 from .config import GeneratorConfig
 from .errors import BuildError
 from .estimation import filter_step, filter_trajectory
-from .model import N_JOINTS, N_STATES
+from .model import A465, N_JOINTS, N_STATES, runge_kutta_step
 from .sx_emit import numpy_function
 from .registry import registry
 from .scenario import load_scenario
@@ -180,6 +183,56 @@ def casadi_timings(config: GeneratorConfig, names: list[str], samples: int, tria
     return entries
 
 
+class HandWrittenA465:
+    """The arm as a filterpy user without hrftc_gen writes it for ``fx``, one sigma point per
+    call: eq. (43)'s D(θ), C(θ, ω) and g(θ) as numpy arrays, three functions as
+    :mod:`hrftc_gen.model` spells them, ω̇ by ``np.linalg.solve``, stepped by the filter's
+    Runge-Kutta scheme. Written out again on purpose rather than derived from the CasADi
+    model, since it stands for the code a user would have instead; a test holds it to the
+    CasADi plant within 1e-12."""
+
+    def __init__(self, arm: A465, integrator: str):
+        self.p, self.integrator = arm.parameters, integrator
+        self.substeps, self.h = arm.discretisation.substeps, arm.Te / arm.discretisation.substeps
+
+    def mass_matrix(self, theta):
+        p = self.p
+        s2, s3, c2, c3 = np.sin(theta[1]), np.sin(theta[2]), np.cos(theta[1]), np.cos(theta[2])
+        c23 = np.cos(theta[1] - theta[2])
+        d11 = (p.b1 + p.b5 + p.b2 * s2**2 + p.b6 * c2**2 + p.b4 * s3**2 + p.b7 * c3**2
+               + 2 * p.b3 * s2 * s3)
+        return np.array([[d11, 0.0, 0.0],
+                         [0.0, p.b13 + 0.5 * p.b3 * c23, p.b14 + 0.5 * p.b3 * c23],
+                         [0.0, p.b17 + 0.5 * p.b3 * c23, p.b16]])
+
+    def coriolis_matrix(self, theta, omega):
+        p = self.p
+        s2, s3, c2, c3 = np.sin(theta[1]), np.sin(theta[2]), np.cos(theta[1]), np.cos(theta[2])
+        s23, S23 = np.sin(theta[1] - theta[2]), np.sin(theta[1] + theta[2])
+        w1, w2, w3 = omega
+        return np.array([
+            [0.0, (p.b2 * s2 * c2 + p.b3 * c2 * s3) * w1, (p.b3 * s2 * c3 + p.b4 * s3 * c3) * w1],
+            [-(2 * p.b11 * s2 * c2 + 2 * p.b12 * s3 * c3 + 0.5 * p.b3 * S23) * w1,
+             -0.5 * p.b3 * s23 * w2 + p.b10, 0.5 * p.b3 * s23 * w3],
+            [-(2 * p.b12 * s3 * c3 + 0.5 * p.b3 * s2 * c3) * w1, -0.5 * p.b3 * s23 * w2, p.b15]])
+
+    def gravity(self, theta):
+        p = self.p
+        return np.array([0.0, p.b8 * np.sin(theta[1]) + p.b9 * np.sin(theta[2]),
+                         p.b9 * np.sin(theta[2])])
+
+    def dynamics(self, x, tau, rho):
+        theta, omega = x[:N_JOINTS], x[N_JOINTS:]
+        rhs = (1 - rho) * tau - self.coriolis_matrix(theta, omega) @ omega - self.gravity(theta)
+        return np.concatenate([omega, np.linalg.solve(self.mass_matrix(theta), rhs)])
+
+    def plant_step(self, x, tau, rho):
+        for _ in range(self.substeps):
+            x = runge_kutta_step(lambda z: self.dynamics(z, tau, rho), x, self.h, self.integrator,
+                                 np.zeros(N_STATES))
+        return x
+
+
 class NumpyJointUKF:
     """The textbook UKF on the JUKF's joint state [x; ρ] (random-walk ρ, y = [θ; ω] + v, the
     paper's α, β, κ), sigma points propagated all at once through the filter's model of the
@@ -218,7 +271,8 @@ class NumpyJointUKF:
 
 
 def comparator_timings(config: GeneratorConfig, steps: int, trials: int) -> list[dict]:
-    """filterpy's UKF (if installed) and the vectorised numpy UKF on the JUKF's model."""
+    """filterpy's UKF (if installed), on each plant model, and the vectorised numpy UKF on the
+    JUKF's model."""
     arm = config.plant()
     run = reference_trajectory(arm, (steps + 1) * arm.Te)
     ukf = NumpyJointUKF(config)
@@ -239,21 +293,22 @@ def comparator_timings(config: GeneratorConfig, steps: int, trials: int) -> list
         return entries
     o = ukf.options
     points = MerweScaledSigmaPoints(n, alpha=o.alpha, beta=o.beta, kappa=o.kappa)
-    plant = ukf.plant
+    models = {"filterpy, hand-written model": HandWrittenA465(arm, o.integrator).plant_step,
+              "filterpy, emitted model": lambda x, tau, rho: ukf.plant(x, tau, rho)[0]}
+    for impl, plant in models.items():
+        def fx(x, dt, tau, plant=plant):
+            return np.concatenate([plant(x[:N_STATES], tau, x[N_STATES:]), x[N_STATES:]])
 
-    def fx(x, dt, tau):
-        return np.concatenate([plant(x[:N_STATES], tau, x[N_STATES:])[0], x[N_STATES:]])
+        def filterpy_run(fx=fx):
+            f = UnscentedKalmanFilter(dim_x=n, dim_z=N_STATES, dt=arm.Te,
+                                      hx=lambda x: x[:N_STATES], fx=fx, points=points)
+            f.x, f.P, f.Q, f.R = x0.copy(), P0.copy(), Q, R
+            for k in range(1, steps + 1):
+                f.predict(tau=run["tau"][k - 1])
+                f.update(run["y"][k])
 
-    def filterpy_run():
-        f = UnscentedKalmanFilter(dim_x=n, dim_z=N_STATES, dt=arm.Te, hx=lambda x: x[:N_STATES],
-                                  fx=fx, points=points)
-        f.x, f.P, f.Q, f.R = x0.copy(), P0.copy(), Q, R
-        for k in range(1, steps + 1):
-            f.predict(tau=run["tau"][k - 1])
-            f.update(run["y"][k])
-
-    entries.append(_entry("jukf_step", "filterpy", tuple(v / steps for v in
-                                                        _timed(filterpy_run, 1, trials))))
+        entries.append(_entry("jukf_step", impl, tuple(v / steps for v in
+                                                      _timed(filterpy_run, 1, trials))))
     return entries
 
 
@@ -344,7 +399,7 @@ def bench(config: GeneratorConfig | None = None, quick: bool = False) -> dict:
     for name in names:
         ratios[f"{name}: casadi vm per call / c"] = us(name, "casadi vm, per call") / us(name, "c -O2")
         ratios[f"{name}: Function.map / c"] = us(name, "casadi vm, Function.map") / us(name, "c -O2")
-    for impl in ("numpy, vectorised", "filterpy"):
+    for impl in ("numpy, vectorised", "filterpy, hand-written model", "filterpy, emitted model"):
         if any(e["impl"] == impl for e in entries):
             ratios[f"jukf_step: {impl} / c"] = us("jukf_step", impl) / us("jukf_step", "c -O2")
     loop = f"closed loop {2.0 if quick else 10.0:g} s"

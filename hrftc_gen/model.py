@@ -107,6 +107,18 @@ def gravity_expr(p: A465Parameters, theta: ca.SX) -> ca.SX:
     return ca.vertcat(0, p.b8 * s2 + p.b9 * s3, p.b9 * s3)
 
 
+def runge_kutta_step(derivative, x, h: float, integrator: str, zero):
+    """One step of length h of ``integrator``'s explicit Runge-Kutta scheme (:data:`INTEGRATORS`)
+    for ẋ = derivative(x); ``zero`` is x's zero (an SX or an array: the sums start there)."""
+    a, b, denominator = INTEGRATORS[integrator]
+    stages = []
+    for row in a:
+        shift = sum((h * coefficient * k for coefficient, k in zip(row, stages) if coefficient),
+                    zero)
+        stages.append(derivative(x + shift))
+    return x + (h / denominator) * sum((weight * k for weight, k in zip(b, stages)), zero)
+
+
 def _function(name: str, inputs: dict[str, ca.SX], outputs: dict[str, ca.SX]) -> ca.Function:
     # Dense outputs: the C API then hands out plain column-major arrays of fixed size.
     return ca.Function(name, list(inputs.values()), [ca.densify(v) for v in outputs.values()],
@@ -198,17 +210,10 @@ class A465:
     def plant_step_expr(self, x: ca.SX, tau: ca.SX, rho: ca.SX, integrator: str = "rk4") -> ca.SX:
         """x(k+1) from x(k) over Te with τ, ρ held (zero-order hold), by ``integrator``'s
         explicit Runge-Kutta scheme (:data:`INTEGRATORS`) in ``substeps`` steps."""
-        a, b, denominator = INTEGRATORS[integrator]
         n, Te = self.discretisation.substeps, self.discretisation.Te
-        h = Te / n
         for _ in range(n):
-            stages = []
-            for row in a:
-                shift = sum((h * coefficient * k for coefficient, k in zip(row, stages)
-                             if coefficient), ca.SX.zeros(x.shape))
-                stages.append(self.dynamics_expr(x + shift, tau, rho))
-            x = x + (h / denominator) * sum((weight * k for weight, k in zip(b, stages)),
-                                            ca.SX.zeros(x.shape))
+            x = runge_kutta_step(lambda z: self.dynamics_expr(z, tau, rho), x, Te / n, integrator,
+                                 ca.SX.zeros(x.shape))
         return x
 
     @cached_property

@@ -4,12 +4,14 @@ they say; single precision really is single."""
 import subprocess
 from dataclasses import replace
 
+import casadi as ca
 import numpy as np
 import pytest
 
 from hrftc_gen.batch import BatchEngine
-from hrftc_gen.bench import NumpyJointUKF, build_benchmark, footprint
+from hrftc_gen.bench import HandWrittenA465, NumpyJointUKF, build_benchmark, footprint
 from hrftc_gen.codegen import render
+from hrftc_gen.model import A465, Discretisation
 from hrftc_gen.sx_emit import numpy_function
 from hrftc_gen.scenario import load_scenario
 from hrftc_gen.sim import batch_estimations, run_estimation, simulate_closed_loop
@@ -79,6 +81,25 @@ def test_numpy_model_is_the_casadi_function(arm):
     x, tau, rho = rng.normal(size=(6, 19)), rng.normal(size=(3, 19)), rng.uniform(size=(3, 19))
     ours = np.array(numpy_function(arm.plant_step)(x, tau, rho)[0])
     assert np.array_equal(ours, np.asarray(arm.plant_step.map(19)(x, tau, rho)))
+
+
+@pytest.mark.parametrize("integrator, substeps", [("rk4", 1), ("heun", 2)])
+def test_hand_written_model_is_the_casadi_plant(integrator, substeps):
+    """filterpy's comparator model, written out by hand, steps the arm as the CasADi plant does
+    (within 1e-12 relative), whatever the scheme and substeps, so the comparison is on the
+    same model."""
+    arm = A465(discretisation=Discretisation(substeps=substeps))
+    x, tau, rho = (ca.SX.sym(name, size) for name, size in (("x", 6), ("tau", 3), ("rho", 3)))
+    plant = ca.Function("plant", [x, tau, rho], [arm.plant_step_expr(x, tau, rho, integrator)])
+    hand = HandWrittenA465(arm, integrator)
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        x, tau, rho = rng.normal(size=6), rng.normal(size=3), rng.uniform(size=3)
+        x[3:] *= 100  # fast joints: the Coriolis terms matter
+        expected = np.asarray(plant(x, tau, rho)).ravel()
+        got = hand.plant_step(x, tau, rho)
+        assert np.max(np.abs(got - expected)) <= 1e-12 * np.max(np.abs(expected))
+        assert not np.array_equal(got, x)
 
 
 def test_numpy_ukf_comparator_is_a_working_filter(default_config):
