@@ -253,6 +253,28 @@ class FilterStep:
             start += size
         return out
 
+    def memory_scales(self, stats: np.ndarray) -> np.ndarray:
+        """The magnitude each entry of the memory ``stats`` (one sample per row) is compared
+        at in single precision (``verify``): per field of :attr:`stats_layout`, its largest
+        |value|, at least 1 (float rounds an entry relative to what it was computed from, and
+        a cancelling entry, an off-diagonal information term, carries its neighbours' error).
+        A window's loss-jump evidence G is measured against its spread without a jump, √Jjj of
+        its information, too: it is corrected by J ν, and its test is G² / Jjj."""
+        stats = np.atleast_2d(np.asarray(stats, dtype=float))
+        scales, where, start = np.empty_like(stats), {}, 0
+        for name, size in self.stats_layout:
+            block = np.abs(stats[:, start:start + size])
+            scales[:, start:start + size] = np.maximum(1.0, block.max(axis=1, keepdims=True))
+            where[name] = slice(start, start + size)
+            start += size
+        for w in range(len(self.options.jump_memories) if self.options.joint
+                       and self.options.adaptive else 0):
+            information = stats[:, where[f"information{w}"]][:, ::N_JOINTS + 1]
+            spread = np.sqrt(np.abs(information)).max(axis=1, keepdims=True)
+            evidence = where[f"evidence{w}"]
+            scales[:, evidence] = np.maximum(scales[:, evidence], spread)
+        return scales
+
     @cached_property
     def sigma_order(self) -> list[int]:
         """The states in the order P is factored: the arm's configuration angles first."""

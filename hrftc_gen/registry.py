@@ -19,7 +19,7 @@ from .config import GeneratorConfig
 from .contract import Accepted
 from .control import LAWS, ControlLaws
 from .controller import ControllerStep, controller_trajectory
-from .estimation import VARIANTS, filter_step, filter_trajectory
+from .estimation import VARIANTS, FilterStep, filter_step, filter_trajectory
 from .model import N_JOINTS
 
 
@@ -118,6 +118,8 @@ class Emitted:
     along: Callable[[dict], dict] | None = field(default=None, compare=False)
     #: Set on a controller step: its state layout gives the C struct API (hrftc_step & co).
     controller: ControllerStep | None = field(default=None, compare=False)
+    #: Set on a filter step: what its memory's parts are (verify's single-precision scales).
+    filter: FilterStep | None = field(default=None, compare=False)
     #: What the C accepts for inputs whose name alone does not say (see SIGNAL_CONTRACTS).
     accepts: dict[str, Accepted | Contract] = field(default_factory=dict, compare=False)
 
@@ -215,7 +217,7 @@ def _filter_entry(step) -> Emitted:
         step.function, "controller",
         f"one {variant.upper()} step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k)",
         _filter_domains(step), along=lambda run: filter_trajectory(step, run["tau"], run["y"]),
-        accepts=_filter_contracts(step))
+        accepts=_filter_contracts(step), filter=step)
 
 
 def _law_entries(laws: ControlLaws) -> tuple[Emitted, ...]:

@@ -9,7 +9,8 @@ Inputs are seeded: ``samples`` random points drawn from each input's realistic r
 
 and a report row gives, per function, the largest absolute difference, the largest of the
 scaled differences |C − symbolic| / max(1, |symbolic|) (the "rel" column), and where the
-worst one was.
+worst one was. Single-precision C is measured against the largest |symbolic| of each
+element's part instead (:func:`single_precision_scales`), and its struct runs step by step.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import json
 import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -33,10 +35,27 @@ from .model import A465, N_JOINTS
 from .registry import Emitted, registry
 
 TOLERANCE = 1e-12
-#: numpy and ctypes types of hrftc_real, and the tolerance verify holds the C to, per precision
-#: (single: float's 6e-8 rounding, amplified by the filters' Cholesky factors and solves).
-PRECISIONS = {"double": (np.float64, ctypes.c_double, TOLERANCE),
-              "single": (np.float32, ctypes.c_float, 1e-2)}
+
+
+class Precision(NamedTuple):
+    """How verify holds the C of one ``hrftc_real`` to the symbolic model."""
+
+    real: type  # numpy type of hrftc_real
+    ctype: type  # its ctypes type
+    tolerance: float
+    #: Differences measured against the largest |value| of their part of an output
+    #: (:func:`single_precision_scales`) instead of element by element.
+    by_part: bool
+    #: The struct API's run restarted each sample from the symbolic state, so that each sample
+    #: is one step (a float closed loop is a realisation of its own: within seconds one gate
+    #: or jump decision near its bound goes the other way, and the run parts from the double
+    #: one's) instead of running free.
+    step_by_step: bool
+
+
+#: single: float's 6e-8 rounding, amplified by the filters' Cholesky factors and solves.
+PRECISIONS = {"double": Precision(np.float64, ctypes.c_double, TOLERANCE, False, False),
+              "single": Precision(np.float32, ctypes.c_float, 1e-2, True, True)}
 
 
 @dataclass(frozen=True)
@@ -58,6 +77,7 @@ class VerifyReport:
     trajectory_samples: int  # samples of the reference run (a filter's own run has one fewer)
     Te: float
     functions: tuple[FunctionReport, ...]
+    precision: str = "double"  # of hrftc_real in the folder (PRECISIONS)
 
     @property
     def passed(self) -> bool:
@@ -153,8 +173,37 @@ def evaluate_c(library: ctypes.CDLL, f: ca.Function, inputs: list[np.ndarray],
     return [o.astype(np.float64) for o in outputs], status
 
 
+def single_precision_scales(entry: Emitted, symbolic: list[np.ndarray]) -> list[np.ndarray]:
+    """Per output of ``entry``, the magnitude each element's difference is measured against in
+    single precision: the largest |symbolic| of its part at that sample, at least 1. A part is
+    a whole output (float rounds a matrix entry, a state, relative to what it was computed
+    from, not to itself: an entry that nearly cancels carries its neighbours' error), except in
+    a state made of named parts: a controller's state by its fields, a filter's memory by the
+    filter's own scales (:meth:`FilterStep.memory_scales`)."""
+    def normwise(block):
+        return np.broadcast_to(np.maximum(1.0, np.abs(block).max(axis=1, keepdims=True)),
+                               block.shape)
+
+    scales = []
+    for name, block in zip(entry.function.name_out(), symbolic):
+        if entry.filter is not None and name == "stats_next":
+            scales.append(entry.filter.memory_scales(block))
+        elif entry.controller is not None and name == "state_next":
+            scale = np.empty_like(block)
+            for part, where in entry.controller.offsets().items():
+                scale[:, where] = (entry.controller.filter.memory_scales(block[:, where])
+                                   if part == "stats" else normwise(block[:, where]))
+            scales.append(scale)
+        else:
+            scales.append(normwise(block))
+    return scales
+
+
 def compare(entry: Emitted, inputs: list[np.ndarray], c_out: list[np.ndarray],
-            status: np.ndarray, symbolic: list[np.ndarray], tolerance: float) -> FunctionReport:
+            status: np.ndarray, symbolic: list[np.ndarray], tolerance: float,
+            scales: list[np.ndarray] | None = None) -> FunctionReport:
+    """``scales`` (per output, per element): what each difference is divided by; by default
+    max(1, |symbolic|) element by element."""
     f = entry.function
     n = len(status)
     if np.any(status != 0):
@@ -166,7 +215,7 @@ def compare(entry: Emitted, inputs: list[np.ndarray], c_out: list[np.ndarray],
     max_abs, max_rel, worst = 0.0, 0.0, "exact"
     for i, (c, s) in enumerate(zip(c_out, symbolic)):
         diff = np.abs(c - s)
-        rel = diff / np.maximum(1.0, np.abs(s))
+        rel = diff / (np.maximum(1.0, np.abs(s)) if scales is None else scales[i])
         max_abs = max(max_abs, float(diff.max()))
         k, j = np.unravel_index(int(np.argmax(rel)), rel.shape)
         if rel[k, j] > max_rel:
@@ -197,7 +246,7 @@ def verify_struct_api(library: ctypes.CDLL, entry: Emitted, inputs: list[np.ndar
     (from :func:`controller_trajectory`, started as ``hrftc_init`` is below)."""
     step = entry.controller
     suffix = step.name.removeprefix("controller_step")
-    real, double, _ = PRECISIONS[precision]
+    real, double, _, by_part, step_by_step = PRECISIONS[precision]
     State, Output = struct_types(step, double)
     init, advance = getattr(library, "hrftc_init" + suffix), getattr(library, "hrftc_step" + suffix)
     init.restype = advance.restype = ctypes.c_int
@@ -213,6 +262,9 @@ def verify_struct_api(library: ctypes.CDLL, entry: Emitted, inputs: list[np.ndar
         if status_init != 0:
             status[k] = status_init
             break
+        if step_by_step and k > 0:  # from the symbolic state (hrftc_init's own at k = 0)
+            for name, where in step.offsets().items():
+                np.ctypeslib.as_array(getattr(state, name))[:] = inputs[0][k, where]
         args = [np.ascontiguousarray(block[k], dtype=real) for block in inputs[1:]]
         status[k] = advance(ctypes.byref(state), *[a.ctypes.data for a in args],
                             ctypes.byref(out))
@@ -220,7 +272,8 @@ def verify_struct_api(library: ctypes.CDLL, entry: Emitted, inputs: list[np.ndar
                                       for f in step.layout])
         for i, (name, _) in enumerate(STRUCT_OUTPUTS):
             c_out[i + 1][k] = np.ctypeslib.as_array(getattr(out, name))
-    report = compare(entry, inputs, c_out, status, symbolic, tolerance)
+    report = compare(entry, inputs, c_out, status, symbolic, tolerance,
+                     single_precision_scales(entry, symbolic) if by_part else None)
     return FunctionReport(f"hrftc_step{suffix}", report.samples, report.max_abs_diff,
                           report.max_rel_diff, report.passed, report.worst)
 
@@ -272,7 +325,7 @@ def verify_folder(folder: str | Path, samples: int = 1000, seed: int = 0,
     if precision not in PRECISIONS:
         raise InputError(f"{folder / MANIFEST}: precision {precision!r}: expected one of"
                          f" {', '.join(PRECISIONS)}")
-    real, _, default_tolerance = PRECISIONS[precision]
+    real, _, default_tolerance, by_part, _ = PRECISIONS[precision]
     tolerance = default_tolerance if tolerance is None else tolerance
     config = config_from_dict(manifest.get("config", {}), f"{folder / MANIFEST}: config")
     entries = registry(config)
@@ -293,21 +346,25 @@ def verify_folder(folder: str | Path, samples: int = 1000, seed: int = 0,
                       for b in sample_inputs(entry, rng, samples, trajectory)]
             c_out, status = evaluate_c(library, entry.function, inputs, real)
             symbolic = evaluate_symbolic(entry.function, inputs)
-            rows.append(compare(entry, inputs, c_out, status, symbolic, tolerance))
+            rows.append(compare(entry, inputs, c_out, status, symbolic, tolerance,
+                                single_precision_scales(entry, symbolic) if by_part else None))
             if entry.controller is not None:  # the rows after the random ones: the run
                 rows.append(verify_struct_api(library, entry, [b[samples:] for b in inputs],
                                               [b[samples:] for b in symbolic], tolerance,
                                               precision))
     return VerifyReport(str(folder), path.name, tolerance, samples,
                         len(next(iter(trajectory.values()))), config.discretisation.Te,
-                        tuple(rows))
+                        tuple(rows), precision)
 
 
 def format_report(report: VerifyReport) -> str:
     duration = (report.trajectory_samples - 1) * report.Te
     lines = [f"verify {report.folder}: {report.random_samples} random points and the samples of"
              f" a {duration:g} s trajectory per function,"
-             f" pass when |C - symbolic| <= {report.tolerance:g} * max(1, |symbolic|)",
+             f" pass when |C - symbolic| <= {report.tolerance:g} * max(1, |symbolic|"
+             + (" largest in its part" if PRECISIONS[report.precision].by_part else "")
+             + (", struct runs step by step)" if PRECISIONS[report.precision].step_by_step
+                else ")"),
              f"{'function':<24} {'samples':>8} {'max abs diff':>13} {'max rel diff':>13}  pass"]
     for row in report.functions:
         lines.append(f"{row.name:<24} {row.samples:>8} {row.max_abs_diff:>13.3e}"

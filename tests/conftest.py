@@ -16,6 +16,17 @@ def committed_generated() -> Path:
     return folder
 
 
+@pytest.fixture(scope="session")
+def single_generated(default_config, tmp_path_factory) -> Path:
+    """The default config's C generated in single precision (``generate --precision single``)."""
+    from hrftc_gen.codegen import render
+
+    folder = tmp_path_factory.mktemp("single")
+    for name, data in render(default_config, "single").items():
+        (folder / name).write_bytes(data)
+    return folder
+
+
 @pytest.fixture
 def generated_copy(committed_generated, tmp_path) -> Path:
     """A scratch copy of generated/ that a test may build in or edit."""

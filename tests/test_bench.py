@@ -1,8 +1,10 @@
 """The batch engine gives the sample-by-sample numbers; the benchmark's pieces measure what
 they say; single precision really is single."""
 
+import shutil
 import subprocess
 from dataclasses import replace
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -10,7 +12,6 @@ import pytest
 
 from hrftc_gen.batch import BatchEngine
 from hrftc_gen.bench import HandWrittenA465, NumpyJointUKF, build_benchmark, footprint
-from hrftc_gen.codegen import render
 from hrftc_gen.model import A465, Discretisation
 from hrftc_gen.sx_emit import numpy_function
 from hrftc_gen.scenario import load_scenario
@@ -131,15 +132,11 @@ def test_footprint_finds_no_allocator_and_reports_stack(bench_program, require_t
     assert report["sizeof"]["hrftc_state"] > 8 * 300
 
 
-def test_single_precision_emits_float(default_config, tmp_path):
-    single = render(default_config, "single")
-    assert b"typedef float hrftc_real;" in single["hrftc.h"]
-    assert b"typedef double hrftc_real;" in render(default_config)["hrftc.h"]
-    assert "fuzz_main.c" not in single  # its range oracle works in double
-    folder = tmp_path / "single"
-    folder.mkdir()
-    for name, data in single.items():
-        (folder / name).write_bytes(data)
+def test_single_precision_emits_float(committed_generated, single_generated, tmp_path):
+    assert "typedef float hrftc_real;" in (single_generated / "hrftc.h").read_text()
+    assert "typedef double hrftc_real;" in (committed_generated / "hrftc.h").read_text()
+    assert not (single_generated / "fuzz_main.c").exists()  # its range oracle works in double
+    folder = Path(shutil.copytree(single_generated, tmp_path / "single"))
     subprocess.run(["make", "-s", "hrftc_example", "CFLAGS=-std=c99 -O2 -Wall -Wextra -Werror"],
                    cwd=folder, check=True, capture_output=True)
     assert subprocess.run(["./hrftc_example"], cwd=folder).returncode == 0

@@ -117,3 +117,44 @@ def test_verify_refuses_a_hand_edited_folder_before_compiling(committed_generate
     (generated_copy / "hrftc_step.c").unlink()
     assert main(["verify", "--out", str(generated_copy)]) == 2
     assert "hrftc_step.c: missing" in capsys.readouterr().err
+
+
+def test_single_precision_c_agrees_at_its_stated_tolerance(single_generated):
+    """The float C against the symbolic model on the same rounded inputs: every function within
+    1e-2 of its part's magnitude, the struct runs step by step, and the C really rounds as
+    float does."""
+    report = verify_folder(single_generated, samples=20, trajectory_duration=6.5)
+    assert report.precision == "single" and report.tolerance == 1e-2
+    assert report.passed, format_report(report)
+    rows = {row.name: row for row in report.functions}
+    assert {"hrftc_step", "hrftc_step_jukf", "ajukf_step"} <= set(rows)
+    assert 1e-9 < rows["plant_step"].max_rel_diff < 1e-5  # float's rounding, not double's
+    assert "largest in its part, struct runs step by step" in format_report(report)
+
+
+def test_single_precision_scales_are_per_part_and_can_fail(default_config):
+    """A P entry 2 % of P's largest entry off fails, 0.2 % passes; the loss-jump evidence is
+    measured against √J of its window's information, the rest of the memory per field."""
+    from hrftc_gen.registry import registry
+    from hrftc_gen.verify import compare, single_precision_scales
+
+    entry = next(e for e in registry(default_config) if e.name == "ajukf_step")
+    step, f = entry.filter, entry.function
+    rng = np.random.default_rng(3)
+    symbolic = [rng.normal(size=(4, f.numel_out(i))) for i in range(f.n_out())]
+    layout = dict(step.stats_layout)
+    stats = dict(zip(layout, np.split(symbolic[4], np.cumsum(list(layout.values()))[:-1], axis=1)))
+    stats["information0"][:] = np.diag([4e4, 9e4, 1e2]).ravel()
+    stats["evidence0"][:] = 0.3
+    symbolic[4] = np.hstack(list(stats.values()))
+    scales = single_precision_scales(entry, symbolic)
+    start = sum(size for name, size in step.stats_layout[:list(layout).index("evidence0")])
+    assert np.allclose(scales[4][:, start:start + 3], 300.0)
+    assert np.allclose(scales[1], np.maximum(1, np.abs(symbolic[1]).max(axis=1, keepdims=True)))
+    inputs = [np.zeros((4, f.numel_in(i))) for i in range(f.n_in())]
+    status = np.zeros(4, dtype=int)
+    for error, passes in ((0.02, False), (0.002, True)):
+        c_out = [block.copy() for block in symbolic]
+        c_out[1][2, 5] += error * scales[1][2, 5]
+        row = compare(entry, inputs, c_out, status, symbolic, 1e-2, scales)
+        assert row.passed is passes and "P_next[5] at sample 2" in row.worst
