@@ -267,12 +267,12 @@ class FilterStep:
             scales[:, start:start + size] = np.maximum(1.0, block.max(axis=1, keepdims=True))
             where[name] = slice(start, start + size)
             start += size
-        for w in range(len(self.options.jump_memories) if self.options.joint
-                       and self.options.adaptive else 0):
-            information = stats[:, where[f"information{w}"]][:, ::N_JOINTS + 1]
-            spread = np.sqrt(np.abs(information)).max(axis=1, keepdims=True)
-            evidence = where[f"evidence{w}"]
-            scales[:, evidence] = np.maximum(scales[:, evidence], spread)
+        for name, evidence in where.items():
+            if name.startswith("evidence"):
+                window = name.removeprefix("evidence")
+                diagonal = stats[:, where["information" + window]][:, ::N_JOINTS + 1]
+                spread = np.sqrt(np.abs(diagonal)).max(axis=1, keepdims=True)
+                scales[:, evidence] = np.maximum(scales[:, evidence], spread)
         return scales
 
     @cached_property
