@@ -387,7 +387,8 @@ def bench(config: GeneratorConfig | None = None, quick: bool = False) -> dict:
                                          if entry["name"] in instructions else None)
         memory = footprint(program)
     entries += casadi_timings(config, names, 50 if quick else 200, 3 if quick else 7)
-    entries += comparator_timings(config, 20 if quick else 100, 2 if quick else 3)
+    comparators = comparator_timings(config, 20 if quick else 100, 2 if quick else 3)
+    entries += comparators
     loop_entries, agreement = closed_loop_timings(config, 2.0 if quick else 10.0)
     entries += loop_entries
     throughput = batch_throughput(config, 32 if quick else 64, 0.25 if quick else 2.0)
@@ -399,9 +400,8 @@ def bench(config: GeneratorConfig | None = None, quick: bool = False) -> dict:
     for name in names:
         ratios[f"{name}: casadi vm per call / c"] = us(name, "casadi vm, per call") / us(name, "c -O2")
         ratios[f"{name}: Function.map / c"] = us(name, "casadi vm, Function.map") / us(name, "c -O2")
-    for impl in ("numpy, vectorised", "filterpy, hand-written model", "filterpy, emitted model"):
-        if any(e["impl"] == impl for e in entries):
-            ratios[f"jukf_step: {impl} / c"] = us("jukf_step", impl) / us("jukf_step", "c -O2")
+    for e in comparators:  # those that ran (filterpy's only where it is installed)
+        ratios[f"{e['name']}: {e['impl']} / c"] = e["us_min"] / us(e["name"], "c -O2")
     loop = f"closed loop {2.0 if quick else 10.0:g} s"
     ratios[f"{loop}: symbolic / c"] = us(loop, "symbolic") / us(loop, "c (batch engine loop)")
     ratios[f"{loop}: symbolic / c per-sample"] = (us(loop, "symbolic")
