@@ -37,7 +37,8 @@ How the covariances stay symmetric positive definite (the printed algorithm does
 
 7. *Structure.* Only the lower triangle of each symmetric product (Σ Wi di diᵀ, the Joseph
    form, K R̂ Kᵀ) is formed and mirrored, the loss signature Σ⁻ = A Σ + B is three forward
-   directional derivatives of γ0 instead of the Jacobian [A B], and CasADi's ``cse`` merges
+   directional derivatives of the centre (x̂ stepped by ``covariance_integrator``) instead of
+   the Jacobian [A B], and CasADi's ``cse`` merges
    the sigma points' shared subexpressions: 9.6k operations for the AJUKF instead of 15.5k.
    ``structured = False`` gives the plain formulation it is tested equal to.
 

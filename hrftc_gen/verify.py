@@ -253,6 +253,7 @@ def verify_struct_api(library: ctypes.CDLL, entry: Emitted, inputs: list[np.ndar
     init.argtypes = [ctypes.c_void_p, ctypes.c_void_p] + [double] * 5 + [ctypes.c_int]
     advance.argtypes = [ctypes.c_void_p] * 6
     steps = len(inputs[0])
+    fields = step.offsets().items()
     state, out = State(), Output()
     y0 = np.ascontiguousarray(inputs[1][0], dtype=real)
     status = np.zeros(steps, dtype=int)
@@ -263,7 +264,7 @@ def verify_struct_api(library: ctypes.CDLL, entry: Emitted, inputs: list[np.ndar
             status[k] = status_init
             break
         if step_by_step and k > 0:  # from the symbolic state (hrftc_init's own at k = 0)
-            for name, where in step.offsets().items():
+            for name, where in fields:
                 np.ctypeslib.as_array(getattr(state, name))[:] = inputs[0][k, where]
         args = [np.ascontiguousarray(block[k], dtype=real) for block in inputs[1:]]
         status[k] = advance(ctypes.byref(state), *[a.ctypes.data for a in args],
