@@ -97,6 +97,7 @@ static inline hrftc_lane hrftc_lane_pow(hrftc_lane a, hrftc_lane b) {
 
 typedef struct {
   long first, last, samples;
+  long drive_stride;  /* samples between two runs' drives: 0 when every run shares one */
   hrftc_real *state, *x;
   const hrftc_real *drive, *rho, *w, *v;
   hrftc_real *state_log, *out_log, *x_log, *y_log;
@@ -148,11 +149,23 @@ static void hrftc_batch_spread(const hrftc_batch_share* all, long runs, int thre
   }
 }
 
+/* What a sensor delivers: x + v, where v = +Inf stands for a stuck sensor (it repeats what it
+ * delivered at the previous sample) and v = NaN for a dropout (NaN: nothing delivered). */
+static inline hrftc_real hrftc_batch_reading(hrftc_real last, hrftc_real x, hrftc_real v) {
+  return isinf(v) && v > 0 ? last : x + v;
+}
+
+static void hrftc_batch_measure(hrftc_real* y, const hrftc_real* x, const hrftc_real* v) {
+  int i;
+  for (i = 0; i < 6; ++i) y[i] = hrftc_batch_reading(y[i], x[i], v[i]);
+}
+
 static int hrftc_batch_check(long runs, long samples, hrftc_real* state, hrftc_real* x,
-                             const hrftc_real* drive, const hrftc_real* rho,
+                             const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
                              const hrftc_real* w, const hrftc_real* v, int* status) {
   if (!state || !x || !drive || !rho || !w || !v || !status) return HRFTC_ERR_NULL_POINTER;
-  if (runs < 0 || samples < 0) return HRFTC_ERR_INVALID_SETTING;
+  if (runs < 0 || samples < 0 || (drive_runs != 1 && drive_runs != runs))
+    return HRFTC_ERR_INVALID_SETTING;
   return HRFTC_OK;
 }
 
@@ -165,16 +178,17 @@ static void hrftc_batch_ukf_step_run(const hrftc_batch_share* s, long r) {
   hrftc_real y[6], out[12];
   long k;
   int i, status = HRFTC_OK;
+  for (i = 0; i < 6; ++i) y[i] = NAN;  /* no reading yet */
   for (k = 0; k < N; ++k) {
     const long at = r * N + k;
     const hrftc_real* rho = s->rho + at * 3;
     const hrftc_real* w = s->w + at * 6;
     const hrftc_real* v = s->v + at * 6;
-    const hrftc_real* drive = s->drive + k * 3;
+    const hrftc_real* drive = s->drive + (r * s->drive_stride + k) * 3;
     status = hrftc_plant_step(x, drive, rho, x);
     if (status != HRFTC_OK) break;
     for (i = 0; i < 6; ++i) x[i] += w[i];
-    for (i = 0; i < 6; ++i) y[i] = x[i] + v[i];
+    hrftc_batch_measure(y, x, v);
     status = hrftc_ukf_step(state + 0, state + 6, state + 42, state + 78, state + 114, state + 138, drive, y,
 state + 0, state + 6, state + 42, state + 78, state + 114, state + 138, out + 0, out + 1, out + 3, out + 6);
     if (status != HRFTC_OK) break;
@@ -187,11 +201,11 @@ state + 0, state + 6, state + 42, state + 78, state + 114, state + 138, out + 0,
 }
 
 int hrftc_batch_ukf_step(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status) {
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status) {
   hrftc_batch_share all;
-  const int bad = hrftc_batch_check(runs, samples, state, x, drive, rho, w, v, status);
+  const int bad = hrftc_batch_check(runs, samples, state, x, drive, drive_runs, rho, w, v, status);
   if (bad != HRFTC_OK) return bad;
   all.first = 0;
   all.last = runs;
@@ -199,6 +213,7 @@ int hrftc_batch_ukf_step(long runs, long samples, int threads, hrftc_real* state
   all.state = state;
   all.x = x;
   all.drive = drive;
+  all.drive_stride = drive_runs == 1 ? 0 : samples;
   all.rho = rho;
   all.w = w;
   all.v = v;
@@ -222,16 +237,17 @@ static void hrftc_batch_aukf_step_run(const hrftc_batch_share* s, long r) {
   hrftc_real y[6], out[12];
   long k;
   int i, status = HRFTC_OK;
+  for (i = 0; i < 6; ++i) y[i] = NAN;  /* no reading yet */
   for (k = 0; k < N; ++k) {
     const long at = r * N + k;
     const hrftc_real* rho = s->rho + at * 3;
     const hrftc_real* w = s->w + at * 6;
     const hrftc_real* v = s->v + at * 6;
-    const hrftc_real* drive = s->drive + k * 3;
+    const hrftc_real* drive = s->drive + (r * s->drive_stride + k) * 3;
     status = hrftc_plant_step(x, drive, rho, x);
     if (status != HRFTC_OK) break;
     for (i = 0; i < 6; ++i) x[i] += w[i];
-    for (i = 0; i < 6; ++i) y[i] = x[i] + v[i];
+    hrftc_batch_measure(y, x, v);
     status = hrftc_aukf_step(state + 0, state + 6, state + 42, state + 78, state + 114, state + 166, drive, y,
 state + 0, state + 6, state + 42, state + 78, state + 114, state + 166, out + 0, out + 1, out + 3, out + 6);
     if (status != HRFTC_OK) break;
@@ -244,11 +260,11 @@ state + 0, state + 6, state + 42, state + 78, state + 114, state + 166, out + 0,
 }
 
 int hrftc_batch_aukf_step(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status) {
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status) {
   hrftc_batch_share all;
-  const int bad = hrftc_batch_check(runs, samples, state, x, drive, rho, w, v, status);
+  const int bad = hrftc_batch_check(runs, samples, state, x, drive, drive_runs, rho, w, v, status);
   if (bad != HRFTC_OK) return bad;
   all.first = 0;
   all.last = runs;
@@ -256,6 +272,7 @@ int hrftc_batch_aukf_step(long runs, long samples, int threads, hrftc_real* stat
   all.state = state;
   all.x = x;
   all.drive = drive;
+  all.drive_stride = drive_runs == 1 ? 0 : samples;
   all.rho = rho;
   all.w = w;
   all.v = v;
@@ -279,16 +296,17 @@ static void hrftc_batch_jukf_step_run(const hrftc_batch_share* s, long r) {
   hrftc_real y[6], out[12];
   long k;
   int i, status = HRFTC_OK;
+  for (i = 0; i < 6; ++i) y[i] = NAN;  /* no reading yet */
   for (k = 0; k < N; ++k) {
     const long at = r * N + k;
     const hrftc_real* rho = s->rho + at * 3;
     const hrftc_real* w = s->w + at * 6;
     const hrftc_real* v = s->v + at * 6;
-    const hrftc_real* drive = s->drive + k * 3;
+    const hrftc_real* drive = s->drive + (r * s->drive_stride + k) * 3;
     status = hrftc_plant_step(x, drive, rho, x);
     if (status != HRFTC_OK) break;
     for (i = 0; i < 6; ++i) x[i] += w[i];
-    for (i = 0; i < 6; ++i) y[i] = x[i] + v[i];
+    hrftc_batch_measure(y, x, v);
     status = hrftc_jukf_step(state + 0, state + 9, state + 90, state + 171, state + 207, state + 231, drive, y,
 state + 0, state + 9, state + 90, state + 171, state + 207, state + 231, out + 0, out + 1, out + 3, out + 6);
     if (status != HRFTC_OK) break;
@@ -319,11 +337,12 @@ next + 0, next + 9, next + 90, next + 171, next + 207, next + 231, out + 0, out 
     live[l] = r + l < s->last && s->status[run[l]] == HRFTC_OK;
     for (i = 0; i < S; ++i) state[i][l] = s->state[run[l] * S + i];
     for (i = 0; i < N; ++i) x[i][l] = s->x[run[l] * N + i];
+    for (i = 0; i < N; ++i) y[i][l] = NAN;  /* no reading yet */
   }
   for (k = 0; k < s->samples; ++k) {
     for (l = 0; l < HRFTC_LANES; ++l) {
       const long at = run[l] * s->samples + k;
-      for (i = 0; i < D; ++i) drive[i][l] = s->drive[k * D + i];
+      for (i = 0; i < D; ++i) drive[i][l] = s->drive[(run[l] * s->drive_stride + k) * D + i];
       for (i = 0; i < J; ++i) rho[i][l] = s->rho[at * J + i];
     }
     hrftc_lanes_plant_step(plant_in, plant_out);
@@ -331,7 +350,7 @@ next + 0, next + 9, next + 90, next + 171, next + 207, next + 231, out + 0, out 
       for (l = 0; l < HRFTC_LANES; ++l) {
         const long at = run[l] * s->samples + k;
         x[i][l] = moved[i][l] + s->w[at * N + i];
-        y[i][l] = x[i][l] + s->v[at * N + i];
+        y[i][l] = hrftc_batch_reading(y[i][l], x[i][l], s->v[at * N + i]);
       }
     }
     hrftc_lanes_jukf_step(step_in, step_out);
@@ -362,11 +381,11 @@ next + 0, next + 9, next + 90, next + 171, next + 207, next + 231, out + 0, out 
 }
 
 int hrftc_batch_jukf_step(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status) {
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status) {
   hrftc_batch_share all;
-  const int bad = hrftc_batch_check(runs, samples, state, x, drive, rho, w, v, status);
+  const int bad = hrftc_batch_check(runs, samples, state, x, drive, drive_runs, rho, w, v, status);
   if (bad != HRFTC_OK) return bad;
   all.first = 0;
   all.last = runs;
@@ -374,6 +393,7 @@ int hrftc_batch_jukf_step(long runs, long samples, int threads, hrftc_real* stat
   all.state = state;
   all.x = x;
   all.drive = drive;
+  all.drive_stride = drive_runs == 1 ? 0 : samples;
   all.rho = rho;
   all.w = w;
   all.v = v;
@@ -389,11 +409,11 @@ int hrftc_batch_jukf_step(long runs, long samples, int threads, hrftc_real* stat
 }
 
 int hrftc_batch_jukf_step_lanes(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status) {
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status) {
   hrftc_batch_share all;
-  const int bad = hrftc_batch_check(runs, samples, state, x, drive, rho, w, v, status);
+  const int bad = hrftc_batch_check(runs, samples, state, x, drive, drive_runs, rho, w, v, status);
   if (bad != HRFTC_OK) return bad;
   all.first = 0;
   all.last = runs;
@@ -401,6 +421,7 @@ int hrftc_batch_jukf_step_lanes(long runs, long samples, int threads, hrftc_real
   all.state = state;
   all.x = x;
   all.drive = drive;
+  all.drive_stride = drive_runs == 1 ? 0 : samples;
   all.rho = rho;
   all.w = w;
   all.v = v;
@@ -424,16 +445,17 @@ static void hrftc_batch_ajukf_step_run(const hrftc_batch_share* s, long r) {
   hrftc_real y[6], out[12];
   long k;
   int i, status = HRFTC_OK;
+  for (i = 0; i < 6; ++i) y[i] = NAN;  /* no reading yet */
   for (k = 0; k < N; ++k) {
     const long at = r * N + k;
     const hrftc_real* rho = s->rho + at * 3;
     const hrftc_real* w = s->w + at * 6;
     const hrftc_real* v = s->v + at * 6;
-    const hrftc_real* drive = s->drive + k * 3;
+    const hrftc_real* drive = s->drive + (r * s->drive_stride + k) * 3;
     status = hrftc_plant_step(x, drive, rho, x);
     if (status != HRFTC_OK) break;
     for (i = 0; i < 6; ++i) x[i] += w[i];
-    for (i = 0; i < 6; ++i) y[i] = x[i] + v[i];
+    hrftc_batch_measure(y, x, v);
     status = hrftc_ajukf_step(state + 0, state + 9, state + 90, state + 171, state + 207, state + 313, drive, y,
 state + 0, state + 9, state + 90, state + 171, state + 207, state + 313, out + 0, out + 1, out + 3, out + 6);
     if (status != HRFTC_OK) break;
@@ -464,11 +486,12 @@ next + 0, next + 9, next + 90, next + 171, next + 207, next + 313, out + 0, out 
     live[l] = r + l < s->last && s->status[run[l]] == HRFTC_OK;
     for (i = 0; i < S; ++i) state[i][l] = s->state[run[l] * S + i];
     for (i = 0; i < N; ++i) x[i][l] = s->x[run[l] * N + i];
+    for (i = 0; i < N; ++i) y[i][l] = NAN;  /* no reading yet */
   }
   for (k = 0; k < s->samples; ++k) {
     for (l = 0; l < HRFTC_LANES; ++l) {
       const long at = run[l] * s->samples + k;
-      for (i = 0; i < D; ++i) drive[i][l] = s->drive[k * D + i];
+      for (i = 0; i < D; ++i) drive[i][l] = s->drive[(run[l] * s->drive_stride + k) * D + i];
       for (i = 0; i < J; ++i) rho[i][l] = s->rho[at * J + i];
     }
     hrftc_lanes_plant_step(plant_in, plant_out);
@@ -476,7 +499,7 @@ next + 0, next + 9, next + 90, next + 171, next + 207, next + 313, out + 0, out 
       for (l = 0; l < HRFTC_LANES; ++l) {
         const long at = run[l] * s->samples + k;
         x[i][l] = moved[i][l] + s->w[at * N + i];
-        y[i][l] = x[i][l] + s->v[at * N + i];
+        y[i][l] = hrftc_batch_reading(y[i][l], x[i][l], s->v[at * N + i]);
       }
     }
     hrftc_lanes_ajukf_step(step_in, step_out);
@@ -507,11 +530,11 @@ next + 0, next + 9, next + 90, next + 171, next + 207, next + 313, out + 0, out 
 }
 
 int hrftc_batch_ajukf_step(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status) {
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status) {
   hrftc_batch_share all;
-  const int bad = hrftc_batch_check(runs, samples, state, x, drive, rho, w, v, status);
+  const int bad = hrftc_batch_check(runs, samples, state, x, drive, drive_runs, rho, w, v, status);
   if (bad != HRFTC_OK) return bad;
   all.first = 0;
   all.last = runs;
@@ -519,6 +542,7 @@ int hrftc_batch_ajukf_step(long runs, long samples, int threads, hrftc_real* sta
   all.state = state;
   all.x = x;
   all.drive = drive;
+  all.drive_stride = drive_runs == 1 ? 0 : samples;
   all.rho = rho;
   all.w = w;
   all.v = v;
@@ -534,11 +558,11 @@ int hrftc_batch_ajukf_step(long runs, long samples, int threads, hrftc_real* sta
 }
 
 int hrftc_batch_ajukf_step_lanes(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status) {
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status) {
   hrftc_batch_share all;
-  const int bad = hrftc_batch_check(runs, samples, state, x, drive, rho, w, v, status);
+  const int bad = hrftc_batch_check(runs, samples, state, x, drive, drive_runs, rho, w, v, status);
   if (bad != HRFTC_OK) return bad;
   all.first = 0;
   all.last = runs;
@@ -546,6 +570,7 @@ int hrftc_batch_ajukf_step_lanes(long runs, long samples, int threads, hrftc_rea
   all.state = state;
   all.x = x;
   all.drive = drive;
+  all.drive_stride = drive_runs == 1 ? 0 : samples;
   all.rho = rho;
   all.w = w;
   all.v = v;
@@ -569,13 +594,14 @@ static void hrftc_batch_controller_step_run(const hrftc_batch_share* s, long r) 
   hrftc_real y[6], out[38];
   long k;
   int i, status = HRFTC_OK;
+  for (i = 0; i < 6; ++i) y[i] = NAN;  /* no reading yet */
   for (k = 0; k < N; ++k) {
     const long at = r * N + k;
     const hrftc_real* rho = s->rho + at * 3;
     const hrftc_real* w = s->w + at * 6;
     const hrftc_real* v = s->v + at * 6;
-    const hrftc_real* drive = s->drive + k * 9;
-    for (i = 0; i < 6; ++i) y[i] = x[i] + v[i];
+    const hrftc_real* drive = s->drive + (r * s->drive_stride + k) * 9;
+    hrftc_batch_measure(y, x, v);
     status = hrftc_controller_step(state, y, drive, drive + 3, drive + 6, state,
 out + 0, out + 3, out + 9, out + 12, out + 15, out + 18, out + 19, out + 20, out + 21, out + 23, out + 26, out + 32);
     if (status != HRFTC_OK) break;
@@ -608,15 +634,18 @@ static void hrftc_batch_controller_step_group(const hrftc_batch_share* s, long r
     live[l] = r + l < s->last && s->status[run[l]] == HRFTC_OK;
     for (i = 0; i < S; ++i) state[i][l] = s->state[run[l] * S + i];
     for (i = 0; i < N; ++i) x[i][l] = s->x[run[l] * N + i];
+    for (i = 0; i < N; ++i) y[i][l] = NAN;  /* no reading yet */
   }
   for (k = 0; k < s->samples; ++k) {
     for (l = 0; l < HRFTC_LANES; ++l) {
       const long at = run[l] * s->samples + k;
-      for (i = 0; i < D; ++i) drive[i][l] = s->drive[k * D + i];
+      for (i = 0; i < D; ++i) drive[i][l] = s->drive[(run[l] * s->drive_stride + k) * D + i];
       for (i = 0; i < J; ++i) rho[i][l] = s->rho[at * J + i];
     }
     for (i = 0; i < N; ++i) {
-      for (l = 0; l < HRFTC_LANES; ++l) y[i][l] = x[i][l] + s->v[(run[l] * s->samples + k) * N + i];
+      for (l = 0; l < HRFTC_LANES; ++l) {
+        y[i][l] = hrftc_batch_reading(y[i][l], x[i][l], s->v[(run[l] * s->samples + k) * N + i]);
+      }
     }
     hrftc_lanes_controller_step(step_in, step_out);
     hrftc_lanes_plant_step(plant_in, plant_out);
@@ -648,11 +677,11 @@ static void hrftc_batch_controller_step_group(const hrftc_batch_share* s, long r
 }
 
 int hrftc_batch_controller_step(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status) {
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status) {
   hrftc_batch_share all;
-  const int bad = hrftc_batch_check(runs, samples, state, x, drive, rho, w, v, status);
+  const int bad = hrftc_batch_check(runs, samples, state, x, drive, drive_runs, rho, w, v, status);
   if (bad != HRFTC_OK) return bad;
   all.first = 0;
   all.last = runs;
@@ -660,6 +689,7 @@ int hrftc_batch_controller_step(long runs, long samples, int threads, hrftc_real
   all.state = state;
   all.x = x;
   all.drive = drive;
+  all.drive_stride = drive_runs == 1 ? 0 : samples;
   all.rho = rho;
   all.w = w;
   all.v = v;
@@ -675,11 +705,11 @@ int hrftc_batch_controller_step(long runs, long samples, int threads, hrftc_real
 }
 
 int hrftc_batch_controller_step_lanes(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status) {
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status) {
   hrftc_batch_share all;
-  const int bad = hrftc_batch_check(runs, samples, state, x, drive, rho, w, v, status);
+  const int bad = hrftc_batch_check(runs, samples, state, x, drive, drive_runs, rho, w, v, status);
   if (bad != HRFTC_OK) return bad;
   all.first = 0;
   all.last = runs;
@@ -687,6 +717,7 @@ int hrftc_batch_controller_step_lanes(long runs, long samples, int threads, hrft
   all.state = state;
   all.x = x;
   all.drive = drive;
+  all.drive_stride = drive_runs == 1 ? 0 : samples;
   all.rho = rho;
   all.w = w;
   all.v = v;
@@ -710,13 +741,14 @@ static void hrftc_batch_controller_step_jukf_run(const hrftc_batch_share* s, lon
   hrftc_real y[6], out[38];
   long k;
   int i, status = HRFTC_OK;
+  for (i = 0; i < 6; ++i) y[i] = NAN;  /* no reading yet */
   for (k = 0; k < N; ++k) {
     const long at = r * N + k;
     const hrftc_real* rho = s->rho + at * 3;
     const hrftc_real* w = s->w + at * 6;
     const hrftc_real* v = s->v + at * 6;
-    const hrftc_real* drive = s->drive + k * 9;
-    for (i = 0; i < 6; ++i) y[i] = x[i] + v[i];
+    const hrftc_real* drive = s->drive + (r * s->drive_stride + k) * 9;
+    hrftc_batch_measure(y, x, v);
     status = hrftc_controller_step_jukf(state, y, drive, drive + 3, drive + 6, state,
 out + 0, out + 3, out + 9, out + 12, out + 15, out + 18, out + 19, out + 20, out + 21, out + 23, out + 26, out + 32);
     if (status != HRFTC_OK) break;
@@ -749,15 +781,18 @@ static void hrftc_batch_controller_step_jukf_group(const hrftc_batch_share* s, l
     live[l] = r + l < s->last && s->status[run[l]] == HRFTC_OK;
     for (i = 0; i < S; ++i) state[i][l] = s->state[run[l] * S + i];
     for (i = 0; i < N; ++i) x[i][l] = s->x[run[l] * N + i];
+    for (i = 0; i < N; ++i) y[i][l] = NAN;  /* no reading yet */
   }
   for (k = 0; k < s->samples; ++k) {
     for (l = 0; l < HRFTC_LANES; ++l) {
       const long at = run[l] * s->samples + k;
-      for (i = 0; i < D; ++i) drive[i][l] = s->drive[k * D + i];
+      for (i = 0; i < D; ++i) drive[i][l] = s->drive[(run[l] * s->drive_stride + k) * D + i];
       for (i = 0; i < J; ++i) rho[i][l] = s->rho[at * J + i];
     }
     for (i = 0; i < N; ++i) {
-      for (l = 0; l < HRFTC_LANES; ++l) y[i][l] = x[i][l] + s->v[(run[l] * s->samples + k) * N + i];
+      for (l = 0; l < HRFTC_LANES; ++l) {
+        y[i][l] = hrftc_batch_reading(y[i][l], x[i][l], s->v[(run[l] * s->samples + k) * N + i]);
+      }
     }
     hrftc_lanes_controller_step_jukf(step_in, step_out);
     hrftc_lanes_plant_step(plant_in, plant_out);
@@ -789,11 +824,11 @@ static void hrftc_batch_controller_step_jukf_group(const hrftc_batch_share* s, l
 }
 
 int hrftc_batch_controller_step_jukf(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status) {
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status) {
   hrftc_batch_share all;
-  const int bad = hrftc_batch_check(runs, samples, state, x, drive, rho, w, v, status);
+  const int bad = hrftc_batch_check(runs, samples, state, x, drive, drive_runs, rho, w, v, status);
   if (bad != HRFTC_OK) return bad;
   all.first = 0;
   all.last = runs;
@@ -801,6 +836,7 @@ int hrftc_batch_controller_step_jukf(long runs, long samples, int threads, hrftc
   all.state = state;
   all.x = x;
   all.drive = drive;
+  all.drive_stride = drive_runs == 1 ? 0 : samples;
   all.rho = rho;
   all.w = w;
   all.v = v;
@@ -816,11 +852,11 @@ int hrftc_batch_controller_step_jukf(long runs, long samples, int threads, hrftc
 }
 
 int hrftc_batch_controller_step_jukf_lanes(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status) {
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status) {
   hrftc_batch_share all;
-  const int bad = hrftc_batch_check(runs, samples, state, x, drive, rho, w, v, status);
+  const int bad = hrftc_batch_check(runs, samples, state, x, drive, drive_runs, rho, w, v, status);
   if (bad != HRFTC_OK) return bad;
   all.first = 0;
   all.last = runs;
@@ -828,6 +864,7 @@ int hrftc_batch_controller_step_jukf_lanes(long runs, long samples, int threads,
   all.state = state;
   all.x = x;
   all.drive = drive;
+  all.drive_stride = drive_runs == 1 ? 0 : samples;
   all.rho = rho;
   all.w = w;
   all.v = v;

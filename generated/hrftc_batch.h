@@ -5,12 +5,15 @@
  * owns them all; a log pointer may be NULL (not kept).
  *
  * Per sample of a filter run (hrftc_batch_<variant>_step): the arm moves under the torque
- * drive[sample] (tau(k-1), shared by all runs) with loss rho and process noise w, is measured
+ * drive[sample] (tau(k-1)) with loss rho and process noise w, is measured
  * y = x + v, and the filter steps on (tau(k-1), y(k)).
  * Per sample of a closed-loop run (hrftc_batch_controller_step*): the arm is measured
  * y = x + v, the controller steps on y and the reference drive[sample] (theta, omega, alpha
- * of the reference, shared by all runs) and gives tau, and the arm moves under tau with loss
- * rho and process noise w.
+ * of the reference) and gives tau, and the arm moves under tau with loss rho and process
+ * noise w. drive is [drive_runs][samples][d]: drive_runs = 1 shares one drive among all runs,
+ * drive_runs = runs gives each run its own. A measurement noise v of NaN delivers nothing (a
+ * dropout), of +Inf the channel's previous reading again (a stuck sensor; never at a run's
+ * first sample).
  *
  * state [runs][S] is the step's flat state, advanced in place; x [runs][6] the arm's state;
  * logs: state_log [runs][samples][S] (after the step), out_log [runs][samples][O] (the step's
@@ -40,65 +43,65 @@ extern "C" {
 #define HRFTC_BATCH_UKF_STEP_STATE_SIZE 139
 #define HRFTC_BATCH_UKF_STEP_OUT_SIZE 12
 int hrftc_batch_ukf_step(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status);
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status);
 
 /* hrftc_aukf_step on the arm in open loop: S = 167, O = 12 (nis, guards, jumps, gated). */
 #define HRFTC_BATCH_AUKF_STEP_STATE_SIZE 167
 #define HRFTC_BATCH_AUKF_STEP_OUT_SIZE 12
 int hrftc_batch_aukf_step(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status);
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status);
 
 /* hrftc_jukf_step on the arm in open loop: S = 232, O = 12 (nis, guards, jumps, gated). */
 #define HRFTC_BATCH_JUKF_STEP_STATE_SIZE 232
 #define HRFTC_BATCH_JUKF_STEP_OUT_SIZE 12
 int hrftc_batch_jukf_step(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status);
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status);
 int hrftc_batch_jukf_step_lanes(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status);
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status);
 
 /* hrftc_ajukf_step on the arm in open loop: S = 314, O = 12 (nis, guards, jumps, gated). */
 #define HRFTC_BATCH_AJUKF_STEP_STATE_SIZE 314
 #define HRFTC_BATCH_AJUKF_STEP_OUT_SIZE 12
 int hrftc_batch_ajukf_step(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status);
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status);
 int hrftc_batch_ajukf_step_lanes(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status);
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status);
 
 /* closed loops around hrftc_controller_step: S = 338, O = 38 (tau, x_hat, rho_hat, residual, alarm, phi1, active_law, nis, guards, jumps, gated, gate_count). */
 #define HRFTC_BATCH_CONTROLLER_STEP_STATE_SIZE 338
 #define HRFTC_BATCH_CONTROLLER_STEP_OUT_SIZE 38
 int hrftc_batch_controller_step(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status);
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status);
 int hrftc_batch_controller_step_lanes(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status);
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status);
 
 /* closed loops around hrftc_controller_step_jukf: S = 256, O = 38 (tau, x_hat, rho_hat, residual, alarm, phi1, active_law, nis, guards, jumps, gated, gate_count). */
 #define HRFTC_BATCH_CONTROLLER_STEP_JUKF_STATE_SIZE 256
 #define HRFTC_BATCH_CONTROLLER_STEP_JUKF_OUT_SIZE 38
 int hrftc_batch_controller_step_jukf(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status);
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status);
 int hrftc_batch_controller_step_jukf_lanes(long runs, long samples, int threads, hrftc_real* state,
-    hrftc_real* x, const hrftc_real* drive, const hrftc_real* rho, const hrftc_real* w,
-    const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log, hrftc_real* x_log,
-    hrftc_real* y_log, int* status);
+    hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
+    const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
+    hrftc_real* x_log, hrftc_real* y_log, int* status);
 
 #ifdef __cplusplus
 } /* extern "C" */

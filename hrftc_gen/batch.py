@@ -85,37 +85,43 @@ class BatchEngine:
                 c_function = getattr(self.library, f"hrftc_batch_{name}{suffix}")
                 c_function.restype = ctypes.c_int
                 c_function.argtypes = ([ctypes.c_long, ctypes.c_long, ctypes.c_int]
-                                       + [ctypes.c_void_p] * 11)
+                                       + [ctypes.c_void_p] * 3 + [ctypes.c_long]
+                                       + [ctypes.c_void_p] * 8)
 
     def run(self, name: str, state: np.ndarray, x: np.ndarray, drive: np.ndarray,
             rho: np.ndarray, w: np.ndarray, v: np.ndarray, *, logs: bool = True,
-            lanes: bool = False) -> BatchRuns:
-        """Advance ``state`` (runs, S) and the arm ``x`` (runs, 6) over ``drive`` (samples, d)
-        with losses ``rho`` (runs, samples, 3), scaled process and measurement noise ``w``,
-        ``v`` (runs, samples, 6); see hrftc_batch.h for the order within a sample. ``lanes``:
-        the vector loop where the step has one (many runs: several times faster, equal to
-        the call-by-call loop to rounding), else call by call (the sample-by-sample bits)."""
+            state_log: bool = True, lanes: bool = False) -> BatchRuns:
+        """Advance ``state`` (runs, S) and the arm ``x`` (runs, 6) over ``drive`` (samples, d),
+        shared, or (runs, samples, d), one per run, with losses ``rho`` (runs, samples, 3),
+        scaled process and measurement noise ``w``, ``v`` (runs, samples, 6; in ``v``, NaN is
+        a dropout and +Inf a stuck sensor); see hrftc_batch.h for the order within a sample.
+        ``logs``: keep the per-sample logs (``state_log``: the step's state among them, the
+        largest). ``lanes``: the vector loop where the step has one (many runs: several times
+        faster, equal to the call-by-call loop to rounding), else call by call (the
+        sample-by-sample bits)."""
         loop = self.loops[name]
         runs, samples = rho.shape[0], rho.shape[1]
         state = np.array(state, dtype=float, order="C").reshape(runs, loop.state_size)
         x = np.array(x, dtype=float, order="C").reshape(runs, N_STATES)
         inputs = [np.ascontiguousarray(a, dtype=float) for a in (drive, rho, w, v)]
-        expected = [(samples, 3 * N_JOINTS if loop.kind == "controller" else N_JOINTS),
+        drive_shape = (samples, 3 * N_JOINTS if loop.kind == "controller" else N_JOINTS)
+        drive_runs = runs if inputs[0].ndim == 3 else 1
+        expected = [drive_shape if drive_runs == 1 else (runs,) + drive_shape,
                     (runs, samples, N_JOINTS), (runs, samples, N_STATES), (runs, samples, N_STATES)]
         for array, shape, what in zip(inputs, expected, ("drive", "rho", "w", "v")):
             if array.shape != shape:
                 raise ValueError(f"hrftc_batch_{name}: {what} of shape {array.shape},"
                                  f" expected {shape}")
         shape = (runs, samples)
-        state_log = np.empty(shape + (loop.state_size,)) if logs else None
+        state_log = np.empty(shape + (loop.state_size,)) if logs and state_log else None
         out_log = np.empty(shape + (loop.out_size,)) if logs else None
         x_log = np.empty(shape + (N_STATES,)) if logs else None
         y_log = np.empty(shape + (N_STATES,)) if logs else None
         status = np.zeros(runs, dtype=np.intc)
         suffix = "_lanes" if lanes and loop.lanes else ""
         code = getattr(self.library, f"hrftc_batch_{name}{suffix}")(
-            runs, samples, self.threads, _pointer(state), _pointer(x),
-            *[_pointer(a) for a in inputs], _pointer(state_log), _pointer(out_log),
+            runs, samples, self.threads, _pointer(state), _pointer(x), _pointer(inputs[0]),
+            drive_runs, *[_pointer(a) for a in inputs[1:]], _pointer(state_log), _pointer(out_log),
             _pointer(x_log), _pointer(y_log), _pointer(status))
         if code != 0:
             raise EvaluationError(f"hrftc_batch_{name} returned status {code}")

@@ -326,7 +326,7 @@ def batch_throughput(config: GeneratorConfig, runs: int, duration: float) -> dic
                     (runs, 1))
     rng = np.random.default_rng(0)
     t = np.arange(samples) * config.discretisation.Te
-    tau = feedforward_torque(batch.backend, scenario, t)
+    tau = feedforward_torque(config.plant(), scenario.reference, t)
     w = np.sqrt(1e-5) * rng.standard_normal((runs, samples, N_STATES))
     v = np.sqrt(1e-5) * rng.standard_normal((runs, samples, N_STATES))
     rho = np.zeros((runs, samples, N_JOINTS))

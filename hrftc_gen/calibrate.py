@@ -112,19 +112,14 @@ BATCH_RUNS_PER_THREAD = 8
 
 def _run_batched(jobs: list[tuple[Scenario, str, float]], config: GeneratorConfig,
                  workers: int | None) -> list[dict]:
-    """The jobs in the batch engine's C loop, runs of one reference side by side on threads."""
+    """The jobs in the batch engine's C loop, runs of one duration side by side on threads."""
     batch = BatchEngine(config, threads=workers)
     results: list[dict | None] = [None] * len(jobs)
     groups: dict = {}
     for i, (scenario, estimator, _) in enumerate(jobs):
-        if scenario.sensors:  # glitches are applied in Python: sample by sample, one run
-            truth, estimates, _ = run_estimation(batch, config, scenario, estimator, backend="c",
-                                                 threshold=jobs[i][2])
-            results[i] = _summary(scenario, estimator, jobs[i][2], "c", truth, estimates)
-            continue
-        groups.setdefault((estimator, scenario.reference, scenario.duration), []).append(i)
+        groups.setdefault((estimator, scenario.duration), []).append(i)
     chunk = BATCH_RUNS_PER_THREAD * batch.threads
-    for (estimator, _, _), members in groups.items():
+    for (estimator, _), members in groups.items():
         for start in range(0, len(members), chunk):
             part = members[start:start + chunk]
             runs = batch_estimations(batch, config, [jobs[i][0] for i in part], estimator,

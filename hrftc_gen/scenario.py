@@ -28,7 +28,7 @@
     threshold = 0.05           # alarm when ρ̂j exceeds it (default: the calibrated one)
     warmup = 2.0               # s during which the filter converges and no alarm is raised
     [[sensors]]                # sensor glitches (beyond the paper, which has none)
-    kind = "spike"             # "spike": add `size`; "stuck": hold the value read at `time`;
+    kind = "spike"             # "spike": add `size`; "stuck": hold what it delivered at `time`;
                                # "dropout": deliver NaN (nothing)
     channel = 2                # 1-based in y = [θ1, θ2, θ3, ω1, ω2, ω3]
     time = 2.5                 # s
@@ -126,33 +126,32 @@ class SensorEvent:
         return self.time - 1e-12 <= t < self.time + self.duration - 1e-12
 
 
-class Sensors:
-    """What the sensors deliver: y(k) = x(k) + v(k), then the scenario's glitches, sample by
-    sample, at increasing times (a stuck sensor repeats what it delivered when it stuck;
-    overlapping events on one channel apply in the file's order)."""
+def glitched_noise(events: tuple[SensorEvent, ...], t: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The measurement noise ``v`` (len(t), 6) at times ``t`` with the sensor events applied, in
+    the file's order: a spike adds its size, a dropout makes the channel NaN (nothing
+    delivered), a stuck sensor makes it +Inf, which :func:`sensor_reading` reads as "the
+    channel's previous reading again", at every active sample after ``time`` (so the sensor
+    holds what it delivered at the last sample at or before ``time``). The batch engine reads
+    +Inf and NaN the same way."""
+    v = np.array(v, dtype=float)
+    t = np.asarray(t, dtype=float)
+    for event in events:
+        on = (t >= event.time - 1e-12) & (t < event.time + event.duration - 1e-12)
+        c = event.channel - 1
+        if event.kind == "spike":
+            v[on, c] += event.size
+        elif event.kind == "dropout":
+            v[on, c] = np.nan
+        else:
+            v[on & (t > event.time + 1e-12), c] = np.inf
+    return v
 
-    def __init__(self, events: tuple[SensorEvent, ...]):
-        self.events = events
-        self.pending = sorted(range(len(events)), key=lambda i: events[i].time, reverse=True)
-        self.active: dict[int, float | None] = {}  # event index -> stuck value (once read)
 
-    def read(self, t: float, y: np.ndarray) -> np.ndarray:
-        while self.pending and self.events[self.pending[-1]].time - 1e-12 <= t:
-            self.active[self.pending.pop()] = None
-        out = np.array(y, dtype=float)
-        for i in sorted(self.active):
-            event, c = self.events[i], self.events[i].channel - 1
-            if not event.active(t):
-                del self.active[i]
-            elif event.kind == "spike":
-                out[c] += event.size
-            elif event.kind == "stuck":
-                if self.active[i] is None:
-                    self.active[i] = out[c]
-                out[c] = self.active[i]
-            else:
-                out[c] = np.nan
-        return out
+def sensor_reading(last: np.ndarray, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """What the sensors deliver for the arm's state ``x`` and the (glitched) noise ``v``:
+    x + v, and where v is +Inf (a stuck sensor) the previous reading ``last`` (NaN before the
+    first: nothing delivered)."""
+    return np.where(np.isposinf(v), last, x + v)
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,7 @@ from .controller import LOG_OUTPUTS, ControllerStep
 from .estimation import VARIANTS, filter_step
 from .files import check_replaceable, replace_folder
 from .model import N_JOINTS, N_STATES
-from .scenario import Scenario, Sensors
+from .scenario import Reference, Scenario, glitched_noise, sensor_reading
 
 ESTIMATORS = tuple(VARIANTS)
 CONTROLLERS = ("feedforward",) + LAWS
@@ -68,26 +68,28 @@ def noise_draws(steps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return rng.standard_normal((steps, N_STATES)), rng.standard_normal((steps + 1, N_STATES))
 
 
-def feedforward_torque(engine, scenario: Scenario, t: np.ndarray) -> np.ndarray:
-    """τ(k) = D(θd) θ̈d + C(θd, θ̇d) θ̇d + g(θd) of the scenario's reference, (N+1, 3)."""
-    theta_d, omega_d, alpha_d = scenario.reference.evaluate(t)
-    return np.array([engine.evaluate("inverse_dynamics", theta_d[k], omega_d[k], alpha_d[k])[0]
-                     for k in range(len(t))])
+def feedforward_torque(arm, reference: Reference, t: np.ndarray) -> np.ndarray:
+    """τ(k) = D(θd) θ̈d + C(θd, θ̇d) θ̇d + g(θd) of ``reference``, (N+1, 3): the arm's
+    inverse dynamics mapped over the samples (the bits of the generated C's, call by call)."""
+    theta_d, omega_d, alpha_d = reference.evaluate(t)
+    return np.asarray(arm.inverse_dynamics.map(len(t))(theta_d.T, omega_d.T, alpha_d.T)).T
 
 
-def simulate_open_loop(engine, scenario: Scenario, Te: float) -> Truth:
+def simulate_open_loop(engine, config: GeneratorConfig, scenario: Scenario) -> Truth:
     """The arm under the feed-forward torque of the scenario's reference, with the true noise
     drawn from the scenario's seed."""
-    t, rho, q, r, w, v = _true_signals(scenario, Te)
+    t, rho, q, r, w, v = _true_signals(scenario, config.discretisation.Te)
     steps = len(t) - 1
     theta_d = scenario.reference.evaluate(t)[0]
-    tau = feedforward_torque(engine, scenario, t)
+    tau = feedforward_torque(config.plant(), scenario.reference, t)
     x = np.empty((steps + 1, N_STATES))
+    y = np.empty((steps + 1, N_STATES))
     x[0] = scenario.x0
+    y[0] = x[0] + v[0]  # recorded; the filter starts from its own x̂0 and takes y(1) first
+    last = np.full(N_STATES, np.nan)  # what the filter was delivered last
     for k in range(steps):
-        x[k + 1] = engine.evaluate("plant_step", x[k], tau[k], rho[k])[0] + np.sqrt(q[k]) * w[k]
-    sensors = Sensors(scenario.sensors)
-    y = np.array([sensors.read(t[k], x[k] + np.sqrt(r[k]) * v[k]) for k in range(steps + 1)])
+        x[k + 1] = engine.evaluate("plant_step", x[k], tau[k], rho[k])[0] + w[k]
+        y[k + 1] = last = sensor_reading(last, x[k + 1], v[k + 1])
     return Truth(t, x, y, tau, rho, theta_d, q, r)
 
 
@@ -132,12 +134,12 @@ def run_filter(engine, config: GeneratorConfig, estimator: str, scenario: Scenar
 def run_estimation(engine, config: GeneratorConfig, scenario: Scenario, estimator: str, *,
                    backend: str, threshold: float) -> tuple[Truth, Estimates, dict]:
     """An estimation-only run of ``scenario``: the arm, the filter, and the run's summary (in
-    the batch engine's C loop when ``engine`` is one and the sensors have no glitches)."""
-    if isinstance(engine, BatchEngine) and not scenario.sensors:
+    the batch engine's C loop when ``engine`` is one)."""
+    if isinstance(engine, BatchEngine):
         truth, estimates = batch_estimations(engine, config, [scenario], estimator)[0]
     else:
         engine = getattr(engine, "backend", engine)
-        truth = simulate_open_loop(engine, scenario, config.discretisation.Te)
+        truth = simulate_open_loop(engine, config, scenario)
         estimates = run_filter(engine, config, estimator, scenario, truth)
     summary = summarize(scenario, truth, estimates, backend=backend, controller="feedforward",
                         estimator=estimator, threshold=threshold)
@@ -145,12 +147,14 @@ def run_estimation(engine, config: GeneratorConfig, scenario: Scenario, estimato
 
 
 def _true_signals(scenario: Scenario, Te: float):
-    """Time, losses, noise levels and standard normal draws of a run (as every path draws them)."""
+    """Time, losses, noise levels, the process noise w(0..N−1) and the measurement noise
+    v(0..N) with the scenario's sensor glitches of a run (as every path draws them)."""
     steps = int(round(scenario.duration / Te))
     t = np.arange(steps + 1) * Te
     q, r = scenario.noise_levels(t)
     w, v = noise_draws(steps, scenario.seed)
-    return t, scenario.losses(t), q, r, w, v
+    v = glitched_noise(scenario.sensors, t, np.sqrt(r)[:, None] * v)
+    return t, scenario.losses(t), q, r, np.sqrt(q[:-1])[:, None] * w, v
 
 
 def _filter_estimates(step, scenario: Scenario, states: np.ndarray, outputs: dict) -> Estimates:
@@ -169,15 +173,23 @@ def _filter_estimates(step, scenario: Scenario, states: np.ndarray, outputs: dic
                      padded("jumps", 0.0), padded("gated", 0.0))
 
 
-def _shared_signals(scenarios: list[Scenario], Te: float, who: str):
-    """Each run's true signals (:func:`_true_signals`), and the time and reference (θd, ωd,
-    αd side by side, (N+1, 9)) that a batch's runs must share."""
+def _batch_signals(scenarios: list[Scenario], Te: float, who: str):
+    """Each run's true signals (:func:`_true_signals`), the time the runs must share, and
+    their distinct references with, per run, the index of its own."""
     signals = [_true_signals(s, Te) for s in scenarios]
     t = signals[0][0]
-    if any(s.reference != scenarios[0].reference or len(sig[0]) != len(t)
-           for s, sig in zip(scenarios, signals)):
-        raise ValueError(f"{who}: the runs must share one reference and duration")
-    return signals, t, np.hstack(scenarios[0].reference.evaluate(t))
+    if any(len(sig[0]) != len(t) for sig in signals):
+        raise ValueError(f"{who}: the runs must share one duration")
+    references = list(dict.fromkeys(s.reference for s in scenarios))
+    return signals, t, references, [references.index(s.reference) for s in scenarios]
+
+
+def _drive(per_reference: list[np.ndarray], which: list[int]) -> np.ndarray:
+    """The batch engine's drive: one array shared by every run when they have one reference,
+    else one per run."""
+    if len(per_reference) == 1:
+        return per_reference[0]
+    return np.stack([per_reference[i] for i in which])
 
 
 def _check_runs(runs, scenarios: list[Scenario], step_name: str) -> None:
@@ -190,26 +202,29 @@ def _check_runs(runs, scenarios: list[Scenario], step_name: str) -> None:
 
 def batch_estimations(batch: BatchEngine, config: GeneratorConfig, scenarios: list[Scenario],
                       estimator: str, lanes: bool = False) -> list[tuple[Truth, Estimates]]:
-    """Estimation-only runs of ``scenarios`` (same duration, no sensor glitches) side by side in
+    """Estimation-only runs of ``scenarios`` (same duration) side by side in
     the batch engine: the numbers of :func:`simulate_open_loop` and :func:`run_filter` (to
     rounding with ``lanes``, the vector loop)."""
-    step = filter_step(config.plant(), estimator, config.filter)
+    arm = config.plant()
+    step = filter_step(arm, estimator, config.filter)
     loop, Te = batch.loops[step.name], config.discretisation.Te
-    signals, t, reference = _shared_signals(scenarios, Te, "batch_estimations")
-    drive = feedforward_torque(batch.backend, scenarios[0], t)
+    signals, t, references, which = _batch_signals(scenarios, Te, "batch_estimations")
+    torques = [feedforward_torque(arm, reference, t) for reference in references]
+    angles = [reference.evaluate(t)[0] for reference in references]
     state = np.stack([np.concatenate(initial_filter_state(s, step.n, step.n_stats))
                       for s in scenarios])
     x0 = np.array([s.x0 for s in scenarios], dtype=float)
     rho = np.stack([sig[1][:-1] for sig in signals])
-    w = np.stack([np.sqrt(sig[2][:-1])[:, None] * sig[4] for sig in signals])
-    v = np.stack([np.sqrt(sig[3])[:, None] * sig[5] for sig in signals])
-    runs = batch.run(step.name, state, x0, drive[:-1], rho, w, v[:, 1:], lanes=lanes)
+    w = np.stack([sig[4] for sig in signals])
+    v = np.stack([sig[5] for sig in signals])
+    runs = batch.run(step.name, state, x0, _drive([tau[:-1] for tau in torques], which), rho,
+                     w, v[:, 1:], lanes=lanes)
     _check_runs(runs, scenarios, step.name)
     results = []
     for i, (scenario, (_, losses, q, r, _, _)) in enumerate(zip(scenarios, signals)):
         x = np.vstack([x0[i], runs.x_log[i]])
         y = np.vstack([x0[i] + v[i, 0], runs.y_log[i]])
-        truth = Truth(t, x, y, drive, losses, reference[:, :N_JOINTS], q, r)
+        truth = Truth(t, x, y, torques[which[i]], losses, angles[which[i]], q, r)
         results.append((truth, _filter_estimates(step, scenario, runs.state_log[i],
                                                  loop.split_outputs(runs.out_log[i]))))
     return results
@@ -254,20 +269,20 @@ class ClosedLoop:
         self.engine, self.step = engine, step
         self.state = start_controller(engine, step, scenario, law, threshold)
         self.x = np.array(scenario.x0, dtype=float)
-        self.sensors = Sensors(scenario.sensors)
+        self.y = np.full(N_STATES, np.nan)  # the last reading (none yet)
 
-    def sample(self, t: float, references, rho, process: float, measurement: float, w, v):
-        """Sample k at time ``t``: measure x(k), run the controller on the reference's angle,
-        velocity and acceleration, then move the arm to x(k+1) under the torque with losses
-        ``rho`` and process noise √process·w (``w`` None: the last sample, no move). Returns
+    def sample(self, references, rho, w, v):
+        """One sample: measure x(k) with the measurement noise ``v`` (glitched:
+        :func:`~hrftc_gen.scenario.glitched_noise`), run the controller on the reference's
+        angle, velocity and acceleration, then move the arm to x(k+1) under the torque with
+        losses ``rho`` and process noise ``w`` (None: the last sample, no move). Returns
         (x(k), y(k), the controller's outputs)."""
         x = self.x
-        y = self.sensors.read(t, x + np.sqrt(measurement) * v)
+        y = self.y = sensor_reading(self.y, x, v)
         out = self.engine.evaluate(self.step.name, self.state, y, *references)
         self.state = out[0]
         if w is not None:
-            self.x = (self.engine.evaluate("plant_step", x, out[1], rho)[0]
-                      + np.sqrt(process) * w)
+            self.x = self.engine.evaluate("plant_step", x, out[1], rho)[0] + w
         return x, y, out
 
 
@@ -275,9 +290,8 @@ def simulate_closed_loop(engine, config: GeneratorConfig, scenario: Scenario, la
                          estimator: str, threshold: float
                          ) -> tuple[Truth, Estimates, ControllerLog]:
     """The arm under the controller step of ``estimator`` running ``law``, sample by sample
-    (in the batch engine's C loop when ``engine`` is one and the sensors have no glitches:
-    the same numbers)."""
-    if isinstance(engine, BatchEngine) and not scenario.sensors:
+    (in the batch engine's C loop when ``engine`` is one: the same numbers)."""
+    if isinstance(engine, BatchEngine):
         return batch_closed_loops(engine, config, [scenario], law, estimator, threshold)[0]
     engine = getattr(engine, "backend", engine)
     step = controller_step(config, estimator)
@@ -291,8 +305,8 @@ def simulate_closed_loop(engine, config: GeneratorConfig, scenario: Scenario, la
     states = np.empty((steps + 1, step.size))
     logs = {name: np.empty((steps + 1, size)) for name, size in LOG_OUTPUTS}
     for k in range(steps + 1):
-        x[k], y[k], out = loop.sample(t[k], (theta_d[k], omega_d[k], alpha_d[k]), rho[k], q[k],
-                                      r[k], w[k] if k < steps else None, v[k])
+        x[k], y[k], out = loop.sample((theta_d[k], omega_d[k], alpha_d[k]), rho[k],
+                                      w[k] if k < steps else None, v[k])
         states[k], tau[k] = out[0], out[1]
         for (name, _), value in zip(LOG_OUTPUTS, out[2:]):
             logs[name][k] = value
@@ -300,40 +314,48 @@ def simulate_closed_loop(engine, config: GeneratorConfig, scenario: Scenario, la
 
 
 def batch_closed_loops(batch: BatchEngine, config: GeneratorConfig, scenarios: list[Scenario],
-                       law: str, estimator: str, threshold: float, lanes: bool = False
-                       ) -> list[tuple[Truth, Estimates, ControllerLog]]:
-    """:func:`simulate_closed_loop` of ``scenarios`` (one reference and duration, no sensor
-    glitches) side by side in the batch engine: the same bits, or to rounding with ``lanes``
-    (the vector loop, several times faster for many runs)."""
+                       law: str, estimator: str, threshold: float, lanes: bool = False,
+                       keep_states: bool = True) -> list[tuple[Truth, Estimates, ControllerLog]]:
+    """:func:`simulate_closed_loop` of ``scenarios`` (one duration) side by side in the batch
+    engine: the same bits, or to rounding with ``lanes`` (the vector loop, several times
+    faster for many runs). Without ``keep_states`` the estimates hold x̂ alone (P, Q̂, R̂
+    are None): a long run's states are the bulk of its logs."""
     step = controller_step(config, estimator)
-    signals, t, reference = _shared_signals(scenarios, config.discretisation.Te,
-                                            "batch_closed_loops")
+    signals, t, references, which = _batch_signals(scenarios, config.discretisation.Te,
+                                                   "batch_closed_loops")
+    drives = [np.hstack(reference.evaluate(t)) for reference in references]
     states = [start_controller(batch.backend, step, s, law, threshold) for s in scenarios]
     rho = np.stack([sig[1] for sig in signals])
-    w = np.stack([np.vstack([np.sqrt(sig[2][:-1])[:, None] * sig[4], np.zeros((1, N_STATES))])
-                  for sig in signals])
-    v = np.stack([np.sqrt(sig[3])[:, None] * sig[5] for sig in signals])
+    w = np.stack([np.vstack([sig[4], np.zeros((1, N_STATES))]) for sig in signals])
+    v = np.stack([sig[5] for sig in signals])
     runs = batch.run(step.name, np.stack(states), np.array([s.x0 for s in scenarios], dtype=float),
-                     reference, rho, w, v, lanes=lanes)
+                     _drive(drives, which), rho, w, v, state_log=keep_states, lanes=lanes)
     _check_runs(runs, scenarios, step.name)
-    theta_d = reference[:, :N_JOINTS]
     results = []
     for i, (_, losses, q, r, _, _) in enumerate(signals):
         outputs = batch.loops[step.name].split_outputs(runs.out_log[i])
-        truth = Truth(t, runs.x_log[i], runs.y_log[i], outputs["tau"], losses, theta_d, q, r)
-        results.append(_closed_loop_records(step, truth, runs.state_log[i],
+        truth = Truth(t, runs.x_log[i], runs.y_log[i], outputs["tau"], losses,
+                      drives[which[i]][:, :N_JOINTS], q, r)
+        results.append(_closed_loop_records(step, truth,
+                                            runs.state_log[i] if keep_states else None,
                                             {name: outputs[name] for name, _ in LOG_OUTPUTS}))
     return results
 
 
-def _closed_loop_records(step: ControllerStep, truth: Truth, states: np.ndarray,
+def _closed_loop_records(step: ControllerStep, truth: Truth, states: np.ndarray | None,
                          logs: dict) -> tuple[Truth, Estimates, ControllerLog]:
+    """The records of a closed loop from the step's logs and, where kept, its states (P, Q̂,
+    R̂ are None without them)."""
     parts, n = step.offsets(), step.filter.n
+
+    def matrices(name, size):
+        return (None if states is None
+                else states[:, parts[name]].reshape(-1, size, size).transpose(0, 2, 1))
+
     estimates = Estimates(
-        states[:, parts["x_hat"]], states[:, parts["P"]].reshape(-1, n, n).transpose(0, 2, 1),
-        states[:, parts["Q_hat"]].reshape(-1, n, n).transpose(0, 2, 1),
-        states[:, parts["R_hat"]].reshape(-1, 6, 6).transpose(0, 2, 1),
-        logs["nis"][:, 0], logs["guards"], logs["jumps"], logs["gated"])
+        np.hstack([logs["x_hat"], logs["rho_hat"]]), matrices("P", n), matrices("Q_hat", n),
+        matrices("R_hat", N_STATES), logs["nis"][:, 0], logs["guards"], logs["jumps"],
+        logs["gated"])
     return truth, estimates, ControllerLog(logs["phi1"][:, 0], logs["active_law"][:, 0],
                                            logs["alarm"] > 0.5)
 

@@ -19,7 +19,7 @@ import numpy as np
 from .config import GeneratorConfig
 from .controller import LOG_OUTPUTS
 from .model import N_JOINTS, N_STATES
-from .scenario import Fault, NoisePhase, Scenario, SensorEvent
+from .scenario import Fault, NoisePhase, Scenario, SensorEvent, glitched_noise
 from .sim import ClosedLoop, controller_step
 
 #: ρ̂ is judged this long after the last change of its actuator's loss or of the noise (s), and
@@ -109,13 +109,15 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
         refs = scenario.reference.evaluate(t)
         rho = scenario.losses(t)
         q, r = scenario.noise_levels(t)
-        w, v = rng.standard_normal((len(k), N_STATES)), rng.standard_normal((len(k), N_STATES))
+        w = np.sqrt(q)[:, None] * rng.standard_normal((len(k), N_STATES))
+        v = glitched_noise(scenario.sensors, t,
+                           np.sqrt(r)[:, None] * rng.standard_normal((len(k), N_STATES)))
         x = np.empty((len(k), N_STATES))
         rho_hat = np.full((len(k), N_JOINTS), np.nan)
         alarm = np.zeros((len(k), N_JOINTS), dtype=bool)
         for i, ti in enumerate(t):
-            x[i], _, out = loop.sample(ti, (refs[0][i], refs[1][i], refs[2][i]), rho[i], q[i],
-                                       r[i], w[i] if k[i] < steps else None, v[i])
+            x[i], _, out = loop.sample((refs[0][i], refs[1][i], refs[2][i]), rho[i],
+                                       w[i] if k[i] < steps else None, v[i])
             state = out[0]
             if not (np.all(np.isfinite(state)) and np.all(np.isfinite(out[1]))):
                 nonfinite += 1

@@ -101,7 +101,7 @@ def test_nees_and_nis_inside_chi_square_bounds_with_known_noise(c_engine, defaul
     nees, nis = [], []
     for seed in range(runs):
         scenario = replace(base, duration=3.0, filter=start, seed=seed)
-        truth = simulate_open_loop(c_engine, scenario, 1e-3)
+        truth = simulate_open_loop(c_engine, default_config, scenario)
         est = run_filter(c_engine, default_config, "ukf", scenario, truth)
         e = est.x_hat - truth.x
         nees.append(np.einsum("ki,kij,kj->k", e, np.linalg.inv(est.P), e))

@@ -7,7 +7,8 @@ import pytest
 
 from hrftc_gen.calibrate import load_threshold
 from hrftc_gen.errors import InputError
-from hrftc_gen.scenario import SensorEvent, Sensors, load_scenario, scenario_from_dict
+from hrftc_gen.scenario import (SensorEvent, glitched_noise, load_scenario, scenario_from_dict,
+                                sensor_reading)
 from hrftc_gen.sim import run_closed_loop, run_estimation, simulate_closed_loop
 
 GLITCHES = "paper-table2-glitches"
@@ -89,13 +90,19 @@ def test_symbolic_and_c_treat_missing_channels_alike(c_engine, symbolic_engine, 
 
 
 def test_sensors_apply_the_events_sample_by_sample():
-    sensors = Sensors((SensorEvent("spike", 1, 0.0, 0.002, 1.0),
-                       SensorEvent("stuck", 2, 0.001, 0.002),
-                       SensorEvent("dropout", 3, 0.002, 0.001)))
-    reads = [sensors.read(k * 1e-3, np.full(6, float(k))) for k in range(4)]
+    events = (SensorEvent("spike", 1, 0.0, 0.002, 1.0), SensorEvent("stuck", 2, 0.001, 0.002),
+              SensorEvent("dropout", 3, 0.002, 0.001), SensorEvent("stuck", 4, 0.0005, 0.002))
+    t = np.arange(4) * 1e-3
+    v = glitched_noise(events, t, np.zeros((4, 6)))
+    reads, last = [], np.full(6, np.nan)
+    for k in range(4):
+        last = sensor_reading(last, np.full(6, float(k)), v[k])
+        reads.append(last)
     assert [r[0] for r in reads] == [1.0, 2.0, 2.0, 3.0]
     assert [r[1] for r in reads] == [0.0, 1.0, 1.0, 3.0]
     assert np.isnan(reads[2][2]) and not np.isnan(reads[1][2]) and not np.isnan(reads[3][2])
+    # Between samples, a sensor sticks at what it delivered at the last sample before.
+    assert [r[3] for r in reads] == [0.0, 0.0, 0.0, 3.0]
 
 
 @pytest.mark.parametrize("event, fragment", [
