@@ -57,12 +57,16 @@ from .control import LAWS
 from .errors import InputError
 from .files import check_writable, write_file
 from .model import N_JOINTS
+from .excitation import fault_excitation
+from .family import ScenarioFamily, family_from_table
 from .scenario import Detector, Fault, NoisePhase, Scenario, load_scenario
 from .sim import (CLOSED_LOOP_ESTIMATORS, ControllerLog, Estimates, Truth, actuator_outcomes,
-                  batch_closed_loops)
+                  alarms, batch_closed_loops, batch_estimations)
 from .tomlfile import TableReader, load_packaged_or_file
 
-PACKAGED_CAMPAIGNS = ("robustness-small", "paper-noise")
+PACKAGED_CAMPAIGNS = ("robustness-small", "paper-noise", "generalisation",
+                      "generalisation-tuning", "generalisation-healthy",
+                      "generalisation-healthy-tuning", "generalisation-glitches")
 AXES = ("actuator", "loss", "fault_time", "process", "measurement", "x0_offset")
 #: Defaults of axes a spec does not name (fault_time: see :meth:`CampaignSpec.default`).
 AXIS_DEFAULTS = {"actuator": 1, "loss": 0.0, "process": 1e-5, "measurement": 1e-5,
@@ -77,11 +81,25 @@ METRICS = {
     "torque": ("peak_torque", "peak_torque_after"),
 }
 IDENTITY = ("run", "draw", "controller", "seed") + AXES
-TOP_KEYS = ("name", "description", "base", "duration", "warmup", "controllers", "estimator",
-            "threshold", "repeats", "seed", "chunk", "metrics", "grid", "random")
+TOP_KEYS = ("name", "description", "extends", "base", "duration", "warmup", "controllers",
+            "estimator", "threshold", "repeats", "seed", "chunk", "metrics", "grid", "random",
+            "family")
+#: What a campaign can run each draw under: the closed-loop laws, and the filter alone on the
+#: arm driven by the reference's feed-forward torque (``simulate --controller feedforward``).
+RUNNERS = LAWS + ("feedforward",)
+#: The columns of a family campaign: a row per run and actuator (:func:`family_rows`).
+FAMILY_COLUMNS = (
+    "run", "draw", "controller", "seed", "actuator",
+    "fault_time", "loss", "nearest_fault", "faults",
+    "excitation_30ms", "excitation_50ms", "excitation_1s",
+    "detected", "detection_delay", "estimated_loss", "estimation_error",
+    "false_alarm", "false_alarms", "first_false_alarm", "healthy_time", "peak_residual_healthy",
+    "process", "measurement", "process_max", "measurement_max", "noise_changes",
+    "process_change", "measurement_change", "glitches",
+    "finite", "status", "tracking_rms", "peak_torque")
 MAX_RUNS = 100_000_000
 SPEC_FILE, TABLE_FILE, CHUNKS = "campaign.json", "runs.csv", "chunks"
-DETECTION_WINDOW = 0.05  # s: "detected within 50 ms" (MODEL.md §5's target)
+DETECTION_WINDOW = 0.05  # s: "detected within 50 ms" (the detector's target)
 
 
 @dataclass(frozen=True)
@@ -99,6 +117,7 @@ class CampaignSpec:
     grid: dict[str, tuple[float, ...]] = field(default_factory=dict)
     random: dict[str, tuple[float, float]] = field(default_factory=dict)
     description: str = ""
+    family: ScenarioFamily | None = None  # draws whole scenarios instead of axes' values
 
     @property
     def grid_points(self) -> int:
@@ -114,6 +133,8 @@ class CampaignSpec:
 
     @property
     def columns(self) -> tuple[str, ...]:
+        if self.family is not None:
+            return FAMILY_COLUMNS
         return IDENTITY + ("finite",) + tuple(c for m in self.metrics for c in METRICS[m])
 
     def default(self, axis: str) -> float:
@@ -130,6 +151,7 @@ class CampaignSpec:
                 "metrics": list(self.metrics),
                 "grid": {k: list(v) for k, v in self.grid.items()},
                 "random": {k: list(v) for k, v in self.random.items()},
+                **({"family": dataclasses.asdict(self.family)} if self.family else {}),
                 "runs": self.runs, "chunks": self.chunks}
 
     def values(self, draw: int) -> tuple[int, dict[str, float]]:
@@ -150,7 +172,12 @@ class CampaignSpec:
         return noise_seed, values
 
     def scenario(self, draw: int) -> tuple[Scenario, dict[str, float]]:
-        """The run of ``draw`` (its noise seed is the scenario's) and the axes' values."""
+        """The run of ``draw`` (its noise seed is the scenario's) and the axes' values (none
+        for a family: the scenario is the draw)."""
+        if self.family is not None:
+            rng = np.random.default_rng([self.seed, draw])
+            seed = int(rng.integers(2 ** 32))
+            return self.family.draw(self.base, rng, f"{self.name}#{draw}", seed), {}
         seed, values = self.values(draw)
         base = self.base
         offset = values["x0_offset"]
@@ -169,8 +196,32 @@ class CampaignSpec:
 
 def load_spec(name_or_path: str | Path) -> CampaignSpec:
     """A packaged campaign spec by name or a TOML file by path, checked whole."""
-    return spec_from_dict(*load_packaged_or_file(str(name_or_path), "campaigns",
-                                                 PACKAGED_CAMPAIGNS, "campaign spec"))
+    return spec_from_dict(*_spec_document(str(name_or_path), ()))
+
+
+def _spec_document(text: str, chain: tuple[str, ...]) -> tuple[dict, str]:
+    """The spec ``text`` with what it ``extends`` filled in: the parent's keys, overridden by
+    its own (tables key by key). A parent is a packaged spec or a file (relative to the
+    extending file's folder)."""
+    data, where = load_packaged_or_file(text, "campaigns", PACKAGED_CAMPAIGNS, "campaign spec")
+    parent = data.get("extends")
+    if parent is None:
+        return data, where
+    if not isinstance(parent, str) or not parent:
+        raise InputError(f"{where}: extends: expected the name or file of a campaign spec,"
+                         f" got {parent!r}")
+    if parent not in PACKAGED_CAMPAIGNS and text not in PACKAGED_CAMPAIGNS:
+        parent = str(Path(where).parent / parent)
+    if parent in chain + (text,) or len(chain) >= 8:
+        raise InputError(f"{where}: extends: {parent!r} leads back to itself (expected a chain"
+                         " of at most 8 specs without a cycle)")
+    base, _ = _spec_document(parent, chain + (text,))
+    merged = {**base, **data, "name": data.get("name", Path(where).stem)}
+    for table in ("grid", "random", "family"):
+        if isinstance(base.get(table), dict) and isinstance(data.get(table), dict):
+            merged[table] = {**base[table], **data[table]}
+    merged.pop("extends")
+    return merged, where
 
 
 def _strings(root: TableReader, name: str, default: tuple[str, ...],
@@ -213,7 +264,7 @@ def spec_from_dict(data: dict, where: str) -> CampaignSpec:
     warmup = root.number("warmup", base.detector.warmup, low=0.0, high=duration)
     base = dataclasses.replace(base, duration=duration,
                                detector=Detector(base.detector.threshold, warmup))
-    controllers = _strings(root, "controllers", ("hrftc",), LAWS)
+    controllers = _strings(root, "controllers", ("hrftc",), RUNNERS)
     estimator = root.choice("estimator", "ajukf", CLOSED_LOOP_ESTIMATORS)
     threshold = (root.number("threshold", 0.0, low=0.0, low_open=True, high=1.0)
                  if "threshold" in data else None)
@@ -249,8 +300,15 @@ def spec_from_dict(data: dict, where: str) -> CampaignSpec:
             random[axis] = pair
     if not warmup < duration:
         raise root.fail("warmup", f"a warm-up shorter than the duration ({duration:g} s)")
+    family = None
+    if "family" in data:
+        for key in ("grid", "random", "metrics"):
+            if key in data:
+                raise InputError(f"{where}: {key}: a [family] spec draws whole scenarios"
+                                 f" (expected no {key} beside it)")
+        family = family_from_table(root.sub("family"), duration, warmup)
     spec = CampaignSpec(name, base, base_name, controllers, estimator, threshold, repeats, seed,
-                        chunk, metrics, grid, random, description)
+                        chunk, metrics, grid, random, description, family)
     if spec.runs > MAX_RUNS:
         raise InputError(f"{where}: {spec.runs} runs: expected at most {MAX_RUNS}")
     return spec
@@ -272,27 +330,49 @@ def _engine(config: GeneratorConfig) -> BatchEngine:
 def run_chunk(spec: CampaignSpec, config: GeneratorConfig, index: int
               ) -> tuple[int, list[dict]]:
     """Chunk ``index`` of ``spec``: its runs side by side in the batch engine (one thread; the
-    parallelism is across chunks), one row per run in run order."""
+    parallelism is across chunks), in run order: a row per run, or per run and actuator for a
+    family."""
     if spec.threshold is None:
         raise ValueError("run_chunk: the spec's threshold must be resolved")
     engine = _engine(config)
     runs = list(spec.runs_of_chunk(index))
-    rows: dict[int, dict] = {}
+    rows: dict[int, list[dict]] = {}
     for c, law in enumerate(spec.controllers):
         mine = [run for run in runs if run % len(spec.controllers) == c]
         if not mine:
             continue
         draws = [spec.scenario(run // len(spec.controllers)) for run in mine]
-        results = batch_closed_loops(engine, config, [d[0] for d in draws], law, spec.estimator,
-                                     spec.threshold, lanes=True)
+        results = _run_draws(engine, config, [d[0] for d in draws], law, spec)
         for run, (scenario, values), result in zip(mine, draws, results):
-            row = {"run": run, "draw": run // len(spec.controllers), "controller": law,
-                   "seed": scenario.seed, **values}
+            identity = {"run": run, "draw": run // len(spec.controllers), "controller": law,
+                        "seed": scenario.seed}
+            if spec.family is not None:
+                rows[run] = [{**identity, **row}
+                             for row in family_rows(config, scenario, *result)]
+                continue
+            row = {**identity, **values}
             if not scenario.faults:
                 row["fault_time"] = float("nan")  # drawn, but there is no fault
             row.update(run_metrics(spec, scenario, values, *result))
-            rows[run] = row
-    return index, [rows[run] for run in runs]
+            rows[run] = [row]
+    return index, [row for run in runs for row in rows[run]]
+
+
+def _run_draws(engine: BatchEngine, config: GeneratorConfig, scenarios: list[Scenario],
+               law: str, spec: CampaignSpec) -> list[tuple[Truth, Estimates, ControllerLog]]:
+    """The runs of one law in the batch engine's vector loop; a feed-forward run's log has
+    the detector's alarms on its estimates and the nominal law's weight (φ1 = 1)."""
+    if law != "feedforward":
+        return batch_closed_loops(engine, config, scenarios, law, spec.estimator, spec.threshold,
+                                  lanes=True, keep_states=False, stopped=True)
+    out = []
+    for scenario, (truth, estimates) in zip(
+            scenarios, batch_estimations(engine, config, scenarios, spec.estimator, lanes=True,
+                                         stopped=True)):
+        alarm = alarms(estimates, truth.t, spec.threshold, scenario.detector.warmup)
+        ones = np.ones(len(truth.t))
+        out.append((truth, estimates, ControllerLog(ones, 0 * ones, alarm)))
+    return out
 
 
 def run_metrics(spec: CampaignSpec, scenario: Scenario, values: dict, truth: Truth,
@@ -303,7 +383,7 @@ def run_metrics(spec: CampaignSpec, scenario: Scenario, values: dict, truth: Tru
     faulted = bool(scenario.faults)
     onset = values["fault_time"] if faulted else np.inf
     after = t >= onset - 1e-12
-    residual = estimates.x_hat[:, -N_JOINTS:]
+    residual = estimates.residual
     outcomes = actuator_outcomes(scenario, t, log.alarm, estimates.x_hat)
     _, detected, estimate, _ = outcomes[j]
     nan = float("nan")
@@ -339,6 +419,73 @@ def run_metrics(spec: CampaignSpec, scenario: Scenario, values: dict, truth: Tru
         out["peak_torque"] = float(tau.max())
         out["peak_torque_after"] = float(tau[after[:-1]].max()) if faulted else nan
     return out
+
+
+def family_rows(config: GeneratorConfig, scenario: Scenario, truth: Truth,
+                estimates: Estimates, log: ControllerLog) -> list[dict]:
+    """The rows of one family run, one per actuator (:data:`FAMILY_COLUMNS`; NaN: does not
+    apply). A healthy actuator's row has loss 0; ``false_alarm`` is an alarm of the actuator
+    while healthy (before its fault, or at all without one), ``false_alarms`` the number of
+    such alarms that began (rising edges), ``healthy_time`` the seconds it was healthy with
+    the detector armed; the excitation (:mod:`hrftc_gen.excitation`) of a fault over the 30 ms,
+    50 ms and 1 s after it; the noise columns are the run's (its first levels, largest levels,
+    number of changes and the largest factor of one change)."""
+    t, Te = truth.t, truth.t[1] - truth.t[0]
+    warm = t >= scenario.detector.warmup - 1e-12
+    arm = config.plant()
+    outcomes = actuator_outcomes(scenario, t, log.alarm, estimates.x_hat)
+    phases = sorted(scenario.noise, key=lambda p: p.start)
+    q = np.array([p.process for p in phases])
+    r = np.array([p.measurement for p in phases])
+    def largest_factor(levels):
+        return float(np.max(np.abs(np.diff(np.log(levels))), initial=0.0))
+    noise = {"process": q[0], "measurement": r[0], "process_max": q.max(),
+             "measurement_max": r.max(), "noise_changes": len(phases) - 1,
+             "process_change": float(np.exp(largest_factor(q))),
+             "measurement_change": float(np.exp(largest_factor(r))),
+             "glitches": len(scenario.sensors)}
+    error = truth.x[:, :N_JOINTS] - truth.theta_ref
+    shared = {"finite": int(np.all(np.isfinite(estimates.x_hat))), "status": truth.status,
+              "tracking_rms": float(np.sqrt(np.mean(error[warm] ** 2))),
+              "peak_torque": float(np.nanmax(np.abs(truth.tau[:-1]))), **noise}
+    residual = estimates.residual
+    nan, rows = float("nan"), []
+    for j, (fault, detected, estimate, _) in enumerate(outcomes):
+        healthy = warm & (t < (fault.time - 1e-12 if fault else np.inf))
+        alarm = log.alarm[:, j] & healthy
+        onsets = np.flatnonzero(alarm & ~np.concatenate([[False], alarm[:-1]]))
+        row = {"actuator": j + 1, "fault_time": fault.time if fault else nan,
+               "loss": fault.loss if fault else 0.0,
+               "nearest_fault": min((abs(f.time - fault.time) for f in scenario.faults
+                                     if fault and f.actuator != fault.actuator), default=nan),
+               "faults": len(scenario.faults),
+               "detected": int(detected is not None) if fault else nan,
+               "detection_delay": detected - fault.time if detected is not None else nan,
+               "estimated_loss": estimate, "estimation_error": estimate - (fault.loss if fault
+                                                                           else 0.0),
+               "false_alarm": int(onsets.size > 0), "false_alarms": int(onsets.size),
+               "first_false_alarm": float(t[onsets[0]]) if onsets.size else nan,
+               "healthy_time": float(np.sum(healthy) * Te),
+               "peak_residual_healthy": float(residual[healthy, j].max()) if healthy.any()
+               else nan, **shared}
+        excitation = (fault_excitation(arm, t, truth.x, truth.tau, truth.process,
+                                       truth.measurement, fault.actuator, fault.time, fault.loss)
+                      if fault else {})
+        for window in ("30ms", "50ms", "1s"):
+            row[f"excitation_{window}"] = excitation.get(window, nan)
+        rows.append(row)
+    return rows
+
+
+def rate_upper_bound(events: int, exposure: float, confidence: float = 0.95) -> float:
+    """The exact upper confidence bound of a Poisson rate from ``events`` counted over
+    ``exposure`` (hours, say): Clopper and Pearson's bound in the limit of many short trials
+    (Garwood, 1936), χ²(confidence; 2 events + 2) / 2 over the exposure. Zero events in 30
+    hours bound the rate by 3.0 / 30 = 0.1 an hour at 95 %."""
+    from scipy.stats import chi2
+    if exposure <= 0:
+        return float("inf")
+    return float(chi2.ppf(confidence, 2 * events + 2) / 2 / exposure)
 
 
 # -- the table: a file per chunk, merged at the end -------------------------------------------
@@ -383,8 +530,10 @@ def _chunk_path(out_dir: Path, index: int) -> Path:
 
 
 def _record(spec: CampaignSpec, config: GeneratorConfig) -> dict:
-    return {"spec": spec.as_dict(), "generator_config_sha256": config.sha256(),
-            "columns": list(spec.columns)}
+    """What ``campaign.json`` holds, as read back (JSON has lists where the spec has tuples)."""
+    return json.loads(json.dumps({"spec": spec.as_dict(),
+                                  "generator_config_sha256": config.sha256(),
+                                  "columns": list(spec.columns)}))
 
 
 def prepare_folder(out_dir: Path, spec: CampaignSpec, config: GeneratorConfig) -> list[int]:

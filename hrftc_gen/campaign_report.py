@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .campaign import DETECTION_WINDOW, SPEC_FILE, TABLE_FILE, read_table
+from .campaign import DETECTION_WINDOW, SPEC_FILE, TABLE_FILE, rate_upper_bound, read_table
 from .errors import InputError
 from .files import replace_folder
 
@@ -110,20 +110,20 @@ def summary_tables(spec: dict, t: dict[str, np.ndarray]) -> dict:
     return out
 
 
-def _figures(spec: dict, t: dict[str, np.ndarray], tables: dict) -> dict[str, bytes]:
-    import io
-
-    import matplotlib
-    matplotlib.use("Agg")
+def _pyplot():
+    from . import figures  # noqa: F401  (selects the Agg backend)
     import matplotlib.pyplot as plt
+    return plt
 
-    def png(fig) -> bytes:
-        buffer = io.BytesIO()
-        fig.tight_layout()
-        fig.savefig(buffer, format="png", dpi=110, metadata={"Software": None})
-        plt.close(fig)
-        return buffer.getvalue()
 
+def _png(fig) -> bytes:
+    from .figures import png_bytes
+    fig.tight_layout()
+    return png_bytes(fig)
+
+
+def _figures(spec: dict, t: dict[str, np.ndarray], tables: dict) -> dict[str, bytes]:
+    plt = _pyplot()
     figures = {}
     actuators = sorted({row["actuator"] for row in tables["detection"]})
     if tables["detection"]:
@@ -152,7 +152,7 @@ def _figures(spec: dict, t: dict[str, np.ndarray], tables: dict) -> dict[str, by
                 ax.set_xlabel("loss of effectiveness ρ")
             axes[0][0].set_ylabel(label)
             axes[0][0].legend(fontsize=8)
-            figures[name] = png(fig)
+            figures[name] = _png(fig)
     if "peak_residual_healthy" in t:
         first = t["controller"] == spec["controllers"][0]
         thresholds = np.geomspace(1e-3, 2.0, 160)
@@ -177,7 +177,7 @@ def _figures(spec: dict, t: dict[str, np.ndarray], tables: dict) -> dict[str, by
         right.set_xscale("symlog", linthresh=1e-3)
         right.set_title("ROC over the threshold")
         right.legend(fontsize=8)
-        figures["false-alarms.png"] = png(fig)
+        figures["false-alarms.png"] = _png(fig)
     if tables["tracking"]:
         actuators = sorted({row["actuator"] for row in tables["tracking"]})
         fig, axes = plt.subplots(1, len(actuators), figsize=(4 * len(actuators), 3.4),
@@ -191,7 +191,7 @@ def _figures(spec: dict, t: dict[str, np.ndarray], tables: dict) -> dict[str, by
             ax.set_xlabel("loss of effectiveness ρ")
         axes[0][0].set_ylabel("tracking RMS, second after the fault (rad)")
         axes[0][0].legend(fontsize=8)
-        figures["tracking.png"] = png(fig)
+        figures["tracking.png"] = _png(fig)
     return figures
 
 
@@ -242,6 +242,17 @@ def summary_markdown(spec: dict, t: dict[str, np.ndarray], tables: dict,
 def write_report(folder: Path) -> Path:
     """Draw ``folder``'s maps and summary into ``folder/report/`` (replaced whole)."""
     spec, table = load_campaign(folder)
+    if "family" in spec:
+        from .excitation import VISIBLE
+        figures = _family_figures(spec, table, VISIBLE)
+        summary = family_summary(spec, table, visible=VISIBLE)
+        files = dict(figures)
+        files["summary.md"] = family_markdown(spec, summary, VISIBLE, sorted(figures)).encode()
+        files["summary.json"] = (json.dumps(summary, indent=2) + "\n").encode()
+        out = folder / "report"
+        replace_folder(files, out, lambda path: (path / "summary.md").exists(),
+                       "a campaign report")
+        return out
     tables = summary_tables(spec, table)
     figures = _figures(spec, table, tables)
     files = dict(figures)
@@ -249,3 +260,194 @@ def write_report(folder: Path) -> Path:
     out = folder / "report"
     replace_folder(files, out, lambda path: (path / "summary.md").exists(), "a campaign report")
     return out
+
+
+# -- a family campaign: detection against excitation, false alarms against the noise --------
+
+
+def _per_run(t: dict[str, np.ndarray], mask: np.ndarray, column: str) -> dict[float, float]:
+    """The value of a run's ``column`` by run number (a family table has a row per actuator;
+    run-level columns repeat)."""
+    return {float(r): float(v) for r, v in zip(t["run"][mask], t[column][mask])}
+
+
+def family_summary(spec: dict, t: dict[str, np.ndarray], *, visible: float,
+                   confidence: float = 0.95) -> dict:
+    """The numbers a family campaign is judged by, per controller.
+
+    Faults: those the excitation measure calls visible within 50 ms (E over the 50 ms after
+    the fault at least ``visible``), detected within 50 and 30 ms and never; those visible
+    within 1 s, detected within it; the loss estimate's error over the run's last second.
+    Runs with a fault: how many raised an alarm on a healthy actuator (or before a fault).
+    Runs without one (healthy operation): the alarms that began, the hours armed, the rate and
+    its exact upper ``confidence`` bound (:func:`~hrftc_gen.campaign.rate_upper_bound`), also
+    for the runs whose noise never changed.
+    Runs the step stopped (status ≠ 0) are counted apart and left out of the rest."""
+    from .campaign import rate_upper_bound
+
+    armed = spec["duration"] - spec["warmup"]
+    out = {}
+    for law in sorted(set(t["controller"])):
+        mine = (t["controller"] == law) & (t["status"] == 0)
+        stopped = sorted(set(t["run"][(t["controller"] == law) & (t["status"] != 0)]))
+        faulted = mine & (t["loss"] > 0)
+        delay = t["detection_delay"][faulted]
+        E50, E1 = t["excitation_50ms"][faulted], t["excitation_1s"][faulted]
+        seen = np.isfinite(delay)
+        within = {ms: seen & (delay <= ms / 1000 + 1e-9) for ms in (30, 50, 1000)}
+        visible50, visible1 = E50 >= visible, E1 >= visible
+        error = np.abs(t["estimation_error"][faulted][seen])
+        runs = sorted(set(t["run"][mine]))
+        faults_of = _per_run(t, mine, "faults")
+        faulty_runs = [r for r in runs if faults_of[r] > 0]
+        free_runs = [r for r in runs if faults_of[r] == 0]
+        alarmed = {r: 0 for r in runs}
+        for r, fa in zip(t["run"][mine], t["false_alarms"][mine]):
+            alarmed[r] += int(fa)
+        events = sum(alarmed[r] for r in free_runs)
+        hours = len(free_runs) * armed / 3600
+        changes_of = _per_run(t, mine, "noise_changes")
+        steady = [r for r in free_runs if changes_of[r] == 0]
+        steady_events, steady_hours = sum(alarmed[r] for r in steady), len(steady) * armed / 3600
+        out[law] = {
+            "faults": int(faulted.sum()), "visible": int(visible50.sum()),
+            "visible_within_50ms": int(np.sum(within[50] & visible50)),
+            "visible_within_30ms": int(np.sum(within[30] & visible50)),
+            "visible_missed": int(np.sum(~seen & visible50)),
+            "visible_in_1s": int(visible1.sum()),
+            "visible_in_1s_detected": int(np.sum(within[1000] & visible1)),
+            "all_within_50ms": int(np.sum(within[50])), "missed": int(np.sum(~seen)),
+            "detected": int(seen.sum()),
+            "loss_error_within_0.01": int(np.sum(error <= 0.01)),
+            "loss_error_median": float(np.median(error)) if error.size else None,
+            "loss_error_p99": float(np.quantile(error, 0.99)) if error.size else None,
+            "faulty_runs": len(faulty_runs),
+            "faulty_runs_with_false_alarm": sum(alarmed[r] > 0 for r in faulty_runs),
+            "healthy_runs": len(free_runs), "healthy_hours": hours,
+            "healthy_false_alarms": events,
+            "false_alarms_per_hour": events / hours if hours else None,
+            "false_alarms_per_hour_upper": rate_upper_bound(events, hours, confidence)
+            if hours else None,
+            "steady_hours": steady_hours, "steady_false_alarms": steady_events,
+            "steady_false_alarms_per_hour_upper": rate_upper_bound(steady_events, steady_hours,
+                                                                   confidence)
+            if steady_hours else None,
+            "confidence": confidence, "stopped_runs": len(stopped),
+        }
+    return out
+
+
+def _family_figures(spec: dict, t: dict[str, np.ndarray], visible: float) -> dict[str, bytes]:
+    plt = _pyplot()
+    laws = sorted(set(t["controller"]))
+    figures = {}
+    faulted = (t["loss"] > 0) & (t["status"] == 0)
+    if faulted.any():
+        fig, axes = plt.subplots(1, len(laws), figsize=(5.2 * len(laws), 4), squeeze=False,
+                                 sharey=True)
+        for ax, law in zip(axes[0], laws):
+            rows = faulted & (t["controller"] == law)
+            E = np.maximum(t["excitation_50ms"][rows], 1e-2)
+            delay = 1000 * t["detection_delay"][rows]
+            missed = ~np.isfinite(delay)
+            for actuator, marker in ((1, "o"), (2, "s"), (3, "^")):
+                mine = t["actuator"][rows] == actuator
+                ax.scatter(E[mine & ~missed], delay[mine & ~missed], s=9, marker=marker,
+                           alpha=0.6, label=f"actuator {actuator}")
+            ax.scatter(E[missed], np.full(missed.sum(), 2000.0), s=14, marker="x", color="k",
+                       label="missed")
+            ax.axvline(visible, color="k", lw=0.8, ls="--", label=f"visible: E = {visible:.0f}")
+            for ms in (30, 50):
+                ax.axhline(ms, color="grey", lw=0.6, ls=":")
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.set_ylim(0.5, 3000)
+            ax.set_xlabel("excitation E over the 50 ms after the fault")
+            ax.set_title(law)
+        axes[0][0].set_ylabel("detection delay (ms)")
+        axes[0][0].legend(fontsize=7)
+        figures["detection-vs-excitation.png"] = _png(fig)
+    healthy = (t["faults"] == 0) & (t["status"] == 0)
+    if healthy.any():
+        armed = spec["duration"] - spec["warmup"]
+        fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
+        runs = {}
+        for r, law, q, r_, qm, rm, fa in zip(t["run"][healthy], t["controller"][healthy],
+                                              t["process_max"][healthy],
+                                              t["measurement_max"][healthy],
+                                              t["process_change"][healthy],
+                                              t["measurement_change"][healthy],
+                                              t["false_alarms"][healthy]):
+            entry = runs.setdefault(r, [law, q, r_, max(qm, rm), 0])
+            entry[4] += fa
+        table = np.array([[v[1], v[2], v[3], v[4]] for v in runs.values()])
+        names = np.array([v[0] for v in runs.values()])
+        for ax, column, label in ((axes[0], 0, "largest process noise Q / I"),
+                                  (axes[1], 1, "largest measurement noise R / I"),
+                                  (axes[2], 2, "largest factor of one noise change")):
+            for law in laws:
+                mine = table[names == law]
+                if not mine.size:
+                    continue
+                edges = np.unique(np.quantile(mine[:, column], np.linspace(0, 1, BINS + 1)))
+                centres, rates, uppers = [], [], []
+                for i, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+                    inside = (mine[:, column] >= lo) & ((mine[:, column] <= hi)
+                                                        if i == len(edges) - 2
+                                                        else (mine[:, column] < hi))
+                    hours = inside.sum() * armed / 3600
+                    events = int(mine[inside, 3].sum())
+                    centres.append(np.sqrt(lo * hi) if lo > 0 else hi)
+                    rates.append(events / hours if hours else np.nan)
+                    uppers.append(rate_upper_bound(events, hours))
+                ax.plot(centres, rates, "o-", label=f"{law}: observed")
+                ax.plot(centres, uppers, "v:", label=f"{law}: 95 % upper bound")
+            ax.set_xscale("log")
+            ax.xaxis.set_minor_formatter(plt.NullFormatter())  # crowded on a narrow range
+            ax.set_yscale("symlog", linthresh=0.1)
+            ax.set_ylim(bottom=0)  # a rate is never negative; symlog would show the other side
+            ax.set_xlabel(label)
+        axes[0].set_ylabel("false alarms per hour (healthy)")
+        axes[0].legend(fontsize=7)
+        figures["false-alarms-vs-noise.png"] = _png(fig)
+    return figures
+
+
+def family_markdown(spec: dict, summary: dict, visible: float, figures: list[str]) -> str:
+    lines = [f"# Campaign `{spec['name']}`", "",
+             f"{spec['runs']} runs of {spec['duration']:g} s drawn from the family"
+             f" (seed {spec['seed']}, {spec['repeats']} draws, controllers"
+             f" {', '.join(spec['controllers'])}, threshold {spec['threshold']:.4g}, warm-up"
+             f" {spec['warmup']:g} s). A fault is visible within a window when its excitation"
+             f" E is at least {visible:.1f}.", ""]
+    lines += [f"![{name}]({name})" for name in figures] + [""]
+    lines += ["| | " + " | ".join(summary) + " |", "|---|" + "---|" * len(summary)]
+
+    def row(label, fmt):
+        lines.append(f"| {label} | " + " | ".join(fmt(s) for s in summary.values()) + " |")
+
+    def share(a, b):
+        return lambda s: f"{s[a]} of {s[b]} ({100 * s[a] / s[b]:.1f} %)" if s[b] else "-"
+
+    row("visible faults detected within 50 ms", share("visible_within_50ms", "visible"))
+    row("... within 30 ms", share("visible_within_30ms", "visible"))
+    row("visible faults never detected", lambda s: str(s["visible_missed"]))
+    row("faults visible within 1 s, detected within it",
+        share("visible_in_1s_detected", "visible_in_1s"))
+    row("all faults within 50 ms", share("all_within_50ms", "faults"))
+    row("loss error <= 0.01 (detected faults)", share("loss_error_within_0.01", "detected"))
+    row("loss error median / 99 %", lambda s: "-" if s["loss_error_median"] is None else
+        f"{s['loss_error_median']:.4f} / {s['loss_error_p99']:.4f}")
+    row("runs with a fault and a false alarm", share("faulty_runs_with_false_alarm",
+                                                     "faulty_runs"))
+    row("healthy runs: false alarms in hours armed",
+        lambda s: f"{s['healthy_false_alarms']} in {s['healthy_hours']:.2f} h")
+    row("false alarms per hour (95 % upper bound)",
+        lambda s: "-" if s["false_alarms_per_hour"] is None else
+        f"{s['false_alarms_per_hour']:.3f} ({s['false_alarms_per_hour_upper']:.3f})")
+    row("... of which runs without a noise change",
+        lambda s: "-" if not s["steady_hours"] else
+        f"{s['steady_false_alarms']} in {s['steady_hours']:.2f} h"
+        f" (at most {s['steady_false_alarms_per_hour_upper']:.3f} an hour)")
+    row("runs the step stopped", lambda s: str(s["stopped_runs"]))
+    return "\n".join(lines) + "\n"

@@ -13,7 +13,8 @@ import numpy as np  # noqa: E402
 from .model import N_JOINTS, N_STATES  # noqa: E402
 
 
-def _png(figure) -> bytes:
+def png_bytes(figure) -> bytes:
+    """The figure as PNG bytes, without the matplotlib version (so figures reproduce)."""
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=110, metadata={"Software": None})
     plt.close(figure)
@@ -39,7 +40,7 @@ def estimation_figures(truth, estimates, summary: dict, alarm: np.ndarray) -> di
             ax.legend(loc="upper left", fontsize=7)
         axes[-1].set_xlabel("time (s)")
         axes[0].set_title(title)
-        figures["losses.png"] = _png(fig)
+        figures["losses.png"] = png_bytes(fig)
 
     fig, axes = plt.subplots(N_JOINTS, 1, sharex=True, figsize=(8, 7))
     sigma = np.sqrt(truth.measurement)
@@ -52,7 +53,7 @@ def estimation_figures(truth, estimates, summary: dict, alarm: np.ndarray) -> di
         ax.legend(loc="upper right", fontsize=7)
     axes[-1].set_xlabel("time (s)")
     axes[0].set_title(title)
-    figures["position_error.png"] = _png(fig)
+    figures["position_error.png"] = png_bytes(fig)
 
     fig, (ax_q, ax_r) = plt.subplots(2, 1, sharex=True, figsize=(8, 6))
     q_hat = np.einsum("kii->ki", estimates.Q_hat)[:, :N_STATES]
@@ -67,7 +68,7 @@ def estimation_figures(truth, estimates, summary: dict, alarm: np.ndarray) -> di
     ax_r.set_xlabel("time (s)")
     ax_r.legend(loc="upper right", fontsize=7)
     ax_q.set_title(title)
-    figures["noise.png"] = _png(fig)
+    figures["noise.png"] = png_bytes(fig)
     return figures
 
 
@@ -96,7 +97,7 @@ def control_figures(truth, log, summary: dict, comparisons: dict) -> dict[str, b
         ax.legend(loc="upper right", fontsize=7)
     axes[-1].set_xlabel("time (s)")
     axes[0].set_title(f"{title}: tracking")
-    figures["tracking.png"] = _png(fig)
+    figures["tracking.png"] = png_bytes(fig)
 
     fig, axes = plt.subplots(N_JOINTS, 1, sharex=True, figsize=(8, 7))
     for j, ax in enumerate(axes):
@@ -108,7 +109,7 @@ def control_figures(truth, log, summary: dict, comparisons: dict) -> dict[str, b
         ax.legend(loc="upper right", fontsize=7)
     axes[-1].set_xlabel("time (s)")
     axes[0].set_title(f"{title}: torques, phi1 min {summary['control']['phi1_min_after_warmup']:.2f}")
-    figures["torques.png"] = _png(fig)
+    figures["torques.png"] = png_bytes(fig)
 
     if "ntsm-ftc" in runs and "smc-ftc" in runs:
         fig, axes = plt.subplots(N_JOINTS, 1, sharex=True, figsize=(8, 7))
@@ -123,5 +124,5 @@ def control_figures(truth, log, summary: dict, comparisons: dict) -> dict[str, b
             ax.legend(loc="upper right", fontsize=7)
         axes[-1].set_xlabel("time (s)")
         axes[0].set_title(f"{summary['scenario']}: NTSM-FTC against SM-FTC, tracking error")
-        figures["ftc_comparison.png"] = _png(fig)
+        figures["ftc_comparison.png"] = png_bytes(fig)
     return figures

@@ -11,7 +11,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hrftc_gen.campaign import (TABLE_FILE, load_spec, read_table, run_campaign, spec_from_dict)
+from hrftc_gen.campaign import (FAMILY_COLUMNS, TABLE_FILE, load_spec, read_table, run_campaign,
+                                spec_from_dict)
 from hrftc_gen.cli import main
 from hrftc_gen.errors import InputError
 from hrftc_gen.tomlfile import tomllib  # tomli before Python 3.11
@@ -160,19 +161,76 @@ def test_report_draws_the_maps_and_the_summary(reference_run):
     assert np.all(np.isnan(table["detection_delay"][~faulted]))
 
 
-def test_calibrate_on_a_campaign_sets_the_threshold_and_prices_it(tiny_spec, tmp_path, capsys):
-    from hrftc_gen.calibrate import threshold_from_peaks
+@pytest.fixture
+def tiny_family(tmp_path):
+    spec = tmp_path / "family.toml"
+    spec.write_text('extends = "generalisation-tuning"\nname = "tiny-family"\nduration = 4.0\n'
+                    'repeats = 4\nchunk = 4\n[family]\nfaults = [1, 3]\ntogether = 0.5\n')
+    return spec
 
-    out = tmp_path / "detector.json"
-    assert main(["calibrate", "--campaign", str(tiny_spec), "--campaign-out",
-                 str(tmp_path / "cal"), "--out", str(out), "--workers", "1",
+
+def test_a_family_campaign_has_a_row_per_run_and_actuator_and_its_report(tiny_family, tmp_path):
+    spec = load_spec(tiny_family)
+    assert spec.family is not None and spec.runs == 8  # 4 draws, hrftc and feedforward
+    assert spec.base.duration == 4.0 and spec.seed == load_spec("generalisation-tuning").seed
+    out = tmp_path / "run"
+    assert main(["campaign", "--spec", str(tiny_family), "--out", str(out), "--workers", "1",
                  "--no-progress"]) == 0
-    result = __import__("json").loads(out.read_text())
-    free = read_table(tmp_path / "cal" / "fault-free" / TABLE_FILE)
-    assert np.all(free["loss"] == 0) and len(free["run"]) == 2  # the spec's 2 draws, no fault
-    expected = threshold_from_peaks(free["peak_residual_healthy"], 0.001, 1.5)["threshold"]
-    assert result["threshold"] == expected
-    faulty = read_table(tmp_path / "cal" / "faulty" / TABLE_FILE)
-    assert np.all(faulty["loss"] == 0.5) and result["faulty"]["runs"] == len(faulty["run"]) == 4
-    assert result["faulty"]["missed"] == int(np.sum(np.isnan(faulty["detection_delay"])))
-    assert "faulty runs: missed" in capsys.readouterr().out
+    table = read_table(out / TABLE_FILE)
+    assert tuple(next(iter([(out / TABLE_FILE).read_text().split("\n")[0].split(",")]))) \
+        == FAMILY_COLUMNS
+    assert len(table["run"]) == 24 and set(table["actuator"]) == {1.0, 2.0, 3.0}
+    faulted = table["loss"] > 0
+    assert faulted.any() and np.all(table["excitation_50ms"][faulted] >= 0)
+    assert np.all(table["excitation_1s"][faulted] >= table["excitation_50ms"][faulted])
+    assert np.all(np.isnan(table["excitation_50ms"][~faulted]))
+    assert np.all((table["fault_time"][faulted] >= 2.2) & (table["fault_time"][faulted] <= 3.0))
+    # Draws are the spec's: the same runs whatever the chunking.
+    again = tmp_path / "again"
+    assert main(["campaign", "--spec", str(tiny_family), "--out", str(again), "--workers", "2",
+                 "--no-progress"]) == 0
+    assert (again / TABLE_FILE).read_bytes() == (out / TABLE_FILE).read_bytes()
+    # A family campaign resumes in its own folder (its record reads back as written).
+    chunk = sorted((out / "chunks").iterdir())[0]
+    chunk.unlink()
+    assert main(["campaign", "--spec", str(tiny_family), "--out", str(out), "--workers", "1",
+                 "--no-progress"]) == 0
+    assert (again / TABLE_FILE).read_bytes() == (out / TABLE_FILE).read_bytes()
+    assert main(["campaign", "report", str(out)]) == 0
+    names = {p.name for p in (out / "report").iterdir()}
+    assert {"detection-vs-excitation.png", "summary.md", "summary.json"} <= names
+    assert "visible faults detected within 50 ms" in (out / "report" / "summary.md").read_text()
+
+
+@pytest.mark.parametrize("family, fragment", [
+    ("harmonics = [0, 4]", "family.harmonics: expected [least, most] with 1 <= least"),
+    ("together = 0.7\nshortly = 0.5", "expected probabilities summing to at most 1"),
+    ("fault_after = 9.0", "expected a fault window inside the run"),
+    ("loss = [0.5, 0.1]", "family.loss: expected [low, high] with low <= high"),
+    ("process = [0.0, 1e-4]", "family.process: expected [low, high] with 0 < low"),
+    ("unknown = 1", "unknown key 'family.unknown'"),
+])
+def test_bad_family_tables_are_one_line_errors(family, fragment, tmp_path):
+    spec = tmp_path / "bad.toml"
+    spec.write_text(f'extends = "generalisation"\n[family]\n{family}\n')
+    with pytest.raises(InputError) as error:
+        load_spec(spec)
+    assert fragment in str(error.value) and "\n" not in str(error.value)
+
+
+def test_a_spec_that_extends_itself_is_refused(tmp_path):
+    (tmp_path / "a.toml").write_text('extends = "b.toml"\n')
+    (tmp_path / "b.toml").write_text('extends = "a.toml"\n')
+    with pytest.raises(InputError, match="leads back to itself"):
+        load_spec(tmp_path / "a.toml")
+
+
+def test_the_packaged_family_splits_tuning_from_validation_seeds():
+    pairs = [("generalisation", "generalisation-tuning"),
+             ("generalisation-healthy", "generalisation-healthy-tuning")]
+    seeds = {load_spec(name).seed for pair in pairs for name in pair}
+    assert len(seeds) == 4  # four disjoint random streams
+    for validation, tuning in pairs:
+        assert load_spec(validation).family == load_spec(tuning).family
+    assert load_spec("generalisation-healthy").family.faults == (0, 0)
+    assert load_spec("generalisation-glitches").family.glitches == (0, 3)

@@ -1,0 +1,134 @@
+"""The detector beyond the packaged scenarios: the excitation measure against an independent
+computation, the rate bounds, the randomised family, and the loss-jump test on coupled and
+simultaneous faults and on a change of the noise."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.linalg import solve_discrete_are
+
+from hrftc_gen.calibrate import load_threshold, rate_bound
+from hrftc_gen.campaign import load_spec, rate_upper_bound
+from hrftc_gen.excitation import VISIBLE, fault_excitation, information, isolated_information
+from hrftc_gen.scenario import Fault, NoisePhase, load_scenario
+from hrftc_gen.sim import actuator_outcomes, simulate_closed_loop
+
+
+def test_visible_is_a_99_percent_test_at_one_false_alarm_in_ten_hours():
+    assert VISIBLE == pytest.approx((5.74 + 2.33) ** 2, rel=2e-3)
+
+
+def test_the_information_equals_a_kalman_filter_that_estimates_the_jump(default_config):
+    """F from the signature recursion against an independent computation: a Kalman filter of
+    one joint's angle and velocity augmented with the jump as an unknown constant, started in
+    the steady state with a vague prior on the jump; the information it gains about the jump
+    over the window is F."""
+    arm, Te = default_config.plant(), 1e-3
+    L, q, r = 40, 2e-6, 1e-5
+    theta = np.tile([0.1, 0.4, -0.3], (L, 1))
+    tau = np.tile([3.0, -2.0, 1.5], (L, 1))
+    F = information(arm, theta, tau, np.full(L, q), np.full(L, r), Te, [L])[0]
+    D = np.asarray(arm.mass_matrix(theta[0]))
+    b = -Te * np.linalg.inv(D)[0, 0] * tau[0, 0]  # joint 1: its velocity only
+    A = np.array([[1.0, Te, 0.0], [0.0, 1.0, b], [0.0, 0.0, 1.0]])
+    H = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    predicted = solve_discrete_are(A[:2, :2].T, np.eye(2), q * np.eye(2), r * np.eye(2))
+    prior = 1e6
+    P = np.zeros((3, 3))  # at the jump: the steady state's posterior, the jump's vague prior
+    P[:2, :2] = predicted - predicted @ np.linalg.inv(predicted + r * np.eye(2)) @ predicted
+    P[2, 2] = prior
+    for _ in range(L):  # the jump acts from the step after it: predict, then measure
+        P = A @ P @ A.T + np.diag([q, q, 0.0])
+        S = H @ P @ H.T + r * np.eye(2)
+        P = P - P @ H.T @ np.linalg.inv(S) @ H @ P
+    gained = 1 / P[2, 2] - 1 / prior
+    assert F[0, 0] == pytest.approx(gained, rel=1e-6)
+    assert isolated_information(F, 0) == pytest.approx(F[0, 0])  # joint 1 is on its own
+
+
+def test_excitation_grows_with_the_loss_squared_and_vanishes_without_torque(default_config):
+    arm = default_config.plant()
+    t = np.arange(2001) * 1e-3
+    x = np.zeros((t.size, 6))
+    x[:, :3] = [0.1, 0.4, -0.3]
+    tau = np.zeros((t.size, 3))
+    tau[:, 1] = 4.0
+    q, r = np.full(t.size, 1e-5), np.full(t.size, 1e-5)
+    small = fault_excitation(arm, t, x, tau, q, r, 2, 0.5, 0.1)
+    large = fault_excitation(arm, t, x, tau, q, r, 2, 0.5, 0.3)
+    for window in small:
+        assert large[window] == pytest.approx(9 * small[window], rel=1e-12)
+    assert small["30ms"] < small["50ms"] < small["1s"]
+    assert fault_excitation(arm, t, x, tau, q, r, 1, 0.5, 0.5)["1s"] == 0.0  # τ1 = 0
+    # Joints 2 and 3 overlap: with both pushing, telling them apart costs information.
+    both = tau.copy()
+    both[:, 2] = 4.0
+    F = information(arm, x[:50, :3], both[:50], q[:50], r[:50], 1e-3, [50])[0]
+    assert isolated_information(F, 1) < F[1, 1]
+
+
+def test_rate_bounds_from_counts():
+    # No alarm in 30 hours: at most 1 in 10 hours at 95 % (χ²(0.95; 2) / 2 = 2.996).
+    assert rate_upper_bound(0, 30.0) == pytest.approx(2.9957 / 30, rel=1e-4)
+    assert rate_upper_bound(5, 10.0) > 0.5
+    # Clopper-Pearson on runs: none of n runs of T hours alarmed.
+    assert rate_bound(0, 1000, 0.01, 0.95) == pytest.approx(-np.log(0.05) / 10, rel=1e-3)
+    assert rate_bound(3, 3, 0.01, 0.95) == float("inf")
+
+
+def test_family_draws_are_reproducible_and_in_their_ranges():
+    spec = load_spec("generalisation-tuning")
+    family = spec.family
+    for draw in range(40):
+        scenario, _ = spec.scenario(draw)
+        again, _ = spec.scenario(draw)
+        assert scenario == again
+        ref = scenario.reference
+        assert all(family.amplitude[0] <= a <= family.amplitude[1] for a in ref.amplitude)
+        assert all(family.frequency[0] <= f <= family.frequency[1] for f in ref.frequency)
+        assert all(1 <= h <= 4 for h in ref.harmonics)
+        assert all(abs(a) <= family.pose for a in scenario.x0[:3])
+        assert len({f.actuator for f in scenario.faults}) == len(scenario.faults) <= 3
+        for fault in scenario.faults:
+            assert 2.2 - 1e-9 <= fault.time <= 9.0 + 1e-9 and 0.1 <= fault.loss <= 0.9
+        levels = sorted(scenario.noise, key=lambda p: p.start)
+        assert len(levels) <= 3
+        for before, after in zip(levels, levels[1:]):
+            assert 1e-4 - 1e-12 <= after.process / before.process <= 1e4 + 1e-6
+            assert 1e-2 - 1e-12 <= after.measurement / before.measurement <= 1e2 + 1e-6
+        assert all(1e-9 <= p.process <= 1e-4 and 1e-6 <= p.measurement <= 1e-4 for p in levels)
+
+
+def _closed_loop(c_engine, config, scenario):
+    truth, estimates, log = simulate_closed_loop(c_engine, config, scenario, "hrftc", "ajukf",
+                                                 load_threshold())
+    return actuator_outcomes(scenario, truth.t, log.alarm, estimates.x_hat)
+
+
+@pytest.mark.parametrize("faults", [
+    (Fault(2, 3.0, 0.5), Fault(3, 3.0, 0.4)),        # the coupled joints fail together
+    (Fault(2, 3.0, 0.6), Fault(3, 3.04, 0.3)),       # one shortly after the other
+    (Fault(1, 3.0, 0.7), Fault(3, 3.0, 0.7)),        # decoupled joints together (table 4)
+])
+def test_coupled_and_simultaneous_faults_are_isolated(c_engine, default_config, faults):
+    scenario = replace(load_scenario("paper-table2"), duration=6.0, faults=faults, seed=11)
+    outcomes = _closed_loop(c_engine, default_config, scenario)
+    for fault, detected, estimate, false_alarm in outcomes:
+        assert not false_alarm, outcomes
+        if fault is not None:
+            assert detected is not None and detected - fault.time <= 0.05, (fault, detected)
+            assert abs(estimate - fault.loss) <= 0.01, (fault, estimate)
+
+
+def test_a_rise_of_the_noise_is_no_loss(c_engine, default_config):
+    """The issue's case: the process noise rises 10⁴× and the measurement noise 10× for a few
+    seconds on a healthy arm (27 actuator false alarms in 20 runs before)."""
+    base = replace(load_scenario("paper-table2"), faults=(),
+                   noise=(NoisePhase(0.0, 1e-9, 1e-5), NoisePhase(4.0, 1e-5, 1e-4),
+                          NoisePhase(7.0, 1e-9, 1e-5)))
+    alarms = 0
+    for seed in range(6):
+        outcomes = _closed_loop(c_engine, default_config, replace(base, seed=1000 + seed))
+        alarms += sum(false for *_, false in outcomes)
+    assert alarms == 0
