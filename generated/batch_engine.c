@@ -172,10 +172,10 @@ static int hrftc_batch_check(long runs, long samples, hrftc_real* state, hrftc_r
 /* hrftc_ukf_step on the arm in open loop: one run, call by call of the checked entry points (the bits of a
  * sample-by-sample simulation). */
 static void hrftc_batch_ukf_step_run(const hrftc_batch_share* s, long r) {
-  const long S = 139, O = 12, N = s->samples;
+  const long S = 139, O = 15, N = s->samples;
   hrftc_real* state = s->state + r * S;
   hrftc_real* x = s->x + r * 6;
-  hrftc_real y[6], out[12];
+  hrftc_real y[6], out[15];
   long k;
   int i, status = HRFTC_OK;
   for (i = 0; i < 6; ++i) y[i] = NAN;  /* no reading yet */
@@ -190,7 +190,7 @@ static void hrftc_batch_ukf_step_run(const hrftc_batch_share* s, long r) {
     for (i = 0; i < 6; ++i) x[i] += w[i];
     hrftc_batch_measure(y, x, v);
     status = hrftc_ukf_step(state + 0, state + 6, state + 42, state + 78, state + 114, state + 138, drive, y,
-state + 0, state + 6, state + 42, state + 78, state + 114, state + 138, out + 0, out + 1, out + 3, out + 6);
+state + 0, state + 6, state + 42, state + 78, state + 114, state + 138, out + 0, out + 1, out + 3, out + 6, out + 12);
     if (status != HRFTC_OK) break;
     if (s->x_log) memcpy(s->x_log + at * 6, x, sizeof y);
     if (s->y_log) memcpy(s->y_log + at * 6, y, sizeof y);
@@ -231,10 +231,10 @@ int hrftc_batch_ukf_step(long runs, long samples, int threads, hrftc_real* state
 /* hrftc_aukf_step on the arm in open loop: one run, call by call of the checked entry points (the bits of a
  * sample-by-sample simulation). */
 static void hrftc_batch_aukf_step_run(const hrftc_batch_share* s, long r) {
-  const long S = 167, O = 12, N = s->samples;
+  const long S = 180, O = 15, N = s->samples;
   hrftc_real* state = s->state + r * S;
   hrftc_real* x = s->x + r * 6;
-  hrftc_real y[6], out[12];
+  hrftc_real y[6], out[15];
   long k;
   int i, status = HRFTC_OK;
   for (i = 0; i < 6; ++i) y[i] = NAN;  /* no reading yet */
@@ -248,8 +248,8 @@ static void hrftc_batch_aukf_step_run(const hrftc_batch_share* s, long r) {
     if (status != HRFTC_OK) break;
     for (i = 0; i < 6; ++i) x[i] += w[i];
     hrftc_batch_measure(y, x, v);
-    status = hrftc_aukf_step(state + 0, state + 6, state + 42, state + 78, state + 114, state + 166, drive, y,
-state + 0, state + 6, state + 42, state + 78, state + 114, state + 166, out + 0, out + 1, out + 3, out + 6);
+    status = hrftc_aukf_step(state + 0, state + 6, state + 42, state + 78, state + 114, state + 179, drive, y,
+state + 0, state + 6, state + 42, state + 78, state + 114, state + 179, out + 0, out + 1, out + 3, out + 6, out + 12);
     if (status != HRFTC_OK) break;
     if (s->x_log) memcpy(s->x_log + at * 6, x, sizeof y);
     if (s->y_log) memcpy(s->y_log + at * 6, y, sizeof y);
@@ -290,10 +290,10 @@ int hrftc_batch_aukf_step(long runs, long samples, int threads, hrftc_real* stat
 /* hrftc_jukf_step on the arm in open loop: one run, call by call of the checked entry points (the bits of a
  * sample-by-sample simulation). */
 static void hrftc_batch_jukf_step_run(const hrftc_batch_share* s, long r) {
-  const long S = 232, O = 12, N = s->samples;
+  const long S = 232, O = 15, N = s->samples;
   hrftc_real* state = s->state + r * S;
   hrftc_real* x = s->x + r * 6;
-  hrftc_real y[6], out[12];
+  hrftc_real y[6], out[15];
   long k;
   int i, status = HRFTC_OK;
   for (i = 0; i < 6; ++i) y[i] = NAN;  /* no reading yet */
@@ -308,7 +308,7 @@ static void hrftc_batch_jukf_step_run(const hrftc_batch_share* s, long r) {
     for (i = 0; i < 6; ++i) x[i] += w[i];
     hrftc_batch_measure(y, x, v);
     status = hrftc_jukf_step(state + 0, state + 9, state + 90, state + 171, state + 207, state + 231, drive, y,
-state + 0, state + 9, state + 90, state + 171, state + 207, state + 231, out + 0, out + 1, out + 3, out + 6);
+state + 0, state + 9, state + 90, state + 171, state + 207, state + 231, out + 0, out + 1, out + 3, out + 6, out + 12);
     if (status != HRFTC_OK) break;
     if (s->x_log) memcpy(s->x_log + at * 6, x, sizeof y);
     if (s->y_log) memcpy(s->y_log + at * 6, y, sizeof y);
@@ -322,13 +322,13 @@ state + 0, state + 9, state + 90, state + 171, state + 207, state + 231, out + 0
  * its end: the spare lanes repeat the last run and are not written back). A lane whose state,
  * outputs or arm turn non-finite stops: its status is set, its state kept as it was before. */
 static void hrftc_batch_jukf_step_group(const hrftc_batch_share* s, long r) {
-  enum { S = 232, O = 12, N = 6, J = 3, D = 3 };
+  enum { S = 232, O = 15, N = 6, J = 3, D = 3 };
   hrftc_lane state[S], next[S], out[O], x[N], moved[N], y[N], drive[D], rho[J];
   const hrftc_lane* const plant_in[3] = {x, drive, rho};
   const hrftc_lane* const step_in[8] = {
 state + 0, state + 9, state + 90, state + 171, state + 207, state + 231, drive, y};
-  hrftc_lane* const step_out[10] = {
-next + 0, next + 9, next + 90, next + 171, next + 207, next + 231, out + 0, out + 1, out + 3, out + 6};
+  hrftc_lane* const step_out[11] = {
+next + 0, next + 9, next + 90, next + 171, next + 207, next + 231, out + 0, out + 1, out + 3, out + 6, out + 12};
   hrftc_lane* const plant_out[1] = {moved};
   long run[HRFTC_LANES], k;
   int live[HRFTC_LANES], i, l;
@@ -439,10 +439,10 @@ int hrftc_batch_jukf_step_lanes(long runs, long samples, int threads, hrftc_real
 /* hrftc_ajukf_step on the arm in open loop: one run, call by call of the checked entry points (the bits of a
  * sample-by-sample simulation). */
 static void hrftc_batch_ajukf_step_run(const hrftc_batch_share* s, long r) {
-  const long S = 314, O = 12, N = s->samples;
+  const long S = 386, O = 15, N = s->samples;
   hrftc_real* state = s->state + r * S;
   hrftc_real* x = s->x + r * 6;
-  hrftc_real y[6], out[12];
+  hrftc_real y[6], out[15];
   long k;
   int i, status = HRFTC_OK;
   for (i = 0; i < 6; ++i) y[i] = NAN;  /* no reading yet */
@@ -456,8 +456,8 @@ static void hrftc_batch_ajukf_step_run(const hrftc_batch_share* s, long r) {
     if (status != HRFTC_OK) break;
     for (i = 0; i < 6; ++i) x[i] += w[i];
     hrftc_batch_measure(y, x, v);
-    status = hrftc_ajukf_step(state + 0, state + 9, state + 90, state + 171, state + 207, state + 313, drive, y,
-state + 0, state + 9, state + 90, state + 171, state + 207, state + 313, out + 0, out + 1, out + 3, out + 6);
+    status = hrftc_ajukf_step(state + 0, state + 9, state + 90, state + 171, state + 207, state + 385, drive, y,
+state + 0, state + 9, state + 90, state + 171, state + 207, state + 385, out + 0, out + 1, out + 3, out + 6, out + 12);
     if (status != HRFTC_OK) break;
     if (s->x_log) memcpy(s->x_log + at * 6, x, sizeof y);
     if (s->y_log) memcpy(s->y_log + at * 6, y, sizeof y);
@@ -471,13 +471,13 @@ state + 0, state + 9, state + 90, state + 171, state + 207, state + 313, out + 0
  * its end: the spare lanes repeat the last run and are not written back). A lane whose state,
  * outputs or arm turn non-finite stops: its status is set, its state kept as it was before. */
 static void hrftc_batch_ajukf_step_group(const hrftc_batch_share* s, long r) {
-  enum { S = 314, O = 12, N = 6, J = 3, D = 3 };
+  enum { S = 386, O = 15, N = 6, J = 3, D = 3 };
   hrftc_lane state[S], next[S], out[O], x[N], moved[N], y[N], drive[D], rho[J];
   const hrftc_lane* const plant_in[3] = {x, drive, rho};
   const hrftc_lane* const step_in[8] = {
-state + 0, state + 9, state + 90, state + 171, state + 207, state + 313, drive, y};
-  hrftc_lane* const step_out[10] = {
-next + 0, next + 9, next + 90, next + 171, next + 207, next + 313, out + 0, out + 1, out + 3, out + 6};
+state + 0, state + 9, state + 90, state + 171, state + 207, state + 385, drive, y};
+  hrftc_lane* const step_out[11] = {
+next + 0, next + 9, next + 90, next + 171, next + 207, next + 385, out + 0, out + 1, out + 3, out + 6, out + 12};
   hrftc_lane* const plant_out[1] = {moved};
   long run[HRFTC_LANES], k;
   int live[HRFTC_LANES], i, l;
@@ -588,7 +588,7 @@ int hrftc_batch_ajukf_step_lanes(long runs, long samples, int threads, hrftc_rea
 /* closed loops around hrftc_controller_step: one run, call by call of the checked entry points (the bits of a
  * sample-by-sample simulation). */
 static void hrftc_batch_controller_step_run(const hrftc_batch_share* s, long r) {
-  const long S = 338, O = 38, N = s->samples;
+  const long S = 410, O = 38, N = s->samples;
   hrftc_real* state = s->state + r * S;
   hrftc_real* x = s->x + r * 6;
   hrftc_real y[6], out[38];
@@ -620,7 +620,7 @@ out + 0, out + 3, out + 9, out + 12, out + 15, out + 18, out + 19, out + 20, out
  * its end: the spare lanes repeat the last run and are not written back). A lane whose state,
  * outputs or arm turn non-finite stops: its status is set, its state kept as it was before. */
 static void hrftc_batch_controller_step_group(const hrftc_batch_share* s, long r) {
-  enum { S = 338, O = 38, N = 6, J = 3, D = 9 };
+  enum { S = 410, O = 38, N = 6, J = 3, D = 9 };
   hrftc_lane state[S], next[S], out[O], x[N], moved[N], y[N], drive[D], rho[J];
   const hrftc_lane* const plant_in[3] = {x, out, rho};  /* out begins with tau */
   const hrftc_lane* const step_in[5] = {state, y, drive, drive + J, drive + 2 * J};

@@ -98,7 +98,7 @@ static int run_hrftc_step_jukf(long calls) {
 }
 
 static int run_ukf_step(long calls) {
-  hrftc_real state[139] = {0}, out[12];
+  hrftc_real state[139] = {0}, out[15];
   const int n = 6;
   long k;
   int i, status = HRFTC_OK;
@@ -110,13 +110,13 @@ static int run_ukf_step(long calls) {
   for (i = 0; i < HRFTC_N_STATES; ++i) state[78 + i * (HRFTC_N_STATES + 1)] = 0.01;
   for (k = 1; k <= calls && status == HRFTC_OK; ++k) {
     status = hrftc_ukf_step(state + 0, state + 6, state + 42, state + 78, state + 114, state + 138, recorded_tau[k - 1], recorded_y[k],
-state + 0, state + 6, state + 42, state + 78, state + 114, state + 138, out + 0, out + 1, out + 3, out + 6);
+state + 0, state + 6, state + 42, state + 78, state + 114, state + 138, out + 0, out + 1, out + 3, out + 6, out + 12);
   }
   return status;
 }
 
 static int run_aukf_step(long calls) {
-  hrftc_real state[167] = {0}, out[12];
+  hrftc_real state[180] = {0}, out[15];
   const int n = 6;
   long k;
   int i, status = HRFTC_OK;
@@ -127,14 +127,14 @@ static int run_aukf_step(long calls) {
   }
   for (i = 0; i < HRFTC_N_STATES; ++i) state[78 + i * (HRFTC_N_STATES + 1)] = 0.01;
   for (k = 1; k <= calls && status == HRFTC_OK; ++k) {
-    status = hrftc_aukf_step(state + 0, state + 6, state + 42, state + 78, state + 114, state + 166, recorded_tau[k - 1], recorded_y[k],
-state + 0, state + 6, state + 42, state + 78, state + 114, state + 166, out + 0, out + 1, out + 3, out + 6);
+    status = hrftc_aukf_step(state + 0, state + 6, state + 42, state + 78, state + 114, state + 179, recorded_tau[k - 1], recorded_y[k],
+state + 0, state + 6, state + 42, state + 78, state + 114, state + 179, out + 0, out + 1, out + 3, out + 6, out + 12);
   }
   return status;
 }
 
 static int run_jukf_step(long calls) {
-  hrftc_real state[232] = {0}, out[12];
+  hrftc_real state[232] = {0}, out[15];
   const int n = 9;
   long k;
   int i, status = HRFTC_OK;
@@ -146,13 +146,13 @@ static int run_jukf_step(long calls) {
   for (i = 0; i < HRFTC_N_STATES; ++i) state[171 + i * (HRFTC_N_STATES + 1)] = 0.01;
   for (k = 1; k <= calls && status == HRFTC_OK; ++k) {
     status = hrftc_jukf_step(state + 0, state + 9, state + 90, state + 171, state + 207, state + 231, recorded_tau[k - 1], recorded_y[k],
-state + 0, state + 9, state + 90, state + 171, state + 207, state + 231, out + 0, out + 1, out + 3, out + 6);
+state + 0, state + 9, state + 90, state + 171, state + 207, state + 231, out + 0, out + 1, out + 3, out + 6, out + 12);
   }
   return status;
 }
 
 static int run_ajukf_step(long calls) {
-  hrftc_real state[314] = {0}, out[12];
+  hrftc_real state[386] = {0}, out[15];
   const int n = 9;
   long k;
   int i, status = HRFTC_OK;
@@ -163,8 +163,8 @@ static int run_ajukf_step(long calls) {
   }
   for (i = 0; i < HRFTC_N_STATES; ++i) state[171 + i * (HRFTC_N_STATES + 1)] = 0.01;
   for (k = 1; k <= calls && status == HRFTC_OK; ++k) {
-    status = hrftc_ajukf_step(state + 0, state + 9, state + 90, state + 171, state + 207, state + 313, recorded_tau[k - 1], recorded_y[k],
-state + 0, state + 9, state + 90, state + 171, state + 207, state + 313, out + 0, out + 1, out + 3, out + 6);
+    status = hrftc_ajukf_step(state + 0, state + 9, state + 90, state + 171, state + 207, state + 385, recorded_tau[k - 1], recorded_y[k],
+state + 0, state + 9, state + 90, state + 171, state + 207, state + 385, out + 0, out + 1, out + 3, out + 6, out + 12);
   }
   return status;
 }

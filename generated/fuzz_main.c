@@ -26,7 +26,7 @@
 
 #include "hrftc.h"
 
-#define MAX_VALUES 338
+#define MAX_VALUES 410
 #define MAX_ARGS 13
 
 typedef struct {
@@ -258,9 +258,9 @@ static const argument inputs_ukf_step[] = {
   {"tau", 3, 1, segments_ukf_step_tau},
   {"y", 6, 2, segments_ukf_step_y},
 };
-static const int outputs_ukf_step[] = {6, 36, 36, 36, 24, 1, 1, 2, 3, 6};
+static const int outputs_ukf_step[] = {6, 36, 36, 36, 24, 1, 1, 2, 3, 6, 3};
 static int call_ukf_step(hrftc_real* const* in, hrftc_real* const* out) {
-  return hrftc_ukf_step(in[0], in[1], in[2], in[3], in[4], in[5], in[6], in[7], out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9]);
+  return hrftc_ukf_step(in[0], in[1], in[2], in[3], in[4], in[5], in[6], in[7], out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9], out[10]);
 }
 
 /* aukf_step */
@@ -278,7 +278,7 @@ static const segment segments_aukf_step_R_hat[] = {
   {0, 36, -1000000.0, 1000000.0, 0, 6, 0, 0, NULL},
 };
 static const segment segments_aukf_step_stats[] = {
-  {0, 52, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
+  {0, 65, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_aukf_step_k[] = {
   {0, 1, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
@@ -295,14 +295,14 @@ static const argument inputs_aukf_step[] = {
   {"P", 36, 1, segments_aukf_step_P},
   {"Q_hat", 36, 1, segments_aukf_step_Q_hat},
   {"R_hat", 36, 1, segments_aukf_step_R_hat},
-  {"stats", 52, 1, segments_aukf_step_stats},
+  {"stats", 65, 1, segments_aukf_step_stats},
   {"k", 1, 1, segments_aukf_step_k},
   {"tau", 3, 1, segments_aukf_step_tau},
   {"y", 6, 2, segments_aukf_step_y},
 };
-static const int outputs_aukf_step[] = {6, 36, 36, 36, 52, 1, 1, 2, 3, 6};
+static const int outputs_aukf_step[] = {6, 36, 36, 36, 65, 1, 1, 2, 3, 6, 3};
 static int call_aukf_step(hrftc_real* const* in, hrftc_real* const* out) {
-  return hrftc_aukf_step(in[0], in[1], in[2], in[3], in[4], in[5], in[6], in[7], out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9]);
+  return hrftc_aukf_step(in[0], in[1], in[2], in[3], in[4], in[5], in[6], in[7], out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9], out[10]);
 }
 
 /* jukf_step */
@@ -343,9 +343,9 @@ static const argument inputs_jukf_step[] = {
   {"tau", 3, 1, segments_jukf_step_tau},
   {"y", 6, 2, segments_jukf_step_y},
 };
-static const int outputs_jukf_step[] = {9, 81, 81, 36, 24, 1, 1, 2, 3, 6};
+static const int outputs_jukf_step[] = {9, 81, 81, 36, 24, 1, 1, 2, 3, 6, 3};
 static int call_jukf_step(hrftc_real* const* in, hrftc_real* const* out) {
-  return hrftc_jukf_step(in[0], in[1], in[2], in[3], in[4], in[5], in[6], in[7], out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9]);
+  return hrftc_jukf_step(in[0], in[1], in[2], in[3], in[4], in[5], in[6], in[7], out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9], out[10]);
 }
 
 /* ajukf_step */
@@ -364,7 +364,7 @@ static const segment segments_ajukf_step_R_hat[] = {
   {0, 36, -1000000.0, 1000000.0, 0, 6, 0, 0, NULL},
 };
 static const segment segments_ajukf_step_stats[] = {
-  {0, 106, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
+  {0, 178, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_ajukf_step_k[] = {
   {0, 1, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
@@ -381,14 +381,14 @@ static const argument inputs_ajukf_step[] = {
   {"P", 81, 1, segments_ajukf_step_P},
   {"Q_hat", 81, 1, segments_ajukf_step_Q_hat},
   {"R_hat", 36, 1, segments_ajukf_step_R_hat},
-  {"stats", 106, 1, segments_ajukf_step_stats},
+  {"stats", 178, 1, segments_ajukf_step_stats},
   {"k", 1, 1, segments_ajukf_step_k},
   {"tau", 3, 1, segments_ajukf_step_tau},
   {"y", 6, 2, segments_ajukf_step_y},
 };
-static const int outputs_ajukf_step[] = {9, 81, 81, 36, 106, 1, 1, 2, 3, 6};
+static const int outputs_ajukf_step[] = {9, 81, 81, 36, 178, 1, 1, 2, 3, 6, 3};
 static int call_ajukf_step(hrftc_real* const* in, hrftc_real* const* out) {
-  return hrftc_ajukf_step(in[0], in[1], in[2], in[3], in[4], in[5], in[6], in[7], out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9]);
+  return hrftc_ajukf_step(in[0], in[1], in[2], in[3], in[4], in[5], in[6], in[7], out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9], out[10]);
 }
 
 /* feedback_linearisation */
@@ -533,7 +533,7 @@ static const argument inputs_controller_init[] = {
   {"warmup", 1, 1, segments_controller_init_warmup},
   {"law", 1, 1, segments_controller_init_law},
 };
-static const int outputs_controller_init[] = {338};
+static const int outputs_controller_init[] = {410};
 static int call_controller_init(hrftc_real* const* in, hrftc_real* const* out) {
   return hrftc_controller_init(in[0], in[1], in[2], in[3], in[4], in[5], in[6], out[0]);
 }
@@ -547,15 +547,15 @@ static const segment segments_controller_step_state[] = {
   {9, 81, -1000000.0, 1000000.0, 0, 9, 0, 0, NULL},
   {90, 81, -1000000.0, 1000000.0, 0, 9, 0, 0, NULL},
   {171, 36, -1000000.0, 1000000.0, 0, 6, 0, 0, NULL},
-  {207, 106, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
-  {313, 1, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
-  {314, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
-  {317, 9, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
-  {326, 3, -1000.0, 1000.0, 0, 0, 1, 0, NULL},
-  {329, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
-  {330, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
-  {331, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_step_state_13},
-  {332, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
+  {207, 178, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
+  {385, 1, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
+  {386, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
+  {389, 9, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
+  {398, 3, -1000.0, 1000.0, 0, 0, 1, 0, NULL},
+  {401, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
+  {402, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
+  {403, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_step_state_13},
+  {404, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_step_y[] = {
   {0, 3, -10000.0, 10000.0, 1, 0, 0, 0, NULL},
@@ -571,13 +571,13 @@ static const segment segments_controller_step_alpha_ref[] = {
   {0, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
 };
 static const argument inputs_controller_step[] = {
-  {"state", 338, 15, segments_controller_step_state},
+  {"state", 410, 15, segments_controller_step_state},
   {"y", 6, 2, segments_controller_step_y},
   {"theta_ref", 3, 1, segments_controller_step_theta_ref},
   {"omega_ref", 3, 1, segments_controller_step_omega_ref},
   {"alpha_ref", 3, 1, segments_controller_step_alpha_ref},
 };
-static const int outputs_controller_step[] = {338, 3, 6, 3, 3, 3, 1, 1, 1, 2, 3, 6, 6};
+static const int outputs_controller_step[] = {410, 3, 6, 3, 3, 3, 1, 1, 1, 2, 3, 6, 6};
 static int call_controller_step(hrftc_real* const* in, hrftc_real* const* out) {
   return hrftc_controller_step(in[0], in[1], in[2], in[3], in[4], out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9], out[10], out[11], out[12]);
 }
@@ -591,18 +591,18 @@ static const segment segments_controller_hold_state[] = {
   {9, 81, -1000000.0, 1000000.0, 0, 9, 0, 0, NULL},
   {90, 81, -1000000.0, 1000000.0, 0, 9, 0, 0, NULL},
   {171, 36, -1000000.0, 1000000.0, 0, 6, 0, 0, NULL},
-  {207, 106, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
-  {313, 1, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
-  {314, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
-  {317, 9, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
-  {326, 3, -1000.0, 1000.0, 0, 0, 1, 0, NULL},
-  {329, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
-  {330, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
-  {331, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_hold_state_13},
-  {332, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
+  {207, 178, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
+  {385, 1, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
+  {386, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
+  {389, 9, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
+  {398, 3, -1000.0, 1000.0, 0, 0, 1, 0, NULL},
+  {401, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
+  {402, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
+  {403, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_hold_state_13},
+  {404, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
 };
 static const argument inputs_controller_hold[] = {
-  {"state", 338, 15, segments_controller_hold_state},
+  {"state", 410, 15, segments_controller_hold_state},
 };
 static const int outputs_controller_hold[] = {3};
 static int call_controller_hold(hrftc_real* const* in, hrftc_real* const* out) {
@@ -728,10 +728,10 @@ static const entry entries[] = {
   {"dynamics_jac_tau", 3, 1, inputs_dynamics_jac_tau, outputs_dynamics_jac_tau, call_dynamics_jac_tau},
   {"dynamics_jac_rho", 3, 1, inputs_dynamics_jac_rho, outputs_dynamics_jac_rho, call_dynamics_jac_rho},
   {"inverse_dynamics", 3, 1, inputs_inverse_dynamics, outputs_inverse_dynamics, call_inverse_dynamics},
-  {"ukf_step", 8, 10, inputs_ukf_step, outputs_ukf_step, call_ukf_step},
-  {"aukf_step", 8, 10, inputs_aukf_step, outputs_aukf_step, call_aukf_step},
-  {"jukf_step", 8, 10, inputs_jukf_step, outputs_jukf_step, call_jukf_step},
-  {"ajukf_step", 8, 10, inputs_ajukf_step, outputs_ajukf_step, call_ajukf_step},
+  {"ukf_step", 8, 11, inputs_ukf_step, outputs_ukf_step, call_ukf_step},
+  {"aukf_step", 8, 11, inputs_aukf_step, outputs_aukf_step, call_aukf_step},
+  {"jukf_step", 8, 11, inputs_jukf_step, outputs_jukf_step, call_jukf_step},
+  {"ajukf_step", 8, 11, inputs_ajukf_step, outputs_ajukf_step, call_ajukf_step},
   {"feedback_linearisation", 4, 1, inputs_feedback_linearisation, outputs_feedback_linearisation, call_feedback_linearisation},
   {"hinf_law", 3, 2, inputs_hinf_law, outputs_hinf_law, call_hinf_law},
   {"ntsm_law", 3, 1, inputs_ntsm_law, outputs_ntsm_law, call_ntsm_law},
@@ -1136,8 +1136,8 @@ static void fuzz_struct_api(long calls, tally* t_init, tally* t_step, long* by_s
       case S_Y_HUGE: y[below(HRFTC_N_STATES)] = 1e200; break;
       case S_REF_NAN: ref[below(3)][below(HRFTC_N_JOINTS)] = NAN; break;
       case S_REF_HUGE: ref[below(3)][below(HRFTC_N_JOINTS)] = -1e30; break;
-      case S_STATE_NAN: ((hrftc_real*)&state)[below(338)] = NAN; break;
-      case S_STATE_HUGE: ((hrftc_real*)&state)[below(338)] = 1e200; break;
+      case S_STATE_NAN: ((hrftc_real*)&state)[below(410)] = NAN; break;
+      case S_STATE_HUGE: ((hrftc_real*)&state)[below(410)] = 1e200; break;
       case S_STATE_LAW: state.law[0] = 7.0; break;
       case S_STATE_NEGATIVE_P: state.P[0] = -1.0; break;
       default: break;

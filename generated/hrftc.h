@@ -18,7 +18,7 @@
  * No entry point allocates memory; only the controller (hrftc_step, below) has a state, in a
  * struct the caller owns.
  *
- * Units are those of the identified model (MODEL.md, section 1): angles rad, velocities rad/s.
+ * Units are those of the identified model (docs/model.md): angles rad, velocities rad/s.
  */
 #ifndef HRFTC_H
 #define HRFTC_H
@@ -155,7 +155,7 @@ int hrftc_dynamics_jac_rho(const hrftc_real x[6], const hrftc_real tau[3], const
 #define HRFTC_INVERSE_DYNAMICS_TAU_SIZE 3
 int hrftc_inverse_dynamics(const hrftc_real theta[3], const hrftc_real omega[3], const hrftc_real alpha[3], hrftc_real tau[3]);
 
-/* hrftc_ukf_step: one UKF step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k).
+/* hrftc_ukf_step: one UKF step (docs/estimation.md): estimate at k from k-1, tau(k-1), y(k).
  *   in  x_hat    [6]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]
  *   in  P        [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
  *   in  Q_hat    [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
@@ -175,6 +175,7 @@ int hrftc_inverse_dynamics(const hrftc_real theta[3], const hrftc_real omega[3],
  *   out guards   [2]
  *   out jumps    [3]
  *   out gated    [6]
+ *   out residual [3]
  * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
  * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_UKF_STEP_X_HAT_SIZE 6
@@ -195,14 +196,15 @@ int hrftc_inverse_dynamics(const hrftc_real theta[3], const hrftc_real omega[3],
 #define HRFTC_UKF_STEP_GUARDS_SIZE 2
 #define HRFTC_UKF_STEP_JUMPS_SIZE 3
 #define HRFTC_UKF_STEP_GATED_SIZE 6
-int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[24], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[24], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]);
+#define HRFTC_UKF_STEP_RESIDUAL_SIZE 3
+int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[24], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[24], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real residual[3]);
 
-/* hrftc_aukf_step: one AUKF step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k).
+/* hrftc_aukf_step: one AUKF step (docs/estimation.md): estimate at k from k-1, tau(k-1), y(k).
  *   in  x_hat    [6]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]
  *   in  P        [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
  *   in  Q_hat    [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
  *   in  R_hat    [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
- *   in  stats    [52]: in [-1e+12, 1e+12]
+ *   in  stats    [65]: in [-1e+12, 1e+12]
  *   in  k        [1]: in [0, 1e+15]
  *   in  tau      [3]: in [-10000, 10000]
  *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
@@ -211,19 +213,20 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
  *   out P_next   [6x6] column-major
  *   out Q_hat_next [6x6] column-major
  *   out R_hat_next [6x6] column-major
- *   out stats_next [52]
+ *   out stats_next [65]
  *   out k_next   [1]
  *   out nis      [1]
  *   out guards   [2]
  *   out jumps    [3]
  *   out gated    [6]
+ *   out residual [3]
  * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
  * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_AUKF_STEP_X_HAT_SIZE 6
 #define HRFTC_AUKF_STEP_P_SIZE 36
 #define HRFTC_AUKF_STEP_Q_HAT_SIZE 36
 #define HRFTC_AUKF_STEP_R_HAT_SIZE 36
-#define HRFTC_AUKF_STEP_STATS_SIZE 52
+#define HRFTC_AUKF_STEP_STATS_SIZE 65
 #define HRFTC_AUKF_STEP_K_SIZE 1
 #define HRFTC_AUKF_STEP_TAU_SIZE 3
 #define HRFTC_AUKF_STEP_Y_SIZE 6
@@ -231,15 +234,16 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
 #define HRFTC_AUKF_STEP_P_NEXT_SIZE 36
 #define HRFTC_AUKF_STEP_Q_HAT_NEXT_SIZE 36
 #define HRFTC_AUKF_STEP_R_HAT_NEXT_SIZE 36
-#define HRFTC_AUKF_STEP_STATS_NEXT_SIZE 52
+#define HRFTC_AUKF_STEP_STATS_NEXT_SIZE 65
 #define HRFTC_AUKF_STEP_K_NEXT_SIZE 1
 #define HRFTC_AUKF_STEP_NIS_SIZE 1
 #define HRFTC_AUKF_STEP_GUARDS_SIZE 2
 #define HRFTC_AUKF_STEP_JUMPS_SIZE 3
 #define HRFTC_AUKF_STEP_GATED_SIZE 6
-int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[52], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[52], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]);
+#define HRFTC_AUKF_STEP_RESIDUAL_SIZE 3
+int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[65], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[65], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real residual[3]);
 
-/* hrftc_jukf_step: one JUKF step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k).
+/* hrftc_jukf_step: one JUKF step (docs/estimation.md): estimate at k from k-1, tau(k-1), y(k).
  *   in  x_hat    [9]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]
  *   in  P        [9x9] column-major: in [-1e+06, 1e+06], diagonal >= 0
  *   in  Q_hat    [9x9] column-major: in [-1e+06, 1e+06], diagonal >= 0
@@ -259,6 +263,7 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
  *   out guards   [2]
  *   out jumps    [3]
  *   out gated    [6]
+ *   out residual [3]
  * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
  * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_JUKF_STEP_X_HAT_SIZE 9
@@ -279,14 +284,15 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
 #define HRFTC_JUKF_STEP_GUARDS_SIZE 2
 #define HRFTC_JUKF_STEP_JUMPS_SIZE 3
 #define HRFTC_JUKF_STEP_GATED_SIZE 6
-int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[24], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[24], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]);
+#define HRFTC_JUKF_STEP_RESIDUAL_SIZE 3
+int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[24], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[24], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real residual[3]);
 
-/* hrftc_ajukf_step: one AJUKF step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k).
+/* hrftc_ajukf_step: one AJUKF step (docs/estimation.md): estimate at k from k-1, tau(k-1), y(k).
  *   in  x_hat    [9]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]
  *   in  P        [9x9] column-major: in [-1e+06, 1e+06], diagonal >= 0
  *   in  Q_hat    [9x9] column-major: in [-1e+06, 1e+06], diagonal >= 0
  *   in  R_hat    [6x6] column-major: in [-1e+06, 1e+06], diagonal >= 0
- *   in  stats    [106]: in [-1e+12, 1e+12]
+ *   in  stats    [178]: in [-1e+12, 1e+12]
  *   in  k        [1]: in [0, 1e+15]
  *   in  tau      [3]: in [-10000, 10000]
  *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
@@ -295,19 +301,20 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
  *   out P_next   [9x9] column-major
  *   out Q_hat_next [9x9] column-major
  *   out R_hat_next [6x6] column-major
- *   out stats_next [106]
+ *   out stats_next [178]
  *   out k_next   [1]
  *   out nis      [1]
  *   out guards   [2]
  *   out jumps    [3]
  *   out gated    [6]
+ *   out residual [3]
  * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
  * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_AJUKF_STEP_X_HAT_SIZE 9
 #define HRFTC_AJUKF_STEP_P_SIZE 81
 #define HRFTC_AJUKF_STEP_Q_HAT_SIZE 81
 #define HRFTC_AJUKF_STEP_R_HAT_SIZE 36
-#define HRFTC_AJUKF_STEP_STATS_SIZE 106
+#define HRFTC_AJUKF_STEP_STATS_SIZE 178
 #define HRFTC_AJUKF_STEP_K_SIZE 1
 #define HRFTC_AJUKF_STEP_TAU_SIZE 3
 #define HRFTC_AJUKF_STEP_Y_SIZE 6
@@ -315,13 +322,14 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
 #define HRFTC_AJUKF_STEP_P_NEXT_SIZE 81
 #define HRFTC_AJUKF_STEP_Q_HAT_NEXT_SIZE 81
 #define HRFTC_AJUKF_STEP_R_HAT_NEXT_SIZE 36
-#define HRFTC_AJUKF_STEP_STATS_NEXT_SIZE 106
+#define HRFTC_AJUKF_STEP_STATS_NEXT_SIZE 178
 #define HRFTC_AJUKF_STEP_K_NEXT_SIZE 1
 #define HRFTC_AJUKF_STEP_NIS_SIZE 1
 #define HRFTC_AJUKF_STEP_GUARDS_SIZE 2
 #define HRFTC_AJUKF_STEP_JUMPS_SIZE 3
 #define HRFTC_AJUKF_STEP_GATED_SIZE 6
-int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[106], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[106], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]);
+#define HRFTC_AJUKF_STEP_RESIDUAL_SIZE 3
+int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[178], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[178], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real residual[3]);
 
 /* hrftc_feedback_linearisation: feedback linearisation with loss compensation, tau = (D v + C omega + g)/(1 - rho).
  *   in  theta    [3]: in [-10000, 10000]
@@ -406,7 +414,7 @@ int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], c
  *   in  threshold [1]: in [1e-300, 1]
  *   in  warmup   [1]: in [0, 1e+06]
  *   in  law      [1]: one of 0, 1, 2, 3
- *   out state    [338]
+ *   out state    [410]
  * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
  * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_CONTROLLER_INIT_X_HAT0_SIZE 6
@@ -416,22 +424,22 @@ int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], c
 #define HRFTC_CONTROLLER_INIT_THRESHOLD_SIZE 1
 #define HRFTC_CONTROLLER_INIT_WARMUP_SIZE 1
 #define HRFTC_CONTROLLER_INIT_LAW_SIZE 1
-#define HRFTC_CONTROLLER_INIT_STATE_SIZE 338
-int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[338]);
+#define HRFTC_CONTROLLER_INIT_STATE_SIZE 410
+int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[410]);
 
 /* hrftc_controller_step: the whole controller for one sample (AJUKF, detector, switch, laws).
- *   in  state    [338]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
+ *   in  state    [410]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
  *       in [-1e+06, 1e+06], diagonal >= 0; [90:171] in [-1e+06, 1e+06], diagonal >= 0;
- *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:313] in [-1e+12, 1e+12];
- *       [313:314] in [0, 1e+15]; [314:317] in [-10000, 10000]; [317:326] in [-1e+12,
- *       1e+12]; [326:329] in [-1000, 1000]; [329:330] in [1e-300, 1]; [330:331] in [0,
- *       1e+06]; [331:332] one of 0, 1, 2, 3; [332:338] in [0, 1e+15]
+ *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:385] in [-1e+12, 1e+12];
+ *       [385:386] in [0, 1e+15]; [386:389] in [-10000, 10000]; [389:398] in [-1e+12,
+ *       1e+12]; [398:401] in [-1000, 1000]; [401:402] in [1e-300, 1]; [402:403] in [0,
+ *       1e+06]; [403:404] one of 0, 1, 2, 3; [404:410] in [0, 1e+15]
  *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
  *       (not measured)
  *   in  theta_ref [3]: in [-10000, 10000]
  *   in  omega_ref [3]: in [-1000, 1000]
  *   in  alpha_ref [3]: in [-10000, 10000]
- *   out state_next [338]
+ *   out state_next [410]
  *   out tau      [3]
  *   out x_hat    [6]
  *   out rho_hat  [3]
@@ -446,12 +454,12 @@ int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], co
  *   out gate_count [6]
  * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
  * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
-#define HRFTC_CONTROLLER_STEP_STATE_SIZE 338
+#define HRFTC_CONTROLLER_STEP_STATE_SIZE 410
 #define HRFTC_CONTROLLER_STEP_Y_SIZE 6
 #define HRFTC_CONTROLLER_STEP_THETA_REF_SIZE 3
 #define HRFTC_CONTROLLER_STEP_OMEGA_REF_SIZE 3
 #define HRFTC_CONTROLLER_STEP_ALPHA_REF_SIZE 3
-#define HRFTC_CONTROLLER_STEP_STATE_NEXT_SIZE 338
+#define HRFTC_CONTROLLER_STEP_STATE_NEXT_SIZE 410
 #define HRFTC_CONTROLLER_STEP_TAU_SIZE 3
 #define HRFTC_CONTROLLER_STEP_X_HAT_SIZE 6
 #define HRFTC_CONTROLLER_STEP_RHO_HAT_SIZE 3
@@ -464,21 +472,21 @@ int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], co
 #define HRFTC_CONTROLLER_STEP_JUMPS_SIZE 3
 #define HRFTC_CONTROLLER_STEP_GATED_SIZE 6
 #define HRFTC_CONTROLLER_STEP_GATE_COUNT_SIZE 6
-int hrftc_controller_step(const hrftc_real state[338], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[338], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]);
+int hrftc_controller_step(const hrftc_real state[410], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[410], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]);
 
 /* hrftc_controller_hold: the safe torque hrftc_step holds on a rejected call: gravity compensation of the diagnosed arm.
- *   in  state    [338]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
+ *   in  state    [410]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
  *       in [-1e+06, 1e+06], diagonal >= 0; [90:171] in [-1e+06, 1e+06], diagonal >= 0;
- *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:313] in [-1e+12, 1e+12];
- *       [313:314] in [0, 1e+15]; [314:317] in [-10000, 10000]; [317:326] in [-1e+12,
- *       1e+12]; [326:329] in [-1000, 1000]; [329:330] in [1e-300, 1]; [330:331] in [0,
- *       1e+06]; [331:332] one of 0, 1, 2, 3; [332:338] in [0, 1e+15]
+ *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:385] in [-1e+12, 1e+12];
+ *       [385:386] in [0, 1e+15]; [386:389] in [-10000, 10000]; [389:398] in [-1e+12,
+ *       1e+12]; [398:401] in [-1000, 1000]; [401:402] in [1e-300, 1]; [402:403] in [0,
+ *       1e+06]; [403:404] one of 0, 1, 2, 3; [404:410] in [0, 1e+15]
  *   out tau      [3]
  * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
  * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
-#define HRFTC_CONTROLLER_HOLD_STATE_SIZE 338
+#define HRFTC_CONTROLLER_HOLD_STATE_SIZE 410
 #define HRFTC_CONTROLLER_HOLD_TAU_SIZE 3
-int hrftc_controller_hold(const hrftc_real state[338], hrftc_real tau[3]);
+int hrftc_controller_hold(const hrftc_real state[410], hrftc_real tau[3]);
 
 /* hrftc_controller_init_jukf: the state of controller_step_jukf at start: filter at [x_hat0; 0], P0 I, Q0 I, R0 I.
  *   in  x_hat0   [6]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]
@@ -601,12 +609,12 @@ typedef struct {
   hrftc_real P[81];  /* its covariance, column-major */
   hrftc_real Q_hat[81];  /* estimated process noise covariance */
   hrftc_real R_hat[36];  /* estimated measurement noise covariance */
-  hrftc_real stats[106];  /* the filter's adaptation memory */
+  hrftc_real stats[178];  /* the filter's adaptation memory */
   hrftc_real k[1];  /* filter steps taken */
   hrftc_real tau[3];  /* torque of the last step, applied until the next */
   hrftc_real xc[9];  /* H-infinity controller states, per joint */
   hrftc_real held[3];  /* held residuals the switch reads */
-  hrftc_real threshold[1];  /* detection threshold on the residual rho_hat_j */
+  hrftc_real threshold[1];  /* detection threshold on the residual (rho_hat_j less 3 sd) */
   hrftc_real warmup[1];  /* s: no alarm before this time */
   hrftc_real law[1];  /* 0 hrftc, 1 hinf, 2 ntsm-ftc, 3 smc-ftc */
   hrftc_real gate_count[6];  /* samples each measurement channel was left out (gated or not delivered) */
@@ -631,8 +639,9 @@ typedef struct {
 } hrftc_output;
 
 /* Start the controller: filter estimate [x_hat0; 0] with covariance P0 I, noise estimates
- * Q0 I and R0 I (all in (0, 1e6]), alarm when rho_hat_j > threshold (in (0, 1]) after warmup
- * (in [0, 1e6]) s, and law one of HRFTC_LAW_*; x_hat0 as the x of hrftc_plant_step. Returns
+ * Q0 I and R0 I (all in (0, 1e6]), alarm when the residual (rho_hat_j less three of its
+ * standard deviations) exceeds threshold (in (0, 1]) after warmup (in [0, 1e6]) s, and law
+ * one of HRFTC_LAW_*; x_hat0 as the x of hrftc_plant_step. Returns
  * HRFTC_ERR_INVALID_SETTING (state untouched) for anything out of range. */
 int hrftc_init(hrftc_state* state, const hrftc_real x_hat0[HRFTC_N_STATES], hrftc_real P0,
     hrftc_real Q0, hrftc_real R0, hrftc_real threshold, hrftc_real warmup, int law);
@@ -655,7 +664,7 @@ typedef struct {
   hrftc_real tau[3];  /* torque of the last step, applied until the next */
   hrftc_real xc[9];  /* H-infinity controller states, per joint */
   hrftc_real held[3];  /* held residuals the switch reads */
-  hrftc_real threshold[1];  /* detection threshold on the residual rho_hat_j */
+  hrftc_real threshold[1];  /* detection threshold on the residual (rho_hat_j less 3 sd) */
   hrftc_real warmup[1];  /* s: no alarm before this time */
   hrftc_real law[1];  /* 0 hrftc, 1 hinf, 2 ntsm-ftc, 3 smc-ftc */
   hrftc_real gate_count[6];  /* samples each measurement channel was left out (gated or not delivered) */
@@ -680,8 +689,9 @@ typedef struct {
 } hrftc_jukf_output;
 
 /* Start the controller: filter estimate [x_hat0; 0] with covariance P0 I, noise estimates
- * Q0 I and R0 I (all in (0, 1e6]), alarm when rho_hat_j > threshold (in (0, 1]) after warmup
- * (in [0, 1e6]) s, and law one of HRFTC_LAW_*; x_hat0 as the x of hrftc_plant_step. Returns
+ * Q0 I and R0 I (all in (0, 1e6]), alarm when the residual (rho_hat_j less three of its
+ * standard deviations) exceeds threshold (in (0, 1]) after warmup (in [0, 1e6]) s, and law
+ * one of HRFTC_LAW_*; x_hat0 as the x of hrftc_plant_step. Returns
  * HRFTC_ERR_INVALID_SETTING (state untouched) for anything out of range. */
 int hrftc_init_jukf(hrftc_jukf_state* state, const hrftc_real x_hat0[HRFTC_N_STATES], hrftc_real P0,
     hrftc_real Q0, hrftc_real R0, hrftc_real threshold, hrftc_real warmup, int law);

@@ -39,25 +39,25 @@
 extern "C" {
 #endif
 
-/* hrftc_ukf_step on the arm in open loop: S = 139, O = 12 (nis, guards, jumps, gated). */
+/* hrftc_ukf_step on the arm in open loop: S = 139, O = 15 (nis, guards, jumps, gated, residual). */
 #define HRFTC_BATCH_UKF_STEP_STATE_SIZE 139
-#define HRFTC_BATCH_UKF_STEP_OUT_SIZE 12
+#define HRFTC_BATCH_UKF_STEP_OUT_SIZE 15
 int hrftc_batch_ukf_step(long runs, long samples, int threads, hrftc_real* state,
     hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
     const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
     hrftc_real* x_log, hrftc_real* y_log, int* status);
 
-/* hrftc_aukf_step on the arm in open loop: S = 167, O = 12 (nis, guards, jumps, gated). */
-#define HRFTC_BATCH_AUKF_STEP_STATE_SIZE 167
-#define HRFTC_BATCH_AUKF_STEP_OUT_SIZE 12
+/* hrftc_aukf_step on the arm in open loop: S = 180, O = 15 (nis, guards, jumps, gated, residual). */
+#define HRFTC_BATCH_AUKF_STEP_STATE_SIZE 180
+#define HRFTC_BATCH_AUKF_STEP_OUT_SIZE 15
 int hrftc_batch_aukf_step(long runs, long samples, int threads, hrftc_real* state,
     hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
     const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
     hrftc_real* x_log, hrftc_real* y_log, int* status);
 
-/* hrftc_jukf_step on the arm in open loop: S = 232, O = 12 (nis, guards, jumps, gated). */
+/* hrftc_jukf_step on the arm in open loop: S = 232, O = 15 (nis, guards, jumps, gated, residual). */
 #define HRFTC_BATCH_JUKF_STEP_STATE_SIZE 232
-#define HRFTC_BATCH_JUKF_STEP_OUT_SIZE 12
+#define HRFTC_BATCH_JUKF_STEP_OUT_SIZE 15
 int hrftc_batch_jukf_step(long runs, long samples, int threads, hrftc_real* state,
     hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
     const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
@@ -67,9 +67,9 @@ int hrftc_batch_jukf_step_lanes(long runs, long samples, int threads, hrftc_real
     const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
     hrftc_real* x_log, hrftc_real* y_log, int* status);
 
-/* hrftc_ajukf_step on the arm in open loop: S = 314, O = 12 (nis, guards, jumps, gated). */
-#define HRFTC_BATCH_AJUKF_STEP_STATE_SIZE 314
-#define HRFTC_BATCH_AJUKF_STEP_OUT_SIZE 12
+/* hrftc_ajukf_step on the arm in open loop: S = 386, O = 15 (nis, guards, jumps, gated, residual). */
+#define HRFTC_BATCH_AJUKF_STEP_STATE_SIZE 386
+#define HRFTC_BATCH_AJUKF_STEP_OUT_SIZE 15
 int hrftc_batch_ajukf_step(long runs, long samples, int threads, hrftc_real* state,
     hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
     const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
@@ -79,8 +79,8 @@ int hrftc_batch_ajukf_step_lanes(long runs, long samples, int threads, hrftc_rea
     const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
     hrftc_real* x_log, hrftc_real* y_log, int* status);
 
-/* closed loops around hrftc_controller_step: S = 338, O = 38 (tau, x_hat, rho_hat, residual, alarm, phi1, active_law, nis, guards, jumps, gated, gate_count). */
-#define HRFTC_BATCH_CONTROLLER_STEP_STATE_SIZE 338
+/* closed loops around hrftc_controller_step: S = 410, O = 38 (tau, x_hat, rho_hat, residual, alarm, phi1, active_law, nis, guards, jumps, gated, gate_count). */
+#define HRFTC_BATCH_CONTROLLER_STEP_STATE_SIZE 410
 #define HRFTC_BATCH_CONTROLLER_STEP_OUT_SIZE 38
 int hrftc_batch_controller_step(long runs, long samples, int threads, hrftc_real* state,
     hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,

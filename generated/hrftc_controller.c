@@ -19,11 +19,11 @@
 #pragma GCC diagnostic pop
 #endif
 
-int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[24], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[24], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]) {
+int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[24], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[24], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real residual[3]) {
   const casadi_real* cas_arg[8];
-  casadi_real* cas_res[10];
+  casadi_real* cas_res[11];
   casadi_int cas_iw[1];
-  casadi_real cas_w[355];
+  casadi_real cas_w[352];
   hrftc_real tmp_x_hat_next[6];
   hrftc_real tmp_P_next[36];
   hrftc_real tmp_Q_hat_next[36];
@@ -34,8 +34,9 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
   hrftc_real tmp_guards[2];
   hrftc_real tmp_jumps[3];
   hrftc_real tmp_gated[6];
+  hrftc_real tmp_residual[3];
   int bad = HRFTC_OK;
-  if (!x_hat || !P || !Q_hat || !R_hat || !stats || !k || !tau || !y || !x_hat_next || !P_next || !Q_hat_next || !R_hat_next || !stats_next || !k_next || !nis || !guards || !jumps || !gated) return HRFTC_ERR_NULL_POINTER;
+  if (!x_hat || !P || !Q_hat || !R_hat || !stats || !k || !tau || !y || !x_hat_next || !P_next || !Q_hat_next || !R_hat_next || !stats_next || !k_next || !nis || !guards || !jumps || !gated || !residual) return HRFTC_ERR_NULL_POINTER;
   if (!hrftc_all_inside(x_hat + 0, 3, -10000.0, 10000.0)) {
     bad = hrftc_check_range(x_hat + 0, 3, -10000.0, 10000.0, 0, bad);
   }
@@ -88,6 +89,7 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
   cas_res[7] = tmp_guards;
   cas_res[8] = tmp_jumps;
   cas_res[9] = tmp_gated;
+  cas_res[10] = tmp_residual;
   if (hrftc_casadi_ukf_step(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_x_hat_next, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_P_next, 36)) return HRFTC_ERR_NONFINITE_OUTPUT;
@@ -99,6 +101,7 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
   if (!hrftc_all_finite(tmp_guards, 2)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_jumps, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_gated, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_residual, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   memcpy(x_hat_next, tmp_x_hat_next, sizeof tmp_x_hat_next);
   memcpy(P_next, tmp_P_next, sizeof tmp_P_next);
   memcpy(Q_hat_next, tmp_Q_hat_next, sizeof tmp_Q_hat_next);
@@ -109,26 +112,28 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
   memcpy(guards, tmp_guards, sizeof tmp_guards);
   memcpy(jumps, tmp_jumps, sizeof tmp_jumps);
   memcpy(gated, tmp_gated, sizeof tmp_gated);
+  memcpy(residual, tmp_residual, sizeof tmp_residual);
   return HRFTC_OK;
 }
 
-int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[52], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[52], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]) {
+int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrftc_real Q_hat[36], const hrftc_real R_hat[36], const hrftc_real stats[65], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[6], hrftc_real P_next[36], hrftc_real Q_hat_next[36], hrftc_real R_hat_next[36], hrftc_real stats_next[65], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real residual[3]) {
   const casadi_real* cas_arg[8];
-  casadi_real* cas_res[10];
+  casadi_real* cas_res[11];
   casadi_int cas_iw[1];
-  casadi_real cas_w[276];
+  casadi_real cas_w[275];
   hrftc_real tmp_x_hat_next[6];
   hrftc_real tmp_P_next[36];
   hrftc_real tmp_Q_hat_next[36];
   hrftc_real tmp_R_hat_next[36];
-  hrftc_real tmp_stats_next[52];
+  hrftc_real tmp_stats_next[65];
   hrftc_real tmp_k_next[1];
   hrftc_real tmp_nis[1];
   hrftc_real tmp_guards[2];
   hrftc_real tmp_jumps[3];
   hrftc_real tmp_gated[6];
+  hrftc_real tmp_residual[3];
   int bad = HRFTC_OK;
-  if (!x_hat || !P || !Q_hat || !R_hat || !stats || !k || !tau || !y || !x_hat_next || !P_next || !Q_hat_next || !R_hat_next || !stats_next || !k_next || !nis || !guards || !jumps || !gated) return HRFTC_ERR_NULL_POINTER;
+  if (!x_hat || !P || !Q_hat || !R_hat || !stats || !k || !tau || !y || !x_hat_next || !P_next || !Q_hat_next || !R_hat_next || !stats_next || !k_next || !nis || !guards || !jumps || !gated || !residual) return HRFTC_ERR_NULL_POINTER;
   if (!hrftc_all_inside(x_hat + 0, 3, -10000.0, 10000.0)) {
     bad = hrftc_check_range(x_hat + 0, 3, -10000.0, 10000.0, 0, bad);
   }
@@ -147,8 +152,8 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
     bad = hrftc_check_range(R_hat + 0, 36, -1000000.0, 1000000.0, 0, bad);
   }
   bad = hrftc_check_diagonal(R_hat + 0, 6, bad);
-  if (!hrftc_all_inside(stats + 0, 52, -1000000000000.0, 1000000000000.0)) {
-    bad = hrftc_check_range(stats + 0, 52, -1000000000000.0, 1000000000000.0, 0, bad);
+  if (!hrftc_all_inside(stats + 0, 65, -1000000000000.0, 1000000000000.0)) {
+    bad = hrftc_check_range(stats + 0, 65, -1000000000000.0, 1000000000000.0, 0, bad);
   }
   if (!hrftc_all_inside(k + 0, 1, 0.0, 1000000000000000.0)) {
     bad = hrftc_check_range(k + 0, 1, 0.0, 1000000000000000.0, 0, bad);
@@ -181,17 +186,19 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
   cas_res[7] = tmp_guards;
   cas_res[8] = tmp_jumps;
   cas_res[9] = tmp_gated;
+  cas_res[10] = tmp_residual;
   if (hrftc_casadi_aukf_step(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_x_hat_next, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_P_next, 36)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_Q_hat_next, 36)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_R_hat_next, 36)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  if (!hrftc_all_finite(tmp_stats_next, 52)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_stats_next, 65)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_k_next, 1)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_nis, 1)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_guards, 2)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_jumps, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_gated, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_residual, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   memcpy(x_hat_next, tmp_x_hat_next, sizeof tmp_x_hat_next);
   memcpy(P_next, tmp_P_next, sizeof tmp_P_next);
   memcpy(Q_hat_next, tmp_Q_hat_next, sizeof tmp_Q_hat_next);
@@ -202,12 +209,13 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
   memcpy(guards, tmp_guards, sizeof tmp_guards);
   memcpy(jumps, tmp_jumps, sizeof tmp_jumps);
   memcpy(gated, tmp_gated, sizeof tmp_gated);
+  memcpy(residual, tmp_residual, sizeof tmp_residual);
   return HRFTC_OK;
 }
 
-int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[24], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[24], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]) {
+int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[24], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[24], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real residual[3]) {
   const casadi_real* cas_arg[8];
-  casadi_real* cas_res[10];
+  casadi_real* cas_res[11];
   casadi_int cas_iw[1];
   casadi_real cas_w[502];
   hrftc_real tmp_x_hat_next[9];
@@ -220,8 +228,9 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
   hrftc_real tmp_guards[2];
   hrftc_real tmp_jumps[3];
   hrftc_real tmp_gated[6];
+  hrftc_real tmp_residual[3];
   int bad = HRFTC_OK;
-  if (!x_hat || !P || !Q_hat || !R_hat || !stats || !k || !tau || !y || !x_hat_next || !P_next || !Q_hat_next || !R_hat_next || !stats_next || !k_next || !nis || !guards || !jumps || !gated) return HRFTC_ERR_NULL_POINTER;
+  if (!x_hat || !P || !Q_hat || !R_hat || !stats || !k || !tau || !y || !x_hat_next || !P_next || !Q_hat_next || !R_hat_next || !stats_next || !k_next || !nis || !guards || !jumps || !gated || !residual) return HRFTC_ERR_NULL_POINTER;
   if (!hrftc_all_inside(x_hat + 0, 3, -10000.0, 10000.0)) {
     bad = hrftc_check_range(x_hat + 0, 3, -10000.0, 10000.0, 0, bad);
   }
@@ -277,6 +286,7 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
   cas_res[7] = tmp_guards;
   cas_res[8] = tmp_jumps;
   cas_res[9] = tmp_gated;
+  cas_res[10] = tmp_residual;
   if (hrftc_casadi_jukf_step(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_x_hat_next, 9)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_P_next, 81)) return HRFTC_ERR_NONFINITE_OUTPUT;
@@ -288,6 +298,7 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
   if (!hrftc_all_finite(tmp_guards, 2)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_jumps, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_gated, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_residual, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   memcpy(x_hat_next, tmp_x_hat_next, sizeof tmp_x_hat_next);
   memcpy(P_next, tmp_P_next, sizeof tmp_P_next);
   memcpy(Q_hat_next, tmp_Q_hat_next, sizeof tmp_Q_hat_next);
@@ -298,26 +309,28 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
   memcpy(guards, tmp_guards, sizeof tmp_guards);
   memcpy(jumps, tmp_jumps, sizeof tmp_jumps);
   memcpy(gated, tmp_gated, sizeof tmp_gated);
+  memcpy(residual, tmp_residual, sizeof tmp_residual);
   return HRFTC_OK;
 }
 
-int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[106], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[106], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6]) {
+int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrftc_real Q_hat[81], const hrftc_real R_hat[36], const hrftc_real stats[178], const hrftc_real k[1], const hrftc_real tau[3], const hrftc_real y[6], hrftc_real x_hat_next[9], hrftc_real P_next[81], hrftc_real Q_hat_next[81], hrftc_real R_hat_next[36], hrftc_real stats_next[178], hrftc_real k_next[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real residual[3]) {
   const casadi_real* cas_arg[8];
-  casadi_real* cas_res[10];
+  casadi_real* cas_res[11];
   casadi_int cas_iw[1];
-  casadi_real cas_w[457];
+  casadi_real cas_w[595];
   hrftc_real tmp_x_hat_next[9];
   hrftc_real tmp_P_next[81];
   hrftc_real tmp_Q_hat_next[81];
   hrftc_real tmp_R_hat_next[36];
-  hrftc_real tmp_stats_next[106];
+  hrftc_real tmp_stats_next[178];
   hrftc_real tmp_k_next[1];
   hrftc_real tmp_nis[1];
   hrftc_real tmp_guards[2];
   hrftc_real tmp_jumps[3];
   hrftc_real tmp_gated[6];
+  hrftc_real tmp_residual[3];
   int bad = HRFTC_OK;
-  if (!x_hat || !P || !Q_hat || !R_hat || !stats || !k || !tau || !y || !x_hat_next || !P_next || !Q_hat_next || !R_hat_next || !stats_next || !k_next || !nis || !guards || !jumps || !gated) return HRFTC_ERR_NULL_POINTER;
+  if (!x_hat || !P || !Q_hat || !R_hat || !stats || !k || !tau || !y || !x_hat_next || !P_next || !Q_hat_next || !R_hat_next || !stats_next || !k_next || !nis || !guards || !jumps || !gated || !residual) return HRFTC_ERR_NULL_POINTER;
   if (!hrftc_all_inside(x_hat + 0, 3, -10000.0, 10000.0)) {
     bad = hrftc_check_range(x_hat + 0, 3, -10000.0, 10000.0, 0, bad);
   }
@@ -339,8 +352,8 @@ int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hr
     bad = hrftc_check_range(R_hat + 0, 36, -1000000.0, 1000000.0, 0, bad);
   }
   bad = hrftc_check_diagonal(R_hat + 0, 6, bad);
-  if (!hrftc_all_inside(stats + 0, 106, -1000000000000.0, 1000000000000.0)) {
-    bad = hrftc_check_range(stats + 0, 106, -1000000000000.0, 1000000000000.0, 0, bad);
+  if (!hrftc_all_inside(stats + 0, 178, -1000000000000.0, 1000000000000.0)) {
+    bad = hrftc_check_range(stats + 0, 178, -1000000000000.0, 1000000000000.0, 0, bad);
   }
   if (!hrftc_all_inside(k + 0, 1, 0.0, 1000000000000000.0)) {
     bad = hrftc_check_range(k + 0, 1, 0.0, 1000000000000000.0, 0, bad);
@@ -373,17 +386,19 @@ int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hr
   cas_res[7] = tmp_guards;
   cas_res[8] = tmp_jumps;
   cas_res[9] = tmp_gated;
+  cas_res[10] = tmp_residual;
   if (hrftc_casadi_ajukf_step(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_x_hat_next, 9)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_P_next, 81)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_Q_hat_next, 81)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_R_hat_next, 36)) return HRFTC_ERR_NONFINITE_OUTPUT;
-  if (!hrftc_all_finite(tmp_stats_next, 106)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_stats_next, 178)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_k_next, 1)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_nis, 1)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_guards, 2)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_jumps, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_gated, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_residual, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   memcpy(x_hat_next, tmp_x_hat_next, sizeof tmp_x_hat_next);
   memcpy(P_next, tmp_P_next, sizeof tmp_P_next);
   memcpy(Q_hat_next, tmp_Q_hat_next, sizeof tmp_Q_hat_next);
@@ -394,6 +409,7 @@ int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hr
   memcpy(guards, tmp_guards, sizeof tmp_guards);
   memcpy(jumps, tmp_jumps, sizeof tmp_jumps);
   memcpy(gated, tmp_gated, sizeof tmp_gated);
+  memcpy(residual, tmp_residual, sizeof tmp_residual);
   return HRFTC_OK;
 }
 
@@ -558,12 +574,12 @@ int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], c
   return HRFTC_OK;
 }
 
-int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[338]) {
+int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[410]) {
   const casadi_real* cas_arg[7];
   casadi_real* cas_res[1];
   casadi_int cas_iw[1];
   casadi_real cas_w[2];
-  hrftc_real tmp_state[338];
+  hrftc_real tmp_state[410];
   int bad = HRFTC_OK;
   if (!x_hat0 || !P0 || !Q0 || !R0 || !threshold || !warmup || !law || !state) return HRFTC_ERR_NULL_POINTER;
   if (!hrftc_all_inside(x_hat0 + 0, 3, -10000.0, 10000.0)) {
@@ -601,17 +617,17 @@ int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], co
   cas_arg[6] = law;
   cas_res[0] = tmp_state;
   if (hrftc_casadi_controller_init(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
-  if (!hrftc_all_finite(tmp_state, 338)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_state, 410)) return HRFTC_ERR_NONFINITE_OUTPUT;
   memcpy(state, tmp_state, sizeof tmp_state);
   return HRFTC_OK;
 }
 
-int hrftc_controller_step(const hrftc_real state[338], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[338], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]) {
+int hrftc_controller_step(const hrftc_real state[410], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[410], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]) {
   const casadi_real* cas_arg[13];
-  casadi_real* cas_res[23];
+  casadi_real* cas_res[24];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1495];
-  hrftc_real tmp_state_next[338];
+  casadi_real cas_w[1849];
+  hrftc_real tmp_state_next[410];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];
   hrftc_real tmp_rho_hat[3];
@@ -647,33 +663,33 @@ int hrftc_controller_step(const hrftc_real state[338], const hrftc_real y[6], co
     bad = hrftc_check_range(state + 171, 36, -1000000.0, 1000000.0, 0, bad);
   }
   bad = hrftc_check_diagonal(state + 171, 6, bad);
-  if (!hrftc_all_inside(state + 207, 106, -1000000000000.0, 1000000000000.0)) {
-    bad = hrftc_check_range(state + 207, 106, -1000000000000.0, 1000000000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 207, 178, -1000000000000.0, 1000000000000.0)) {
+    bad = hrftc_check_range(state + 207, 178, -1000000000000.0, 1000000000000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 313, 1, 0.0, 1000000000000000.0)) {
-    bad = hrftc_check_range(state + 313, 1, 0.0, 1000000000000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 385, 1, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(state + 385, 1, 0.0, 1000000000000000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 314, 3, -10000.0, 10000.0)) {
-    bad = hrftc_check_range(state + 314, 3, -10000.0, 10000.0, 0, bad);
+  if (!hrftc_all_inside(state + 386, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(state + 386, 3, -10000.0, 10000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 317, 9, -1000000000000.0, 1000000000000.0)) {
-    bad = hrftc_check_range(state + 317, 9, -1000000000000.0, 1000000000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 389, 9, -1000000000000.0, 1000000000000.0)) {
+    bad = hrftc_check_range(state + 389, 9, -1000000000000.0, 1000000000000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 326, 3, -1000.0, 1000.0)) {
-    bad = hrftc_check_range(state + 326, 3, -1000.0, 1000.0, 0, bad);
+  if (!hrftc_all_inside(state + 398, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(state + 398, 3, -1000.0, 1000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 329, 1, 1e-300, 1.0)) {
-    bad = hrftc_check_range(state + 329, 1, 1e-300, 1.0, 0, bad);
+  if (!hrftc_all_inside(state + 401, 1, 1e-300, 1.0)) {
+    bad = hrftc_check_range(state + 401, 1, 1e-300, 1.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 330, 1, 0.0, 1000000.0)) {
-    bad = hrftc_check_range(state + 330, 1, 0.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 402, 1, 0.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 402, 1, 0.0, 1000000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 331, 1, 0.0, 3.0)) {
-    bad = hrftc_check_range(state + 331, 1, 0.0, 3.0, 0, bad);
+  if (!hrftc_all_inside(state + 403, 1, 0.0, 3.0)) {
+    bad = hrftc_check_range(state + 403, 1, 0.0, 3.0, 0, bad);
   }
-  bad = hrftc_check_choices(state + 331, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
-  if (!hrftc_all_inside(state + 332, 6, 0.0, 1000000000000000.0)) {
-    bad = hrftc_check_range(state + 332, 6, 0.0, 1000000000000000.0, 0, bad);
+  bad = hrftc_check_choices(state + 403, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
+  if (!hrftc_all_inside(state + 404, 6, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(state + 404, 6, 0.0, 1000000000000000.0, 0, bad);
   }
   if (!hrftc_all_inside(y + 0, 3, -10000.0, 10000.0)) {
     bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
@@ -710,7 +726,7 @@ int hrftc_controller_step(const hrftc_real state[338], const hrftc_real y[6], co
   cas_res[11] = tmp_gated;
   cas_res[12] = tmp_gate_count;
   if (hrftc_casadi_controller_step(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
-  if (!hrftc_all_finite(tmp_state_next, 338)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_state_next, 410)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_tau, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_x_hat, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_rho_hat, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
@@ -739,11 +755,11 @@ int hrftc_controller_step(const hrftc_real state[338], const hrftc_real y[6], co
   return HRFTC_OK;
 }
 
-int hrftc_controller_hold(const hrftc_real state[338], hrftc_real tau[3]) {
+int hrftc_controller_hold(const hrftc_real state[410], hrftc_real tau[3]) {
   const casadi_real* cas_arg[5];
   casadi_real* cas_res[4];
   casadi_int cas_iw[1];
-  casadi_real cas_w[385];
+  casadi_real cas_w[457];
   hrftc_real tmp_tau[3];
   int bad = HRFTC_OK;
   if (!state || !tau) return HRFTC_ERR_NULL_POINTER;
@@ -768,33 +784,33 @@ int hrftc_controller_hold(const hrftc_real state[338], hrftc_real tau[3]) {
     bad = hrftc_check_range(state + 171, 36, -1000000.0, 1000000.0, 0, bad);
   }
   bad = hrftc_check_diagonal(state + 171, 6, bad);
-  if (!hrftc_all_inside(state + 207, 106, -1000000000000.0, 1000000000000.0)) {
-    bad = hrftc_check_range(state + 207, 106, -1000000000000.0, 1000000000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 207, 178, -1000000000000.0, 1000000000000.0)) {
+    bad = hrftc_check_range(state + 207, 178, -1000000000000.0, 1000000000000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 313, 1, 0.0, 1000000000000000.0)) {
-    bad = hrftc_check_range(state + 313, 1, 0.0, 1000000000000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 385, 1, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(state + 385, 1, 0.0, 1000000000000000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 314, 3, -10000.0, 10000.0)) {
-    bad = hrftc_check_range(state + 314, 3, -10000.0, 10000.0, 0, bad);
+  if (!hrftc_all_inside(state + 386, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(state + 386, 3, -10000.0, 10000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 317, 9, -1000000000000.0, 1000000000000.0)) {
-    bad = hrftc_check_range(state + 317, 9, -1000000000000.0, 1000000000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 389, 9, -1000000000000.0, 1000000000000.0)) {
+    bad = hrftc_check_range(state + 389, 9, -1000000000000.0, 1000000000000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 326, 3, -1000.0, 1000.0)) {
-    bad = hrftc_check_range(state + 326, 3, -1000.0, 1000.0, 0, bad);
+  if (!hrftc_all_inside(state + 398, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(state + 398, 3, -1000.0, 1000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 329, 1, 1e-300, 1.0)) {
-    bad = hrftc_check_range(state + 329, 1, 1e-300, 1.0, 0, bad);
+  if (!hrftc_all_inside(state + 401, 1, 1e-300, 1.0)) {
+    bad = hrftc_check_range(state + 401, 1, 1e-300, 1.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 330, 1, 0.0, 1000000.0)) {
-    bad = hrftc_check_range(state + 330, 1, 0.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 402, 1, 0.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 402, 1, 0.0, 1000000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 331, 1, 0.0, 3.0)) {
-    bad = hrftc_check_range(state + 331, 1, 0.0, 3.0, 0, bad);
+  if (!hrftc_all_inside(state + 403, 1, 0.0, 3.0)) {
+    bad = hrftc_check_range(state + 403, 1, 0.0, 3.0, 0, bad);
   }
-  bad = hrftc_check_choices(state + 331, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
-  if (!hrftc_all_inside(state + 332, 6, 0.0, 1000000000000000.0)) {
-    bad = hrftc_check_range(state + 332, 6, 0.0, 1000000000000000.0, 0, bad);
+  bad = hrftc_check_choices(state + 403, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
+  if (!hrftc_all_inside(state + 404, 6, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(state + 404, 6, 0.0, 1000000000000000.0, 0, bad);
   }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = state;
@@ -855,7 +871,7 @@ int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1
 
 int hrftc_controller_step_jukf(const hrftc_real state[256], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[256], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]) {
   const casadi_real* cas_arg[13];
-  casadi_real* cas_res[23];
+  casadi_real* cas_res[24];
   casadi_int cas_iw[1];
   casadi_real cas_w[1294];
   hrftc_real tmp_state_next[256];

@@ -9,7 +9,7 @@
 
 int hrftc_init(hrftc_state* state, const hrftc_real x_hat0[HRFTC_N_STATES], hrftc_real P0,
     hrftc_real Q0, hrftc_real R0, hrftc_real threshold, hrftc_real warmup, int law) {
-  hrftc_real flat[338];
+  hrftc_real flat[410];
   hrftc_real settings[6];
   int i, status;
   if (!state || !x_hat0) return HRFTC_ERR_NULL_POINTER;
@@ -31,15 +31,15 @@ int hrftc_init(hrftc_state* state, const hrftc_real x_hat0[HRFTC_N_STATES], hrft
   for (i = 0; i < 81; ++i) state->P[i] = flat[9 + i];
   for (i = 0; i < 81; ++i) state->Q_hat[i] = flat[90 + i];
   for (i = 0; i < 36; ++i) state->R_hat[i] = flat[171 + i];
-  for (i = 0; i < 106; ++i) state->stats[i] = flat[207 + i];
-  for (i = 0; i < 1; ++i) state->k[i] = flat[313 + i];
-  for (i = 0; i < 3; ++i) state->tau[i] = flat[314 + i];
-  for (i = 0; i < 9; ++i) state->xc[i] = flat[317 + i];
-  for (i = 0; i < 3; ++i) state->held[i] = flat[326 + i];
-  for (i = 0; i < 1; ++i) state->threshold[i] = flat[329 + i];
-  for (i = 0; i < 1; ++i) state->warmup[i] = flat[330 + i];
-  for (i = 0; i < 1; ++i) state->law[i] = flat[331 + i];
-  for (i = 0; i < 6; ++i) state->gate_count[i] = flat[332 + i];
+  for (i = 0; i < 178; ++i) state->stats[i] = flat[207 + i];
+  for (i = 0; i < 1; ++i) state->k[i] = flat[385 + i];
+  for (i = 0; i < 3; ++i) state->tau[i] = flat[386 + i];
+  for (i = 0; i < 9; ++i) state->xc[i] = flat[389 + i];
+  for (i = 0; i < 3; ++i) state->held[i] = flat[398 + i];
+  for (i = 0; i < 1; ++i) state->threshold[i] = flat[401 + i];
+  for (i = 0; i < 1; ++i) state->warmup[i] = flat[402 + i];
+  for (i = 0; i < 1; ++i) state->law[i] = flat[403 + i];
+  for (i = 0; i < 6; ++i) state->gate_count[i] = flat[404 + i];
   state->rejections = 0;
   return HRFTC_OK;
 }
@@ -47,7 +47,7 @@ int hrftc_init(hrftc_state* state, const hrftc_real x_hat0[HRFTC_N_STATES], hrft
 int hrftc_step(hrftc_state* state, const hrftc_real y[HRFTC_N_STATES],
     const hrftc_real theta_ref[HRFTC_N_JOINTS], const hrftc_real omega_ref[HRFTC_N_JOINTS],
     const hrftc_real alpha_ref[HRFTC_N_JOINTS], hrftc_output* out) {
-  hrftc_real flat[338];
+  hrftc_real flat[410];
   hrftc_real tau[3];
   hrftc_real x_hat[6];
   hrftc_real rho_hat[3];
@@ -66,15 +66,15 @@ int hrftc_step(hrftc_state* state, const hrftc_real y[HRFTC_N_STATES],
   for (i = 0; i < 81; ++i) flat[9 + i] = state->P[i];
   for (i = 0; i < 81; ++i) flat[90 + i] = state->Q_hat[i];
   for (i = 0; i < 36; ++i) flat[171 + i] = state->R_hat[i];
-  for (i = 0; i < 106; ++i) flat[207 + i] = state->stats[i];
-  for (i = 0; i < 1; ++i) flat[313 + i] = state->k[i];
-  for (i = 0; i < 3; ++i) flat[314 + i] = state->tau[i];
-  for (i = 0; i < 9; ++i) flat[317 + i] = state->xc[i];
-  for (i = 0; i < 3; ++i) flat[326 + i] = state->held[i];
-  for (i = 0; i < 1; ++i) flat[329 + i] = state->threshold[i];
-  for (i = 0; i < 1; ++i) flat[330 + i] = state->warmup[i];
-  for (i = 0; i < 1; ++i) flat[331 + i] = state->law[i];
-  for (i = 0; i < 6; ++i) flat[332 + i] = state->gate_count[i];
+  for (i = 0; i < 178; ++i) flat[207 + i] = state->stats[i];
+  for (i = 0; i < 1; ++i) flat[385 + i] = state->k[i];
+  for (i = 0; i < 3; ++i) flat[386 + i] = state->tau[i];
+  for (i = 0; i < 9; ++i) flat[389 + i] = state->xc[i];
+  for (i = 0; i < 3; ++i) flat[398 + i] = state->held[i];
+  for (i = 0; i < 1; ++i) flat[401 + i] = state->threshold[i];
+  for (i = 0; i < 1; ++i) flat[402 + i] = state->warmup[i];
+  for (i = 0; i < 1; ++i) flat[403 + i] = state->law[i];
+  for (i = 0; i < 6; ++i) flat[404 + i] = state->gate_count[i];
   /* In place: the flat step computes into its own locals and copies out only on success. */
   status = hrftc_controller_step(flat, y, theta_ref, omega_ref, alpha_ref, flat, tau, x_hat, rho_hat, residual, alarm, phi1, active_law, nis, guards, jumps, gated, gate_count);
   if (status != HRFTC_OK) {
@@ -91,15 +91,15 @@ int hrftc_step(hrftc_state* state, const hrftc_real y[HRFTC_N_STATES],
   for (i = 0; i < 81; ++i) state->P[i] = flat[9 + i];
   for (i = 0; i < 81; ++i) state->Q_hat[i] = flat[90 + i];
   for (i = 0; i < 36; ++i) state->R_hat[i] = flat[171 + i];
-  for (i = 0; i < 106; ++i) state->stats[i] = flat[207 + i];
-  for (i = 0; i < 1; ++i) state->k[i] = flat[313 + i];
-  for (i = 0; i < 3; ++i) state->tau[i] = flat[314 + i];
-  for (i = 0; i < 9; ++i) state->xc[i] = flat[317 + i];
-  for (i = 0; i < 3; ++i) state->held[i] = flat[326 + i];
-  for (i = 0; i < 1; ++i) state->threshold[i] = flat[329 + i];
-  for (i = 0; i < 1; ++i) state->warmup[i] = flat[330 + i];
-  for (i = 0; i < 1; ++i) state->law[i] = flat[331 + i];
-  for (i = 0; i < 6; ++i) state->gate_count[i] = flat[332 + i];
+  for (i = 0; i < 178; ++i) state->stats[i] = flat[207 + i];
+  for (i = 0; i < 1; ++i) state->k[i] = flat[385 + i];
+  for (i = 0; i < 3; ++i) state->tau[i] = flat[386 + i];
+  for (i = 0; i < 9; ++i) state->xc[i] = flat[389 + i];
+  for (i = 0; i < 3; ++i) state->held[i] = flat[398 + i];
+  for (i = 0; i < 1; ++i) state->threshold[i] = flat[401 + i];
+  for (i = 0; i < 1; ++i) state->warmup[i] = flat[402 + i];
+  for (i = 0; i < 1; ++i) state->law[i] = flat[403 + i];
+  for (i = 0; i < 6; ++i) state->gate_count[i] = flat[404 + i];
   for (i = 0; i < 3; ++i) out->tau[i] = tau[i];
   for (i = 0; i < 6; ++i) out->x_hat[i] = x_hat[i];
   for (i = 0; i < 3; ++i) out->rho_hat[i] = rho_hat[i];

@@ -113,10 +113,11 @@ class BatchEngine:
                 raise ValueError(f"hrftc_batch_{name}: {what} of shape {array.shape},"
                                  f" expected {shape}")
         shape = (runs, samples)
-        state_log = np.empty(shape + (loop.state_size,)) if logs and state_log else None
-        out_log = np.empty(shape + (loop.out_size,)) if logs else None
-        x_log = np.empty(shape + (N_STATES,)) if logs else None
-        y_log = np.empty(shape + (N_STATES,)) if logs else None
+        def log(width):  # NaN where a run that stopped wrote nothing
+            return np.full(shape + (width,), np.nan) if logs else None
+
+        state_log = log(loop.state_size) if state_log else None
+        out_log, x_log, y_log = log(loop.out_size), log(N_STATES), log(N_STATES)
         status = np.zeros(runs, dtype=np.intc)
         suffix = "_lanes" if lanes and loop.lanes else ""
         code = getattr(self.library, f"hrftc_batch_{name}{suffix}")(

@@ -32,15 +32,12 @@ import numpy as np
 from .errors import InputError
 from .control import ControlOptions, design_hinf
 from .estimation import FilterOptions
-from .model import A465, INTEGRATORS, A465Parameters, Discretisation
+from .model import A465, A465Parameters, Discretisation
 from .tomlfile import TableReader, load_toml
 
 SECTIONS = ("parameters", "discretisation", "filter", "control")
-#: Filter options a config may set (the variant switches `joint`, `adaptive` are not options).
-FILTER_KEYS = ("alpha", "beta", "kappa", "forgetting", "noise_floor", "jump_memories",
-               "jump_threshold", "jump_coupling", "jump_nis_tolerance", "jump_slack",
-               "jump_isolation", "pivot_floor", "gate_bound", "gate_patience", "stale_check",
-               "integrator", "covariance_integrator")
+#: Filter options a config may set (the variant switches and ``structured`` are not options).
+FILTER_KEYS = tuple(f.name for f in dataclasses.fields(FilterOptions) if f.metadata)
 
 
 @dataclass(frozen=True)
@@ -56,8 +53,9 @@ class GeneratorConfig:
     def as_dict(self) -> dict:
         filter_options = {name: value for name, value in dataclasses.asdict(self.filter).items()
                           if name in FILTER_KEYS}
-        filter_options["jump_memories"] = list(self.filter.jump_memories)
-        filter_options["gate_patience"] = list(self.filter.gate_patience)
+        for name, value in filter_options.items():
+            if isinstance(value, tuple):
+                filter_options[name] = list(value)
         return {"parameters": self.parameters.as_dict(),
                 "discretisation": dataclasses.asdict(self.discretisation),
                 "filter": filter_options,
@@ -86,34 +84,7 @@ def config_from_dict(data: dict, where: str) -> GeneratorConfig:
         Te=section.number("Te", Discretisation.Te, low=0.0, low_open=True, high=0.1),
         substeps=section.integer("substeps", Discretisation.substeps, low=1, high=100))
 
-    section = root.sub("filter")
-    section.reject_unknown(FILTER_KEYS)
-    d = FilterOptions()
-    memories = section.vector("jump_memories", d.jump_memories, low=0.0, high=0.9999,
-                              min_size=1, max_size=4)
-    filter_options = FilterOptions(
-        alpha=section.number("alpha", d.alpha, low=0.0, low_open=True, high=1.0),
-        beta=section.number("beta", d.beta, low=d.alpha ** 2),
-        kappa=section.number("kappa", d.kappa, low=0.0),
-        forgetting=section.number("forgetting", d.forgetting, low=0.0, low_open=True,
-                                  high=0.99999),
-        noise_floor=section.number("noise_floor", d.noise_floor, low=0.0, low_open=True,
-                                   high=1.0),
-        jump_memories=memories,
-        jump_threshold=section.number("jump_threshold", d.jump_threshold, low=1.0),
-        jump_coupling=section.number("jump_coupling", d.jump_coupling, low=0.0, high=1.0),
-        jump_nis_tolerance=section.number("jump_nis_tolerance", d.jump_nis_tolerance, low=1.0),
-        jump_slack=section.number("jump_slack", d.jump_slack, low=0.0, high=10.0),
-        jump_isolation=section.number("jump_isolation", d.jump_isolation, low=0.0),
-        pivot_floor=section.number("pivot_floor", d.pivot_floor, low=0.0, low_open=True,
-                                   high=1e-3),
-        gate_bound=section.number("gate_bound", d.gate_bound, low=1.0),
-        gate_patience=section.integers("gate_patience", d.gate_patience, size=6, low=0,
-                                       high=10 ** 9),
-        stale_check=section.boolean("stale_check", d.stale_check),
-        integrator=section.choice("integrator", d.integrator, tuple(INTEGRATORS)),
-        covariance_integrator=section.choice("covariance_integrator", d.covariance_integrator,
-                                             tuple(INTEGRATORS)))
+    filter_options = _filter_options(root.sub("filter"))
     config = GeneratorConfig(parameters, discretisation, filter_options,
                              _control_options(root.sub("control")))
     _check_mass_matrix_invertible(config, where)
@@ -140,6 +111,36 @@ def _check_mass_matrix_invertible(config: GeneratorConfig, where: str) -> None:
     if not (np.all(det > 0) and np.all(D[:, 0, 0] > 0)):
         raise InputError(f"{where}: parameters: expected values for which the mass matrix D(θ)"
                          f" is invertible for every θ, got min det D = {det.min():.3g}")
+
+
+def _filter_options(section: TableReader) -> FilterOptions:
+    """The [filter] section: every option of :class:`FilterOptions` that declares what it
+    accepts (a number in a range, a list of them, a flag or a choice)."""
+    section.reject_unknown(FILTER_KEYS)
+    values = {}
+    for option in dataclasses.fields(FilterOptions):
+        spec, name, default = option.metadata, option.name, option.default
+        if not spec or name not in section.table:
+            continue
+        low, high = spec["low"], spec["high"]
+        if spec["choices"]:
+            values[name] = section.choice(name, default, spec["choices"])
+        elif isinstance(default, bool):
+            values[name] = section.boolean(name, default)
+        elif isinstance(default, tuple) and isinstance(default[0], int):
+            values[name] = section.integers(name, default, size=spec["size"][0], low=low,
+                                            high=high)
+        elif isinstance(default, tuple):
+            values[name] = section.vector(name, default, low=low, high=high,
+                                          min_size=spec["size"][0], max_size=spec["size"][1])
+        else:
+            values[name] = section.number(name, default, low=low, high=high,
+                                          low_open=spec["low_open"])
+    options = FilterOptions(**values)
+    if options.beta < options.alpha ** 2:
+        raise section.fail("beta", f"a finite number >= alpha² = {options.alpha ** 2:g} (the"
+                           " reordered covariance sum stays positive semidefinite)")
+    return options
 
 
 def _control_options(section: TableReader) -> ControlOptions:

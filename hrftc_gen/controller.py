@@ -4,7 +4,8 @@ One call per sample k takes the measurement y(k) and the reference (θd, θ̇d, 
 returns the torque τ(k) to hold over the next sample:
 
 1. the filter step (AJUKF or JUKF) with τ(k−1) and y(k) gives x̂(k), ρ̂(k);
-2. the detector: residual εj = ρ̂j, alarm when εj > threshold once the warm-up is over;
+2. the detector: the filter's residual εj (ρ̂j less three of its standard deviations, a lower
+   confidence bound of the loss), alarm when εj > threshold once the warm-up is over;
 3. the fuzzy switch gives φ1 from the held residuals (:meth:`ControlLaws.fuzzy_switch`);
 4. τ = φ1 τH∞ + φ2 τFTC (eq. 26): τH∞ linearises the healthy arm for θ̈d + vH∞,
    τFTC linearises and compensates ρ̃ (eq. 40) for the sliding-mode law's v. ρ̃j is ρ̂j
@@ -82,7 +83,7 @@ class ControllerStep:
             Field("tau", N_JOINTS, "torque of the last step, applied until the next"),
             Field("xc", order * N_JOINTS, "H-infinity controller states, per joint"),
             Field("held", N_JOINTS, "held residuals the switch reads"),
-            Field("threshold", 1, "detection threshold on the residual rho_hat_j"),
+            Field("threshold", 1, "detection threshold on the residual (rho_hat_j less 3 sd)"),
             Field("warmup", 1, "s: no alarm before this time"),
             Field("law", 1, "0 hrftc, 1 hinf, 2 ntsm-ftc, 3 smc-ftc"),
             Field("gate_count", N_MEASUREMENTS,
@@ -134,14 +135,14 @@ class ControllerStep:
         s = self.split(state)
         P, Q_hat = ca.reshape(s["P"], n, n), ca.reshape(s["Q_hat"], n, n)
         R_hat = ca.reshape(s["R_hat"], m, m)
-        (x_hat, P_next, Q_next, R_next, stats, k, nis, guards, jumps, gated
+        (x_hat, P_next, Q_next, R_next, stats, k, nis, guards, jumps, gated, residual
          ) = self.filter.function(s["x_hat"], P, Q_hat, R_hat, s["stats"], s["k"], s["tau"], y)
 
         theta, omega, rho_hat = x_hat[:N_JOINTS], x_hat[N_JOINTS:N_STATES], x_hat[N_STATES:]
         t = (k - 1) * self.filter.arm.Te  # the first step estimates x(0)
         armed = t >= s["warmup"] - 1e-12
-        alarm = armed * (rho_hat > s["threshold"])
-        held, membership, phi1_switch = laws.fuzzy_switch(rho_hat, s["held"], armed,
+        alarm = armed * (residual > s["threshold"])
+        held, membership, phi1_switch = laws.fuzzy_switch(residual, s["held"], armed,
                                                           s["threshold"])
         law = s["law"]
         phi1 = ca.if_else(law == 0, phi1_switch, ca.if_else(law == 1, 1.0, 0.0))
@@ -162,7 +163,7 @@ class ControllerStep:
                  "R_hat": ca.vec(R_next), "stats": stats, "k": k, "tau": tau, "xc": xc,
                  "held": held, "gate_count": s["gate_count"] + (gated > 0)}
         state_next = ca.vertcat(*[parts.get(f.name, s[f.name]) for f in self.layout])
-        logs = {"x_hat": x_hat[:N_STATES], "rho_hat": rho_hat, "residual": rho_hat,
+        logs = {"x_hat": x_hat[:N_STATES], "rho_hat": rho_hat, "residual": residual,
                 "alarm": alarm, "phi1": phi1, "active_law": active, "nis": nis,
                 "guards": guards, "jumps": jumps, "gated": gated,
                 "gate_count": parts["gate_count"]}

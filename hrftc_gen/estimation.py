@@ -1,4 +1,4 @@
-"""UKF, AUKF, JUKF and AJUKF steps from one builder (MODEL.md §2; paper eqs. 2–11, Algorithm 1,
+"""UKF, AUKF, JUKF and AJUKF steps from one builder (docs/estimation.md; paper eqs. 2–11, Algorithm 1,
 eqs. 22–24).
 
 Two switches select the variant: ``joint`` augments the state with the losses ρ as a random
@@ -58,16 +58,28 @@ The AJUKF follows a fault's step in ρ with a likelihood-ratio test for a jump o
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import itertools
+from dataclasses import dataclass, field, fields, replace
 from functools import cached_property
 
 import casadi as ca
 import numpy as np
+from scipy.stats import chi2
 
 from .contract import measurement_limits
-from .model import A465, N_JOINTS, N_STATES
+from .model import A465, INTEGRATORS, N_JOINTS, N_STATES
 
 N_MEASUREMENTS = N_STATES  # y = [θ; ω] + v
+
+
+def _option(default, low: float | None = None, high: float | None = None, *,
+            low_open: bool = False, size: tuple[int, int] | None = None,
+            choices: tuple[str, ...] | None = None):
+    """A filter option a generator config may set, with what it accepts (``config`` reads
+    these): a number in [low, high] (or (low, high]), a list of ``size`` of them, a flag or
+    one of ``choices``."""
+    return field(default=default, metadata={"low": low, "high": high, "low_open": low_open,
+                                            "size": size, "choices": choices})
 
 
 @dataclass(frozen=True)
@@ -76,23 +88,56 @@ class FilterOptions:
 
     joint: bool = True          # augment the state with ρ (JUKF, AJUKF)
     adaptive: bool = True       # estimate Q̂, R̂ online (AUKF, AJUKF)
-    alpha: float = 0.15         # sigma-point spread (paper)
-    beta: float = 2.0           # prior-distribution weight (paper: Gaussian)
-    kappa: float = 0.0          # secondary scaling (paper)
-    forgetting: float = 0.999   # ϱ of Γk = (1 − ϱ)/(1 − ϱᵏ), for the noise of x and y
-    noise_floor: float = 1e-12  # least diagonal entry of Q̂ and R̂
-    jump_memories: tuple[float, ...] = (0.8, 0.95, 0.99)  # evidence windows ≈ 5, 20, 100 samples
-    jump_threshold: float = 25.0  # χ²(1) level at which a loss jump is accepted (5σ)
-    jump_coupling: float = 0.05   # squared signature correlation above which evidence is shared
-    jump_nis_tolerance: float = 1.0  # median channel NIS above which the evidence is scaled
-    jump_slack: float = 0.2       # a jump must land ρ̂j in (−slack, 1 + slack)
-    jump_isolation: float = 10.0  # statistic by which a jump must beat an overlapping rival's
-    pivot_floor: float = 1e-14  # relative floor on Cholesky pivots (point 5)
-    gate_bound: float = 25.0    # χ²(1) level of a channel's NIS above which it is an outlier
+    alpha: float = _option(0.15, 0.0, 1.0, low_open=True)  # sigma-point spread (paper)
+    beta: float = _option(2.0, 0.0)   # prior-distribution weight (paper: Gaussian; ≥ α²)
+    kappa: float = _option(0.0, 0.0)  # secondary scaling (paper)
+    # ϱ of Γk = (1 − ϱ)/(1 − ϱᵏ), for the noise of x and y
+    forgetting: float = _option(0.999, 0.0, 0.99999, low_open=True)
+    noise_floor: float = _option(1e-12, 0.0, 1.0, low_open=True)  # least entry of Q̂ and R̂
+    # μ of the residuals' running sum that resolves Q̂ from R̂
+    noise_sum_memory: float = _option(0.95, 0.0, 0.999)
+    # clip of a sample's squared running sum, in the moment's units
+    noise_sum_clip: float = _option(4.0, 1.0, 1e9)
+    # least Q̂ / R̂ and R̂ / Q̂: what the moments tell from 0
+    noise_resolution: float = _option(0.01, 0.0, 1.0)
+    # samples the moments go on from after a change of the noise
+    noise_restart: float = _option(50.0, 1.0, 1e9)
+    # samples the moments need before they replace the prior
+    noise_min_count: float = _option(50.0, 1.0, 1e9)
+    # samples from the start before the losses are estimated
+    settle_samples: float = _option(100.0, 0.0, 1e9)
+    # ν* of the CUSUMs that open the loss-jump test's windows
+    jump_drifts: tuple[float, ...] = _option((0.05,), 1e-3, 1.0, size=(1, 4))
+    jump_threshold: float = _option(25.0, 1.0)  # χ²(1) level at which a jump is accepted
+    jump_pair: float = _option(25.0, 0.0)       # χ²(1) by which two overlapping jumps beat one
+    # samples in a row a jump must be proposed before it is made
+    jump_confirm: float = _option(2.0, 1.0, 1000.0)
+    # level at which a window's drift left unexplained is not white
+    jump_drift_p: float = _option(1e-3, 0.0, 1.0, low_open=True)
+    # share of a hypothesis's statistic its drift test allows beyond chance
+    jump_mismatch: float = _option(0.3, 0.0, 10.0)
+    witness_fast: float = _option(0.7, 0.0, 0.9999)   # memory of the angles' fast NIS average
+    witness_slow: float = _option(0.98, 0.0, 0.9999)  # ... and of the slow one, the noise scale
+    witness_bound: float = _option(3.0, 1.0)   # fast / slow above which the test holds off
+    witness_limit: float = _option(2.0, 1.0)   # ... and the slow average above which it does
+    witness_lag: float = _option(0.3, 0.0)     # ... and the angles' lag-one correlation
+    witness_release: float = _option(20.0, 0.0, 1e9)  # quiet samples before the test resumes
+    # the residual is ρ̂ less this many standard deviations
+    residual_sigmas: float = _option(3.0, 0.0, 100.0)
+    # median angle-channel NIS above which the gate's bound is scaled
+    gate_nis_tolerance: float = _option(1.0, 1.0)
+    jump_slack: float = _option(0.2, 0.0, 10.0)  # ρ̂ is kept in (−slack, 1 + slack)
+    jump_margin: float = _option(0.1, 0.0, 10.0)  # a jump lands ρ̂ within it of [0, 1]
+    # statistic by which a jump must beat an overlapping rival's
+    jump_isolation: float = _option(10.0, 0.0)
+    pivot_floor: float = _option(1e-14, 0.0, 1e-3, low_open=True)  # relative Cholesky floor
+    gate_bound: float = _option(25.0, 1.0)  # χ²(1) of a channel's NIS beyond which an outlier
     # Samples in a row a channel may be gated (θ, then ω channels): a loss shows first as a
     # burst of velocity innovations, which the filter must see, so ω is not gated (NaN only).
-    gate_patience: tuple[int, ...] = (1000,) * N_JOINTS + (0,) * N_JOINTS
-    stale_check: bool = True    # a channel repeating its last reading exactly is not delivered
+    gate_patience: tuple[int, ...] = _option((1000,) * N_JOINTS + (0,) * N_JOINTS, 0, 10 ** 9,
+                                             size=(2 * N_JOINTS, 2 * N_JOINTS))
+    # a channel repeating its last reading exactly is not delivered
+    stale_check: bool = _option(True)
     # Exploit the step's structure (only the lower triangle of each symmetric product, the
     # loss signature by three directional derivatives instead of a Jacobian, common
     # subexpressions merged); False gives the plain formulation it is verified against.
@@ -100,10 +145,10 @@ class FilterOptions:
     # The scheme by which the filter's model predicts one sample ahead (model.INTEGRATORS):
     # the central sigma point, so the predicted mean, and the noise matching's residual. The
     # plant is always RK4.
-    integrator: str = "rk4"
+    integrator: str = _option("rk4", choices=tuple(INTEGRATORS))
     # The scheme for the other sigma points' offsets from the central one (the propagation
     # of P) and for the loss signature (point 8).
-    covariance_integrator: str = "euler"
+    covariance_integrator: str = _option("euler", choices=tuple(INTEGRATORS))
 
     @property
     def n(self) -> int:
@@ -233,13 +278,19 @@ class FilterStep:
                  ("innovation_last", m),  # each channel's innovation when it was last used
                  ("y_last", m)]        # what each channel delivered last (stale-data check)
         if self.options.adaptive:
-            parts += [("y_prev", m), ("r_prev", m), ("r2_mean", m), ("r_lag_mean", m),
-                      ("moment_counts", 2),  # samples averaged into r2_mean, r_lag_mean
+            parts += [("witness", 4),  # the angle channels' NIS (fast, slow), lag correlation,
+                                       # samples the loss-jump test still holds off
+                      ("witness_last", nj),  # their normalised innovations at the last sample
+                      ("y_prev", m), ("r_prev", m), ("r_lag_mean", m),
+                      ("r_sum", m), ("r_sum2_mean", m),  # the residuals' running sum, its power
+                      ("moment_counts", 2),  # samples averaged into r_sum2_mean, r_lag_mean
                       ("usable", 2)]         # y_prev, r_prev came from fully used samples
             if self.options.joint:
-                parts.append(("signature", N_STATES * nj))
-                for w in range(len(self.options.jump_memories)):
-                    parts += [(f"evidence{w}", nj), (f"information{w}", nj * nj)]
+                m, start = self.window_starts[-1]
+                parts += [("signature", N_STATES * nj),
+                          # the loss-jump test's windows, block by block (window_starts)
+                          ("windows", start + self.window_size(m)),
+                          ("pending", nj)]  # samples in a row each jump has been proposed
         return tuple(parts)
 
     @property
@@ -258,22 +309,31 @@ class FilterStep:
         """The magnitude each entry of the memory ``stats`` (one sample per row) is compared
         at in single precision (``verify``): per field of :attr:`stats_layout`, its largest
         |value|, at least 1 (float rounds an entry relative to what it was computed from, and
-        a cancelling entry, an off-diagonal information term, carries its neighbours' error).
-        A window's loss-jump evidence G is measured against its spread without a jump, √Jjj of
-        its information, too: it is corrected by J ν, and its test is G² / Jjj."""
+        a cancelling entry, an off-diagonal information term, carries its neighbours' error);
+        each loss-jump window's parts (:meth:`window_parts`) on their own. A window's evidence
+        G is measured against its spread without a jump, √Jjj of its information, too: its
+        test is G² / Jjj."""
         stats = np.atleast_2d(np.asarray(stats, dtype=float))
-        scales, where, start = np.empty_like(stats), {}, 0
+        scales, start = np.empty_like(stats), 0
+
+        def scale(part: slice) -> None:
+            block = np.abs(stats[:, part])
+            scales[:, part] = np.maximum(1.0, block.max(axis=1, keepdims=True))
+
         for name, size in self.stats_layout:
-            block = np.abs(stats[:, start:start + size])
-            scales[:, start:start + size] = np.maximum(1.0, block.max(axis=1, keepdims=True))
-            where[name] = slice(start, start + size)
+            if name != "windows":
+                scale(slice(start, start + size))
+                start += size
+                continue
+            for m, offset in self.window_starts:  # each window's parts on their own
+                parts, at = {}, start + offset
+                for part, part_size in self.window_parts(m):
+                    parts[part] = slice(at, at + part_size)
+                    scale(parts[part])
+                    at += part_size
+                spread = np.sqrt(np.abs(stats[:, parts["J"]][:, ::m + 1])).max(axis=1)
+                scales[:, parts["G"]] = np.maximum(scales[:, parts["G"]], spread[:, None])
             start += size
-        for name, evidence in where.items():
-            if name.startswith("evidence"):
-                window = name.removeprefix("evidence")
-                diagonal = stats[:, where["information" + window]][:, ::N_JOINTS + 1]
-                spread = np.sqrt(np.abs(diagonal)).max(axis=1, keepdims=True)
-                scales[:, evidence] = np.maximum(scales[:, evidence], spread)
         return scales
 
     @cached_property
@@ -344,13 +404,18 @@ class FilterStep:
         fresh = ca.logic_not(ca.logic_and(k >= 1, y == memory["y_last"])) if o.stale_check else 1
         delivered = ca.logic_and(finite, fresh)
         xi_all = ca.if_else(delivered, y - H @ x_pred, 0)
-        used, gated, inflation, gate_memory = self._gate(memory, delivered, xi_all, Pyy_all)
+        used, gated, gate_memory = self._gate(memory, delivered, xi_all, Pyy_all)
         gate_memory = ca.vertcat(gate_memory, ca.if_else(finite, y, memory["y_last"]))
         U = ca.diag(used)
         xi = used * xi_all
         Pyy = U @ Pyy_all @ U + ca.diag(1 - used)  # a left-out channel: decoupled, ξ = 0
         Lyy, raised_yy = guarded_cholesky(Pyy, o.pivot_floor)
         K = cholesky_solve(Lyy, U @ (P_pred @ H.T).T).T  # zero columns for left-out channels
+        if o.joint:
+            # While the states settle from their start, their errors are not a loss: the losses
+            # keep their prior (zero gain rows; the Joseph form holds for any gain).
+            settled = k >= o.settle_samples
+            K = ca.vertcat(K[:N_STATES, :], settled * K[N_STATES:, :])
         x_new = x_pred + K @ xi
         I_KH = ca.SX.eye(n) - K @ H
         P_new = (symmetric_product(I_KH, I_KH, P_pred, structured=o.structured)
@@ -359,27 +424,39 @@ class FilterStep:
 
         k_new = k + 1
         jumps = ca.SX.zeros(N_JOINTS)
+        scale = ca.SX(1)  # how far the innovations exceed what the filter expects (≥ 1)
         stats_new = [gate_memory]
         if o.adaptive:
+            witness = self._witness(memory, used, xi, Pyy)
             Q_new, R_new, noise_memory = self._noise_update(Q_hat, R_hat, memory, used, tau, y,
-                                                            x_hat)
-            stats_new.append(noise_memory)
+                                                            x_hat, witness)
+            stats_new += [witness["memory"], noise_memory]
             if o.joint:
                 x_new, P_new, jump_memory, jumps = self._loss_jump(
-                    memory, x_hat, centre, K, Lyy, U, xi, inflation, x_new, P_new)
+                    memory, x_hat, centre, K, Pyy, U, xi, witness, k, x_new, P_new)
                 stats_new.append(jump_memory)
+                scale = witness["scale"]
         else:
             Q_new, R_new = Q_hat, R_hat
+        if o.joint:
+            # A loss lies in [0, 1]: the estimate is kept within ``jump_slack`` of it (while the
+            # filter converges from P0, the losses' wide prior takes up the states' errors).
+            rho_kept = ca.fmin(ca.fmax(x_new[N_STATES:], -o.jump_slack), 1 + o.jump_slack)
+            x_new = ca.vertcat(x_new[:N_STATES], rho_kept)
+        # The detector's residual: the loss's lower confidence bound, ρ̂ less
+        # ``residual_sigmas`` standard deviations (P's, widened by the noise scale).
+        residual = (x_new[N_STATES:] - o.residual_sigmas * ca.sqrt(
+            ca.fmax(0, ca.diag(P_new)[N_STATES:]) * scale) if o.joint else ca.SX.zeros(N_JOINTS))
 
         outputs = [ca.densify(v) for v in (x_new, P_new, Q_new, R_new, ca.vertcat(*stats_new),
                                            k_new, nis, ca.vertcat(raised_P, raised_yy), jumps,
-                                           gated)]
+                                           gated, residual)]
         return ca.Function(
             self.name, [x_hat, P, Q_hat, R_hat, stats, k, tau, y],
             ca.cse(outputs) if o.structured else outputs,
             ["x_hat", "P", "Q_hat", "R_hat", "stats", "k", "tau", "y"],
             ["x_hat_next", "P_next", "Q_hat_next", "R_hat_next", "stats_next", "k_next", "nis",
-             "guards", "jumps", "gated"])
+             "guards", "jumps", "gated", "residual"])
 
     def _unscented_moments(self, x_hat, tau, centre, spread, D):
         """x̄ − γ0 and P_γ of eqs. (4)-(5) from the sigma points' offsets D = [γ(x̂ ± Sj) − c],
@@ -430,8 +507,8 @@ class FilterStep:
         over many samples, and must not be cut off from the channel that would correct it. So
         what is tested is the innovation beyond the one of the channel's last used sample: a
         delivered channel is an outlier when (|ξi| − |ξi,last|)², normalised by Pyy,ii, exceeds
-        ``gate_bound`` times the inflation: the median over channels of their recent mean NIS,
-        or of this sample's if larger (≥ 1; divided by ``jump_nis_tolerance``). A
+        ``gate_bound`` times the inflation: the median over the angle channels of their recent
+        mean NIS, or of this sample's if larger (≥ 1; divided by ``gate_nis_tolerance``). A
         change of the noise inflates every channel at once and raises the median, so it is not
         gated (and the noise estimate follows it); a spike, a stuck value or an offset in one
         sensor leaves the median where it was. An outlier is left out for at most
@@ -439,13 +516,14 @@ class FilterStep:
         large velocity innovations, which the filter must see (the position channels' patience
         is long: a loss moves a position only by Te²/2 per sample). Returns the used channels
         (1/0), ``gated`` (0 used, 1 left out by the gate, 2 not delivered: NaN, beyond its limit
-        or a stale repeat), the inflation, and the gate's channel NIS, outlier runs and
-        innovations for the next sample.
+        or a stale repeat), and the gate's channel NIS, outlier runs and innovations for the
+        next sample.
         """
         o, parts = self.options, memory
         ratio = xi ** 2 / ca.diag(Pyy)
-        inflation = ca.fmax(1, ca.fmax(median_value(parts["channel_nis"]), median_value(ratio))
-                            / o.jump_nis_tolerance)
+        witness = slice(0, N_JOINTS)  # the angle channels: a loss does not reach them at first
+        inflation = ca.fmax(1, ca.fmax(median_value(parts["channel_nis"][witness]),
+                                       median_value(ratio[witness])) / o.gate_nis_tolerance)
         excess = ca.fmax(0, ca.fabs(xi) - ca.fabs(parts["innovation_last"]))
         outlier = ca.logic_and(delivered, excess ** 2 > o.gate_bound * inflation * ca.diag(Pyy))
         run = parts["outlier_run"]
@@ -457,21 +535,26 @@ class FilterStep:
                                  parts["channel_nis"])
         run_new = ca.if_else(outlier, run + 1, ca.if_else(delivered, 0, run))
         innovation_last = ca.if_else(used, xi, parts["innovation_last"])
-        return used, gated, inflation, ca.vertcat(channel_nis, run_new, innovation_last)
+        return used, gated, ca.vertcat(channel_nis, run_new, innovation_last)
 
-    def _noise_update(self, Q_hat, R_hat, memory, used, tau, y, x_hat):
+    def _noise_update(self, Q_hat, R_hat, memory, used, tau, y, x_hat, witness):
         """Q̂, R̂ of x and y by covariance matching on the measurements' one-step residuals.
 
         With every state measured, rk = yk − f(yk−1, τk−1, ρ̂k−1) ≈ wk−1 + vk − F vk−1, so per
-        channel E[rk²] ≈ Q + 2R and E[rk rk−1] ≈ −R (F = I + O(Te)): both noises are identified
-        from two moments of the measurements alone, exponentially weighted by Algorithm 1's
-        forgetting factor Γn = (1 − ϱ)/(1 − ϱⁿ), n the samples averaged so far. No filter
-        quantity enters, so no feedback can drive Q̂ → 0 while R̂ grows, which Algorithm 1's
-        simultaneous Sage-Husa update does here. A residual needs two fully used samples (f
-        couples the channels), and the lag moment two residuals in a row; samples with a channel
-        left out are skipped, so a glitch never enters the noise estimate. Each diagonal entry
-        is floored at ``noise_floor``; until both moments exist the prior Q̂, R̂ are kept. The
-        losses' block of Q̂ is kept as it is: their changes are handled by :meth:`_loss_jump`.
+        channel E[rk rk−1] ≈ −R (F = I + O(Te)): R̂ is that moment. Q is read from the running
+        sum s = μ s + r (μ = ``noise_sum_memory``), E[s²] = Q / (1 − μ²) + 2R / (1 + μ): over
+        about 1 / (1 − μ) samples the process noise adds up where the measurement noise
+        cancels, so Q is resolved beside an R thousands of times larger (r² alone gives Q + 2R,
+        which cannot). The moments are exponentially weighted by Algorithm 1's forgetting
+        factor Γn = (1 − ϱ)/(1 − ϱⁿ), n the samples averaged so far; no filter quantity enters,
+        so no feedback can drive Q̂ → 0 while R̂ grows, which Algorithm 1's simultaneous
+        Sage-Husa update does here. A residual needs two fully used samples (f couples the
+        channels), and the lag moment two residuals in a row; samples with a channel left out
+        are skipped, so a glitch never enters the noise estimate. Each entry is floored at
+        ``noise_floor`` and at ``noise_resolution`` times the other noise; the prior Q̂, R̂ are
+        kept for the first ``noise_min_count`` samples. When the witnesses see the noise change
+        (``changed``), the moments go on as if ``noise_restart`` samples old. The losses' block
+        of Q̂ is kept as it is: their changes are handled by :meth:`_loss_jump`.
         """
         o, parts = self.options, memory
         rho_hat = x_hat[N_STATES:] if o.joint else ca.SX.zeros(N_JOINTS)
@@ -482,57 +565,127 @@ class FilterStep:
         y_safe = ca.if_else(all_used, y, parts["y_prev"])  # never let a NaN into the memory
         r = ca.if_else(r_ok, y_safe - self.arm.plant_step_expr(parts["y_prev"], tau, rho_hat,
                                                                    o.integrator), 0)
-        n0, n1 = parts["moment_counts"][0] + r_ok, parts["moment_counts"][1] + lag_ok
+        # A change of the noise the witnesses saw: the moments go on from a short memory, so
+        # the estimates catch up within a few tens of samples.
+        counts = ca.if_else(witness["changed"], ca.fmin(parts["moment_counts"], o.noise_restart),
+                            parts["moment_counts"])
+        n0, n1 = counts[0] + r_ok, counts[1] + lag_ok
 
         def average(mean, value, count, ok):
             Gamma = (1 - o.forgetting) / (1 - o.forgetting ** ca.fmax(count, 1))
             return ca.if_else(ok, (1 - Gamma) * mean + Gamma * value, mean)
 
-        c0 = average(parts["r2_mean"], r ** 2, n0, r_ok)
         c1 = average(parts["r_lag_mean"], r * parts["r_prev"], n1, lag_ok)
-        known = n1 >= 1
-        R_diag = ca.if_else(known, ca.fmax(o.noise_floor, -c1), ca.diag(R_hat))
-        Q_diag = ca.if_else(known, ca.fmax(o.noise_floor, c0 - 2 * R_diag),
+        mu = o.noise_sum_memory
+        r_sum = ca.if_else(r_ok, mu * parts["r_sum"] + r, parts["r_sum"])
+        # The running sum also sums any bias of the residual, a loss not yet diagnosed above
+        # all, and would read it as process noise within tens of samples: each sample's s² is
+        # clipped at ``noise_sum_clip`` times the moment, a winsorised mean, divided by what
+        # the clip leaves of a Gaussian s²'s mean, E[min(χ²₁, c)] = P(χ²₃ < c) + c P(χ²₁ > c),
+        # so that it stays unbiased on noise. A rise of the noise itself the angle channels
+        # show, and the clip rises with their fast NIS average: it is followed as fast.
+        clip = o.noise_sum_clip
+        kept = float(chi2.cdf(clip, 3) + clip * chi2.sf(clip, 1))
+        bound = clip * ca.fmax(1, witness["fast"]) * parts["r_sum2_mean"]
+        s2 = ca.if_else(counts[0] >= o.noise_min_count, ca.fmin(r_sum ** 2, bound) / kept,
+                        r_sum ** 2)
+        cs = average(parts["r_sum2_mean"], s2, n0, r_ok)
+        known = n1 >= o.noise_min_count  # until then the prior Q̂, R̂
+        R_lag = ca.fmax(o.noise_floor, -c1)
+        # E[s²] = Q / (1 − μ²) + 2 R / (1 + μ) for s = μ s + r: the sums weigh Q against R
+        # over about 1 / (1 − μ) samples, where the one-step moments see R alone.
+        Q_sum = ca.fmax(o.noise_floor, (cs - 2 * R_lag / (1 + mu)) * (1 - mu * mu))
+        # Neither estimate goes below what a second of residuals can tell from zero beside
+        # the other: a variance estimated at 0 makes the filter trust what it cannot.
+        R_diag = ca.if_else(known, ca.fmax(R_lag, o.noise_resolution * Q_sum), ca.diag(R_hat))
+        Q_diag = ca.if_else(known, ca.fmax(Q_sum, o.noise_resolution * R_diag),
                             ca.diag(Q_hat)[:N_STATES])
         if o.joint:
             Q_diag = ca.vertcat(Q_diag, ca.diag(Q_hat)[N_STATES:])
-        memory_new = ca.vertcat(y_safe, ca.if_else(r_ok, r, parts["r_prev"]), c0, c1, n0, n1,
-                                all_used, r_ok)
+        memory_new = ca.vertcat(y_safe, ca.if_else(r_ok, r, parts["r_prev"]), c1, r_sum, cs,
+                                n0, n1, all_used, r_ok)
         return ca.diag(Q_diag), ca.diag(R_diag), memory_new
 
-    def _loss_jump(self, memory, x_hat, centre, K, Lyy, U, xi, inflation, x_new, P_new):
+    def _witness(self, memory, used, xi, Pyy) -> dict:
+        """The angle channels as witnesses of the noise: their normalised innovations squared,
+        averaged over the channels this sample and then fast and slowly over samples. A loss
+        moves an angle only by Te²/2 ω̇ a sample, so they see the noise and not the losses.
+        The slow average is the noise ``scale`` (the innovations' variance over what the filter
+        expects, at least 1); the fast one ``witness_bound`` times above it is a change of the
+        noise (or the filter's start) that the estimates have not caught up with: ``hold``."""
+        o, a = self.options, slice(0, N_JOINTS)
+        used_angles = used[a]
+        count = ca.sum1(used_angles)
+        fast_prev, slow_prev, lag_prev = (memory["witness"][i] for i in range(3))
+        z = used_angles * xi[a] / ca.sqrt(ca.diag(Pyy)[a])  # normalised angle innovations
+        z_prev = memory["witness_last"]
+        seen = ca.sumsqr(z) / ca.fmax(1, count)
+        sample = ca.if_else(count > 0, seen, slow_prev)
+        fast = o.witness_fast * fast_prev + (1 - o.witness_fast) * sample
+        slow = o.witness_slow * slow_prev + (1 - o.witness_slow) * sample
+        # A filter whose noise estimates lag the noise is not always too confident (an R̂ too
+        # large hides a Q̂ too small), but its innovations are no longer white: their lag-one
+        # correlation is the second witness.
+        both = used_angles * (z_prev != 0)
+        lag_sample = ca.if_else(ca.sum1(both) > 0,
+                                ca.sum1(both * z * z_prev) / ca.fmax(1, ca.sum1(both)), lag_prev)
+        lag = o.witness_slow * lag_prev + (1 - o.witness_slow) * lag_sample
+        jumped = fast > o.witness_bound * ca.fmax(1, slow_prev)
+        alert = ca.logic_or(ca.logic_or(jumped, slow > o.witness_limit), lag > o.witness_lag)
+        # The hold lasts until the witnesses have been quiet for ``witness_release`` samples.
+        left = ca.if_else(alert, o.witness_release, ca.fmax(0, memory["witness"][3] - 1))
+        return {"hold": left > 0, "changed": jumped, "scale": ca.fmax(1, slow), "fast": fast,
+                "z": z,
+                "memory": ca.vertcat(fast, slow, lag, left, ca.if_else(used_angles, z, 0))}
+
+    def _loss_jump(self, memory, x_hat, centre, K, Pyy, U, xi, witness, k, x_new, P_new):
         """Generalised likelihood-ratio test for a jump in ρ, and the jump when it is accepted.
 
         Eq. (22) models ρ as a slow random walk, which cannot follow a fault's step, and the
         paper's Sage-Husa inflation of Q̂ cannot start while the loss's gain is near zero. Instead,
         after Willsky and Jones (1976): Σ (6×3), the signature of a unit loss jump on the
         predicted state, follows the filter, Σ⁻ = A (I − Kx) Σ + B with A = ∂f/∂x, B = ∂f/∂ρ.
-        Evidence G = Σ λⁱ Σ⁻ᵀ Pyy⁻¹ ξ and information J = Σ λⁱ Σ⁻ᵀ Pyy⁻¹ Σ⁻ are accumulated
-        over a bank of windows (``jump_memories``; the bank stands for the unknown jump time:
-        a long window dilutes a recent jump, a short one cannot see a small one). For a jump of
-        actuator j alone a window gives the size νj = Gj / Jjj and the statistic Gj² / Jjj
-        (χ²(1) without a jump). Per sample, the largest statistic over windows and actuators is
-        accepted when it exceeds ``jump_threshold``, lands ρ̂j within ``jump_slack`` of [0, 1],
-        and beats the statistic of every overlapping actuator by ``jump_isolation`` (twice the
-        log-likelihood ratio of the two explanations); actuators whose signatures overlap the
-        accepted one's (joints 2 and 3 share D's 2x2 block) are not tested in the same sample,
-        and their evidence is cleared with the accepted one's, so a fault of joint 2 is not
-        blamed on joint 3 next; a decoupled actuator (joint 1) is tested on what is left. An
-        accepted jump corrects ρ̂j and x̂ (by Σ νj) and raises P's entry for ρj to 1/Jjj
-        (adding a positive semidefinite term keeps P positive definite). Channels the gate left
-        out (``U`` = diag(used)) add neither evidence nor information.
+        Each sample adds evidence g = Σωᵀ Pωω⁻¹ ξω and information I = Σωᵀ Pωω⁻¹ Σω from the
+        velocity channels (on the angles a loss's signature is buried in their own process
+        noise, and they witness the noise instead: :meth:`_witness`), divided by the noise
+        scale the angle channels show. The actuators fall into blocks whose velocities D(θ)
+        couples (:attr:`actuator_blocks`: joint 1, and joints 2 and 3 of the A465): a block's
+        losses show only in its own velocities, so each block is tested on its channels alone.
 
-        A jump of the noise itself (Q̂ lags it by about a second) inflates the innovations of
-        every channel, a loss mostly those of its own joint: evidence and information are
-        divided by the gate's ``inflation`` (the median channel NIS when above
-        ``jump_nis_tolerance``), so the statistic stays χ²-scaled while the noise estimate
-        catches up, and a fault, which leaves most channels quiet, is not slowed.
+        *When.* A jump of actuator j at sample θ is best judged on the evidence since θ, G = Σ g
+        and J = Σ I; a window longer than the time since the jump dilutes it, a shorter one
+        wastes it, and a bank of exponentially fading windows is at best 41 % as efficient as the
+        window that starts at the jump. So each actuator and sign keeps a CUSUM (Page, 1954) of
+        the log-likelihood ratio of a jump of ``jump_drifts``, S = max(0, S + ν* gj − ν*² Ijj /
+        2), whose last return to zero estimates when a jump began, and sums its block's G and J
+        since then (a CUSUM of a small ν* rises for every larger jump of its sign). Σ is the
+        signature of a jump long ago; n samples after a jump the innovations have seen the part
+        1 − (1 − k)ⁿ of it (k the velocity gain), so a window weighs its n-th sample by that part.
+
+        *Which.* Per window, every set A of the block's actuators that may have jumped together
+        (at most two): sizes νA = JAA⁻¹ GA, statistic eA = GAᵀ νA (χ²(|A|) without a jump),
+        scored eA − ``jump_pair`` (|A| − 1), each further jump earning its place. The window's
+        answer is its best set, when it beats by ``jump_isolation`` every set of no more
+        actuators that is not part of it (overlapping signatures are not told apart on less),
+        lands every loss within ``jump_margin`` of [0, 1], and leaves a white drift: over the
+        window the angles' and the block's velocities' innovations are summed too, D = Σ c z,
+        with the signature's direction S = Σ c W; a loss drifts the velocities along S and
+        nothing else, a noise the filter underestimates drifts every channel, so |D|² less the
+        part along S must be χ²(3 + m − |A|) within ``jump_drift_p`` and a share
+        ``jump_mismatch`` of eA (the fresh-jump signature is an approximation: a loss leaves a
+        trace of its size).
+
+        *Decided.* A block's best answer above ``jump_threshold`` is proposed; it is made when it
+        has been proposed ``jump_confirm`` samples in a row (a single sample cannot tell a loss
+        from the onset of a noise change) and no witness holds the test off. A jump corrects ρ̂
+        and the block's velocities (by the part of Σ ν shown since the window began; the
+        angles, which a few samples of it move by Te Σ Δω, are left to the filter), raises P's
+        entries for the losses to their variance 1/J (a positive semidefinite term keeps P
+        positive definite), and restarts the block's windows. Channels the gate left out
+        (``U`` = diag(used)) add neither evidence nor information.
         """
         o, nx, nj = self.options, N_STATES, N_JOINTS
-        nw = len(o.jump_memories)
         sig = ca.reshape(memory["signature"], nx, nj)
-        evidence = [memory[f"evidence{w}"] for w in range(nw)]
-        info = [ca.reshape(memory[f"information{w}"], nj, nj) for w in range(nw)]
         rho = x_hat[nx:]
         # Σ⁻ = A Σ + B at this sample (Σ is stored after the update), A and B the Jacobians of
         # ``centre``, x̂ stepped by the spread's scheme, which the time update computed already.
@@ -544,62 +697,190 @@ class FilterStep:
         else:
             sig_pred = ca.jacobian(centre[:nx], x_hat) @ directions
         Kx = K[:nx, :]
-        white = forward_substitution(Lyy, U @ sig_pred)  # Lyy⁻¹ Σ⁻ on the used channels
-        white_xi = forward_substitution(Lyy, xi)
-        g, I = white.T @ white_xi / inflation, white.T @ white / inflation
-        evidence = [lam * G + g for lam, G in zip(o.jump_memories, evidence)]
-        info = [symmetrise(lam * J + I) for lam, J in zip(o.jump_memories, info)]
-        overlap = [[ca.if_else(I[i, j] ** 2 > o.jump_coupling * I[i, i] * I[j, j], 1, 0)
-                    for j in range(nj)] for i in range(nj)]
-
-        accept, nu, var = ca.SX.zeros(nj), ca.SX.zeros(nj), ca.SX.zeros(nj)
-        for _ in range(nj):
-            blocked = [ca.fmin(1, sum(accept[j] * overlap[i][j] for j in range(nj)))
-                       for i in range(nj)]
-            stat = [[ca.if_else(blocked[j], 0, G[j] ** 2 / (J[j, j] + 1e-300)) for j in range(nj)]
-                    for G, J in zip(evidence, info)]
-            best = stat[0][0]
-            for row in stat:
-                for value in row:
-                    best = ca.fmax(best, value)
-            found = ca.SX(0)  # one acceptance per pass: the first (window, actuator) at the best
-            accepted = ca.SX.zeros(nj)  # this pass's jump (one actuator at most)
-            for w in range(nw):
-                for j in range(nj):
-                    size = evidence[w][j] / (info[w][j, j] + 1e-300)
-                    target = rho[j] + size  # a loss lies in [0, 1]: a jump must land near it
-                    plausible = ca.logic_and(target > -o.jump_slack, target < 1 + o.jump_slack)
-                    # Isolated: no overlapping actuator explains the evidence nearly as well.
-                    rival = ca.SX(0)
-                    for i in range(nj):
-                        if i != j:
-                            rival = ca.fmax(rival, overlap[i][j] * stat[w][i])
-                    isolated = stat[w][j] - rival >= o.jump_isolation
-                    decisive = ca.logic_and(stat[w][j] >= best, stat[w][j] > o.jump_threshold)
-                    pick = ca.if_else(ca.logic_and(ca.logic_and(decisive, isolated),
-                                                   ca.logic_and(found == 0, plausible)), 1, 0)
-                    found = found + pick
-                    e_j = ca.SX.zeros(nj)
-                    e_j[j] = pick
-                    accept = accept + e_j
-                    accepted = accepted + e_j * size
-                    var = var + e_j / (info[w][j, j] + 1e-300)
-            # What this pass's jump explains is no longer evidence for the others, in every
-            # window (no decision of the pass depends on it: the pass accepts one at most).
-            evidence = [G - Jw @ accepted for G, Jw in zip(evidence, info)]
-            nu = nu + accepted
-
-        coupled = ca.vertcat(*[ca.fmin(1, sum(accept[j] * overlap[i][j] for j in range(nj)))
-                               for i in range(nj)])
-        keep = 1 - ca.fmax(accept, coupled)
-        evidence = [keep * G for G in evidence]
-        info = [J * (keep @ keep.T) for J in info]
+        hold = ca.logic_or(witness["hold"], k < o.settle_samples)
+        weight = ca.if_else(hold, 0, 1 / witness["scale"])  # a held sample adds nothing
+        root = ca.sqrt(weight)
+        z_angles = root * witness["z"]
+        w = slice(N_JOINTS, N_STATES)  # the velocity channels
+        gain = ca.sum1(ca.diag(Kx[w, w])) / N_JOINTS
+        used_sig = U @ sig_pred
+        pending = memory["pending"]  # samples in a row each jump has been proposed
+        windows = memory["windows"]
+        new_windows, proposed = [], ca.SX.zeros(nj)
+        accept, nu, var, shown = (ca.SX.zeros(nj) for _ in range(4))
+        offset = 0
+        for block in self.actuator_blocks:
+            m = len(block)
+            rows = [N_JOINTS + i for i in block]  # the block's velocity channels
+            L_b, _ = guarded_cholesky(Pyy[rows, rows], o.pivot_floor)
+            W = root * forward_substitution(L_b, used_sig[rows, list(block)])
+            z = root * forward_substitution(L_b, xi[rows])
+            g, I = W.T @ z, symmetrise(W.T @ W)
+            sets = [A for size in range(1, min(m, 2) + 1)
+                    for A in itertools.combinations(range(m), size)]
+            answers, restarted = [], []
+            for j in range(m):
+                for drift in (sign * d for d in o.jump_drifts for sign in (1.0, -1.0)):
+                    size = self.window_size(m)
+                    memo = windows[offset:offset + size]
+                    offset += size
+                    level, decay = memo[0], memo[1]
+                    G, J = memo[2:2 + m], ca.reshape(memo[2 + m:2 + m + m * m], m, m)
+                    D = memo[2 + m + m * m:]
+                    restart = ca.logic_or(level <= 0, hold)  # a hold starts every window afresh
+                    unseen = ca.if_else(restart, 1, decay) * (1 - gain)
+                    part = 1 - unseen
+                    level = ca.if_else(hold, 0, ca.fmax(0, level + part * drift * g[j]
+                                                        - 0.5 * (part * drift) ** 2 * I[j, j]))
+                    new = ca.vertcat(part * g, part * part * ca.vec(I), part * z_angles,
+                                     part * z, part * ca.vec(W), part * part * (1 - hold))
+                    old = ca.vertcat(G, ca.vec(J), D)
+                    G_J_D = ca.if_else(restart, new, old + new)
+                    G, J = G_J_D[:m], ca.reshape(G_J_D[m:m + m * m], m, m)
+                    D = G_J_D[m + m * m:]
+                    restarted.append(ca.vertcat(level, unseen, G_J_D))
+                    answers.append(self._window_answer(G, J, D, m, sets, block, rho) + (part,))
+            # The block's answer: its best acceptable window's, once above the threshold.
+            top = ca.SX(-1e300)
+            for score, ok, *_ in answers:
+                top = ca.fmax(top, ca.if_else(ok, score, -1e300))
+            found = ca.SX(0)
+            block_accept = ca.SX(0)
+            for score, ok, jumps, variances, part in answers:
+                pick = ca.if_else(ca.logic_and(ca.logic_and(ok, score >= top),
+                                               ca.logic_and(score > o.jump_threshold,
+                                                            found == 0)), 1 - hold, 0)
+                found = found + pick
+                moved = ca.vertcat(*[jumps[i] != 0 for i in range(nj)])
+                confirmed = pick
+                for i in block:
+                    confirmed = confirmed * ca.if_else(moved[i],
+                                                       pending[i] >= o.jump_confirm - 1, 1)
+                proposed = ca.fmax(proposed, pick * moved)
+                accept = ca.fmax(accept, confirmed * moved)
+                block_accept = ca.fmax(block_accept, confirmed)
+                nu, var = nu + confirmed * jumps, var + confirmed * variances
+                shown = shown + confirmed * part * jumps
+            # After a jump the block's windows start afresh: the corrected estimate explains
+            # their past.
+            new_windows += [(1 - block_accept) * memo for memo in restarted]
         sig_new = (ca.SX.eye(nx) - Kx) @ sig_pred    # Σ after this sample's update
         jump = accept * nu
-        x_new = x_new + ca.vertcat(sig_new @ jump, jump)
-        P_new = P_new + ca.diag(ca.vertcat(ca.SX.zeros(nx), accept * ca.fmax(0, var - ca.diag(P_new)[nx:])))
-        packed = [ca.vec(sig_new)] + [ca.vertcat(G, ca.vec(J)) for G, J in zip(evidence, info)]
+        x_new = x_new + ca.vertcat(ca.SX.zeros(N_JOINTS), sig_new[w, :] @ shown, jump)
+        P_new = P_new + ca.diag(ca.vertcat(ca.SX.zeros(nx),
+                                           accept * ca.fmax(0, var - ca.diag(P_new)[nx:])))
+        packed = [ca.vec(sig_new), *new_windows, proposed * (1 - accept) * (pending + 1)]
         return x_new, P_new, ca.vertcat(*packed), accept
+
+    def _window_answer(self, G, J, D, m, sets, block, rho):
+        """A window's best set of jumps of the block (see :meth:`_loss_jump`): (score,
+        acceptable, jumps and variances over all actuators)."""
+        o, nj = self.options, N_JOINTS
+        angles, z_sum = D[:N_JOINTS], D[N_JOINTS:N_JOINTS + m]
+        S = ca.reshape(D[N_JOINTS + m:N_JOINTS + m + m * m], m, m)
+        weight = D[-1]
+        drift_total = ca.sumsqr(angles) + ca.sumsqr(z_sum)
+        fits = {}
+        for A in sets:
+            idx = list(A)
+            if len(idx) == 1:
+                i = idx[0]
+                sizes = G[i] / (J[i, i] + 1e-300)
+                explained = G[i] * sizes
+                variances = [1 / (J[i, i] + 1e-300)]
+                sizes = [sizes]
+                along = ca.dot(S[:, i], z_sum) ** 2 / (ca.sumsqr(S[:, i]) + 1e-300)
+            else:
+                a, b = idx
+                det = J[a, a] * J[b, b] - J[a, b] ** 2 + 1e-300
+                sizes = [(J[b, b] * G[a] - J[a, b] * G[b]) / det,
+                         (J[a, a] * G[b] - J[a, b] * G[a]) / det]
+                explained = G[a] * sizes[0] + G[b] * sizes[1]
+                variances = [J[b, b] / det, J[a, a] / det]
+                M = S[:, idx].T @ S[:, idx]
+                c = S[:, idx].T @ z_sum
+                det_M = M[0, 0] * M[1, 1] - M[0, 1] ** 2 + 1e-300
+                along = (M[1, 1] * c[0] ** 2 - 2 * M[0, 1] * c[0] * c[1]
+                         + M[0, 0] * c[1] ** 2) / det_M
+            white = weight * chi2.isf(o.jump_drift_p, N_JOINTS + m - len(idx))
+            quiet = drift_total - along <= white + o.jump_mismatch * explained
+            jumps, variance = ca.SX.zeros(nj), ca.SX.zeros(nj)
+            for row, i in enumerate(idx):
+                jumps[block[i]], variance[block[i]] = sizes[row], variances[row]
+            fits[A] = (explained - o.jump_pair * (len(A) - 1), quiet, jumps, variance)
+        best = ca.SX(-1e300)
+        for score, *_ in fits.values():
+            best = ca.fmax(best, score)
+        found = ca.SX(0)  # the first set at the best score
+        answer = (ca.SX(0), ca.SX(0), ca.SX.zeros(nj), ca.SX.zeros(nj))
+        for A, (score, quiet, jumps, variance) in fits.items():
+            distinct = ca.SX(1)
+            for B, (other, *_) in fits.items():
+                if B != A and len(B) <= len(A) and not set(B) <= set(A):
+                    distinct = distinct * (score - other >= o.jump_isolation)
+            pick = ca.logic_and(score >= best, found == 0)
+            found = found + pick
+            ok = distinct * quiet * self._plausible(rho + jumps)
+            answer = tuple(ca.if_else(pick, new, old) for new, old in
+                           zip((score, ok, jumps, variance), answer))
+        return answer
+
+    @cached_property
+    def actuator_blocks(self) -> tuple[tuple[int, ...], ...]:
+        """The actuators whose velocities the mass matrix couples, as blocks (the connected
+        components of D(θ)'s structural nonzeros): a loss shows only in its block's
+        velocities. The A465: (0,), (1, 2)."""
+        theta = ca.SX.sym("theta", N_JOINTS)
+        D = self.arm.mass_matrix(theta)
+        blocks, seen = [], set()
+        for start in range(N_JOINTS):
+            if start in seen:
+                continue
+            block, todo = set(), [start]
+            while todo:
+                i = todo.pop()
+                if i in block:
+                    continue
+                block.add(i)
+                todo += [j for j in range(N_JOINTS)
+                         if not (D[i, j].is_zero() and D[j, i].is_zero())]
+            seen |= block
+            blocks.append(tuple(sorted(block)))
+        return tuple(blocks)
+
+    @cached_property
+    def window_starts(self) -> tuple[tuple[int, int], ...]:
+        """(block size m, offset in the ``windows`` memory) of each loss-jump window, in the
+        order the test keeps them: block by block, actuator by actuator, each drift and
+        sign."""
+        out, offset = [], 0
+        for block in self.actuator_blocks:
+            for _ in range(2 * len(self.options.jump_drifts) * len(block)):
+                out.append((len(block), offset))
+                offset += self.window_size(len(block))
+        return tuple(out)
+
+    @staticmethod
+    def window_parts(m: int) -> tuple[tuple[str, int], ...]:
+        """The memory of one loss-jump window of a block of m actuators, in order: the CUSUM
+        level, the part of its jump not yet shown, G, J, the angles' sums, the velocities',
+        the signature's direction S and Σ c²."""
+        return (("level", 1), ("unseen", 1), ("G", m), ("J", m * m), ("angles", N_JOINTS),
+                ("velocities", m), ("S", m * m), ("weight", 1))
+
+    @classmethod
+    def window_size(cls, m: int) -> int:
+        return sum(size for _, size in cls.window_parts(m))
+
+    def _plausible(self, target: ca.SX) -> ca.SX:
+        """1 when every loss of ``target`` lies within ``jump_margin`` of [0, 1]."""
+        slack = self.options.jump_margin
+        inside = [ca.logic_and(target[j] > -slack, target[j] < 1 + slack)
+                  for j in range(target.numel())]
+        out = inside[0]
+        for item in inside[1:]:
+            out = ca.logic_and(out, item)
+        return out
 
 
 def filter_trajectory(step: FilterStep, tau: np.ndarray, y: np.ndarray, *, P0: float = 10.0,

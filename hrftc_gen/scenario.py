@@ -1,4 +1,4 @@
-"""Scenario files: what a simulation runs (DESIGN.md), read and checked, and the packaged ones.
+"""Scenario files: what a simulation runs, read and checked, and the packaged ones.
 
     name = "example"
     duration = 10.0            # s
@@ -10,7 +10,7 @@
     amplitude = [0.8, 0.8, 0.8]    # rad
     frequency = [0.8, 0.6, 0.8]    # Hz
     phase = [0.0, 0.0, 0.0]        # rad
-    harmonics = 4              # s: odd harmonics of a wave whose acceleration is square
+    harmonics = 4              # odd harmonics of a wave whose acceleration is square (or 3)
     [[noise]]                  # true noise, piecewise constant from `start` on
     start = 0.0
     process = 1e-5             # Q = process · I
@@ -25,7 +25,7 @@
     Q0 = 1e-10                 # initial Q̂ = Q0 · I
     R0 = 0.01                  # initial R̂ = R0 · I
     [detector]
-    threshold = 0.05           # alarm when ρ̂j exceeds it (default: the calibrated one)
+    threshold = 0.05           # alarm when the residual exceeds it (default: calibrated)
     warmup = 2.0               # s during which the filter converges and no alarm is raised
     [[sensors]]                # sensor glitches (beyond the paper, which has none)
     kind = "spike"             # "spike": add `size`; "stuck": hold what it delivered at `time`;
@@ -37,7 +37,8 @@
 
 The reference is smooth (a finite sum of sines) and, with ``harmonics`` > 1, keeps its
 acceleration, and so the torque, away from zero most of the time: a loss is only observable
-while its actuator pushes (MODEL.md §4), joint 1 above all, which feels no gravity.
+while its actuator pushes (docs/estimation.md, "The reference trajectory"), joint 1 above all,
+which feels no gravity.
 """
 
 from __future__ import annotations
@@ -61,19 +62,20 @@ class Reference:
     amplitude: tuple[float, ...] = (0.8, 0.8, 0.8)
     frequency: tuple[float, ...] = (0.8, 0.6, 0.8)
     phase: tuple[float, ...] = (0.0,) * N_JOINTS
-    harmonics: int = 4
+    harmonics: tuple[int, ...] = (4,) * N_JOINTS
 
     def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """θd, θ̇d, θ̈d at times ``t``, each of shape (len(t), 3).
 
         s(φ) = Σ_{k odd ≤ 2H−1} sin(kφ)/k³, scaled to peak 1: for large H a parabolic wave,
-        whose second derivative is a square wave (constant |θ̈d| between reversals).
+        whose second derivative is a square wave (constant |θ̈d| between reversals); H = 1 is
+        a sine.
         """
         t = np.asarray(t, dtype=float)
-        k = np.arange(1, 2 * self.harmonics, 2, dtype=float)
-        scale = 1.0 / np.sum((-1.0) ** ((k - 1) // 2) / k ** 3)  # s(π/2) = 1
         theta, omega, alpha = (np.zeros((t.size, N_JOINTS)) for _ in range(3))
         for j in range(N_JOINTS):
+            k = np.arange(1, 2 * self.harmonics[j], 2, dtype=float)
+            scale = 1.0 / np.sum((-1.0) ** ((k - 1) // 2) / k ** 3)  # s(π/2) = 1
             w = 2 * np.pi * self.frequency[j]
             phi = np.outer(w * t + self.phase[j], k)
             a = self.amplitude[j] * scale
@@ -218,7 +220,9 @@ def scenario_from_dict(data: dict, where: str) -> Scenario:
         amplitude=ref.vector("amplitude", d.amplitude, size=N_JOINTS, low=0.0, high=np.pi),
         frequency=ref.vector("frequency", d.frequency, size=N_JOINTS, low=0.0, high=10.0),
         phase=ref.vector("phase", d.phase, size=N_JOINTS, low=-10.0, high=10.0),
-        harmonics=ref.integer("harmonics", d.harmonics, low=1, high=20))
+        harmonics=(ref.integers("harmonics", d.harmonics, size=N_JOINTS, low=1, high=20)
+                   if isinstance(ref.table.get("harmonics"), list)
+                   else (ref.integer("harmonics", d.harmonics[0], low=1, high=20),) * N_JOINTS))
 
     noise = tuple(_noise_phase(TableReader(entry, where, f"noise[{i}]."))
                   for i, entry in enumerate(_array_of_tables(root, "noise", [{}])))

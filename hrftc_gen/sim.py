@@ -1,5 +1,5 @@
 """Simulations: the arm with its true noise and faults, the filter on its measurements, the
-detector on the filter's loss estimates, and what a run writes (DESIGN.md).
+detector on the filter's loss estimates, and what a run writes.
 
 Estimation only (``--controller feedforward``): the arm is driven open loop by the healthy
 inverse-dynamics torque of the reference, τ = D(θd) θ̈d + C(θd, θ̇d) θ̇d + g(θd).
@@ -46,6 +46,7 @@ class Truth:
     theta_ref: np.ndarray  # (N+1, 3)
     process: np.ndarray    # (N+1,) true Q / I
     measurement: np.ndarray  # (N+1,) true R / I
+    status: int = 0        # the step's status that stopped a batch run (0: it ran through)
 
 
 @dataclass
@@ -60,6 +61,7 @@ class Estimates:
     guards: np.ndarray  # (N+1, 2) Cholesky pivots raised (P, Pyy)
     jumps: np.ndarray   # (N+1, 3) loss jumps accepted
     gated: np.ndarray   # (N+1, 6) per channel: 0 used, 1 gated, 2 not delivered
+    residual: np.ndarray  # (N+1, 3) the detector's residual (zeros without ρ̂)
 
 
 def noise_draws(steps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -111,6 +113,7 @@ def run_filter(engine, config: GeneratorConfig, estimator: str, scenario: Scenar
     x_hat, P, Q, R = (np.empty((steps + 1, *shape)) for shape in ((n,), (n, n), (n, n), (6, 6)))
     nis, guards, jumps = np.full(steps + 1, np.nan), np.zeros((steps + 1, 2)), np.zeros((steps + 1, 3))
     gated = np.zeros((steps + 1, N_STATES))
+    residual = np.full((steps + 1, N_JOINTS), -np.inf)  # k = 0: no residual yet
 
     def record(k, s):
         x_hat[k] = s[0]
@@ -128,7 +131,8 @@ def run_filter(engine, config: GeneratorConfig, estimator: str, scenario: Scenar
         guards[k] = out[7]
         jumps[k] = out[8]
         gated[k] = out[9]
-    return Estimates(x_hat, P, Q, R, nis, guards, jumps, gated)
+        residual[k] = out[10]
+    return Estimates(x_hat, P, Q, R, nis, guards, jumps, gated, residual)
 
 
 def run_estimation(engine, config: GeneratorConfig, scenario: Scenario, estimator: str, *,
@@ -170,7 +174,7 @@ def _filter_estimates(step, scenario: Scenario, states: np.ndarray, outputs: dic
         value = outputs[name]
         return np.vstack([np.full((1, value.shape[1]), fill), value])
     return Estimates(x_hat, P, Q, R, padded("nis", np.nan)[:, 0], padded("guards", 0.0),
-                     padded("jumps", 0.0), padded("gated", 0.0))
+                     padded("jumps", 0.0), padded("gated", 0.0), padded("residual", -np.inf))
 
 
 def _batch_signals(scenarios: list[Scenario], Te: float, who: str):
@@ -192,16 +196,18 @@ def _drive(per_reference: list[np.ndarray], which: list[int]) -> np.ndarray:
     return np.stack([per_reference[i] for i in which])
 
 
-def _check_runs(runs, scenarios: list[Scenario], step_name: str) -> None:
-    """Raise for the first run whose step refused a sample in the batch engine."""
+def _check_runs(runs, scenarios: list[Scenario], step_name: str, stopped: bool) -> None:
+    """Raise for the first run whose step refused a sample in the batch engine, unless
+    ``stopped`` runs are to be kept (their records NaN from the refused sample on)."""
     for scenario, status in zip(scenarios, runs.status):
-        if status != 0:
+        if status != 0 and not stopped:
             raise EvaluationError(f"{scenario.name}: hrftc_{step_name} returned status"
                                   f" {status} in the batch engine")
 
 
 def batch_estimations(batch: BatchEngine, config: GeneratorConfig, scenarios: list[Scenario],
-                      estimator: str, lanes: bool = False) -> list[tuple[Truth, Estimates]]:
+                      estimator: str, lanes: bool = False, stopped: bool = False
+                      ) -> list[tuple[Truth, Estimates]]:
     """Estimation-only runs of ``scenarios`` (same duration) side by side in
     the batch engine: the numbers of :func:`simulate_open_loop` and :func:`run_filter` (to
     rounding with ``lanes``, the vector loop)."""
@@ -219,12 +225,13 @@ def batch_estimations(batch: BatchEngine, config: GeneratorConfig, scenarios: li
     v = np.stack([sig[5] for sig in signals])
     runs = batch.run(step.name, state, x0, _drive([tau[:-1] for tau in torques], which), rho,
                      w, v[:, 1:], lanes=lanes)
-    _check_runs(runs, scenarios, step.name)
+    _check_runs(runs, scenarios, step.name, stopped)
     results = []
     for i, (scenario, (_, losses, q, r, _, _)) in enumerate(zip(scenarios, signals)):
         x = np.vstack([x0[i], runs.x_log[i]])
         y = np.vstack([x0[i] + v[i, 0], runs.y_log[i]])
-        truth = Truth(t, x, y, torques[which[i]], losses, angles[which[i]], q, r)
+        truth = Truth(t, x, y, torques[which[i]], losses, angles[which[i]], q, r,
+                      int(runs.status[i]))
         results.append((truth, _filter_estimates(step, scenario, runs.state_log[i],
                                                  loop.split_outputs(runs.out_log[i]))))
     return results
@@ -315,11 +322,14 @@ def simulate_closed_loop(engine, config: GeneratorConfig, scenario: Scenario, la
 
 def batch_closed_loops(batch: BatchEngine, config: GeneratorConfig, scenarios: list[Scenario],
                        law: str, estimator: str, threshold: float, lanes: bool = False,
-                       keep_states: bool = True) -> list[tuple[Truth, Estimates, ControllerLog]]:
+                       keep_states: bool = True, stopped: bool = False
+                       ) -> list[tuple[Truth, Estimates, ControllerLog]]:
     """:func:`simulate_closed_loop` of ``scenarios`` (one duration) side by side in the batch
     engine: the same bits, or to rounding with ``lanes`` (the vector loop, several times
     faster for many runs). Without ``keep_states`` the estimates hold x̂ alone (P, Q̂, R̂
-    are None): a long run's states are the bulk of its logs."""
+    are None): a long run's states are the bulk of its logs. With ``stopped``, a run the step
+    refused is returned too (``Truth.status``; NaN from the refused sample on) instead of
+    raising."""
     step = controller_step(config, estimator)
     signals, t, references, which = _batch_signals(scenarios, config.discretisation.Te,
                                                    "batch_closed_loops")
@@ -330,12 +340,12 @@ def batch_closed_loops(batch: BatchEngine, config: GeneratorConfig, scenarios: l
     v = np.stack([sig[5] for sig in signals])
     runs = batch.run(step.name, np.stack(states), np.array([s.x0 for s in scenarios], dtype=float),
                      _drive(drives, which), rho, w, v, state_log=keep_states, lanes=lanes)
-    _check_runs(runs, scenarios, step.name)
+    _check_runs(runs, scenarios, step.name, stopped)
     results = []
     for i, (_, losses, q, r, _, _) in enumerate(signals):
         outputs = batch.loops[step.name].split_outputs(runs.out_log[i])
         truth = Truth(t, runs.x_log[i], runs.y_log[i], outputs["tau"], losses,
-                      drives[which[i]][:, :N_JOINTS], q, r)
+                      drives[which[i]][:, :N_JOINTS], q, r, int(runs.status[i]))
         results.append(_closed_loop_records(step, truth,
                                             runs.state_log[i] if keep_states else None,
                                             {name: outputs[name] for name, _ in LOG_OUTPUTS}))
@@ -355,7 +365,7 @@ def _closed_loop_records(step: ControllerStep, truth: Truth, states: np.ndarray 
     estimates = Estimates(
         np.hstack([logs["x_hat"], logs["rho_hat"]]), matrices("P", n), matrices("Q_hat", n),
         matrices("R_hat", N_STATES), logs["nis"][:, 0], logs["guards"], logs["jumps"],
-        logs["gated"])
+        logs["gated"], logs["residual"])
     return truth, estimates, ControllerLog(logs["phi1"][:, 0], logs["active_law"][:, 0],
                                            logs["alarm"] > 0.5)
 
@@ -376,15 +386,15 @@ def run_closed_loop(engine, config: GeneratorConfig, scenario: Scenario, law: st
 
 
 def alarms(estimates: Estimates, t: np.ndarray, threshold: float, warmup: float) -> np.ndarray:
-    """Per-actuator alarm at every sample: residual ρ̂j above ``threshold`` after ``warmup``.
+    """Per-actuator alarm at every sample: the residual above ``threshold`` after ``warmup``.
 
-    The residual of actuator j is its estimated loss ρ̂j (MODEL.md §2); a loss is positive, so
-    only the upper side alarms. (N+1, 3) booleans; all False for filters without ρ̂.
+    The residual of actuator j is the filter's lower confidence bound of its loss (the
+    filter's ``residual`` output); a loss is positive, so only the upper side alarms. (N+1, 3)
+    booleans; all False for filters without ρ̂.
     """
     if estimates.x_hat.shape[1] <= N_STATES:
         return np.zeros((len(t), N_JOINTS), dtype=bool)
-    residual = estimates.x_hat[:, N_STATES:]
-    return (residual > threshold) & (t[:, None] >= warmup - 1e-12)
+    return (estimates.residual > threshold) & (t[:, None] >= warmup - 1e-12)
 
 
 def positive_definite(stack: np.ndarray) -> np.ndarray:

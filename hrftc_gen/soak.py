@@ -102,7 +102,9 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
     worst_loss, worst_loss_at = 0.0, None
     worst_tracking, squares, counted = 0.0, 0.0, 0
     healthy_alarms = 0
+    worst_jump, worst_jump_at = 0.0, None  # the largest loss jump on a healthy actuator
     started = time.perf_counter()
+    previous = np.zeros(N_JOINTS)  # ρ̂ at the sample before a chunk
     for first in range(0, steps + 1, per_chunk):
         k = np.arange(first, min(first + per_chunk, steps + 1))
         t = k * Te
@@ -115,6 +117,7 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
         x = np.empty((len(k), N_STATES))
         rho_hat = np.full((len(k), N_JOINTS), np.nan)
         alarm = np.zeros((len(k), N_JOINTS), dtype=bool)
+        jumped = np.zeros((len(k), N_JOINTS), dtype=bool)
         for i, ti in enumerate(t):
             x[i], _, out = loop.sample((refs[0][i], refs[1][i], refs[2][i]), rho[i],
                                        w[i] if k[i] < steps else None, v[i])
@@ -132,6 +135,7 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
                 min_eig = min(min_eig, float(np.linalg.eigvalsh(0.5 * (P + P.T))[0]))
             rho_hat[i] = out[LOG_INDEX["rho_hat"]]
             alarm[i] = out[LOG_INDEX["alarm"]] > 0.5
+            jumped[i] = out[LOG_INDEX["jumps"]] > 0.5
         # ρ̂j is judged from SETTLE after the last change of ρj or of the noise, past the warm-up.
         noise_since = noise_changes[np.searchsorted(noise_changes, t + 1e-12, side="right") - 1]
         for j in range(N_JOINTS):
@@ -143,6 +147,15 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
                 at = int(np.nanargmax(error))
                 worst_loss, worst_loss_at = float(error[at]), float(t[at])
             healthy_alarms += int(np.sum(alarm[:, j] & (rho[:, j] == 0.0) & (t >= since + SETTLE)))
+            # A false jump moves ρ̂ of a healthy actuator away from 0 (a repair's jump brings it
+            # back): by how much, from the sample before (or the chunk's last).
+            before = np.concatenate([[previous[j]], rho_hat[:-1, j]])
+            sizes = np.where(jumped[:, j] & (rho[:, j] == 0.0),
+                             np.abs(rho_hat[:, j]) - np.abs(before), 0)
+            if np.nanmax(sizes, initial=0.0) > worst_jump:
+                at = int(np.nanargmax(sizes))
+                worst_jump, worst_jump_at = float(sizes[at]), float(t[at])
+        previous = rho_hat[-1].copy()
         tracked = t >= scenario.detector.warmup
         e = x[tracked, :N_JOINTS] - refs[0][tracked]
         if e.size:
@@ -168,4 +181,5 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
         "tracking_error": {"max": worst_tracking,
                            "rms": float(np.sqrt(squares / counted)) if counted else None},
         "alarm_samples_on_healthy_actuators": healthy_alarms,
+        "largest_jump_on_healthy_actuator": {"size": worst_jump, "at": worst_jump_at},
     }

@@ -73,7 +73,8 @@ def test_batch_closed_loop_lanes_match_the_call_by_call_loop(default_config, bat
 
 def test_batch_engine_refuses_arrays_of_the_wrong_shape(batch):
     with pytest.raises(ValueError, match=r"w of shape \(1, 5, 6\), expected \(1, 4, 6\)"):
-        batch.run("ajukf_step", np.zeros((1, 314)), np.zeros((1, 6)), np.zeros((4, 3)),
+        state = np.zeros((1, batch.loops["ajukf_step"].state_size))
+        batch.run("ajukf_step", state, np.zeros((1, 6)), np.zeros((4, 3)),
                   np.zeros((1, 4, 3)), np.zeros((1, 5, 6)), np.zeros((1, 4, 6)))
 
 

@@ -133,8 +133,8 @@ def test_single_precision_c_agrees_at_its_stated_tolerance(single_generated):
 
 
 def test_single_precision_scales_are_per_part_and_can_fail(default_config):
-    """A P entry 2 % of P's largest entry off fails, 0.2 % passes; the loss-jump evidence is
-    measured against √J of its window's information, the rest of the memory per field."""
+    """A P entry 2 % of P's largest entry off fails, 0.2 % passes; a loss-jump window's
+    evidence G is measured against √J of its information, the rest of the memory per field."""
     from hrftc_gen.registry import registry
     from hrftc_gen.verify import compare, single_precision_scales
 
@@ -144,13 +144,17 @@ def test_single_precision_scales_are_per_part_and_can_fail(default_config):
     symbolic = [rng.normal(size=(4, f.numel_out(i))) for i in range(f.n_out())]
     layout = dict(step.stats_layout)
     stats = dict(zip(layout, np.split(symbolic[4], np.cumsum(list(layout.values()))[:-1], axis=1)))
-    stats["information0"][:] = np.diag([4e4, 9e4, 1e2]).ravel()
-    stats["evidence0"][:] = 0.3
+    m, start = next((m, start) for m, start in step.window_starts if m == 2)
+    windows = stats["windows"]
+    windows[:] = 0.3
+    windows[:, start + 2 + m:start + 2 + m + m * m] = np.diag([4e4, 9e4]).ravel()
     symbolic[4] = np.hstack(list(stats.values()))
     scales = single_precision_scales(entry, symbolic)
-    start = sum(size for name, size in step.stats_layout[:list(layout).index("evidence0")])
-    assert np.allclose(scales[4][:, start:start + 3], 300.0)
-    assert np.allclose(scales[1], np.maximum(1, np.abs(symbolic[1]).max(axis=1, keepdims=True)))
+    first = sum(size for name, size in step.stats_layout[:list(layout).index("windows")])
+    G = slice(first + start + 2, first + start + 2 + m)
+    assert np.allclose(scales[4][:, G], 300.0)  # √9e4: G's spread, not its own 0.3
+    assert np.allclose(scales[4][:, G.stop:G.stop + m * m], 9e4)  # J on its own
+    assert np.allclose(scales[4][:, G.start - 2:G.start], 1.0)  # level, unseen: at least 1
     inputs = [np.zeros((4, f.numel_in(i))) for i in range(f.n_in())]
     status = np.zeros(4, dtype=int)
     for error, passes in ((0.02, False), (0.002, True)):
