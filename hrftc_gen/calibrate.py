@@ -1,46 +1,58 @@
-"""The detector's threshold from fault-free Monte-Carlo runs, and Monte-Carlo checks of it.
+"""The detector's threshold for a false-alarm rate per hour of healthy operation, with the
+rate's confidence bound from the counts, and Monte-Carlo checks of the packaged scenarios.
 
-The paper picks its threshold "by trial and error" from fault-free runs under various noises.
-Here: every packaged noise setting (the packaged scenarios with their faults removed, each
-distinct setting once) is run with ``runs`` random seeds; each run's peak residual max_j ρ̂j
-after the warm-up is recorded. The peak of a run is the maximum of many samples, so the peaks
-follow an extreme-value (Gumbel) law: it is fitted to them, and the threshold is ``margin``
-(1.5) times the larger of the empirical and the fitted (1 − P) quantile, P the stated false-alarm
-rate per run (the fit extrapolates to rates the runs are too few to show; the margin covers a
-tail heavier than the fit's, which validation runs showed). The statistics
-travel with the threshold in the JSON file the detector reads.
+The paper picks its threshold "by trial and error" from fault-free runs. Here a healthy
+campaign (a family spec without faults, :mod:`hrftc_gen.family`; by default
+``generalisation-healthy-tuning``, the tuning seeds) runs for a stated number of hours with the
+detector out of reach (threshold 1: the nominal law throughout, as an arm runs until its first
+alarm), and each run keeps the largest residual of its healthy actuators after the warm-up. A
+run raises an alarm at a threshold h exactly when that peak exceeds h, so one campaign gives,
+for every h, the count k of runs that would have alarmed among n runs of T hours armed. The
+per-run probability is bounded by Clopper and Pearson's exact interval, and the rate per hour
+by the Poisson rate of that probability, −ln(1 − p) / T; the threshold is the least h on the
+grid :data:`THRESHOLDS` whose upper bound meets the rate asked for. Nothing is fitted: with no
+alarm in H hours the bound is −ln(0.05) / H ≈ 3 / H, so a rate of 1 per 10 hours needs 30
+hours of runs, which is what ``--hours`` defaults to for it (at least :data:`DEFAULT_HOURS`).
 
-``validate`` runs fresh seeds of every packaged scenario, faults included, at a threshold:
-false alarms, detection delays, loss errors and numerical health over all of them.
+The threshold is the residual's, ρ̂ less three standard deviations (a lower confidence bound
+of the loss): it sets the least loss the detector reports. How readily the loss-jump test
+jumps, the other side of the false-alarm rate, is the generator config's (``[filter]
+jump_threshold``, ``jump_confirm``; docs/estimation.md measures the trade-off). When no
+threshold up to :data:`THRESHOLDS`' last meets the rate, calibrate says so and writes nothing.
 
-``calibrate_campaign`` (``calibrate --campaign SPEC``) does the same on the noise a campaign
-spec draws (:mod:`hrftc_gen.campaign`): fault-free closed-loop runs give the threshold, the
-spec's faulty runs at it the detection delay it costs.
+``validate`` runs fresh seeds of the packaged paper scenarios in closed loop (HRFTC) and open
+loop at a threshold: false alarms, detection delays and loss errors.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
-import os
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import replace
+import math
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import beta
 
 from . import __version__
-from .config import GeneratorConfig
-from .errors import InputError
-from .model import N_STATES
-from .scenario import PACKAGED, Scenario, load_scenario
-from .backends import engine_for
 from .batch import BatchEngine
 from .campaign import DETECTION_WINDOW, CampaignSpec, read_table, run_campaign
-from .sim import Estimates, Truth, batch_estimations, run_estimation, summarize
+from .config import GeneratorConfig
+from .errors import InputError
+from .scenario import load_scenario
+from .sim import actuator_outcomes, alarms, batch_closed_loops, batch_estimations
 
 DETECTOR_FILE = "detector.json"
-CALIBRATION_SEED_BASE = 100_000   # calibration seeds: base + i; validation uses other seeds
 VALIDATION_SEED_BASE = 200_000
+#: Hours of healthy runs calibrate runs at least: a rate of several alarms an hour needs
+#: hours of them for its bound to come near the count (with 30 alarms in 5 hours the 95 %
+#: bound is 1.3 times the rate).
+DEFAULT_HOURS = 5.0
+#: The thresholds calibrate considers: the least loss, at three standard deviations, the
+#: detector should report.
+THRESHOLDS = tuple(float(v) for v in np.round(np.arange(0.01, 0.2001, 0.005), 3))
+#: Scenarios the validation runs: the paper's two fault scenarios.
+VALIDATED = ("paper-table2", "paper-table4")
 
 
 def packaged_detector_path():
@@ -65,236 +77,127 @@ def load_threshold(path: str | Path | None = None) -> float:
     return threshold
 
 
-def fault_free_settings() -> list[Scenario]:
-    """Each distinct noise setting of the packaged scenarios, faults removed."""
-    settings, seen = [], set()
-    for name in PACKAGED:
-        scenario = replace(load_scenario(name), faults=())
-        key = (scenario.noise, scenario.filter, scenario.reference, scenario.duration, scenario.x0)
-        if key not in seen:
-            seen.add(key)
-            settings.append(replace(scenario, name=f"{name} (fault-free)"))
-    return settings
+def rate_bound(alarmed: int, runs: int, hours_per_run: float, confidence: float) -> float:
+    """The upper ``confidence`` bound of the false alarms per hour when ``alarmed`` of ``runs``
+    runs of ``hours_per_run`` raised one: Clopper and Pearson's bound of the per-run
+    probability, as the rate of a Poisson process over a run."""
+    if runs == 0:
+        return math.inf
+    p = 1.0 if alarmed >= runs else float(beta.ppf(confidence, alarmed + 1, runs - alarmed))
+    return math.inf if p >= 1 else -math.log1p(-p) / hours_per_run
 
 
-# Each worker process keeps one engine (the compiled C, or the CasADi Functions).
-_worker: dict = {}
+def hours_needed(rate: float, confidence: float) -> float:
+    """The hours of healthy runs without an alarm whose bound reaches ``rate``."""
+    return -math.log(1 - confidence) / rate
 
 
-def _init_worker(backend: str, config: GeneratorConfig) -> None:
-    _worker["engine"] = engine_for(backend, config)
-    _worker["config"] = config
-    _worker["backend"] = backend
+def healthy_runs(spec: CampaignSpec, hours: float) -> CampaignSpec:
+    """``spec`` (a family without faults) with enough draws for ``hours`` armed, the detector
+    out of reach and the first law alone."""
+    if spec.family is None or spec.family.faults != (0, 0):
+        raise InputError(f"{spec.name}: expected a family spec without faults (its [family]"
+                         " faults = [0, 0]), such as generalisation-healthy-tuning")
+    armed = spec.base.duration - spec.base.detector.warmup
+    repeats = max(1, math.ceil(hours * 3600 / armed))
+    return dataclasses.replace(spec, name=f"{spec.name}-calibration", threshold=1.0,
+                               controllers=spec.controllers[:1], repeats=repeats)
 
 
-def _summary(scenario: Scenario, estimator: str, threshold: float, backend: str,
-             truth: Truth, estimates: Estimates) -> dict:
-    summary = summarize(scenario, truth, estimates, backend=backend, controller="feedforward",
-                        estimator=estimator, threshold=threshold)
-    after = truth.t >= scenario.detector.warmup
-    summary["peak_residual"] = [float(v) for v in
-                                estimates.x_hat[after, N_STATES:].max(axis=0)]
-    return summary
-
-
-def _run_one(job: tuple[Scenario, str, float]) -> dict:
-    scenario, estimator, threshold = job
-    engine, config = _worker["engine"], _worker["config"]
-    truth, estimates, _ = run_estimation(engine, config, scenario, estimator,
-                                         backend=_worker["backend"], threshold=threshold)
-    return _summary(scenario, estimator, threshold, _worker["backend"], truth, estimates)
-
-
-#: Runs the batch engine advances together per thread: a group of its vector lanes (8 with
-#: AVX-512), few enough that the logs of a chunk (25 MB per 10 s AJUKF run) stay small.
-BATCH_RUNS_PER_THREAD = 8
-
-
-def _run_batched(jobs: list[tuple[Scenario, str, float]], config: GeneratorConfig,
-                 workers: int | None) -> list[dict]:
-    """The jobs in the batch engine's C loop, runs of one duration side by side on threads."""
-    batch = BatchEngine(config, threads=workers)
-    results: list[dict | None] = [None] * len(jobs)
-    groups: dict = {}
-    for i, (scenario, estimator, _) in enumerate(jobs):
-        groups.setdefault((estimator, scenario.duration), []).append(i)
-    chunk = BATCH_RUNS_PER_THREAD * batch.threads
-    for (estimator, _), members in groups.items():
-        for start in range(0, len(members), chunk):
-            part = members[start:start + chunk]
-            runs = batch_estimations(batch, config, [jobs[i][0] for i in part], estimator,
-                                     lanes=True)
-            for i, (truth, estimates) in zip(part, runs):
-                scenario, _, threshold = jobs[i]
-                results[i] = _summary(scenario, estimator, threshold, "c", truth, estimates)
-    return results
-
-
-def run_many(jobs: list[tuple[Scenario, str, float]], backend: str, config: GeneratorConfig,
-             workers: int | None = None) -> list[dict]:
-    """Run the jobs, results in job order: in the batch engine on ``workers`` threads for the C
-    backend, else on a process pool (one engine per process)."""
-    if backend == "c":
-        return _run_batched(jobs, config, workers)
-    workers = workers or min(len(jobs), os.cpu_count() or 1)
-    if workers <= 1:
-        _init_worker(backend, config)
-        return [_run_one(job) for job in jobs]
-    engine_for(backend, config)  # compile once, before the workers look for the library
-    with ProcessPoolExecutor(workers, initializer=_init_worker,
-                             initargs=(backend, config)) as pool:
-        return list(pool.map(_run_one, jobs, chunksize=max(1, len(jobs) // (4 * workers))))
-
-
-def gumbel_fit(maxima: np.ndarray) -> tuple[float, float]:
-    """Location and scale of the Gumbel law fitted to per-run maxima by moments."""
-    scale = float(np.std(maxima, ddof=1) * np.sqrt(6) / np.pi) if maxima.size > 1 else 0.0
-    return float(np.mean(maxima) - 0.5772156649015329 * scale), scale
-
-
-def gumbel_quantile(location: float, scale: float, probability: float) -> float:
-    return location - scale * np.log(-np.log(probability))
-
-
-def threshold_from_peaks(per_run: np.ndarray, false_alarm_rate: float, margin: float) -> dict:
-    """margin × the (1 − rate) quantile of per-run peak residuals: the larger of the empirical
-    quantile and the Gumbel fit's (which extrapolates beyond the runs there are)."""
-    empirical = float(np.quantile(per_run, 1 - false_alarm_rate))
-    location, scale = gumbel_fit(per_run)
-    extrapolated = gumbel_quantile(location, scale, 1 - false_alarm_rate)
-    quantile = max(empirical, extrapolated)
-    return {"threshold": margin * quantile, "false_alarm_rate": false_alarm_rate,
-            "margin": margin, "quantile_of_peaks": quantile, "empirical_quantile": empirical,
-            "gumbel": {"location": location, "scale": scale, "quantile": extrapolated}}
-
-
-def calibrate_campaign(spec: CampaignSpec, false_alarm_rate: float, out_dir: str | Path, *,
-                       margin: float = 1.5, config: GeneratorConfig | None = None,
-                       workers: int | None = None, scheduler: str | None = None,
-                       progress: bool = True) -> dict:
-    """The threshold from a campaign of fault-free runs, and the detection it buys.
-
-    The spec's draws without a fault (its grid and ranges less the fault's axes; the first
-    controller, with the detector out of reach: threshold 1) give each run's peak residual
-    after the warm-up; the threshold follows as in :func:`calibrate`. Then the spec's faulty
-    draws (its losses > 0) run at that threshold: the detection delays and false alarms it
-    costs. Both are campaigns in ``out_dir`` (``fault-free/``, ``faulty/``), resumable.
-    """
-    if not 0 < false_alarm_rate < 1:
-        raise InputError(f"--false-alarm-rate: expected a number in (0, 1), got {false_alarm_rate}")
+def calibrate(spec: CampaignSpec, false_alarm_rate: float, out_dir: str | Path, *,
+              hours: float | None = None, confidence: float = 0.95,
+              config: GeneratorConfig | None = None, workers: int | None = None,
+              scheduler: str | None = None, progress: bool = True) -> dict:
+    """The threshold for ``false_alarm_rate`` (per hour) from ``hours`` of ``spec``'s healthy
+    runs (default: what the rate needs, :func:`hours_needed`), and what it came from."""
+    if not (false_alarm_rate > 0 and math.isfinite(false_alarm_rate)):
+        raise InputError(f"--false-alarm-rate: expected a rate > 0 per hour, got"
+                         f" {false_alarm_rate}")
+    if not 0 < confidence < 1:
+        raise InputError(f"--confidence: expected a number in (0, 1), got {confidence}")
     config = config or GeneratorConfig()
-    out_dir = Path(out_dir)
-    fault_axes = ("actuator", "loss", "fault_time")
-    free = replace(spec, name=f"{spec.name}-fault-free", threshold=1.0,
-                   controllers=spec.controllers[:1], metrics=("false_alarm",),
-                   grid={**{k: v for k, v in spec.grid.items() if k not in fault_axes},
-                         "loss": (0.0,)},
-                   random={k: v for k, v in spec.random.items() if k not in fault_axes})
-    table = read_table(run_campaign(free, out_dir / "fault-free", config, workers=workers,
+    hours = hours if hours is not None else max(DEFAULT_HOURS,
+                                                hours_needed(false_alarm_rate, confidence))
+    runs_spec = healthy_runs(spec, hours)
+    table = read_table(run_campaign(runs_spec, Path(out_dir), config, workers=workers,
                                     scheduler=scheduler, progress=progress))
-    result = {**threshold_from_peaks(table["peak_residual_healthy"], false_alarm_rate, margin),
-              "campaign": spec.name, "fault_free_runs": int(table["run"].size),
-              "peak_residual_max": float(np.max(table["peak_residual_healthy"])),
-              "generator_config_sha256": config.sha256(), "generator_version": __version__}
-    if result["threshold"] >= 1.0:
+    peaks: dict[float, float] = {}
+    stopped = set()
+    for run, peak, status in zip(table["run"], table["peak_residual_healthy"], table["status"]):
+        if status != 0:
+            stopped.add(run)
+        peaks[run] = max(peaks.get(run, -math.inf), peak if math.isfinite(peak) else math.inf)
+    per_run = np.array([peaks[r] for r in sorted(peaks)])
+    runs = int(per_run.size)
+    hours_per_run = (runs_spec.base.duration - runs_spec.base.detector.warmup) / 3600
+    rows = []
+    for h in THRESHOLDS:
+        alarmed = int(np.sum(per_run > h))
+        rows.append({"threshold": h, "runs_alarmed": alarmed,
+                     "rate": alarmed / (runs * hours_per_run),
+                     "rate_upper": rate_bound(alarmed, runs, hours_per_run, confidence)})
+    chosen = next((row for row in rows if row["rate_upper"] <= false_alarm_rate), None)
+    best = min(rows, key=lambda row: row["rate_upper"])
+    if chosen is None:
         raise InputError(
-            f"{spec.name}: the fault-free runs' peak residual reaches"
-            f" {result['peak_residual_max']:.3g}, so {margin:g} x its"
-            f" {100 * (1 - false_alarm_rate):g} % quantile is {result['threshold']:.3g} >= 1:"
-            " no threshold below a total loss keeps the false-alarm rate on this noise"
-            " (expected a spec whose noise ranges the detector can be calibrated for; narrow"
-            " them, or calibrate band by band)")
-    losses = tuple(v for v in spec.grid.get("loss", (1.0,)) if v > 0)
-    if not losses and "loss" not in spec.random:
-        return result
-    faulty = replace(spec, name=f"{spec.name}-faulty", threshold=result["threshold"],
-                     controllers=spec.controllers[:1], metrics=("detection", "false_alarm"),
-                     grid={**spec.grid, "loss": losses} if "loss" in spec.grid else spec.grid)
-    table = read_table(run_campaign(faulty, out_dir / "faulty", config, workers=workers,
-                                    scheduler=scheduler, progress=progress))
-    delays = table["detection_delay"]
-    found = delays[np.isfinite(delays)]
-    result["faulty"] = {
-        "runs": int(delays.size), "missed": int(delays.size - found.size),
-        "detected_within_50ms": int(np.sum(found <= DETECTION_WINDOW + 1e-9)),
-        "delay_median": float(np.median(found)) if found.size else None,
-        "delay_p90": float(np.quantile(found, 0.9)) if found.size else None,
-        "delay_max": float(found.max()) if found.size else None,
-        "runs_with_false_alarm": int(np.sum(table["false_alarm"])),
-    }
-    return result
-
-
-def calibrate(runs: int, false_alarm_rate: float, *, margin: float = 1.5,
-              estimator: str = "ajukf", backend: str = "c",
-              config: GeneratorConfig | None = None, workers: int | None = None) -> dict:
-    """The threshold and the statistics it came from, as written to detector.json."""
-    if not 0 < false_alarm_rate < 1:
-        raise InputError(f"--false-alarm-rate: expected a number in (0, 1), got {false_alarm_rate}")
-    config = config or GeneratorConfig()
-    settings = fault_free_settings()
-    jobs = [(replace(s, seed=CALIBRATION_SEED_BASE + i), estimator, 1.0)
-            for s in settings for i in range(runs)]
-    results = run_many(jobs, backend, config, workers)
-    peaks = np.array([r["peak_residual"] for r in results])  # (runs, actuators)
-    per_run = peaks.max(axis=1)
-    unhealthy = sum(not (r["health"]["finite"] and r["health"]["P_positive_definite"])
-                    for r in results)
+            f"{spec.name}: no threshold up to {THRESHOLDS[-1]:g} keeps the false alarms below"
+            f" {false_alarm_rate:g} an hour at {100 * confidence:g} % confidence on"
+            f" {runs * hours_per_run:.3g} hours of runs (the best, {best['threshold']:g}, is"
+            f" bounded by {best['rate_upper']:.3g} an hour: {best['runs_alarmed']} of {runs}"
+            " runs alarmed); expected a rate that many hours can show (the bound without an"
+            f" alarm is {hours_needed(1, confidence) / (runs * hours_per_run):.3g} an hour),"
+            " or a config whose loss-jump test jumps less readily ([filter] jump_confirm,"
+            " jump_threshold)")
     return {
-        **threshold_from_peaks(per_run, false_alarm_rate, margin),
-        "estimator": estimator,
-        "backend": backend,
-        "runs": len(results),
-        "settings": [s.name for s in settings],
-        "seeds": [CALIBRATION_SEED_BASE, CALIBRATION_SEED_BASE + runs - 1],
-        "peak_residual": {
-            "per_actuator_max": [float(v) for v in peaks.max(axis=0)],
-            "per_actuator_mean": [float(v) for v in peaks.mean(axis=0)],
-            "per_actuator_std": [float(v) for v in peaks.std(axis=0)],
-            "max": float(per_run.max()),
-        },
-        "per_run_peaks": [round(float(v), 6) for v in per_run],
-        "unhealthy_runs": unhealthy,
-        "generator_config_sha256": config.sha256(),
-        "generator_version": __version__,
+        "threshold": chosen["threshold"], "false_alarm_rate": false_alarm_rate,
+        "confidence": confidence, "campaign": spec.name, "runs": runs,
+        "hours": runs * hours_per_run, "runs_alarmed": chosen["runs_alarmed"],
+        "rate": chosen["rate"], "rate_upper": chosen["rate_upper"],
+        "runs_stopped": len(stopped), "by_threshold": rows,
+        "generator_config_sha256": config.sha256(), "generator_version": __version__,
     }
 
 
-def validate(runs: int, threshold: float, *, estimator: str = "ajukf", backend: str = "c",
-             config: GeneratorConfig | None = None, workers: int | None = None) -> dict:
-    """Fresh seeds of every packaged scenario at ``threshold``: the Monte-Carlo table."""
+def validate(runs: int, threshold: float, *, config: GeneratorConfig | None = None,
+             workers: int | None = None) -> dict:
+    """Fresh seeds of the paper's fault scenarios at ``threshold``, HRFTC in closed loop and
+    the filter alone in open loop: false alarms, delays and loss errors."""
     config = config or GeneratorConfig()
-    report = {"runs_per_scenario": runs, "threshold": threshold, "estimator": estimator,
-              "scenarios": {}}
-    jobs = [(replace(load_scenario(name), seed=VALIDATION_SEED_BASE + i), estimator, threshold)
-            for name in PACKAGED for i in range(runs)]
-    results = run_many(jobs, backend, config, workers)
-    for name in PACKAGED:
-        mine = [r for r in results if r["scenario"] == name]
-        delays, errors = [], []
-        for r in mine:
-            for a in r["actuators"]:
-                if a["fault_time"] is not None:
-                    delays.append(np.inf if a["detection_delay"] is None else a["detection_delay"])
-                if a["estimated_loss"] is not None:
-                    errors.append(abs(a["estimated_loss"] - (a["fault_loss"] or 0.0)))
-        report["scenarios"][name] = {
-            "runs": len(mine),
-            "runs_with_false_alarm": sum(any(a["false_alarm"] for a in r["actuators"])
-                                         for r in mine),
-            "missed_detections": int(np.sum(np.isinf(delays))) if delays else 0,
-            "max_detection_delay": float(np.max(delays)) if delays else None,
-            "faults": len(delays),
-            "detected_within_50ms": (int(np.sum(np.array(delays) <= DETECTION_WINDOW))
-                                     if delays else 0),
-            "mean_detection_delay": (float(np.mean([d for d in delays if np.isfinite(d)]))
-                                     if delays and np.isfinite(delays).any() else None),
-            "max_loss_error": float(np.max(errors)) if errors else None,
-            "runs_not_finite": sum(not r["health"]["finite"] for r in mine),
-            "runs_not_positive_definite": sum(
-                not (r["health"]["P_positive_definite"] and r["health"]["Q_hat_positive_definite"]
-                     and r["health"]["R_hat_positive_definite"]) for r in mine),
-            "cholesky_guards_fired": sum(r["health"]["guards"]["cholesky_P"]
-                                         + r["health"]["guards"]["cholesky_Pyy"] for r in mine),
-        }
+    batch = BatchEngine(config, threads=workers)
+    report = {"runs_per_scenario": runs, "threshold": threshold, "seeds":
+              [VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + runs - 1], "scenarios": {}}
+    for name in VALIDATED:
+        scenarios = [dataclasses.replace(load_scenario(name), seed=VALIDATION_SEED_BASE + i)
+                     for i in range(runs)]
+        for loop in ("hrftc", "feedforward"):
+            if loop == "hrftc":
+                results = [(truth, est, log.alarm) for truth, est, log in batch_closed_loops(
+                    batch, config, scenarios, "hrftc", "ajukf", threshold, lanes=True,
+                    keep_states=False, stopped=True)]
+            else:
+                results = [(truth, est, alarms(est, truth.t, threshold,
+                                               scenarios[0].detector.warmup))
+                           for truth, est in batch_estimations(batch, config, scenarios, "ajukf",
+                                                               lanes=True, stopped=True)]
+            delays, errors, false_runs, stopped = [], [], 0, 0
+            for scenario, (truth, estimates, alarm) in zip(scenarios, results):
+                stopped += truth.status != 0
+                outcomes = actuator_outcomes(scenario, truth.t, alarm, estimates.x_hat)
+                false_runs += any(false for *_, false in outcomes)
+                for fault, detected, estimate, _ in outcomes:
+                    if fault is not None:
+                        delays.append(math.inf if detected is None else detected - fault.time)
+                        errors.append(abs(estimate - fault.loss))
+            delays, errors = np.array(delays), np.array(errors)
+            found = delays[np.isfinite(delays)]
+            report["scenarios"][f"{name} ({loop})"] = {
+                "runs": runs, "runs_with_false_alarm": int(false_runs),
+                "faults": int(delays.size), "missed": int(np.sum(~np.isfinite(delays))),
+                "within_50ms": int(np.sum(delays <= DETECTION_WINDOW + 1e-9)),
+                "within_30ms": int(np.sum(delays <= 0.030 + 1e-9)),
+                "mean_delay": float(found.mean()) if found.size else None,
+                "max_delay": float(found.max()) if found.size else None,
+                "max_loss_error": float(np.nanmax(errors)) if errors.size else None,
+                "loss_errors_above_0.01": int(np.sum(errors > 0.01)),
+                "runs_stopped": int(stopped)}
     return report

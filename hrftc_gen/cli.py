@@ -148,62 +148,32 @@ def _calibrate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from .calibrate import calibrate, validate
+    from .campaign import load_spec
     from .config import load_config
     from .files import check_writable_file, write_file
 
     config = load_config(args.config)
     out = Path(args.out)
     check_writable_file(out)
-    if args.campaign:
-        return _calibrate_campaign(args, config, out)
-    result = calibrate(args.runs, args.false_alarm_rate, margin=args.margin,
-                       estimator=args.estimator, backend=args.backend, config=config,
-                       workers=args.workers)
-    if args.validate:
-        result["validation"] = validate(args.validate, result["threshold"],
-                                        estimator=args.estimator, backend=args.backend,
-                                        config=config, workers=args.workers)
-    write_file(out, (json.dumps(result, indent=2) + "\n").encode())
-    peaks = result["peak_residual"]
-    print(f"{result['runs']} fault-free runs over {len(result['settings'])} noise settings:"
-          f" peak residual max {peaks['max']:.4g},"
-          f" {100 * (1 - args.false_alarm_rate):g} % quantile {result['quantile_of_peaks']:.4g}"
-          f" (empirical {result['empirical_quantile']:.4g}, Gumbel fit"
-          f" {result['gumbel']['quantile']:.4g})")
-    print(f"threshold = {args.margin:g} x quantile = {result['threshold']:.4g}; wrote {out}")
-    for name, row in result.get("validation", {}).get("scenarios", {}).items():
-        print(f"  {name}: {row['runs']} runs, false alarms in {row['runs_with_false_alarm']},"
-              f" missed {row['missed_detections']}, max delay {row['max_detection_delay']},"
-              f" max loss error {row['max_loss_error']}, not finite {row['runs_not_finite']},"
-              f" not PD {row['runs_not_positive_definite']}")
-    return 0
-
-
-def _calibrate_campaign(args: argparse.Namespace, config, out) -> int:
-    from pathlib import Path
-
-    from .calibrate import calibrate_campaign
-    from .campaign import load_spec
-    from .files import write_file
-
     spec = load_spec(args.campaign)
     folder = Path(args.campaign_out or Path("results") / "campaigns" / f"{spec.name}-calibration")
-    result = calibrate_campaign(spec, args.false_alarm_rate, folder, margin=args.margin,
-                                config=config, workers=args.workers, scheduler=args.scheduler,
-                                progress=not args.no_progress)
+    result = calibrate(spec, args.false_alarm_rate, folder, hours=args.hours,
+                       confidence=args.confidence, config=config, workers=args.workers,
+                       scheduler=args.scheduler, progress=not args.no_progress)
+    if args.validate:
+        result["validation"] = validate(args.validate, result["threshold"], config=config,
+                                        workers=args.workers)
     write_file(out, (json.dumps(result, indent=2) + "\n").encode())
-    print(f"{result['fault_free_runs']} fault-free runs of {spec.name}: peak residual max"
-          f" {result['peak_residual_max']:.4g}, {100 * (1 - args.false_alarm_rate):g} % quantile"
-          f" {result['quantile_of_peaks']:.4g}; threshold = {args.margin:g} x quantile ="
-          f" {result['threshold']:.4g}; wrote {out}")
-    faulty = result.get("faulty")
-    if faulty:
-        delay = ("-" if faulty["delay_median"] is None else
-                 f"{1000 * faulty['delay_median']:.0f} / {1000 * faulty['delay_p90']:.0f} /"
-                 f" {1000 * faulty['delay_max']:.0f} ms")
-        print(f"  at it, {faulty['runs']} faulty runs: missed {faulty['missed']}, within 50 ms"
-              f" {faulty['detected_within_50ms']}, delay median / p90 / max {delay}, runs with"
-              f" a false alarm {faulty['runs_with_false_alarm']}")
+    print(f"{result['runs']} healthy runs of {spec.name} ({result['hours']:.3g} hours armed):"
+          f" threshold {result['threshold']:g}: {result['runs_alarmed']} runs alarmed,"
+          f" {result['rate']:.3g} false alarms an hour, at most {result['rate_upper']:.3g} at"
+          f" {100 * result['confidence']:g} % confidence (asked: {args.false_alarm_rate:g});"
+          f" wrote {out}")
+    for name, row in result.get("validation", {}).get("scenarios", {}).items():
+        delay = "-" if row["max_delay"] is None else f"{1000 * row['max_delay']:.0f} ms"
+        print(f"  {name}: {row['runs']} runs, false alarms in {row['runs_with_false_alarm']},"
+              f" {row['within_50ms']} of {row['faults']} faults within 50 ms, missed"
+              f" {row['missed']}, max delay {delay}, max loss error {row['max_loss_error']:.4f}")
     return 0
 
 
@@ -282,6 +252,10 @@ def format_soak(r: dict) -> str:
         f" ({r['loss_error_after_settling']['settle']:g} s after a change); tracking error max"
         f" {r['tracking_error']['max']:.4f} rad, RMS {r['tracking_error']['rms']:.4f} rad;"
         f" alarm samples on healthy actuators {r['alarm_samples_on_healthy_actuators']}",
+        f"largest loss jump on a healthy actuator"
+        f" {r['largest_jump_on_healthy_actuator']['size']:.4f}"
+        + (f" at {r['largest_jump_on_healthy_actuator']['at']:g} s"
+           if r['largest_jump_on_healthy_actuator']['at'] is not None else ""),
     ])
 
 
@@ -302,6 +276,8 @@ def _number(convert, inside, expected: str):
 _probability = _number(float, lambda v: 0 < v < 1, "a number in (0, 1)")
 _positive_float = _number(float, lambda v: 0 < v <= 1e6, "a number of seconds in (0, 1e6]")
 _noise_level = _number(float, lambda v: 1e-6 <= v <= 1e-2, "a variance in [1e-6, 1e-2]")
+_rate = _number(float, lambda v: 0 < v <= 1e6, "a rate per hour in (0, 1e6]")
+_hours = _number(float, lambda v: 0 < v <= 1e4, "a number of hours in (0, 1e4]")
 _positive_int = _number(int, lambda v: v >= 1, "a positive integer")
 
 
@@ -349,34 +325,32 @@ def parser() -> argparse.ArgumentParser:
                      help="threshold file from `calibrate` (default: the packaged calibration)")
     sim.set_defaults(run=_simulate)
 
-    cal = commands.add_parser("calibrate", help="detection threshold from fault-free"
-                                                " Monte-Carlo runs")
-    cal.add_argument("--runs", metavar="N", type=_positive_int, default=100,
-                     help="runs per packaged noise setting (default 100)")
-    cal.add_argument("--false-alarm-rate", metavar="P", type=_probability, default=0.001,
-                     help="false alarms per fault-free 10 s run the threshold allows"
-                          " (default 0.001)")
-    cal.add_argument("--margin", type=float, default=1.5,
-                     help="threshold = margin x the (1 - P) quantile of the peaks (default 1.5)")
+    cal = commands.add_parser("calibrate", help="detection threshold for a false-alarm rate"
+                                                " per hour, from healthy Monte-Carlo runs")
+    cal.add_argument("--campaign", metavar="NAME|FILE", default="generalisation-healthy-tuning",
+                     help="the healthy runs: a family spec without faults (default"
+                          " generalisation-healthy-tuning, the tuning seeds)")
+    cal.add_argument("--false-alarm-rate", metavar="P", type=_rate, default=10.0,
+                     help="false alarms an hour of healthy operation the threshold allows at"
+                          " the confidence (default 10: what the packaged filter can reach)")
+    cal.add_argument("--confidence", metavar="C", type=_probability, default=0.95,
+                     help="confidence of the rate's upper bound (default 0.95)")
+    cal.add_argument("--hours", metavar="H", type=_hours,
+                     help="hours of healthy runs armed (default: 5, or what the rate needs"
+                          " without an alarm, -ln(1 - C) / P, if more)")
     cal.add_argument("--validate", metavar="N", type=_positive_int,
-                     help="then run N fresh seeds of every packaged scenario at the threshold")
-    cal.add_argument("--estimator", choices=("ajukf", "jukf"), default="ajukf")
-    cal.add_argument("--backend", choices=("c", "symbolic"), default="c")
+                     help="then run N fresh seeds of the paper's fault scenarios at the"
+                          " threshold")
     cal.add_argument("--workers", type=_positive_int,
-                     help="threads of the batch engine (processes with --backend symbolic;"
-                          " default: all cores)")
+                     help="processes for the runs (threads for the validation; default: all"
+                          " cores)")
     cal.add_argument("--config", metavar="FILE", help="generator config (as for generate)")
     cal.add_argument("--out", metavar="FILE", default="detector.json",
                      help="where to write the threshold and its statistics")
-    cal.add_argument("--campaign", metavar="NAME|FILE",
-                     help="calibrate on the noise of a campaign spec instead: its fault-free"
-                          " closed-loop runs give the threshold, its faulty runs the delay it"
-                          " costs (--runs, --validate, --backend do not apply)")
     cal.add_argument("--campaign-out", metavar="DIR",
-                     help="the two campaigns' folder (default"
-                          " results/campaigns/<name>-calibration/)")
+                     help="the runs' folder (default results/campaigns/<name>-calibration/)")
     cal.add_argument("--scheduler", metavar="ADDRESS",
-                     help="with --campaign: run on this dask.distributed scheduler")
+                     help="run on this dask.distributed scheduler")
     cal.add_argument("--no-progress", action="store_true", help="no progress bar")
     cal.set_defaults(run=_calibrate)
 

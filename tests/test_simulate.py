@@ -60,11 +60,15 @@ def test_symbolic_and_c_backends_give_the_same_run(c_engine, symbolic_engine, de
     np.testing.assert_allclose(est_c.P, est_s.P, rtol=0, atol=1e-9)
 
 
-def test_monte_carlo_runs_stay_finite_and_positive_definite(default_config):
+def test_monte_carlo_validation_of_the_paper_scenarios(default_config):
     report = validate(2, load_threshold(), config=default_config, workers=1)
+    assert set(report["scenarios"]) == {f"{name} ({loop})" for name in ("paper-table2",
+                                                                        "paper-table4")
+                                        for loop in ("hrftc", "feedforward")}
     for name, row in report["scenarios"].items():
-        assert row["runs_not_finite"] == 0 and row["runs_not_positive_definite"] == 0, name
-        assert row["runs_with_false_alarm"] == 0, name
+        assert row["runs"] == 2 and row["faults"] == 6 and row["runs_stopped"] == 0, name
+        assert row["missed"] == 0 and row["within_50ms"] >= 5, (name, row)
+        assert row["max_loss_error"] < 0.02, (name, row)
 
 
 def test_simulate_cli_writes_csv_summary_and_figures(tmp_path, capsys):
@@ -98,17 +102,52 @@ def test_simulate_no_plots_and_jukf(tmp_path):
     assert summary["estimator"] == "jukf"
 
 
-def test_calibrate_cli_writes_threshold_with_statistics(tmp_path, capsys):
+@pytest.fixture
+def short_healthy_spec(tmp_path):
+    """The healthy tuning family cut to 3 s runs (1 s armed)."""
+    spec = tmp_path / "short.toml"
+    spec.write_text('extends = "generalisation-healthy-tuning"\nname = "short"\nduration = 3.0\n'
+                    'chunk = 8\n')
+    return spec
+
+
+def test_calibrate_cli_writes_threshold_with_its_bound(short_healthy_spec, tmp_path, capsys):
     out = tmp_path / "detector.json"
-    assert main(["calibrate", "--runs", "1", "--workers", "1", "--out", str(out)]) == 0
+    assert main(["calibrate", "--campaign", str(short_healthy_spec), "--hours", "0.004",
+                 "--false-alarm-rate", "2000", "--workers", "1", "--no-progress",
+                 "--campaign-out", str(tmp_path / "runs"), "--out", str(out)]) == 0
     data = json.loads(out.read_text())
-    assert 0 < data["threshold"] < 1 and data["runs"] == 2
-    assert data["threshold"] == pytest.approx(data["margin"] * data["quantile_of_peaks"])
-    assert len(data["peak_residual"]["per_actuator_max"]) == 3
+    assert data["runs"] == 15 and data["hours"] == pytest.approx(15 / 3600)
+    assert data["rate_upper"] <= 2000 and data["threshold"] == data["by_threshold"][0][
+        "threshold"] or data["by_threshold"][0]["rate_upper"] > 2000
+    chosen = next(r for r in data["by_threshold"] if r["threshold"] == data["threshold"])
+    assert chosen["rate_upper"] == data["rate_upper"] <= 2000
+    # Clopper-Pearson with no alarm in 15 runs of 1 s: -ln(0.05) / 15 s ≈ 719 an hour.
+    quiet = [r for r in data["by_threshold"] if r["runs_alarmed"] == 0]
+    assert quiet and quiet[0]["rate_upper"] == pytest.approx(-np.log(0.05) * 3600 / 15, rel=1e-3)
+    assert "at most" in capsys.readouterr().out
 
 
-def test_calibrate_rejects_a_bad_rate(capsys):
-    with pytest.raises(SystemExit) as stop:
-        main(["calibrate", "--false-alarm-rate", "1.5"])
-    assert stop.value.code == 2
-    assert "expected a number in (0, 1)" in capsys.readouterr().err
+def test_calibrate_says_when_no_threshold_meets_the_rate(short_healthy_spec, tmp_path, capsys):
+    assert main(["calibrate", "--campaign", str(short_healthy_spec), "--hours", "0.004",
+                 "--false-alarm-rate", "0.1", "--workers", "1", "--no-progress",
+                 "--campaign-out", str(tmp_path / "runs"), "--out", str(tmp_path / "d.json")]) == 2
+    message = capsys.readouterr().err.strip()
+    assert "no threshold up to 0.2 keeps the false alarms below 0.1 an hour" in message
+    assert "\n" not in message and not (tmp_path / "d.json").exists()
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["--false-alarm-rate", "-1"], "expected a rate per hour"),
+    (["--confidence", "1.5"], "expected a number in (0, 1)"),
+    (["--hours", "0"], "expected a number of hours"),
+    (["--campaign", "generalisation"], "expected a family spec without faults"),
+])
+def test_calibrate_rejects_bad_settings(argv, fragment, tmp_path, capsys):
+    try:  # argparse stops on a malformed number, the tool returns on a wrong spec
+        code = main(["calibrate", *argv, "--out", str(tmp_path / "d.json"), "--no-progress"])
+    except SystemExit as stop:
+        code = stop.code
+    assert code == 2
+    err = capsys.readouterr().err
+    assert fragment in err.strip().splitlines()[-1] and not (tmp_path / "d.json").exists()

@@ -113,7 +113,7 @@ def blocked(tmp_path):
 @pytest.mark.parametrize("argv", [
     ["generate", "--out", "{out}"],
     ["simulate", "--scenario", "paper-table2", "--no-plots", "--out", "{out}"],
-    ["calibrate", "--runs", "1", "--out", "{out}/detector.json"],
+    ["calibrate", "--hours", "0.001", "--out", "{out}/detector.json"],
     ["soak", "--duration", "1", "--out", "{out}/soak.json"],
     ["bench", "--quick", "--out", "{out}/bench.json"],
 ])
