@@ -1,8 +1,8 @@
 """Monte-Carlo campaigns: thousands of closed-loop runs over fault size, fault time and noise,
 one row per run (`hrftc-gen campaign --spec FILE`).
 
-A spec (TOML; ``robustness-small`` and ``paper-noise`` are packaged) names the base scenario, the axes of the study
-and what to run::
+A spec (TOML; ``robustness-small``, ``paper-noise`` and the ``generalisation`` family are
+packaged) names the base scenario, the axes of the study and what to run::
 
     name = "robustness-small"
     description = "..."

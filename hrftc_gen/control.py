@@ -1,4 +1,4 @@
-"""The control laws of the hybrid robust fault-tolerant controller (MODEL.md §3; paper §3).
+"""The control laws of the hybrid robust fault-tolerant controller (docs/control.md; paper §3).
 
 Every law is a CasADi Function of the estimated state, the reference and its own state; the
 assembly into one step per sample is :mod:`hrftc_gen.controller`.

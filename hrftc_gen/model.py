@@ -1,6 +1,6 @@
 """The Thermo CRS A465 arm, first three joints, as CasADi expressions and Functions.
 
-This is the one place where the plant lives (MODEL.md §1): the identified parameters of
+This is the one place where the plant lives (docs/model.md): the identified parameters of
 Table 1 and the expressions of D(θ), C(θ, ω) and g(θ) of eq. (43), with the actuator fault
 of eq. (21) entering as (I − ρ)τ. Everything downstream (estimators, controllers, the
 generated C) is derived from the Functions built here, so a user with another reading of
@@ -72,7 +72,7 @@ class Discretisation:
 
 
 def mass_matrix_expr(p: A465Parameters, theta: ca.SX) -> ca.SX:
-    """D(θ) of eq. (43) in the reading of MODEL.md §1 (identified row by row, not symmetric)."""
+    """D(θ) of eq. (43) in the reading of docs/model.md (identified row by row, not symmetric)."""
     s2, s3 = ca.sin(theta[1]), ca.sin(theta[2])
     c2, c3 = ca.cos(theta[1]), ca.cos(theta[2])
     c23 = c2 * c3 + s2 * s3  # cos(θ2 − θ3)
@@ -87,7 +87,7 @@ def mass_matrix_expr(p: A465Parameters, theta: ca.SX) -> ca.SX:
 
 
 def coriolis_matrix_expr(p: A465Parameters, theta: ca.SX, omega: ca.SX) -> ca.SX:
-    """C(θ, ω) of eq. (43), viscous terms b10, b15 included (MODEL.md §1)."""
+    """C(θ, ω) of eq. (43), viscous terms b10, b15 included (docs/model.md)."""
     s2, s3 = ca.sin(theta[1]), ca.sin(theta[2])
     c2, c3 = ca.cos(theta[1]), ca.cos(theta[2])
     s23 = s2 * c3 - c2 * s3  # sin(θ2 − θ3)

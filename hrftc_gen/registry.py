@@ -82,7 +82,7 @@ class Stacked:
         return np.hstack([part.sample(rng, count) for part in self.parts])
 
 
-#: What the C accepts for each named signal (DESIGN.md: bad input never corrupts); an input
+#: What the C accepts for each named signal (bad input never corrupts); an input
 #: made of parts is a tuple of (size, Accepted) segments.
 Contract = tuple[tuple[int, Accepted], ...]
 X = ((N_JOINTS, accepted.ANGLES), (N_JOINTS, accepted.VELOCITIES))
@@ -215,7 +215,7 @@ def _filter_entry(step) -> Emitted:
     variant = step.name.removesuffix("_step")
     return Emitted(
         step.function, "controller",
-        f"one {variant.upper()} step (MODEL.md section 2): estimate at k from k-1, tau(k-1), y(k)",
+        f"one {variant.upper()} step (docs/estimation.md): estimate at k from k-1, tau(k-1), y(k)",
         _filter_domains(step), along=lambda run: filter_trajectory(step, run["tau"], run["y"]),
         accepts=_filter_contracts(step), filter=step)
 

@@ -1,4 +1,4 @@
-"""Facts of MODEL.md §1 that the symbolic A465 model must satisfy."""
+"""Facts of docs/model.md that the symbolic A465 model must satisfy."""
 
 import numpy as np
 import pytest
