@@ -11,6 +11,11 @@ and a report row gives, per function, the largest absolute difference, the large
 scaled differences |C − symbolic| / max(1, |symbolic|) (the "rel" column), and where the
 worst one was. Single-precision C is measured against the largest |symbolic| of each
 element's part instead (:func:`single_precision_scales`), and its struct runs step by step.
+
+The input checks are compared too (:func:`check_contract`): every entry point at the edges of
+its inputs' accepted ranges and with non-finite values, its status against the one the
+contract (:mod:`hrftc_gen.contract`) gives. A folder with a source file its manifest does not
+list is refused (:func:`check_unedited`).
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ import casadi as ca
 import numpy as np
 
 from .build import compile_shared_library, default_build_dir, load_library
-from .codegen import MANIFEST
+from .codegen import MANIFEST, STATUSES
 from .config import config_from_dict
 from .errors import InputError
 from .controller import STRUCT_OUTPUTS, TRAJECTORY_START
@@ -69,6 +74,20 @@ class FunctionReport:
 
 
 @dataclass(frozen=True)
+class ContractReport:
+    """The C's verdict on inputs at the edges of their accepted ranges against the contract's
+    (:func:`check_contract`)."""
+
+    cases: int
+    disagreements: tuple[str, ...]  # the first few, each naming the input, value and both verdicts
+    disagreeing: int
+
+    @property
+    def passed(self) -> bool:
+        return self.disagreeing == 0
+
+
+@dataclass(frozen=True)
 class VerifyReport:
     folder: str
     library: str
@@ -78,10 +97,12 @@ class VerifyReport:
     Te: float
     functions: tuple[FunctionReport, ...]
     precision: str = "double"  # of hrftc_real in the folder (PRECISIONS)
+    contract: ContractReport | None = None
 
     @property
     def passed(self) -> bool:
-        return all(f.passed for f in self.functions)
+        return (all(f.passed for f in self.functions)
+                and (self.contract is None or self.contract.passed))
 
     def as_dict(self) -> dict:
         data = asdict(self)
@@ -279,6 +300,93 @@ def verify_struct_api(library: ctypes.CDLL, entry: Emitted, inputs: list[np.ndar
                           report.max_rel_diff, report.passed, report.worst)
 
 
+STATUS_CODES = {status.macro: status.code for status in STATUSES}
+NONFINITE_INPUT = STATUS_CODES["HRFTC_ERR_NONFINITE_INPUT"]
+INPUT_RANGE = STATUS_CODES["HRFTC_ERR_INPUT_RANGE"]
+#: Disagreements a contract report keeps the text of.
+SHOWN_DISAGREEMENTS = 5
+
+
+def contract_verdict(segments, values: np.ndarray, real: type = np.float64) -> int:
+    """What the input contract says of ``values`` (one input, its segments as
+    :meth:`Emitted.contract` gives them), as the C's status would: HRFTC_ERR_NONFINITE_INPUT
+    for NaN (where NaN is not a missing measurement) or ±Inf, else HRFTC_ERR_INPUT_RANGE for a
+    value outside its range, a negative diagonal entry of a covariance or a value that is none
+    of the choices, else 0. The bounds are compared in ``hrftc_real``, as the C does."""
+    values = np.asarray(values, dtype=real)
+    out_of_range, offset = False, 0
+    for size, accepted in segments:
+        part = values[offset:offset + size]
+        offset += size
+        nan = np.isnan(part)
+        if (nan & ~np.bool_(accepted.nan_is_missing)).any() or np.isinf(part).any():
+            return NONFINITE_INPUT
+        given = part[~nan]
+        out_of_range |= bool(np.any((given < real(accepted.low)) | (given > real(accepted.high))))
+        if accepted.square:
+            out_of_range |= not bool(np.all(np.diag(part.reshape(accepted.square,
+                                                                 accepted.square)) >= 0))
+        if accepted.choices:
+            out_of_range |= not bool(np.all(np.isin(part, np.array(accepted.choices, real))))
+    return INPUT_RANGE if out_of_range else 0
+
+
+def edge_values(accepted, real: type = np.float64) -> tuple[float, ...]:
+    """Values at and just beyond the edges of ``accepted`` in ``hrftc_real``, and non-finite
+    ones: what a widened or narrowed check in the C would judge otherwise."""
+    low, high = real(accepted.low), real(accepted.high)
+    if accepted.choices:
+        inside = tuple(real(c) for c in accepted.choices)
+        beyond = (real(max(accepted.choices) + 0.5), np.nextafter(inside[0], real(-np.inf)))
+    else:
+        inside = (low, high)
+        beyond = (np.nextafter(low, real(-np.inf)), np.nextafter(high, real(np.inf)))
+    return inside + beyond + (real(np.nan), real(np.inf), real(-np.inf))
+
+
+def contract_cases(entry: Emitted, base: list[np.ndarray], real: type = np.float64):
+    """(inputs, expected statuses, descriptions): ``base`` (one accepted sample of every input)
+    with one element at a time set to an edge value (:func:`edge_values`), the first and the
+    last element of every segment of every input's contract."""
+    f = entry.function
+    rows, expected, described = [], [], []
+    for i, name in enumerate(f.name_in()):
+        segments = entry.contract(name)
+        offset = 0
+        for size, accepted in segments:
+            for position in sorted({offset, offset + size - 1}):
+                for value in edge_values(accepted, real):
+                    inputs = [b.copy() for b in base]
+                    inputs[i][position] = value
+                    rows.append(inputs)
+                    expected.append(contract_verdict(segments, inputs[i], real))
+                    described.append(f"{name}[{position}] = {float(value)!r}")
+            offset += size
+    blocks = [np.array([row[i] for row in rows]) for i in range(f.n_in())]
+    return blocks, np.array(expected), described
+
+
+def check_contract(library: ctypes.CDLL, entries: list[Emitted], bases: dict[str, list],
+                   real: type = np.float64) -> ContractReport:
+    """Call every entry point at the edges of its inputs' accepted ranges and compare its
+    status with the contract's: a refusal must be the contract's (HRFTC_ERR_NONFINITE_INPUT or
+    HRFTC_ERR_INPUT_RANGE, the one :func:`contract_verdict` gives), and what the contract
+    accepts must not be refused as out of range or non-finite (another status, a numerical
+    failure of the maths on such a value, may come)."""
+    cases, disagreeing, shown = 0, 0, []
+    refusals = (NONFINITE_INPUT, INPUT_RANGE)
+    for entry in entries:
+        blocks, expected, described = contract_cases(entry, bases[entry.name], real)
+        _, status = evaluate_c(library, entry.function, blocks, real)
+        wrong = np.where(expected == 0, np.isin(status, refusals), status != expected)
+        cases += len(expected)
+        disagreeing += int(wrong.sum())
+        for k in np.flatnonzero(wrong)[:SHOWN_DISAGREEMENTS - len(shown)]:
+            shown.append(f"hrftc_{entry.name} with {described[k]}: the contract says"
+                         f" {int(expected[k])}, the C returned {int(status[k])}")
+    return ContractReport(cases, tuple(shown), disagreeing)
+
+
 def read_manifest(folder: Path) -> dict:
     path = folder / MANIFEST
     try:
@@ -293,12 +401,23 @@ def read_manifest(folder: Path) -> dict:
     return manifest
 
 
+#: What a C compiler would read from the folder: a file of these kinds the manifest does not
+#: list is refused (it would be compiled into, or included by, the verified library).
+SOURCE_SUFFIXES = (".c", ".h", ".inc", ".cc", ".cpp", ".cxx", ".s", ".S")
+
+
 def check_unedited(folder: Path, manifest: dict) -> None:
-    """Every file the manifest lists is there with the bytes it was generated with: C edited by
-    hand is refused before it is compiled (build products such as *.o may sit beside it)."""
+    """Every file the manifest lists is there with the bytes it was generated with, and no
+    source it does not list sits beside them: C edited or added by hand is refused before it
+    is compiled (build products such as *.o may sit beside it)."""
     files = manifest.get("files")
     if not isinstance(files, dict) or not files:
         raise InputError(f"{folder / MANIFEST}: lists no files; regenerate with `hrftc-gen generate`")
+    for path in sorted(folder.iterdir()):
+        if path.suffix in SOURCE_SUFFIXES and path.name not in files:
+            raise InputError(f"{path}: a source file {MANIFEST} does not list (it would be"
+                             " built into the library verify checks); expected only the"
+                             " generated files: remove it or regenerate the folder")
     for name, digest in sorted(files.items()):
         path = folder / name
         try:
@@ -341,10 +460,11 @@ def verify_folder(folder: str | Path, samples: int = 1000, seed: int = 0,
         library = load_library(path)
         trajectory = reference_trajectory(config.plant(), trajectory_duration)
         rng = np.random.default_rng(seed)
-        rows = []
+        rows, bases = [], {}
         for entry in entries:
             inputs = [b.astype(real).astype(np.float64)
                       for b in sample_inputs(entry, rng, samples, trajectory)]
+            bases[entry.name] = [b[samples] for b in inputs]  # the run's first: accepted
             c_out, status = evaluate_c(library, entry.function, inputs, real)
             symbolic = evaluate_symbolic(entry.function, inputs)
             rows.append(compare(entry, inputs, c_out, status, symbolic, tolerance,
@@ -353,9 +473,10 @@ def verify_folder(folder: str | Path, samples: int = 1000, seed: int = 0,
                 rows.append(verify_struct_api(library, entry, [b[samples:] for b in inputs],
                                               [b[samples:] for b in symbolic], tolerance,
                                               precision))
+        contract = check_contract(library, entries, bases, real)
     return VerifyReport(str(folder), path.name, tolerance, samples,
                         len(next(iter(trajectory.values()))), config.discretisation.Te,
-                        tuple(rows), precision)
+                        tuple(rows), precision, contract)
 
 
 def format_report(report: VerifyReport) -> str:
@@ -375,4 +496,11 @@ def format_report(report: VerifyReport) -> str:
         lines.append(f"mismatch in {row.name}: {row.worst}")
     lines.append(f"{len(failed)} of {len(report.functions)} functions differ" if failed
                  else f"all {len(report.functions)} functions agree")
+    if report.contract is not None:
+        c = report.contract
+        lines.append(f"input contract: {c.cases} calls at the edges of the accepted ranges and"
+                     " with non-finite values, "
+                     + ("every status the contract's" if c.passed
+                        else f"{c.disagreeing} disagree with the contract"))
+        lines += [f"contract mismatch: {text}" for text in c.disagreements]
     return "\n".join(lines)

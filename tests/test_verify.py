@@ -9,7 +9,9 @@ import pytest
 
 from hrftc_gen.cli import main
 from hrftc_gen.errors import InputError
-from hrftc_gen.verify import TOLERANCE, format_report, reference_trajectory, verify_folder
+from hrftc_gen import contract as accepted
+from hrftc_gen.verify import (INPUT_RANGE, NONFINITE_INPUT, TOLERANCE, contract_verdict,
+                                 format_report, reference_trajectory, verify_folder)
 
 
 @pytest.fixture(scope="module")
@@ -86,6 +88,61 @@ def test_verify_catches_a_perturbed_source(committed_report, generated_copy, cap
     assert main(["verify", "--out", str(generated_copy), "--samples", "20"]) == 1
     out = capsys.readouterr().out
     assert "mismatch in mass_matrix" in out and re.search(r"1 of \d+ functions differ", out)
+
+
+def _rehash(folder, path):
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["files"][path.name] = hashlib.sha256(path.read_bytes()).hexdigest()
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+
+
+def test_verify_checks_the_input_contract_of_every_entry_point(committed_report):
+    contract = committed_report.contract
+    assert contract.passed and contract.cases > 1000 and not contract.disagreements
+    assert "every status the contract's" in format_report(committed_report)
+
+
+def test_verify_catches_a_widened_range_check(generated_copy, capsys):
+    """A range check widened by hand (and the manifest re-hashed, so only behaviour can tell):
+    the maths still agree, the contract does not."""
+    path = generated_copy / "hrftc_controller.c"
+    text = path.read_text()
+    first = text.index("-10000.0, 10000.0")  # the first angle check: hrftc_all_inside, then
+    line_end = text.index("\n", text.index("hrftc_check_range", first))  # hrftc_check_range
+    widened = text[first:line_end].replace("-10000.0, 10000.0", "-20000.0, 20000.0")
+    path.write_text(text[:first] + widened + text[line_end:])
+    _rehash(generated_copy, path)
+    report = verify_folder(generated_copy, samples=5)
+    assert all(row.passed for row in report.functions) and not report.passed
+    assert report.contract.disagreeing > 0
+    assert "the contract says -6, the C returned 0" in report.contract.disagreements[0]
+    assert main(["verify", "--out", str(generated_copy), "--samples", "5"]) == 1
+    assert "contract mismatch: hrftc_" in capsys.readouterr().out
+
+
+def test_verify_refuses_a_source_file_its_manifest_does_not_list(generated_copy, capsys):
+    (generated_copy / "hrftc_extra.c").write_text("int hrftc_extra(void) { return 0; }\n")
+    assert main(["verify", "--out", str(generated_copy), "--samples", "5"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "hrftc_extra.c: a source file manifest.json does not list" in err
+    assert not list(generated_copy.glob("*.so")) and not list(generated_copy.glob("*.o"))
+
+
+def test_contract_verdict_mirrors_the_c_checks():
+    angles = ((3, accepted.ANGLES),)
+    assert contract_verdict(angles, [0.0, 1e4, -1e4]) == 0
+    assert contract_verdict(angles, [0.0, np.nextafter(1e4, np.inf), 0.0]) == INPUT_RANGE
+    assert contract_verdict(angles, [np.nan, 2e4, 0.0]) == NONFINITE_INPUT
+    y = accepted.measurements(1, 1)
+    assert contract_verdict(y, [np.nan, 0.0]) == 0 and contract_verdict(y, [np.inf, 0.0]) == NONFINITE_INPUT
+    P = ((4, accepted.covariance(2)),)
+    assert contract_verdict(P, [1.0, -1.0, -1.0, 1.0]) == 0
+    assert contract_verdict(P, [1.0, 0.0, 0.0, -1e-300]) == INPUT_RANGE
+    flag = ((1, accepted.FLAG),)
+    assert contract_verdict(flag, [1.0]) == 0 and contract_verdict(flag, [0.5]) == INPUT_RANGE
+    # single precision: the bounds are compared as floats, as the C does
+    tiny = ((1, accepted.POSITIVE_VARIANCE),)
+    assert contract_verdict(tiny, [0.0], np.float32) == 0 and contract_verdict(tiny, [0.0]) != 0
 
 
 def test_verify_reports_a_missing_folder(tmp_path, capsys):
