@@ -506,13 +506,13 @@ static const segment segments_controller_init_x_hat0[] = {
   {3, 3, -1000.0, 1000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_init_P0[] = {
-  {0, 1, 1e-300, 1000000.0, 0, 0, 0, 0, NULL},
+  {0, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_init_Q0[] = {
-  {0, 1, 1e-300, 1000000.0, 0, 0, 0, 0, NULL},
+  {0, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_init_R0[] = {
-  {0, 1, 1e-300, 1000000.0, 0, 0, 0, 0, NULL},
+  {0, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_init_threshold[] = {
   {0, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
@@ -615,13 +615,13 @@ static const segment segments_controller_init_jukf_x_hat0[] = {
   {3, 3, -1000.0, 1000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_init_jukf_P0[] = {
-  {0, 1, 1e-300, 1000000.0, 0, 0, 0, 0, NULL},
+  {0, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_init_jukf_Q0[] = {
-  {0, 1, 1e-300, 1000000.0, 0, 0, 0, 0, NULL},
+  {0, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_init_jukf_R0[] = {
-  {0, 1, 1e-300, 1000000.0, 0, 0, 0, 0, NULL},
+  {0, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_init_jukf_threshold[] = {
   {0, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},

@@ -408,9 +408,9 @@ int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], c
 
 /* hrftc_controller_init: the state of controller_step at start: filter at [x_hat0; 0], P0 I, Q0 I, R0 I.
  *   in  x_hat0   [6]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]
- *   in  P0       [1]: in [1e-300, 1e+06]
- *   in  Q0       [1]: in [1e-300, 1e+06]
- *   in  R0       [1]: in [1e-300, 1e+06]
+ *   in  P0       [1]: in [1e-12, 1e+06]
+ *   in  Q0       [1]: in [1e-12, 1e+06]
+ *   in  R0       [1]: in [1e-12, 1e+06]
  *   in  threshold [1]: in [1e-300, 1]
  *   in  warmup   [1]: in [0, 1e+06]
  *   in  law      [1]: one of 0, 1, 2, 3
@@ -490,9 +490,9 @@ int hrftc_controller_hold(const hrftc_real state[410], hrftc_real tau[3]);
 
 /* hrftc_controller_init_jukf: the state of controller_step_jukf at start: filter at [x_hat0; 0], P0 I, Q0 I, R0 I.
  *   in  x_hat0   [6]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]
- *   in  P0       [1]: in [1e-300, 1e+06]
- *   in  Q0       [1]: in [1e-300, 1e+06]
- *   in  R0       [1]: in [1e-300, 1e+06]
+ *   in  P0       [1]: in [1e-12, 1e+06]
+ *   in  Q0       [1]: in [1e-12, 1e+06]
+ *   in  R0       [1]: in [1e-12, 1e+06]
  *   in  threshold [1]: in [1e-300, 1]
  *   in  warmup   [1]: in [0, 1e+06]
  *   in  law      [1]: one of 0, 1, 2, 3
@@ -639,7 +639,7 @@ typedef struct {
 } hrftc_output;
 
 /* Start the controller: filter estimate [x_hat0; 0] with covariance P0 I, noise estimates
- * Q0 I and R0 I (all in (0, 1e6]), alarm when the residual (rho_hat_j less three of its
+ * Q0 I and R0 I (all in [1e-12, 1e6]), alarm when the residual (rho_hat_j less three of its
  * standard deviations) exceeds threshold (in (0, 1]) after warmup (in [0, 1e6]) s, and law
  * one of HRFTC_LAW_*; x_hat0 as the x of hrftc_plant_step. Returns
  * HRFTC_ERR_INVALID_SETTING (state untouched) for anything out of range. */
@@ -689,7 +689,7 @@ typedef struct {
 } hrftc_jukf_output;
 
 /* Start the controller: filter estimate [x_hat0; 0] with covariance P0 I, noise estimates
- * Q0 I and R0 I (all in (0, 1e6]), alarm when the residual (rho_hat_j less three of its
+ * Q0 I and R0 I (all in [1e-12, 1e6]), alarm when the residual (rho_hat_j less three of its
  * standard deviations) exceeds threshold (in (0, 1]) after warmup (in [0, 1e6]) s, and law
  * one of HRFTC_LAW_*; x_hat0 as the x of hrftc_plant_step. Returns
  * HRFTC_ERR_INVALID_SETTING (state untouched) for anything out of range. */

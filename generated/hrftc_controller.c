@@ -578,7 +578,7 @@ int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], co
   const casadi_real* cas_arg[7];
   casadi_real* cas_res[1];
   casadi_int cas_iw[1];
-  casadi_real cas_w[2];
+  casadi_real cas_w[7];
   hrftc_real tmp_state[410];
   int bad = HRFTC_OK;
   if (!x_hat0 || !P0 || !Q0 || !R0 || !threshold || !warmup || !law || !state) return HRFTC_ERR_NULL_POINTER;
@@ -588,14 +588,14 @@ int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], co
   if (!hrftc_all_inside(x_hat0 + 3, 3, -1000.0, 1000.0)) {
     bad = hrftc_check_range(x_hat0 + 3, 3, -1000.0, 1000.0, 0, bad);
   }
-  if (!hrftc_all_inside(P0 + 0, 1, 1e-300, 1000000.0)) {
-    bad = hrftc_check_range(P0 + 0, 1, 1e-300, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(P0 + 0, 1, 1e-12, 1000000.0)) {
+    bad = hrftc_check_range(P0 + 0, 1, 1e-12, 1000000.0, 0, bad);
   }
-  if (!hrftc_all_inside(Q0 + 0, 1, 1e-300, 1000000.0)) {
-    bad = hrftc_check_range(Q0 + 0, 1, 1e-300, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(Q0 + 0, 1, 1e-12, 1000000.0)) {
+    bad = hrftc_check_range(Q0 + 0, 1, 1e-12, 1000000.0, 0, bad);
   }
-  if (!hrftc_all_inside(R0 + 0, 1, 1e-300, 1000000.0)) {
-    bad = hrftc_check_range(R0 + 0, 1, 1e-300, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(R0 + 0, 1, 1e-12, 1000000.0)) {
+    bad = hrftc_check_range(R0 + 0, 1, 1e-12, 1000000.0, 0, bad);
   }
   if (!hrftc_all_inside(threshold + 0, 1, 1e-300, 1.0)) {
     bad = hrftc_check_range(threshold + 0, 1, 1e-300, 1.0, 0, bad);
@@ -626,7 +626,7 @@ int hrftc_controller_step(const hrftc_real state[410], const hrftc_real y[6], co
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[24];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1849];
+  casadi_real cas_w[1851];
   hrftc_real tmp_state_next[410];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];
@@ -825,7 +825,7 @@ int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1
   const casadi_real* cas_arg[7];
   casadi_real* cas_res[1];
   casadi_int cas_iw[1];
-  casadi_real cas_w[2];
+  casadi_real cas_w[7];
   hrftc_real tmp_state[256];
   int bad = HRFTC_OK;
   if (!x_hat0 || !P0 || !Q0 || !R0 || !threshold || !warmup || !law || !state) return HRFTC_ERR_NULL_POINTER;
@@ -835,14 +835,14 @@ int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1
   if (!hrftc_all_inside(x_hat0 + 3, 3, -1000.0, 1000.0)) {
     bad = hrftc_check_range(x_hat0 + 3, 3, -1000.0, 1000.0, 0, bad);
   }
-  if (!hrftc_all_inside(P0 + 0, 1, 1e-300, 1000000.0)) {
-    bad = hrftc_check_range(P0 + 0, 1, 1e-300, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(P0 + 0, 1, 1e-12, 1000000.0)) {
+    bad = hrftc_check_range(P0 + 0, 1, 1e-12, 1000000.0, 0, bad);
   }
-  if (!hrftc_all_inside(Q0 + 0, 1, 1e-300, 1000000.0)) {
-    bad = hrftc_check_range(Q0 + 0, 1, 1e-300, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(Q0 + 0, 1, 1e-12, 1000000.0)) {
+    bad = hrftc_check_range(Q0 + 0, 1, 1e-12, 1000000.0, 0, bad);
   }
-  if (!hrftc_all_inside(R0 + 0, 1, 1e-300, 1000000.0)) {
-    bad = hrftc_check_range(R0 + 0, 1, 1e-300, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(R0 + 0, 1, 1e-12, 1000000.0)) {
+    bad = hrftc_check_range(R0 + 0, 1, 1e-12, 1000000.0, 0, bad);
   }
   if (!hrftc_all_inside(threshold + 0, 1, 1e-300, 1.0)) {
     bad = hrftc_check_range(threshold + 0, 1, 1e-300, 1.0, 0, bad);
@@ -873,7 +873,7 @@ int hrftc_controller_step_jukf(const hrftc_real state[256], const hrftc_real y[6
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[24];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1294];
+  casadi_real cas_w[1296];
   hrftc_real tmp_state_next[256];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];

@@ -46,7 +46,17 @@ extern "C" {
 #define casadi_f2 CASADI_PREFIX(f2)
 #define casadi_f20 CASADI_PREFIX(f20)
 #define casadi_f21 CASADI_PREFIX(f21)
+#define casadi_f22 CASADI_PREFIX(f22)
+#define casadi_f23 CASADI_PREFIX(f23)
+#define casadi_f24 CASADI_PREFIX(f24)
+#define casadi_f25 CASADI_PREFIX(f25)
+#define casadi_f26 CASADI_PREFIX(f26)
+#define casadi_f27 CASADI_PREFIX(f27)
+#define casadi_f28 CASADI_PREFIX(f28)
+#define casadi_f29 CASADI_PREFIX(f29)
 #define casadi_f3 CASADI_PREFIX(f3)
+#define casadi_f30 CASADI_PREFIX(f30)
+#define casadi_f31 CASADI_PREFIX(f31)
 #define casadi_f4 CASADI_PREFIX(f4)
 #define casadi_f5 CASADI_PREFIX(f5)
 #define casadi_f6 CASADI_PREFIX(f6)
@@ -28970,430 +28980,615 @@ int hrftc_casadi_fuzzy_switch_work_bytes(casadi_int *sz_arg, casadi_int* sz_res,
 
 /* hrftc_casadi_controller_init:(x_hat0[6],P0,Q0,R0,threshold,warmup,law)->(state[410]) */
 static int casadi_f9(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
-  casadi_real a0, a1;
+  casadi_real a0, a1, a2, a3, a4, a5, a6;
   a0=arg[0]? arg[0][0] : 0;
-  if (res[0]!=0) res[0][0]=a0;
-  a0=arg[0]? arg[0][1] : 0;
-  if (res[0]!=0) res[0][1]=a0;
-  a0=arg[0]? arg[0][2] : 0;
-  if (res[0]!=0) res[0][2]=a0;
-  a0=arg[0]? arg[0][3] : 0;
+  a1=-10000.;
+  a2=(a0<a1);
+  a3=(a2?a1:0);
+  a2=(!a2);
+  a4=10000.;
+  a5=(a4<a0);
+  a6=(a5?a4:0);
+  a5=(!a5);
+  a5=(a5?a0:0);
+  a6=(a6+a5);
+  a2=(a2?a6:0);
+  a3=(a3+a2);
+  if (res[0]!=0) res[0][0]=a3;
+  a3=arg[0]? arg[0][1] : 0;
+  a2=(a3<a1);
+  a6=(a2?a1:0);
+  a2=(!a2);
+  a5=(a4<a3);
+  a0=(a5?a4:0);
+  a5=(!a5);
+  a5=(a5?a3:0);
+  a0=(a0+a5);
+  a2=(a2?a0:0);
+  a6=(a6+a2);
+  if (res[0]!=0) res[0][1]=a6;
+  a6=arg[0]? arg[0][2] : 0;
+  a2=(a6<a1);
+  a1=(a2?a1:0);
+  a2=(!a2);
+  a0=(a4<a6);
+  a4=(a0?a4:0);
+  a0=(!a0);
+  a0=(a0?a6:0);
+  a4=(a4+a0);
+  a2=(a2?a4:0);
+  a1=(a1+a2);
+  if (res[0]!=0) res[0][2]=a1;
+  a1=arg[0]? arg[0][3] : 0;
+  a2=-1000.;
+  a4=(a1<a2);
+  a0=(a4?a2:0);
+  a4=(!a4);
+  a6=1000.;
+  a5=(a6<a1);
+  a3=(a5?a6:0);
+  a5=(!a5);
+  a5=(a5?a1:0);
+  a3=(a3+a5);
+  a4=(a4?a3:0);
+  a0=(a0+a4);
   if (res[0]!=0) res[0][3]=a0;
   a0=arg[0]? arg[0][4] : 0;
-  if (res[0]!=0) res[0][4]=a0;
-  a0=arg[0]? arg[0][5] : 0;
-  if (res[0]!=0) res[0][5]=a0;
-  a0=0.;
-  if (res[0]!=0) res[0][6]=a0;
-  if (res[0]!=0) res[0][7]=a0;
-  if (res[0]!=0) res[0][8]=a0;
-  a1=arg[1]? arg[1][0] : 0;
-  if (res[0]!=0) res[0][9]=a1;
-  if (res[0]!=0) res[0][10]=a0;
-  if (res[0]!=0) res[0][11]=a0;
-  if (res[0]!=0) res[0][12]=a0;
-  if (res[0]!=0) res[0][13]=a0;
-  if (res[0]!=0) res[0][14]=a0;
-  if (res[0]!=0) res[0][15]=a0;
-  if (res[0]!=0) res[0][16]=a0;
-  if (res[0]!=0) res[0][17]=a0;
-  if (res[0]!=0) res[0][18]=a0;
-  if (res[0]!=0) res[0][19]=a1;
-  if (res[0]!=0) res[0][20]=a0;
-  if (res[0]!=0) res[0][21]=a0;
-  if (res[0]!=0) res[0][22]=a0;
-  if (res[0]!=0) res[0][23]=a0;
-  if (res[0]!=0) res[0][24]=a0;
-  if (res[0]!=0) res[0][25]=a0;
-  if (res[0]!=0) res[0][26]=a0;
-  if (res[0]!=0) res[0][27]=a0;
-  if (res[0]!=0) res[0][28]=a0;
-  if (res[0]!=0) res[0][29]=a1;
-  if (res[0]!=0) res[0][30]=a0;
-  if (res[0]!=0) res[0][31]=a0;
-  if (res[0]!=0) res[0][32]=a0;
-  if (res[0]!=0) res[0][33]=a0;
-  if (res[0]!=0) res[0][34]=a0;
-  if (res[0]!=0) res[0][35]=a0;
-  if (res[0]!=0) res[0][36]=a0;
-  if (res[0]!=0) res[0][37]=a0;
-  if (res[0]!=0) res[0][38]=a0;
-  if (res[0]!=0) res[0][39]=a1;
-  if (res[0]!=0) res[0][40]=a0;
-  if (res[0]!=0) res[0][41]=a0;
-  if (res[0]!=0) res[0][42]=a0;
-  if (res[0]!=0) res[0][43]=a0;
-  if (res[0]!=0) res[0][44]=a0;
-  if (res[0]!=0) res[0][45]=a0;
-  if (res[0]!=0) res[0][46]=a0;
-  if (res[0]!=0) res[0][47]=a0;
-  if (res[0]!=0) res[0][48]=a0;
-  if (res[0]!=0) res[0][49]=a1;
-  if (res[0]!=0) res[0][50]=a0;
-  if (res[0]!=0) res[0][51]=a0;
-  if (res[0]!=0) res[0][52]=a0;
-  if (res[0]!=0) res[0][53]=a0;
-  if (res[0]!=0) res[0][54]=a0;
-  if (res[0]!=0) res[0][55]=a0;
-  if (res[0]!=0) res[0][56]=a0;
-  if (res[0]!=0) res[0][57]=a0;
-  if (res[0]!=0) res[0][58]=a0;
-  if (res[0]!=0) res[0][59]=a1;
-  if (res[0]!=0) res[0][60]=a0;
-  if (res[0]!=0) res[0][61]=a0;
-  if (res[0]!=0) res[0][62]=a0;
-  if (res[0]!=0) res[0][63]=a0;
-  if (res[0]!=0) res[0][64]=a0;
-  if (res[0]!=0) res[0][65]=a0;
-  if (res[0]!=0) res[0][66]=a0;
-  if (res[0]!=0) res[0][67]=a0;
-  if (res[0]!=0) res[0][68]=a0;
-  if (res[0]!=0) res[0][69]=a1;
-  if (res[0]!=0) res[0][70]=a0;
-  if (res[0]!=0) res[0][71]=a0;
-  if (res[0]!=0) res[0][72]=a0;
-  if (res[0]!=0) res[0][73]=a0;
-  if (res[0]!=0) res[0][74]=a0;
-  if (res[0]!=0) res[0][75]=a0;
-  if (res[0]!=0) res[0][76]=a0;
-  if (res[0]!=0) res[0][77]=a0;
-  if (res[0]!=0) res[0][78]=a0;
-  if (res[0]!=0) res[0][79]=a1;
-  if (res[0]!=0) res[0][80]=a0;
-  if (res[0]!=0) res[0][81]=a0;
-  if (res[0]!=0) res[0][82]=a0;
-  if (res[0]!=0) res[0][83]=a0;
-  if (res[0]!=0) res[0][84]=a0;
-  if (res[0]!=0) res[0][85]=a0;
-  if (res[0]!=0) res[0][86]=a0;
-  if (res[0]!=0) res[0][87]=a0;
-  if (res[0]!=0) res[0][88]=a0;
+  a4=(a0<a2);
+  a3=(a4?a2:0);
+  a4=(!a4);
+  a5=(a6<a0);
+  a1=(a5?a6:0);
+  a5=(!a5);
+  a5=(a5?a0:0);
+  a1=(a1+a5);
+  a4=(a4?a1:0);
+  a3=(a3+a4);
+  if (res[0]!=0) res[0][4]=a3;
+  a3=arg[0]? arg[0][5] : 0;
+  a4=(a3<a2);
+  a2=(a4?a2:0);
+  a4=(!a4);
+  a1=(a6<a3);
+  a6=(a1?a6:0);
+  a1=(!a1);
+  a1=(a1?a3:0);
+  a6=(a6+a1);
+  a4=(a4?a6:0);
+  a2=(a2+a4);
+  if (res[0]!=0) res[0][5]=a2;
+  a2=0.;
+  if (res[0]!=0) res[0][6]=a2;
+  if (res[0]!=0) res[0][7]=a2;
+  if (res[0]!=0) res[0][8]=a2;
+  a4=arg[1]? arg[1][0] : 0;
+  a6=999999999998.;
+  a1=3.;
+  a3=casadi_sq(a4);
+  a1=(a1*a3);
+  a3=casadi_sq(a4);
+  a1=(a1+a3);
+  a3=casadi_sq(a4);
+  a1=(a1+a3);
+  a3=casadi_sq(a4);
+  a1=(a1+a3);
+  a3=casadi_sq(a4);
+  a1=(a1+a3);
+  a3=casadi_sq(a4);
+  a1=(a1+a3);
+  a3=casadi_sq(a4);
+  a1=(a1+a3);
+  a6=(a6<a1);
+  a3=9.9999999999899999e+05;
+  a1=sqrt(a1);
+  a1=(a3/a1);
+  a1=(a6?a1:0);
+  a6=(!a6);
+  a5=1.;
+  a6=(a6?a5:0);
+  a1=(a1+a6);
+  a6=(a4*a1);
+  a5=(a6<a2);
+  a5=(!a5);
+  a5=(a5?a6:0);
+  if (res[0]!=0) res[0][9]=a5;
+  if (res[0]!=0) res[0][10]=a2;
+  if (res[0]!=0) res[0][11]=a2;
+  if (res[0]!=0) res[0][12]=a2;
+  if (res[0]!=0) res[0][13]=a2;
+  if (res[0]!=0) res[0][14]=a2;
+  if (res[0]!=0) res[0][15]=a2;
+  if (res[0]!=0) res[0][16]=a2;
+  if (res[0]!=0) res[0][17]=a2;
+  if (res[0]!=0) res[0][18]=a2;
+  a5=(a4*a1);
+  a6=(a5<a2);
+  a6=(!a6);
+  a6=(a6?a5:0);
+  if (res[0]!=0) res[0][19]=a6;
+  if (res[0]!=0) res[0][20]=a2;
+  if (res[0]!=0) res[0][21]=a2;
+  if (res[0]!=0) res[0][22]=a2;
+  if (res[0]!=0) res[0][23]=a2;
+  if (res[0]!=0) res[0][24]=a2;
+  if (res[0]!=0) res[0][25]=a2;
+  if (res[0]!=0) res[0][26]=a2;
+  if (res[0]!=0) res[0][27]=a2;
+  if (res[0]!=0) res[0][28]=a2;
+  a6=(a4*a1);
+  a5=(a6<a2);
+  a5=(!a5);
+  a5=(a5?a6:0);
+  if (res[0]!=0) res[0][29]=a5;
+  if (res[0]!=0) res[0][30]=a2;
+  if (res[0]!=0) res[0][31]=a2;
+  if (res[0]!=0) res[0][32]=a2;
+  if (res[0]!=0) res[0][33]=a2;
+  if (res[0]!=0) res[0][34]=a2;
+  if (res[0]!=0) res[0][35]=a2;
+  if (res[0]!=0) res[0][36]=a2;
+  if (res[0]!=0) res[0][37]=a2;
+  if (res[0]!=0) res[0][38]=a2;
+  a5=(a4*a1);
+  a6=(a5<a2);
+  a6=(!a6);
+  a6=(a6?a5:0);
+  if (res[0]!=0) res[0][39]=a6;
+  if (res[0]!=0) res[0][40]=a2;
+  if (res[0]!=0) res[0][41]=a2;
+  if (res[0]!=0) res[0][42]=a2;
+  if (res[0]!=0) res[0][43]=a2;
+  if (res[0]!=0) res[0][44]=a2;
+  if (res[0]!=0) res[0][45]=a2;
+  if (res[0]!=0) res[0][46]=a2;
+  if (res[0]!=0) res[0][47]=a2;
+  if (res[0]!=0) res[0][48]=a2;
+  a6=(a4*a1);
+  a5=(a6<a2);
+  a5=(!a5);
+  a5=(a5?a6:0);
+  if (res[0]!=0) res[0][49]=a5;
+  if (res[0]!=0) res[0][50]=a2;
+  if (res[0]!=0) res[0][51]=a2;
+  if (res[0]!=0) res[0][52]=a2;
+  if (res[0]!=0) res[0][53]=a2;
+  if (res[0]!=0) res[0][54]=a2;
+  if (res[0]!=0) res[0][55]=a2;
+  if (res[0]!=0) res[0][56]=a2;
+  if (res[0]!=0) res[0][57]=a2;
+  if (res[0]!=0) res[0][58]=a2;
+  a5=(a4*a1);
+  a6=(a5<a2);
+  a6=(!a6);
+  a6=(a6?a5:0);
+  if (res[0]!=0) res[0][59]=a6;
+  if (res[0]!=0) res[0][60]=a2;
+  if (res[0]!=0) res[0][61]=a2;
+  if (res[0]!=0) res[0][62]=a2;
+  if (res[0]!=0) res[0][63]=a2;
+  if (res[0]!=0) res[0][64]=a2;
+  if (res[0]!=0) res[0][65]=a2;
+  if (res[0]!=0) res[0][66]=a2;
+  if (res[0]!=0) res[0][67]=a2;
+  if (res[0]!=0) res[0][68]=a2;
+  a6=(a4*a1);
+  a5=(a6<a2);
+  a5=(!a5);
+  a5=(a5?a6:0);
+  if (res[0]!=0) res[0][69]=a5;
+  if (res[0]!=0) res[0][70]=a2;
+  if (res[0]!=0) res[0][71]=a2;
+  if (res[0]!=0) res[0][72]=a2;
+  if (res[0]!=0) res[0][73]=a2;
+  if (res[0]!=0) res[0][74]=a2;
+  if (res[0]!=0) res[0][75]=a2;
+  if (res[0]!=0) res[0][76]=a2;
+  if (res[0]!=0) res[0][77]=a2;
+  if (res[0]!=0) res[0][78]=a2;
+  a5=(a4*a1);
+  a6=(a5<a2);
+  a6=(!a6);
+  a6=(a6?a5:0);
+  if (res[0]!=0) res[0][79]=a6;
+  if (res[0]!=0) res[0][80]=a2;
+  if (res[0]!=0) res[0][81]=a2;
+  if (res[0]!=0) res[0][82]=a2;
+  if (res[0]!=0) res[0][83]=a2;
+  if (res[0]!=0) res[0][84]=a2;
+  if (res[0]!=0) res[0][85]=a2;
+  if (res[0]!=0) res[0][86]=a2;
+  if (res[0]!=0) res[0][87]=a2;
+  if (res[0]!=0) res[0][88]=a2;
+  a4=(a4*a1);
+  a1=(a4<a2);
+  a1=(!a1);
+  a1=(a1?a4:0);
   if (res[0]!=0) res[0][89]=a1;
   a1=arg[2]? arg[2][0] : 0;
-  if (res[0]!=0) res[0][90]=a1;
-  if (res[0]!=0) res[0][91]=a0;
-  if (res[0]!=0) res[0][92]=a0;
-  if (res[0]!=0) res[0][93]=a0;
-  if (res[0]!=0) res[0][94]=a0;
-  if (res[0]!=0) res[0][95]=a0;
-  if (res[0]!=0) res[0][96]=a0;
-  if (res[0]!=0) res[0][97]=a0;
-  if (res[0]!=0) res[0][98]=a0;
-  if (res[0]!=0) res[0][99]=a0;
-  if (res[0]!=0) res[0][100]=a1;
-  if (res[0]!=0) res[0][101]=a0;
-  if (res[0]!=0) res[0][102]=a0;
-  if (res[0]!=0) res[0][103]=a0;
-  if (res[0]!=0) res[0][104]=a0;
-  if (res[0]!=0) res[0][105]=a0;
-  if (res[0]!=0) res[0][106]=a0;
-  if (res[0]!=0) res[0][107]=a0;
-  if (res[0]!=0) res[0][108]=a0;
-  if (res[0]!=0) res[0][109]=a0;
-  if (res[0]!=0) res[0][110]=a1;
-  if (res[0]!=0) res[0][111]=a0;
-  if (res[0]!=0) res[0][112]=a0;
-  if (res[0]!=0) res[0][113]=a0;
-  if (res[0]!=0) res[0][114]=a0;
-  if (res[0]!=0) res[0][115]=a0;
-  if (res[0]!=0) res[0][116]=a0;
-  if (res[0]!=0) res[0][117]=a0;
-  if (res[0]!=0) res[0][118]=a0;
-  if (res[0]!=0) res[0][119]=a0;
-  if (res[0]!=0) res[0][120]=a1;
-  if (res[0]!=0) res[0][121]=a0;
-  if (res[0]!=0) res[0][122]=a0;
-  if (res[0]!=0) res[0][123]=a0;
-  if (res[0]!=0) res[0][124]=a0;
-  if (res[0]!=0) res[0][125]=a0;
-  if (res[0]!=0) res[0][126]=a0;
-  if (res[0]!=0) res[0][127]=a0;
-  if (res[0]!=0) res[0][128]=a0;
-  if (res[0]!=0) res[0][129]=a0;
-  if (res[0]!=0) res[0][130]=a1;
-  if (res[0]!=0) res[0][131]=a0;
-  if (res[0]!=0) res[0][132]=a0;
-  if (res[0]!=0) res[0][133]=a0;
-  if (res[0]!=0) res[0][134]=a0;
-  if (res[0]!=0) res[0][135]=a0;
-  if (res[0]!=0) res[0][136]=a0;
-  if (res[0]!=0) res[0][137]=a0;
-  if (res[0]!=0) res[0][138]=a0;
-  if (res[0]!=0) res[0][139]=a0;
-  if (res[0]!=0) res[0][140]=a1;
-  if (res[0]!=0) res[0][141]=a0;
-  if (res[0]!=0) res[0][142]=a0;
-  if (res[0]!=0) res[0][143]=a0;
-  if (res[0]!=0) res[0][144]=a0;
-  if (res[0]!=0) res[0][145]=a0;
-  if (res[0]!=0) res[0][146]=a0;
-  if (res[0]!=0) res[0][147]=a0;
-  if (res[0]!=0) res[0][148]=a0;
-  if (res[0]!=0) res[0][149]=a0;
+  a4=(a3<a1);
+  a6=(a4?a3:0);
+  a4=(!a4);
+  a4=(a4?a1:0);
+  a6=(a6+a4);
+  if (res[0]!=0) res[0][90]=a6;
+  if (res[0]!=0) res[0][91]=a2;
+  if (res[0]!=0) res[0][92]=a2;
+  if (res[0]!=0) res[0][93]=a2;
+  if (res[0]!=0) res[0][94]=a2;
+  if (res[0]!=0) res[0][95]=a2;
+  if (res[0]!=0) res[0][96]=a2;
+  if (res[0]!=0) res[0][97]=a2;
+  if (res[0]!=0) res[0][98]=a2;
+  if (res[0]!=0) res[0][99]=a2;
+  a6=(a3<a1);
+  a4=(a6?a3:0);
+  a6=(!a6);
+  a6=(a6?a1:0);
+  a4=(a4+a6);
+  if (res[0]!=0) res[0][100]=a4;
+  if (res[0]!=0) res[0][101]=a2;
+  if (res[0]!=0) res[0][102]=a2;
+  if (res[0]!=0) res[0][103]=a2;
+  if (res[0]!=0) res[0][104]=a2;
+  if (res[0]!=0) res[0][105]=a2;
+  if (res[0]!=0) res[0][106]=a2;
+  if (res[0]!=0) res[0][107]=a2;
+  if (res[0]!=0) res[0][108]=a2;
+  if (res[0]!=0) res[0][109]=a2;
+  a4=(a3<a1);
+  a6=(a4?a3:0);
+  a4=(!a4);
+  a4=(a4?a1:0);
+  a6=(a6+a4);
+  if (res[0]!=0) res[0][110]=a6;
+  if (res[0]!=0) res[0][111]=a2;
+  if (res[0]!=0) res[0][112]=a2;
+  if (res[0]!=0) res[0][113]=a2;
+  if (res[0]!=0) res[0][114]=a2;
+  if (res[0]!=0) res[0][115]=a2;
+  if (res[0]!=0) res[0][116]=a2;
+  if (res[0]!=0) res[0][117]=a2;
+  if (res[0]!=0) res[0][118]=a2;
+  if (res[0]!=0) res[0][119]=a2;
+  a6=(a3<a1);
+  a4=(a6?a3:0);
+  a6=(!a6);
+  a6=(a6?a1:0);
+  a4=(a4+a6);
+  if (res[0]!=0) res[0][120]=a4;
+  if (res[0]!=0) res[0][121]=a2;
+  if (res[0]!=0) res[0][122]=a2;
+  if (res[0]!=0) res[0][123]=a2;
+  if (res[0]!=0) res[0][124]=a2;
+  if (res[0]!=0) res[0][125]=a2;
+  if (res[0]!=0) res[0][126]=a2;
+  if (res[0]!=0) res[0][127]=a2;
+  if (res[0]!=0) res[0][128]=a2;
+  if (res[0]!=0) res[0][129]=a2;
+  a4=(a3<a1);
+  a6=(a4?a3:0);
+  a4=(!a4);
+  a4=(a4?a1:0);
+  a6=(a6+a4);
+  if (res[0]!=0) res[0][130]=a6;
+  if (res[0]!=0) res[0][131]=a2;
+  if (res[0]!=0) res[0][132]=a2;
+  if (res[0]!=0) res[0][133]=a2;
+  if (res[0]!=0) res[0][134]=a2;
+  if (res[0]!=0) res[0][135]=a2;
+  if (res[0]!=0) res[0][136]=a2;
+  if (res[0]!=0) res[0][137]=a2;
+  if (res[0]!=0) res[0][138]=a2;
+  if (res[0]!=0) res[0][139]=a2;
+  a6=(a3<a1);
+  a4=(a6?a3:0);
+  a6=(!a6);
+  a6=(a6?a1:0);
+  a4=(a4+a6);
+  if (res[0]!=0) res[0][140]=a4;
+  if (res[0]!=0) res[0][141]=a2;
+  if (res[0]!=0) res[0][142]=a2;
+  if (res[0]!=0) res[0][143]=a2;
+  if (res[0]!=0) res[0][144]=a2;
+  if (res[0]!=0) res[0][145]=a2;
+  if (res[0]!=0) res[0][146]=a2;
+  if (res[0]!=0) res[0][147]=a2;
+  if (res[0]!=0) res[0][148]=a2;
+  if (res[0]!=0) res[0][149]=a2;
   if (res[0]!=0) res[0][150]=a1;
-  if (res[0]!=0) res[0][151]=a0;
-  if (res[0]!=0) res[0][152]=a0;
-  if (res[0]!=0) res[0][153]=a0;
-  if (res[0]!=0) res[0][154]=a0;
-  if (res[0]!=0) res[0][155]=a0;
-  if (res[0]!=0) res[0][156]=a0;
-  if (res[0]!=0) res[0][157]=a0;
-  if (res[0]!=0) res[0][158]=a0;
-  if (res[0]!=0) res[0][159]=a0;
+  if (res[0]!=0) res[0][151]=a2;
+  if (res[0]!=0) res[0][152]=a2;
+  if (res[0]!=0) res[0][153]=a2;
+  if (res[0]!=0) res[0][154]=a2;
+  if (res[0]!=0) res[0][155]=a2;
+  if (res[0]!=0) res[0][156]=a2;
+  if (res[0]!=0) res[0][157]=a2;
+  if (res[0]!=0) res[0][158]=a2;
+  if (res[0]!=0) res[0][159]=a2;
   if (res[0]!=0) res[0][160]=a1;
-  if (res[0]!=0) res[0][161]=a0;
-  if (res[0]!=0) res[0][162]=a0;
-  if (res[0]!=0) res[0][163]=a0;
-  if (res[0]!=0) res[0][164]=a0;
-  if (res[0]!=0) res[0][165]=a0;
-  if (res[0]!=0) res[0][166]=a0;
-  if (res[0]!=0) res[0][167]=a0;
-  if (res[0]!=0) res[0][168]=a0;
-  if (res[0]!=0) res[0][169]=a0;
+  if (res[0]!=0) res[0][161]=a2;
+  if (res[0]!=0) res[0][162]=a2;
+  if (res[0]!=0) res[0][163]=a2;
+  if (res[0]!=0) res[0][164]=a2;
+  if (res[0]!=0) res[0][165]=a2;
+  if (res[0]!=0) res[0][166]=a2;
+  if (res[0]!=0) res[0][167]=a2;
+  if (res[0]!=0) res[0][168]=a2;
+  if (res[0]!=0) res[0][169]=a2;
   if (res[0]!=0) res[0][170]=a1;
   a1=arg[3]? arg[3][0] : 0;
-  if (res[0]!=0) res[0][171]=a1;
-  if (res[0]!=0) res[0][172]=a0;
-  if (res[0]!=0) res[0][173]=a0;
-  if (res[0]!=0) res[0][174]=a0;
-  if (res[0]!=0) res[0][175]=a0;
-  if (res[0]!=0) res[0][176]=a0;
-  if (res[0]!=0) res[0][177]=a0;
-  if (res[0]!=0) res[0][178]=a1;
-  if (res[0]!=0) res[0][179]=a0;
-  if (res[0]!=0) res[0][180]=a0;
-  if (res[0]!=0) res[0][181]=a0;
-  if (res[0]!=0) res[0][182]=a0;
-  if (res[0]!=0) res[0][183]=a0;
-  if (res[0]!=0) res[0][184]=a0;
-  if (res[0]!=0) res[0][185]=a1;
-  if (res[0]!=0) res[0][186]=a0;
-  if (res[0]!=0) res[0][187]=a0;
-  if (res[0]!=0) res[0][188]=a0;
-  if (res[0]!=0) res[0][189]=a0;
-  if (res[0]!=0) res[0][190]=a0;
-  if (res[0]!=0) res[0][191]=a0;
-  if (res[0]!=0) res[0][192]=a1;
-  if (res[0]!=0) res[0][193]=a0;
-  if (res[0]!=0) res[0][194]=a0;
-  if (res[0]!=0) res[0][195]=a0;
-  if (res[0]!=0) res[0][196]=a0;
-  if (res[0]!=0) res[0][197]=a0;
-  if (res[0]!=0) res[0][198]=a0;
-  if (res[0]!=0) res[0][199]=a1;
-  if (res[0]!=0) res[0][200]=a0;
-  if (res[0]!=0) res[0][201]=a0;
-  if (res[0]!=0) res[0][202]=a0;
-  if (res[0]!=0) res[0][203]=a0;
-  if (res[0]!=0) res[0][204]=a0;
-  if (res[0]!=0) res[0][205]=a0;
-  if (res[0]!=0) res[0][206]=a1;
-  if (res[0]!=0) res[0][207]=a0;
-  if (res[0]!=0) res[0][208]=a0;
-  if (res[0]!=0) res[0][209]=a0;
-  if (res[0]!=0) res[0][210]=a0;
-  if (res[0]!=0) res[0][211]=a0;
-  if (res[0]!=0) res[0][212]=a0;
-  if (res[0]!=0) res[0][213]=a0;
-  if (res[0]!=0) res[0][214]=a0;
-  if (res[0]!=0) res[0][215]=a0;
-  if (res[0]!=0) res[0][216]=a0;
-  if (res[0]!=0) res[0][217]=a0;
-  if (res[0]!=0) res[0][218]=a0;
-  if (res[0]!=0) res[0][219]=a0;
-  if (res[0]!=0) res[0][220]=a0;
-  if (res[0]!=0) res[0][221]=a0;
-  if (res[0]!=0) res[0][222]=a0;
-  if (res[0]!=0) res[0][223]=a0;
-  if (res[0]!=0) res[0][224]=a0;
-  if (res[0]!=0) res[0][225]=a0;
-  if (res[0]!=0) res[0][226]=a0;
-  if (res[0]!=0) res[0][227]=a0;
-  if (res[0]!=0) res[0][228]=a0;
-  if (res[0]!=0) res[0][229]=a0;
-  if (res[0]!=0) res[0][230]=a0;
-  if (res[0]!=0) res[0][231]=a0;
-  if (res[0]!=0) res[0][232]=a0;
-  if (res[0]!=0) res[0][233]=a0;
-  if (res[0]!=0) res[0][234]=a0;
-  if (res[0]!=0) res[0][235]=a0;
-  if (res[0]!=0) res[0][236]=a0;
-  if (res[0]!=0) res[0][237]=a0;
-  if (res[0]!=0) res[0][238]=a0;
-  if (res[0]!=0) res[0][239]=a0;
-  if (res[0]!=0) res[0][240]=a0;
-  if (res[0]!=0) res[0][241]=a0;
-  if (res[0]!=0) res[0][242]=a0;
-  if (res[0]!=0) res[0][243]=a0;
-  if (res[0]!=0) res[0][244]=a0;
-  if (res[0]!=0) res[0][245]=a0;
-  if (res[0]!=0) res[0][246]=a0;
-  if (res[0]!=0) res[0][247]=a0;
-  if (res[0]!=0) res[0][248]=a0;
-  if (res[0]!=0) res[0][249]=a0;
-  if (res[0]!=0) res[0][250]=a0;
-  if (res[0]!=0) res[0][251]=a0;
-  if (res[0]!=0) res[0][252]=a0;
-  if (res[0]!=0) res[0][253]=a0;
-  if (res[0]!=0) res[0][254]=a0;
-  if (res[0]!=0) res[0][255]=a0;
-  if (res[0]!=0) res[0][256]=a0;
-  if (res[0]!=0) res[0][257]=a0;
-  if (res[0]!=0) res[0][258]=a0;
-  if (res[0]!=0) res[0][259]=a0;
-  if (res[0]!=0) res[0][260]=a0;
-  if (res[0]!=0) res[0][261]=a0;
-  if (res[0]!=0) res[0][262]=a0;
-  if (res[0]!=0) res[0][263]=a0;
-  if (res[0]!=0) res[0][264]=a0;
-  if (res[0]!=0) res[0][265]=a0;
-  if (res[0]!=0) res[0][266]=a0;
-  if (res[0]!=0) res[0][267]=a0;
-  if (res[0]!=0) res[0][268]=a0;
-  if (res[0]!=0) res[0][269]=a0;
-  if (res[0]!=0) res[0][270]=a0;
-  if (res[0]!=0) res[0][271]=a0;
-  if (res[0]!=0) res[0][272]=a0;
-  if (res[0]!=0) res[0][273]=a0;
-  if (res[0]!=0) res[0][274]=a0;
-  if (res[0]!=0) res[0][275]=a0;
-  if (res[0]!=0) res[0][276]=a0;
-  if (res[0]!=0) res[0][277]=a0;
-  if (res[0]!=0) res[0][278]=a0;
-  if (res[0]!=0) res[0][279]=a0;
-  if (res[0]!=0) res[0][280]=a0;
-  if (res[0]!=0) res[0][281]=a0;
-  if (res[0]!=0) res[0][282]=a0;
-  if (res[0]!=0) res[0][283]=a0;
-  if (res[0]!=0) res[0][284]=a0;
-  if (res[0]!=0) res[0][285]=a0;
-  if (res[0]!=0) res[0][286]=a0;
-  if (res[0]!=0) res[0][287]=a0;
-  if (res[0]!=0) res[0][288]=a0;
-  if (res[0]!=0) res[0][289]=a0;
-  if (res[0]!=0) res[0][290]=a0;
-  if (res[0]!=0) res[0][291]=a0;
-  if (res[0]!=0) res[0][292]=a0;
-  if (res[0]!=0) res[0][293]=a0;
-  if (res[0]!=0) res[0][294]=a0;
-  if (res[0]!=0) res[0][295]=a0;
-  if (res[0]!=0) res[0][296]=a0;
-  if (res[0]!=0) res[0][297]=a0;
-  if (res[0]!=0) res[0][298]=a0;
-  if (res[0]!=0) res[0][299]=a0;
-  if (res[0]!=0) res[0][300]=a0;
-  if (res[0]!=0) res[0][301]=a0;
-  if (res[0]!=0) res[0][302]=a0;
-  if (res[0]!=0) res[0][303]=a0;
-  if (res[0]!=0) res[0][304]=a0;
-  if (res[0]!=0) res[0][305]=a0;
-  if (res[0]!=0) res[0][306]=a0;
-  if (res[0]!=0) res[0][307]=a0;
-  if (res[0]!=0) res[0][308]=a0;
-  if (res[0]!=0) res[0][309]=a0;
-  if (res[0]!=0) res[0][310]=a0;
-  if (res[0]!=0) res[0][311]=a0;
-  if (res[0]!=0) res[0][312]=a0;
-  if (res[0]!=0) res[0][313]=a0;
-  if (res[0]!=0) res[0][314]=a0;
-  if (res[0]!=0) res[0][315]=a0;
-  if (res[0]!=0) res[0][316]=a0;
-  if (res[0]!=0) res[0][317]=a0;
-  if (res[0]!=0) res[0][318]=a0;
-  if (res[0]!=0) res[0][319]=a0;
-  if (res[0]!=0) res[0][320]=a0;
-  if (res[0]!=0) res[0][321]=a0;
-  if (res[0]!=0) res[0][322]=a0;
-  if (res[0]!=0) res[0][323]=a0;
-  if (res[0]!=0) res[0][324]=a0;
-  if (res[0]!=0) res[0][325]=a0;
-  if (res[0]!=0) res[0][326]=a0;
-  if (res[0]!=0) res[0][327]=a0;
-  if (res[0]!=0) res[0][328]=a0;
-  if (res[0]!=0) res[0][329]=a0;
-  if (res[0]!=0) res[0][330]=a0;
-  if (res[0]!=0) res[0][331]=a0;
-  if (res[0]!=0) res[0][332]=a0;
-  if (res[0]!=0) res[0][333]=a0;
-  if (res[0]!=0) res[0][334]=a0;
-  if (res[0]!=0) res[0][335]=a0;
-  if (res[0]!=0) res[0][336]=a0;
-  if (res[0]!=0) res[0][337]=a0;
-  if (res[0]!=0) res[0][338]=a0;
-  if (res[0]!=0) res[0][339]=a0;
-  if (res[0]!=0) res[0][340]=a0;
-  if (res[0]!=0) res[0][341]=a0;
-  if (res[0]!=0) res[0][342]=a0;
-  if (res[0]!=0) res[0][343]=a0;
-  if (res[0]!=0) res[0][344]=a0;
-  if (res[0]!=0) res[0][345]=a0;
-  if (res[0]!=0) res[0][346]=a0;
-  if (res[0]!=0) res[0][347]=a0;
-  if (res[0]!=0) res[0][348]=a0;
-  if (res[0]!=0) res[0][349]=a0;
-  if (res[0]!=0) res[0][350]=a0;
-  if (res[0]!=0) res[0][351]=a0;
-  if (res[0]!=0) res[0][352]=a0;
-  if (res[0]!=0) res[0][353]=a0;
-  if (res[0]!=0) res[0][354]=a0;
-  if (res[0]!=0) res[0][355]=a0;
-  if (res[0]!=0) res[0][356]=a0;
-  if (res[0]!=0) res[0][357]=a0;
-  if (res[0]!=0) res[0][358]=a0;
-  if (res[0]!=0) res[0][359]=a0;
-  if (res[0]!=0) res[0][360]=a0;
-  if (res[0]!=0) res[0][361]=a0;
-  if (res[0]!=0) res[0][362]=a0;
-  if (res[0]!=0) res[0][363]=a0;
-  if (res[0]!=0) res[0][364]=a0;
-  if (res[0]!=0) res[0][365]=a0;
-  if (res[0]!=0) res[0][366]=a0;
-  if (res[0]!=0) res[0][367]=a0;
-  if (res[0]!=0) res[0][368]=a0;
-  if (res[0]!=0) res[0][369]=a0;
-  if (res[0]!=0) res[0][370]=a0;
-  if (res[0]!=0) res[0][371]=a0;
-  if (res[0]!=0) res[0][372]=a0;
-  if (res[0]!=0) res[0][373]=a0;
-  if (res[0]!=0) res[0][374]=a0;
-  if (res[0]!=0) res[0][375]=a0;
-  if (res[0]!=0) res[0][376]=a0;
-  if (res[0]!=0) res[0][377]=a0;
-  if (res[0]!=0) res[0][378]=a0;
-  if (res[0]!=0) res[0][379]=a0;
-  if (res[0]!=0) res[0][380]=a0;
-  if (res[0]!=0) res[0][381]=a0;
-  if (res[0]!=0) res[0][382]=a0;
-  if (res[0]!=0) res[0][383]=a0;
-  if (res[0]!=0) res[0][384]=a0;
-  if (res[0]!=0) res[0][385]=a0;
-  if (res[0]!=0) res[0][386]=a0;
-  if (res[0]!=0) res[0][387]=a0;
-  if (res[0]!=0) res[0][388]=a0;
-  if (res[0]!=0) res[0][389]=a0;
-  if (res[0]!=0) res[0][390]=a0;
-  if (res[0]!=0) res[0][391]=a0;
-  if (res[0]!=0) res[0][392]=a0;
-  if (res[0]!=0) res[0][393]=a0;
-  if (res[0]!=0) res[0][394]=a0;
-  if (res[0]!=0) res[0][395]=a0;
-  if (res[0]!=0) res[0][396]=a0;
-  if (res[0]!=0) res[0][397]=a0;
-  if (res[0]!=0) res[0][398]=a0;
-  if (res[0]!=0) res[0][399]=a0;
-  if (res[0]!=0) res[0][400]=a0;
-  a1=arg[4]? arg[4][0] : 0;
-  if (res[0]!=0) res[0][401]=a1;
-  a1=arg[5]? arg[5][0] : 0;
-  if (res[0]!=0) res[0][402]=a1;
-  a1=arg[6]? arg[6][0] : 0;
-  if (res[0]!=0) res[0][403]=a1;
-  if (res[0]!=0) res[0][404]=a0;
-  if (res[0]!=0) res[0][405]=a0;
-  if (res[0]!=0) res[0][406]=a0;
-  if (res[0]!=0) res[0][407]=a0;
-  if (res[0]!=0) res[0][408]=a0;
-  if (res[0]!=0) res[0][409]=a0;
+  a4=(a3<a1);
+  a6=(a4?a3:0);
+  a4=(!a4);
+  a4=(a4?a1:0);
+  a6=(a6+a4);
+  if (res[0]!=0) res[0][171]=a6;
+  if (res[0]!=0) res[0][172]=a2;
+  if (res[0]!=0) res[0][173]=a2;
+  if (res[0]!=0) res[0][174]=a2;
+  if (res[0]!=0) res[0][175]=a2;
+  if (res[0]!=0) res[0][176]=a2;
+  if (res[0]!=0) res[0][177]=a2;
+  a6=(a3<a1);
+  a4=(a6?a3:0);
+  a6=(!a6);
+  a6=(a6?a1:0);
+  a4=(a4+a6);
+  if (res[0]!=0) res[0][178]=a4;
+  if (res[0]!=0) res[0][179]=a2;
+  if (res[0]!=0) res[0][180]=a2;
+  if (res[0]!=0) res[0][181]=a2;
+  if (res[0]!=0) res[0][182]=a2;
+  if (res[0]!=0) res[0][183]=a2;
+  if (res[0]!=0) res[0][184]=a2;
+  a4=(a3<a1);
+  a6=(a4?a3:0);
+  a4=(!a4);
+  a4=(a4?a1:0);
+  a6=(a6+a4);
+  if (res[0]!=0) res[0][185]=a6;
+  if (res[0]!=0) res[0][186]=a2;
+  if (res[0]!=0) res[0][187]=a2;
+  if (res[0]!=0) res[0][188]=a2;
+  if (res[0]!=0) res[0][189]=a2;
+  if (res[0]!=0) res[0][190]=a2;
+  if (res[0]!=0) res[0][191]=a2;
+  a6=(a3<a1);
+  a4=(a6?a3:0);
+  a6=(!a6);
+  a6=(a6?a1:0);
+  a4=(a4+a6);
+  if (res[0]!=0) res[0][192]=a4;
+  if (res[0]!=0) res[0][193]=a2;
+  if (res[0]!=0) res[0][194]=a2;
+  if (res[0]!=0) res[0][195]=a2;
+  if (res[0]!=0) res[0][196]=a2;
+  if (res[0]!=0) res[0][197]=a2;
+  if (res[0]!=0) res[0][198]=a2;
+  a4=(a3<a1);
+  a6=(a4?a3:0);
+  a4=(!a4);
+  a4=(a4?a1:0);
+  a6=(a6+a4);
+  if (res[0]!=0) res[0][199]=a6;
+  if (res[0]!=0) res[0][200]=a2;
+  if (res[0]!=0) res[0][201]=a2;
+  if (res[0]!=0) res[0][202]=a2;
+  if (res[0]!=0) res[0][203]=a2;
+  if (res[0]!=0) res[0][204]=a2;
+  if (res[0]!=0) res[0][205]=a2;
+  a6=(a3<a1);
+  a3=(a6?a3:0);
+  a6=(!a6);
+  a6=(a6?a1:0);
+  a3=(a3+a6);
+  if (res[0]!=0) res[0][206]=a3;
+  if (res[0]!=0) res[0][207]=a2;
+  if (res[0]!=0) res[0][208]=a2;
+  if (res[0]!=0) res[0][209]=a2;
+  if (res[0]!=0) res[0][210]=a2;
+  if (res[0]!=0) res[0][211]=a2;
+  if (res[0]!=0) res[0][212]=a2;
+  if (res[0]!=0) res[0][213]=a2;
+  if (res[0]!=0) res[0][214]=a2;
+  if (res[0]!=0) res[0][215]=a2;
+  if (res[0]!=0) res[0][216]=a2;
+  if (res[0]!=0) res[0][217]=a2;
+  if (res[0]!=0) res[0][218]=a2;
+  if (res[0]!=0) res[0][219]=a2;
+  if (res[0]!=0) res[0][220]=a2;
+  if (res[0]!=0) res[0][221]=a2;
+  if (res[0]!=0) res[0][222]=a2;
+  if (res[0]!=0) res[0][223]=a2;
+  if (res[0]!=0) res[0][224]=a2;
+  if (res[0]!=0) res[0][225]=a2;
+  if (res[0]!=0) res[0][226]=a2;
+  if (res[0]!=0) res[0][227]=a2;
+  if (res[0]!=0) res[0][228]=a2;
+  if (res[0]!=0) res[0][229]=a2;
+  if (res[0]!=0) res[0][230]=a2;
+  if (res[0]!=0) res[0][231]=a2;
+  if (res[0]!=0) res[0][232]=a2;
+  if (res[0]!=0) res[0][233]=a2;
+  if (res[0]!=0) res[0][234]=a2;
+  if (res[0]!=0) res[0][235]=a2;
+  if (res[0]!=0) res[0][236]=a2;
+  if (res[0]!=0) res[0][237]=a2;
+  if (res[0]!=0) res[0][238]=a2;
+  if (res[0]!=0) res[0][239]=a2;
+  if (res[0]!=0) res[0][240]=a2;
+  if (res[0]!=0) res[0][241]=a2;
+  if (res[0]!=0) res[0][242]=a2;
+  if (res[0]!=0) res[0][243]=a2;
+  if (res[0]!=0) res[0][244]=a2;
+  if (res[0]!=0) res[0][245]=a2;
+  if (res[0]!=0) res[0][246]=a2;
+  if (res[0]!=0) res[0][247]=a2;
+  if (res[0]!=0) res[0][248]=a2;
+  if (res[0]!=0) res[0][249]=a2;
+  if (res[0]!=0) res[0][250]=a2;
+  if (res[0]!=0) res[0][251]=a2;
+  if (res[0]!=0) res[0][252]=a2;
+  if (res[0]!=0) res[0][253]=a2;
+  if (res[0]!=0) res[0][254]=a2;
+  if (res[0]!=0) res[0][255]=a2;
+  if (res[0]!=0) res[0][256]=a2;
+  if (res[0]!=0) res[0][257]=a2;
+  if (res[0]!=0) res[0][258]=a2;
+  if (res[0]!=0) res[0][259]=a2;
+  if (res[0]!=0) res[0][260]=a2;
+  if (res[0]!=0) res[0][261]=a2;
+  if (res[0]!=0) res[0][262]=a2;
+  if (res[0]!=0) res[0][263]=a2;
+  if (res[0]!=0) res[0][264]=a2;
+  if (res[0]!=0) res[0][265]=a2;
+  if (res[0]!=0) res[0][266]=a2;
+  if (res[0]!=0) res[0][267]=a2;
+  if (res[0]!=0) res[0][268]=a2;
+  if (res[0]!=0) res[0][269]=a2;
+  if (res[0]!=0) res[0][270]=a2;
+  if (res[0]!=0) res[0][271]=a2;
+  if (res[0]!=0) res[0][272]=a2;
+  if (res[0]!=0) res[0][273]=a2;
+  if (res[0]!=0) res[0][274]=a2;
+  if (res[0]!=0) res[0][275]=a2;
+  if (res[0]!=0) res[0][276]=a2;
+  if (res[0]!=0) res[0][277]=a2;
+  if (res[0]!=0) res[0][278]=a2;
+  if (res[0]!=0) res[0][279]=a2;
+  if (res[0]!=0) res[0][280]=a2;
+  if (res[0]!=0) res[0][281]=a2;
+  if (res[0]!=0) res[0][282]=a2;
+  if (res[0]!=0) res[0][283]=a2;
+  if (res[0]!=0) res[0][284]=a2;
+  if (res[0]!=0) res[0][285]=a2;
+  if (res[0]!=0) res[0][286]=a2;
+  if (res[0]!=0) res[0][287]=a2;
+  if (res[0]!=0) res[0][288]=a2;
+  if (res[0]!=0) res[0][289]=a2;
+  if (res[0]!=0) res[0][290]=a2;
+  if (res[0]!=0) res[0][291]=a2;
+  if (res[0]!=0) res[0][292]=a2;
+  if (res[0]!=0) res[0][293]=a2;
+  if (res[0]!=0) res[0][294]=a2;
+  if (res[0]!=0) res[0][295]=a2;
+  if (res[0]!=0) res[0][296]=a2;
+  if (res[0]!=0) res[0][297]=a2;
+  if (res[0]!=0) res[0][298]=a2;
+  if (res[0]!=0) res[0][299]=a2;
+  if (res[0]!=0) res[0][300]=a2;
+  if (res[0]!=0) res[0][301]=a2;
+  if (res[0]!=0) res[0][302]=a2;
+  if (res[0]!=0) res[0][303]=a2;
+  if (res[0]!=0) res[0][304]=a2;
+  if (res[0]!=0) res[0][305]=a2;
+  if (res[0]!=0) res[0][306]=a2;
+  if (res[0]!=0) res[0][307]=a2;
+  if (res[0]!=0) res[0][308]=a2;
+  if (res[0]!=0) res[0][309]=a2;
+  if (res[0]!=0) res[0][310]=a2;
+  if (res[0]!=0) res[0][311]=a2;
+  if (res[0]!=0) res[0][312]=a2;
+  if (res[0]!=0) res[0][313]=a2;
+  if (res[0]!=0) res[0][314]=a2;
+  if (res[0]!=0) res[0][315]=a2;
+  if (res[0]!=0) res[0][316]=a2;
+  if (res[0]!=0) res[0][317]=a2;
+  if (res[0]!=0) res[0][318]=a2;
+  if (res[0]!=0) res[0][319]=a2;
+  if (res[0]!=0) res[0][320]=a2;
+  if (res[0]!=0) res[0][321]=a2;
+  if (res[0]!=0) res[0][322]=a2;
+  if (res[0]!=0) res[0][323]=a2;
+  if (res[0]!=0) res[0][324]=a2;
+  if (res[0]!=0) res[0][325]=a2;
+  if (res[0]!=0) res[0][326]=a2;
+  if (res[0]!=0) res[0][327]=a2;
+  if (res[0]!=0) res[0][328]=a2;
+  if (res[0]!=0) res[0][329]=a2;
+  if (res[0]!=0) res[0][330]=a2;
+  if (res[0]!=0) res[0][331]=a2;
+  if (res[0]!=0) res[0][332]=a2;
+  if (res[0]!=0) res[0][333]=a2;
+  if (res[0]!=0) res[0][334]=a2;
+  if (res[0]!=0) res[0][335]=a2;
+  if (res[0]!=0) res[0][336]=a2;
+  if (res[0]!=0) res[0][337]=a2;
+  if (res[0]!=0) res[0][338]=a2;
+  if (res[0]!=0) res[0][339]=a2;
+  if (res[0]!=0) res[0][340]=a2;
+  if (res[0]!=0) res[0][341]=a2;
+  if (res[0]!=0) res[0][342]=a2;
+  if (res[0]!=0) res[0][343]=a2;
+  if (res[0]!=0) res[0][344]=a2;
+  if (res[0]!=0) res[0][345]=a2;
+  if (res[0]!=0) res[0][346]=a2;
+  if (res[0]!=0) res[0][347]=a2;
+  if (res[0]!=0) res[0][348]=a2;
+  if (res[0]!=0) res[0][349]=a2;
+  if (res[0]!=0) res[0][350]=a2;
+  if (res[0]!=0) res[0][351]=a2;
+  if (res[0]!=0) res[0][352]=a2;
+  if (res[0]!=0) res[0][353]=a2;
+  if (res[0]!=0) res[0][354]=a2;
+  if (res[0]!=0) res[0][355]=a2;
+  if (res[0]!=0) res[0][356]=a2;
+  if (res[0]!=0) res[0][357]=a2;
+  if (res[0]!=0) res[0][358]=a2;
+  if (res[0]!=0) res[0][359]=a2;
+  if (res[0]!=0) res[0][360]=a2;
+  if (res[0]!=0) res[0][361]=a2;
+  if (res[0]!=0) res[0][362]=a2;
+  if (res[0]!=0) res[0][363]=a2;
+  if (res[0]!=0) res[0][364]=a2;
+  if (res[0]!=0) res[0][365]=a2;
+  if (res[0]!=0) res[0][366]=a2;
+  if (res[0]!=0) res[0][367]=a2;
+  if (res[0]!=0) res[0][368]=a2;
+  if (res[0]!=0) res[0][369]=a2;
+  if (res[0]!=0) res[0][370]=a2;
+  if (res[0]!=0) res[0][371]=a2;
+  if (res[0]!=0) res[0][372]=a2;
+  if (res[0]!=0) res[0][373]=a2;
+  if (res[0]!=0) res[0][374]=a2;
+  if (res[0]!=0) res[0][375]=a2;
+  if (res[0]!=0) res[0][376]=a2;
+  if (res[0]!=0) res[0][377]=a2;
+  if (res[0]!=0) res[0][378]=a2;
+  if (res[0]!=0) res[0][379]=a2;
+  if (res[0]!=0) res[0][380]=a2;
+  if (res[0]!=0) res[0][381]=a2;
+  if (res[0]!=0) res[0][382]=a2;
+  if (res[0]!=0) res[0][383]=a2;
+  if (res[0]!=0) res[0][384]=a2;
+  if (res[0]!=0) res[0][385]=a2;
+  if (res[0]!=0) res[0][386]=a2;
+  if (res[0]!=0) res[0][387]=a2;
+  if (res[0]!=0) res[0][388]=a2;
+  if (res[0]!=0) res[0][389]=a2;
+  if (res[0]!=0) res[0][390]=a2;
+  if (res[0]!=0) res[0][391]=a2;
+  if (res[0]!=0) res[0][392]=a2;
+  if (res[0]!=0) res[0][393]=a2;
+  if (res[0]!=0) res[0][394]=a2;
+  if (res[0]!=0) res[0][395]=a2;
+  if (res[0]!=0) res[0][396]=a2;
+  if (res[0]!=0) res[0][397]=a2;
+  if (res[0]!=0) res[0][398]=a2;
+  if (res[0]!=0) res[0][399]=a2;
+  if (res[0]!=0) res[0][400]=a2;
+  a3=arg[4]? arg[4][0] : 0;
+  if (res[0]!=0) res[0][401]=a3;
+  a3=arg[5]? arg[5][0] : 0;
+  if (res[0]!=0) res[0][402]=a3;
+  a3=arg[6]? arg[6][0] : 0;
+  if (res[0]!=0) res[0][403]=a3;
+  if (res[0]!=0) res[0][404]=a2;
+  if (res[0]!=0) res[0][405]=a2;
+  if (res[0]!=0) res[0][406]=a2;
+  if (res[0]!=0) res[0][407]=a2;
+  if (res[0]!=0) res[0][408]=a2;
+  if (res[0]!=0) res[0][409]=a2;
   return 0;
 }
 
@@ -39663,8 +39858,1799 @@ static int casadi_f11(const casadi_real** arg, casadi_real** res, casadi_int* iw
   return 0;
 }
 
-/* fuzzy_switch:(residual[3],held[3],armed,threshold)->(held_next[3],membership[3],phi1) */
+/* within_x_hat:(i0[9])->(o0[9]) */
 static int casadi_f12(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a0, a1, a2, a3, a4, a5, a6;
+  a0=arg[0]? arg[0][0] : 0;
+  a1=-10000.;
+  a2=(a0<a1);
+  a3=(a2?a1:0);
+  a2=(!a2);
+  a4=10000.;
+  a5=(a4<a0);
+  a6=(a5?a4:0);
+  a5=(!a5);
+  a5=(a5?a0:0);
+  a6=(a6+a5);
+  a2=(a2?a6:0);
+  a3=(a3+a2);
+  if (res[0]!=0) res[0][0]=a3;
+  a3=arg[0]? arg[0][1] : 0;
+  a2=(a3<a1);
+  a6=(a2?a1:0);
+  a2=(!a2);
+  a5=(a4<a3);
+  a0=(a5?a4:0);
+  a5=(!a5);
+  a5=(a5?a3:0);
+  a0=(a0+a5);
+  a2=(a2?a0:0);
+  a6=(a6+a2);
+  if (res[0]!=0) res[0][1]=a6;
+  a6=arg[0]? arg[0][2] : 0;
+  a2=(a6<a1);
+  a1=(a2?a1:0);
+  a2=(!a2);
+  a0=(a4<a6);
+  a4=(a0?a4:0);
+  a0=(!a0);
+  a0=(a0?a6:0);
+  a4=(a4+a0);
+  a2=(a2?a4:0);
+  a1=(a1+a2);
+  if (res[0]!=0) res[0][2]=a1;
+  a1=arg[0]? arg[0][3] : 0;
+  a2=-1000.;
+  a4=(a1<a2);
+  a0=(a4?a2:0);
+  a4=(!a4);
+  a6=1000.;
+  a5=(a6<a1);
+  a3=(a5?a6:0);
+  a5=(!a5);
+  a5=(a5?a1:0);
+  a3=(a3+a5);
+  a4=(a4?a3:0);
+  a0=(a0+a4);
+  if (res[0]!=0) res[0][3]=a0;
+  a0=arg[0]? arg[0][4] : 0;
+  a4=(a0<a2);
+  a3=(a4?a2:0);
+  a4=(!a4);
+  a5=(a6<a0);
+  a1=(a5?a6:0);
+  a5=(!a5);
+  a5=(a5?a0:0);
+  a1=(a1+a5);
+  a4=(a4?a1:0);
+  a3=(a3+a4);
+  if (res[0]!=0) res[0][4]=a3;
+  a3=arg[0]? arg[0][5] : 0;
+  a4=(a3<a2);
+  a1=(a4?a2:0);
+  a4=(!a4);
+  a5=(a6<a3);
+  a0=(a5?a6:0);
+  a5=(!a5);
+  a5=(a5?a3:0);
+  a0=(a0+a5);
+  a4=(a4?a0:0);
+  a1=(a1+a4);
+  if (res[0]!=0) res[0][5]=a1;
+  a1=arg[0]? arg[0][6] : 0;
+  a4=(a1<a2);
+  a0=(a4?a2:0);
+  a4=(!a4);
+  a5=(a6<a1);
+  a3=(a5?a6:0);
+  a5=(!a5);
+  a5=(a5?a1:0);
+  a3=(a3+a5);
+  a4=(a4?a3:0);
+  a0=(a0+a4);
+  if (res[0]!=0) res[0][6]=a0;
+  a0=arg[0]? arg[0][7] : 0;
+  a4=(a0<a2);
+  a3=(a4?a2:0);
+  a4=(!a4);
+  a5=(a6<a0);
+  a1=(a5?a6:0);
+  a5=(!a5);
+  a5=(a5?a0:0);
+  a1=(a1+a5);
+  a4=(a4?a1:0);
+  a3=(a3+a4);
+  if (res[0]!=0) res[0][7]=a3;
+  a3=arg[0]? arg[0][8] : 0;
+  a4=(a3<a2);
+  a2=(a4?a2:0);
+  a4=(!a4);
+  a1=(a6<a3);
+  a6=(a1?a6:0);
+  a1=(!a1);
+  a1=(a1?a3:0);
+  a6=(a6+a1);
+  a4=(a4?a6:0);
+  a2=(a2+a4);
+  if (res[0]!=0) res[0][8]=a2;
+  return 0;
+}
+
+/* within_P:(i0[81])->(o0[81]) */
+static int casadi_f13(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
+  casadi_real a24, a25, a26, a27, a28, a29, a30, a31, a32, a33, a34, a35;
+  casadi_real a36, a37, a38, a39, a40, a41, a42, a43, a44, a45, a46, a47;
+  casadi_real a48, a49, a50, a51, a52, a53, a54, a55, a56, a57, a58, a59;
+  casadi_real a60, a61, a62, a63, a64, a65, a66, a67, a68, a69, a70, a71;
+  casadi_real a72, a73, a74, a75, a76, a77, a78, a79, a80, a81, a82, a83;
+  a00=arg[0]? arg[0][0] : 0;
+  a01=999999999998.;
+  a02=casadi_sq(a00);
+  a03=arg[0]? arg[0][1] : 0;
+  a04=casadi_sq(a03);
+  a02=(a02+a04);
+  a04=arg[0]? arg[0][2] : 0;
+  a05=casadi_sq(a04);
+  a02=(a02+a05);
+  a05=arg[0]? arg[0][3] : 0;
+  a06=casadi_sq(a05);
+  a02=(a02+a06);
+  a06=arg[0]? arg[0][4] : 0;
+  a07=casadi_sq(a06);
+  a02=(a02+a07);
+  a07=arg[0]? arg[0][5] : 0;
+  a08=casadi_sq(a07);
+  a02=(a02+a08);
+  a08=arg[0]? arg[0][6] : 0;
+  a09=casadi_sq(a08);
+  a02=(a02+a09);
+  a09=arg[0]? arg[0][7] : 0;
+  a10=casadi_sq(a09);
+  a02=(a02+a10);
+  a10=arg[0]? arg[0][8] : 0;
+  a11=casadi_sq(a10);
+  a02=(a02+a11);
+  a11=arg[0]? arg[0][9] : 0;
+  a12=casadi_sq(a11);
+  a02=(a02+a12);
+  a12=arg[0]? arg[0][10] : 0;
+  a13=casadi_sq(a12);
+  a02=(a02+a13);
+  a13=arg[0]? arg[0][11] : 0;
+  a14=casadi_sq(a13);
+  a02=(a02+a14);
+  a14=arg[0]? arg[0][12] : 0;
+  a15=casadi_sq(a14);
+  a02=(a02+a15);
+  a15=arg[0]? arg[0][13] : 0;
+  a16=casadi_sq(a15);
+  a02=(a02+a16);
+  a16=arg[0]? arg[0][14] : 0;
+  a17=casadi_sq(a16);
+  a02=(a02+a17);
+  a17=arg[0]? arg[0][15] : 0;
+  a18=casadi_sq(a17);
+  a02=(a02+a18);
+  a18=arg[0]? arg[0][16] : 0;
+  a19=casadi_sq(a18);
+  a02=(a02+a19);
+  a19=arg[0]? arg[0][17] : 0;
+  a20=casadi_sq(a19);
+  a02=(a02+a20);
+  a20=arg[0]? arg[0][18] : 0;
+  a21=casadi_sq(a20);
+  a02=(a02+a21);
+  a21=arg[0]? arg[0][19] : 0;
+  a22=casadi_sq(a21);
+  a02=(a02+a22);
+  a22=arg[0]? arg[0][20] : 0;
+  a23=casadi_sq(a22);
+  a02=(a02+a23);
+  a23=arg[0]? arg[0][21] : 0;
+  a24=casadi_sq(a23);
+  a02=(a02+a24);
+  a24=arg[0]? arg[0][22] : 0;
+  a25=casadi_sq(a24);
+  a02=(a02+a25);
+  a25=arg[0]? arg[0][23] : 0;
+  a26=casadi_sq(a25);
+  a02=(a02+a26);
+  a26=arg[0]? arg[0][24] : 0;
+  a27=casadi_sq(a26);
+  a02=(a02+a27);
+  a27=arg[0]? arg[0][25] : 0;
+  a28=casadi_sq(a27);
+  a02=(a02+a28);
+  a28=arg[0]? arg[0][26] : 0;
+  a29=casadi_sq(a28);
+  a02=(a02+a29);
+  a29=arg[0]? arg[0][27] : 0;
+  a30=casadi_sq(a29);
+  a02=(a02+a30);
+  a30=arg[0]? arg[0][28] : 0;
+  a31=casadi_sq(a30);
+  a02=(a02+a31);
+  a31=arg[0]? arg[0][29] : 0;
+  a32=casadi_sq(a31);
+  a02=(a02+a32);
+  a32=arg[0]? arg[0][30] : 0;
+  a33=casadi_sq(a32);
+  a02=(a02+a33);
+  a33=arg[0]? arg[0][31] : 0;
+  a34=casadi_sq(a33);
+  a02=(a02+a34);
+  a34=arg[0]? arg[0][32] : 0;
+  a35=casadi_sq(a34);
+  a02=(a02+a35);
+  a35=arg[0]? arg[0][33] : 0;
+  a36=casadi_sq(a35);
+  a02=(a02+a36);
+  a36=arg[0]? arg[0][34] : 0;
+  a37=casadi_sq(a36);
+  a02=(a02+a37);
+  a37=arg[0]? arg[0][35] : 0;
+  a38=casadi_sq(a37);
+  a02=(a02+a38);
+  a38=arg[0]? arg[0][36] : 0;
+  a39=casadi_sq(a38);
+  a02=(a02+a39);
+  a39=arg[0]? arg[0][37] : 0;
+  a40=casadi_sq(a39);
+  a02=(a02+a40);
+  a40=arg[0]? arg[0][38] : 0;
+  a41=casadi_sq(a40);
+  a02=(a02+a41);
+  a41=arg[0]? arg[0][39] : 0;
+  a42=casadi_sq(a41);
+  a02=(a02+a42);
+  a42=arg[0]? arg[0][40] : 0;
+  a43=casadi_sq(a42);
+  a02=(a02+a43);
+  a43=arg[0]? arg[0][41] : 0;
+  a44=casadi_sq(a43);
+  a02=(a02+a44);
+  a44=arg[0]? arg[0][42] : 0;
+  a45=casadi_sq(a44);
+  a02=(a02+a45);
+  a45=arg[0]? arg[0][43] : 0;
+  a46=casadi_sq(a45);
+  a02=(a02+a46);
+  a46=arg[0]? arg[0][44] : 0;
+  a47=casadi_sq(a46);
+  a02=(a02+a47);
+  a47=arg[0]? arg[0][45] : 0;
+  a48=casadi_sq(a47);
+  a02=(a02+a48);
+  a48=arg[0]? arg[0][46] : 0;
+  a49=casadi_sq(a48);
+  a02=(a02+a49);
+  a49=arg[0]? arg[0][47] : 0;
+  a50=casadi_sq(a49);
+  a02=(a02+a50);
+  a50=arg[0]? arg[0][48] : 0;
+  a51=casadi_sq(a50);
+  a02=(a02+a51);
+  a51=arg[0]? arg[0][49] : 0;
+  a52=casadi_sq(a51);
+  a02=(a02+a52);
+  a52=arg[0]? arg[0][50] : 0;
+  a53=casadi_sq(a52);
+  a02=(a02+a53);
+  a53=arg[0]? arg[0][51] : 0;
+  a54=casadi_sq(a53);
+  a02=(a02+a54);
+  a54=arg[0]? arg[0][52] : 0;
+  a55=casadi_sq(a54);
+  a02=(a02+a55);
+  a55=arg[0]? arg[0][53] : 0;
+  a56=casadi_sq(a55);
+  a02=(a02+a56);
+  a56=arg[0]? arg[0][54] : 0;
+  a57=casadi_sq(a56);
+  a02=(a02+a57);
+  a57=arg[0]? arg[0][55] : 0;
+  a58=casadi_sq(a57);
+  a02=(a02+a58);
+  a58=arg[0]? arg[0][56] : 0;
+  a59=casadi_sq(a58);
+  a02=(a02+a59);
+  a59=arg[0]? arg[0][57] : 0;
+  a60=casadi_sq(a59);
+  a02=(a02+a60);
+  a60=arg[0]? arg[0][58] : 0;
+  a61=casadi_sq(a60);
+  a02=(a02+a61);
+  a61=arg[0]? arg[0][59] : 0;
+  a62=casadi_sq(a61);
+  a02=(a02+a62);
+  a62=arg[0]? arg[0][60] : 0;
+  a63=casadi_sq(a62);
+  a02=(a02+a63);
+  a63=arg[0]? arg[0][61] : 0;
+  a64=casadi_sq(a63);
+  a02=(a02+a64);
+  a64=arg[0]? arg[0][62] : 0;
+  a65=casadi_sq(a64);
+  a02=(a02+a65);
+  a65=arg[0]? arg[0][63] : 0;
+  a66=casadi_sq(a65);
+  a02=(a02+a66);
+  a66=arg[0]? arg[0][64] : 0;
+  a67=casadi_sq(a66);
+  a02=(a02+a67);
+  a67=arg[0]? arg[0][65] : 0;
+  a68=casadi_sq(a67);
+  a02=(a02+a68);
+  a68=arg[0]? arg[0][66] : 0;
+  a69=casadi_sq(a68);
+  a02=(a02+a69);
+  a69=arg[0]? arg[0][67] : 0;
+  a70=casadi_sq(a69);
+  a02=(a02+a70);
+  a70=arg[0]? arg[0][68] : 0;
+  a71=casadi_sq(a70);
+  a02=(a02+a71);
+  a71=arg[0]? arg[0][69] : 0;
+  a72=casadi_sq(a71);
+  a02=(a02+a72);
+  a72=arg[0]? arg[0][70] : 0;
+  a73=casadi_sq(a72);
+  a02=(a02+a73);
+  a73=arg[0]? arg[0][71] : 0;
+  a74=casadi_sq(a73);
+  a02=(a02+a74);
+  a74=arg[0]? arg[0][72] : 0;
+  a75=casadi_sq(a74);
+  a02=(a02+a75);
+  a75=arg[0]? arg[0][73] : 0;
+  a76=casadi_sq(a75);
+  a02=(a02+a76);
+  a76=arg[0]? arg[0][74] : 0;
+  a77=casadi_sq(a76);
+  a02=(a02+a77);
+  a77=arg[0]? arg[0][75] : 0;
+  a78=casadi_sq(a77);
+  a02=(a02+a78);
+  a78=arg[0]? arg[0][76] : 0;
+  a79=casadi_sq(a78);
+  a02=(a02+a79);
+  a79=arg[0]? arg[0][77] : 0;
+  a80=casadi_sq(a79);
+  a02=(a02+a80);
+  a80=arg[0]? arg[0][78] : 0;
+  a81=casadi_sq(a80);
+  a02=(a02+a81);
+  a81=arg[0]? arg[0][79] : 0;
+  a82=casadi_sq(a81);
+  a02=(a02+a82);
+  a82=arg[0]? arg[0][80] : 0;
+  a83=casadi_sq(a82);
+  a02=(a02+a83);
+  a01=(a01<a02);
+  a83=9.9999999999899999e+05;
+  a02=sqrt(a02);
+  a83=(a83/a02);
+  a83=(a01?a83:0);
+  a01=(!a01);
+  a02=1.;
+  a01=(a01?a02:0);
+  a83=(a83+a01);
+  a00=(a00*a83);
+  a01=0.;
+  a02=(a00<a01);
+  a02=(!a02);
+  a02=(a02?a00:0);
+  if (res[0]!=0) res[0][0]=a02;
+  a03=(a03*a83);
+  if (res[0]!=0) res[0][1]=a03;
+  a04=(a04*a83);
+  if (res[0]!=0) res[0][2]=a04;
+  a05=(a05*a83);
+  if (res[0]!=0) res[0][3]=a05;
+  a06=(a06*a83);
+  if (res[0]!=0) res[0][4]=a06;
+  a07=(a07*a83);
+  if (res[0]!=0) res[0][5]=a07;
+  a08=(a08*a83);
+  if (res[0]!=0) res[0][6]=a08;
+  a09=(a09*a83);
+  if (res[0]!=0) res[0][7]=a09;
+  a10=(a10*a83);
+  if (res[0]!=0) res[0][8]=a10;
+  a11=(a11*a83);
+  if (res[0]!=0) res[0][9]=a11;
+  a12=(a12*a83);
+  a11=(a12<a01);
+  a11=(!a11);
+  a11=(a11?a12:0);
+  if (res[0]!=0) res[0][10]=a11;
+  a13=(a13*a83);
+  if (res[0]!=0) res[0][11]=a13;
+  a14=(a14*a83);
+  if (res[0]!=0) res[0][12]=a14;
+  a15=(a15*a83);
+  if (res[0]!=0) res[0][13]=a15;
+  a16=(a16*a83);
+  if (res[0]!=0) res[0][14]=a16;
+  a17=(a17*a83);
+  if (res[0]!=0) res[0][15]=a17;
+  a18=(a18*a83);
+  if (res[0]!=0) res[0][16]=a18;
+  a19=(a19*a83);
+  if (res[0]!=0) res[0][17]=a19;
+  a20=(a20*a83);
+  if (res[0]!=0) res[0][18]=a20;
+  a21=(a21*a83);
+  if (res[0]!=0) res[0][19]=a21;
+  a22=(a22*a83);
+  a21=(a22<a01);
+  a21=(!a21);
+  a21=(a21?a22:0);
+  if (res[0]!=0) res[0][20]=a21;
+  a23=(a23*a83);
+  if (res[0]!=0) res[0][21]=a23;
+  a24=(a24*a83);
+  if (res[0]!=0) res[0][22]=a24;
+  a25=(a25*a83);
+  if (res[0]!=0) res[0][23]=a25;
+  a26=(a26*a83);
+  if (res[0]!=0) res[0][24]=a26;
+  a27=(a27*a83);
+  if (res[0]!=0) res[0][25]=a27;
+  a28=(a28*a83);
+  if (res[0]!=0) res[0][26]=a28;
+  a29=(a29*a83);
+  if (res[0]!=0) res[0][27]=a29;
+  a30=(a30*a83);
+  if (res[0]!=0) res[0][28]=a30;
+  a31=(a31*a83);
+  if (res[0]!=0) res[0][29]=a31;
+  a32=(a32*a83);
+  a31=(a32<a01);
+  a31=(!a31);
+  a31=(a31?a32:0);
+  if (res[0]!=0) res[0][30]=a31;
+  a33=(a33*a83);
+  if (res[0]!=0) res[0][31]=a33;
+  a34=(a34*a83);
+  if (res[0]!=0) res[0][32]=a34;
+  a35=(a35*a83);
+  if (res[0]!=0) res[0][33]=a35;
+  a36=(a36*a83);
+  if (res[0]!=0) res[0][34]=a36;
+  a37=(a37*a83);
+  if (res[0]!=0) res[0][35]=a37;
+  a38=(a38*a83);
+  if (res[0]!=0) res[0][36]=a38;
+  a39=(a39*a83);
+  if (res[0]!=0) res[0][37]=a39;
+  a40=(a40*a83);
+  if (res[0]!=0) res[0][38]=a40;
+  a41=(a41*a83);
+  if (res[0]!=0) res[0][39]=a41;
+  a42=(a42*a83);
+  a41=(a42<a01);
+  a41=(!a41);
+  a41=(a41?a42:0);
+  if (res[0]!=0) res[0][40]=a41;
+  a43=(a43*a83);
+  if (res[0]!=0) res[0][41]=a43;
+  a44=(a44*a83);
+  if (res[0]!=0) res[0][42]=a44;
+  a45=(a45*a83);
+  if (res[0]!=0) res[0][43]=a45;
+  a46=(a46*a83);
+  if (res[0]!=0) res[0][44]=a46;
+  a47=(a47*a83);
+  if (res[0]!=0) res[0][45]=a47;
+  a48=(a48*a83);
+  if (res[0]!=0) res[0][46]=a48;
+  a49=(a49*a83);
+  if (res[0]!=0) res[0][47]=a49;
+  a50=(a50*a83);
+  if (res[0]!=0) res[0][48]=a50;
+  a51=(a51*a83);
+  if (res[0]!=0) res[0][49]=a51;
+  a52=(a52*a83);
+  a51=(a52<a01);
+  a51=(!a51);
+  a51=(a51?a52:0);
+  if (res[0]!=0) res[0][50]=a51;
+  a53=(a53*a83);
+  if (res[0]!=0) res[0][51]=a53;
+  a54=(a54*a83);
+  if (res[0]!=0) res[0][52]=a54;
+  a55=(a55*a83);
+  if (res[0]!=0) res[0][53]=a55;
+  a56=(a56*a83);
+  if (res[0]!=0) res[0][54]=a56;
+  a57=(a57*a83);
+  if (res[0]!=0) res[0][55]=a57;
+  a58=(a58*a83);
+  if (res[0]!=0) res[0][56]=a58;
+  a59=(a59*a83);
+  if (res[0]!=0) res[0][57]=a59;
+  a60=(a60*a83);
+  if (res[0]!=0) res[0][58]=a60;
+  a61=(a61*a83);
+  if (res[0]!=0) res[0][59]=a61;
+  a62=(a62*a83);
+  a61=(a62<a01);
+  a61=(!a61);
+  a61=(a61?a62:0);
+  if (res[0]!=0) res[0][60]=a61;
+  a63=(a63*a83);
+  if (res[0]!=0) res[0][61]=a63;
+  a64=(a64*a83);
+  if (res[0]!=0) res[0][62]=a64;
+  a65=(a65*a83);
+  if (res[0]!=0) res[0][63]=a65;
+  a66=(a66*a83);
+  if (res[0]!=0) res[0][64]=a66;
+  a67=(a67*a83);
+  if (res[0]!=0) res[0][65]=a67;
+  a68=(a68*a83);
+  if (res[0]!=0) res[0][66]=a68;
+  a69=(a69*a83);
+  if (res[0]!=0) res[0][67]=a69;
+  a70=(a70*a83);
+  if (res[0]!=0) res[0][68]=a70;
+  a71=(a71*a83);
+  if (res[0]!=0) res[0][69]=a71;
+  a72=(a72*a83);
+  a71=(a72<a01);
+  a71=(!a71);
+  a71=(a71?a72:0);
+  if (res[0]!=0) res[0][70]=a71;
+  a73=(a73*a83);
+  if (res[0]!=0) res[0][71]=a73;
+  a74=(a74*a83);
+  if (res[0]!=0) res[0][72]=a74;
+  a75=(a75*a83);
+  if (res[0]!=0) res[0][73]=a75;
+  a76=(a76*a83);
+  if (res[0]!=0) res[0][74]=a76;
+  a77=(a77*a83);
+  if (res[0]!=0) res[0][75]=a77;
+  a78=(a78*a83);
+  if (res[0]!=0) res[0][76]=a78;
+  a79=(a79*a83);
+  if (res[0]!=0) res[0][77]=a79;
+  a80=(a80*a83);
+  if (res[0]!=0) res[0][78]=a80;
+  a81=(a81*a83);
+  if (res[0]!=0) res[0][79]=a81;
+  a82=(a82*a83);
+  a01=(a82<a01);
+  a01=(!a01);
+  a01=(a01?a82:0);
+  if (res[0]!=0) res[0][80]=a01;
+  return 0;
+}
+
+/* within_Q_hat:(i0[81])->(o0[81]) */
+static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a0, a1, a2, a3;
+  a0=9.9999999999899999e+05;
+  a1=arg[0]? arg[0][0] : 0;
+  a2=(a0<a1);
+  a3=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a1:0);
+  a3=(a3+a2);
+  if (res[0]!=0) res[0][0]=a3;
+  a3=arg[0]? arg[0][1] : 0;
+  if (res[0]!=0) res[0][1]=a3;
+  a3=arg[0]? arg[0][2] : 0;
+  if (res[0]!=0) res[0][2]=a3;
+  a3=arg[0]? arg[0][3] : 0;
+  if (res[0]!=0) res[0][3]=a3;
+  a3=arg[0]? arg[0][4] : 0;
+  if (res[0]!=0) res[0][4]=a3;
+  a3=arg[0]? arg[0][5] : 0;
+  if (res[0]!=0) res[0][5]=a3;
+  a3=arg[0]? arg[0][6] : 0;
+  if (res[0]!=0) res[0][6]=a3;
+  a3=arg[0]? arg[0][7] : 0;
+  if (res[0]!=0) res[0][7]=a3;
+  a3=arg[0]? arg[0][8] : 0;
+  if (res[0]!=0) res[0][8]=a3;
+  a3=arg[0]? arg[0][9] : 0;
+  if (res[0]!=0) res[0][9]=a3;
+  a3=arg[0]? arg[0][10] : 0;
+  a2=(a0<a3);
+  a1=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a3:0);
+  a1=(a1+a2);
+  if (res[0]!=0) res[0][10]=a1;
+  a1=arg[0]? arg[0][11] : 0;
+  if (res[0]!=0) res[0][11]=a1;
+  a1=arg[0]? arg[0][12] : 0;
+  if (res[0]!=0) res[0][12]=a1;
+  a1=arg[0]? arg[0][13] : 0;
+  if (res[0]!=0) res[0][13]=a1;
+  a1=arg[0]? arg[0][14] : 0;
+  if (res[0]!=0) res[0][14]=a1;
+  a1=arg[0]? arg[0][15] : 0;
+  if (res[0]!=0) res[0][15]=a1;
+  a1=arg[0]? arg[0][16] : 0;
+  if (res[0]!=0) res[0][16]=a1;
+  a1=arg[0]? arg[0][17] : 0;
+  if (res[0]!=0) res[0][17]=a1;
+  a1=arg[0]? arg[0][18] : 0;
+  if (res[0]!=0) res[0][18]=a1;
+  a1=arg[0]? arg[0][19] : 0;
+  if (res[0]!=0) res[0][19]=a1;
+  a1=arg[0]? arg[0][20] : 0;
+  a2=(a0<a1);
+  a3=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a1:0);
+  a3=(a3+a2);
+  if (res[0]!=0) res[0][20]=a3;
+  a3=arg[0]? arg[0][21] : 0;
+  if (res[0]!=0) res[0][21]=a3;
+  a3=arg[0]? arg[0][22] : 0;
+  if (res[0]!=0) res[0][22]=a3;
+  a3=arg[0]? arg[0][23] : 0;
+  if (res[0]!=0) res[0][23]=a3;
+  a3=arg[0]? arg[0][24] : 0;
+  if (res[0]!=0) res[0][24]=a3;
+  a3=arg[0]? arg[0][25] : 0;
+  if (res[0]!=0) res[0][25]=a3;
+  a3=arg[0]? arg[0][26] : 0;
+  if (res[0]!=0) res[0][26]=a3;
+  a3=arg[0]? arg[0][27] : 0;
+  if (res[0]!=0) res[0][27]=a3;
+  a3=arg[0]? arg[0][28] : 0;
+  if (res[0]!=0) res[0][28]=a3;
+  a3=arg[0]? arg[0][29] : 0;
+  if (res[0]!=0) res[0][29]=a3;
+  a3=arg[0]? arg[0][30] : 0;
+  a2=(a0<a3);
+  a1=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a3:0);
+  a1=(a1+a2);
+  if (res[0]!=0) res[0][30]=a1;
+  a1=arg[0]? arg[0][31] : 0;
+  if (res[0]!=0) res[0][31]=a1;
+  a1=arg[0]? arg[0][32] : 0;
+  if (res[0]!=0) res[0][32]=a1;
+  a1=arg[0]? arg[0][33] : 0;
+  if (res[0]!=0) res[0][33]=a1;
+  a1=arg[0]? arg[0][34] : 0;
+  if (res[0]!=0) res[0][34]=a1;
+  a1=arg[0]? arg[0][35] : 0;
+  if (res[0]!=0) res[0][35]=a1;
+  a1=arg[0]? arg[0][36] : 0;
+  if (res[0]!=0) res[0][36]=a1;
+  a1=arg[0]? arg[0][37] : 0;
+  if (res[0]!=0) res[0][37]=a1;
+  a1=arg[0]? arg[0][38] : 0;
+  if (res[0]!=0) res[0][38]=a1;
+  a1=arg[0]? arg[0][39] : 0;
+  if (res[0]!=0) res[0][39]=a1;
+  a1=arg[0]? arg[0][40] : 0;
+  a2=(a0<a1);
+  a3=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a1:0);
+  a3=(a3+a2);
+  if (res[0]!=0) res[0][40]=a3;
+  a3=arg[0]? arg[0][41] : 0;
+  if (res[0]!=0) res[0][41]=a3;
+  a3=arg[0]? arg[0][42] : 0;
+  if (res[0]!=0) res[0][42]=a3;
+  a3=arg[0]? arg[0][43] : 0;
+  if (res[0]!=0) res[0][43]=a3;
+  a3=arg[0]? arg[0][44] : 0;
+  if (res[0]!=0) res[0][44]=a3;
+  a3=arg[0]? arg[0][45] : 0;
+  if (res[0]!=0) res[0][45]=a3;
+  a3=arg[0]? arg[0][46] : 0;
+  if (res[0]!=0) res[0][46]=a3;
+  a3=arg[0]? arg[0][47] : 0;
+  if (res[0]!=0) res[0][47]=a3;
+  a3=arg[0]? arg[0][48] : 0;
+  if (res[0]!=0) res[0][48]=a3;
+  a3=arg[0]? arg[0][49] : 0;
+  if (res[0]!=0) res[0][49]=a3;
+  a3=arg[0]? arg[0][50] : 0;
+  a2=(a0<a3);
+  a0=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a3:0);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][50]=a0;
+  a0=arg[0]? arg[0][51] : 0;
+  if (res[0]!=0) res[0][51]=a0;
+  a0=arg[0]? arg[0][52] : 0;
+  if (res[0]!=0) res[0][52]=a0;
+  a0=arg[0]? arg[0][53] : 0;
+  if (res[0]!=0) res[0][53]=a0;
+  a0=arg[0]? arg[0][54] : 0;
+  if (res[0]!=0) res[0][54]=a0;
+  a0=arg[0]? arg[0][55] : 0;
+  if (res[0]!=0) res[0][55]=a0;
+  a0=arg[0]? arg[0][56] : 0;
+  if (res[0]!=0) res[0][56]=a0;
+  a0=arg[0]? arg[0][57] : 0;
+  if (res[0]!=0) res[0][57]=a0;
+  a0=arg[0]? arg[0][58] : 0;
+  if (res[0]!=0) res[0][58]=a0;
+  a0=arg[0]? arg[0][59] : 0;
+  if (res[0]!=0) res[0][59]=a0;
+  a0=arg[0]? arg[0][60] : 0;
+  if (res[0]!=0) res[0][60]=a0;
+  a0=arg[0]? arg[0][61] : 0;
+  if (res[0]!=0) res[0][61]=a0;
+  a0=arg[0]? arg[0][62] : 0;
+  if (res[0]!=0) res[0][62]=a0;
+  a0=arg[0]? arg[0][63] : 0;
+  if (res[0]!=0) res[0][63]=a0;
+  a0=arg[0]? arg[0][64] : 0;
+  if (res[0]!=0) res[0][64]=a0;
+  a0=arg[0]? arg[0][65] : 0;
+  if (res[0]!=0) res[0][65]=a0;
+  a0=arg[0]? arg[0][66] : 0;
+  if (res[0]!=0) res[0][66]=a0;
+  a0=arg[0]? arg[0][67] : 0;
+  if (res[0]!=0) res[0][67]=a0;
+  a0=arg[0]? arg[0][68] : 0;
+  if (res[0]!=0) res[0][68]=a0;
+  a0=arg[0]? arg[0][69] : 0;
+  if (res[0]!=0) res[0][69]=a0;
+  a0=arg[0]? arg[0][70] : 0;
+  if (res[0]!=0) res[0][70]=a0;
+  a0=arg[0]? arg[0][71] : 0;
+  if (res[0]!=0) res[0][71]=a0;
+  a0=arg[0]? arg[0][72] : 0;
+  if (res[0]!=0) res[0][72]=a0;
+  a0=arg[0]? arg[0][73] : 0;
+  if (res[0]!=0) res[0][73]=a0;
+  a0=arg[0]? arg[0][74] : 0;
+  if (res[0]!=0) res[0][74]=a0;
+  a0=arg[0]? arg[0][75] : 0;
+  if (res[0]!=0) res[0][75]=a0;
+  a0=arg[0]? arg[0][76] : 0;
+  if (res[0]!=0) res[0][76]=a0;
+  a0=arg[0]? arg[0][77] : 0;
+  if (res[0]!=0) res[0][77]=a0;
+  a0=arg[0]? arg[0][78] : 0;
+  if (res[0]!=0) res[0][78]=a0;
+  a0=arg[0]? arg[0][79] : 0;
+  if (res[0]!=0) res[0][79]=a0;
+  a0=arg[0]? arg[0][80] : 0;
+  if (res[0]!=0) res[0][80]=a0;
+  return 0;
+}
+
+/* within_R_hat:(i0[36])->(o0[36]) */
+static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a0, a1, a2, a3;
+  a0=9.9999999999899999e+05;
+  a1=arg[0]? arg[0][0] : 0;
+  a2=(a0<a1);
+  a3=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a1:0);
+  a3=(a3+a2);
+  if (res[0]!=0) res[0][0]=a3;
+  a3=arg[0]? arg[0][1] : 0;
+  if (res[0]!=0) res[0][1]=a3;
+  a3=arg[0]? arg[0][2] : 0;
+  if (res[0]!=0) res[0][2]=a3;
+  a3=arg[0]? arg[0][3] : 0;
+  if (res[0]!=0) res[0][3]=a3;
+  a3=arg[0]? arg[0][4] : 0;
+  if (res[0]!=0) res[0][4]=a3;
+  a3=arg[0]? arg[0][5] : 0;
+  if (res[0]!=0) res[0][5]=a3;
+  a3=arg[0]? arg[0][6] : 0;
+  if (res[0]!=0) res[0][6]=a3;
+  a3=arg[0]? arg[0][7] : 0;
+  a2=(a0<a3);
+  a1=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a3:0);
+  a1=(a1+a2);
+  if (res[0]!=0) res[0][7]=a1;
+  a1=arg[0]? arg[0][8] : 0;
+  if (res[0]!=0) res[0][8]=a1;
+  a1=arg[0]? arg[0][9] : 0;
+  if (res[0]!=0) res[0][9]=a1;
+  a1=arg[0]? arg[0][10] : 0;
+  if (res[0]!=0) res[0][10]=a1;
+  a1=arg[0]? arg[0][11] : 0;
+  if (res[0]!=0) res[0][11]=a1;
+  a1=arg[0]? arg[0][12] : 0;
+  if (res[0]!=0) res[0][12]=a1;
+  a1=arg[0]? arg[0][13] : 0;
+  if (res[0]!=0) res[0][13]=a1;
+  a1=arg[0]? arg[0][14] : 0;
+  a2=(a0<a1);
+  a3=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a1:0);
+  a3=(a3+a2);
+  if (res[0]!=0) res[0][14]=a3;
+  a3=arg[0]? arg[0][15] : 0;
+  if (res[0]!=0) res[0][15]=a3;
+  a3=arg[0]? arg[0][16] : 0;
+  if (res[0]!=0) res[0][16]=a3;
+  a3=arg[0]? arg[0][17] : 0;
+  if (res[0]!=0) res[0][17]=a3;
+  a3=arg[0]? arg[0][18] : 0;
+  if (res[0]!=0) res[0][18]=a3;
+  a3=arg[0]? arg[0][19] : 0;
+  if (res[0]!=0) res[0][19]=a3;
+  a3=arg[0]? arg[0][20] : 0;
+  if (res[0]!=0) res[0][20]=a3;
+  a3=arg[0]? arg[0][21] : 0;
+  a2=(a0<a3);
+  a1=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a3:0);
+  a1=(a1+a2);
+  if (res[0]!=0) res[0][21]=a1;
+  a1=arg[0]? arg[0][22] : 0;
+  if (res[0]!=0) res[0][22]=a1;
+  a1=arg[0]? arg[0][23] : 0;
+  if (res[0]!=0) res[0][23]=a1;
+  a1=arg[0]? arg[0][24] : 0;
+  if (res[0]!=0) res[0][24]=a1;
+  a1=arg[0]? arg[0][25] : 0;
+  if (res[0]!=0) res[0][25]=a1;
+  a1=arg[0]? arg[0][26] : 0;
+  if (res[0]!=0) res[0][26]=a1;
+  a1=arg[0]? arg[0][27] : 0;
+  if (res[0]!=0) res[0][27]=a1;
+  a1=arg[0]? arg[0][28] : 0;
+  a2=(a0<a1);
+  a3=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a1:0);
+  a3=(a3+a2);
+  if (res[0]!=0) res[0][28]=a3;
+  a3=arg[0]? arg[0][29] : 0;
+  if (res[0]!=0) res[0][29]=a3;
+  a3=arg[0]? arg[0][30] : 0;
+  if (res[0]!=0) res[0][30]=a3;
+  a3=arg[0]? arg[0][31] : 0;
+  if (res[0]!=0) res[0][31]=a3;
+  a3=arg[0]? arg[0][32] : 0;
+  if (res[0]!=0) res[0][32]=a3;
+  a3=arg[0]? arg[0][33] : 0;
+  if (res[0]!=0) res[0][33]=a3;
+  a3=arg[0]? arg[0][34] : 0;
+  if (res[0]!=0) res[0][34]=a3;
+  a3=arg[0]? arg[0][35] : 0;
+  a2=(a0<a3);
+  a0=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a3:0);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][35]=a0;
+  return 0;
+}
+
+/* within_stats:(i0[178])->(o0[178]) */
+static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
+  casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
+  casadi_real a024, a025, a026, a027, a028, a029, a030, a031, a032, a033, a034, a035;
+  casadi_real a036, a037, a038, a039, a040, a041, a042, a043, a044, a045, a046, a047;
+  casadi_real a048, a049, a050, a051, a052, a053, a054, a055, a056, a057, a058, a059;
+  casadi_real a060, a061, a062, a063, a064, a065, a066, a067, a068, a069, a070, a071;
+  casadi_real a072, a073, a074, a075, a076, a077, a078, a079, a080, a081, a082, a083;
+  casadi_real a084, a085, a086, a087, a088, a089, a090, a091, a092, a093, a094, a095;
+  casadi_real a096, a097, a098, a099, a100, a101, a102, a103, a104, a105, a106, a107;
+  casadi_real a108, a109, a110, a111, a112, a113, a114, a115, a116, a117, a118, a119;
+  casadi_real a120, a121, a122, a123, a124, a125, a126, a127, a128, a129, a130, a131;
+  casadi_real a132, a133, a134, a135, a136, a137, a138, a139, a140, a141, a142, a143;
+  casadi_real a144, a145, a146, a147, a148, a149, a150, a151, a152, a153, a154, a155;
+  casadi_real a156, a157, a158, a159, a160, a161, a162, a163, a164, a165, a166, a167;
+  casadi_real a168, a169, a170, a171, a172, a173, a174, a175, a176, a177, a178, a179;
+  a000=arg[0]? arg[0][0] : 0;
+  a001=casadi_sq(a000);
+  a002=arg[0]? arg[0][1] : 0;
+  a003=casadi_sq(a002);
+  a001=(a001+a003);
+  a003=arg[0]? arg[0][2] : 0;
+  a004=casadi_sq(a003);
+  a001=(a001+a004);
+  a004=arg[0]? arg[0][3] : 0;
+  a005=casadi_sq(a004);
+  a001=(a001+a005);
+  a005=arg[0]? arg[0][4] : 0;
+  a006=casadi_sq(a005);
+  a001=(a001+a006);
+  a006=arg[0]? arg[0][5] : 0;
+  a007=casadi_sq(a006);
+  a001=(a001+a007);
+  a007=arg[0]? arg[0][6] : 0;
+  a008=casadi_sq(a007);
+  a001=(a001+a008);
+  a008=arg[0]? arg[0][7] : 0;
+  a009=casadi_sq(a008);
+  a001=(a001+a009);
+  a009=arg[0]? arg[0][8] : 0;
+  a010=casadi_sq(a009);
+  a001=(a001+a010);
+  a010=arg[0]? arg[0][9] : 0;
+  a011=casadi_sq(a010);
+  a001=(a001+a011);
+  a011=arg[0]? arg[0][10] : 0;
+  a012=casadi_sq(a011);
+  a001=(a001+a012);
+  a012=arg[0]? arg[0][11] : 0;
+  a013=casadi_sq(a012);
+  a001=(a001+a013);
+  a013=arg[0]? arg[0][12] : 0;
+  a014=casadi_sq(a013);
+  a001=(a001+a014);
+  a014=arg[0]? arg[0][13] : 0;
+  a015=casadi_sq(a014);
+  a001=(a001+a015);
+  a015=arg[0]? arg[0][14] : 0;
+  a016=casadi_sq(a015);
+  a001=(a001+a016);
+  a016=arg[0]? arg[0][15] : 0;
+  a017=casadi_sq(a016);
+  a001=(a001+a017);
+  a017=arg[0]? arg[0][16] : 0;
+  a018=casadi_sq(a017);
+  a001=(a001+a018);
+  a018=arg[0]? arg[0][17] : 0;
+  a019=casadi_sq(a018);
+  a001=(a001+a019);
+  a019=arg[0]? arg[0][18] : 0;
+  a020=casadi_sq(a019);
+  a001=(a001+a020);
+  a020=arg[0]? arg[0][19] : 0;
+  a021=casadi_sq(a020);
+  a001=(a001+a021);
+  a021=arg[0]? arg[0][20] : 0;
+  a022=casadi_sq(a021);
+  a001=(a001+a022);
+  a022=arg[0]? arg[0][21] : 0;
+  a023=casadi_sq(a022);
+  a001=(a001+a023);
+  a023=arg[0]? arg[0][22] : 0;
+  a024=casadi_sq(a023);
+  a001=(a001+a024);
+  a024=arg[0]? arg[0][23] : 0;
+  a025=casadi_sq(a024);
+  a001=(a001+a025);
+  a025=arg[0]? arg[0][24] : 0;
+  a026=casadi_sq(a025);
+  a001=(a001+a026);
+  a026=arg[0]? arg[0][25] : 0;
+  a027=casadi_sq(a026);
+  a001=(a001+a027);
+  a027=arg[0]? arg[0][26] : 0;
+  a028=casadi_sq(a027);
+  a001=(a001+a028);
+  a028=arg[0]? arg[0][27] : 0;
+  a029=casadi_sq(a028);
+  a001=(a001+a029);
+  a029=arg[0]? arg[0][28] : 0;
+  a030=casadi_sq(a029);
+  a001=(a001+a030);
+  a030=arg[0]? arg[0][29] : 0;
+  a031=casadi_sq(a030);
+  a001=(a001+a031);
+  a031=arg[0]? arg[0][30] : 0;
+  a032=casadi_sq(a031);
+  a001=(a001+a032);
+  a032=arg[0]? arg[0][31] : 0;
+  a033=casadi_sq(a032);
+  a001=(a001+a033);
+  a033=arg[0]? arg[0][32] : 0;
+  a034=casadi_sq(a033);
+  a001=(a001+a034);
+  a034=arg[0]? arg[0][33] : 0;
+  a035=casadi_sq(a034);
+  a001=(a001+a035);
+  a035=arg[0]? arg[0][34] : 0;
+  a036=casadi_sq(a035);
+  a001=(a001+a036);
+  a036=arg[0]? arg[0][35] : 0;
+  a037=casadi_sq(a036);
+  a001=(a001+a037);
+  a037=arg[0]? arg[0][36] : 0;
+  a038=casadi_sq(a037);
+  a001=(a001+a038);
+  a038=arg[0]? arg[0][37] : 0;
+  a039=casadi_sq(a038);
+  a001=(a001+a039);
+  a039=arg[0]? arg[0][38] : 0;
+  a040=casadi_sq(a039);
+  a001=(a001+a040);
+  a040=arg[0]? arg[0][39] : 0;
+  a041=casadi_sq(a040);
+  a001=(a001+a041);
+  a041=arg[0]? arg[0][40] : 0;
+  a042=casadi_sq(a041);
+  a001=(a001+a042);
+  a042=arg[0]? arg[0][41] : 0;
+  a043=casadi_sq(a042);
+  a001=(a001+a043);
+  a043=arg[0]? arg[0][42] : 0;
+  a044=casadi_sq(a043);
+  a001=(a001+a044);
+  a044=arg[0]? arg[0][43] : 0;
+  a045=casadi_sq(a044);
+  a001=(a001+a045);
+  a045=arg[0]? arg[0][44] : 0;
+  a046=casadi_sq(a045);
+  a001=(a001+a046);
+  a046=arg[0]? arg[0][45] : 0;
+  a047=casadi_sq(a046);
+  a001=(a001+a047);
+  a047=arg[0]? arg[0][46] : 0;
+  a048=casadi_sq(a047);
+  a001=(a001+a048);
+  a048=arg[0]? arg[0][47] : 0;
+  a049=casadi_sq(a048);
+  a001=(a001+a049);
+  a049=arg[0]? arg[0][48] : 0;
+  a050=casadi_sq(a049);
+  a001=(a001+a050);
+  a050=arg[0]? arg[0][49] : 0;
+  a051=casadi_sq(a050);
+  a001=(a001+a051);
+  a051=arg[0]? arg[0][50] : 0;
+  a052=casadi_sq(a051);
+  a001=(a001+a052);
+  a052=arg[0]? arg[0][51] : 0;
+  a053=casadi_sq(a052);
+  a001=(a001+a053);
+  a053=arg[0]? arg[0][52] : 0;
+  a054=casadi_sq(a053);
+  a001=(a001+a054);
+  a054=arg[0]? arg[0][53] : 0;
+  a055=casadi_sq(a054);
+  a001=(a001+a055);
+  a055=arg[0]? arg[0][54] : 0;
+  a056=casadi_sq(a055);
+  a001=(a001+a056);
+  a056=arg[0]? arg[0][55] : 0;
+  a057=casadi_sq(a056);
+  a001=(a001+a057);
+  a057=arg[0]? arg[0][56] : 0;
+  a058=casadi_sq(a057);
+  a001=(a001+a058);
+  a058=arg[0]? arg[0][57] : 0;
+  a059=casadi_sq(a058);
+  a001=(a001+a059);
+  a059=arg[0]? arg[0][58] : 0;
+  a060=casadi_sq(a059);
+  a001=(a001+a060);
+  a060=arg[0]? arg[0][59] : 0;
+  a061=casadi_sq(a060);
+  a001=(a001+a061);
+  a061=arg[0]? arg[0][60] : 0;
+  a062=casadi_sq(a061);
+  a001=(a001+a062);
+  a062=arg[0]? arg[0][61] : 0;
+  a063=casadi_sq(a062);
+  a001=(a001+a063);
+  a063=arg[0]? arg[0][62] : 0;
+  a064=casadi_sq(a063);
+  a001=(a001+a064);
+  a064=arg[0]? arg[0][63] : 0;
+  a065=casadi_sq(a064);
+  a001=(a001+a065);
+  a065=arg[0]? arg[0][64] : 0;
+  a066=casadi_sq(a065);
+  a001=(a001+a066);
+  a066=arg[0]? arg[0][65] : 0;
+  a067=casadi_sq(a066);
+  a001=(a001+a067);
+  a067=arg[0]? arg[0][66] : 0;
+  a068=casadi_sq(a067);
+  a001=(a001+a068);
+  a068=arg[0]? arg[0][67] : 0;
+  a069=casadi_sq(a068);
+  a001=(a001+a069);
+  a069=arg[0]? arg[0][68] : 0;
+  a070=casadi_sq(a069);
+  a001=(a001+a070);
+  a070=arg[0]? arg[0][69] : 0;
+  a071=casadi_sq(a070);
+  a001=(a001+a071);
+  a071=arg[0]? arg[0][70] : 0;
+  a072=casadi_sq(a071);
+  a001=(a001+a072);
+  a072=arg[0]? arg[0][71] : 0;
+  a073=casadi_sq(a072);
+  a001=(a001+a073);
+  a073=arg[0]? arg[0][72] : 0;
+  a074=casadi_sq(a073);
+  a001=(a001+a074);
+  a074=arg[0]? arg[0][73] : 0;
+  a075=casadi_sq(a074);
+  a001=(a001+a075);
+  a075=arg[0]? arg[0][74] : 0;
+  a076=casadi_sq(a075);
+  a001=(a001+a076);
+  a076=arg[0]? arg[0][75] : 0;
+  a077=casadi_sq(a076);
+  a001=(a001+a077);
+  a077=arg[0]? arg[0][76] : 0;
+  a078=casadi_sq(a077);
+  a001=(a001+a078);
+  a078=arg[0]? arg[0][77] : 0;
+  a079=casadi_sq(a078);
+  a001=(a001+a079);
+  a079=arg[0]? arg[0][78] : 0;
+  a080=casadi_sq(a079);
+  a001=(a001+a080);
+  a080=arg[0]? arg[0][79] : 0;
+  a081=casadi_sq(a080);
+  a001=(a001+a081);
+  a081=arg[0]? arg[0][80] : 0;
+  a082=casadi_sq(a081);
+  a001=(a001+a082);
+  a082=arg[0]? arg[0][81] : 0;
+  a083=casadi_sq(a082);
+  a001=(a001+a083);
+  a083=arg[0]? arg[0][82] : 0;
+  a084=casadi_sq(a083);
+  a001=(a001+a084);
+  a084=arg[0]? arg[0][83] : 0;
+  a085=casadi_sq(a084);
+  a001=(a001+a085);
+  a085=arg[0]? arg[0][84] : 0;
+  a086=casadi_sq(a085);
+  a001=(a001+a086);
+  a086=arg[0]? arg[0][85] : 0;
+  a087=casadi_sq(a086);
+  a001=(a001+a087);
+  a087=arg[0]? arg[0][86] : 0;
+  a088=casadi_sq(a087);
+  a001=(a001+a088);
+  a088=arg[0]? arg[0][87] : 0;
+  a089=casadi_sq(a088);
+  a001=(a001+a089);
+  a089=arg[0]? arg[0][88] : 0;
+  a090=casadi_sq(a089);
+  a001=(a001+a090);
+  a090=arg[0]? arg[0][89] : 0;
+  a091=casadi_sq(a090);
+  a001=(a001+a091);
+  a091=arg[0]? arg[0][90] : 0;
+  a092=casadi_sq(a091);
+  a001=(a001+a092);
+  a092=arg[0]? arg[0][91] : 0;
+  a093=casadi_sq(a092);
+  a001=(a001+a093);
+  a093=arg[0]? arg[0][92] : 0;
+  a094=casadi_sq(a093);
+  a001=(a001+a094);
+  a094=arg[0]? arg[0][93] : 0;
+  a095=casadi_sq(a094);
+  a001=(a001+a095);
+  a095=arg[0]? arg[0][94] : 0;
+  a096=casadi_sq(a095);
+  a001=(a001+a096);
+  a096=arg[0]? arg[0][95] : 0;
+  a097=casadi_sq(a096);
+  a001=(a001+a097);
+  a097=arg[0]? arg[0][96] : 0;
+  a098=casadi_sq(a097);
+  a001=(a001+a098);
+  a098=arg[0]? arg[0][97] : 0;
+  a099=casadi_sq(a098);
+  a001=(a001+a099);
+  a099=arg[0]? arg[0][98] : 0;
+  a100=casadi_sq(a099);
+  a001=(a001+a100);
+  a100=arg[0]? arg[0][99] : 0;
+  a101=casadi_sq(a100);
+  a001=(a001+a101);
+  a101=arg[0]? arg[0][100] : 0;
+  a102=casadi_sq(a101);
+  a001=(a001+a102);
+  a102=arg[0]? arg[0][101] : 0;
+  a103=casadi_sq(a102);
+  a001=(a001+a103);
+  a103=arg[0]? arg[0][102] : 0;
+  a104=casadi_sq(a103);
+  a001=(a001+a104);
+  a104=arg[0]? arg[0][103] : 0;
+  a105=casadi_sq(a104);
+  a001=(a001+a105);
+  a105=arg[0]? arg[0][104] : 0;
+  a106=casadi_sq(a105);
+  a001=(a001+a106);
+  a106=arg[0]? arg[0][105] : 0;
+  a107=casadi_sq(a106);
+  a001=(a001+a107);
+  a107=arg[0]? arg[0][106] : 0;
+  a108=casadi_sq(a107);
+  a001=(a001+a108);
+  a108=arg[0]? arg[0][107] : 0;
+  a109=casadi_sq(a108);
+  a001=(a001+a109);
+  a109=arg[0]? arg[0][108] : 0;
+  a110=casadi_sq(a109);
+  a001=(a001+a110);
+  a110=arg[0]? arg[0][109] : 0;
+  a111=casadi_sq(a110);
+  a001=(a001+a111);
+  a111=arg[0]? arg[0][110] : 0;
+  a112=casadi_sq(a111);
+  a001=(a001+a112);
+  a112=arg[0]? arg[0][111] : 0;
+  a113=casadi_sq(a112);
+  a001=(a001+a113);
+  a113=arg[0]? arg[0][112] : 0;
+  a114=casadi_sq(a113);
+  a001=(a001+a114);
+  a114=arg[0]? arg[0][113] : 0;
+  a115=casadi_sq(a114);
+  a001=(a001+a115);
+  a115=arg[0]? arg[0][114] : 0;
+  a116=casadi_sq(a115);
+  a001=(a001+a116);
+  a116=arg[0]? arg[0][115] : 0;
+  a117=casadi_sq(a116);
+  a001=(a001+a117);
+  a117=arg[0]? arg[0][116] : 0;
+  a118=casadi_sq(a117);
+  a001=(a001+a118);
+  a118=arg[0]? arg[0][117] : 0;
+  a119=casadi_sq(a118);
+  a001=(a001+a119);
+  a119=arg[0]? arg[0][118] : 0;
+  a120=casadi_sq(a119);
+  a001=(a001+a120);
+  a120=arg[0]? arg[0][119] : 0;
+  a121=casadi_sq(a120);
+  a001=(a001+a121);
+  a121=arg[0]? arg[0][120] : 0;
+  a122=casadi_sq(a121);
+  a001=(a001+a122);
+  a122=arg[0]? arg[0][121] : 0;
+  a123=casadi_sq(a122);
+  a001=(a001+a123);
+  a123=arg[0]? arg[0][122] : 0;
+  a124=casadi_sq(a123);
+  a001=(a001+a124);
+  a124=arg[0]? arg[0][123] : 0;
+  a125=casadi_sq(a124);
+  a001=(a001+a125);
+  a125=arg[0]? arg[0][124] : 0;
+  a126=casadi_sq(a125);
+  a001=(a001+a126);
+  a126=arg[0]? arg[0][125] : 0;
+  a127=casadi_sq(a126);
+  a001=(a001+a127);
+  a127=arg[0]? arg[0][126] : 0;
+  a128=casadi_sq(a127);
+  a001=(a001+a128);
+  a128=arg[0]? arg[0][127] : 0;
+  a129=casadi_sq(a128);
+  a001=(a001+a129);
+  a129=arg[0]? arg[0][128] : 0;
+  a130=casadi_sq(a129);
+  a001=(a001+a130);
+  a130=arg[0]? arg[0][129] : 0;
+  a131=casadi_sq(a130);
+  a001=(a001+a131);
+  a131=arg[0]? arg[0][130] : 0;
+  a132=casadi_sq(a131);
+  a001=(a001+a132);
+  a132=arg[0]? arg[0][131] : 0;
+  a133=casadi_sq(a132);
+  a001=(a001+a133);
+  a133=arg[0]? arg[0][132] : 0;
+  a134=casadi_sq(a133);
+  a001=(a001+a134);
+  a134=arg[0]? arg[0][133] : 0;
+  a135=casadi_sq(a134);
+  a001=(a001+a135);
+  a135=arg[0]? arg[0][134] : 0;
+  a136=casadi_sq(a135);
+  a001=(a001+a136);
+  a136=arg[0]? arg[0][135] : 0;
+  a137=casadi_sq(a136);
+  a001=(a001+a137);
+  a137=arg[0]? arg[0][136] : 0;
+  a138=casadi_sq(a137);
+  a001=(a001+a138);
+  a138=arg[0]? arg[0][137] : 0;
+  a139=casadi_sq(a138);
+  a001=(a001+a139);
+  a139=arg[0]? arg[0][138] : 0;
+  a140=casadi_sq(a139);
+  a001=(a001+a140);
+  a140=arg[0]? arg[0][139] : 0;
+  a141=casadi_sq(a140);
+  a001=(a001+a141);
+  a141=arg[0]? arg[0][140] : 0;
+  a142=casadi_sq(a141);
+  a001=(a001+a142);
+  a142=arg[0]? arg[0][141] : 0;
+  a143=casadi_sq(a142);
+  a001=(a001+a143);
+  a143=arg[0]? arg[0][142] : 0;
+  a144=casadi_sq(a143);
+  a001=(a001+a144);
+  a144=arg[0]? arg[0][143] : 0;
+  a145=casadi_sq(a144);
+  a001=(a001+a145);
+  a145=arg[0]? arg[0][144] : 0;
+  a146=casadi_sq(a145);
+  a001=(a001+a146);
+  a146=arg[0]? arg[0][145] : 0;
+  a147=casadi_sq(a146);
+  a001=(a001+a147);
+  a147=arg[0]? arg[0][146] : 0;
+  a148=casadi_sq(a147);
+  a001=(a001+a148);
+  a148=arg[0]? arg[0][147] : 0;
+  a149=casadi_sq(a148);
+  a001=(a001+a149);
+  a149=arg[0]? arg[0][148] : 0;
+  a150=casadi_sq(a149);
+  a001=(a001+a150);
+  a150=arg[0]? arg[0][149] : 0;
+  a151=casadi_sq(a150);
+  a001=(a001+a151);
+  a151=arg[0]? arg[0][150] : 0;
+  a152=casadi_sq(a151);
+  a001=(a001+a152);
+  a152=arg[0]? arg[0][151] : 0;
+  a153=casadi_sq(a152);
+  a001=(a001+a153);
+  a153=arg[0]? arg[0][152] : 0;
+  a154=casadi_sq(a153);
+  a001=(a001+a154);
+  a154=arg[0]? arg[0][153] : 0;
+  a155=casadi_sq(a154);
+  a001=(a001+a155);
+  a155=arg[0]? arg[0][154] : 0;
+  a156=casadi_sq(a155);
+  a001=(a001+a156);
+  a156=arg[0]? arg[0][155] : 0;
+  a157=casadi_sq(a156);
+  a001=(a001+a157);
+  a157=arg[0]? arg[0][156] : 0;
+  a158=casadi_sq(a157);
+  a001=(a001+a158);
+  a158=arg[0]? arg[0][157] : 0;
+  a159=casadi_sq(a158);
+  a001=(a001+a159);
+  a159=arg[0]? arg[0][158] : 0;
+  a160=casadi_sq(a159);
+  a001=(a001+a160);
+  a160=arg[0]? arg[0][159] : 0;
+  a161=casadi_sq(a160);
+  a001=(a001+a161);
+  a161=arg[0]? arg[0][160] : 0;
+  a162=casadi_sq(a161);
+  a001=(a001+a162);
+  a162=arg[0]? arg[0][161] : 0;
+  a163=casadi_sq(a162);
+  a001=(a001+a163);
+  a163=arg[0]? arg[0][162] : 0;
+  a164=casadi_sq(a163);
+  a001=(a001+a164);
+  a164=arg[0]? arg[0][163] : 0;
+  a165=casadi_sq(a164);
+  a001=(a001+a165);
+  a165=arg[0]? arg[0][164] : 0;
+  a166=casadi_sq(a165);
+  a001=(a001+a166);
+  a166=arg[0]? arg[0][165] : 0;
+  a167=casadi_sq(a166);
+  a001=(a001+a167);
+  a167=arg[0]? arg[0][166] : 0;
+  a168=casadi_sq(a167);
+  a001=(a001+a168);
+  a168=arg[0]? arg[0][167] : 0;
+  a169=casadi_sq(a168);
+  a001=(a001+a169);
+  a169=arg[0]? arg[0][168] : 0;
+  a170=casadi_sq(a169);
+  a001=(a001+a170);
+  a170=arg[0]? arg[0][169] : 0;
+  a171=casadi_sq(a170);
+  a001=(a001+a171);
+  a171=arg[0]? arg[0][170] : 0;
+  a172=casadi_sq(a171);
+  a001=(a001+a172);
+  a172=arg[0]? arg[0][171] : 0;
+  a173=casadi_sq(a172);
+  a001=(a001+a173);
+  a173=arg[0]? arg[0][172] : 0;
+  a174=casadi_sq(a173);
+  a001=(a001+a174);
+  a174=arg[0]? arg[0][173] : 0;
+  a175=casadi_sq(a174);
+  a001=(a001+a175);
+  a175=arg[0]? arg[0][174] : 0;
+  a176=casadi_sq(a175);
+  a001=(a001+a176);
+  a176=arg[0]? arg[0][175] : 0;
+  a177=casadi_sq(a176);
+  a001=(a001+a177);
+  a177=arg[0]? arg[0][176] : 0;
+  a178=casadi_sq(a177);
+  a001=(a001+a178);
+  a178=arg[0]? arg[0][177] : 0;
+  a179=casadi_sq(a178);
+  a001=(a001+a179);
+  a179=9.9999999999999998e+23;
+  a001=(a001<=a179);
+  a000=(a001?a000:0);
+  if (res[0]!=0) res[0][0]=a000;
+  a002=(a001?a002:0);
+  if (res[0]!=0) res[0][1]=a002;
+  a003=(a001?a003:0);
+  if (res[0]!=0) res[0][2]=a003;
+  a004=(a001?a004:0);
+  if (res[0]!=0) res[0][3]=a004;
+  a005=(a001?a005:0);
+  if (res[0]!=0) res[0][4]=a005;
+  a006=(a001?a006:0);
+  if (res[0]!=0) res[0][5]=a006;
+  a007=(a001?a007:0);
+  if (res[0]!=0) res[0][6]=a007;
+  a008=(a001?a008:0);
+  if (res[0]!=0) res[0][7]=a008;
+  a009=(a001?a009:0);
+  if (res[0]!=0) res[0][8]=a009;
+  a010=(a001?a010:0);
+  if (res[0]!=0) res[0][9]=a010;
+  a011=(a001?a011:0);
+  if (res[0]!=0) res[0][10]=a011;
+  a012=(a001?a012:0);
+  if (res[0]!=0) res[0][11]=a012;
+  a013=(a001?a013:0);
+  if (res[0]!=0) res[0][12]=a013;
+  a014=(a001?a014:0);
+  if (res[0]!=0) res[0][13]=a014;
+  a015=(a001?a015:0);
+  if (res[0]!=0) res[0][14]=a015;
+  a016=(a001?a016:0);
+  if (res[0]!=0) res[0][15]=a016;
+  a017=(a001?a017:0);
+  if (res[0]!=0) res[0][16]=a017;
+  a018=(a001?a018:0);
+  if (res[0]!=0) res[0][17]=a018;
+  a019=(a001?a019:0);
+  if (res[0]!=0) res[0][18]=a019;
+  a020=(a001?a020:0);
+  if (res[0]!=0) res[0][19]=a020;
+  a021=(a001?a021:0);
+  if (res[0]!=0) res[0][20]=a021;
+  a022=(a001?a022:0);
+  if (res[0]!=0) res[0][21]=a022;
+  a023=(a001?a023:0);
+  if (res[0]!=0) res[0][22]=a023;
+  a024=(a001?a024:0);
+  if (res[0]!=0) res[0][23]=a024;
+  a025=(a001?a025:0);
+  if (res[0]!=0) res[0][24]=a025;
+  a026=(a001?a026:0);
+  if (res[0]!=0) res[0][25]=a026;
+  a027=(a001?a027:0);
+  if (res[0]!=0) res[0][26]=a027;
+  a028=(a001?a028:0);
+  if (res[0]!=0) res[0][27]=a028;
+  a029=(a001?a029:0);
+  if (res[0]!=0) res[0][28]=a029;
+  a030=(a001?a030:0);
+  if (res[0]!=0) res[0][29]=a030;
+  a031=(a001?a031:0);
+  if (res[0]!=0) res[0][30]=a031;
+  a032=(a001?a032:0);
+  if (res[0]!=0) res[0][31]=a032;
+  a033=(a001?a033:0);
+  if (res[0]!=0) res[0][32]=a033;
+  a034=(a001?a034:0);
+  if (res[0]!=0) res[0][33]=a034;
+  a035=(a001?a035:0);
+  if (res[0]!=0) res[0][34]=a035;
+  a036=(a001?a036:0);
+  if (res[0]!=0) res[0][35]=a036;
+  a037=(a001?a037:0);
+  if (res[0]!=0) res[0][36]=a037;
+  a038=(a001?a038:0);
+  if (res[0]!=0) res[0][37]=a038;
+  a039=(a001?a039:0);
+  if (res[0]!=0) res[0][38]=a039;
+  a040=(a001?a040:0);
+  if (res[0]!=0) res[0][39]=a040;
+  a041=(a001?a041:0);
+  if (res[0]!=0) res[0][40]=a041;
+  a042=(a001?a042:0);
+  if (res[0]!=0) res[0][41]=a042;
+  a043=(a001?a043:0);
+  if (res[0]!=0) res[0][42]=a043;
+  a044=(a001?a044:0);
+  if (res[0]!=0) res[0][43]=a044;
+  a045=(a001?a045:0);
+  if (res[0]!=0) res[0][44]=a045;
+  a046=(a001?a046:0);
+  if (res[0]!=0) res[0][45]=a046;
+  a047=(a001?a047:0);
+  if (res[0]!=0) res[0][46]=a047;
+  a048=(a001?a048:0);
+  if (res[0]!=0) res[0][47]=a048;
+  a049=(a001?a049:0);
+  if (res[0]!=0) res[0][48]=a049;
+  a050=(a001?a050:0);
+  if (res[0]!=0) res[0][49]=a050;
+  a051=(a001?a051:0);
+  if (res[0]!=0) res[0][50]=a051;
+  a052=(a001?a052:0);
+  if (res[0]!=0) res[0][51]=a052;
+  a053=(a001?a053:0);
+  if (res[0]!=0) res[0][52]=a053;
+  a054=(a001?a054:0);
+  if (res[0]!=0) res[0][53]=a054;
+  a055=(a001?a055:0);
+  if (res[0]!=0) res[0][54]=a055;
+  a056=(a001?a056:0);
+  if (res[0]!=0) res[0][55]=a056;
+  a057=(a001?a057:0);
+  if (res[0]!=0) res[0][56]=a057;
+  a058=(a001?a058:0);
+  if (res[0]!=0) res[0][57]=a058;
+  a059=(a001?a059:0);
+  if (res[0]!=0) res[0][58]=a059;
+  a060=(a001?a060:0);
+  if (res[0]!=0) res[0][59]=a060;
+  a061=(a001?a061:0);
+  if (res[0]!=0) res[0][60]=a061;
+  a062=(a001?a062:0);
+  if (res[0]!=0) res[0][61]=a062;
+  a063=(a001?a063:0);
+  if (res[0]!=0) res[0][62]=a063;
+  a064=(a001?a064:0);
+  if (res[0]!=0) res[0][63]=a064;
+  a065=(a001?a065:0);
+  if (res[0]!=0) res[0][64]=a065;
+  a066=(a001?a066:0);
+  if (res[0]!=0) res[0][65]=a066;
+  a067=(a001?a067:0);
+  if (res[0]!=0) res[0][66]=a067;
+  a068=(a001?a068:0);
+  if (res[0]!=0) res[0][67]=a068;
+  a069=(a001?a069:0);
+  if (res[0]!=0) res[0][68]=a069;
+  a070=(a001?a070:0);
+  if (res[0]!=0) res[0][69]=a070;
+  a071=(a001?a071:0);
+  if (res[0]!=0) res[0][70]=a071;
+  a072=(a001?a072:0);
+  if (res[0]!=0) res[0][71]=a072;
+  a073=(a001?a073:0);
+  if (res[0]!=0) res[0][72]=a073;
+  a074=(a001?a074:0);
+  if (res[0]!=0) res[0][73]=a074;
+  a075=(a001?a075:0);
+  if (res[0]!=0) res[0][74]=a075;
+  a076=(a001?a076:0);
+  if (res[0]!=0) res[0][75]=a076;
+  a077=(a001?a077:0);
+  if (res[0]!=0) res[0][76]=a077;
+  a078=(a001?a078:0);
+  if (res[0]!=0) res[0][77]=a078;
+  a079=(a001?a079:0);
+  if (res[0]!=0) res[0][78]=a079;
+  a080=(a001?a080:0);
+  if (res[0]!=0) res[0][79]=a080;
+  a081=(a001?a081:0);
+  if (res[0]!=0) res[0][80]=a081;
+  a082=(a001?a082:0);
+  if (res[0]!=0) res[0][81]=a082;
+  a083=(a001?a083:0);
+  if (res[0]!=0) res[0][82]=a083;
+  a084=(a001?a084:0);
+  if (res[0]!=0) res[0][83]=a084;
+  a085=(a001?a085:0);
+  if (res[0]!=0) res[0][84]=a085;
+  a086=(a001?a086:0);
+  if (res[0]!=0) res[0][85]=a086;
+  a087=(a001?a087:0);
+  if (res[0]!=0) res[0][86]=a087;
+  a088=(a001?a088:0);
+  if (res[0]!=0) res[0][87]=a088;
+  a089=(a001?a089:0);
+  if (res[0]!=0) res[0][88]=a089;
+  a090=(a001?a090:0);
+  if (res[0]!=0) res[0][89]=a090;
+  a091=(a001?a091:0);
+  if (res[0]!=0) res[0][90]=a091;
+  a092=(a001?a092:0);
+  if (res[0]!=0) res[0][91]=a092;
+  a093=(a001?a093:0);
+  if (res[0]!=0) res[0][92]=a093;
+  a094=(a001?a094:0);
+  if (res[0]!=0) res[0][93]=a094;
+  a095=(a001?a095:0);
+  if (res[0]!=0) res[0][94]=a095;
+  a096=(a001?a096:0);
+  if (res[0]!=0) res[0][95]=a096;
+  a097=(a001?a097:0);
+  if (res[0]!=0) res[0][96]=a097;
+  a098=(a001?a098:0);
+  if (res[0]!=0) res[0][97]=a098;
+  a099=(a001?a099:0);
+  if (res[0]!=0) res[0][98]=a099;
+  a100=(a001?a100:0);
+  if (res[0]!=0) res[0][99]=a100;
+  a101=(a001?a101:0);
+  if (res[0]!=0) res[0][100]=a101;
+  a102=(a001?a102:0);
+  if (res[0]!=0) res[0][101]=a102;
+  a103=(a001?a103:0);
+  if (res[0]!=0) res[0][102]=a103;
+  a104=(a001?a104:0);
+  if (res[0]!=0) res[0][103]=a104;
+  a105=(a001?a105:0);
+  if (res[0]!=0) res[0][104]=a105;
+  a106=(a001?a106:0);
+  if (res[0]!=0) res[0][105]=a106;
+  a107=(a001?a107:0);
+  if (res[0]!=0) res[0][106]=a107;
+  a108=(a001?a108:0);
+  if (res[0]!=0) res[0][107]=a108;
+  a109=(a001?a109:0);
+  if (res[0]!=0) res[0][108]=a109;
+  a110=(a001?a110:0);
+  if (res[0]!=0) res[0][109]=a110;
+  a111=(a001?a111:0);
+  if (res[0]!=0) res[0][110]=a111;
+  a112=(a001?a112:0);
+  if (res[0]!=0) res[0][111]=a112;
+  a113=(a001?a113:0);
+  if (res[0]!=0) res[0][112]=a113;
+  a114=(a001?a114:0);
+  if (res[0]!=0) res[0][113]=a114;
+  a115=(a001?a115:0);
+  if (res[0]!=0) res[0][114]=a115;
+  a116=(a001?a116:0);
+  if (res[0]!=0) res[0][115]=a116;
+  a117=(a001?a117:0);
+  if (res[0]!=0) res[0][116]=a117;
+  a118=(a001?a118:0);
+  if (res[0]!=0) res[0][117]=a118;
+  a119=(a001?a119:0);
+  if (res[0]!=0) res[0][118]=a119;
+  a120=(a001?a120:0);
+  if (res[0]!=0) res[0][119]=a120;
+  a121=(a001?a121:0);
+  if (res[0]!=0) res[0][120]=a121;
+  a122=(a001?a122:0);
+  if (res[0]!=0) res[0][121]=a122;
+  a123=(a001?a123:0);
+  if (res[0]!=0) res[0][122]=a123;
+  a124=(a001?a124:0);
+  if (res[0]!=0) res[0][123]=a124;
+  a125=(a001?a125:0);
+  if (res[0]!=0) res[0][124]=a125;
+  a126=(a001?a126:0);
+  if (res[0]!=0) res[0][125]=a126;
+  a127=(a001?a127:0);
+  if (res[0]!=0) res[0][126]=a127;
+  a128=(a001?a128:0);
+  if (res[0]!=0) res[0][127]=a128;
+  a129=(a001?a129:0);
+  if (res[0]!=0) res[0][128]=a129;
+  a130=(a001?a130:0);
+  if (res[0]!=0) res[0][129]=a130;
+  a131=(a001?a131:0);
+  if (res[0]!=0) res[0][130]=a131;
+  a132=(a001?a132:0);
+  if (res[0]!=0) res[0][131]=a132;
+  a133=(a001?a133:0);
+  if (res[0]!=0) res[0][132]=a133;
+  a134=(a001?a134:0);
+  if (res[0]!=0) res[0][133]=a134;
+  a135=(a001?a135:0);
+  if (res[0]!=0) res[0][134]=a135;
+  a136=(a001?a136:0);
+  if (res[0]!=0) res[0][135]=a136;
+  a137=(a001?a137:0);
+  if (res[0]!=0) res[0][136]=a137;
+  a138=(a001?a138:0);
+  if (res[0]!=0) res[0][137]=a138;
+  a139=(a001?a139:0);
+  if (res[0]!=0) res[0][138]=a139;
+  a140=(a001?a140:0);
+  if (res[0]!=0) res[0][139]=a140;
+  a141=(a001?a141:0);
+  if (res[0]!=0) res[0][140]=a141;
+  a142=(a001?a142:0);
+  if (res[0]!=0) res[0][141]=a142;
+  a143=(a001?a143:0);
+  if (res[0]!=0) res[0][142]=a143;
+  a144=(a001?a144:0);
+  if (res[0]!=0) res[0][143]=a144;
+  a145=(a001?a145:0);
+  if (res[0]!=0) res[0][144]=a145;
+  a146=(a001?a146:0);
+  if (res[0]!=0) res[0][145]=a146;
+  a147=(a001?a147:0);
+  if (res[0]!=0) res[0][146]=a147;
+  a148=(a001?a148:0);
+  if (res[0]!=0) res[0][147]=a148;
+  a149=(a001?a149:0);
+  if (res[0]!=0) res[0][148]=a149;
+  a150=(a001?a150:0);
+  if (res[0]!=0) res[0][149]=a150;
+  a151=(a001?a151:0);
+  if (res[0]!=0) res[0][150]=a151;
+  a152=(a001?a152:0);
+  if (res[0]!=0) res[0][151]=a152;
+  a153=(a001?a153:0);
+  if (res[0]!=0) res[0][152]=a153;
+  a154=(a001?a154:0);
+  if (res[0]!=0) res[0][153]=a154;
+  a155=(a001?a155:0);
+  if (res[0]!=0) res[0][154]=a155;
+  a156=(a001?a156:0);
+  if (res[0]!=0) res[0][155]=a156;
+  a157=(a001?a157:0);
+  if (res[0]!=0) res[0][156]=a157;
+  a158=(a001?a158:0);
+  if (res[0]!=0) res[0][157]=a158;
+  a159=(a001?a159:0);
+  if (res[0]!=0) res[0][158]=a159;
+  a160=(a001?a160:0);
+  if (res[0]!=0) res[0][159]=a160;
+  a161=(a001?a161:0);
+  if (res[0]!=0) res[0][160]=a161;
+  a162=(a001?a162:0);
+  if (res[0]!=0) res[0][161]=a162;
+  a163=(a001?a163:0);
+  if (res[0]!=0) res[0][162]=a163;
+  a164=(a001?a164:0);
+  if (res[0]!=0) res[0][163]=a164;
+  a165=(a001?a165:0);
+  if (res[0]!=0) res[0][164]=a165;
+  a166=(a001?a166:0);
+  if (res[0]!=0) res[0][165]=a166;
+  a167=(a001?a167:0);
+  if (res[0]!=0) res[0][166]=a167;
+  a168=(a001?a168:0);
+  if (res[0]!=0) res[0][167]=a168;
+  a169=(a001?a169:0);
+  if (res[0]!=0) res[0][168]=a169;
+  a170=(a001?a170:0);
+  if (res[0]!=0) res[0][169]=a170;
+  a171=(a001?a171:0);
+  if (res[0]!=0) res[0][170]=a171;
+  a172=(a001?a172:0);
+  if (res[0]!=0) res[0][171]=a172;
+  a173=(a001?a173:0);
+  if (res[0]!=0) res[0][172]=a173;
+  a174=(a001?a174:0);
+  if (res[0]!=0) res[0][173]=a174;
+  a175=(a001?a175:0);
+  if (res[0]!=0) res[0][174]=a175;
+  a176=(a001?a176:0);
+  if (res[0]!=0) res[0][175]=a176;
+  a177=(a001?a177:0);
+  if (res[0]!=0) res[0][176]=a177;
+  a001=(a001?a178:0);
+  if (res[0]!=0) res[0][177]=a001;
+  return 0;
+}
+
+/* fuzzy_switch:(residual[3],held[3],armed,threshold)->(held_next[3],membership[3],phi1) */
+static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3, a4, a5, a6, a7, a8;
   a0=arg[2]? arg[2][0] : 0;
   a1=arg[0]? arg[0][0] : 0;
@@ -39735,7 +41721,7 @@ static int casadi_f12(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* hinf_law:(xc[9],e[3],edot[3])->(xc_next[9],v_fb[3]) */
-static int casadi_f13(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f18(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
   casadi_real a24, a25, a26, a27;
@@ -39898,7 +41884,7 @@ static int casadi_f13(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* feedback_linearisation:(theta[3],omega[3],v[3],rho[3])->(tau[3]) */
-static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22;
   a00=5.3270000000000006e-01;
@@ -40055,7 +42041,7 @@ static int casadi_f14(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* smc_law:(e[3],edot[3],alpha_ref[3])->(v[3]) */
-static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f20(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3, a4, a5, a6;
   a0=arg[2]? arg[2][0] : 0;
   a1=20.;
@@ -40104,7 +42090,7 @@ static int casadi_f15(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* ntsm_law:(e[3],edot[3],alpha_ref[3])->(v[3]) */
-static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f21(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   a00=arg[2]? arg[2][0] : 0;
   a01=6.;
@@ -40183,9 +42169,10 @@ static int casadi_f16(const casadi_real** arg, casadi_real** res, casadi_int* iw
 /* hrftc_casadi_controller_step:(state[410],y[6],theta_ref[3],omega_ref[3],alpha_ref[3])->(state_next[410],tau[3],x_hat[6],rho_hat[3],residual[3],alarm[3],phi1,active_law,nis,guards[2],jumps[3],gated[6],gate_count[6]) */
 static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_int i;
-  casadi_real **res1=res+13, *rr, w06, *w07=w+595, *w08=w+598, *w09=w+604, *w10=w+613, *w11=w+694, *w12=w+775, *w13=w+811, w14, w15;
-  casadi_real *w16=w+989, *w17=w+991, *w18=w+994, *w19=w+1000, w20, w21, w22, w23, w24, *w25=w+1003, *w26=w+1006, w27;
-  casadi_real *w28=w+1009, *w29=w+1012, *w30=w+1015, *w31=w+1018, *w32=w+1021, *w33=w+1030, *w34=w+1033, *w35=w+1036, *w36=w+1039;
+  casadi_real **res1=res+13, *rr, *w01=w+595, *w02=w+604, *w04=w+685, *w05=w+721, w06, *w07=w+899, *w08=w+902, *w09=w+908, *w10=w+917, *w11=w+998;
+  casadi_real *w12=w+1079, *w13=w+1115, w14, w15, *w16=w+1293, *w17=w+1295, *w18=w+1298, *w19=w+1304, w20, w21, w22, w23;
+  casadi_real w24, w25, w26, *w27=w+1307, *w28=w+1310, w29, *w30=w+1313, *w31=w+1316, *w32=w+1319, *w33=w+1322, *w34=w+1325, *w35=w+1334;
+  casadi_real *w36=w+1337, *w37=w+1340, *w38=w+1343;
   const casadi_real **arg1=arg+5, *cr, *cs, *wr00, *wr01, *wr02, *wr03, *wr04, *wr05, *wr07, *wr08;
   /* #0: @0 = input[0][0] */
   wr00 = arg[0] ? arg[0] : casadi_zeros;
@@ -40229,227 +42216,258 @@ static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[9]=w18;
   res1[10]=w19;
   if (casadi_f11(arg1, res1, iw, w, 0)) return 1;
-  /* #13: output[0][0] = @9 */
-  casadi_copy(w09, 9, res[0]);
-  /* #14: output[0][1] = @10 */
-  if (res[0]) casadi_copy(w10, 81, res[0]+9);
-  /* #15: output[0][2] = @11 */
-  if (res[0]) casadi_copy(w11, 81, res[0]+90);
-  /* #16: output[0][3] = @12 */
-  if (res[0]) casadi_copy(w12, 36, res[0]+171);
-  /* #17: output[0][4] = @13 */
-  if (res[0]) casadi_copy(w13, 178, res[0]+207);
-  /* #18: output[0][5] = @14 */
+  /* #13: @1 = within_x_hat(@9) */
+  arg1[0]=w09;
+  res1[0]=w01;
+  if (casadi_f12(arg1, res1, iw, w, 0)) return 1;
+  /* #14: output[0][0] = @1 */
+  casadi_copy(w01, 9, res[0]);
+  /* #15: @10 = vec(@10) */
+  /* #16: @2 = within_P(@10) */
+  arg1[0]=w10;
+  res1[0]=w02;
+  if (casadi_f13(arg1, res1, iw, w, 0)) return 1;
+  /* #17: output[0][1] = @2 */
+  if (res[0]) casadi_copy(w02, 81, res[0]+9);
+  /* #18: @11 = vec(@11) */
+  /* #19: @2 = within_Q_hat(@11) */
+  arg1[0]=w11;
+  res1[0]=w02;
+  if (casadi_f14(arg1, res1, iw, w, 0)) return 1;
+  /* #20: output[0][2] = @2 */
+  if (res[0]) casadi_copy(w02, 81, res[0]+90);
+  /* #21: @12 = vec(@12) */
+  /* #22: @4 = within_R_hat(@12) */
+  arg1[0]=w12;
+  res1[0]=w04;
+  if (casadi_f15(arg1, res1, iw, w, 0)) return 1;
+  /* #23: output[0][3] = @4 */
+  if (res[0]) casadi_copy(w04, 36, res[0]+171);
+  /* #24: @5 = within_stats(@13) */
+  arg1[0]=w13;
+  res1[0]=w05;
+  if (casadi_f16(arg1, res1, iw, w, 0)) return 1;
+  /* #25: output[0][4] = @5 */
+  if (res[0]) casadi_copy(w05, 178, res[0]+207);
+  /* #26: output[0][5] = @14 */
   if (res[0]) res[0][385] = w14;
-  /* #19: @6 = 0 */
-  w06 = 0.;
-  /* #20: @20 = @0[403] */
-  w20 = wr00[403];
-  /* #21: @6 = (@6==@20) */
-  w06  = (w06==w20);
-  /* #22: @7 = @0[398:401] */
+  /* #27: @6 = 10000 */
+  w06 = 10000.;
+  /* #28: @20 = -10000 */
+  w20 = -10000.;
+  /* #29: @21 = 0 */
+  w21 = 0.;
+  /* #30: @22 = @0[403] */
+  w22 = wr00[403];
+  /* #31: @21 = (@21==@22) */
+  w21  = (w21==w22);
+  /* #32: @7 = @0[398:401] */
   wr07 = wr00+398;
-  /* #23: @21 = @0[402] */
-  w21 = wr00[402];
-  /* #24: @22 = 1e-12 */
-  w22 = 9.9999999999999998e-13;
-  /* #25: @22 = (@21-@22) */
-  w22  = (w21-w22);
-  /* #26: @23 = 0.001 */
-  w23 = 1.0000000000000000e-03;
-  /* #27: @24 = 1 */
-  w24 = 1.;
-  /* #28: @14 = (@14-@24) */
-  w14 -= w24;
-  /* #29: @23 = (@23*@14) */
-  w23 *= w14;
-  /* #30: @22 = (@22<=@23) */
-  w22  = (w22<=w23);
-  /* #31: @23 = @0[401] */
-  w23 = wr00[401];
-  /* #32: {@25, @26, @14} = fuzzy_switch(@19, @7, @22, @23) */
+  /* #33: @23 = @0[402] */
+  w23 = wr00[402];
+  /* #34: @24 = 1e-12 */
+  w24 = 9.9999999999999998e-13;
+  /* #35: @24 = (@23-@24) */
+  w24  = (w23-w24);
+  /* #36: @25 = 0.001 */
+  w25 = 1.0000000000000000e-03;
+  /* #37: @26 = 1 */
+  w26 = 1.;
+  /* #38: @14 = (@14-@26) */
+  w14 -= w26;
+  /* #39: @25 = (@25*@14) */
+  w25 *= w14;
+  /* #40: @24 = (@24<=@25) */
+  w24  = (w24<=w25);
+  /* #41: @25 = @0[401] */
+  w25 = wr00[401];
+  /* #42: {@27, @28, @14} = fuzzy_switch(@19, @7, @24, @25) */
   arg1[0]=w19;
   arg1[1]=wr07;
-  arg1[2]=(&w22);
-  arg1[3]=(&w23);
-  res1[0]=w25;
-  res1[1]=w26;
+  arg1[2]=(&w24);
+  arg1[3]=(&w25);
+  res1[0]=w27;
+  res1[1]=w28;
   res1[2]=(&w14);
-  if (casadi_f12(arg1, res1, iw, w, 0)) return 1;
-  /* #33: @14 = (@6?@14:0) */
-  w14  = (w06?w14:0);
-  /* #34: @6 = (!@6) */
-  w06 = (! w06 );
-  /* #35: @24 = 1 */
-  w24 = 1.;
-  /* #36: @24 = (@24==@20) */
-  w24  = (w24==w20);
-  /* #37: @27 = 1 */
-  w27 = 1.;
-  /* #38: @24 = (@24?@27:0) */
-  w24  = (w24?w27:0);
-  /* #39: @6 = (@6?@24:0) */
-  w06  = (w06?w24:0);
-  /* #40: @14 = (@14+@6) */
-  w14 += w06;
-  /* #41: @7 = @9[:3] */
+  if (casadi_f17(arg1, res1, iw, w, 0)) return 1;
+  /* #43: @14 = (@21?@14:0) */
+  w14  = (w21?w14:0);
+  /* #44: @21 = (!@21) */
+  w21 = (! w21 );
+  /* #45: @26 = 1 */
+  w26 = 1.;
+  /* #46: @26 = (@26==@22) */
+  w26  = (w26==w22);
+  /* #47: @29 = 1 */
+  w29 = 1.;
+  /* #48: @26 = (@26?@29:0) */
+  w26  = (w26?w29:0);
+  /* #49: @21 = (@21?@26:0) */
+  w21  = (w21?w26:0);
+  /* #50: @14 = (@14+@21) */
+  w14 += w21;
+  /* #51: @7 = @9[:3] */
   for (rr=w07, cs=w09+0; cs!=w09+3; cs+=1) *rr++ = *cs;
-  /* #42: @28 = @9[3:6] */
-  for (rr=w28, cs=w09+3; cs!=w09+6; cs+=1) *rr++ = *cs;
-  /* #43: @29 = input[4][0] */
-  casadi_copy(arg[4], 3, w29);
-  /* #44: @1 = @0[389:398] */
+  /* #52: @30 = @9[3:6] */
+  for (rr=w30, cs=w09+3; cs!=w09+6; cs+=1) *rr++ = *cs;
+  /* #53: @31 = input[4][0] */
+  casadi_copy(arg[4], 3, w31);
+  /* #54: @1 = @0[389:398] */
   wr01 = wr00+389;
-  /* #45: @30 = input[2][0] */
-  casadi_copy(arg[2], 3, w30);
-  /* #46: @30 = (@7-@30) */
-  for (i=0, rr=w30, cr=w07, cs=w30; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  /* #47: @31 = input[3][0] */
-  casadi_copy(arg[3], 3, w31);
-  /* #48: @31 = (@28-@31) */
-  for (i=0, rr=w31, cr=w28, cs=w31; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  /* #49: {@32, @33} = hinf_law(@1, @30, @31) */
+  /* #55: @32 = input[2][0] */
+  casadi_copy(arg[2], 3, w32);
+  /* #56: @32 = (@7-@32) */
+  for (i=0, rr=w32, cr=w07, cs=w32; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
+  /* #57: @33 = input[3][0] */
+  casadi_copy(arg[3], 3, w33);
+  /* #58: @33 = (@30-@33) */
+  for (i=0, rr=w33, cr=w30, cs=w33; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
+  /* #59: {@34, @35} = hinf_law(@1, @32, @33) */
   arg1[0]=wr01;
-  arg1[1]=w30;
-  arg1[2]=w31;
-  res1[0]=w32;
-  res1[1]=w33;
-  if (casadi_f13(arg1, res1, iw, w, 0)) return 1;
-  /* #50: @33 = (@29+@33) */
-  for (i=0, rr=w33, cr=w29, cs=w33; i<3; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  /* #51: @34 = zeros(3x1) */
-  casadi_clear(w34, 3);
-  /* #52: @35 = feedback_linearisation(@7, @28, @33, @34) */
-  arg1[0]=w07;
-  arg1[1]=w28;
+  arg1[1]=w32;
   arg1[2]=w33;
-  arg1[3]=w34;
-  res1[0]=w35;
-  if (casadi_f14(arg1, res1, iw, w, 0)) return 1;
-  /* #53: @35 = (@14*@35) */
-  for (i=0, rr=w35, cs=w35; i<3; ++i) (*rr++)  = (w14*(*cs++));
-  /* #54: @6 = 1 */
-  w06 = 1.;
-  /* #55: @6 = (@6-@14) */
-  w06 -= w14;
-  /* #56: @24 = 3 */
-  w24 = 3.;
-  /* #57: @24 = (@24==@20) */
-  w24  = (w24==w20);
-  /* #58: @33 = smc_law(@30, @31, @29) */
-  arg1[0]=w30;
-  arg1[1]=w31;
-  arg1[2]=w29;
-  res1[0]=w33;
-  if (casadi_f15(arg1, res1, iw, w, 0)) return 1;
-  /* #59: @33 = (@24?@33:0) */
-  for (i=0, rr=w33, cs=w33; i<3; ++i) (*rr++)  = (w24?cs[i]:0);
-  /* #60: @24 = (!@24) */
-  w24 = (! w24 );
-  /* #61: @34 = ntsm_law(@30, @31, @29) */
-  arg1[0]=w30;
-  arg1[1]=w31;
-  arg1[2]=w29;
   res1[0]=w34;
-  if (casadi_f16(arg1, res1, iw, w, 0)) return 1;
-  /* #62: @34 = (@24?@34:0) */
-  for (i=0, rr=w34, cs=w34; i<3; ++i) (*rr++)  = (w24?cs[i]:0);
-  /* #63: @33 = (@33+@34) */
-  for (i=0, rr=w33, cs=w34; i<3; ++i) (*rr++) += (*cs++);
-  /* #64: @34 = ones(3x1) */
-  casadi_fill(w34, 3, 1.);
-  /* #65: @34 = (@34-@26) */
-  for (i=0, rr=w34, cs=w26; i<3; ++i) (*rr++) -= (*cs++);
-  /* #66: @26 = @9[6:9] */
-  for (rr=w26, cs=w09+6; cs!=w09+9; cs+=1) *rr++ = *cs;
-  /* #67: @34 = (@34*@26) */
-  for (i=0, rr=w34, cs=w26; i<3; ++i) (*rr++) *= (*cs++);
-  /* #68: @30 = feedback_linearisation(@7, @28, @33, @34) */
+  res1[1]=w35;
+  if (casadi_f18(arg1, res1, iw, w, 0)) return 1;
+  /* #60: @35 = (@31+@35) */
+  for (i=0, rr=w35, cr=w31, cs=w35; i<3; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  /* #61: @36 = zeros(3x1) */
+  casadi_clear(w36, 3);
+  /* #62: @37 = feedback_linearisation(@7, @30, @35, @36) */
   arg1[0]=w07;
-  arg1[1]=w28;
-  arg1[2]=w33;
-  arg1[3]=w34;
-  res1[0]=w30;
-  if (casadi_f14(arg1, res1, iw, w, 0)) return 1;
-  /* #69: @30 = (@6*@30) */
-  for (i=0, rr=w30, cs=w30; i<3; ++i) (*rr++)  = (w06*(*cs++));
-  /* #70: @35 = (@35+@30) */
-  for (i=0, rr=w35, cs=w30; i<3; ++i) (*rr++) += (*cs++);
-  /* #71: output[0][6] = @35 */
-  if (res[0]) casadi_copy(w35, 3, res[0]+386);
-  /* #72: output[0][7] = @32 */
-  if (res[0]) casadi_copy(w32, 9, res[0]+389);
-  /* #73: output[0][8] = @25 */
-  if (res[0]) casadi_copy(w25, 3, res[0]+398);
-  /* #74: output[0][9] = @23 */
-  if (res[0]) res[0][401] = w23;
-  /* #75: output[0][10] = @21 */
-  if (res[0]) res[0][402] = w21;
-  /* #76: output[0][11] = @20 */
-  if (res[0]) res[0][403] = w20;
-  /* #77: @8 = @0[404:410] */
+  arg1[1]=w30;
+  arg1[2]=w35;
+  arg1[3]=w36;
+  res1[0]=w37;
+  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
+  /* #63: @37 = (@14*@37) */
+  for (i=0, rr=w37, cs=w37; i<3; ++i) (*rr++)  = (w14*(*cs++));
+  /* #64: @21 = 1 */
+  w21 = 1.;
+  /* #65: @21 = (@21-@14) */
+  w21 -= w14;
+  /* #66: @26 = 3 */
+  w26 = 3.;
+  /* #67: @26 = (@26==@22) */
+  w26  = (w26==w22);
+  /* #68: @35 = smc_law(@32, @33, @31) */
+  arg1[0]=w32;
+  arg1[1]=w33;
+  arg1[2]=w31;
+  res1[0]=w35;
+  if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
+  /* #69: @35 = (@26?@35:0) */
+  for (i=0, rr=w35, cs=w35; i<3; ++i) (*rr++)  = (w26?cs[i]:0);
+  /* #70: @26 = (!@26) */
+  w26 = (! w26 );
+  /* #71: @36 = ntsm_law(@32, @33, @31) */
+  arg1[0]=w32;
+  arg1[1]=w33;
+  arg1[2]=w31;
+  res1[0]=w36;
+  if (casadi_f21(arg1, res1, iw, w, 0)) return 1;
+  /* #72: @36 = (@26?@36:0) */
+  for (i=0, rr=w36, cs=w36; i<3; ++i) (*rr++)  = (w26?cs[i]:0);
+  /* #73: @35 = (@35+@36) */
+  for (i=0, rr=w35, cs=w36; i<3; ++i) (*rr++) += (*cs++);
+  /* #74: @36 = ones(3x1) */
+  casadi_fill(w36, 3, 1.);
+  /* #75: @36 = (@36-@28) */
+  for (i=0, rr=w36, cs=w28; i<3; ++i) (*rr++) -= (*cs++);
+  /* #76: @28 = @9[6:9] */
+  for (rr=w28, cs=w09+6; cs!=w09+9; cs+=1) *rr++ = *cs;
+  /* #77: @36 = (@36*@28) */
+  for (i=0, rr=w36, cs=w28; i<3; ++i) (*rr++) *= (*cs++);
+  /* #78: @32 = feedback_linearisation(@7, @30, @35, @36) */
+  arg1[0]=w07;
+  arg1[1]=w30;
+  arg1[2]=w35;
+  arg1[3]=w36;
+  res1[0]=w32;
+  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
+  /* #79: @32 = (@21*@32) */
+  for (i=0, rr=w32, cs=w32; i<3; ++i) (*rr++)  = (w21*(*cs++));
+  /* #80: @37 = (@37+@32) */
+  for (i=0, rr=w37, cs=w32; i<3; ++i) (*rr++) += (*cs++);
+  /* #81: @37 = fmax(@20,@37) */
+  for (i=0, rr=w37, cs=w37; i<3; ++i) (*rr++)  = casadi_fmax(w20,(*cs++));
+  /* #82: @37 = fmin(@6,@37) */
+  for (i=0, rr=w37, cs=w37; i<3; ++i) (*rr++)  = casadi_fmin(w06,(*cs++));
+  /* #83: output[0][6] = @37 */
+  if (res[0]) casadi_copy(w37, 3, res[0]+386);
+  /* #84: output[0][7] = @34 */
+  if (res[0]) casadi_copy(w34, 9, res[0]+389);
+  /* #85: output[0][8] = @27 */
+  if (res[0]) casadi_copy(w27, 3, res[0]+398);
+  /* #86: output[0][9] = @25 */
+  if (res[0]) res[0][401] = w25;
+  /* #87: output[0][10] = @23 */
+  if (res[0]) res[0][402] = w23;
+  /* #88: output[0][11] = @22 */
+  if (res[0]) res[0][403] = w22;
+  /* #89: @8 = @0[404:410] */
   wr08 = wr00+404;
-  /* #78: @20 = 0 */
-  w20 = 0.;
-  /* #79: @36 = (@20<@18) */
-  for (i=0, rr=w36, cs=w18; i<6; ++i) (*rr++)  = (w20<(*cs++));
-  /* #80: @8 = (@8+@36) */
-  for (i=0, rr=w08, cr=wr08, cs=w36; i<6; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  /* #81: output[0][12] = @8 */
+  /* #90: @22 = 0 */
+  w22 = 0.;
+  /* #91: @38 = (@22<@18) */
+  for (i=0, rr=w38, cs=w18; i<6; ++i) (*rr++)  = (w22<(*cs++));
+  /* #92: @8 = (@8+@38) */
+  for (i=0, rr=w08, cr=wr08, cs=w38; i<6; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  /* #93: output[0][12] = @8 */
   if (res[0]) casadi_copy(w08, 6, res[0]+404);
-  /* #82: output[1][0] = @35 */
-  casadi_copy(w35, 3, res[1]);
-  /* #83: @36 = @9[:6] */
-  for (rr=w36, cs=w09+0; cs!=w09+6; cs+=1) *rr++ = *cs;
-  /* #84: output[2][0] = @36 */
-  casadi_copy(w36, 6, res[2]);
-  /* #85: output[3][0] = @26 */
-  casadi_copy(w26, 3, res[3]);
-  /* #86: output[4][0] = @19 */
+  /* #94: output[1][0] = @37 */
+  casadi_copy(w37, 3, res[1]);
+  /* #95: @38 = @9[:6] */
+  for (rr=w38, cs=w09+0; cs!=w09+6; cs+=1) *rr++ = *cs;
+  /* #96: output[2][0] = @38 */
+  casadi_copy(w38, 6, res[2]);
+  /* #97: output[3][0] = @28 */
+  casadi_copy(w28, 3, res[3]);
+  /* #98: output[4][0] = @19 */
   casadi_copy(w19, 3, res[4]);
-  /* #87: @19 = (@23<@19) */
-  for (i=0, rr=w19, cs=w19; i<3; ++i) (*rr++)  = (w23<(*cs++));
-  /* #88: @19 = (@22*@19) */
-  for (i=0, rr=w19, cs=w19; i<3; ++i) (*rr++)  = (w22*(*cs++));
-  /* #89: output[5][0] = @19 */
+  /* #99: @19 = (@25<@19) */
+  for (i=0, rr=w19, cs=w19; i<3; ++i) (*rr++)  = (w25<(*cs++));
+  /* #100: @19 = (@24*@19) */
+  for (i=0, rr=w19, cs=w19; i<3; ++i) (*rr++)  = (w24*(*cs++));
+  /* #101: output[5][0] = @19 */
   casadi_copy(w19, 3, res[5]);
-  /* #90: output[6][0] = @14 */
+  /* #102: output[6][0] = @14 */
   if (res[6]) res[6][0] = w14;
-  /* #91: @22 = 1 */
-  w22 = 1.;
-  /* #92: @22 = (@22<=@14) */
-  w22  = (w22<=w14);
-  /* #93: @22 = (!@22) */
-  w22 = (! w22 );
-  /* #94: @23 = 0 */
-  w23 = 0.;
-  /* #95: @14 = (@14<=@23) */
-  w14  = (w14<=w23);
-  /* #96: @23 = 1 */
-  w23 = 1.;
-  /* #97: @23 = (@14?@23:0) */
-  w23  = (w14?w23:0);
-  /* #98: @14 = (!@14) */
+  /* #103: @24 = 1 */
+  w24 = 1.;
+  /* #104: @24 = (@24<=@14) */
+  w24  = (w24<=w14);
+  /* #105: @24 = (!@24) */
+  w24 = (! w24 );
+  /* #106: @25 = 0 */
+  w25 = 0.;
+  /* #107: @14 = (@14<=@25) */
+  w14  = (w14<=w25);
+  /* #108: @25 = 1 */
+  w25 = 1.;
+  /* #109: @25 = (@14?@25:0) */
+  w25  = (w14?w25:0);
+  /* #110: @14 = (!@14) */
   w14 = (! w14 );
-  /* #99: @20 = 2 */
-  w20 = 2.;
-  /* #100: @14 = (@14?@20:0) */
-  w14  = (w14?w20:0);
-  /* #101: @23 = (@23+@14) */
-  w23 += w14;
-  /* #102: @22 = (@22?@23:0) */
-  w22  = (w22?w23:0);
-  /* #103: output[7][0] = @22 */
-  if (res[7]) res[7][0] = w22;
-  /* #104: output[8][0] = @15 */
+  /* #111: @22 = 2 */
+  w22 = 2.;
+  /* #112: @14 = (@14?@22:0) */
+  w14  = (w14?w22:0);
+  /* #113: @25 = (@25+@14) */
+  w25 += w14;
+  /* #114: @24 = (@24?@25:0) */
+  w24  = (w24?w25:0);
+  /* #115: output[7][0] = @24 */
+  if (res[7]) res[7][0] = w24;
+  /* #116: output[8][0] = @15 */
   if (res[8]) res[8][0] = w15;
-  /* #105: output[9][0] = @16 */
+  /* #117: output[9][0] = @16 */
   casadi_copy(w16, 2, res[9]);
-  /* #106: output[10][0] = @17 */
+  /* #118: output[10][0] = @17 */
   casadi_copy(w17, 3, res[10]);
-  /* #107: output[11][0] = @18 */
+  /* #119: output[11][0] = @18 */
   casadi_copy(w18, 6, res[11]);
-  /* #108: output[12][0] = @8 */
+  /* #120: output[12][0] = @8 */
   casadi_copy(w08, 6, res[12]);
   return 0;
 }
@@ -40545,7 +42563,7 @@ int hrftc_casadi_controller_step_work(casadi_int *sz_arg, casadi_int* sz_res, ca
   if (sz_arg) *sz_arg = 13;
   if (sz_res) *sz_res = 24;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 1045;
+  if (sz_w) *sz_w = 1349;
   return 0;
 }
 
@@ -40553,12 +42571,12 @@ int hrftc_casadi_controller_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_r
   if (sz_arg) *sz_arg = 13*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 24*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 1045*sizeof(casadi_real);
+  if (sz_w) *sz_w = 1349*sizeof(casadi_real);
   return 0;
 }
 
 /* hrftc_casadi_controller_hold:(state[410])->(tau[3]) */
-static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f22(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_int i;
   casadi_real **res1=res+1, *rr, *w02=w+23, *w03=w+26, w04, w05, *w06=w+29, *w07=w+32, w09, *w10=w+35;
   const casadi_real **arg1=arg+1, *cs, *wr00, *wr01, *wr08, *wr10;
@@ -40596,7 +42614,7 @@ static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[0]=0;
   res1[1]=w10;
   res1[2]=0;
-  if (casadi_f12(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f17(arg1, res1, iw, w, 0)) return 1;
   /* #14: @6 = (@6-@10) */
   for (i=0, rr=w06, cs=w10; i<3; ++i) (*rr++) -= (*cs++);
   /* #15: @10 = @0[6:9] */
@@ -40611,14 +42629,14 @@ static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[2]=w03;
   arg1[3]=w06;
   res1[0]=w10;
-  if (casadi_f14(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
   /* #19: output[0][0] = @10 */
   casadi_copy(w10, 3, res[0]);
   return 0;
 }
 
 int hrftc_casadi_controller_hold(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f17(arg, res, iw, w, mem);
+  return casadi_f22(arg, res, iw, w, mem);
 }
 
 int hrftc_casadi_controller_hold_checkout(void) {
@@ -40689,282 +42707,467 @@ int hrftc_casadi_controller_hold_work_bytes(casadi_int *sz_arg, casadi_int* sz_r
 }
 
 /* hrftc_casadi_controller_init_jukf:(x_hat0[6],P0,Q0,R0,threshold,warmup,law)->(state[256]) */
-static int casadi_f18(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
-  casadi_real a0, a1;
+static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a0, a1, a2, a3, a4, a5, a6;
   a0=arg[0]? arg[0][0] : 0;
-  if (res[0]!=0) res[0][0]=a0;
-  a0=arg[0]? arg[0][1] : 0;
-  if (res[0]!=0) res[0][1]=a0;
-  a0=arg[0]? arg[0][2] : 0;
-  if (res[0]!=0) res[0][2]=a0;
-  a0=arg[0]? arg[0][3] : 0;
+  a1=-10000.;
+  a2=(a0<a1);
+  a3=(a2?a1:0);
+  a2=(!a2);
+  a4=10000.;
+  a5=(a4<a0);
+  a6=(a5?a4:0);
+  a5=(!a5);
+  a5=(a5?a0:0);
+  a6=(a6+a5);
+  a2=(a2?a6:0);
+  a3=(a3+a2);
+  if (res[0]!=0) res[0][0]=a3;
+  a3=arg[0]? arg[0][1] : 0;
+  a2=(a3<a1);
+  a6=(a2?a1:0);
+  a2=(!a2);
+  a5=(a4<a3);
+  a0=(a5?a4:0);
+  a5=(!a5);
+  a5=(a5?a3:0);
+  a0=(a0+a5);
+  a2=(a2?a0:0);
+  a6=(a6+a2);
+  if (res[0]!=0) res[0][1]=a6;
+  a6=arg[0]? arg[0][2] : 0;
+  a2=(a6<a1);
+  a1=(a2?a1:0);
+  a2=(!a2);
+  a0=(a4<a6);
+  a4=(a0?a4:0);
+  a0=(!a0);
+  a0=(a0?a6:0);
+  a4=(a4+a0);
+  a2=(a2?a4:0);
+  a1=(a1+a2);
+  if (res[0]!=0) res[0][2]=a1;
+  a1=arg[0]? arg[0][3] : 0;
+  a2=-1000.;
+  a4=(a1<a2);
+  a0=(a4?a2:0);
+  a4=(!a4);
+  a6=1000.;
+  a5=(a6<a1);
+  a3=(a5?a6:0);
+  a5=(!a5);
+  a5=(a5?a1:0);
+  a3=(a3+a5);
+  a4=(a4?a3:0);
+  a0=(a0+a4);
   if (res[0]!=0) res[0][3]=a0;
   a0=arg[0]? arg[0][4] : 0;
-  if (res[0]!=0) res[0][4]=a0;
-  a0=arg[0]? arg[0][5] : 0;
-  if (res[0]!=0) res[0][5]=a0;
-  a0=0.;
-  if (res[0]!=0) res[0][6]=a0;
-  if (res[0]!=0) res[0][7]=a0;
-  if (res[0]!=0) res[0][8]=a0;
-  a1=arg[1]? arg[1][0] : 0;
-  if (res[0]!=0) res[0][9]=a1;
-  if (res[0]!=0) res[0][10]=a0;
-  if (res[0]!=0) res[0][11]=a0;
-  if (res[0]!=0) res[0][12]=a0;
-  if (res[0]!=0) res[0][13]=a0;
-  if (res[0]!=0) res[0][14]=a0;
-  if (res[0]!=0) res[0][15]=a0;
-  if (res[0]!=0) res[0][16]=a0;
-  if (res[0]!=0) res[0][17]=a0;
-  if (res[0]!=0) res[0][18]=a0;
-  if (res[0]!=0) res[0][19]=a1;
-  if (res[0]!=0) res[0][20]=a0;
-  if (res[0]!=0) res[0][21]=a0;
-  if (res[0]!=0) res[0][22]=a0;
-  if (res[0]!=0) res[0][23]=a0;
-  if (res[0]!=0) res[0][24]=a0;
-  if (res[0]!=0) res[0][25]=a0;
-  if (res[0]!=0) res[0][26]=a0;
-  if (res[0]!=0) res[0][27]=a0;
-  if (res[0]!=0) res[0][28]=a0;
-  if (res[0]!=0) res[0][29]=a1;
-  if (res[0]!=0) res[0][30]=a0;
-  if (res[0]!=0) res[0][31]=a0;
-  if (res[0]!=0) res[0][32]=a0;
-  if (res[0]!=0) res[0][33]=a0;
-  if (res[0]!=0) res[0][34]=a0;
-  if (res[0]!=0) res[0][35]=a0;
-  if (res[0]!=0) res[0][36]=a0;
-  if (res[0]!=0) res[0][37]=a0;
-  if (res[0]!=0) res[0][38]=a0;
-  if (res[0]!=0) res[0][39]=a1;
-  if (res[0]!=0) res[0][40]=a0;
-  if (res[0]!=0) res[0][41]=a0;
-  if (res[0]!=0) res[0][42]=a0;
-  if (res[0]!=0) res[0][43]=a0;
-  if (res[0]!=0) res[0][44]=a0;
-  if (res[0]!=0) res[0][45]=a0;
-  if (res[0]!=0) res[0][46]=a0;
-  if (res[0]!=0) res[0][47]=a0;
-  if (res[0]!=0) res[0][48]=a0;
-  if (res[0]!=0) res[0][49]=a1;
-  if (res[0]!=0) res[0][50]=a0;
-  if (res[0]!=0) res[0][51]=a0;
-  if (res[0]!=0) res[0][52]=a0;
-  if (res[0]!=0) res[0][53]=a0;
-  if (res[0]!=0) res[0][54]=a0;
-  if (res[0]!=0) res[0][55]=a0;
-  if (res[0]!=0) res[0][56]=a0;
-  if (res[0]!=0) res[0][57]=a0;
-  if (res[0]!=0) res[0][58]=a0;
-  if (res[0]!=0) res[0][59]=a1;
-  if (res[0]!=0) res[0][60]=a0;
-  if (res[0]!=0) res[0][61]=a0;
-  if (res[0]!=0) res[0][62]=a0;
-  if (res[0]!=0) res[0][63]=a0;
-  if (res[0]!=0) res[0][64]=a0;
-  if (res[0]!=0) res[0][65]=a0;
-  if (res[0]!=0) res[0][66]=a0;
-  if (res[0]!=0) res[0][67]=a0;
-  if (res[0]!=0) res[0][68]=a0;
-  if (res[0]!=0) res[0][69]=a1;
-  if (res[0]!=0) res[0][70]=a0;
-  if (res[0]!=0) res[0][71]=a0;
-  if (res[0]!=0) res[0][72]=a0;
-  if (res[0]!=0) res[0][73]=a0;
-  if (res[0]!=0) res[0][74]=a0;
-  if (res[0]!=0) res[0][75]=a0;
-  if (res[0]!=0) res[0][76]=a0;
-  if (res[0]!=0) res[0][77]=a0;
-  if (res[0]!=0) res[0][78]=a0;
-  if (res[0]!=0) res[0][79]=a1;
-  if (res[0]!=0) res[0][80]=a0;
-  if (res[0]!=0) res[0][81]=a0;
-  if (res[0]!=0) res[0][82]=a0;
-  if (res[0]!=0) res[0][83]=a0;
-  if (res[0]!=0) res[0][84]=a0;
-  if (res[0]!=0) res[0][85]=a0;
-  if (res[0]!=0) res[0][86]=a0;
-  if (res[0]!=0) res[0][87]=a0;
-  if (res[0]!=0) res[0][88]=a0;
+  a4=(a0<a2);
+  a3=(a4?a2:0);
+  a4=(!a4);
+  a5=(a6<a0);
+  a1=(a5?a6:0);
+  a5=(!a5);
+  a5=(a5?a0:0);
+  a1=(a1+a5);
+  a4=(a4?a1:0);
+  a3=(a3+a4);
+  if (res[0]!=0) res[0][4]=a3;
+  a3=arg[0]? arg[0][5] : 0;
+  a4=(a3<a2);
+  a2=(a4?a2:0);
+  a4=(!a4);
+  a1=(a6<a3);
+  a6=(a1?a6:0);
+  a1=(!a1);
+  a1=(a1?a3:0);
+  a6=(a6+a1);
+  a4=(a4?a6:0);
+  a2=(a2+a4);
+  if (res[0]!=0) res[0][5]=a2;
+  a2=0.;
+  if (res[0]!=0) res[0][6]=a2;
+  if (res[0]!=0) res[0][7]=a2;
+  if (res[0]!=0) res[0][8]=a2;
+  a4=arg[1]? arg[1][0] : 0;
+  a6=999999999998.;
+  a1=3.;
+  a3=casadi_sq(a4);
+  a1=(a1*a3);
+  a3=casadi_sq(a4);
+  a1=(a1+a3);
+  a3=casadi_sq(a4);
+  a1=(a1+a3);
+  a3=casadi_sq(a4);
+  a1=(a1+a3);
+  a3=casadi_sq(a4);
+  a1=(a1+a3);
+  a3=casadi_sq(a4);
+  a1=(a1+a3);
+  a3=casadi_sq(a4);
+  a1=(a1+a3);
+  a6=(a6<a1);
+  a3=9.9999999999899999e+05;
+  a1=sqrt(a1);
+  a1=(a3/a1);
+  a1=(a6?a1:0);
+  a6=(!a6);
+  a5=1.;
+  a6=(a6?a5:0);
+  a1=(a1+a6);
+  a6=(a4*a1);
+  a5=(a6<a2);
+  a5=(!a5);
+  a5=(a5?a6:0);
+  if (res[0]!=0) res[0][9]=a5;
+  if (res[0]!=0) res[0][10]=a2;
+  if (res[0]!=0) res[0][11]=a2;
+  if (res[0]!=0) res[0][12]=a2;
+  if (res[0]!=0) res[0][13]=a2;
+  if (res[0]!=0) res[0][14]=a2;
+  if (res[0]!=0) res[0][15]=a2;
+  if (res[0]!=0) res[0][16]=a2;
+  if (res[0]!=0) res[0][17]=a2;
+  if (res[0]!=0) res[0][18]=a2;
+  a5=(a4*a1);
+  a6=(a5<a2);
+  a6=(!a6);
+  a6=(a6?a5:0);
+  if (res[0]!=0) res[0][19]=a6;
+  if (res[0]!=0) res[0][20]=a2;
+  if (res[0]!=0) res[0][21]=a2;
+  if (res[0]!=0) res[0][22]=a2;
+  if (res[0]!=0) res[0][23]=a2;
+  if (res[0]!=0) res[0][24]=a2;
+  if (res[0]!=0) res[0][25]=a2;
+  if (res[0]!=0) res[0][26]=a2;
+  if (res[0]!=0) res[0][27]=a2;
+  if (res[0]!=0) res[0][28]=a2;
+  a6=(a4*a1);
+  a5=(a6<a2);
+  a5=(!a5);
+  a5=(a5?a6:0);
+  if (res[0]!=0) res[0][29]=a5;
+  if (res[0]!=0) res[0][30]=a2;
+  if (res[0]!=0) res[0][31]=a2;
+  if (res[0]!=0) res[0][32]=a2;
+  if (res[0]!=0) res[0][33]=a2;
+  if (res[0]!=0) res[0][34]=a2;
+  if (res[0]!=0) res[0][35]=a2;
+  if (res[0]!=0) res[0][36]=a2;
+  if (res[0]!=0) res[0][37]=a2;
+  if (res[0]!=0) res[0][38]=a2;
+  a5=(a4*a1);
+  a6=(a5<a2);
+  a6=(!a6);
+  a6=(a6?a5:0);
+  if (res[0]!=0) res[0][39]=a6;
+  if (res[0]!=0) res[0][40]=a2;
+  if (res[0]!=0) res[0][41]=a2;
+  if (res[0]!=0) res[0][42]=a2;
+  if (res[0]!=0) res[0][43]=a2;
+  if (res[0]!=0) res[0][44]=a2;
+  if (res[0]!=0) res[0][45]=a2;
+  if (res[0]!=0) res[0][46]=a2;
+  if (res[0]!=0) res[0][47]=a2;
+  if (res[0]!=0) res[0][48]=a2;
+  a6=(a4*a1);
+  a5=(a6<a2);
+  a5=(!a5);
+  a5=(a5?a6:0);
+  if (res[0]!=0) res[0][49]=a5;
+  if (res[0]!=0) res[0][50]=a2;
+  if (res[0]!=0) res[0][51]=a2;
+  if (res[0]!=0) res[0][52]=a2;
+  if (res[0]!=0) res[0][53]=a2;
+  if (res[0]!=0) res[0][54]=a2;
+  if (res[0]!=0) res[0][55]=a2;
+  if (res[0]!=0) res[0][56]=a2;
+  if (res[0]!=0) res[0][57]=a2;
+  if (res[0]!=0) res[0][58]=a2;
+  a5=(a4*a1);
+  a6=(a5<a2);
+  a6=(!a6);
+  a6=(a6?a5:0);
+  if (res[0]!=0) res[0][59]=a6;
+  if (res[0]!=0) res[0][60]=a2;
+  if (res[0]!=0) res[0][61]=a2;
+  if (res[0]!=0) res[0][62]=a2;
+  if (res[0]!=0) res[0][63]=a2;
+  if (res[0]!=0) res[0][64]=a2;
+  if (res[0]!=0) res[0][65]=a2;
+  if (res[0]!=0) res[0][66]=a2;
+  if (res[0]!=0) res[0][67]=a2;
+  if (res[0]!=0) res[0][68]=a2;
+  a6=(a4*a1);
+  a5=(a6<a2);
+  a5=(!a5);
+  a5=(a5?a6:0);
+  if (res[0]!=0) res[0][69]=a5;
+  if (res[0]!=0) res[0][70]=a2;
+  if (res[0]!=0) res[0][71]=a2;
+  if (res[0]!=0) res[0][72]=a2;
+  if (res[0]!=0) res[0][73]=a2;
+  if (res[0]!=0) res[0][74]=a2;
+  if (res[0]!=0) res[0][75]=a2;
+  if (res[0]!=0) res[0][76]=a2;
+  if (res[0]!=0) res[0][77]=a2;
+  if (res[0]!=0) res[0][78]=a2;
+  a5=(a4*a1);
+  a6=(a5<a2);
+  a6=(!a6);
+  a6=(a6?a5:0);
+  if (res[0]!=0) res[0][79]=a6;
+  if (res[0]!=0) res[0][80]=a2;
+  if (res[0]!=0) res[0][81]=a2;
+  if (res[0]!=0) res[0][82]=a2;
+  if (res[0]!=0) res[0][83]=a2;
+  if (res[0]!=0) res[0][84]=a2;
+  if (res[0]!=0) res[0][85]=a2;
+  if (res[0]!=0) res[0][86]=a2;
+  if (res[0]!=0) res[0][87]=a2;
+  if (res[0]!=0) res[0][88]=a2;
+  a4=(a4*a1);
+  a1=(a4<a2);
+  a1=(!a1);
+  a1=(a1?a4:0);
   if (res[0]!=0) res[0][89]=a1;
   a1=arg[2]? arg[2][0] : 0;
-  if (res[0]!=0) res[0][90]=a1;
-  if (res[0]!=0) res[0][91]=a0;
-  if (res[0]!=0) res[0][92]=a0;
-  if (res[0]!=0) res[0][93]=a0;
-  if (res[0]!=0) res[0][94]=a0;
-  if (res[0]!=0) res[0][95]=a0;
-  if (res[0]!=0) res[0][96]=a0;
-  if (res[0]!=0) res[0][97]=a0;
-  if (res[0]!=0) res[0][98]=a0;
-  if (res[0]!=0) res[0][99]=a0;
-  if (res[0]!=0) res[0][100]=a1;
-  if (res[0]!=0) res[0][101]=a0;
-  if (res[0]!=0) res[0][102]=a0;
-  if (res[0]!=0) res[0][103]=a0;
-  if (res[0]!=0) res[0][104]=a0;
-  if (res[0]!=0) res[0][105]=a0;
-  if (res[0]!=0) res[0][106]=a0;
-  if (res[0]!=0) res[0][107]=a0;
-  if (res[0]!=0) res[0][108]=a0;
-  if (res[0]!=0) res[0][109]=a0;
-  if (res[0]!=0) res[0][110]=a1;
-  if (res[0]!=0) res[0][111]=a0;
-  if (res[0]!=0) res[0][112]=a0;
-  if (res[0]!=0) res[0][113]=a0;
-  if (res[0]!=0) res[0][114]=a0;
-  if (res[0]!=0) res[0][115]=a0;
-  if (res[0]!=0) res[0][116]=a0;
-  if (res[0]!=0) res[0][117]=a0;
-  if (res[0]!=0) res[0][118]=a0;
-  if (res[0]!=0) res[0][119]=a0;
-  if (res[0]!=0) res[0][120]=a1;
-  if (res[0]!=0) res[0][121]=a0;
-  if (res[0]!=0) res[0][122]=a0;
-  if (res[0]!=0) res[0][123]=a0;
-  if (res[0]!=0) res[0][124]=a0;
-  if (res[0]!=0) res[0][125]=a0;
-  if (res[0]!=0) res[0][126]=a0;
-  if (res[0]!=0) res[0][127]=a0;
-  if (res[0]!=0) res[0][128]=a0;
-  if (res[0]!=0) res[0][129]=a0;
-  if (res[0]!=0) res[0][130]=a1;
-  if (res[0]!=0) res[0][131]=a0;
-  if (res[0]!=0) res[0][132]=a0;
-  if (res[0]!=0) res[0][133]=a0;
-  if (res[0]!=0) res[0][134]=a0;
-  if (res[0]!=0) res[0][135]=a0;
-  if (res[0]!=0) res[0][136]=a0;
-  if (res[0]!=0) res[0][137]=a0;
-  if (res[0]!=0) res[0][138]=a0;
-  if (res[0]!=0) res[0][139]=a0;
-  if (res[0]!=0) res[0][140]=a1;
-  if (res[0]!=0) res[0][141]=a0;
-  if (res[0]!=0) res[0][142]=a0;
-  if (res[0]!=0) res[0][143]=a0;
-  if (res[0]!=0) res[0][144]=a0;
-  if (res[0]!=0) res[0][145]=a0;
-  if (res[0]!=0) res[0][146]=a0;
-  if (res[0]!=0) res[0][147]=a0;
-  if (res[0]!=0) res[0][148]=a0;
-  if (res[0]!=0) res[0][149]=a0;
+  a4=(a3<a1);
+  a6=(a4?a3:0);
+  a4=(!a4);
+  a4=(a4?a1:0);
+  a6=(a6+a4);
+  if (res[0]!=0) res[0][90]=a6;
+  if (res[0]!=0) res[0][91]=a2;
+  if (res[0]!=0) res[0][92]=a2;
+  if (res[0]!=0) res[0][93]=a2;
+  if (res[0]!=0) res[0][94]=a2;
+  if (res[0]!=0) res[0][95]=a2;
+  if (res[0]!=0) res[0][96]=a2;
+  if (res[0]!=0) res[0][97]=a2;
+  if (res[0]!=0) res[0][98]=a2;
+  if (res[0]!=0) res[0][99]=a2;
+  a6=(a3<a1);
+  a4=(a6?a3:0);
+  a6=(!a6);
+  a6=(a6?a1:0);
+  a4=(a4+a6);
+  if (res[0]!=0) res[0][100]=a4;
+  if (res[0]!=0) res[0][101]=a2;
+  if (res[0]!=0) res[0][102]=a2;
+  if (res[0]!=0) res[0][103]=a2;
+  if (res[0]!=0) res[0][104]=a2;
+  if (res[0]!=0) res[0][105]=a2;
+  if (res[0]!=0) res[0][106]=a2;
+  if (res[0]!=0) res[0][107]=a2;
+  if (res[0]!=0) res[0][108]=a2;
+  if (res[0]!=0) res[0][109]=a2;
+  a4=(a3<a1);
+  a6=(a4?a3:0);
+  a4=(!a4);
+  a4=(a4?a1:0);
+  a6=(a6+a4);
+  if (res[0]!=0) res[0][110]=a6;
+  if (res[0]!=0) res[0][111]=a2;
+  if (res[0]!=0) res[0][112]=a2;
+  if (res[0]!=0) res[0][113]=a2;
+  if (res[0]!=0) res[0][114]=a2;
+  if (res[0]!=0) res[0][115]=a2;
+  if (res[0]!=0) res[0][116]=a2;
+  if (res[0]!=0) res[0][117]=a2;
+  if (res[0]!=0) res[0][118]=a2;
+  if (res[0]!=0) res[0][119]=a2;
+  a6=(a3<a1);
+  a4=(a6?a3:0);
+  a6=(!a6);
+  a6=(a6?a1:0);
+  a4=(a4+a6);
+  if (res[0]!=0) res[0][120]=a4;
+  if (res[0]!=0) res[0][121]=a2;
+  if (res[0]!=0) res[0][122]=a2;
+  if (res[0]!=0) res[0][123]=a2;
+  if (res[0]!=0) res[0][124]=a2;
+  if (res[0]!=0) res[0][125]=a2;
+  if (res[0]!=0) res[0][126]=a2;
+  if (res[0]!=0) res[0][127]=a2;
+  if (res[0]!=0) res[0][128]=a2;
+  if (res[0]!=0) res[0][129]=a2;
+  a4=(a3<a1);
+  a6=(a4?a3:0);
+  a4=(!a4);
+  a4=(a4?a1:0);
+  a6=(a6+a4);
+  if (res[0]!=0) res[0][130]=a6;
+  if (res[0]!=0) res[0][131]=a2;
+  if (res[0]!=0) res[0][132]=a2;
+  if (res[0]!=0) res[0][133]=a2;
+  if (res[0]!=0) res[0][134]=a2;
+  if (res[0]!=0) res[0][135]=a2;
+  if (res[0]!=0) res[0][136]=a2;
+  if (res[0]!=0) res[0][137]=a2;
+  if (res[0]!=0) res[0][138]=a2;
+  if (res[0]!=0) res[0][139]=a2;
+  a6=(a3<a1);
+  a4=(a6?a3:0);
+  a6=(!a6);
+  a6=(a6?a1:0);
+  a4=(a4+a6);
+  if (res[0]!=0) res[0][140]=a4;
+  if (res[0]!=0) res[0][141]=a2;
+  if (res[0]!=0) res[0][142]=a2;
+  if (res[0]!=0) res[0][143]=a2;
+  if (res[0]!=0) res[0][144]=a2;
+  if (res[0]!=0) res[0][145]=a2;
+  if (res[0]!=0) res[0][146]=a2;
+  if (res[0]!=0) res[0][147]=a2;
+  if (res[0]!=0) res[0][148]=a2;
+  if (res[0]!=0) res[0][149]=a2;
   if (res[0]!=0) res[0][150]=a1;
-  if (res[0]!=0) res[0][151]=a0;
-  if (res[0]!=0) res[0][152]=a0;
-  if (res[0]!=0) res[0][153]=a0;
-  if (res[0]!=0) res[0][154]=a0;
-  if (res[0]!=0) res[0][155]=a0;
-  if (res[0]!=0) res[0][156]=a0;
-  if (res[0]!=0) res[0][157]=a0;
-  if (res[0]!=0) res[0][158]=a0;
-  if (res[0]!=0) res[0][159]=a0;
+  if (res[0]!=0) res[0][151]=a2;
+  if (res[0]!=0) res[0][152]=a2;
+  if (res[0]!=0) res[0][153]=a2;
+  if (res[0]!=0) res[0][154]=a2;
+  if (res[0]!=0) res[0][155]=a2;
+  if (res[0]!=0) res[0][156]=a2;
+  if (res[0]!=0) res[0][157]=a2;
+  if (res[0]!=0) res[0][158]=a2;
+  if (res[0]!=0) res[0][159]=a2;
   if (res[0]!=0) res[0][160]=a1;
-  if (res[0]!=0) res[0][161]=a0;
-  if (res[0]!=0) res[0][162]=a0;
-  if (res[0]!=0) res[0][163]=a0;
-  if (res[0]!=0) res[0][164]=a0;
-  if (res[0]!=0) res[0][165]=a0;
-  if (res[0]!=0) res[0][166]=a0;
-  if (res[0]!=0) res[0][167]=a0;
-  if (res[0]!=0) res[0][168]=a0;
-  if (res[0]!=0) res[0][169]=a0;
+  if (res[0]!=0) res[0][161]=a2;
+  if (res[0]!=0) res[0][162]=a2;
+  if (res[0]!=0) res[0][163]=a2;
+  if (res[0]!=0) res[0][164]=a2;
+  if (res[0]!=0) res[0][165]=a2;
+  if (res[0]!=0) res[0][166]=a2;
+  if (res[0]!=0) res[0][167]=a2;
+  if (res[0]!=0) res[0][168]=a2;
+  if (res[0]!=0) res[0][169]=a2;
   if (res[0]!=0) res[0][170]=a1;
   a1=arg[3]? arg[3][0] : 0;
-  if (res[0]!=0) res[0][171]=a1;
-  if (res[0]!=0) res[0][172]=a0;
-  if (res[0]!=0) res[0][173]=a0;
-  if (res[0]!=0) res[0][174]=a0;
-  if (res[0]!=0) res[0][175]=a0;
-  if (res[0]!=0) res[0][176]=a0;
-  if (res[0]!=0) res[0][177]=a0;
-  if (res[0]!=0) res[0][178]=a1;
-  if (res[0]!=0) res[0][179]=a0;
-  if (res[0]!=0) res[0][180]=a0;
-  if (res[0]!=0) res[0][181]=a0;
-  if (res[0]!=0) res[0][182]=a0;
-  if (res[0]!=0) res[0][183]=a0;
-  if (res[0]!=0) res[0][184]=a0;
-  if (res[0]!=0) res[0][185]=a1;
-  if (res[0]!=0) res[0][186]=a0;
-  if (res[0]!=0) res[0][187]=a0;
-  if (res[0]!=0) res[0][188]=a0;
-  if (res[0]!=0) res[0][189]=a0;
-  if (res[0]!=0) res[0][190]=a0;
-  if (res[0]!=0) res[0][191]=a0;
-  if (res[0]!=0) res[0][192]=a1;
-  if (res[0]!=0) res[0][193]=a0;
-  if (res[0]!=0) res[0][194]=a0;
-  if (res[0]!=0) res[0][195]=a0;
-  if (res[0]!=0) res[0][196]=a0;
-  if (res[0]!=0) res[0][197]=a0;
-  if (res[0]!=0) res[0][198]=a0;
-  if (res[0]!=0) res[0][199]=a1;
-  if (res[0]!=0) res[0][200]=a0;
-  if (res[0]!=0) res[0][201]=a0;
-  if (res[0]!=0) res[0][202]=a0;
-  if (res[0]!=0) res[0][203]=a0;
-  if (res[0]!=0) res[0][204]=a0;
-  if (res[0]!=0) res[0][205]=a0;
-  if (res[0]!=0) res[0][206]=a1;
-  if (res[0]!=0) res[0][207]=a0;
-  if (res[0]!=0) res[0][208]=a0;
-  if (res[0]!=0) res[0][209]=a0;
-  if (res[0]!=0) res[0][210]=a0;
-  if (res[0]!=0) res[0][211]=a0;
-  if (res[0]!=0) res[0][212]=a0;
-  if (res[0]!=0) res[0][213]=a0;
-  if (res[0]!=0) res[0][214]=a0;
-  if (res[0]!=0) res[0][215]=a0;
-  if (res[0]!=0) res[0][216]=a0;
-  if (res[0]!=0) res[0][217]=a0;
-  if (res[0]!=0) res[0][218]=a0;
-  if (res[0]!=0) res[0][219]=a0;
-  if (res[0]!=0) res[0][220]=a0;
-  if (res[0]!=0) res[0][221]=a0;
-  if (res[0]!=0) res[0][222]=a0;
-  if (res[0]!=0) res[0][223]=a0;
-  if (res[0]!=0) res[0][224]=a0;
-  if (res[0]!=0) res[0][225]=a0;
-  if (res[0]!=0) res[0][226]=a0;
-  if (res[0]!=0) res[0][227]=a0;
-  if (res[0]!=0) res[0][228]=a0;
-  if (res[0]!=0) res[0][229]=a0;
-  if (res[0]!=0) res[0][230]=a0;
-  if (res[0]!=0) res[0][231]=a0;
-  if (res[0]!=0) res[0][232]=a0;
-  if (res[0]!=0) res[0][233]=a0;
-  if (res[0]!=0) res[0][234]=a0;
-  if (res[0]!=0) res[0][235]=a0;
-  if (res[0]!=0) res[0][236]=a0;
-  if (res[0]!=0) res[0][237]=a0;
-  if (res[0]!=0) res[0][238]=a0;
-  if (res[0]!=0) res[0][239]=a0;
-  if (res[0]!=0) res[0][240]=a0;
-  if (res[0]!=0) res[0][241]=a0;
-  if (res[0]!=0) res[0][242]=a0;
-  if (res[0]!=0) res[0][243]=a0;
-  if (res[0]!=0) res[0][244]=a0;
-  if (res[0]!=0) res[0][245]=a0;
-  if (res[0]!=0) res[0][246]=a0;
-  a1=arg[4]? arg[4][0] : 0;
-  if (res[0]!=0) res[0][247]=a1;
-  a1=arg[5]? arg[5][0] : 0;
-  if (res[0]!=0) res[0][248]=a1;
-  a1=arg[6]? arg[6][0] : 0;
-  if (res[0]!=0) res[0][249]=a1;
-  if (res[0]!=0) res[0][250]=a0;
-  if (res[0]!=0) res[0][251]=a0;
-  if (res[0]!=0) res[0][252]=a0;
-  if (res[0]!=0) res[0][253]=a0;
-  if (res[0]!=0) res[0][254]=a0;
-  if (res[0]!=0) res[0][255]=a0;
+  a4=(a3<a1);
+  a6=(a4?a3:0);
+  a4=(!a4);
+  a4=(a4?a1:0);
+  a6=(a6+a4);
+  if (res[0]!=0) res[0][171]=a6;
+  if (res[0]!=0) res[0][172]=a2;
+  if (res[0]!=0) res[0][173]=a2;
+  if (res[0]!=0) res[0][174]=a2;
+  if (res[0]!=0) res[0][175]=a2;
+  if (res[0]!=0) res[0][176]=a2;
+  if (res[0]!=0) res[0][177]=a2;
+  a6=(a3<a1);
+  a4=(a6?a3:0);
+  a6=(!a6);
+  a6=(a6?a1:0);
+  a4=(a4+a6);
+  if (res[0]!=0) res[0][178]=a4;
+  if (res[0]!=0) res[0][179]=a2;
+  if (res[0]!=0) res[0][180]=a2;
+  if (res[0]!=0) res[0][181]=a2;
+  if (res[0]!=0) res[0][182]=a2;
+  if (res[0]!=0) res[0][183]=a2;
+  if (res[0]!=0) res[0][184]=a2;
+  a4=(a3<a1);
+  a6=(a4?a3:0);
+  a4=(!a4);
+  a4=(a4?a1:0);
+  a6=(a6+a4);
+  if (res[0]!=0) res[0][185]=a6;
+  if (res[0]!=0) res[0][186]=a2;
+  if (res[0]!=0) res[0][187]=a2;
+  if (res[0]!=0) res[0][188]=a2;
+  if (res[0]!=0) res[0][189]=a2;
+  if (res[0]!=0) res[0][190]=a2;
+  if (res[0]!=0) res[0][191]=a2;
+  a6=(a3<a1);
+  a4=(a6?a3:0);
+  a6=(!a6);
+  a6=(a6?a1:0);
+  a4=(a4+a6);
+  if (res[0]!=0) res[0][192]=a4;
+  if (res[0]!=0) res[0][193]=a2;
+  if (res[0]!=0) res[0][194]=a2;
+  if (res[0]!=0) res[0][195]=a2;
+  if (res[0]!=0) res[0][196]=a2;
+  if (res[0]!=0) res[0][197]=a2;
+  if (res[0]!=0) res[0][198]=a2;
+  a4=(a3<a1);
+  a6=(a4?a3:0);
+  a4=(!a4);
+  a4=(a4?a1:0);
+  a6=(a6+a4);
+  if (res[0]!=0) res[0][199]=a6;
+  if (res[0]!=0) res[0][200]=a2;
+  if (res[0]!=0) res[0][201]=a2;
+  if (res[0]!=0) res[0][202]=a2;
+  if (res[0]!=0) res[0][203]=a2;
+  if (res[0]!=0) res[0][204]=a2;
+  if (res[0]!=0) res[0][205]=a2;
+  a6=(a3<a1);
+  a3=(a6?a3:0);
+  a6=(!a6);
+  a6=(a6?a1:0);
+  a3=(a3+a6);
+  if (res[0]!=0) res[0][206]=a3;
+  if (res[0]!=0) res[0][207]=a2;
+  if (res[0]!=0) res[0][208]=a2;
+  if (res[0]!=0) res[0][209]=a2;
+  if (res[0]!=0) res[0][210]=a2;
+  if (res[0]!=0) res[0][211]=a2;
+  if (res[0]!=0) res[0][212]=a2;
+  if (res[0]!=0) res[0][213]=a2;
+  if (res[0]!=0) res[0][214]=a2;
+  if (res[0]!=0) res[0][215]=a2;
+  if (res[0]!=0) res[0][216]=a2;
+  if (res[0]!=0) res[0][217]=a2;
+  if (res[0]!=0) res[0][218]=a2;
+  if (res[0]!=0) res[0][219]=a2;
+  if (res[0]!=0) res[0][220]=a2;
+  if (res[0]!=0) res[0][221]=a2;
+  if (res[0]!=0) res[0][222]=a2;
+  if (res[0]!=0) res[0][223]=a2;
+  if (res[0]!=0) res[0][224]=a2;
+  if (res[0]!=0) res[0][225]=a2;
+  if (res[0]!=0) res[0][226]=a2;
+  if (res[0]!=0) res[0][227]=a2;
+  if (res[0]!=0) res[0][228]=a2;
+  if (res[0]!=0) res[0][229]=a2;
+  if (res[0]!=0) res[0][230]=a2;
+  if (res[0]!=0) res[0][231]=a2;
+  if (res[0]!=0) res[0][232]=a2;
+  if (res[0]!=0) res[0][233]=a2;
+  if (res[0]!=0) res[0][234]=a2;
+  if (res[0]!=0) res[0][235]=a2;
+  if (res[0]!=0) res[0][236]=a2;
+  if (res[0]!=0) res[0][237]=a2;
+  if (res[0]!=0) res[0][238]=a2;
+  if (res[0]!=0) res[0][239]=a2;
+  if (res[0]!=0) res[0][240]=a2;
+  if (res[0]!=0) res[0][241]=a2;
+  if (res[0]!=0) res[0][242]=a2;
+  if (res[0]!=0) res[0][243]=a2;
+  if (res[0]!=0) res[0][244]=a2;
+  if (res[0]!=0) res[0][245]=a2;
+  if (res[0]!=0) res[0][246]=a2;
+  a3=arg[4]? arg[4][0] : 0;
+  if (res[0]!=0) res[0][247]=a3;
+  a3=arg[5]? arg[5][0] : 0;
+  if (res[0]!=0) res[0][248]=a3;
+  a3=arg[6]? arg[6][0] : 0;
+  if (res[0]!=0) res[0][249]=a3;
+  if (res[0]!=0) res[0][250]=a2;
+  if (res[0]!=0) res[0][251]=a2;
+  if (res[0]!=0) res[0][252]=a2;
+  if (res[0]!=0) res[0][253]=a2;
+  if (res[0]!=0) res[0][254]=a2;
+  if (res[0]!=0) res[0][255]=a2;
   return 0;
 }
 
 int hrftc_casadi_controller_init_jukf(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f18(arg, res, iw, w, mem);
+  return casadi_f23(arg, res, iw, w, mem);
 }
 
 int hrftc_casadi_controller_init_jukf_checkout(void) {
@@ -41047,7 +43250,7 @@ int hrftc_casadi_controller_init_jukf_work_bytes(casadi_int *sz_arg, casadi_int*
 }
 
 /* jukf_step:(x_hat[9],P[9x9],Q_hat[9x9],R_hat[6x6],stats[24],k,tau[3],y[6])->(x_hat_next[9],P_next[9x9],Q_hat_next[9x9],R_hat_next[6x6],stats_next[24],k_next,nis,guards[2],jumps[3],gated[6],residual[3]) */
-static int casadi_f20(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f25(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
   casadi_real a024, a025, a026, a027, a028, a029, a030, a031, a032, a033, a034, a035;
@@ -48437,12 +50640,1022 @@ static int casadi_f20(const casadi_real** arg, casadi_real** res, casadi_int* iw
   return 0;
 }
 
+/* within_x_hat:(i0[9])->(o0[9]) */
+static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a0, a1, a2, a3, a4, a5, a6;
+  a0=arg[0]? arg[0][0] : 0;
+  a1=-10000.;
+  a2=(a0<a1);
+  a3=(a2?a1:0);
+  a2=(!a2);
+  a4=10000.;
+  a5=(a4<a0);
+  a6=(a5?a4:0);
+  a5=(!a5);
+  a5=(a5?a0:0);
+  a6=(a6+a5);
+  a2=(a2?a6:0);
+  a3=(a3+a2);
+  if (res[0]!=0) res[0][0]=a3;
+  a3=arg[0]? arg[0][1] : 0;
+  a2=(a3<a1);
+  a6=(a2?a1:0);
+  a2=(!a2);
+  a5=(a4<a3);
+  a0=(a5?a4:0);
+  a5=(!a5);
+  a5=(a5?a3:0);
+  a0=(a0+a5);
+  a2=(a2?a0:0);
+  a6=(a6+a2);
+  if (res[0]!=0) res[0][1]=a6;
+  a6=arg[0]? arg[0][2] : 0;
+  a2=(a6<a1);
+  a1=(a2?a1:0);
+  a2=(!a2);
+  a0=(a4<a6);
+  a4=(a0?a4:0);
+  a0=(!a0);
+  a0=(a0?a6:0);
+  a4=(a4+a0);
+  a2=(a2?a4:0);
+  a1=(a1+a2);
+  if (res[0]!=0) res[0][2]=a1;
+  a1=arg[0]? arg[0][3] : 0;
+  a2=-1000.;
+  a4=(a1<a2);
+  a0=(a4?a2:0);
+  a4=(!a4);
+  a6=1000.;
+  a5=(a6<a1);
+  a3=(a5?a6:0);
+  a5=(!a5);
+  a5=(a5?a1:0);
+  a3=(a3+a5);
+  a4=(a4?a3:0);
+  a0=(a0+a4);
+  if (res[0]!=0) res[0][3]=a0;
+  a0=arg[0]? arg[0][4] : 0;
+  a4=(a0<a2);
+  a3=(a4?a2:0);
+  a4=(!a4);
+  a5=(a6<a0);
+  a1=(a5?a6:0);
+  a5=(!a5);
+  a5=(a5?a0:0);
+  a1=(a1+a5);
+  a4=(a4?a1:0);
+  a3=(a3+a4);
+  if (res[0]!=0) res[0][4]=a3;
+  a3=arg[0]? arg[0][5] : 0;
+  a4=(a3<a2);
+  a1=(a4?a2:0);
+  a4=(!a4);
+  a5=(a6<a3);
+  a0=(a5?a6:0);
+  a5=(!a5);
+  a5=(a5?a3:0);
+  a0=(a0+a5);
+  a4=(a4?a0:0);
+  a1=(a1+a4);
+  if (res[0]!=0) res[0][5]=a1;
+  a1=arg[0]? arg[0][6] : 0;
+  a4=(a1<a2);
+  a0=(a4?a2:0);
+  a4=(!a4);
+  a5=(a6<a1);
+  a3=(a5?a6:0);
+  a5=(!a5);
+  a5=(a5?a1:0);
+  a3=(a3+a5);
+  a4=(a4?a3:0);
+  a0=(a0+a4);
+  if (res[0]!=0) res[0][6]=a0;
+  a0=arg[0]? arg[0][7] : 0;
+  a4=(a0<a2);
+  a3=(a4?a2:0);
+  a4=(!a4);
+  a5=(a6<a0);
+  a1=(a5?a6:0);
+  a5=(!a5);
+  a5=(a5?a0:0);
+  a1=(a1+a5);
+  a4=(a4?a1:0);
+  a3=(a3+a4);
+  if (res[0]!=0) res[0][7]=a3;
+  a3=arg[0]? arg[0][8] : 0;
+  a4=(a3<a2);
+  a2=(a4?a2:0);
+  a4=(!a4);
+  a1=(a6<a3);
+  a6=(a1?a6:0);
+  a1=(!a1);
+  a1=(a1?a3:0);
+  a6=(a6+a1);
+  a4=(a4?a6:0);
+  a2=(a2+a4);
+  if (res[0]!=0) res[0][8]=a2;
+  return 0;
+}
+
+/* within_P:(i0[81])->(o0[81]) */
+static int casadi_f27(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
+  casadi_real a24, a25, a26, a27, a28, a29, a30, a31, a32, a33, a34, a35;
+  casadi_real a36, a37, a38, a39, a40, a41, a42, a43, a44, a45, a46, a47;
+  casadi_real a48, a49, a50, a51, a52, a53, a54, a55, a56, a57, a58, a59;
+  casadi_real a60, a61, a62, a63, a64, a65, a66, a67, a68, a69, a70, a71;
+  casadi_real a72, a73, a74, a75, a76, a77, a78, a79, a80, a81, a82, a83;
+  a00=arg[0]? arg[0][0] : 0;
+  a01=999999999998.;
+  a02=casadi_sq(a00);
+  a03=arg[0]? arg[0][1] : 0;
+  a04=casadi_sq(a03);
+  a02=(a02+a04);
+  a04=arg[0]? arg[0][2] : 0;
+  a05=casadi_sq(a04);
+  a02=(a02+a05);
+  a05=arg[0]? arg[0][3] : 0;
+  a06=casadi_sq(a05);
+  a02=(a02+a06);
+  a06=arg[0]? arg[0][4] : 0;
+  a07=casadi_sq(a06);
+  a02=(a02+a07);
+  a07=arg[0]? arg[0][5] : 0;
+  a08=casadi_sq(a07);
+  a02=(a02+a08);
+  a08=arg[0]? arg[0][6] : 0;
+  a09=casadi_sq(a08);
+  a02=(a02+a09);
+  a09=arg[0]? arg[0][7] : 0;
+  a10=casadi_sq(a09);
+  a02=(a02+a10);
+  a10=arg[0]? arg[0][8] : 0;
+  a11=casadi_sq(a10);
+  a02=(a02+a11);
+  a11=arg[0]? arg[0][9] : 0;
+  a12=casadi_sq(a11);
+  a02=(a02+a12);
+  a12=arg[0]? arg[0][10] : 0;
+  a13=casadi_sq(a12);
+  a02=(a02+a13);
+  a13=arg[0]? arg[0][11] : 0;
+  a14=casadi_sq(a13);
+  a02=(a02+a14);
+  a14=arg[0]? arg[0][12] : 0;
+  a15=casadi_sq(a14);
+  a02=(a02+a15);
+  a15=arg[0]? arg[0][13] : 0;
+  a16=casadi_sq(a15);
+  a02=(a02+a16);
+  a16=arg[0]? arg[0][14] : 0;
+  a17=casadi_sq(a16);
+  a02=(a02+a17);
+  a17=arg[0]? arg[0][15] : 0;
+  a18=casadi_sq(a17);
+  a02=(a02+a18);
+  a18=arg[0]? arg[0][16] : 0;
+  a19=casadi_sq(a18);
+  a02=(a02+a19);
+  a19=arg[0]? arg[0][17] : 0;
+  a20=casadi_sq(a19);
+  a02=(a02+a20);
+  a20=arg[0]? arg[0][18] : 0;
+  a21=casadi_sq(a20);
+  a02=(a02+a21);
+  a21=arg[0]? arg[0][19] : 0;
+  a22=casadi_sq(a21);
+  a02=(a02+a22);
+  a22=arg[0]? arg[0][20] : 0;
+  a23=casadi_sq(a22);
+  a02=(a02+a23);
+  a23=arg[0]? arg[0][21] : 0;
+  a24=casadi_sq(a23);
+  a02=(a02+a24);
+  a24=arg[0]? arg[0][22] : 0;
+  a25=casadi_sq(a24);
+  a02=(a02+a25);
+  a25=arg[0]? arg[0][23] : 0;
+  a26=casadi_sq(a25);
+  a02=(a02+a26);
+  a26=arg[0]? arg[0][24] : 0;
+  a27=casadi_sq(a26);
+  a02=(a02+a27);
+  a27=arg[0]? arg[0][25] : 0;
+  a28=casadi_sq(a27);
+  a02=(a02+a28);
+  a28=arg[0]? arg[0][26] : 0;
+  a29=casadi_sq(a28);
+  a02=(a02+a29);
+  a29=arg[0]? arg[0][27] : 0;
+  a30=casadi_sq(a29);
+  a02=(a02+a30);
+  a30=arg[0]? arg[0][28] : 0;
+  a31=casadi_sq(a30);
+  a02=(a02+a31);
+  a31=arg[0]? arg[0][29] : 0;
+  a32=casadi_sq(a31);
+  a02=(a02+a32);
+  a32=arg[0]? arg[0][30] : 0;
+  a33=casadi_sq(a32);
+  a02=(a02+a33);
+  a33=arg[0]? arg[0][31] : 0;
+  a34=casadi_sq(a33);
+  a02=(a02+a34);
+  a34=arg[0]? arg[0][32] : 0;
+  a35=casadi_sq(a34);
+  a02=(a02+a35);
+  a35=arg[0]? arg[0][33] : 0;
+  a36=casadi_sq(a35);
+  a02=(a02+a36);
+  a36=arg[0]? arg[0][34] : 0;
+  a37=casadi_sq(a36);
+  a02=(a02+a37);
+  a37=arg[0]? arg[0][35] : 0;
+  a38=casadi_sq(a37);
+  a02=(a02+a38);
+  a38=arg[0]? arg[0][36] : 0;
+  a39=casadi_sq(a38);
+  a02=(a02+a39);
+  a39=arg[0]? arg[0][37] : 0;
+  a40=casadi_sq(a39);
+  a02=(a02+a40);
+  a40=arg[0]? arg[0][38] : 0;
+  a41=casadi_sq(a40);
+  a02=(a02+a41);
+  a41=arg[0]? arg[0][39] : 0;
+  a42=casadi_sq(a41);
+  a02=(a02+a42);
+  a42=arg[0]? arg[0][40] : 0;
+  a43=casadi_sq(a42);
+  a02=(a02+a43);
+  a43=arg[0]? arg[0][41] : 0;
+  a44=casadi_sq(a43);
+  a02=(a02+a44);
+  a44=arg[0]? arg[0][42] : 0;
+  a45=casadi_sq(a44);
+  a02=(a02+a45);
+  a45=arg[0]? arg[0][43] : 0;
+  a46=casadi_sq(a45);
+  a02=(a02+a46);
+  a46=arg[0]? arg[0][44] : 0;
+  a47=casadi_sq(a46);
+  a02=(a02+a47);
+  a47=arg[0]? arg[0][45] : 0;
+  a48=casadi_sq(a47);
+  a02=(a02+a48);
+  a48=arg[0]? arg[0][46] : 0;
+  a49=casadi_sq(a48);
+  a02=(a02+a49);
+  a49=arg[0]? arg[0][47] : 0;
+  a50=casadi_sq(a49);
+  a02=(a02+a50);
+  a50=arg[0]? arg[0][48] : 0;
+  a51=casadi_sq(a50);
+  a02=(a02+a51);
+  a51=arg[0]? arg[0][49] : 0;
+  a52=casadi_sq(a51);
+  a02=(a02+a52);
+  a52=arg[0]? arg[0][50] : 0;
+  a53=casadi_sq(a52);
+  a02=(a02+a53);
+  a53=arg[0]? arg[0][51] : 0;
+  a54=casadi_sq(a53);
+  a02=(a02+a54);
+  a54=arg[0]? arg[0][52] : 0;
+  a55=casadi_sq(a54);
+  a02=(a02+a55);
+  a55=arg[0]? arg[0][53] : 0;
+  a56=casadi_sq(a55);
+  a02=(a02+a56);
+  a56=arg[0]? arg[0][54] : 0;
+  a57=casadi_sq(a56);
+  a02=(a02+a57);
+  a57=arg[0]? arg[0][55] : 0;
+  a58=casadi_sq(a57);
+  a02=(a02+a58);
+  a58=arg[0]? arg[0][56] : 0;
+  a59=casadi_sq(a58);
+  a02=(a02+a59);
+  a59=arg[0]? arg[0][57] : 0;
+  a60=casadi_sq(a59);
+  a02=(a02+a60);
+  a60=arg[0]? arg[0][58] : 0;
+  a61=casadi_sq(a60);
+  a02=(a02+a61);
+  a61=arg[0]? arg[0][59] : 0;
+  a62=casadi_sq(a61);
+  a02=(a02+a62);
+  a62=arg[0]? arg[0][60] : 0;
+  a63=casadi_sq(a62);
+  a02=(a02+a63);
+  a63=arg[0]? arg[0][61] : 0;
+  a64=casadi_sq(a63);
+  a02=(a02+a64);
+  a64=arg[0]? arg[0][62] : 0;
+  a65=casadi_sq(a64);
+  a02=(a02+a65);
+  a65=arg[0]? arg[0][63] : 0;
+  a66=casadi_sq(a65);
+  a02=(a02+a66);
+  a66=arg[0]? arg[0][64] : 0;
+  a67=casadi_sq(a66);
+  a02=(a02+a67);
+  a67=arg[0]? arg[0][65] : 0;
+  a68=casadi_sq(a67);
+  a02=(a02+a68);
+  a68=arg[0]? arg[0][66] : 0;
+  a69=casadi_sq(a68);
+  a02=(a02+a69);
+  a69=arg[0]? arg[0][67] : 0;
+  a70=casadi_sq(a69);
+  a02=(a02+a70);
+  a70=arg[0]? arg[0][68] : 0;
+  a71=casadi_sq(a70);
+  a02=(a02+a71);
+  a71=arg[0]? arg[0][69] : 0;
+  a72=casadi_sq(a71);
+  a02=(a02+a72);
+  a72=arg[0]? arg[0][70] : 0;
+  a73=casadi_sq(a72);
+  a02=(a02+a73);
+  a73=arg[0]? arg[0][71] : 0;
+  a74=casadi_sq(a73);
+  a02=(a02+a74);
+  a74=arg[0]? arg[0][72] : 0;
+  a75=casadi_sq(a74);
+  a02=(a02+a75);
+  a75=arg[0]? arg[0][73] : 0;
+  a76=casadi_sq(a75);
+  a02=(a02+a76);
+  a76=arg[0]? arg[0][74] : 0;
+  a77=casadi_sq(a76);
+  a02=(a02+a77);
+  a77=arg[0]? arg[0][75] : 0;
+  a78=casadi_sq(a77);
+  a02=(a02+a78);
+  a78=arg[0]? arg[0][76] : 0;
+  a79=casadi_sq(a78);
+  a02=(a02+a79);
+  a79=arg[0]? arg[0][77] : 0;
+  a80=casadi_sq(a79);
+  a02=(a02+a80);
+  a80=arg[0]? arg[0][78] : 0;
+  a81=casadi_sq(a80);
+  a02=(a02+a81);
+  a81=arg[0]? arg[0][79] : 0;
+  a82=casadi_sq(a81);
+  a02=(a02+a82);
+  a82=arg[0]? arg[0][80] : 0;
+  a83=casadi_sq(a82);
+  a02=(a02+a83);
+  a01=(a01<a02);
+  a83=9.9999999999899999e+05;
+  a02=sqrt(a02);
+  a83=(a83/a02);
+  a83=(a01?a83:0);
+  a01=(!a01);
+  a02=1.;
+  a01=(a01?a02:0);
+  a83=(a83+a01);
+  a00=(a00*a83);
+  a01=0.;
+  a02=(a00<a01);
+  a02=(!a02);
+  a02=(a02?a00:0);
+  if (res[0]!=0) res[0][0]=a02;
+  a03=(a03*a83);
+  if (res[0]!=0) res[0][1]=a03;
+  a04=(a04*a83);
+  if (res[0]!=0) res[0][2]=a04;
+  a05=(a05*a83);
+  if (res[0]!=0) res[0][3]=a05;
+  a06=(a06*a83);
+  if (res[0]!=0) res[0][4]=a06;
+  a07=(a07*a83);
+  if (res[0]!=0) res[0][5]=a07;
+  a08=(a08*a83);
+  if (res[0]!=0) res[0][6]=a08;
+  a09=(a09*a83);
+  if (res[0]!=0) res[0][7]=a09;
+  a10=(a10*a83);
+  if (res[0]!=0) res[0][8]=a10;
+  a11=(a11*a83);
+  if (res[0]!=0) res[0][9]=a11;
+  a12=(a12*a83);
+  a11=(a12<a01);
+  a11=(!a11);
+  a11=(a11?a12:0);
+  if (res[0]!=0) res[0][10]=a11;
+  a13=(a13*a83);
+  if (res[0]!=0) res[0][11]=a13;
+  a14=(a14*a83);
+  if (res[0]!=0) res[0][12]=a14;
+  a15=(a15*a83);
+  if (res[0]!=0) res[0][13]=a15;
+  a16=(a16*a83);
+  if (res[0]!=0) res[0][14]=a16;
+  a17=(a17*a83);
+  if (res[0]!=0) res[0][15]=a17;
+  a18=(a18*a83);
+  if (res[0]!=0) res[0][16]=a18;
+  a19=(a19*a83);
+  if (res[0]!=0) res[0][17]=a19;
+  a20=(a20*a83);
+  if (res[0]!=0) res[0][18]=a20;
+  a21=(a21*a83);
+  if (res[0]!=0) res[0][19]=a21;
+  a22=(a22*a83);
+  a21=(a22<a01);
+  a21=(!a21);
+  a21=(a21?a22:0);
+  if (res[0]!=0) res[0][20]=a21;
+  a23=(a23*a83);
+  if (res[0]!=0) res[0][21]=a23;
+  a24=(a24*a83);
+  if (res[0]!=0) res[0][22]=a24;
+  a25=(a25*a83);
+  if (res[0]!=0) res[0][23]=a25;
+  a26=(a26*a83);
+  if (res[0]!=0) res[0][24]=a26;
+  a27=(a27*a83);
+  if (res[0]!=0) res[0][25]=a27;
+  a28=(a28*a83);
+  if (res[0]!=0) res[0][26]=a28;
+  a29=(a29*a83);
+  if (res[0]!=0) res[0][27]=a29;
+  a30=(a30*a83);
+  if (res[0]!=0) res[0][28]=a30;
+  a31=(a31*a83);
+  if (res[0]!=0) res[0][29]=a31;
+  a32=(a32*a83);
+  a31=(a32<a01);
+  a31=(!a31);
+  a31=(a31?a32:0);
+  if (res[0]!=0) res[0][30]=a31;
+  a33=(a33*a83);
+  if (res[0]!=0) res[0][31]=a33;
+  a34=(a34*a83);
+  if (res[0]!=0) res[0][32]=a34;
+  a35=(a35*a83);
+  if (res[0]!=0) res[0][33]=a35;
+  a36=(a36*a83);
+  if (res[0]!=0) res[0][34]=a36;
+  a37=(a37*a83);
+  if (res[0]!=0) res[0][35]=a37;
+  a38=(a38*a83);
+  if (res[0]!=0) res[0][36]=a38;
+  a39=(a39*a83);
+  if (res[0]!=0) res[0][37]=a39;
+  a40=(a40*a83);
+  if (res[0]!=0) res[0][38]=a40;
+  a41=(a41*a83);
+  if (res[0]!=0) res[0][39]=a41;
+  a42=(a42*a83);
+  a41=(a42<a01);
+  a41=(!a41);
+  a41=(a41?a42:0);
+  if (res[0]!=0) res[0][40]=a41;
+  a43=(a43*a83);
+  if (res[0]!=0) res[0][41]=a43;
+  a44=(a44*a83);
+  if (res[0]!=0) res[0][42]=a44;
+  a45=(a45*a83);
+  if (res[0]!=0) res[0][43]=a45;
+  a46=(a46*a83);
+  if (res[0]!=0) res[0][44]=a46;
+  a47=(a47*a83);
+  if (res[0]!=0) res[0][45]=a47;
+  a48=(a48*a83);
+  if (res[0]!=0) res[0][46]=a48;
+  a49=(a49*a83);
+  if (res[0]!=0) res[0][47]=a49;
+  a50=(a50*a83);
+  if (res[0]!=0) res[0][48]=a50;
+  a51=(a51*a83);
+  if (res[0]!=0) res[0][49]=a51;
+  a52=(a52*a83);
+  a51=(a52<a01);
+  a51=(!a51);
+  a51=(a51?a52:0);
+  if (res[0]!=0) res[0][50]=a51;
+  a53=(a53*a83);
+  if (res[0]!=0) res[0][51]=a53;
+  a54=(a54*a83);
+  if (res[0]!=0) res[0][52]=a54;
+  a55=(a55*a83);
+  if (res[0]!=0) res[0][53]=a55;
+  a56=(a56*a83);
+  if (res[0]!=0) res[0][54]=a56;
+  a57=(a57*a83);
+  if (res[0]!=0) res[0][55]=a57;
+  a58=(a58*a83);
+  if (res[0]!=0) res[0][56]=a58;
+  a59=(a59*a83);
+  if (res[0]!=0) res[0][57]=a59;
+  a60=(a60*a83);
+  if (res[0]!=0) res[0][58]=a60;
+  a61=(a61*a83);
+  if (res[0]!=0) res[0][59]=a61;
+  a62=(a62*a83);
+  a61=(a62<a01);
+  a61=(!a61);
+  a61=(a61?a62:0);
+  if (res[0]!=0) res[0][60]=a61;
+  a63=(a63*a83);
+  if (res[0]!=0) res[0][61]=a63;
+  a64=(a64*a83);
+  if (res[0]!=0) res[0][62]=a64;
+  a65=(a65*a83);
+  if (res[0]!=0) res[0][63]=a65;
+  a66=(a66*a83);
+  if (res[0]!=0) res[0][64]=a66;
+  a67=(a67*a83);
+  if (res[0]!=0) res[0][65]=a67;
+  a68=(a68*a83);
+  if (res[0]!=0) res[0][66]=a68;
+  a69=(a69*a83);
+  if (res[0]!=0) res[0][67]=a69;
+  a70=(a70*a83);
+  if (res[0]!=0) res[0][68]=a70;
+  a71=(a71*a83);
+  if (res[0]!=0) res[0][69]=a71;
+  a72=(a72*a83);
+  a71=(a72<a01);
+  a71=(!a71);
+  a71=(a71?a72:0);
+  if (res[0]!=0) res[0][70]=a71;
+  a73=(a73*a83);
+  if (res[0]!=0) res[0][71]=a73;
+  a74=(a74*a83);
+  if (res[0]!=0) res[0][72]=a74;
+  a75=(a75*a83);
+  if (res[0]!=0) res[0][73]=a75;
+  a76=(a76*a83);
+  if (res[0]!=0) res[0][74]=a76;
+  a77=(a77*a83);
+  if (res[0]!=0) res[0][75]=a77;
+  a78=(a78*a83);
+  if (res[0]!=0) res[0][76]=a78;
+  a79=(a79*a83);
+  if (res[0]!=0) res[0][77]=a79;
+  a80=(a80*a83);
+  if (res[0]!=0) res[0][78]=a80;
+  a81=(a81*a83);
+  if (res[0]!=0) res[0][79]=a81;
+  a82=(a82*a83);
+  a01=(a82<a01);
+  a01=(!a01);
+  a01=(a01?a82:0);
+  if (res[0]!=0) res[0][80]=a01;
+  return 0;
+}
+
+/* within_Q_hat:(i0[81])->(o0[81]) */
+static int casadi_f28(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a0, a1, a2, a3;
+  a0=9.9999999999899999e+05;
+  a1=arg[0]? arg[0][0] : 0;
+  a2=(a0<a1);
+  a3=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a1:0);
+  a3=(a3+a2);
+  if (res[0]!=0) res[0][0]=a3;
+  a3=arg[0]? arg[0][1] : 0;
+  if (res[0]!=0) res[0][1]=a3;
+  a3=arg[0]? arg[0][2] : 0;
+  if (res[0]!=0) res[0][2]=a3;
+  a3=arg[0]? arg[0][3] : 0;
+  if (res[0]!=0) res[0][3]=a3;
+  a3=arg[0]? arg[0][4] : 0;
+  if (res[0]!=0) res[0][4]=a3;
+  a3=arg[0]? arg[0][5] : 0;
+  if (res[0]!=0) res[0][5]=a3;
+  a3=arg[0]? arg[0][6] : 0;
+  if (res[0]!=0) res[0][6]=a3;
+  a3=arg[0]? arg[0][7] : 0;
+  if (res[0]!=0) res[0][7]=a3;
+  a3=arg[0]? arg[0][8] : 0;
+  if (res[0]!=0) res[0][8]=a3;
+  a3=arg[0]? arg[0][9] : 0;
+  if (res[0]!=0) res[0][9]=a3;
+  a3=arg[0]? arg[0][10] : 0;
+  a2=(a0<a3);
+  a1=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a3:0);
+  a1=(a1+a2);
+  if (res[0]!=0) res[0][10]=a1;
+  a1=arg[0]? arg[0][11] : 0;
+  if (res[0]!=0) res[0][11]=a1;
+  a1=arg[0]? arg[0][12] : 0;
+  if (res[0]!=0) res[0][12]=a1;
+  a1=arg[0]? arg[0][13] : 0;
+  if (res[0]!=0) res[0][13]=a1;
+  a1=arg[0]? arg[0][14] : 0;
+  if (res[0]!=0) res[0][14]=a1;
+  a1=arg[0]? arg[0][15] : 0;
+  if (res[0]!=0) res[0][15]=a1;
+  a1=arg[0]? arg[0][16] : 0;
+  if (res[0]!=0) res[0][16]=a1;
+  a1=arg[0]? arg[0][17] : 0;
+  if (res[0]!=0) res[0][17]=a1;
+  a1=arg[0]? arg[0][18] : 0;
+  if (res[0]!=0) res[0][18]=a1;
+  a1=arg[0]? arg[0][19] : 0;
+  if (res[0]!=0) res[0][19]=a1;
+  a1=arg[0]? arg[0][20] : 0;
+  a2=(a0<a1);
+  a3=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a1:0);
+  a3=(a3+a2);
+  if (res[0]!=0) res[0][20]=a3;
+  a3=arg[0]? arg[0][21] : 0;
+  if (res[0]!=0) res[0][21]=a3;
+  a3=arg[0]? arg[0][22] : 0;
+  if (res[0]!=0) res[0][22]=a3;
+  a3=arg[0]? arg[0][23] : 0;
+  if (res[0]!=0) res[0][23]=a3;
+  a3=arg[0]? arg[0][24] : 0;
+  if (res[0]!=0) res[0][24]=a3;
+  a3=arg[0]? arg[0][25] : 0;
+  if (res[0]!=0) res[0][25]=a3;
+  a3=arg[0]? arg[0][26] : 0;
+  if (res[0]!=0) res[0][26]=a3;
+  a3=arg[0]? arg[0][27] : 0;
+  if (res[0]!=0) res[0][27]=a3;
+  a3=arg[0]? arg[0][28] : 0;
+  if (res[0]!=0) res[0][28]=a3;
+  a3=arg[0]? arg[0][29] : 0;
+  if (res[0]!=0) res[0][29]=a3;
+  a3=arg[0]? arg[0][30] : 0;
+  a2=(a0<a3);
+  a1=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a3:0);
+  a1=(a1+a2);
+  if (res[0]!=0) res[0][30]=a1;
+  a1=arg[0]? arg[0][31] : 0;
+  if (res[0]!=0) res[0][31]=a1;
+  a1=arg[0]? arg[0][32] : 0;
+  if (res[0]!=0) res[0][32]=a1;
+  a1=arg[0]? arg[0][33] : 0;
+  if (res[0]!=0) res[0][33]=a1;
+  a1=arg[0]? arg[0][34] : 0;
+  if (res[0]!=0) res[0][34]=a1;
+  a1=arg[0]? arg[0][35] : 0;
+  if (res[0]!=0) res[0][35]=a1;
+  a1=arg[0]? arg[0][36] : 0;
+  if (res[0]!=0) res[0][36]=a1;
+  a1=arg[0]? arg[0][37] : 0;
+  if (res[0]!=0) res[0][37]=a1;
+  a1=arg[0]? arg[0][38] : 0;
+  if (res[0]!=0) res[0][38]=a1;
+  a1=arg[0]? arg[0][39] : 0;
+  if (res[0]!=0) res[0][39]=a1;
+  a1=arg[0]? arg[0][40] : 0;
+  a2=(a0<a1);
+  a3=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a1:0);
+  a3=(a3+a2);
+  if (res[0]!=0) res[0][40]=a3;
+  a3=arg[0]? arg[0][41] : 0;
+  if (res[0]!=0) res[0][41]=a3;
+  a3=arg[0]? arg[0][42] : 0;
+  if (res[0]!=0) res[0][42]=a3;
+  a3=arg[0]? arg[0][43] : 0;
+  if (res[0]!=0) res[0][43]=a3;
+  a3=arg[0]? arg[0][44] : 0;
+  if (res[0]!=0) res[0][44]=a3;
+  a3=arg[0]? arg[0][45] : 0;
+  if (res[0]!=0) res[0][45]=a3;
+  a3=arg[0]? arg[0][46] : 0;
+  if (res[0]!=0) res[0][46]=a3;
+  a3=arg[0]? arg[0][47] : 0;
+  if (res[0]!=0) res[0][47]=a3;
+  a3=arg[0]? arg[0][48] : 0;
+  if (res[0]!=0) res[0][48]=a3;
+  a3=arg[0]? arg[0][49] : 0;
+  if (res[0]!=0) res[0][49]=a3;
+  a3=arg[0]? arg[0][50] : 0;
+  a2=(a0<a3);
+  a0=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a3:0);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][50]=a0;
+  a0=arg[0]? arg[0][51] : 0;
+  if (res[0]!=0) res[0][51]=a0;
+  a0=arg[0]? arg[0][52] : 0;
+  if (res[0]!=0) res[0][52]=a0;
+  a0=arg[0]? arg[0][53] : 0;
+  if (res[0]!=0) res[0][53]=a0;
+  a0=arg[0]? arg[0][54] : 0;
+  if (res[0]!=0) res[0][54]=a0;
+  a0=arg[0]? arg[0][55] : 0;
+  if (res[0]!=0) res[0][55]=a0;
+  a0=arg[0]? arg[0][56] : 0;
+  if (res[0]!=0) res[0][56]=a0;
+  a0=arg[0]? arg[0][57] : 0;
+  if (res[0]!=0) res[0][57]=a0;
+  a0=arg[0]? arg[0][58] : 0;
+  if (res[0]!=0) res[0][58]=a0;
+  a0=arg[0]? arg[0][59] : 0;
+  if (res[0]!=0) res[0][59]=a0;
+  a0=arg[0]? arg[0][60] : 0;
+  if (res[0]!=0) res[0][60]=a0;
+  a0=arg[0]? arg[0][61] : 0;
+  if (res[0]!=0) res[0][61]=a0;
+  a0=arg[0]? arg[0][62] : 0;
+  if (res[0]!=0) res[0][62]=a0;
+  a0=arg[0]? arg[0][63] : 0;
+  if (res[0]!=0) res[0][63]=a0;
+  a0=arg[0]? arg[0][64] : 0;
+  if (res[0]!=0) res[0][64]=a0;
+  a0=arg[0]? arg[0][65] : 0;
+  if (res[0]!=0) res[0][65]=a0;
+  a0=arg[0]? arg[0][66] : 0;
+  if (res[0]!=0) res[0][66]=a0;
+  a0=arg[0]? arg[0][67] : 0;
+  if (res[0]!=0) res[0][67]=a0;
+  a0=arg[0]? arg[0][68] : 0;
+  if (res[0]!=0) res[0][68]=a0;
+  a0=arg[0]? arg[0][69] : 0;
+  if (res[0]!=0) res[0][69]=a0;
+  a0=arg[0]? arg[0][70] : 0;
+  if (res[0]!=0) res[0][70]=a0;
+  a0=arg[0]? arg[0][71] : 0;
+  if (res[0]!=0) res[0][71]=a0;
+  a0=arg[0]? arg[0][72] : 0;
+  if (res[0]!=0) res[0][72]=a0;
+  a0=arg[0]? arg[0][73] : 0;
+  if (res[0]!=0) res[0][73]=a0;
+  a0=arg[0]? arg[0][74] : 0;
+  if (res[0]!=0) res[0][74]=a0;
+  a0=arg[0]? arg[0][75] : 0;
+  if (res[0]!=0) res[0][75]=a0;
+  a0=arg[0]? arg[0][76] : 0;
+  if (res[0]!=0) res[0][76]=a0;
+  a0=arg[0]? arg[0][77] : 0;
+  if (res[0]!=0) res[0][77]=a0;
+  a0=arg[0]? arg[0][78] : 0;
+  if (res[0]!=0) res[0][78]=a0;
+  a0=arg[0]? arg[0][79] : 0;
+  if (res[0]!=0) res[0][79]=a0;
+  a0=arg[0]? arg[0][80] : 0;
+  if (res[0]!=0) res[0][80]=a0;
+  return 0;
+}
+
+/* within_R_hat:(i0[36])->(o0[36]) */
+static int casadi_f29(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a0, a1, a2, a3;
+  a0=9.9999999999899999e+05;
+  a1=arg[0]? arg[0][0] : 0;
+  a2=(a0<a1);
+  a3=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a1:0);
+  a3=(a3+a2);
+  if (res[0]!=0) res[0][0]=a3;
+  a3=arg[0]? arg[0][1] : 0;
+  if (res[0]!=0) res[0][1]=a3;
+  a3=arg[0]? arg[0][2] : 0;
+  if (res[0]!=0) res[0][2]=a3;
+  a3=arg[0]? arg[0][3] : 0;
+  if (res[0]!=0) res[0][3]=a3;
+  a3=arg[0]? arg[0][4] : 0;
+  if (res[0]!=0) res[0][4]=a3;
+  a3=arg[0]? arg[0][5] : 0;
+  if (res[0]!=0) res[0][5]=a3;
+  a3=arg[0]? arg[0][6] : 0;
+  if (res[0]!=0) res[0][6]=a3;
+  a3=arg[0]? arg[0][7] : 0;
+  a2=(a0<a3);
+  a1=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a3:0);
+  a1=(a1+a2);
+  if (res[0]!=0) res[0][7]=a1;
+  a1=arg[0]? arg[0][8] : 0;
+  if (res[0]!=0) res[0][8]=a1;
+  a1=arg[0]? arg[0][9] : 0;
+  if (res[0]!=0) res[0][9]=a1;
+  a1=arg[0]? arg[0][10] : 0;
+  if (res[0]!=0) res[0][10]=a1;
+  a1=arg[0]? arg[0][11] : 0;
+  if (res[0]!=0) res[0][11]=a1;
+  a1=arg[0]? arg[0][12] : 0;
+  if (res[0]!=0) res[0][12]=a1;
+  a1=arg[0]? arg[0][13] : 0;
+  if (res[0]!=0) res[0][13]=a1;
+  a1=arg[0]? arg[0][14] : 0;
+  a2=(a0<a1);
+  a3=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a1:0);
+  a3=(a3+a2);
+  if (res[0]!=0) res[0][14]=a3;
+  a3=arg[0]? arg[0][15] : 0;
+  if (res[0]!=0) res[0][15]=a3;
+  a3=arg[0]? arg[0][16] : 0;
+  if (res[0]!=0) res[0][16]=a3;
+  a3=arg[0]? arg[0][17] : 0;
+  if (res[0]!=0) res[0][17]=a3;
+  a3=arg[0]? arg[0][18] : 0;
+  if (res[0]!=0) res[0][18]=a3;
+  a3=arg[0]? arg[0][19] : 0;
+  if (res[0]!=0) res[0][19]=a3;
+  a3=arg[0]? arg[0][20] : 0;
+  if (res[0]!=0) res[0][20]=a3;
+  a3=arg[0]? arg[0][21] : 0;
+  a2=(a0<a3);
+  a1=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a3:0);
+  a1=(a1+a2);
+  if (res[0]!=0) res[0][21]=a1;
+  a1=arg[0]? arg[0][22] : 0;
+  if (res[0]!=0) res[0][22]=a1;
+  a1=arg[0]? arg[0][23] : 0;
+  if (res[0]!=0) res[0][23]=a1;
+  a1=arg[0]? arg[0][24] : 0;
+  if (res[0]!=0) res[0][24]=a1;
+  a1=arg[0]? arg[0][25] : 0;
+  if (res[0]!=0) res[0][25]=a1;
+  a1=arg[0]? arg[0][26] : 0;
+  if (res[0]!=0) res[0][26]=a1;
+  a1=arg[0]? arg[0][27] : 0;
+  if (res[0]!=0) res[0][27]=a1;
+  a1=arg[0]? arg[0][28] : 0;
+  a2=(a0<a1);
+  a3=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a1:0);
+  a3=(a3+a2);
+  if (res[0]!=0) res[0][28]=a3;
+  a3=arg[0]? arg[0][29] : 0;
+  if (res[0]!=0) res[0][29]=a3;
+  a3=arg[0]? arg[0][30] : 0;
+  if (res[0]!=0) res[0][30]=a3;
+  a3=arg[0]? arg[0][31] : 0;
+  if (res[0]!=0) res[0][31]=a3;
+  a3=arg[0]? arg[0][32] : 0;
+  if (res[0]!=0) res[0][32]=a3;
+  a3=arg[0]? arg[0][33] : 0;
+  if (res[0]!=0) res[0][33]=a3;
+  a3=arg[0]? arg[0][34] : 0;
+  if (res[0]!=0) res[0][34]=a3;
+  a3=arg[0]? arg[0][35] : 0;
+  a2=(a0<a3);
+  a0=(a2?a0:0);
+  a2=(!a2);
+  a2=(a2?a3:0);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][35]=a0;
+  return 0;
+}
+
+/* within_stats:(i0[24])->(o0[24]) */
+static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
+  casadi_real a24, a25;
+  a00=arg[0]? arg[0][0] : 0;
+  a01=casadi_sq(a00);
+  a02=arg[0]? arg[0][1] : 0;
+  a03=casadi_sq(a02);
+  a01=(a01+a03);
+  a03=arg[0]? arg[0][2] : 0;
+  a04=casadi_sq(a03);
+  a01=(a01+a04);
+  a04=arg[0]? arg[0][3] : 0;
+  a05=casadi_sq(a04);
+  a01=(a01+a05);
+  a05=arg[0]? arg[0][4] : 0;
+  a06=casadi_sq(a05);
+  a01=(a01+a06);
+  a06=arg[0]? arg[0][5] : 0;
+  a07=casadi_sq(a06);
+  a01=(a01+a07);
+  a07=arg[0]? arg[0][6] : 0;
+  a08=casadi_sq(a07);
+  a01=(a01+a08);
+  a08=arg[0]? arg[0][7] : 0;
+  a09=casadi_sq(a08);
+  a01=(a01+a09);
+  a09=arg[0]? arg[0][8] : 0;
+  a10=casadi_sq(a09);
+  a01=(a01+a10);
+  a10=arg[0]? arg[0][9] : 0;
+  a11=casadi_sq(a10);
+  a01=(a01+a11);
+  a11=arg[0]? arg[0][10] : 0;
+  a12=casadi_sq(a11);
+  a01=(a01+a12);
+  a12=arg[0]? arg[0][11] : 0;
+  a13=casadi_sq(a12);
+  a01=(a01+a13);
+  a13=arg[0]? arg[0][12] : 0;
+  a14=casadi_sq(a13);
+  a01=(a01+a14);
+  a14=arg[0]? arg[0][13] : 0;
+  a15=casadi_sq(a14);
+  a01=(a01+a15);
+  a15=arg[0]? arg[0][14] : 0;
+  a16=casadi_sq(a15);
+  a01=(a01+a16);
+  a16=arg[0]? arg[0][15] : 0;
+  a17=casadi_sq(a16);
+  a01=(a01+a17);
+  a17=arg[0]? arg[0][16] : 0;
+  a18=casadi_sq(a17);
+  a01=(a01+a18);
+  a18=arg[0]? arg[0][17] : 0;
+  a19=casadi_sq(a18);
+  a01=(a01+a19);
+  a19=arg[0]? arg[0][18] : 0;
+  a20=casadi_sq(a19);
+  a01=(a01+a20);
+  a20=arg[0]? arg[0][19] : 0;
+  a21=casadi_sq(a20);
+  a01=(a01+a21);
+  a21=arg[0]? arg[0][20] : 0;
+  a22=casadi_sq(a21);
+  a01=(a01+a22);
+  a22=arg[0]? arg[0][21] : 0;
+  a23=casadi_sq(a22);
+  a01=(a01+a23);
+  a23=arg[0]? arg[0][22] : 0;
+  a24=casadi_sq(a23);
+  a01=(a01+a24);
+  a24=arg[0]? arg[0][23] : 0;
+  a25=casadi_sq(a24);
+  a01=(a01+a25);
+  a25=9.9999999999999998e+23;
+  a01=(a01<=a25);
+  a00=(a01?a00:0);
+  if (res[0]!=0) res[0][0]=a00;
+  a02=(a01?a02:0);
+  if (res[0]!=0) res[0][1]=a02;
+  a03=(a01?a03:0);
+  if (res[0]!=0) res[0][2]=a03;
+  a04=(a01?a04:0);
+  if (res[0]!=0) res[0][3]=a04;
+  a05=(a01?a05:0);
+  if (res[0]!=0) res[0][4]=a05;
+  a06=(a01?a06:0);
+  if (res[0]!=0) res[0][5]=a06;
+  a07=(a01?a07:0);
+  if (res[0]!=0) res[0][6]=a07;
+  a08=(a01?a08:0);
+  if (res[0]!=0) res[0][7]=a08;
+  a09=(a01?a09:0);
+  if (res[0]!=0) res[0][8]=a09;
+  a10=(a01?a10:0);
+  if (res[0]!=0) res[0][9]=a10;
+  a11=(a01?a11:0);
+  if (res[0]!=0) res[0][10]=a11;
+  a12=(a01?a12:0);
+  if (res[0]!=0) res[0][11]=a12;
+  a13=(a01?a13:0);
+  if (res[0]!=0) res[0][12]=a13;
+  a14=(a01?a14:0);
+  if (res[0]!=0) res[0][13]=a14;
+  a15=(a01?a15:0);
+  if (res[0]!=0) res[0][14]=a15;
+  a16=(a01?a16:0);
+  if (res[0]!=0) res[0][15]=a16;
+  a17=(a01?a17:0);
+  if (res[0]!=0) res[0][16]=a17;
+  a18=(a01?a18:0);
+  if (res[0]!=0) res[0][17]=a18;
+  a19=(a01?a19:0);
+  if (res[0]!=0) res[0][18]=a19;
+  a20=(a01?a20:0);
+  if (res[0]!=0) res[0][19]=a20;
+  a21=(a01?a21:0);
+  if (res[0]!=0) res[0][20]=a21;
+  a22=(a01?a22:0);
+  if (res[0]!=0) res[0][21]=a22;
+  a23=(a01?a23:0);
+  if (res[0]!=0) res[0][22]=a23;
+  a01=(a01?a24:0);
+  if (res[0]!=0) res[0][23]=a01;
+  return 0;
+}
+
 /* hrftc_casadi_controller_step_jukf:(state[256],y[6],theta_ref[3],omega_ref[3],alpha_ref[3])->(state_next[256],tau[3],x_hat[6],rho_hat[3],residual[3],alarm[3],phi1,active_law,nis,guards[2],jumps[3],gated[6],gate_count[6]) */
-static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f24(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_int i;
-  casadi_real **res1=res+13, *rr, w06, *w07=w+502, *w08=w+505, *w09=w+511, *w10=w+520, *w11=w+601, *w12=w+682, *w13=w+718, w14, w15;
-  casadi_real *w16=w+742, *w17=w+744, *w18=w+747, *w19=w+753, w20, w21, w22, w23, w24, *w25=w+756, *w26=w+759, w27;
-  casadi_real *w28=w+762, *w29=w+765, *w30=w+768, *w31=w+771, *w32=w+774, *w33=w+783, *w34=w+786, *w35=w+789, *w36=w+792;
+  casadi_real **res1=res+13, *rr, *w01=w+502, *w02=w+511, *w04=w+592, *w05=w+628, w06, *w07=w+652, *w08=w+655, *w09=w+661, *w10=w+670, *w11=w+751;
+  casadi_real *w12=w+832, *w13=w+868, w14, w15, *w16=w+892, *w17=w+894, *w18=w+897, *w19=w+903, w20, w21, w22, w23;
+  casadi_real w24, w25, w26, *w27=w+906, *w28=w+909, w29, *w30=w+912, *w31=w+915, *w32=w+918, *w33=w+921, *w34=w+924, *w35=w+933;
+  casadi_real *w36=w+936, *w37=w+939, *w38=w+942;
   const casadi_real **arg1=arg+5, *cr, *cs, *wr00, *wr01, *wr02, *wr03, *wr04, *wr05, *wr07, *wr08;
   /* #0: @0 = input[0][0] */
   wr00 = arg[0] ? arg[0] : casadi_zeros;
@@ -48485,234 +51698,265 @@ static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[8]=w17;
   res1[9]=w18;
   res1[10]=w19;
-  if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
-  /* #13: output[0][0] = @9 */
-  casadi_copy(w09, 9, res[0]);
-  /* #14: output[0][1] = @10 */
-  if (res[0]) casadi_copy(w10, 81, res[0]+9);
-  /* #15: output[0][2] = @11 */
-  if (res[0]) casadi_copy(w11, 81, res[0]+90);
-  /* #16: output[0][3] = @12 */
-  if (res[0]) casadi_copy(w12, 36, res[0]+171);
-  /* #17: output[0][4] = @13 */
-  if (res[0]) casadi_copy(w13, 24, res[0]+207);
-  /* #18: output[0][5] = @14 */
+  if (casadi_f25(arg1, res1, iw, w, 0)) return 1;
+  /* #13: @1 = within_x_hat(@9) */
+  arg1[0]=w09;
+  res1[0]=w01;
+  if (casadi_f26(arg1, res1, iw, w, 0)) return 1;
+  /* #14: output[0][0] = @1 */
+  casadi_copy(w01, 9, res[0]);
+  /* #15: @10 = vec(@10) */
+  /* #16: @2 = within_P(@10) */
+  arg1[0]=w10;
+  res1[0]=w02;
+  if (casadi_f27(arg1, res1, iw, w, 0)) return 1;
+  /* #17: output[0][1] = @2 */
+  if (res[0]) casadi_copy(w02, 81, res[0]+9);
+  /* #18: @11 = vec(@11) */
+  /* #19: @2 = within_Q_hat(@11) */
+  arg1[0]=w11;
+  res1[0]=w02;
+  if (casadi_f28(arg1, res1, iw, w, 0)) return 1;
+  /* #20: output[0][2] = @2 */
+  if (res[0]) casadi_copy(w02, 81, res[0]+90);
+  /* #21: @12 = vec(@12) */
+  /* #22: @4 = within_R_hat(@12) */
+  arg1[0]=w12;
+  res1[0]=w04;
+  if (casadi_f29(arg1, res1, iw, w, 0)) return 1;
+  /* #23: output[0][3] = @4 */
+  if (res[0]) casadi_copy(w04, 36, res[0]+171);
+  /* #24: @5 = within_stats(@13) */
+  arg1[0]=w13;
+  res1[0]=w05;
+  if (casadi_f30(arg1, res1, iw, w, 0)) return 1;
+  /* #25: output[0][4] = @5 */
+  if (res[0]) casadi_copy(w05, 24, res[0]+207);
+  /* #26: output[0][5] = @14 */
   if (res[0]) res[0][231] = w14;
-  /* #19: @6 = 0 */
-  w06 = 0.;
-  /* #20: @20 = @0[249] */
-  w20 = wr00[249];
-  /* #21: @6 = (@6==@20) */
-  w06  = (w06==w20);
-  /* #22: @7 = @0[244:247] */
+  /* #27: @6 = 10000 */
+  w06 = 10000.;
+  /* #28: @20 = -10000 */
+  w20 = -10000.;
+  /* #29: @21 = 0 */
+  w21 = 0.;
+  /* #30: @22 = @0[249] */
+  w22 = wr00[249];
+  /* #31: @21 = (@21==@22) */
+  w21  = (w21==w22);
+  /* #32: @7 = @0[244:247] */
   wr07 = wr00+244;
-  /* #23: @21 = @0[248] */
-  w21 = wr00[248];
-  /* #24: @22 = 1e-12 */
-  w22 = 9.9999999999999998e-13;
-  /* #25: @22 = (@21-@22) */
-  w22  = (w21-w22);
-  /* #26: @23 = 0.001 */
-  w23 = 1.0000000000000000e-03;
-  /* #27: @24 = 1 */
-  w24 = 1.;
-  /* #28: @14 = (@14-@24) */
-  w14 -= w24;
-  /* #29: @23 = (@23*@14) */
-  w23 *= w14;
-  /* #30: @22 = (@22<=@23) */
-  w22  = (w22<=w23);
-  /* #31: @23 = @0[247] */
-  w23 = wr00[247];
-  /* #32: {@25, @26, @14} = fuzzy_switch(@19, @7, @22, @23) */
+  /* #33: @23 = @0[248] */
+  w23 = wr00[248];
+  /* #34: @24 = 1e-12 */
+  w24 = 9.9999999999999998e-13;
+  /* #35: @24 = (@23-@24) */
+  w24  = (w23-w24);
+  /* #36: @25 = 0.001 */
+  w25 = 1.0000000000000000e-03;
+  /* #37: @26 = 1 */
+  w26 = 1.;
+  /* #38: @14 = (@14-@26) */
+  w14 -= w26;
+  /* #39: @25 = (@25*@14) */
+  w25 *= w14;
+  /* #40: @24 = (@24<=@25) */
+  w24  = (w24<=w25);
+  /* #41: @25 = @0[247] */
+  w25 = wr00[247];
+  /* #42: {@27, @28, @14} = fuzzy_switch(@19, @7, @24, @25) */
   arg1[0]=w19;
   arg1[1]=wr07;
-  arg1[2]=(&w22);
-  arg1[3]=(&w23);
-  res1[0]=w25;
-  res1[1]=w26;
+  arg1[2]=(&w24);
+  arg1[3]=(&w25);
+  res1[0]=w27;
+  res1[1]=w28;
   res1[2]=(&w14);
-  if (casadi_f12(arg1, res1, iw, w, 0)) return 1;
-  /* #33: @14 = (@6?@14:0) */
-  w14  = (w06?w14:0);
-  /* #34: @6 = (!@6) */
-  w06 = (! w06 );
-  /* #35: @24 = 1 */
-  w24 = 1.;
-  /* #36: @24 = (@24==@20) */
-  w24  = (w24==w20);
-  /* #37: @27 = 1 */
-  w27 = 1.;
-  /* #38: @24 = (@24?@27:0) */
-  w24  = (w24?w27:0);
-  /* #39: @6 = (@6?@24:0) */
-  w06  = (w06?w24:0);
-  /* #40: @14 = (@14+@6) */
-  w14 += w06;
-  /* #41: @7 = @9[:3] */
+  if (casadi_f17(arg1, res1, iw, w, 0)) return 1;
+  /* #43: @14 = (@21?@14:0) */
+  w14  = (w21?w14:0);
+  /* #44: @21 = (!@21) */
+  w21 = (! w21 );
+  /* #45: @26 = 1 */
+  w26 = 1.;
+  /* #46: @26 = (@26==@22) */
+  w26  = (w26==w22);
+  /* #47: @29 = 1 */
+  w29 = 1.;
+  /* #48: @26 = (@26?@29:0) */
+  w26  = (w26?w29:0);
+  /* #49: @21 = (@21?@26:0) */
+  w21  = (w21?w26:0);
+  /* #50: @14 = (@14+@21) */
+  w14 += w21;
+  /* #51: @7 = @9[:3] */
   for (rr=w07, cs=w09+0; cs!=w09+3; cs+=1) *rr++ = *cs;
-  /* #42: @28 = @9[3:6] */
-  for (rr=w28, cs=w09+3; cs!=w09+6; cs+=1) *rr++ = *cs;
-  /* #43: @29 = input[4][0] */
-  casadi_copy(arg[4], 3, w29);
-  /* #44: @1 = @0[235:244] */
+  /* #52: @30 = @9[3:6] */
+  for (rr=w30, cs=w09+3; cs!=w09+6; cs+=1) *rr++ = *cs;
+  /* #53: @31 = input[4][0] */
+  casadi_copy(arg[4], 3, w31);
+  /* #54: @1 = @0[235:244] */
   wr01 = wr00+235;
-  /* #45: @30 = input[2][0] */
-  casadi_copy(arg[2], 3, w30);
-  /* #46: @30 = (@7-@30) */
-  for (i=0, rr=w30, cr=w07, cs=w30; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  /* #47: @31 = input[3][0] */
-  casadi_copy(arg[3], 3, w31);
-  /* #48: @31 = (@28-@31) */
-  for (i=0, rr=w31, cr=w28, cs=w31; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  /* #49: {@32, @33} = hinf_law(@1, @30, @31) */
+  /* #55: @32 = input[2][0] */
+  casadi_copy(arg[2], 3, w32);
+  /* #56: @32 = (@7-@32) */
+  for (i=0, rr=w32, cr=w07, cs=w32; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
+  /* #57: @33 = input[3][0] */
+  casadi_copy(arg[3], 3, w33);
+  /* #58: @33 = (@30-@33) */
+  for (i=0, rr=w33, cr=w30, cs=w33; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
+  /* #59: {@34, @35} = hinf_law(@1, @32, @33) */
   arg1[0]=wr01;
-  arg1[1]=w30;
-  arg1[2]=w31;
-  res1[0]=w32;
-  res1[1]=w33;
-  if (casadi_f13(arg1, res1, iw, w, 0)) return 1;
-  /* #50: @33 = (@29+@33) */
-  for (i=0, rr=w33, cr=w29, cs=w33; i<3; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  /* #51: @34 = zeros(3x1) */
-  casadi_clear(w34, 3);
-  /* #52: @35 = feedback_linearisation(@7, @28, @33, @34) */
-  arg1[0]=w07;
-  arg1[1]=w28;
+  arg1[1]=w32;
   arg1[2]=w33;
-  arg1[3]=w34;
-  res1[0]=w35;
-  if (casadi_f14(arg1, res1, iw, w, 0)) return 1;
-  /* #53: @35 = (@14*@35) */
-  for (i=0, rr=w35, cs=w35; i<3; ++i) (*rr++)  = (w14*(*cs++));
-  /* #54: @6 = 1 */
-  w06 = 1.;
-  /* #55: @6 = (@6-@14) */
-  w06 -= w14;
-  /* #56: @24 = 3 */
-  w24 = 3.;
-  /* #57: @24 = (@24==@20) */
-  w24  = (w24==w20);
-  /* #58: @33 = smc_law(@30, @31, @29) */
-  arg1[0]=w30;
-  arg1[1]=w31;
-  arg1[2]=w29;
-  res1[0]=w33;
-  if (casadi_f15(arg1, res1, iw, w, 0)) return 1;
-  /* #59: @33 = (@24?@33:0) */
-  for (i=0, rr=w33, cs=w33; i<3; ++i) (*rr++)  = (w24?cs[i]:0);
-  /* #60: @24 = (!@24) */
-  w24 = (! w24 );
-  /* #61: @34 = ntsm_law(@30, @31, @29) */
-  arg1[0]=w30;
-  arg1[1]=w31;
-  arg1[2]=w29;
   res1[0]=w34;
-  if (casadi_f16(arg1, res1, iw, w, 0)) return 1;
-  /* #62: @34 = (@24?@34:0) */
-  for (i=0, rr=w34, cs=w34; i<3; ++i) (*rr++)  = (w24?cs[i]:0);
-  /* #63: @33 = (@33+@34) */
-  for (i=0, rr=w33, cs=w34; i<3; ++i) (*rr++) += (*cs++);
-  /* #64: @34 = ones(3x1) */
-  casadi_fill(w34, 3, 1.);
-  /* #65: @34 = (@34-@26) */
-  for (i=0, rr=w34, cs=w26; i<3; ++i) (*rr++) -= (*cs++);
-  /* #66: @26 = @9[6:9] */
-  for (rr=w26, cs=w09+6; cs!=w09+9; cs+=1) *rr++ = *cs;
-  /* #67: @34 = (@34*@26) */
-  for (i=0, rr=w34, cs=w26; i<3; ++i) (*rr++) *= (*cs++);
-  /* #68: @30 = feedback_linearisation(@7, @28, @33, @34) */
+  res1[1]=w35;
+  if (casadi_f18(arg1, res1, iw, w, 0)) return 1;
+  /* #60: @35 = (@31+@35) */
+  for (i=0, rr=w35, cr=w31, cs=w35; i<3; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  /* #61: @36 = zeros(3x1) */
+  casadi_clear(w36, 3);
+  /* #62: @37 = feedback_linearisation(@7, @30, @35, @36) */
   arg1[0]=w07;
-  arg1[1]=w28;
-  arg1[2]=w33;
-  arg1[3]=w34;
-  res1[0]=w30;
-  if (casadi_f14(arg1, res1, iw, w, 0)) return 1;
-  /* #69: @30 = (@6*@30) */
-  for (i=0, rr=w30, cs=w30; i<3; ++i) (*rr++)  = (w06*(*cs++));
-  /* #70: @35 = (@35+@30) */
-  for (i=0, rr=w35, cs=w30; i<3; ++i) (*rr++) += (*cs++);
-  /* #71: output[0][6] = @35 */
-  if (res[0]) casadi_copy(w35, 3, res[0]+232);
-  /* #72: output[0][7] = @32 */
-  if (res[0]) casadi_copy(w32, 9, res[0]+235);
-  /* #73: output[0][8] = @25 */
-  if (res[0]) casadi_copy(w25, 3, res[0]+244);
-  /* #74: output[0][9] = @23 */
-  if (res[0]) res[0][247] = w23;
-  /* #75: output[0][10] = @21 */
-  if (res[0]) res[0][248] = w21;
-  /* #76: output[0][11] = @20 */
-  if (res[0]) res[0][249] = w20;
-  /* #77: @8 = @0[250:256] */
+  arg1[1]=w30;
+  arg1[2]=w35;
+  arg1[3]=w36;
+  res1[0]=w37;
+  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
+  /* #63: @37 = (@14*@37) */
+  for (i=0, rr=w37, cs=w37; i<3; ++i) (*rr++)  = (w14*(*cs++));
+  /* #64: @21 = 1 */
+  w21 = 1.;
+  /* #65: @21 = (@21-@14) */
+  w21 -= w14;
+  /* #66: @26 = 3 */
+  w26 = 3.;
+  /* #67: @26 = (@26==@22) */
+  w26  = (w26==w22);
+  /* #68: @35 = smc_law(@32, @33, @31) */
+  arg1[0]=w32;
+  arg1[1]=w33;
+  arg1[2]=w31;
+  res1[0]=w35;
+  if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
+  /* #69: @35 = (@26?@35:0) */
+  for (i=0, rr=w35, cs=w35; i<3; ++i) (*rr++)  = (w26?cs[i]:0);
+  /* #70: @26 = (!@26) */
+  w26 = (! w26 );
+  /* #71: @36 = ntsm_law(@32, @33, @31) */
+  arg1[0]=w32;
+  arg1[1]=w33;
+  arg1[2]=w31;
+  res1[0]=w36;
+  if (casadi_f21(arg1, res1, iw, w, 0)) return 1;
+  /* #72: @36 = (@26?@36:0) */
+  for (i=0, rr=w36, cs=w36; i<3; ++i) (*rr++)  = (w26?cs[i]:0);
+  /* #73: @35 = (@35+@36) */
+  for (i=0, rr=w35, cs=w36; i<3; ++i) (*rr++) += (*cs++);
+  /* #74: @36 = ones(3x1) */
+  casadi_fill(w36, 3, 1.);
+  /* #75: @36 = (@36-@28) */
+  for (i=0, rr=w36, cs=w28; i<3; ++i) (*rr++) -= (*cs++);
+  /* #76: @28 = @9[6:9] */
+  for (rr=w28, cs=w09+6; cs!=w09+9; cs+=1) *rr++ = *cs;
+  /* #77: @36 = (@36*@28) */
+  for (i=0, rr=w36, cs=w28; i<3; ++i) (*rr++) *= (*cs++);
+  /* #78: @32 = feedback_linearisation(@7, @30, @35, @36) */
+  arg1[0]=w07;
+  arg1[1]=w30;
+  arg1[2]=w35;
+  arg1[3]=w36;
+  res1[0]=w32;
+  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
+  /* #79: @32 = (@21*@32) */
+  for (i=0, rr=w32, cs=w32; i<3; ++i) (*rr++)  = (w21*(*cs++));
+  /* #80: @37 = (@37+@32) */
+  for (i=0, rr=w37, cs=w32; i<3; ++i) (*rr++) += (*cs++);
+  /* #81: @37 = fmax(@20,@37) */
+  for (i=0, rr=w37, cs=w37; i<3; ++i) (*rr++)  = casadi_fmax(w20,(*cs++));
+  /* #82: @37 = fmin(@6,@37) */
+  for (i=0, rr=w37, cs=w37; i<3; ++i) (*rr++)  = casadi_fmin(w06,(*cs++));
+  /* #83: output[0][6] = @37 */
+  if (res[0]) casadi_copy(w37, 3, res[0]+232);
+  /* #84: output[0][7] = @34 */
+  if (res[0]) casadi_copy(w34, 9, res[0]+235);
+  /* #85: output[0][8] = @27 */
+  if (res[0]) casadi_copy(w27, 3, res[0]+244);
+  /* #86: output[0][9] = @25 */
+  if (res[0]) res[0][247] = w25;
+  /* #87: output[0][10] = @23 */
+  if (res[0]) res[0][248] = w23;
+  /* #88: output[0][11] = @22 */
+  if (res[0]) res[0][249] = w22;
+  /* #89: @8 = @0[250:256] */
   wr08 = wr00+250;
-  /* #78: @20 = 0 */
-  w20 = 0.;
-  /* #79: @36 = (@20<@18) */
-  for (i=0, rr=w36, cs=w18; i<6; ++i) (*rr++)  = (w20<(*cs++));
-  /* #80: @8 = (@8+@36) */
-  for (i=0, rr=w08, cr=wr08, cs=w36; i<6; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  /* #81: output[0][12] = @8 */
+  /* #90: @22 = 0 */
+  w22 = 0.;
+  /* #91: @38 = (@22<@18) */
+  for (i=0, rr=w38, cs=w18; i<6; ++i) (*rr++)  = (w22<(*cs++));
+  /* #92: @8 = (@8+@38) */
+  for (i=0, rr=w08, cr=wr08, cs=w38; i<6; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  /* #93: output[0][12] = @8 */
   if (res[0]) casadi_copy(w08, 6, res[0]+250);
-  /* #82: output[1][0] = @35 */
-  casadi_copy(w35, 3, res[1]);
-  /* #83: @36 = @9[:6] */
-  for (rr=w36, cs=w09+0; cs!=w09+6; cs+=1) *rr++ = *cs;
-  /* #84: output[2][0] = @36 */
-  casadi_copy(w36, 6, res[2]);
-  /* #85: output[3][0] = @26 */
-  casadi_copy(w26, 3, res[3]);
-  /* #86: output[4][0] = @19 */
+  /* #94: output[1][0] = @37 */
+  casadi_copy(w37, 3, res[1]);
+  /* #95: @38 = @9[:6] */
+  for (rr=w38, cs=w09+0; cs!=w09+6; cs+=1) *rr++ = *cs;
+  /* #96: output[2][0] = @38 */
+  casadi_copy(w38, 6, res[2]);
+  /* #97: output[3][0] = @28 */
+  casadi_copy(w28, 3, res[3]);
+  /* #98: output[4][0] = @19 */
   casadi_copy(w19, 3, res[4]);
-  /* #87: @19 = (@23<@19) */
-  for (i=0, rr=w19, cs=w19; i<3; ++i) (*rr++)  = (w23<(*cs++));
-  /* #88: @19 = (@22*@19) */
-  for (i=0, rr=w19, cs=w19; i<3; ++i) (*rr++)  = (w22*(*cs++));
-  /* #89: output[5][0] = @19 */
+  /* #99: @19 = (@25<@19) */
+  for (i=0, rr=w19, cs=w19; i<3; ++i) (*rr++)  = (w25<(*cs++));
+  /* #100: @19 = (@24*@19) */
+  for (i=0, rr=w19, cs=w19; i<3; ++i) (*rr++)  = (w24*(*cs++));
+  /* #101: output[5][0] = @19 */
   casadi_copy(w19, 3, res[5]);
-  /* #90: output[6][0] = @14 */
+  /* #102: output[6][0] = @14 */
   if (res[6]) res[6][0] = w14;
-  /* #91: @22 = 1 */
-  w22 = 1.;
-  /* #92: @22 = (@22<=@14) */
-  w22  = (w22<=w14);
-  /* #93: @22 = (!@22) */
-  w22 = (! w22 );
-  /* #94: @23 = 0 */
-  w23 = 0.;
-  /* #95: @14 = (@14<=@23) */
-  w14  = (w14<=w23);
-  /* #96: @23 = 1 */
-  w23 = 1.;
-  /* #97: @23 = (@14?@23:0) */
-  w23  = (w14?w23:0);
-  /* #98: @14 = (!@14) */
+  /* #103: @24 = 1 */
+  w24 = 1.;
+  /* #104: @24 = (@24<=@14) */
+  w24  = (w24<=w14);
+  /* #105: @24 = (!@24) */
+  w24 = (! w24 );
+  /* #106: @25 = 0 */
+  w25 = 0.;
+  /* #107: @14 = (@14<=@25) */
+  w14  = (w14<=w25);
+  /* #108: @25 = 1 */
+  w25 = 1.;
+  /* #109: @25 = (@14?@25:0) */
+  w25  = (w14?w25:0);
+  /* #110: @14 = (!@14) */
   w14 = (! w14 );
-  /* #99: @20 = 2 */
-  w20 = 2.;
-  /* #100: @14 = (@14?@20:0) */
-  w14  = (w14?w20:0);
-  /* #101: @23 = (@23+@14) */
-  w23 += w14;
-  /* #102: @22 = (@22?@23:0) */
-  w22  = (w22?w23:0);
-  /* #103: output[7][0] = @22 */
-  if (res[7]) res[7][0] = w22;
-  /* #104: output[8][0] = @15 */
+  /* #111: @22 = 2 */
+  w22 = 2.;
+  /* #112: @14 = (@14?@22:0) */
+  w14  = (w14?w22:0);
+  /* #113: @25 = (@25+@14) */
+  w25 += w14;
+  /* #114: @24 = (@24?@25:0) */
+  w24  = (w24?w25:0);
+  /* #115: output[7][0] = @24 */
+  if (res[7]) res[7][0] = w24;
+  /* #116: output[8][0] = @15 */
   if (res[8]) res[8][0] = w15;
-  /* #105: output[9][0] = @16 */
+  /* #117: output[9][0] = @16 */
   casadi_copy(w16, 2, res[9]);
-  /* #106: output[10][0] = @17 */
+  /* #118: output[10][0] = @17 */
   casadi_copy(w17, 3, res[10]);
-  /* #107: output[11][0] = @18 */
+  /* #119: output[11][0] = @18 */
   casadi_copy(w18, 6, res[11]);
-  /* #108: output[12][0] = @8 */
+  /* #120: output[12][0] = @8 */
   casadi_copy(w08, 6, res[12]);
   return 0;
 }
 
 int hrftc_casadi_controller_step_jukf(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f19(arg, res, iw, w, mem);
+  return casadi_f24(arg, res, iw, w, mem);
 }
 
 int hrftc_casadi_controller_step_jukf_checkout(void) {
@@ -48802,7 +52046,7 @@ int hrftc_casadi_controller_step_jukf_work(casadi_int *sz_arg, casadi_int* sz_re
   if (sz_arg) *sz_arg = 13;
   if (sz_res) *sz_res = 24;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 798;
+  if (sz_w) *sz_w = 948;
   return 0;
 }
 
@@ -48810,12 +52054,12 @@ int hrftc_casadi_controller_step_jukf_work_bytes(casadi_int *sz_arg, casadi_int*
   if (sz_arg) *sz_arg = 13*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 24*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 798*sizeof(casadi_real);
+  if (sz_w) *sz_w = 948*sizeof(casadi_real);
   return 0;
 }
 
 /* hrftc_casadi_controller_hold_jukf:(state[256])->(tau[3]) */
-static int casadi_f21(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f31(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_int i;
   casadi_real **res1=res+1, *rr, *w02=w+23, *w03=w+26, w04, w05, *w06=w+29, *w07=w+32, w09, *w10=w+35;
   const casadi_real **arg1=arg+1, *cs, *wr00, *wr01, *wr08, *wr10;
@@ -48853,7 +52097,7 @@ static int casadi_f21(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[0]=0;
   res1[1]=w10;
   res1[2]=0;
-  if (casadi_f12(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f17(arg1, res1, iw, w, 0)) return 1;
   /* #14: @6 = (@6-@10) */
   for (i=0, rr=w06, cs=w10; i<3; ++i) (*rr++) -= (*cs++);
   /* #15: @10 = @0[6:9] */
@@ -48868,14 +52112,14 @@ static int casadi_f21(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[2]=w03;
   arg1[3]=w06;
   res1[0]=w10;
-  if (casadi_f14(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
   /* #19: output[0][0] = @10 */
   casadi_copy(w10, 3, res[0]);
   return 0;
 }
 
 int hrftc_casadi_controller_hold_jukf(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f21(arg, res, iw, w, mem);
+  return casadi_f31(arg, res, iw, w, mem);
 }
 
 int hrftc_casadi_controller_hold_jukf_checkout(void) {

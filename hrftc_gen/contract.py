@@ -55,7 +55,9 @@ TORQUES = Accepted(-TORQUE_LIMIT, TORQUE_LIMIT)
 LOSSES = Accepted(LOSS_LOW, LOSS_HIGH, kind="loss")
 MEMORY = Accepted(-MEMORY_LIMIT, MEMORY_LIMIT)
 COUNT = Accepted(0.0, COUNT_LIMIT)
-POSITIVE_VARIANCE = Accepted(1e-300, COVARIANCE_LIMIT)
+#: The initial P0, Q0, R0: below 1e-12 (the noise estimates' own floor) the filter's gains and
+#: normalised statistics overflow within a hundred steps (P0 = 1e-25, R0 = 1e-188 gave NaN).
+POSITIVE_VARIANCE = Accepted(1e-12, COVARIANCE_LIMIT)
 THRESHOLD = Accepted(1e-300, 1.0)
 WARMUP = Accepted(0.0, 1e6)  # s
 FLAG = Accepted(0.0, 1.0, choices=(0.0, 1.0))
@@ -77,3 +79,11 @@ def measurements(angles: int, velocities: int) -> tuple[tuple[int, Accepted], ..
     missing = {"nan_is_missing": True}
     return ((angles, Accepted(ANGLES.low, ANGLES.high, **missing)),
             (velocities, Accepted(VELOCITIES.low, VELOCITIES.high, **missing)))
+
+
+def filter_state(n: int, joints: int) -> dict[str, tuple[tuple[int, Accepted], ...]]:
+    """What a filter's estimate and covariances may hold (n states, ``joints`` joints)."""
+    x = ((joints, ANGLES), (joints, VELOCITIES))
+    return {"x_hat": x + (((n - 2 * joints, LOSSES),) if n > 2 * joints else ()),
+            "P": ((n * n, covariance(n)),), "Q_hat": ((n * n, covariance(n)),),
+            "R_hat": ((4 * joints * joints, covariance(2 * joints)),)}

@@ -30,6 +30,7 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
+from . import contract as accepted
 from .control import LAWS, ControlLaws
 from .estimation import N_MEASUREMENTS, FilterStep
 from .model import N_JOINTS, N_STATES
@@ -94,6 +95,94 @@ class ControllerStep:
     def size(self) -> int:
         return sum(f.size for f in self.layout)
 
+    @cached_property
+    def state_contract(self) -> tuple[tuple[int, accepted.Accepted], ...]:
+        """What the C accepts for the state, field by field as :attr:`layout` runs."""
+        fields = {**accepted.filter_state(self.filter.n, N_JOINTS),
+                  "stats": accepted.MEMORY, "k": accepted.COUNT, "tau": accepted.TORQUES,
+                  "xc": accepted.MEMORY, "held": accepted.LOSSES,
+                  "threshold": accepted.THRESHOLD, "warmup": accepted.WARMUP,
+                  "law": accepted.law_choice(len(LAWS)), "gate_count": accepted.COUNT}
+        segments = []
+        for f in self.layout:
+            spec = fields[f.name]
+            part = ((f.size, spec),) if isinstance(spec, accepted.Accepted) else spec
+            assert sum(size for size, _ in part) == f.size, f.name
+            segments += part
+        return tuple(segments)
+
+    @cached_property
+    def field_contracts(self) -> dict[str, tuple[tuple[int, accepted.Accepted], ...]]:
+        """:attr:`state_contract` field by field."""
+        out, segments = {}, iter(self.state_contract)
+        for f in self.layout:
+            part, covered = [], 0
+            while covered < f.size:
+                part.append(next(segments))
+                covered += part[-1][0]
+            out[f.name] = tuple(part)
+        return out
+
+    @cached_property
+    def _saturations(self) -> dict[str, ca.Function]:
+        """Per written field, value -> value inside its contract (see :meth:`within_contract`),
+        in SX: comparisons, no libm calls (fmin and fmax cost ten times as much)."""
+
+        def clip(v, low, high):
+            return ca.if_else(v < low, low, ca.if_else(v > high, high, v))
+
+        def diagonal(m):
+            return [i * (m + 1) for i in range(m)]
+
+        out = {}
+        for name, (size, spec) in ((f.name, self.field_contracts[f.name][0])
+                                   for f in self.layout if f.name in ("P", "Q_hat", "R_hat")):
+            x = ca.SX.sym(name, size)
+            m, fit = spec.square, spec.high * (1 - 1e-12)  # the margin: the product's last ulp
+            if name == "P":
+                # Scaled as a whole until its Frobenius norm, which bounds every entry, fits
+                # (the largest diagonal entry would bound them only while P is positive
+                # semidefinite); a diagonal entry rounded below 0 (a P collapsed to 1e-26) is 0.
+                norm2 = ca.dot(x, x)
+                v = x * ca.if_else(norm2 > fit ** 2, fit / ca.sqrt(norm2), 1)
+                v = ca.vertcat(*[ca.if_else(v[i] < 0, 0, v[i]) if i in diagonal(m) else v[i]
+                                 for i in range(size)])
+            else:
+                # The noise estimates are diagonal and floored at noise_floor by the filter;
+                # the losses' block of Q-hat is Q0's, kept: the adapted entries below fit.
+                adapted = diagonal(m)[:N_STATES]
+                v = ca.vertcat(*[ca.if_else(x[i] > fit, fit, x[i]) if i in adapted else x[i]
+                                 for i in range(size)])
+            out[name] = ca.Function(f"within_{name}", [x], [v])
+        x = ca.SX.sym("x_hat", self.filter.n)
+        segments, start = [], 0
+        for n, spec in self.field_contracts["x_hat"]:
+            segments.append(clip(x[start:start + n], spec.low, spec.high))
+            start += n
+        out["x_hat"] = ca.Function("within_x_hat", [x], [ca.vertcat(*segments)])
+        # The memory: its parts normalised by the filter's own uncertainty grow without bound
+        # with a covariance of 1e-16, and an absurd memory handed in (every entry at 1e12)
+        # makes the residuals' moments overflow. When any entry leaves the range the memory
+        # restarts from 0, as at init: one sum of squares instead of a comparison per entry.
+        x = ca.SX.sym("stats", self.filter.n_stats)
+        keep = ca.dot(x, x) <= accepted.MEMORY.high ** 2
+        out["stats"] = ca.Function("within_stats", [x], [ca.if_else(keep, x, 0)])
+        return out
+
+    def within_contract(self, parts: dict) -> dict:
+        """The fields of a state a step or init writes (``parts``, by name), brought inside
+        :attr:`state_contract`, so that whatever ``init`` and ``function`` write the next step
+        accepts: the estimate clipped to its ranges; P scaled as a whole until its Frobenius
+        norm fits (which keeps a positive definite P so) and its diagonal kept at 0 or above;
+        the adapted diagonal of the noise estimates clipped; the memory restarted from 0, as at
+        init, when an entry overflows. A run of the filter stays far inside the ranges, where this
+        is the identity to the bit; it matters when the settings or the data are extreme (a Q0
+        of 1e6 on P0 = 10, P0 = Q0 = R0 = 1e-16). The other fields are counts, copies of
+        checked settings, the torque (clipped where it is computed) and bounded controller
+        states."""
+        return {name: (self._saturations[name](value) if name in self._saturations else value)
+                for name, value in parts.items()}
+
     def offsets(self) -> dict[str, slice]:
         out, start = {}, 0
         for f in self.layout:
@@ -119,6 +208,7 @@ class ControllerStep:
             "R_hat": ca.vec(R0 * ca.SX.eye(N_MEASUREMENTS)),
             "threshold": threshold, "warmup": warmup, "law": law,
         }
+        parts = self.within_contract(parts)
         state = ca.vertcat(*[parts.get(f.name, ca.SX.zeros(f.size)) for f in self.layout])
         return ca.Function(self.init_name, [x0, P0, Q0, R0, threshold, warmup, law],
                            [ca.densify(state)],
@@ -155,13 +245,17 @@ class ControllerStep:
         tau_hinf = laws.feedback_linearisation(theta, omega, alpha_ref + v_hinf,
                                                ca.MX.zeros(N_JOINTS))
         tau_ftc = laws.feedback_linearisation(theta, omega, v_ftc, compensated)
-        tau = phi1 * tau_hinf + (1.0 - phi1) * tau_ftc
+        # Within what the plant and the next step accept (a compensation 1 / (1 - rho) of a
+        # wild loss estimate would ask for more): far beyond any torque a run asks for.
+        tau = ca.fmin(ca.fmax(phi1 * tau_hinf + (1.0 - phi1) * tau_ftc, accepted.TORQUES.low),
+                      accepted.TORQUES.high)
         active = ca.if_else(phi1 >= 1.0, ACTIVE_HINF,
                             ca.if_else(phi1 <= 0.0, ACTIVE_FTC, ACTIVE_BLEND))
 
         parts = {"x_hat": x_hat, "P": ca.vec(P_next), "Q_hat": ca.vec(Q_next),
                  "R_hat": ca.vec(R_next), "stats": stats, "k": k, "tau": tau, "xc": xc,
                  "held": held, "gate_count": s["gate_count"] + (gated > 0)}
+        parts = self.within_contract(parts)
         state_next = ca.vertcat(*[parts.get(f.name, s[f.name]) for f in self.layout])
         logs = {"x_hat": x_hat[:N_STATES], "rho_hat": rho_hat, "residual": residual,
                 "alarm": alarm, "phi1": phi1, "active_law": active, "nis": nis,

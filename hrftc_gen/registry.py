@@ -205,10 +205,7 @@ def _filter_domains(step) -> dict:
 
 
 def _filter_contracts(step) -> dict[str, Contract]:
-    n = step.n
-    return {"x_hat": (X + ((n - 6, accepted.LOSSES),)) if n > 6 else X,
-            "P": accepted.covariance(n), "Q_hat": accepted.covariance(n),
-            "R_hat": accepted.covariance(6)}
+    return accepted.filter_state(step.n, N_JOINTS)
 
 
 def _filter_entry(step) -> Emitted:
@@ -252,10 +249,7 @@ def _controller_entries(step: ControllerStep) -> tuple[Emitted, Emitted, Emitted
              "warmup": Box((0.0,), (3.0,)), "law": Choice(tuple(range(len(LAWS)))),
              "gate_count": Box((0.0,) * 6, (1e4,) * 6)}
     state = Stacked(tuple(filter_domains.get(f.name) or parts[f.name] for f in step.layout))
-    filter_contracts = _filter_contracts(step.filter)
-    state_contract = {"state": tuple(
-        segment for f in step.layout
-        for segment in signal_contract(f.name, f.size, filter_contracts.get(f.name), step.name))}
+    state_contract = {"state": step.state_contract}
     trajectory = _remembered(lambda run: controller_trajectory(step, run))
     references = {"theta_ref": ANGLES, "omega_ref": VELOCITIES, "alpha_ref": SIGNAL_DOMAINS["alpha"]}
     init = Emitted(step.init, "controller",

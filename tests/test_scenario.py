@@ -51,7 +51,7 @@ def test_reference_is_smooth_and_consistent():
     ({"plant": {"x0": [0, 0, 0]}}, "plant.x0: expected a list of 6 finite numbers"),
     ({"noise": [{"start": 1.0}]}, "noise: expected a phase with start = 0.0"),
     ({"noise": [{"start": 0.0, "process": -1}]}, "noise[0].process: expected a finite number >= 0"),
-    ({"filter": {"Q0": 0}}, "filter.Q0: expected a finite number > 0"),
+    ({"filter": {"Q0": 0}}, "filter.Q0: expected a finite number >= 1e-12"),
     ({"reference": {"harmonics": 0}}, "reference.harmonics: expected an integer in 1..20"),
     ({"detector": {"threshold": 2.0}}, "detector.threshold: expected a finite number > 0, <= 1"),
 ])

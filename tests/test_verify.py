@@ -141,7 +141,7 @@ def test_contract_verdict_mirrors_the_c_checks():
     flag = ((1, accepted.FLAG),)
     assert contract_verdict(flag, [1.0]) == 0 and contract_verdict(flag, [0.5]) == INPUT_RANGE
     # single precision: the bounds are compared as floats, as the C does
-    tiny = ((1, accepted.POSITIVE_VARIANCE),)
+    tiny = ((1, accepted.THRESHOLD),)  # (1e-300, 1]: 1e-300 is 0 as a float
     assert contract_verdict(tiny, [0.0], np.float32) == 0 and contract_verdict(tiny, [0.0]) != 0
 
 
