@@ -23,7 +23,7 @@ int hrftc_ukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrft
   const casadi_real* cas_arg[8];
   casadi_real* cas_res[11];
   casadi_int cas_iw[1];
-  casadi_real cas_w[352];
+  casadi_real cas_w[353];
   hrftc_real tmp_x_hat_next[6];
   hrftc_real tmp_P_next[36];
   hrftc_real tmp_Q_hat_next[36];
@@ -120,7 +120,7 @@ int hrftc_aukf_step(const hrftc_real x_hat[6], const hrftc_real P[36], const hrf
   const casadi_real* cas_arg[8];
   casadi_real* cas_res[11];
   casadi_int cas_iw[1];
-  casadi_real cas_w[275];
+  casadi_real cas_w[276];
   hrftc_real tmp_x_hat_next[6];
   hrftc_real tmp_P_next[36];
   hrftc_real tmp_Q_hat_next[36];
@@ -217,7 +217,7 @@ int hrftc_jukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hrf
   const casadi_real* cas_arg[8];
   casadi_real* cas_res[11];
   casadi_int cas_iw[1];
-  casadi_real cas_w[502];
+  casadi_real cas_w[503];
   hrftc_real tmp_x_hat_next[9];
   hrftc_real tmp_P_next[81];
   hrftc_real tmp_Q_hat_next[81];
@@ -317,7 +317,7 @@ int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hr
   const casadi_real* cas_arg[8];
   casadi_real* cas_res[11];
   casadi_int cas_iw[1];
-  casadi_real cas_w[595];
+  casadi_real cas_w[596];
   hrftc_real tmp_x_hat_next[9];
   hrftc_real tmp_P_next[81];
   hrftc_real tmp_Q_hat_next[81];
@@ -626,7 +626,7 @@ int hrftc_controller_step(const hrftc_real state[410], const hrftc_real y[6], co
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[24];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1851];
+  casadi_real cas_w[1852];
   hrftc_real tmp_state_next[410];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];
@@ -873,7 +873,7 @@ int hrftc_controller_step_jukf(const hrftc_real state[256], const hrftc_real y[6
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[24];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1296];
+  casadi_real cas_w[1297];
   hrftc_real tmp_state_next[256];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];

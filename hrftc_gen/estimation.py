@@ -136,6 +136,10 @@ class FilterOptions:
     # burst of velocity innovations, which the filter must see, so ω is not gated (NaN only).
     gate_patience: tuple[int, ...] = _option((1000,) * N_JOINTS + (0,) * N_JOINTS, 0, 10 ** 9,
                                              size=(2 * N_JOINTS, 2 * N_JOINTS))
+    # Samples a channel may be dark (not delivered) and still be tested as a spike when it
+    # comes back; after longer it is re-admitted: the estimate drifted meanwhile (and P grew
+    # with it), so its first readings are large innovations, not glitches.
+    gate_dark: int = _option(20, 1, 10 ** 9)
     # a channel repeating its last reading exactly is not delivered
     stale_check: bool = _option(True)
     # Exploit the step's structure (only the lower triangle of each symmetric product, the
@@ -514,7 +518,9 @@ class FilterStep:
         sensor leaves the median where it was. An outlier is left out for at most
         ``gate_patience`` samples in a row: a loss of effectiveness shows first as a burst of
         large velocity innovations, which the filter must see (the position channels' patience
-        is long: a loss moves a position only by Te²/2 per sample). Returns the used channels
+        is long: a loss moves a position only by Te²/2 per sample). A channel that was dark
+        for ``gate_dark`` samples or more is used unexamined on its return (re-acquisition: the
+        estimate drifted while it was dark and P grew with it). Returns the used channels
         (1/0), ``gated`` (0 used, 1 left out by the gate, 2 not delivered: NaN, beyond its limit
         or a stale repeat), and the gate's channel NIS, outlier runs and innovations for the
         next sample.
@@ -525,15 +531,20 @@ class FilterStep:
         inflation = ca.fmax(1, ca.fmax(median_value(parts["channel_nis"][witness]),
                                        median_value(ratio[witness])) / o.gate_nis_tolerance)
         excess = ca.fmax(0, ca.fabs(xi) - ca.fabs(parts["innovation_last"]))
-        outlier = ca.logic_and(delivered, excess ** 2 > o.gate_bound * inflation * ca.diag(Pyy))
+        # The run counts outliers in a row, or dark samples as a negative number: a channel
+        # dark for gate_dark samples or more is re-admitted unexamined when it comes back.
         run = parts["outlier_run"]
+        back = run <= -o.gate_dark
+        outlier = ca.logic_and(ca.logic_and(delivered, ca.logic_not(back)),
+                               excess ** 2 > o.gate_bound * inflation * ca.diag(Pyy))
         patience = ca.DM(o.gate_patience)
         gated_out = ca.logic_and(outlier, run < patience)
         used = ca.if_else(ca.logic_and(delivered, ca.logic_not(gated_out)), 1, 0)
         gated = ca.if_else(delivered, ca.if_else(gated_out, 1, 0), 2)
         channel_nis = ca.if_else(used, 0.9 * parts["channel_nis"] + 0.1 * ratio,
                                  parts["channel_nis"])
-        run_new = ca.if_else(outlier, run + 1, ca.if_else(delivered, 0, run))
+        dark = ca.fmax(-o.gate_dark, ca.fmin(run, 0) - 1)
+        run_new = ca.if_else(outlier, ca.fmax(run, 0) + 1, ca.if_else(delivered, 0, dark))
         innovation_last = ca.if_else(used, xi, parts["innovation_last"])
         return used, gated, ca.vertcat(channel_nis, run_new, innovation_last)
 

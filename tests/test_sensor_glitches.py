@@ -128,3 +128,23 @@ def test_bad_sensor_events_are_one_line_errors(event, fragment):
     with pytest.raises(InputError) as error:
         scenario_from_dict({"sensors": [event]}, "bad.toml")
     assert fragment in str(error.value) and "\n" not in str(error.value)
+
+
+def test_channels_back_from_a_long_blackout_are_readmitted_not_gated(default_config):
+    """Every sensor dark for 10 s: the estimate drifts from the arm meanwhile, so the first
+    readings back are large innovations. They are used (re-acquisition), not gated as spikes
+    for up to gate_patience samples, and raise no alarm (before: θ3 gated for 1 s in 4 of 20
+    seeds, three of them alarming)."""
+    from hrftc_gen.batch import BatchEngine
+    from hrftc_gen.sim import batch_closed_loops
+    base = replace(load_scenario("paper-table2"), duration=15.0, faults=())
+    dark = tuple(SensorEvent("dropout", channel, 3.0, 10.0) for channel in range(1, 7))
+    scenarios = [replace(base, seed=3000 + s, sensors=dark) for s in (5, 6, 11, 17)]
+    runs = batch_closed_loops(BatchEngine(default_config), default_config, scenarios, "hrftc",
+                              "ajukf", load_threshold(), keep_states=False)
+    for truth, estimates, log in runs:
+        back = truth.t >= 13.0 - 1e-9
+        assert np.all(estimates.gated[back] == 0)
+        assert not log.alarm[back].any()
+        error = np.abs(truth.x[:, :3] - truth.theta_ref).max(axis=1)
+        assert np.any(error[back & (truth.t <= 15.0)] < 0.1)
