@@ -81,9 +81,21 @@ def measurements(angles: int, velocities: int) -> tuple[tuple[int, Accepted], ..
             (velocities, Accepted(VELOCITIES.low, VELOCITIES.high, **missing)))
 
 
+#: What the controller state's fields beside the filter's estimate and covariances (and the
+#: law, one of the laws) may hold: the filter's memory, its step count, the last torque, the
+#: H∞ states, the held residuals and the settings init checked.
+STATE_FIELDS = {"stats": MEMORY, "k": COUNT, "tau": TORQUES, "xc": MEMORY, "held": LOSSES,
+                "threshold": THRESHOLD, "warmup": WARMUP, "gate_count": COUNT}
+
+
+def arm_state(joints: int) -> tuple[tuple[int, Accepted], ...]:
+    """What the arm's state [θ; ω] (or an estimate of it) may hold."""
+    return ((joints, ANGLES), (joints, VELOCITIES))
+
+
 def filter_state(n: int, joints: int) -> dict[str, tuple[tuple[int, Accepted], ...]]:
     """What a filter's estimate and covariances may hold (n states, ``joints`` joints)."""
-    x = ((joints, ANGLES), (joints, VELOCITIES))
+    x = arm_state(joints)
     return {"x_hat": x + (((n - 2 * joints, LOSSES),) if n > 2 * joints else ()),
             "P": ((n * n, covariance(n)),), "Q_hat": ((n * n, covariance(n)),),
             "R_hat": ((4 * joints * joints, covariance(2 * joints)),)}

@@ -96,32 +96,21 @@ class ControllerStep:
         return sum(f.size for f in self.layout)
 
     @cached_property
-    def state_contract(self) -> tuple[tuple[int, accepted.Accepted], ...]:
-        """What the C accepts for the state, field by field as :attr:`layout` runs."""
-        fields = {**accepted.filter_state(self.filter.n, N_JOINTS),
-                  "stats": accepted.MEMORY, "k": accepted.COUNT, "tau": accepted.TORQUES,
-                  "xc": accepted.MEMORY, "held": accepted.LOSSES,
-                  "threshold": accepted.THRESHOLD, "warmup": accepted.WARMUP,
-                  "law": accepted.law_choice(len(LAWS)), "gate_count": accepted.COUNT}
-        segments = []
+    def field_contracts(self) -> dict[str, tuple[tuple[int, accepted.Accepted], ...]]:
+        """What the C accepts for each field of the state, as (size, Accepted) segments."""
+        specs = {**accepted.filter_state(self.filter.n, N_JOINTS), **accepted.STATE_FIELDS,
+                 "law": accepted.law_choice(len(LAWS))}
+        out = {}
         for f in self.layout:
-            spec = fields[f.name]
-            part = ((f.size, spec),) if isinstance(spec, accepted.Accepted) else spec
-            assert sum(size for size, _ in part) == f.size, f.name
-            segments += part
-        return tuple(segments)
+            spec = specs[f.name]
+            out[f.name] = ((f.size, spec),) if isinstance(spec, accepted.Accepted) else spec
+            assert sum(size for size, _ in out[f.name]) == f.size, f.name
+        return out
 
     @cached_property
-    def field_contracts(self) -> dict[str, tuple[tuple[int, accepted.Accepted], ...]]:
-        """:attr:`state_contract` field by field."""
-        out, segments = {}, iter(self.state_contract)
-        for f in self.layout:
-            part, covered = [], 0
-            while covered < f.size:
-                part.append(next(segments))
-                covered += part[-1][0]
-            out[f.name] = tuple(part)
-        return out
+    def state_contract(self) -> tuple[tuple[int, accepted.Accepted], ...]:
+        """What the C accepts for the state, field by field as :attr:`layout` runs."""
+        return tuple(segment for f in self.layout for segment in self.field_contracts[f.name])
 
     @cached_property
     def _saturations(self) -> dict[str, ca.Function]:
@@ -135,8 +124,8 @@ class ControllerStep:
             return [i * (m + 1) for i in range(m)]
 
         out = {}
-        for name, (size, spec) in ((f.name, self.field_contracts[f.name][0])
-                                   for f in self.layout if f.name in ("P", "Q_hat", "R_hat")):
+        for name in ("P", "Q_hat", "R_hat"):
+            (size, spec), = self.field_contracts[name]
             x = ca.SX.sym(name, size)
             m, fit = spec.square, spec.high * (1 - 1e-12)  # the margin: the product's last ulp
             if name == "P":

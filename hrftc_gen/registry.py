@@ -85,22 +85,20 @@ class Stacked:
 #: What the C accepts for each named signal (bad input never corrupts); an input
 #: made of parts is a tuple of (size, Accepted) segments.
 Contract = tuple[tuple[int, Accepted], ...]
-X = ((N_JOINTS, accepted.ANGLES), (N_JOINTS, accepted.VELOCITIES))
+X = accepted.arm_state(N_JOINTS)
 ERROR_LIMIT = 2 * accepted.ANGLE_LIMIT  # a difference of two angles (or velocities)
-CONTROLLER_MEMORY = Accepted(-accepted.MEMORY_LIMIT, accepted.MEMORY_LIMIT)
 SIGNAL_CONTRACTS: dict[str, Accepted | Contract] = {
     "theta": accepted.ANGLES, "theta_ref": accepted.ANGLES,
     "omega": accepted.VELOCITIES, "omega_ref": accepted.VELOCITIES,
     "x": X, "x_hat0": X, "y": accepted.measurements(N_JOINTS, N_JOINTS),
-    "tau": accepted.TORQUES, "rho": accepted.LOSSES, "residual": accepted.LOSSES,
-    "held": accepted.LOSSES,
+    "rho": accepted.LOSSES, "residual": accepted.LOSSES,
     "alpha": accepted.ACCELERATIONS, "alpha_ref": accepted.ACCELERATIONS,
     "v": accepted.ACCELERATIONS,
     "e": Accepted(-ERROR_LIMIT, ERROR_LIMIT), "edot": Accepted(-ERROR_LIMIT, ERROR_LIMIT),
-    "xc": CONTROLLER_MEMORY, "armed": accepted.FLAG, "threshold": accepted.THRESHOLD,
-    "stats": accepted.MEMORY, "k": accepted.COUNT, "gate_count": accepted.COUNT,
+    "armed": accepted.FLAG,
     "P0": accepted.POSITIVE_VARIANCE, "Q0": accepted.POSITIVE_VARIANCE,
-    "R0": accepted.POSITIVE_VARIANCE, "warmup": accepted.WARMUP,
+    "R0": accepted.POSITIVE_VARIANCE,
+    **accepted.STATE_FIELDS,  # the controller's state fields, as inputs of the other steps
     "law": accepted.law_choice(len(LAWS)),
 }
 
