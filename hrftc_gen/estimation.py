@@ -330,11 +330,9 @@ class FilterStep:
                 start += size
                 continue
             for m, offset in self.window_starts:  # each window's parts on their own
-                parts, at = {}, start + offset
-                for part, part_size in self.window_parts(m):
-                    parts[part] = slice(at, at + part_size)
-                    scale(parts[part])
-                    at += part_size
+                parts = self.window_slices(m, start + offset)
+                for part in parts.values():
+                    scale(part)
                 spread = np.sqrt(np.abs(stats[:, parts["J"]][:, ::m + 1])).max(axis=1)
                 scales[:, parts["G"]] = np.maximum(scales[:, parts["G"]], spread[:, None])
             start += size
@@ -732,25 +730,24 @@ class FilterStep:
             answers, restarted = [], []
             for j in range(m):
                 for drift in (sign * d for d in o.jump_drifts for sign in (1.0, -1.0)):
-                    size = self.window_size(m)
-                    memo = windows[offset:offset + size]
-                    offset += size
-                    level, decay = memo[0], memo[1]
-                    G, J = memo[2:2 + m], ca.reshape(memo[2 + m:2 + m + m * m], m, m)
-                    D = memo[2 + m + m * m:]
-                    restart = ca.logic_or(level <= 0, hold)  # a hold starts every window afresh
-                    unseen = ca.if_else(restart, 1, decay) * (1 - gain)
+                    memo = {name: windows[at]
+                            for name, at in self.window_slices(m, offset).items()}
+                    offset += self.window_size(m)
+                    restart = ca.logic_or(memo["level"] <= 0, hold)  # a hold restarts them all
+                    unseen = ca.if_else(restart, 1, memo["unseen"]) * (1 - gain)
                     part = 1 - unseen
-                    level = ca.if_else(hold, 0, ca.fmax(0, level + part * drift * g[j]
+                    level = ca.if_else(hold, 0, ca.fmax(0, memo["level"] + part * drift * g[j]
                                                         - 0.5 * (part * drift) ** 2 * I[j, j]))
-                    new = ca.vertcat(part * g, part * part * ca.vec(I), part * z_angles,
-                                     part * z, part * ca.vec(W), part * part * (1 - hold))
-                    old = ca.vertcat(G, ca.vec(J), D)
-                    G_J_D = ca.if_else(restart, new, old + new)
-                    G, J = G_J_D[:m], ca.reshape(G_J_D[m:m + m * m], m, m)
-                    D = G_J_D[m + m * m:]
-                    restarted.append(ca.vertcat(level, unseen, G_J_D))
-                    answers.append(self._window_answer(G, J, D, m, sets, block, rho) + (part,))
+                    # What the sample adds to the window's sums (window_parts after the two
+                    # the CUSUM keeps), a restarted window holding it alone.
+                    added = {"G": part * g, "J": part * part * ca.vec(I), "angles": part * z_angles,
+                             "velocities": part * z, "S": part * ca.vec(W),
+                             "weight": part * part * (1 - hold)}
+                    summed = {name: ca.if_else(restart, value, memo[name] + value)
+                              for name, value in added.items()}
+                    kept = {"level": level, "unseen": unseen, **summed}
+                    restarted.append(ca.vertcat(*[kept[name] for name, _ in self.window_parts(m)]))
+                    answers.append(self._window_answer(summed, m, sets, block, rho) + (part,))
             # The block's answer: its best acceptable window's, once above the threshold.
             top = ca.SX(-1e300)
             for score, ok, *_ in answers:
@@ -783,13 +780,14 @@ class FilterStep:
         packed = [ca.vec(sig_new), *new_windows, proposed * (1 - accept) * (pending + 1)]
         return x_new, P_new, ca.vertcat(*packed), accept
 
-    def _window_answer(self, G, J, D, m, sets, block, rho):
-        """A window's best set of jumps of the block (see :meth:`_loss_jump`): (score,
-        acceptable, jumps and variances over all actuators)."""
+    def _window_answer(self, sums, m, sets, block, rho):
+        """A window's best set of jumps of the block (see :meth:`_loss_jump`) from its sums (by
+        :meth:`window_parts` name): (score, acceptable, jumps and variances over all
+        actuators)."""
         o, nj = self.options, N_JOINTS
-        angles, z_sum = D[:N_JOINTS], D[N_JOINTS:N_JOINTS + m]
-        S = ca.reshape(D[N_JOINTS + m:N_JOINTS + m + m * m], m, m)
-        weight = D[-1]
+        G, J = sums["G"], ca.reshape(sums["J"], m, m)
+        angles, z_sum, weight = sums["angles"], sums["velocities"], sums["weight"]
+        S = ca.reshape(sums["S"], m, m)
         drift_total = ca.sumsqr(angles) + ca.sumsqr(z_sum)
         fits = {}
         for A in sets:
@@ -882,6 +880,16 @@ class FilterStep:
     @classmethod
     def window_size(cls, m: int) -> int:
         return sum(size for _, size in cls.window_parts(m))
+
+    @classmethod
+    def window_slices(cls, m: int, start: int = 0) -> dict[str, slice]:
+        """Where each of :meth:`window_parts` lies in a memory whose window begins at
+        ``start``."""
+        out = {}
+        for name, size in cls.window_parts(m):
+            out[name] = slice(start, start + size)
+            start += size
+        return out
 
     def _plausible(self, target: ca.SX) -> ca.SX:
         """1 when every loss of ``target`` lies within ``jump_margin`` of [0, 1]."""
