@@ -36,11 +36,11 @@ from scipy.stats import beta
 
 from . import __version__
 from .batch import BatchEngine
-from .campaign import DETECTION_WINDOW, CampaignSpec, read_table, run_campaign
+from .campaign import DETECTION_WINDOW, CampaignSpec, read_table, run_campaign, run_draws
 from .config import GeneratorConfig
 from .errors import InputError
 from .scenario import load_scenario
-from .sim import actuator_outcomes, alarms, batch_closed_loops, batch_estimations
+from .sim import actuator_outcomes
 
 DETECTOR_FILE = "detector.json"
 VALIDATION_SEED_BASE = 200_000
@@ -170,19 +170,11 @@ def validate(runs: int, threshold: float, *, config: GeneratorConfig | None = No
         scenarios = [dataclasses.replace(load_scenario(name), seed=VALIDATION_SEED_BASE + i)
                      for i in range(runs)]
         for loop in ("hrftc", "feedforward"):
-            if loop == "hrftc":
-                results = [(truth, est, log.alarm) for truth, est, log in batch_closed_loops(
-                    batch, config, scenarios, "hrftc", "ajukf", threshold, lanes=True,
-                    keep_states=False, stopped=True)]
-            else:
-                results = [(truth, est, alarms(est, truth.t, threshold,
-                                               scenarios[0].detector.warmup))
-                           for truth, est in batch_estimations(batch, config, scenarios, "ajukf",
-                                                               lanes=True, stopped=True)]
+            results = run_draws(batch, config, scenarios, loop, "ajukf", threshold)
             delays, errors, false_runs, stopped = [], [], 0, 0
-            for scenario, (truth, estimates, alarm) in zip(scenarios, results):
+            for scenario, (truth, estimates, log) in zip(scenarios, results):
                 stopped += truth.status != 0
-                outcomes = actuator_outcomes(scenario, truth.t, alarm, estimates.x_hat)
+                outcomes = actuator_outcomes(scenario, truth.t, log.alarm, estimates.x_hat)
                 false_runs += any(false for *_, false in outcomes)
                 for fault, detected, estimate, _ in outcomes:
                     if fault is not None:

@@ -48,6 +48,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import chi2
 
 from . import __version__
 from .backends import compiled_library
@@ -55,10 +56,10 @@ from .batch import BatchEngine
 from .config import GeneratorConfig
 from .control import LAWS
 from .errors import InputError
-from .files import check_writable, write_file
-from .model import N_JOINTS
 from .excitation import fault_excitation
 from .family import ScenarioFamily, family_from_table
+from .files import check_writable, write_file
+from .model import N_JOINTS
 from .scenario import Detector, Fault, NoisePhase, Scenario, load_scenario
 from .sim import (CLOSED_LOOP_ESTIMATORS, ControllerLog, Estimates, Truth, actuator_outcomes,
                   alarms, batch_closed_loops, batch_estimations)
@@ -342,7 +343,8 @@ def run_chunk(spec: CampaignSpec, config: GeneratorConfig, index: int
         if not mine:
             continue
         draws = [spec.scenario(run // len(spec.controllers)) for run in mine]
-        results = _run_draws(engine, config, [d[0] for d in draws], law, spec)
+        results = run_draws(engine, config, [d[0] for d in draws], law, spec.estimator,
+                            spec.threshold)
         for run, (scenario, values), result in zip(mine, draws, results):
             identity = {"run": run, "draw": run // len(spec.controllers), "controller": law,
                         "seed": scenario.seed}
@@ -358,18 +360,20 @@ def run_chunk(spec: CampaignSpec, config: GeneratorConfig, index: int
     return index, [row for run in runs for row in rows[run]]
 
 
-def _run_draws(engine: BatchEngine, config: GeneratorConfig, scenarios: list[Scenario],
-               law: str, spec: CampaignSpec) -> list[tuple[Truth, Estimates, ControllerLog]]:
-    """The runs of one law in the batch engine's vector loop; a feed-forward run's log has
-    the detector's alarms on its estimates and the nominal law's weight (φ1 = 1)."""
+def run_draws(engine: BatchEngine, config: GeneratorConfig, scenarios: list[Scenario],
+              law: str, estimator: str, threshold: float
+              ) -> list[tuple[Truth, Estimates, ControllerLog]]:
+    """The runs of one law (or ``feedforward``: the filter alone) in the batch engine's vector
+    loop, a stopped run kept with its status; a feed-forward run's log has the detector's
+    alarms on its estimates and the nominal law's weight (φ1 = 1)."""
     if law != "feedforward":
-        return batch_closed_loops(engine, config, scenarios, law, spec.estimator, spec.threshold,
+        return batch_closed_loops(engine, config, scenarios, law, estimator, threshold,
                                   lanes=True, keep_states=False, stopped=True)
     out = []
     for scenario, (truth, estimates) in zip(
-            scenarios, batch_estimations(engine, config, scenarios, spec.estimator, lanes=True,
+            scenarios, batch_estimations(engine, config, scenarios, estimator, lanes=True,
                                          stopped=True)):
-        alarm = alarms(estimates, truth.t, spec.threshold, scenario.detector.warmup)
+        alarm = alarms(estimates, truth.t, threshold, scenario.detector.warmup)
         ones = np.ones(len(truth.t))
         out.append((truth, estimates, ControllerLog(ones, 0 * ones, alarm)))
     return out
@@ -482,7 +486,6 @@ def rate_upper_bound(events: int, exposure: float, confidence: float = 0.95) -> 
     ``exposure`` (hours, say): Clopper and Pearson's bound in the limit of many short trials
     (Garwood, 1936), χ²(confidence; 2 events + 2) / 2 over the exposure. Zero events in 30
     hours bound the rate by 3.0 / 30 = 0.1 an hour at 95 %."""
-    from scipy.stats import chi2
     if exposure <= 0:
         return float("inf")
     return float(chi2.ppf(confidence, 2 * events + 2) / 2 / exposure)

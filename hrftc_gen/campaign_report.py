@@ -283,8 +283,6 @@ def family_summary(spec: dict, t: dict[str, np.ndarray], *, visible: float,
     its exact upper ``confidence`` bound (:func:`~hrftc_gen.campaign.rate_upper_bound`), also
     for the runs whose noise never changed.
     Runs the step stopped (status ≠ 0) are counted apart and left out of the rest."""
-    from .campaign import rate_upper_bound
-
     armed = spec["duration"] - spec["warmup"]
     out = {}
     for law in sorted(set(t["controller"])):
