@@ -588,7 +588,7 @@ int hrftc_batch_ajukf_step_lanes(long runs, long samples, int threads, hrftc_rea
 /* closed loops around hrftc_controller_step: one run, call by call of the checked entry points (the bits of a
  * sample-by-sample simulation). */
 static void hrftc_batch_controller_step_run(const hrftc_batch_share* s, long r) {
-  const long S = 410, O = 38, N = s->samples;
+  const long S = 422, O = 38, N = s->samples;
   hrftc_real* state = s->state + r * S;
   hrftc_real* x = s->x + r * 6;
   hrftc_real y[6], out[38];
@@ -620,7 +620,7 @@ out + 0, out + 3, out + 9, out + 12, out + 15, out + 18, out + 19, out + 20, out
  * its end: the spare lanes repeat the last run and are not written back). A lane whose state,
  * outputs or arm turn non-finite stops: its status is set, its state kept as it was before. */
 static void hrftc_batch_controller_step_group(const hrftc_batch_share* s, long r) {
-  enum { S = 410, O = 38, N = 6, J = 3, D = 9 };
+  enum { S = 422, O = 38, N = 6, J = 3, D = 9 };
   hrftc_lane state[S], next[S], out[O], x[N], moved[N], y[N], drive[D], rho[J];
   const hrftc_lane* const plant_in[3] = {x, out, rho};  /* out begins with tau */
   const hrftc_lane* const step_in[5] = {state, y, drive, drive + J, drive + 2 * J};
@@ -735,7 +735,7 @@ int hrftc_batch_controller_step_lanes(long runs, long samples, int threads, hrft
 /* closed loops around hrftc_controller_step_jukf: one run, call by call of the checked entry points (the bits of a
  * sample-by-sample simulation). */
 static void hrftc_batch_controller_step_jukf_run(const hrftc_batch_share* s, long r) {
-  const long S = 256, O = 38, N = s->samples;
+  const long S = 268, O = 38, N = s->samples;
   hrftc_real* state = s->state + r * S;
   hrftc_real* x = s->x + r * 6;
   hrftc_real y[6], out[38];
@@ -767,7 +767,7 @@ out + 0, out + 3, out + 9, out + 12, out + 15, out + 18, out + 19, out + 20, out
  * its end: the spare lanes repeat the last run and are not written back). A lane whose state,
  * outputs or arm turn non-finite stops: its status is set, its state kept as it was before. */
 static void hrftc_batch_controller_step_jukf_group(const hrftc_batch_share* s, long r) {
-  enum { S = 256, O = 38, N = 6, J = 3, D = 9 };
+  enum { S = 268, O = 38, N = 6, J = 3, D = 9 };
   hrftc_lane state[S], next[S], out[O], x[N], moved[N], y[N], drive[D], rho[J];
   const hrftc_lane* const plant_in[3] = {x, out, rho};  /* out begins with tau */
   const hrftc_lane* const step_in[5] = {state, y, drive, drive + J, drive + 2 * J};

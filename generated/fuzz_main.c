@@ -5,6 +5,8 @@
  *   make fuzz [FUZZ_SEED=1] [FUZZ_CALLS=2000]   sanitized build (address, undefined), then
  *   ./hrftc_fuzz SEED CALLS                       CALLS calls per entry point (fuzz_main.c)
  *   make libfuzzer [FUZZ_SECONDS=60]              the same checks under clang's libFuzzer
+ *   ./hrftc_fuzz --time SEED CALLS                time each hrftc_step call of the closed
+ *                                                 loops (an unsanitized build: `hrftc-gen bench`)
  *
  * Each call draws inputs inside the accepted ranges, then applies one kind of adversarial
  * value (NaN, +-Inf, denormals, huge values, values just outside a range, range edges, zero,
@@ -18,15 +20,17 @@
  * finite safe torque. Prints a table of the calls by entry point, kind and status; exits 1 on
  * any finding (the sanitizers abort on theirs).
  */
+#define _POSIX_C_SOURCE 199309L
 #include <math.h>
 #include <stddef.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <time.h>
 
 #include "hrftc.h"
 
-#define MAX_VALUES 410
+#define MAX_VALUES 422
 #define MAX_ARGS 13
 
 typedef struct {
@@ -509,10 +513,10 @@ static const segment segments_controller_init_P0[] = {
   {0, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_init_Q0[] = {
-  {0, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},
+  {0, 1, 1e-12, 0.0001, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_init_R0[] = {
-  {0, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},
+  {0, 1, 1e-12, 1.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_init_threshold[] = {
   {0, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
@@ -533,13 +537,13 @@ static const argument inputs_controller_init[] = {
   {"warmup", 1, 1, segments_controller_init_warmup},
   {"law", 1, 1, segments_controller_init_law},
 };
-static const int outputs_controller_init[] = {410};
+static const int outputs_controller_init[] = {422};
 static int call_controller_init(hrftc_real* const* in, hrftc_real* const* out) {
   return hrftc_controller_init(in[0], in[1], in[2], in[3], in[4], in[5], in[6], out[0]);
 }
 
 /* controller_step */
-static const double choices_controller_step_state_13[] = {0.0, 1.0, 2.0, 3.0};
+static const double choices_controller_step_state_16[] = {0.0, 1.0, 2.0, 3.0};
 static const segment segments_controller_step_state[] = {
   {0, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
   {3, 3, -1000.0, 1000.0, 0, 0, 0, 0, NULL},
@@ -552,10 +556,16 @@ static const segment segments_controller_step_state[] = {
   {386, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
   {389, 9, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
   {398, 3, -1000.0, 1000.0, 0, 0, 1, 0, NULL},
-  {401, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
-  {402, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
-  {403, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_step_state_13},
-  {404, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
+  {401, 3, -20000.0, 20000.0, 0, 0, 0, 0, NULL},
+  {404, 3, -2000.0, 2000.0, 0, 0, 0, 0, NULL},
+  {407, 3, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
+  {410, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
+  {411, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
+  {412, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_step_state_16},
+  {413, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},
+  {414, 1, 1e-12, 0.0001, 0, 0, 0, 0, NULL},
+  {415, 1, 1e-12, 1.0, 0, 0, 0, 0, NULL},
+  {416, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_step_y[] = {
   {0, 3, -10000.0, 10000.0, 1, 0, 0, 0, NULL},
@@ -571,19 +581,19 @@ static const segment segments_controller_step_alpha_ref[] = {
   {0, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
 };
 static const argument inputs_controller_step[] = {
-  {"state", 410, 15, segments_controller_step_state},
+  {"state", 422, 21, segments_controller_step_state},
   {"y", 6, 2, segments_controller_step_y},
   {"theta_ref", 3, 1, segments_controller_step_theta_ref},
   {"omega_ref", 3, 1, segments_controller_step_omega_ref},
   {"alpha_ref", 3, 1, segments_controller_step_alpha_ref},
 };
-static const int outputs_controller_step[] = {410, 3, 6, 3, 3, 3, 1, 1, 1, 2, 3, 6, 6};
+static const int outputs_controller_step[] = {422, 3, 6, 3, 3, 3, 1, 1, 1, 2, 3, 6, 6};
 static int call_controller_step(hrftc_real* const* in, hrftc_real* const* out) {
   return hrftc_controller_step(in[0], in[1], in[2], in[3], in[4], out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9], out[10], out[11], out[12]);
 }
 
 /* controller_hold */
-static const double choices_controller_hold_state_13[] = {0.0, 1.0, 2.0, 3.0};
+static const double choices_controller_hold_state_16[] = {0.0, 1.0, 2.0, 3.0};
 static const segment segments_controller_hold_state[] = {
   {0, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
   {3, 3, -1000.0, 1000.0, 0, 0, 0, 0, NULL},
@@ -596,17 +606,56 @@ static const segment segments_controller_hold_state[] = {
   {386, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
   {389, 9, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
   {398, 3, -1000.0, 1000.0, 0, 0, 1, 0, NULL},
-  {401, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
-  {402, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
-  {403, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_hold_state_13},
-  {404, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
+  {401, 3, -20000.0, 20000.0, 0, 0, 0, 0, NULL},
+  {404, 3, -2000.0, 2000.0, 0, 0, 0, 0, NULL},
+  {407, 3, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
+  {410, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
+  {411, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
+  {412, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_hold_state_16},
+  {413, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},
+  {414, 1, 1e-12, 0.0001, 0, 0, 0, 0, NULL},
+  {415, 1, 1e-12, 1.0, 0, 0, 0, 0, NULL},
+  {416, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
 };
 static const argument inputs_controller_hold[] = {
-  {"state", 410, 15, segments_controller_hold_state},
+  {"state", 422, 21, segments_controller_hold_state},
 };
 static const int outputs_controller_hold[] = {3};
 static int call_controller_hold(hrftc_real* const* in, hrftc_real* const* out) {
   return hrftc_controller_hold(in[0], out[0]);
+}
+
+/* controller_recover */
+static const segment segments_controller_recover_state[] = {
+  {0, 422, -1000000000000000.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
+};
+static const segment segments_controller_recover_usable[] = {
+  {0, 422, 0.0, 1.0, 0, 0, 0, 0, NULL},
+};
+static const segment segments_controller_recover_y[] = {
+  {0, 3, -10000.0, 10000.0, 1, 0, 0, 0, NULL},
+  {3, 3, -1000.0, 1000.0, 1, 0, 0, 0, NULL},
+};
+static const segment segments_controller_recover_theta_ref[] = {
+  {0, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
+};
+static const segment segments_controller_recover_omega_ref[] = {
+  {0, 3, -1000.0, 1000.0, 0, 0, 0, 0, NULL},
+};
+static const segment segments_controller_recover_alpha_ref[] = {
+  {0, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
+};
+static const argument inputs_controller_recover[] = {
+  {"state", 422, 1, segments_controller_recover_state},
+  {"usable", 422, 1, segments_controller_recover_usable},
+  {"y", 6, 2, segments_controller_recover_y},
+  {"theta_ref", 3, 1, segments_controller_recover_theta_ref},
+  {"omega_ref", 3, 1, segments_controller_recover_omega_ref},
+  {"alpha_ref", 3, 1, segments_controller_recover_alpha_ref},
+};
+static const int outputs_controller_recover[] = {422, 3, 6, 3, 3, 3, 1, 1, 1, 2, 3, 6, 6};
+static int call_controller_recover(hrftc_real* const* in, hrftc_real* const* out) {
+  return hrftc_controller_recover(in[0], in[1], in[2], in[3], in[4], in[5], out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9], out[10], out[11], out[12]);
 }
 
 /* controller_init_jukf */
@@ -618,10 +667,10 @@ static const segment segments_controller_init_jukf_P0[] = {
   {0, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_init_jukf_Q0[] = {
-  {0, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},
+  {0, 1, 1e-12, 0.0001, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_init_jukf_R0[] = {
-  {0, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},
+  {0, 1, 1e-12, 1.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_init_jukf_threshold[] = {
   {0, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
@@ -642,13 +691,13 @@ static const argument inputs_controller_init_jukf[] = {
   {"warmup", 1, 1, segments_controller_init_jukf_warmup},
   {"law", 1, 1, segments_controller_init_jukf_law},
 };
-static const int outputs_controller_init_jukf[] = {256};
+static const int outputs_controller_init_jukf[] = {268};
 static int call_controller_init_jukf(hrftc_real* const* in, hrftc_real* const* out) {
   return hrftc_controller_init_jukf(in[0], in[1], in[2], in[3], in[4], in[5], in[6], out[0]);
 }
 
 /* controller_step_jukf */
-static const double choices_controller_step_jukf_state_13[] = {0.0, 1.0, 2.0, 3.0};
+static const double choices_controller_step_jukf_state_16[] = {0.0, 1.0, 2.0, 3.0};
 static const segment segments_controller_step_jukf_state[] = {
   {0, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
   {3, 3, -1000.0, 1000.0, 0, 0, 0, 0, NULL},
@@ -661,10 +710,16 @@ static const segment segments_controller_step_jukf_state[] = {
   {232, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
   {235, 9, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
   {244, 3, -1000.0, 1000.0, 0, 0, 1, 0, NULL},
-  {247, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
-  {248, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
-  {249, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_step_jukf_state_13},
-  {250, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
+  {247, 3, -20000.0, 20000.0, 0, 0, 0, 0, NULL},
+  {250, 3, -2000.0, 2000.0, 0, 0, 0, 0, NULL},
+  {253, 3, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
+  {256, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
+  {257, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
+  {258, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_step_jukf_state_16},
+  {259, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},
+  {260, 1, 1e-12, 0.0001, 0, 0, 0, 0, NULL},
+  {261, 1, 1e-12, 1.0, 0, 0, 0, 0, NULL},
+  {262, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_step_jukf_y[] = {
   {0, 3, -10000.0, 10000.0, 1, 0, 0, 0, NULL},
@@ -680,19 +735,19 @@ static const segment segments_controller_step_jukf_alpha_ref[] = {
   {0, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
 };
 static const argument inputs_controller_step_jukf[] = {
-  {"state", 256, 15, segments_controller_step_jukf_state},
+  {"state", 268, 21, segments_controller_step_jukf_state},
   {"y", 6, 2, segments_controller_step_jukf_y},
   {"theta_ref", 3, 1, segments_controller_step_jukf_theta_ref},
   {"omega_ref", 3, 1, segments_controller_step_jukf_omega_ref},
   {"alpha_ref", 3, 1, segments_controller_step_jukf_alpha_ref},
 };
-static const int outputs_controller_step_jukf[] = {256, 3, 6, 3, 3, 3, 1, 1, 1, 2, 3, 6, 6};
+static const int outputs_controller_step_jukf[] = {268, 3, 6, 3, 3, 3, 1, 1, 1, 2, 3, 6, 6};
 static int call_controller_step_jukf(hrftc_real* const* in, hrftc_real* const* out) {
   return hrftc_controller_step_jukf(in[0], in[1], in[2], in[3], in[4], out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9], out[10], out[11], out[12]);
 }
 
 /* controller_hold_jukf */
-static const double choices_controller_hold_jukf_state_13[] = {0.0, 1.0, 2.0, 3.0};
+static const double choices_controller_hold_jukf_state_16[] = {0.0, 1.0, 2.0, 3.0};
 static const segment segments_controller_hold_jukf_state[] = {
   {0, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
   {3, 3, -1000.0, 1000.0, 0, 0, 0, 0, NULL},
@@ -705,17 +760,56 @@ static const segment segments_controller_hold_jukf_state[] = {
   {232, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
   {235, 9, -1000000000000.0, 1000000000000.0, 0, 0, 0, 0, NULL},
   {244, 3, -1000.0, 1000.0, 0, 0, 1, 0, NULL},
-  {247, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
-  {248, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
-  {249, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_hold_jukf_state_13},
-  {250, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
+  {247, 3, -20000.0, 20000.0, 0, 0, 0, 0, NULL},
+  {250, 3, -2000.0, 2000.0, 0, 0, 0, 0, NULL},
+  {253, 3, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
+  {256, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
+  {257, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
+  {258, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_hold_jukf_state_16},
+  {259, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},
+  {260, 1, 1e-12, 0.0001, 0, 0, 0, 0, NULL},
+  {261, 1, 1e-12, 1.0, 0, 0, 0, 0, NULL},
+  {262, 6, 0.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
 };
 static const argument inputs_controller_hold_jukf[] = {
-  {"state", 256, 15, segments_controller_hold_jukf_state},
+  {"state", 268, 21, segments_controller_hold_jukf_state},
 };
 static const int outputs_controller_hold_jukf[] = {3};
 static int call_controller_hold_jukf(hrftc_real* const* in, hrftc_real* const* out) {
   return hrftc_controller_hold_jukf(in[0], out[0]);
+}
+
+/* controller_recover_jukf */
+static const segment segments_controller_recover_jukf_state[] = {
+  {0, 268, -1000000000000000.0, 1000000000000000.0, 0, 0, 0, 0, NULL},
+};
+static const segment segments_controller_recover_jukf_usable[] = {
+  {0, 268, 0.0, 1.0, 0, 0, 0, 0, NULL},
+};
+static const segment segments_controller_recover_jukf_y[] = {
+  {0, 3, -10000.0, 10000.0, 1, 0, 0, 0, NULL},
+  {3, 3, -1000.0, 1000.0, 1, 0, 0, 0, NULL},
+};
+static const segment segments_controller_recover_jukf_theta_ref[] = {
+  {0, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
+};
+static const segment segments_controller_recover_jukf_omega_ref[] = {
+  {0, 3, -1000.0, 1000.0, 0, 0, 0, 0, NULL},
+};
+static const segment segments_controller_recover_jukf_alpha_ref[] = {
+  {0, 3, -10000.0, 10000.0, 0, 0, 0, 0, NULL},
+};
+static const argument inputs_controller_recover_jukf[] = {
+  {"state", 268, 1, segments_controller_recover_jukf_state},
+  {"usable", 268, 1, segments_controller_recover_jukf_usable},
+  {"y", 6, 2, segments_controller_recover_jukf_y},
+  {"theta_ref", 3, 1, segments_controller_recover_jukf_theta_ref},
+  {"omega_ref", 3, 1, segments_controller_recover_jukf_omega_ref},
+  {"alpha_ref", 3, 1, segments_controller_recover_jukf_alpha_ref},
+};
+static const int outputs_controller_recover_jukf[] = {268, 3, 6, 3, 3, 3, 1, 1, 1, 2, 3, 6, 6};
+static int call_controller_recover_jukf(hrftc_real* const* in, hrftc_real* const* out) {
+  return hrftc_controller_recover_jukf(in[0], in[1], in[2], in[3], in[4], in[5], out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9], out[10], out[11], out[12]);
 }
 
 static const entry entries[] = {
@@ -740,9 +834,11 @@ static const entry entries[] = {
   {"controller_init", 7, 1, inputs_controller_init, outputs_controller_init, call_controller_init},
   {"controller_step", 5, 13, inputs_controller_step, outputs_controller_step, call_controller_step},
   {"controller_hold", 1, 1, inputs_controller_hold, outputs_controller_hold, call_controller_hold},
+  {"controller_recover", 6, 13, inputs_controller_recover, outputs_controller_recover, call_controller_recover},
   {"controller_init_jukf", 7, 1, inputs_controller_init_jukf, outputs_controller_init_jukf, call_controller_init_jukf},
   {"controller_step_jukf", 5, 13, inputs_controller_step_jukf, outputs_controller_step_jukf, call_controller_step_jukf},
   {"controller_hold_jukf", 1, 1, inputs_controller_hold_jukf, outputs_controller_hold_jukf, call_controller_hold_jukf},
+  {"controller_recover_jukf", 6, 13, inputs_controller_recover_jukf, outputs_controller_recover_jukf, call_controller_recover_jukf},
 };
 #define N_ENTRIES ((int)(sizeof entries / sizeof entries[0]))
 
@@ -910,9 +1006,10 @@ static int expected(const entry* e, double* const* in) {
 /* ---- bookkeeping --------------------------------------------------------------------------- */
 
 #define N_STATUS 9
+#define N_CODES 8
 static const int status_codes[N_STATUS] = {
   HRFTC_OK, HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_NONFINITE_OUTPUT,
-  HRFTC_ERR_EVALUATION, HRFTC_ERR_INVALID_SETTING, HRFTC_ERR_INPUT_RANGE, 0, 0};
+  HRFTC_ERR_EVALUATION, HRFTC_ERR_INVALID_SETTING, HRFTC_ERR_INPUT_RANGE, HRFTC_RECOVERED, 0};
 
 typedef struct {
   long calls, by_kind[N_KINDS], by_status[N_STATUS];
@@ -930,7 +1027,7 @@ static void finding(const char* where, const char* what, int kind, int status) {
 
 static void count_status(tally* t, int status) {
   int i;
-  for (i = 0; i < 7; ++i) {
+  for (i = 0; i < N_CODES; ++i) {
     if (status_codes[i] == status) {
       ++t->by_status[i];
       return;
@@ -1061,11 +1158,28 @@ static void check_null_pointers(const entry* e, tally* t) {
 }
 
 /* What a closed-loop call of the struct API is given. */
-enum { S_GOOD, S_Y_NAN, S_Y_INF, S_Y_HUGE, S_REF_NAN, S_REF_HUGE, S_STATE_NAN, S_STATE_HUGE,
-       S_STATE_LAW, S_STATE_NEGATIVE_P, N_STEP_KINDS };
+enum { S_GOOD, S_Y_NAN, S_Y_ALL_NAN, S_STATE_TINY_P, S_Y_INF, S_Y_HUGE, S_REF_NAN,
+       S_REF_HUGE, S_STATE_NAN, S_STATE_HUGE, S_STATE_LAW, S_STATE_NEGATIVE_P, N_STEP_KINDS };
 static const char* const step_kind_names[N_STEP_KINDS] = {
-  "good", "y NaN (dropout)", "y Inf", "y huge", "ref NaN", "ref huge", "state NaN", "state huge",
-  "state law 7", "state P<0"};
+  "good", "y NaN (dropout)", "y all NaN", "P denormal off-diagonal", "y Inf", "y huge",
+  "ref NaN", "ref huge", "state NaN", "state huge", "state law 7", "state P<0"};
+/* Kinds a good call may be: the measurement's dropouts and a valid state with tiny entries. */
+#define GOOD_KIND(kind) ((kind) <= S_STATE_TINY_P)
+
+/* --time: each step's least time over TIME_REPEATS calls from the same state (the least, so
+ * the machine's interruptions do not count, only what the data does to the step). */
+#define TIME_REPEATS 9
+#define MAX_TIMED 50000
+static int timing = 0;
+static long timed = 0;
+static double timed_ns[MAX_TIMED];
+static int timed_kind[MAX_TIMED];
+
+static double now_ns(void) {
+  struct timespec t;
+  clock_gettime(CLOCK_MONOTONIC, &t);
+  return 1e9 * (double)t.tv_sec + (double)t.tv_nsec;
+}
 
 static void fuzz_entry(const entry* e, long calls, tally* t) {
   double* in[MAX_ARGS];
@@ -1094,7 +1208,7 @@ static void fuzz_struct_api(long calls, tally* t_init, tally* t_step, long* by_s
   hrftc_real ref[3][HRFTC_N_JOINTS], tau[HRFTC_N_JOINTS];
   const hrftc_real healthy[HRFTC_N_JOINTS] = {0.0, 0.0, 0.0};
   long c;
-  int i, j, status, k = 0;
+  int i, j, status, k = 0, corrupted, setting;
   memset(&state, 0, sizeof state);
   memset(&out, 0, sizeof out);
   for (c = 0; c < calls; ++c) {
@@ -1130,17 +1244,43 @@ static void fuzz_struct_api(long calls, tally* t_init, tally* t_step, long* by_s
     for (i = 0; i < HRFTC_N_STATES; ++i) y[i] = x[i] + uniform(-5e-3, 5e-3);
     before = state;
     if (below(5) == 0) kind = 1 + below(N_STEP_KINDS - 1);
+    corrupted = below(422);
     switch (kind) {
       case S_Y_NAN: y[below(HRFTC_N_STATES)] = NAN; break;
+      case S_Y_ALL_NAN: for (i = 0; i < HRFTC_N_STATES; ++i) y[i] = NAN; break;
+      case S_STATE_TINY_P:  /* in range: a covariance whose correlations died out */
+        for (i = 0; i < HRFTC_N_STATES; ++i) {
+          for (j = 0; j < HRFTC_N_STATES; ++j) {
+            if (i != j) state.P[i + (int)(sizeof state.x_hat / sizeof state.x_hat[0]) * j] = 1e-310;
+          }
+        }
+        break;
       case S_Y_INF: y[below(HRFTC_N_STATES)] = -INFINITY; break;
       case S_Y_HUGE: y[below(HRFTC_N_STATES)] = 1e200; break;
       case S_REF_NAN: ref[below(3)][below(HRFTC_N_JOINTS)] = NAN; break;
       case S_REF_HUGE: ref[below(3)][below(HRFTC_N_JOINTS)] = -1e30; break;
-      case S_STATE_NAN: ((hrftc_real*)&state)[below(410)] = NAN; break;
-      case S_STATE_HUGE: ((hrftc_real*)&state)[below(410)] = 1e200; break;
-      case S_STATE_LAW: state.law[0] = 7.0; break;
-      case S_STATE_NEGATIVE_P: state.P[0] = -1.0; break;
+      case S_STATE_NAN: ((hrftc_real*)&state)[corrupted] = NAN; break;
+      case S_STATE_HUGE: ((hrftc_real*)&state)[corrupted] = 1e200; break;
+      case S_STATE_LAW: state.law[0] = 7.0; corrupted = 412; break;
+      case S_STATE_NEGATIVE_P: state.P[0] = -1.0; corrupted = 9; break;
       default: break;
+    }
+    /* A corrupted state is recovered (HRFTC_RECOVERED) unless the corruption hit a setting. */
+    setting = kind >= S_STATE_NAN && corrupted >= 410 &&
+              corrupted < 416;
+    if (timing && timed < MAX_TIMED) {
+      double least = HUGE_VAL;
+      int r;
+      for (r = 0; r < TIME_REPEATS; ++r) {
+        hrftc_state copy = state;
+        hrftc_output out_copy = out;
+        const double start = now_ns();
+        hrftc_step(&copy, y, ref[0], ref[1], ref[2], &out_copy);
+        const double took = now_ns() - start;
+        if (took < least) least = took;
+      }
+      timed_ns[timed] = least;
+      timed_kind[timed++] = kind;
     }
     {
       hrftc_state given = state;
@@ -1149,16 +1289,28 @@ static void fuzz_struct_api(long calls, tally* t_init, tally* t_step, long* by_s
       ++t_step->calls;
       ++by_step_kind[kind];
       count_status(t_step, status);
-      if (status == HRFTC_OK) {
+      if (status >= HRFTC_OK) {
         if (state.rejections != 0 || out.rejections != 0) {
           finding("hrftc_step", "an accepted call did not reset the rejection count", -1, status);
         }
-        if (kind != S_GOOD && kind != S_Y_NAN) {
+        if (status == HRFTC_OK && !GOOD_KIND(kind)) {
           finding("hrftc_step", "bad input was accepted", -1, status);
         }
+        if (status == HRFTC_RECOVERED && ((kind < S_STATE_NAN && !GOOD_KIND(kind)) || setting)) {
+          finding("hrftc_step", "a bad measurement, reference or setting was recovered from", -1, status);
+        }
+        if (state.resets != given.resets + (status == HRFTC_RECOVERED) || out.resets != state.resets) {
+          finding("hrftc_step", "a recovery was not counted, or a step counted as one", -1, status);
+        }
+        if (!all_finite(out.tau, HRFTC_N_JOINTS)) {
+          finding("hrftc_step", "an accepted call gave no finite torque", -1, status);
+        }
+        if (kind >= S_STATE_NAN && status != HRFTC_RECOVERED) {
+          finding("hrftc_step", "a corrupted state was not recovered", -1, status);
+        }
       } else {
-        if (kind == S_GOOD || kind == S_Y_NAN) {
-          finding("hrftc_step", "good input was rejected", -1, status);
+        if (GOOD_KIND(kind) || (kind >= S_STATE_NAN && !setting)) {
+          finding("hrftc_step", "good input, or a recoverable state, was rejected", -1, status);
         }
         if (!state_members_equal(&state, &given)) {
           finding("hrftc_step", "a rejected call changed the state", -1, status);
@@ -1207,7 +1359,7 @@ static void fuzz_struct_api_jukf(long calls, tally* t_init, tally* t_step, long*
   hrftc_real ref[3][HRFTC_N_JOINTS], tau[HRFTC_N_JOINTS];
   const hrftc_real healthy[HRFTC_N_JOINTS] = {0.0, 0.0, 0.0};
   long c;
-  int i, j, status, k = 0;
+  int i, j, status, k = 0, corrupted, setting;
   memset(&state, 0, sizeof state);
   memset(&out, 0, sizeof out);
   for (c = 0; c < calls; ++c) {
@@ -1243,17 +1395,43 @@ static void fuzz_struct_api_jukf(long calls, tally* t_init, tally* t_step, long*
     for (i = 0; i < HRFTC_N_STATES; ++i) y[i] = x[i] + uniform(-5e-3, 5e-3);
     before = state;
     if (below(5) == 0) kind = 1 + below(N_STEP_KINDS - 1);
+    corrupted = below(268);
     switch (kind) {
       case S_Y_NAN: y[below(HRFTC_N_STATES)] = NAN; break;
+      case S_Y_ALL_NAN: for (i = 0; i < HRFTC_N_STATES; ++i) y[i] = NAN; break;
+      case S_STATE_TINY_P:  /* in range: a covariance whose correlations died out */
+        for (i = 0; i < HRFTC_N_STATES; ++i) {
+          for (j = 0; j < HRFTC_N_STATES; ++j) {
+            if (i != j) state.P[i + (int)(sizeof state.x_hat / sizeof state.x_hat[0]) * j] = 1e-310;
+          }
+        }
+        break;
       case S_Y_INF: y[below(HRFTC_N_STATES)] = -INFINITY; break;
       case S_Y_HUGE: y[below(HRFTC_N_STATES)] = 1e200; break;
       case S_REF_NAN: ref[below(3)][below(HRFTC_N_JOINTS)] = NAN; break;
       case S_REF_HUGE: ref[below(3)][below(HRFTC_N_JOINTS)] = -1e30; break;
-      case S_STATE_NAN: ((hrftc_real*)&state)[below(256)] = NAN; break;
-      case S_STATE_HUGE: ((hrftc_real*)&state)[below(256)] = 1e200; break;
-      case S_STATE_LAW: state.law[0] = 7.0; break;
-      case S_STATE_NEGATIVE_P: state.P[0] = -1.0; break;
+      case S_STATE_NAN: ((hrftc_real*)&state)[corrupted] = NAN; break;
+      case S_STATE_HUGE: ((hrftc_real*)&state)[corrupted] = 1e200; break;
+      case S_STATE_LAW: state.law[0] = 7.0; corrupted = 258; break;
+      case S_STATE_NEGATIVE_P: state.P[0] = -1.0; corrupted = 9; break;
       default: break;
+    }
+    /* A corrupted state is recovered (HRFTC_RECOVERED) unless the corruption hit a setting. */
+    setting = kind >= S_STATE_NAN && corrupted >= 256 &&
+              corrupted < 262;
+    if (timing && timed < MAX_TIMED) {
+      double least = HUGE_VAL;
+      int r;
+      for (r = 0; r < TIME_REPEATS; ++r) {
+        hrftc_jukf_state copy = state;
+        hrftc_jukf_output out_copy = out;
+        const double start = now_ns();
+        hrftc_step_jukf(&copy, y, ref[0], ref[1], ref[2], &out_copy);
+        const double took = now_ns() - start;
+        if (took < least) least = took;
+      }
+      timed_ns[timed] = least;
+      timed_kind[timed++] = kind;
     }
     {
       hrftc_jukf_state given = state;
@@ -1262,16 +1440,28 @@ static void fuzz_struct_api_jukf(long calls, tally* t_init, tally* t_step, long*
       ++t_step->calls;
       ++by_step_kind[kind];
       count_status(t_step, status);
-      if (status == HRFTC_OK) {
+      if (status >= HRFTC_OK) {
         if (state.rejections != 0 || out.rejections != 0) {
           finding("hrftc_step_jukf", "an accepted call did not reset the rejection count", -1, status);
         }
-        if (kind != S_GOOD && kind != S_Y_NAN) {
+        if (status == HRFTC_OK && !GOOD_KIND(kind)) {
           finding("hrftc_step_jukf", "bad input was accepted", -1, status);
         }
+        if (status == HRFTC_RECOVERED && ((kind < S_STATE_NAN && !GOOD_KIND(kind)) || setting)) {
+          finding("hrftc_step_jukf", "a bad measurement, reference or setting was recovered from", -1, status);
+        }
+        if (state.resets != given.resets + (status == HRFTC_RECOVERED) || out.resets != state.resets) {
+          finding("hrftc_step_jukf", "a recovery was not counted, or a step counted as one", -1, status);
+        }
+        if (!all_finite(out.tau, HRFTC_N_JOINTS)) {
+          finding("hrftc_step_jukf", "an accepted call gave no finite torque", -1, status);
+        }
+        if (kind >= S_STATE_NAN && status != HRFTC_RECOVERED) {
+          finding("hrftc_step_jukf", "a corrupted state was not recovered", -1, status);
+        }
       } else {
-        if (kind == S_GOOD || kind == S_Y_NAN) {
-          finding("hrftc_step_jukf", "good input was rejected", -1, status);
+        if (GOOD_KIND(kind) || (kind >= S_STATE_NAN && !setting)) {
+          finding("hrftc_step_jukf", "good input, or a recoverable state, was rejected", -1, status);
         }
         if (!state_members_equal_jukf(&state, &given)) {
           finding("hrftc_step_jukf", "a rejected call changed the state", -1, status);
@@ -1308,12 +1498,13 @@ static void fuzz_struct_api_jukf(long calls, tally* t_init, tally* t_step, long*
 }
 
 static const char* const status_names[N_STATUS] = {
-  "ok", "null", "nonfinite in", "nonfinite out", "evaluation", "invalid setting", "range", "", ""};
+  "ok", "null", "nonfinite in", "nonfinite out", "evaluation", "invalid setting", "range",
+  "recovered", ""};
 
 static void print_row(const char* name, const tally* t, int with_kinds) {
   int i;
   printf("%-26s %8ld", name, t->calls);
-  for (i = 0; i < 7; ++i) printf(" %9ld", t->by_status[i]);
+  for (i = 0; i < N_CODES; ++i) printf(" %9ld", t->by_status[i]);
   printf("\n");
   if (with_kinds) {
     printf("%-26s         ", "");
@@ -1328,7 +1519,7 @@ static int run(unsigned long long seed, long calls) {
   rng_state = seed;
   printf("seed %llu, %ld calls per entry point (+ NULL-pointer calls)\n", seed, calls);
   printf("%-26s %8s", "entry point", "calls");
-  for (i = 0; i < 7; ++i) printf(" %9.9s", status_names[i]);
+  for (i = 0; i < N_CODES; ++i) printf(" %9.9s", status_names[i]);
   printf("\n");
   for (i = 0; i < N_ENTRIES; ++i) {
     fuzz_entry(&entries[i], calls, &tallies[i]);
@@ -1397,13 +1588,63 @@ int LLVMFuzzerTestOneInput(const unsigned char* data, size_t size) {
 #endif
 
 #ifndef HRFTC_LIBFUZZER
+static int compare_doubles(const void* a, const void* b) {
+  const double x = *(const double*)a, y = *(const double*)b;
+  return (x > y) - (x < y);
+}
+
+/* --time: one JSON line per struct API: the median and the worst over the closed loops'
+ * calls of each call's least time, and the kind of input of the worst. */
+static int time_steps(unsigned long long seed, long calls) {
+  static double sorted[MAX_TIMED];
+  timing = 1;
+  {
+    tally t_init, t_step;
+    long by_kind[N_STEP_KINDS], i, worst = 0;
+    memset(&t_init, 0, sizeof t_init);
+    memset(&t_step, 0, sizeof t_step);
+    memset(by_kind, 0, sizeof by_kind);
+    rng_state = seed;
+    timed = 0;
+    fuzz_struct_api(calls, &t_init, &t_step, by_kind);
+    for (i = 0; i < timed; ++i) {
+      sorted[i] = timed_ns[i];
+      if (timed_ns[i] > timed_ns[worst]) worst = i;
+    }
+    qsort(sorted, (size_t)timed, sizeof sorted[0], compare_doubles);
+    printf("{\"name\": \"hrftc_step\", \"calls\": %ld, \"median_ns\": %.1f, \"worst_ns\": %.1f, "
+           "\"worst_kind\": \"%s\"}\n", timed, sorted[timed / 2], timed_ns[worst],
+           step_kind_names[timed_kind[worst]]);
+  }
+  {
+    tally t_init, t_step;
+    long by_kind[N_STEP_KINDS], i, worst = 0;
+    memset(&t_init, 0, sizeof t_init);
+    memset(&t_step, 0, sizeof t_step);
+    memset(by_kind, 0, sizeof by_kind);
+    rng_state = seed;
+    timed = 0;
+    fuzz_struct_api_jukf(calls, &t_init, &t_step, by_kind);
+    for (i = 0; i < timed; ++i) {
+      sorted[i] = timed_ns[i];
+      if (timed_ns[i] > timed_ns[worst]) worst = i;
+    }
+    qsort(sorted, (size_t)timed, sizeof sorted[0], compare_doubles);
+    printf("{\"name\": \"hrftc_step_jukf\", \"calls\": %ld, \"median_ns\": %.1f, \"worst_ns\": %.1f, "
+           "\"worst_kind\": \"%s\"}\n", timed, sorted[timed / 2], timed_ns[worst],
+           step_kind_names[timed_kind[worst]]);
+  }
+  return findings ? 1 : 0;
+}
+
 int main(int argc, char** argv) {
-  unsigned long long seed = argc > 1 ? strtoull(argv[1], NULL, 10) : 1;
-  long calls = argc > 2 ? strtol(argv[2], NULL, 10) : 2000;
-  if (calls < 1) {
-    fprintf(stderr, "usage: %s [SEED] [CALLS_PER_ENTRY >= 1]\n", argv[0]);
+  const int time_it = argc > 1 && strcmp(argv[1], "--time") == 0;
+  unsigned long long seed = argc > 1 + time_it ? strtoull(argv[1 + time_it], NULL, 10) : 1;
+  long calls = argc > 2 + time_it ? strtol(argv[2 + time_it], NULL, 10) : 2000;
+  if (calls < 1 || (time_it && calls > MAX_TIMED)) {
+    fprintf(stderr, "usage: %s [--time] [SEED] [CALLS_PER_ENTRY >= 1]\n", argv[0]);
     return 2;
   }
-  return run(seed, calls);
+  return time_it ? time_steps(seed, calls) : run(seed, calls);
 }
 #endif

@@ -2,9 +2,10 @@
 /*
  * hrftc: hybrid robust fault-tolerant control of the Thermo CRS A465 arm (first three joints).
  *
- * Every entry point returns an int status: HRFTC_OK (0) or a negative HRFTC_ERR_* code.
- * On any error nothing is written to the outputs, so a caller's buffers (and state) keep
- * what they held. Inputs and outputs may alias (e.g. x and x_next of hrftc_plant_step).
+ * Every entry point returns an int status: HRFTC_OK (0) or a negative HRFTC_ERR_* code
+ * (hrftc_step may also return HRFTC_RECOVERED, below). On any error nothing is written to the
+ * outputs, so a caller's buffers (and state) keep what they held. Inputs and outputs may
+ * alias (e.g. x and x_next of hrftc_plant_step).
  *
  * The input contract: every input is checked before any arithmetic. NaN or +-Inf gives
  * HRFTC_ERR_NONFINITE_INPUT, a value outside the range listed with each function below
@@ -37,6 +38,7 @@ typedef double hrftc_real;
 #define HRFTC_ERR_EVALUATION (-4)  /* the generated maths reported a failure */
 #define HRFTC_ERR_INVALID_SETTING (-5)  /* a setting is outside its range */
 #define HRFTC_ERR_INPUT_RANGE (-6)  /* an input is outside its accepted range */
+#define HRFTC_RECOVERED (1)  /* hrftc_step found its state unusable, re-initialised it from the measurement and ran */
 
 /* A one-line English description of a status code (never NULL). */
 const char* hrftc_status_string(int status);
@@ -409,12 +411,12 @@ int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], c
 /* hrftc_controller_init: the state of controller_step at start: filter at [x_hat0; 0], P0 I, Q0 I, R0 I.
  *   in  x_hat0   [6]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]
  *   in  P0       [1]: in [1e-12, 1e+06]
- *   in  Q0       [1]: in [1e-12, 1e+06]
- *   in  R0       [1]: in [1e-12, 1e+06]
+ *   in  Q0       [1]: in [1e-12, 0.0001]
+ *   in  R0       [1]: in [1e-12, 1]
  *   in  threshold [1]: in [1e-300, 1]
  *   in  warmup   [1]: in [0, 1e+06]
  *   in  law      [1]: one of 0, 1, 2, 3
- *   out state    [410]
+ *   out state    [422]
  * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
  * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
 #define HRFTC_CONTROLLER_INIT_X_HAT0_SIZE 6
@@ -424,22 +426,24 @@ int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], c
 #define HRFTC_CONTROLLER_INIT_THRESHOLD_SIZE 1
 #define HRFTC_CONTROLLER_INIT_WARMUP_SIZE 1
 #define HRFTC_CONTROLLER_INIT_LAW_SIZE 1
-#define HRFTC_CONTROLLER_INIT_STATE_SIZE 410
-int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[410]);
+#define HRFTC_CONTROLLER_INIT_STATE_SIZE 422
+int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[422]);
 
 /* hrftc_controller_step: the whole controller for one sample (AJUKF, detector, switch, laws).
- *   in  state    [410]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
+ *   in  state    [422]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
  *       in [-1e+06, 1e+06], diagonal >= 0; [90:171] in [-1e+06, 1e+06], diagonal >= 0;
  *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:385] in [-1e+12, 1e+12];
  *       [385:386] in [0, 1e+15]; [386:389] in [-10000, 10000]; [389:398] in [-1e+12,
- *       1e+12]; [398:401] in [-1000, 1000]; [401:402] in [1e-300, 1]; [402:403] in [0,
- *       1e+06]; [403:404] one of 0, 1, 2, 3; [404:410] in [0, 1e+15]
+ *       1e+12]; [398:401] in [-1000, 1000]; [401:404] in [-20000, 20000]; [404:407] in
+ *       [-2000, 2000]; [407:410] in [0, 1e+06]; [410:411] in [1e-300, 1]; [411:412] in
+ *       [0, 1e+06]; [412:413] one of 0, 1, 2, 3; [413:414] in [1e-12, 1e+06]; [414:415]
+ *       in [1e-12, 0.0001]; [415:416] in [1e-12, 1]; [416:422] in [0, 1e+15]
  *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
  *       (not measured)
  *   in  theta_ref [3]: in [-10000, 10000]
  *   in  omega_ref [3]: in [-1000, 1000]
  *   in  alpha_ref [3]: in [-10000, 10000]
- *   out state_next [410]
+ *   out state_next [422]
  *   out tau      [3]
  *   out x_hat    [6]
  *   out rho_hat  [3]
@@ -454,12 +458,12 @@ int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], co
  *   out gate_count [6]
  * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
  * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
-#define HRFTC_CONTROLLER_STEP_STATE_SIZE 410
+#define HRFTC_CONTROLLER_STEP_STATE_SIZE 422
 #define HRFTC_CONTROLLER_STEP_Y_SIZE 6
 #define HRFTC_CONTROLLER_STEP_THETA_REF_SIZE 3
 #define HRFTC_CONTROLLER_STEP_OMEGA_REF_SIZE 3
 #define HRFTC_CONTROLLER_STEP_ALPHA_REF_SIZE 3
-#define HRFTC_CONTROLLER_STEP_STATE_NEXT_SIZE 410
+#define HRFTC_CONTROLLER_STEP_STATE_NEXT_SIZE 422
 #define HRFTC_CONTROLLER_STEP_TAU_SIZE 3
 #define HRFTC_CONTROLLER_STEP_X_HAT_SIZE 6
 #define HRFTC_CONTROLLER_STEP_RHO_HAT_SIZE 3
@@ -472,56 +476,33 @@ int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], co
 #define HRFTC_CONTROLLER_STEP_JUMPS_SIZE 3
 #define HRFTC_CONTROLLER_STEP_GATED_SIZE 6
 #define HRFTC_CONTROLLER_STEP_GATE_COUNT_SIZE 6
-int hrftc_controller_step(const hrftc_real state[410], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[410], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]);
+int hrftc_controller_step(const hrftc_real state[422], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[422], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]);
 
 /* hrftc_controller_hold: the safe torque hrftc_step holds on a rejected call: gravity compensation of the diagnosed arm.
- *   in  state    [410]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
+ *   in  state    [422]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
  *       in [-1e+06, 1e+06], diagonal >= 0; [90:171] in [-1e+06, 1e+06], diagonal >= 0;
  *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:385] in [-1e+12, 1e+12];
  *       [385:386] in [0, 1e+15]; [386:389] in [-10000, 10000]; [389:398] in [-1e+12,
- *       1e+12]; [398:401] in [-1000, 1000]; [401:402] in [1e-300, 1]; [402:403] in [0,
- *       1e+06]; [403:404] one of 0, 1, 2, 3; [404:410] in [0, 1e+15]
+ *       1e+12]; [398:401] in [-1000, 1000]; [401:404] in [-20000, 20000]; [404:407] in
+ *       [-2000, 2000]; [407:410] in [0, 1e+06]; [410:411] in [1e-300, 1]; [411:412] in
+ *       [0, 1e+06]; [412:413] one of 0, 1, 2, 3; [413:414] in [1e-12, 1e+06]; [414:415]
+ *       in [1e-12, 0.0001]; [415:416] in [1e-12, 1]; [416:422] in [0, 1e+15]
  *   out tau      [3]
  * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
  * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
-#define HRFTC_CONTROLLER_HOLD_STATE_SIZE 410
+#define HRFTC_CONTROLLER_HOLD_STATE_SIZE 422
 #define HRFTC_CONTROLLER_HOLD_TAU_SIZE 3
-int hrftc_controller_hold(const hrftc_real state[410], hrftc_real tau[3]);
+int hrftc_controller_hold(const hrftc_real state[422], hrftc_real tau[3]);
 
-/* hrftc_controller_init_jukf: the state of controller_step_jukf at start: filter at [x_hat0; 0], P0 I, Q0 I, R0 I.
- *   in  x_hat0   [6]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]
- *   in  P0       [1]: in [1e-12, 1e+06]
- *   in  Q0       [1]: in [1e-12, 1e+06]
- *   in  R0       [1]: in [1e-12, 1e+06]
- *   in  threshold [1]: in [1e-300, 1]
- *   in  warmup   [1]: in [0, 1e+06]
- *   in  law      [1]: one of 0, 1, 2, 3
- *   out state    [256]
- * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
- * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
-#define HRFTC_CONTROLLER_INIT_JUKF_X_HAT0_SIZE 6
-#define HRFTC_CONTROLLER_INIT_JUKF_P0_SIZE 1
-#define HRFTC_CONTROLLER_INIT_JUKF_Q0_SIZE 1
-#define HRFTC_CONTROLLER_INIT_JUKF_R0_SIZE 1
-#define HRFTC_CONTROLLER_INIT_JUKF_THRESHOLD_SIZE 1
-#define HRFTC_CONTROLLER_INIT_JUKF_WARMUP_SIZE 1
-#define HRFTC_CONTROLLER_INIT_JUKF_LAW_SIZE 1
-#define HRFTC_CONTROLLER_INIT_JUKF_STATE_SIZE 256
-int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[256]);
-
-/* hrftc_controller_step_jukf: the whole controller for one sample (JUKF, detector, switch, laws).
- *   in  state    [256]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
- *       in [-1e+06, 1e+06], diagonal >= 0; [90:171] in [-1e+06, 1e+06], diagonal >= 0;
- *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:231] in [-1e+12, 1e+12];
- *       [231:232] in [0, 1e+15]; [232:235] in [-10000, 10000]; [235:244] in [-1e+12,
- *       1e+12]; [244:247] in [-1000, 1000]; [247:248] in [1e-300, 1]; [248:249] in [0,
- *       1e+06]; [249:250] one of 0, 1, 2, 3; [250:256] in [0, 1e+15]
+/* hrftc_controller_recover: a state hrftc_step cannot use, re-initialised from the measurement (HRFTC_RECOVERED).
+ *   in  state    [422]: in [-1e+15, 1e+15]
+ *   in  usable   [422]: in [0, 1]
  *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
  *       (not measured)
  *   in  theta_ref [3]: in [-10000, 10000]
  *   in  omega_ref [3]: in [-1000, 1000]
  *   in  alpha_ref [3]: in [-10000, 10000]
- *   out state_next [256]
+ *   out state_next [422]
  *   out tau      [3]
  *   out x_hat    [6]
  *   out rho_hat  [3]
@@ -536,12 +517,83 @@ int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1
  *   out gate_count [6]
  * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
  * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
-#define HRFTC_CONTROLLER_STEP_JUKF_STATE_SIZE 256
+#define HRFTC_CONTROLLER_RECOVER_STATE_SIZE 422
+#define HRFTC_CONTROLLER_RECOVER_USABLE_SIZE 422
+#define HRFTC_CONTROLLER_RECOVER_Y_SIZE 6
+#define HRFTC_CONTROLLER_RECOVER_THETA_REF_SIZE 3
+#define HRFTC_CONTROLLER_RECOVER_OMEGA_REF_SIZE 3
+#define HRFTC_CONTROLLER_RECOVER_ALPHA_REF_SIZE 3
+#define HRFTC_CONTROLLER_RECOVER_STATE_NEXT_SIZE 422
+#define HRFTC_CONTROLLER_RECOVER_TAU_SIZE 3
+#define HRFTC_CONTROLLER_RECOVER_X_HAT_SIZE 6
+#define HRFTC_CONTROLLER_RECOVER_RHO_HAT_SIZE 3
+#define HRFTC_CONTROLLER_RECOVER_RESIDUAL_SIZE 3
+#define HRFTC_CONTROLLER_RECOVER_ALARM_SIZE 3
+#define HRFTC_CONTROLLER_RECOVER_PHI1_SIZE 1
+#define HRFTC_CONTROLLER_RECOVER_ACTIVE_LAW_SIZE 1
+#define HRFTC_CONTROLLER_RECOVER_NIS_SIZE 1
+#define HRFTC_CONTROLLER_RECOVER_GUARDS_SIZE 2
+#define HRFTC_CONTROLLER_RECOVER_JUMPS_SIZE 3
+#define HRFTC_CONTROLLER_RECOVER_GATED_SIZE 6
+#define HRFTC_CONTROLLER_RECOVER_GATE_COUNT_SIZE 6
+int hrftc_controller_recover(const hrftc_real state[422], const hrftc_real usable[422], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[422], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]);
+
+/* hrftc_controller_init_jukf: the state of controller_step_jukf at start: filter at [x_hat0; 0], P0 I, Q0 I, R0 I.
+ *   in  x_hat0   [6]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]
+ *   in  P0       [1]: in [1e-12, 1e+06]
+ *   in  Q0       [1]: in [1e-12, 0.0001]
+ *   in  R0       [1]: in [1e-12, 1]
+ *   in  threshold [1]: in [1e-300, 1]
+ *   in  warmup   [1]: in [0, 1e+06]
+ *   in  law      [1]: one of 0, 1, 2, 3
+ *   out state    [268]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
+#define HRFTC_CONTROLLER_INIT_JUKF_X_HAT0_SIZE 6
+#define HRFTC_CONTROLLER_INIT_JUKF_P0_SIZE 1
+#define HRFTC_CONTROLLER_INIT_JUKF_Q0_SIZE 1
+#define HRFTC_CONTROLLER_INIT_JUKF_R0_SIZE 1
+#define HRFTC_CONTROLLER_INIT_JUKF_THRESHOLD_SIZE 1
+#define HRFTC_CONTROLLER_INIT_JUKF_WARMUP_SIZE 1
+#define HRFTC_CONTROLLER_INIT_JUKF_LAW_SIZE 1
+#define HRFTC_CONTROLLER_INIT_JUKF_STATE_SIZE 268
+int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[268]);
+
+/* hrftc_controller_step_jukf: the whole controller for one sample (JUKF, detector, switch, laws).
+ *   in  state    [268]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
+ *       in [-1e+06, 1e+06], diagonal >= 0; [90:171] in [-1e+06, 1e+06], diagonal >= 0;
+ *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:231] in [-1e+12, 1e+12];
+ *       [231:232] in [0, 1e+15]; [232:235] in [-10000, 10000]; [235:244] in [-1e+12,
+ *       1e+12]; [244:247] in [-1000, 1000]; [247:250] in [-20000, 20000]; [250:253] in
+ *       [-2000, 2000]; [253:256] in [0, 1e+06]; [256:257] in [1e-300, 1]; [257:258] in
+ *       [0, 1e+06]; [258:259] one of 0, 1, 2, 3; [259:260] in [1e-12, 1e+06]; [260:261]
+ *       in [1e-12, 0.0001]; [261:262] in [1e-12, 1]; [262:268] in [0, 1e+15]
+ *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
+ *       (not measured)
+ *   in  theta_ref [3]: in [-10000, 10000]
+ *   in  omega_ref [3]: in [-1000, 1000]
+ *   in  alpha_ref [3]: in [-10000, 10000]
+ *   out state_next [268]
+ *   out tau      [3]
+ *   out x_hat    [6]
+ *   out rho_hat  [3]
+ *   out residual [3]
+ *   out alarm    [3]
+ *   out phi1     [1]
+ *   out active_law [1]
+ *   out nis      [1]
+ *   out guards   [2]
+ *   out jumps    [3]
+ *   out gated    [6]
+ *   out gate_count [6]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
+#define HRFTC_CONTROLLER_STEP_JUKF_STATE_SIZE 268
 #define HRFTC_CONTROLLER_STEP_JUKF_Y_SIZE 6
 #define HRFTC_CONTROLLER_STEP_JUKF_THETA_REF_SIZE 3
 #define HRFTC_CONTROLLER_STEP_JUKF_OMEGA_REF_SIZE 3
 #define HRFTC_CONTROLLER_STEP_JUKF_ALPHA_REF_SIZE 3
-#define HRFTC_CONTROLLER_STEP_JUKF_STATE_NEXT_SIZE 256
+#define HRFTC_CONTROLLER_STEP_JUKF_STATE_NEXT_SIZE 268
 #define HRFTC_CONTROLLER_STEP_JUKF_TAU_SIZE 3
 #define HRFTC_CONTROLLER_STEP_JUKF_X_HAT_SIZE 6
 #define HRFTC_CONTROLLER_STEP_JUKF_RHO_HAT_SIZE 3
@@ -554,21 +606,67 @@ int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1
 #define HRFTC_CONTROLLER_STEP_JUKF_JUMPS_SIZE 3
 #define HRFTC_CONTROLLER_STEP_JUKF_GATED_SIZE 6
 #define HRFTC_CONTROLLER_STEP_JUKF_GATE_COUNT_SIZE 6
-int hrftc_controller_step_jukf(const hrftc_real state[256], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[256], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]);
+int hrftc_controller_step_jukf(const hrftc_real state[268], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[268], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]);
 
 /* hrftc_controller_hold_jukf: the safe torque hrftc_step_jukf holds on a rejected call: gravity compensation of the diagnosed arm.
- *   in  state    [256]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
+ *   in  state    [268]: [0:3] in [-10000, 10000]; [3:6] in [-1000, 1000]; [6:9] in [-1000, 1000]; [9:90]
  *       in [-1e+06, 1e+06], diagonal >= 0; [90:171] in [-1e+06, 1e+06], diagonal >= 0;
  *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:231] in [-1e+12, 1e+12];
  *       [231:232] in [0, 1e+15]; [232:235] in [-10000, 10000]; [235:244] in [-1e+12,
- *       1e+12]; [244:247] in [-1000, 1000]; [247:248] in [1e-300, 1]; [248:249] in [0,
- *       1e+06]; [249:250] one of 0, 1, 2, 3; [250:256] in [0, 1e+15]
+ *       1e+12]; [244:247] in [-1000, 1000]; [247:250] in [-20000, 20000]; [250:253] in
+ *       [-2000, 2000]; [253:256] in [0, 1e+06]; [256:257] in [1e-300, 1]; [257:258] in
+ *       [0, 1e+06]; [258:259] one of 0, 1, 2, 3; [259:260] in [1e-12, 1e+06]; [260:261]
+ *       in [1e-12, 0.0001]; [261:262] in [1e-12, 1]; [262:268] in [0, 1e+15]
  *   out tau      [3]
  * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
  * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
-#define HRFTC_CONTROLLER_HOLD_JUKF_STATE_SIZE 256
+#define HRFTC_CONTROLLER_HOLD_JUKF_STATE_SIZE 268
 #define HRFTC_CONTROLLER_HOLD_JUKF_TAU_SIZE 3
-int hrftc_controller_hold_jukf(const hrftc_real state[256], hrftc_real tau[3]);
+int hrftc_controller_hold_jukf(const hrftc_real state[268], hrftc_real tau[3]);
+
+/* hrftc_controller_recover_jukf: a state hrftc_step_jukf cannot use, re-initialised from the measurement (HRFTC_RECOVERED).
+ *   in  state    [268]: in [-1e+15, 1e+15]
+ *   in  usable   [268]: in [0, 1]
+ *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
+ *       (not measured)
+ *   in  theta_ref [3]: in [-10000, 10000]
+ *   in  omega_ref [3]: in [-1000, 1000]
+ *   in  alpha_ref [3]: in [-10000, 10000]
+ *   out state_next [268]
+ *   out tau      [3]
+ *   out x_hat    [6]
+ *   out rho_hat  [3]
+ *   out residual [3]
+ *   out alarm    [3]
+ *   out phi1     [1]
+ *   out active_law [1]
+ *   out nis      [1]
+ *   out guards   [2]
+ *   out jumps    [3]
+ *   out gated    [6]
+ *   out gate_count [6]
+ * Returns HRFTC_ERR_NULL_POINTER, HRFTC_ERR_NONFINITE_INPUT, HRFTC_ERR_INPUT_RANGE or
+ * HRFTC_ERR_NONFINITE_OUTPUT (outputs untouched), or HRFTC_OK. */
+#define HRFTC_CONTROLLER_RECOVER_JUKF_STATE_SIZE 268
+#define HRFTC_CONTROLLER_RECOVER_JUKF_USABLE_SIZE 268
+#define HRFTC_CONTROLLER_RECOVER_JUKF_Y_SIZE 6
+#define HRFTC_CONTROLLER_RECOVER_JUKF_THETA_REF_SIZE 3
+#define HRFTC_CONTROLLER_RECOVER_JUKF_OMEGA_REF_SIZE 3
+#define HRFTC_CONTROLLER_RECOVER_JUKF_ALPHA_REF_SIZE 3
+#define HRFTC_CONTROLLER_RECOVER_JUKF_STATE_NEXT_SIZE 268
+#define HRFTC_CONTROLLER_RECOVER_JUKF_TAU_SIZE 3
+#define HRFTC_CONTROLLER_RECOVER_JUKF_X_HAT_SIZE 6
+#define HRFTC_CONTROLLER_RECOVER_JUKF_RHO_HAT_SIZE 3
+#define HRFTC_CONTROLLER_RECOVER_JUKF_RESIDUAL_SIZE 3
+#define HRFTC_CONTROLLER_RECOVER_JUKF_ALARM_SIZE 3
+#define HRFTC_CONTROLLER_RECOVER_JUKF_PHI1_SIZE 1
+#define HRFTC_CONTROLLER_RECOVER_JUKF_ACTIVE_LAW_SIZE 1
+#define HRFTC_CONTROLLER_RECOVER_JUKF_NIS_SIZE 1
+#define HRFTC_CONTROLLER_RECOVER_JUKF_GUARDS_SIZE 2
+#define HRFTC_CONTROLLER_RECOVER_JUKF_JUMPS_SIZE 3
+#define HRFTC_CONTROLLER_RECOVER_JUKF_GATED_SIZE 6
+#define HRFTC_CONTROLLER_RECOVER_JUKF_GATE_COUNT_SIZE 6
+int hrftc_controller_recover_jukf(const hrftc_real state[268], const hrftc_real usable[268], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[268], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]);
 
 
 /* ---- The controller: one call per sample (hrftc_step) -------------------------------------
@@ -584,14 +682,31 @@ int hrftc_controller_hold_jukf(const hrftc_real state[256], hrftc_real tau[3]);
  * out of that sample's update; out->gated says which (0 used, 1 gated, 2 not delivered) and
  * out->gate_count counts, per channel, the samples left out since init.
  *
- * A rejected call (any other bad input: an Inf or out-of-range measurement, a bad reference, a
- * corrupted state) returns the negative status and leaves every member of the state but
- * `rejections` bit for bit as it was. It writes out->tau = the safe torque, gravity
- * compensation at the last accepted estimate with the diagnosed losses compensated (zero if
- * even the state is unusable), and out->rejections = state->rejections = the number of calls
- * rejected in a row (an accepted call resets both to 0); the other members of out keep their
- * values. The caller decides how many rejections in a row to tolerate before stopping the arm.
- * Only a NULL pointer writes nothing.
+ * What a caller may rely on, whatever it hands in (but NULL pointers, which write nothing):
+ * every call writes a finite out->tau, so the arm is never left without torque.
+ *
+ * - HRFTC_OK: the step ran; the state and every member of out are written.
+ * - HRFTC_RECOVERED (> 0): the step found the state it was handed unusable (NaN or Inf in it,
+ *   an entry outside its range, a covariance the filter cannot factor, or an estimate that the
+ *   measurement and the reference agree against: farther than 1.0 rad (10.0 rad/s)
+ *   from a measured angle (velocity), and farther from the reference than it by as much) while
+ *   the measurement and the reference were usable. It re-initialised the state as init
+ *   starts it, from the state's `start` = P0, Q0, R0 and with the detector's warm-up again,
+ *   but at the measurement (x_hat = y where measured, with variance R0), keeping what is
+ *   usable of the diagnosis (the losses in [0, 1) and their variance, the held residuals, so
+ *   the switch and the compensation) and the counts, and ran the
+ *   step: the state and out are written as for HRFTC_OK, and out->resets = state->resets
+ *   counts such recoveries since init. A state whose settings (threshold, warmup, law,
+ *   start) are unusable is not recovered: the settings are the caller's.
+ * - A negative status: a bad input (an Inf or out-of-range measurement, a bad reference, a
+ *   state that cannot be recovered). Every member of the state but `rejections` is left bit
+ *   for bit as it was. out->tau is the safe torque: gravity compensation with the diagnosed
+ *   losses compensated, at the last accepted estimate while the state is usable, else at the
+ *   measurement (the angles measured, else the estimate's, else the reference's); zero only
+ *   if no angle can be read at all. out->rejections = state->rejections = the calls rejected
+ *   in a row (an accepted or recovered call resets both to 0); the other members of out keep
+ *   their values. The caller decides how many rejections in a row to tolerate before stopping
+ *   the arm.
  */
 #define HRFTC_LAW_HRFTC 0  /* --controller hrftc */
 #define HRFTC_LAW_HINF 1  /* --controller hinf */
@@ -614,11 +729,14 @@ typedef struct {
   hrftc_real tau[3];  /* torque of the last step, applied until the next */
   hrftc_real xc[9];  /* H-infinity controller states, per joint */
   hrftc_real held[3];  /* held residuals the switch reads */
+  hrftc_real rejoin[9];  /* re-join of the reference after a jump of the estimate: error, rate, time */
   hrftc_real threshold[1];  /* detection threshold on the residual (rho_hat_j less 3 sd) */
   hrftc_real warmup[1];  /* s: no alarm before this time */
   hrftc_real law[1];  /* 0 hrftc, 1 hinf, 2 ntsm-ftc, 3 smc-ftc */
+  hrftc_real start[3];  /* P0, Q0, R0 of init: what a recovery restarts the filter from */
   hrftc_real gate_count[6];  /* samples each measurement channel was left out (gated or not delivered) */
   unsigned long rejections;  /* calls rejected in a row; the only member a rejected call writes */
+  unsigned long resets;  /* recoveries (HRFTC_RECOVERED) since init */
 } hrftc_state;
 
 /* What hrftc_step returns for one sample. */
@@ -636,6 +754,7 @@ typedef struct {
   hrftc_real gated[6];
   hrftc_real gate_count[6];
   unsigned long rejections;  /* calls rejected in a row, this one included (0: accepted) */
+  unsigned long resets;  /* recoveries since init, this one included */
 } hrftc_output;
 
 /* Start the controller: filter estimate [x_hat0; 0] with covariance P0 I, noise estimates
@@ -648,7 +767,8 @@ int hrftc_init(hrftc_state* state, const hrftc_real x_hat0[HRFTC_N_STATES], hrft
 
 /* One sample: y = [theta; omega] measured at k, the reference's angle, velocity and
  * acceleration at k. Writes out->tau (torque to hold over the next sample) and the logs.
- * Rejected input: see above (a negative status, the safe torque, the rejection count). */
+ * Recovery and rejected input: see above (HRFTC_RECOVERED; a negative status, the safe
+ * torque, the rejection count). */
 int hrftc_step(hrftc_state* state, const hrftc_real y[HRFTC_N_STATES],
     const hrftc_real theta_ref[HRFTC_N_JOINTS], const hrftc_real omega_ref[HRFTC_N_JOINTS],
     const hrftc_real alpha_ref[HRFTC_N_JOINTS], hrftc_output* out);
@@ -664,11 +784,14 @@ typedef struct {
   hrftc_real tau[3];  /* torque of the last step, applied until the next */
   hrftc_real xc[9];  /* H-infinity controller states, per joint */
   hrftc_real held[3];  /* held residuals the switch reads */
+  hrftc_real rejoin[9];  /* re-join of the reference after a jump of the estimate: error, rate, time */
   hrftc_real threshold[1];  /* detection threshold on the residual (rho_hat_j less 3 sd) */
   hrftc_real warmup[1];  /* s: no alarm before this time */
   hrftc_real law[1];  /* 0 hrftc, 1 hinf, 2 ntsm-ftc, 3 smc-ftc */
+  hrftc_real start[3];  /* P0, Q0, R0 of init: what a recovery restarts the filter from */
   hrftc_real gate_count[6];  /* samples each measurement channel was left out (gated or not delivered) */
   unsigned long rejections;  /* calls rejected in a row; the only member a rejected call writes */
+  unsigned long resets;  /* recoveries (HRFTC_RECOVERED) since init */
 } hrftc_jukf_state;
 
 /* What hrftc_step_jukf returns for one sample. */
@@ -686,6 +809,7 @@ typedef struct {
   hrftc_real gated[6];
   hrftc_real gate_count[6];
   unsigned long rejections;  /* calls rejected in a row, this one included (0: accepted) */
+  unsigned long resets;  /* recoveries since init, this one included */
 } hrftc_jukf_output;
 
 /* Start the controller: filter estimate [x_hat0; 0] with covariance P0 I, noise estimates
@@ -698,7 +822,8 @@ int hrftc_init_jukf(hrftc_jukf_state* state, const hrftc_real x_hat0[HRFTC_N_STA
 
 /* One sample: y = [theta; omega] measured at k, the reference's angle, velocity and
  * acceleration at k. Writes out->tau (torque to hold over the next sample) and the logs.
- * Rejected input: see above (a negative status, the safe torque, the rejection count). */
+ * Recovery and rejected input: see above (HRFTC_RECOVERED; a negative status, the safe
+ * torque, the rejection count). */
 int hrftc_step_jukf(hrftc_jukf_state* state, const hrftc_real y[HRFTC_N_STATES],
     const hrftc_real theta_ref[HRFTC_N_JOINTS], const hrftc_real omega_ref[HRFTC_N_JOINTS],
     const hrftc_real alpha_ref[HRFTC_N_JOINTS], hrftc_jukf_output* out);

@@ -79,8 +79,8 @@ int hrftc_batch_ajukf_step_lanes(long runs, long samples, int threads, hrftc_rea
     const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
     hrftc_real* x_log, hrftc_real* y_log, int* status);
 
-/* closed loops around hrftc_controller_step: S = 410, O = 38 (tau, x_hat, rho_hat, residual, alarm, phi1, active_law, nis, guards, jumps, gated, gate_count). */
-#define HRFTC_BATCH_CONTROLLER_STEP_STATE_SIZE 410
+/* closed loops around hrftc_controller_step: S = 422, O = 38 (tau, x_hat, rho_hat, residual, alarm, phi1, active_law, nis, guards, jumps, gated, gate_count). */
+#define HRFTC_BATCH_CONTROLLER_STEP_STATE_SIZE 422
 #define HRFTC_BATCH_CONTROLLER_STEP_OUT_SIZE 38
 int hrftc_batch_controller_step(long runs, long samples, int threads, hrftc_real* state,
     hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,
@@ -91,8 +91,8 @@ int hrftc_batch_controller_step_lanes(long runs, long samples, int threads, hrft
     const hrftc_real* w, const hrftc_real* v, hrftc_real* state_log, hrftc_real* out_log,
     hrftc_real* x_log, hrftc_real* y_log, int* status);
 
-/* closed loops around hrftc_controller_step_jukf: S = 256, O = 38 (tau, x_hat, rho_hat, residual, alarm, phi1, active_law, nis, guards, jumps, gated, gate_count). */
-#define HRFTC_BATCH_CONTROLLER_STEP_JUKF_STATE_SIZE 256
+/* closed loops around hrftc_controller_step_jukf: S = 268, O = 38 (tau, x_hat, rho_hat, residual, alarm, phi1, active_law, nis, guards, jumps, gated, gate_count). */
+#define HRFTC_BATCH_CONTROLLER_STEP_JUKF_STATE_SIZE 268
 #define HRFTC_BATCH_CONTROLLER_STEP_JUKF_OUT_SIZE 38
 int hrftc_batch_controller_step_jukf(long runs, long samples, int threads, hrftc_real* state,
     hrftc_real* x, const hrftc_real* drive, long drive_runs, const hrftc_real* rho,

@@ -12,6 +12,7 @@ const char* hrftc_status_string(int status) {
     case HRFTC_ERR_EVALUATION: return "the generated maths reported a failure";
     case HRFTC_ERR_INVALID_SETTING: return "a setting is outside its range";
     case HRFTC_ERR_INPUT_RANGE: return "an input is outside its accepted range";
+    case HRFTC_RECOVERED: return "hrftc_step found its state unusable, re-initialised it from the measurement and ran";
     default: return "unknown status code";
   }
 }
@@ -56,4 +57,33 @@ int hrftc_check_choices(const hrftc_real* values, int n, const hrftc_real* choic
     if (!listed) return hrftc_worse(status, HRFTC_ERR_INPUT_RANGE);
   }
   return status;
+}
+
+int hrftc_mark_usable(const hrftc_real* values, int n, hrftc_real low, hrftc_real high,
+                      int nan_is_missing, int square, const hrftc_real* choices, int count,
+                      hrftc_real* usable, int status) {
+  int i, c, found = HRFTC_OK;
+  /* The common case, all of the segment usable, as the entry points check it. */
+  if (!nan_is_missing && hrftc_all_inside(values, n, low, high) &&
+      (!square || hrftc_check_diagonal(values, square, HRFTC_OK) == HRFTC_OK) &&
+      (count == 0 || hrftc_check_choices(values, n, choices, count, HRFTC_OK) == HRFTC_OK)) {
+    for (i = 0; i < n; ++i) usable[i] = 1;
+    return status;
+  }
+  for (i = 0; i < n; ++i) {
+    int ok = values[i] >= low && values[i] <= high;
+    if (square && i % (square + 1) == 0 && !(values[i] >= 0)) ok = 0;
+    if (count > 0) {
+      int listed = 0;
+      for (c = 0; c < count; ++c) listed |= values[i] == choices[c];
+      ok = ok && listed;
+    }
+    if (isnan(values[i]) && nan_is_missing) ok = 1;
+    usable[i] = ok ? 1 : 0;
+    if (!ok) {
+      found = hrftc_worse(found, isnan(values[i]) || isinf(values[i]) ? HRFTC_ERR_NONFINITE_INPUT
+                                                                      : HRFTC_ERR_INPUT_RANGE);
+    }
+  }
+  return hrftc_worse(status, found);
 }

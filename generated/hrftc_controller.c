@@ -574,12 +574,12 @@ int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], c
   return HRFTC_OK;
 }
 
-int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[410]) {
+int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[422]) {
   const casadi_real* cas_arg[7];
   casadi_real* cas_res[1];
   casadi_int cas_iw[1];
   casadi_real cas_w[7];
-  hrftc_real tmp_state[410];
+  hrftc_real tmp_state[422];
   int bad = HRFTC_OK;
   if (!x_hat0 || !P0 || !Q0 || !R0 || !threshold || !warmup || !law || !state) return HRFTC_ERR_NULL_POINTER;
   if (!hrftc_all_inside(x_hat0 + 0, 3, -10000.0, 10000.0)) {
@@ -591,11 +591,11 @@ int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], co
   if (!hrftc_all_inside(P0 + 0, 1, 1e-12, 1000000.0)) {
     bad = hrftc_check_range(P0 + 0, 1, 1e-12, 1000000.0, 0, bad);
   }
-  if (!hrftc_all_inside(Q0 + 0, 1, 1e-12, 1000000.0)) {
-    bad = hrftc_check_range(Q0 + 0, 1, 1e-12, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(Q0 + 0, 1, 1e-12, 0.0001)) {
+    bad = hrftc_check_range(Q0 + 0, 1, 1e-12, 0.0001, 0, bad);
   }
-  if (!hrftc_all_inside(R0 + 0, 1, 1e-12, 1000000.0)) {
-    bad = hrftc_check_range(R0 + 0, 1, 1e-12, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(R0 + 0, 1, 1e-12, 1.0)) {
+    bad = hrftc_check_range(R0 + 0, 1, 1e-12, 1.0, 0, bad);
   }
   if (!hrftc_all_inside(threshold + 0, 1, 1e-300, 1.0)) {
     bad = hrftc_check_range(threshold + 0, 1, 1e-300, 1.0, 0, bad);
@@ -617,17 +617,17 @@ int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], co
   cas_arg[6] = law;
   cas_res[0] = tmp_state;
   if (hrftc_casadi_controller_init(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
-  if (!hrftc_all_finite(tmp_state, 410)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_state, 422)) return HRFTC_ERR_NONFINITE_OUTPUT;
   memcpy(state, tmp_state, sizeof tmp_state);
   return HRFTC_OK;
 }
 
-int hrftc_controller_step(const hrftc_real state[410], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[410], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]) {
+int hrftc_controller_step(const hrftc_real state[422], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[422], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]) {
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[24];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1852];
-  hrftc_real tmp_state_next[410];
+  casadi_real cas_w[1879];
+  hrftc_real tmp_state_next[422];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];
   hrftc_real tmp_rho_hat[3];
@@ -678,18 +678,36 @@ int hrftc_controller_step(const hrftc_real state[410], const hrftc_real y[6], co
   if (!hrftc_all_inside(state + 398, 3, -1000.0, 1000.0)) {
     bad = hrftc_check_range(state + 398, 3, -1000.0, 1000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 401, 1, 1e-300, 1.0)) {
-    bad = hrftc_check_range(state + 401, 1, 1e-300, 1.0, 0, bad);
+  if (!hrftc_all_inside(state + 401, 3, -20000.0, 20000.0)) {
+    bad = hrftc_check_range(state + 401, 3, -20000.0, 20000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 402, 1, 0.0, 1000000.0)) {
-    bad = hrftc_check_range(state + 402, 1, 0.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 404, 3, -2000.0, 2000.0)) {
+    bad = hrftc_check_range(state + 404, 3, -2000.0, 2000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 403, 1, 0.0, 3.0)) {
-    bad = hrftc_check_range(state + 403, 1, 0.0, 3.0, 0, bad);
+  if (!hrftc_all_inside(state + 407, 3, 0.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 407, 3, 0.0, 1000000.0, 0, bad);
   }
-  bad = hrftc_check_choices(state + 403, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
-  if (!hrftc_all_inside(state + 404, 6, 0.0, 1000000000000000.0)) {
-    bad = hrftc_check_range(state + 404, 6, 0.0, 1000000000000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 410, 1, 1e-300, 1.0)) {
+    bad = hrftc_check_range(state + 410, 1, 1e-300, 1.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 411, 1, 0.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 411, 1, 0.0, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 412, 1, 0.0, 3.0)) {
+    bad = hrftc_check_range(state + 412, 1, 0.0, 3.0, 0, bad);
+  }
+  bad = hrftc_check_choices(state + 412, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
+  if (!hrftc_all_inside(state + 413, 1, 1e-12, 1000000.0)) {
+    bad = hrftc_check_range(state + 413, 1, 1e-12, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 414, 1, 1e-12, 0.0001)) {
+    bad = hrftc_check_range(state + 414, 1, 1e-12, 0.0001, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 415, 1, 1e-12, 1.0)) {
+    bad = hrftc_check_range(state + 415, 1, 1e-12, 1.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 416, 6, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(state + 416, 6, 0.0, 1000000000000000.0, 0, bad);
   }
   if (!hrftc_all_inside(y + 0, 3, -10000.0, 10000.0)) {
     bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
@@ -726,7 +744,7 @@ int hrftc_controller_step(const hrftc_real state[410], const hrftc_real y[6], co
   cas_res[11] = tmp_gated;
   cas_res[12] = tmp_gate_count;
   if (hrftc_casadi_controller_step(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
-  if (!hrftc_all_finite(tmp_state_next, 410)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_state_next, 422)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_tau, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_x_hat, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_rho_hat, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
@@ -755,11 +773,11 @@ int hrftc_controller_step(const hrftc_real state[410], const hrftc_real y[6], co
   return HRFTC_OK;
 }
 
-int hrftc_controller_hold(const hrftc_real state[410], hrftc_real tau[3]) {
+int hrftc_controller_hold(const hrftc_real state[422], hrftc_real tau[3]) {
   const casadi_real* cas_arg[5];
   casadi_real* cas_res[4];
   casadi_int cas_iw[1];
-  casadi_real cas_w[457];
+  casadi_real cas_w[469];
   hrftc_real tmp_tau[3];
   int bad = HRFTC_OK;
   if (!state || !tau) return HRFTC_ERR_NULL_POINTER;
@@ -799,18 +817,36 @@ int hrftc_controller_hold(const hrftc_real state[410], hrftc_real tau[3]) {
   if (!hrftc_all_inside(state + 398, 3, -1000.0, 1000.0)) {
     bad = hrftc_check_range(state + 398, 3, -1000.0, 1000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 401, 1, 1e-300, 1.0)) {
-    bad = hrftc_check_range(state + 401, 1, 1e-300, 1.0, 0, bad);
+  if (!hrftc_all_inside(state + 401, 3, -20000.0, 20000.0)) {
+    bad = hrftc_check_range(state + 401, 3, -20000.0, 20000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 402, 1, 0.0, 1000000.0)) {
-    bad = hrftc_check_range(state + 402, 1, 0.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 404, 3, -2000.0, 2000.0)) {
+    bad = hrftc_check_range(state + 404, 3, -2000.0, 2000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 403, 1, 0.0, 3.0)) {
-    bad = hrftc_check_range(state + 403, 1, 0.0, 3.0, 0, bad);
+  if (!hrftc_all_inside(state + 407, 3, 0.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 407, 3, 0.0, 1000000.0, 0, bad);
   }
-  bad = hrftc_check_choices(state + 403, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
-  if (!hrftc_all_inside(state + 404, 6, 0.0, 1000000000000000.0)) {
-    bad = hrftc_check_range(state + 404, 6, 0.0, 1000000000000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 410, 1, 1e-300, 1.0)) {
+    bad = hrftc_check_range(state + 410, 1, 1e-300, 1.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 411, 1, 0.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 411, 1, 0.0, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 412, 1, 0.0, 3.0)) {
+    bad = hrftc_check_range(state + 412, 1, 0.0, 3.0, 0, bad);
+  }
+  bad = hrftc_check_choices(state + 412, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
+  if (!hrftc_all_inside(state + 413, 1, 1e-12, 1000000.0)) {
+    bad = hrftc_check_range(state + 413, 1, 1e-12, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 414, 1, 1e-12, 0.0001)) {
+    bad = hrftc_check_range(state + 414, 1, 1e-12, 0.0001, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 415, 1, 1e-12, 1.0)) {
+    bad = hrftc_check_range(state + 415, 1, 1e-12, 1.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 416, 6, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(state + 416, 6, 0.0, 1000000000000000.0, 0, bad);
   }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = state;
@@ -821,12 +857,103 @@ int hrftc_controller_hold(const hrftc_real state[410], hrftc_real tau[3]) {
   return HRFTC_OK;
 }
 
-int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[256]) {
+int hrftc_controller_recover(const hrftc_real state[422], const hrftc_real usable[422], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[422], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]) {
+  const casadi_real* cas_arg[6];
+  casadi_real* cas_res[13];
+  casadi_int cas_iw[1];
+  casadi_real cas_w[96];
+  hrftc_real tmp_state_next[422];
+  hrftc_real tmp_tau[3];
+  hrftc_real tmp_x_hat[6];
+  hrftc_real tmp_rho_hat[3];
+  hrftc_real tmp_residual[3];
+  hrftc_real tmp_alarm[3];
+  hrftc_real tmp_phi1[1];
+  hrftc_real tmp_active_law[1];
+  hrftc_real tmp_nis[1];
+  hrftc_real tmp_guards[2];
+  hrftc_real tmp_jumps[3];
+  hrftc_real tmp_gated[6];
+  hrftc_real tmp_gate_count[6];
+  int bad = HRFTC_OK;
+  if (!state || !usable || !y || !theta_ref || !omega_ref || !alpha_ref || !state_next || !tau || !x_hat || !rho_hat || !residual || !alarm || !phi1 || !active_law || !nis || !guards || !jumps || !gated || !gate_count) return HRFTC_ERR_NULL_POINTER;
+  if (!hrftc_all_inside(state + 0, 422, -1000000000000000.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(state + 0, 422, -1000000000000000.0, 1000000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(usable + 0, 422, 0.0, 1.0)) {
+    bad = hrftc_check_range(usable + 0, 422, 0.0, 1.0, 0, bad);
+  }
+  if (!hrftc_all_inside(y + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
+  }
+  if (!hrftc_all_inside(y + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(y + 3, 3, -1000.0, 1000.0, 1, bad);
+  }
+  if (!hrftc_all_inside(theta_ref + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(theta_ref + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(omega_ref + 0, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(omega_ref + 0, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(alpha_ref + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(alpha_ref + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (bad != HRFTC_OK) return bad;
+  cas_arg[0] = state;
+  cas_arg[1] = usable;
+  cas_arg[2] = y;
+  cas_arg[3] = theta_ref;
+  cas_arg[4] = omega_ref;
+  cas_arg[5] = alpha_ref;
+  cas_res[0] = tmp_state_next;
+  cas_res[1] = tmp_tau;
+  cas_res[2] = tmp_x_hat;
+  cas_res[3] = tmp_rho_hat;
+  cas_res[4] = tmp_residual;
+  cas_res[5] = tmp_alarm;
+  cas_res[6] = tmp_phi1;
+  cas_res[7] = tmp_active_law;
+  cas_res[8] = tmp_nis;
+  cas_res[9] = tmp_guards;
+  cas_res[10] = tmp_jumps;
+  cas_res[11] = tmp_gated;
+  cas_res[12] = tmp_gate_count;
+  if (hrftc_casadi_controller_recover(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
+  if (!hrftc_all_finite(tmp_state_next, 422)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_tau, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_x_hat, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_rho_hat, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_residual, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_alarm, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_phi1, 1)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_active_law, 1)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_nis, 1)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_guards, 2)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_jumps, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_gated, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_gate_count, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  memcpy(state_next, tmp_state_next, sizeof tmp_state_next);
+  memcpy(tau, tmp_tau, sizeof tmp_tau);
+  memcpy(x_hat, tmp_x_hat, sizeof tmp_x_hat);
+  memcpy(rho_hat, tmp_rho_hat, sizeof tmp_rho_hat);
+  memcpy(residual, tmp_residual, sizeof tmp_residual);
+  memcpy(alarm, tmp_alarm, sizeof tmp_alarm);
+  memcpy(phi1, tmp_phi1, sizeof tmp_phi1);
+  memcpy(active_law, tmp_active_law, sizeof tmp_active_law);
+  memcpy(nis, tmp_nis, sizeof tmp_nis);
+  memcpy(guards, tmp_guards, sizeof tmp_guards);
+  memcpy(jumps, tmp_jumps, sizeof tmp_jumps);
+  memcpy(gated, tmp_gated, sizeof tmp_gated);
+  memcpy(gate_count, tmp_gate_count, sizeof tmp_gate_count);
+  return HRFTC_OK;
+}
+
+int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1], const hrftc_real Q0[1], const hrftc_real R0[1], const hrftc_real threshold[1], const hrftc_real warmup[1], const hrftc_real law[1], hrftc_real state[268]) {
   const casadi_real* cas_arg[7];
   casadi_real* cas_res[1];
   casadi_int cas_iw[1];
   casadi_real cas_w[7];
-  hrftc_real tmp_state[256];
+  hrftc_real tmp_state[268];
   int bad = HRFTC_OK;
   if (!x_hat0 || !P0 || !Q0 || !R0 || !threshold || !warmup || !law || !state) return HRFTC_ERR_NULL_POINTER;
   if (!hrftc_all_inside(x_hat0 + 0, 3, -10000.0, 10000.0)) {
@@ -838,11 +965,11 @@ int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1
   if (!hrftc_all_inside(P0 + 0, 1, 1e-12, 1000000.0)) {
     bad = hrftc_check_range(P0 + 0, 1, 1e-12, 1000000.0, 0, bad);
   }
-  if (!hrftc_all_inside(Q0 + 0, 1, 1e-12, 1000000.0)) {
-    bad = hrftc_check_range(Q0 + 0, 1, 1e-12, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(Q0 + 0, 1, 1e-12, 0.0001)) {
+    bad = hrftc_check_range(Q0 + 0, 1, 1e-12, 0.0001, 0, bad);
   }
-  if (!hrftc_all_inside(R0 + 0, 1, 1e-12, 1000000.0)) {
-    bad = hrftc_check_range(R0 + 0, 1, 1e-12, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(R0 + 0, 1, 1e-12, 1.0)) {
+    bad = hrftc_check_range(R0 + 0, 1, 1e-12, 1.0, 0, bad);
   }
   if (!hrftc_all_inside(threshold + 0, 1, 1e-300, 1.0)) {
     bad = hrftc_check_range(threshold + 0, 1, 1e-300, 1.0, 0, bad);
@@ -864,17 +991,17 @@ int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1
   cas_arg[6] = law;
   cas_res[0] = tmp_state;
   if (hrftc_casadi_controller_init_jukf(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
-  if (!hrftc_all_finite(tmp_state, 256)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_state, 268)) return HRFTC_ERR_NONFINITE_OUTPUT;
   memcpy(state, tmp_state, sizeof tmp_state);
   return HRFTC_OK;
 }
 
-int hrftc_controller_step_jukf(const hrftc_real state[256], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[256], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]) {
+int hrftc_controller_step_jukf(const hrftc_real state[268], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[268], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]) {
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[24];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1297];
-  hrftc_real tmp_state_next[256];
+  casadi_real cas_w[1324];
+  hrftc_real tmp_state_next[268];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];
   hrftc_real tmp_rho_hat[3];
@@ -925,18 +1052,36 @@ int hrftc_controller_step_jukf(const hrftc_real state[256], const hrftc_real y[6
   if (!hrftc_all_inside(state + 244, 3, -1000.0, 1000.0)) {
     bad = hrftc_check_range(state + 244, 3, -1000.0, 1000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 247, 1, 1e-300, 1.0)) {
-    bad = hrftc_check_range(state + 247, 1, 1e-300, 1.0, 0, bad);
+  if (!hrftc_all_inside(state + 247, 3, -20000.0, 20000.0)) {
+    bad = hrftc_check_range(state + 247, 3, -20000.0, 20000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 248, 1, 0.0, 1000000.0)) {
-    bad = hrftc_check_range(state + 248, 1, 0.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 250, 3, -2000.0, 2000.0)) {
+    bad = hrftc_check_range(state + 250, 3, -2000.0, 2000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 249, 1, 0.0, 3.0)) {
-    bad = hrftc_check_range(state + 249, 1, 0.0, 3.0, 0, bad);
+  if (!hrftc_all_inside(state + 253, 3, 0.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 253, 3, 0.0, 1000000.0, 0, bad);
   }
-  bad = hrftc_check_choices(state + 249, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
-  if (!hrftc_all_inside(state + 250, 6, 0.0, 1000000000000000.0)) {
-    bad = hrftc_check_range(state + 250, 6, 0.0, 1000000000000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 256, 1, 1e-300, 1.0)) {
+    bad = hrftc_check_range(state + 256, 1, 1e-300, 1.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 257, 1, 0.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 257, 1, 0.0, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 258, 1, 0.0, 3.0)) {
+    bad = hrftc_check_range(state + 258, 1, 0.0, 3.0, 0, bad);
+  }
+  bad = hrftc_check_choices(state + 258, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
+  if (!hrftc_all_inside(state + 259, 1, 1e-12, 1000000.0)) {
+    bad = hrftc_check_range(state + 259, 1, 1e-12, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 260, 1, 1e-12, 0.0001)) {
+    bad = hrftc_check_range(state + 260, 1, 1e-12, 0.0001, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 261, 1, 1e-12, 1.0)) {
+    bad = hrftc_check_range(state + 261, 1, 1e-12, 1.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 262, 6, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(state + 262, 6, 0.0, 1000000000000000.0, 0, bad);
   }
   if (!hrftc_all_inside(y + 0, 3, -10000.0, 10000.0)) {
     bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
@@ -973,7 +1118,7 @@ int hrftc_controller_step_jukf(const hrftc_real state[256], const hrftc_real y[6
   cas_res[11] = tmp_gated;
   cas_res[12] = tmp_gate_count;
   if (hrftc_casadi_controller_step_jukf(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
-  if (!hrftc_all_finite(tmp_state_next, 256)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_state_next, 268)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_tau, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_x_hat, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
   if (!hrftc_all_finite(tmp_rho_hat, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
@@ -1002,11 +1147,11 @@ int hrftc_controller_step_jukf(const hrftc_real state[256], const hrftc_real y[6
   return HRFTC_OK;
 }
 
-int hrftc_controller_hold_jukf(const hrftc_real state[256], hrftc_real tau[3]) {
+int hrftc_controller_hold_jukf(const hrftc_real state[268], hrftc_real tau[3]) {
   const casadi_real* cas_arg[5];
   casadi_real* cas_res[4];
   casadi_int cas_iw[1];
-  casadi_real cas_w[303];
+  casadi_real cas_w[315];
   hrftc_real tmp_tau[3];
   int bad = HRFTC_OK;
   if (!state || !tau) return HRFTC_ERR_NULL_POINTER;
@@ -1046,18 +1191,36 @@ int hrftc_controller_hold_jukf(const hrftc_real state[256], hrftc_real tau[3]) {
   if (!hrftc_all_inside(state + 244, 3, -1000.0, 1000.0)) {
     bad = hrftc_check_range(state + 244, 3, -1000.0, 1000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 247, 1, 1e-300, 1.0)) {
-    bad = hrftc_check_range(state + 247, 1, 1e-300, 1.0, 0, bad);
+  if (!hrftc_all_inside(state + 247, 3, -20000.0, 20000.0)) {
+    bad = hrftc_check_range(state + 247, 3, -20000.0, 20000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 248, 1, 0.0, 1000000.0)) {
-    bad = hrftc_check_range(state + 248, 1, 0.0, 1000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 250, 3, -2000.0, 2000.0)) {
+    bad = hrftc_check_range(state + 250, 3, -2000.0, 2000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 249, 1, 0.0, 3.0)) {
-    bad = hrftc_check_range(state + 249, 1, 0.0, 3.0, 0, bad);
+  if (!hrftc_all_inside(state + 253, 3, 0.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 253, 3, 0.0, 1000000.0, 0, bad);
   }
-  bad = hrftc_check_choices(state + 249, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
-  if (!hrftc_all_inside(state + 250, 6, 0.0, 1000000000000000.0)) {
-    bad = hrftc_check_range(state + 250, 6, 0.0, 1000000000000000.0, 0, bad);
+  if (!hrftc_all_inside(state + 256, 1, 1e-300, 1.0)) {
+    bad = hrftc_check_range(state + 256, 1, 1e-300, 1.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 257, 1, 0.0, 1000000.0)) {
+    bad = hrftc_check_range(state + 257, 1, 0.0, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 258, 1, 0.0, 3.0)) {
+    bad = hrftc_check_range(state + 258, 1, 0.0, 3.0, 0, bad);
+  }
+  bad = hrftc_check_choices(state + 258, 1, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, bad);
+  if (!hrftc_all_inside(state + 259, 1, 1e-12, 1000000.0)) {
+    bad = hrftc_check_range(state + 259, 1, 1e-12, 1000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 260, 1, 1e-12, 0.0001)) {
+    bad = hrftc_check_range(state + 260, 1, 1e-12, 0.0001, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 261, 1, 1e-12, 1.0)) {
+    bad = hrftc_check_range(state + 261, 1, 1e-12, 1.0, 0, bad);
+  }
+  if (!hrftc_all_inside(state + 262, 6, 0.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(state + 262, 6, 0.0, 1000000000000000.0, 0, bad);
   }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = state;
@@ -1065,5 +1228,96 @@ int hrftc_controller_hold_jukf(const hrftc_real state[256], hrftc_real tau[3]) {
   if (hrftc_casadi_controller_hold_jukf(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
   if (!hrftc_all_finite(tmp_tau, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
   memcpy(tau, tmp_tau, sizeof tmp_tau);
+  return HRFTC_OK;
+}
+
+int hrftc_controller_recover_jukf(const hrftc_real state[268], const hrftc_real usable[268], const hrftc_real y[6], const hrftc_real theta_ref[3], const hrftc_real omega_ref[3], const hrftc_real alpha_ref[3], hrftc_real state_next[268], hrftc_real tau[3], hrftc_real x_hat[6], hrftc_real rho_hat[3], hrftc_real residual[3], hrftc_real alarm[3], hrftc_real phi1[1], hrftc_real active_law[1], hrftc_real nis[1], hrftc_real guards[2], hrftc_real jumps[3], hrftc_real gated[6], hrftc_real gate_count[6]) {
+  const casadi_real* cas_arg[6];
+  casadi_real* cas_res[13];
+  casadi_int cas_iw[1];
+  casadi_real cas_w[96];
+  hrftc_real tmp_state_next[268];
+  hrftc_real tmp_tau[3];
+  hrftc_real tmp_x_hat[6];
+  hrftc_real tmp_rho_hat[3];
+  hrftc_real tmp_residual[3];
+  hrftc_real tmp_alarm[3];
+  hrftc_real tmp_phi1[1];
+  hrftc_real tmp_active_law[1];
+  hrftc_real tmp_nis[1];
+  hrftc_real tmp_guards[2];
+  hrftc_real tmp_jumps[3];
+  hrftc_real tmp_gated[6];
+  hrftc_real tmp_gate_count[6];
+  int bad = HRFTC_OK;
+  if (!state || !usable || !y || !theta_ref || !omega_ref || !alpha_ref || !state_next || !tau || !x_hat || !rho_hat || !residual || !alarm || !phi1 || !active_law || !nis || !guards || !jumps || !gated || !gate_count) return HRFTC_ERR_NULL_POINTER;
+  if (!hrftc_all_inside(state + 0, 268, -1000000000000000.0, 1000000000000000.0)) {
+    bad = hrftc_check_range(state + 0, 268, -1000000000000000.0, 1000000000000000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(usable + 0, 268, 0.0, 1.0)) {
+    bad = hrftc_check_range(usable + 0, 268, 0.0, 1.0, 0, bad);
+  }
+  if (!hrftc_all_inside(y + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(y + 0, 3, -10000.0, 10000.0, 1, bad);
+  }
+  if (!hrftc_all_inside(y + 3, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(y + 3, 3, -1000.0, 1000.0, 1, bad);
+  }
+  if (!hrftc_all_inside(theta_ref + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(theta_ref + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(omega_ref + 0, 3, -1000.0, 1000.0)) {
+    bad = hrftc_check_range(omega_ref + 0, 3, -1000.0, 1000.0, 0, bad);
+  }
+  if (!hrftc_all_inside(alpha_ref + 0, 3, -10000.0, 10000.0)) {
+    bad = hrftc_check_range(alpha_ref + 0, 3, -10000.0, 10000.0, 0, bad);
+  }
+  if (bad != HRFTC_OK) return bad;
+  cas_arg[0] = state;
+  cas_arg[1] = usable;
+  cas_arg[2] = y;
+  cas_arg[3] = theta_ref;
+  cas_arg[4] = omega_ref;
+  cas_arg[5] = alpha_ref;
+  cas_res[0] = tmp_state_next;
+  cas_res[1] = tmp_tau;
+  cas_res[2] = tmp_x_hat;
+  cas_res[3] = tmp_rho_hat;
+  cas_res[4] = tmp_residual;
+  cas_res[5] = tmp_alarm;
+  cas_res[6] = tmp_phi1;
+  cas_res[7] = tmp_active_law;
+  cas_res[8] = tmp_nis;
+  cas_res[9] = tmp_guards;
+  cas_res[10] = tmp_jumps;
+  cas_res[11] = tmp_gated;
+  cas_res[12] = tmp_gate_count;
+  if (hrftc_casadi_controller_recover_jukf(cas_arg, cas_res, cas_iw, cas_w, 0) != 0) return HRFTC_ERR_EVALUATION;
+  if (!hrftc_all_finite(tmp_state_next, 268)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_tau, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_x_hat, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_rho_hat, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_residual, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_alarm, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_phi1, 1)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_active_law, 1)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_nis, 1)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_guards, 2)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_jumps, 3)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_gated, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  if (!hrftc_all_finite(tmp_gate_count, 6)) return HRFTC_ERR_NONFINITE_OUTPUT;
+  memcpy(state_next, tmp_state_next, sizeof tmp_state_next);
+  memcpy(tau, tmp_tau, sizeof tmp_tau);
+  memcpy(x_hat, tmp_x_hat, sizeof tmp_x_hat);
+  memcpy(rho_hat, tmp_rho_hat, sizeof tmp_rho_hat);
+  memcpy(residual, tmp_residual, sizeof tmp_residual);
+  memcpy(alarm, tmp_alarm, sizeof tmp_alarm);
+  memcpy(phi1, tmp_phi1, sizeof tmp_phi1);
+  memcpy(active_law, tmp_active_law, sizeof tmp_active_law);
+  memcpy(nis, tmp_nis, sizeof tmp_nis);
+  memcpy(guards, tmp_guards, sizeof tmp_guards);
+  memcpy(jumps, tmp_jumps, sizeof tmp_jumps);
+  memcpy(gated, tmp_gated, sizeof tmp_gated);
+  memcpy(gate_count, tmp_gate_count, sizeof tmp_gate_count);
   return HRFTC_OK;
 }

@@ -57,6 +57,9 @@ extern "C" {
 #define casadi_f3 CASADI_PREFIX(f3)
 #define casadi_f30 CASADI_PREFIX(f30)
 #define casadi_f31 CASADI_PREFIX(f31)
+#define casadi_f32 CASADI_PREFIX(f32)
+#define casadi_f33 CASADI_PREFIX(f33)
+#define casadi_f34 CASADI_PREFIX(f34)
 #define casadi_f4 CASADI_PREFIX(f4)
 #define casadi_f5 CASADI_PREFIX(f5)
 #define casadi_f6 CASADI_PREFIX(f6)
@@ -99,7 +102,7 @@ casadi_real casadi_fmin(casadi_real x, casadi_real y) {
 #if __STDC_VERSION__ < 199901L
   return x<y ? x : y;
 #else
-  return fmin(x, y);
+  return x <= y || y != y ? x : y;
 #endif
 }
 
@@ -108,7 +111,7 @@ casadi_real casadi_fmax(casadi_real x, casadi_real y) {
 #if __STDC_VERSION__ < 199901L
   return x>y ? x : y;
 #else
-  return fmax(x, y);
+  return x >= y || y != y ? x : y;
 #endif
 }
 
@@ -158,10 +161,10 @@ static const casadi_int casadi_s6[3] = {65, 1, 1};
 static const casadi_int casadi_s7[3] = {9, 1, 1};
 static const casadi_int casadi_s8[3] = {9, 9, 1};
 static const casadi_int casadi_s9[3] = {178, 1, 1};
-static const casadi_int casadi_s10[3] = {410, 1, 1};
-static const casadi_int casadi_s11[3] = {256, 1, 1};
+static const casadi_int casadi_s10[3] = {422, 1, 1};
+static const casadi_int casadi_s11[3] = {268, 1, 1};
 
-static const casadi_real casadi_zeros[410] = 
+static const casadi_real casadi_zeros[422] = 
   {0.};
 
 /* hrftc_casadi_ukf_step:(x_hat[6],P[6x6],Q_hat[6x6],R_hat[6x6],stats[24],k,tau[3],y[6])->(x_hat_next[6],P_next[6x6],Q_hat_next[6x6],R_hat_next[6x6],stats_next[24],k_next,nis,guards[2],jumps[3],gated[6],residual[3]) */
@@ -29150,7 +29153,7 @@ int hrftc_casadi_fuzzy_switch_work_bytes(casadi_int *sz_arg, casadi_int* sz_res,
   return 0;
 }
 
-/* hrftc_casadi_controller_init:(x_hat0[6],P0,Q0,R0,threshold,warmup,law)->(state[410]) */
+/* hrftc_casadi_controller_init:(x_hat0[6],P0,Q0,R0,threshold,warmup,law)->(state[422]) */
 static int casadi_f9(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3, a4, a5, a6;
   a0=arg[0]? arg[0][0] : 0;
@@ -29371,18 +29374,18 @@ static int casadi_f9(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   if (res[0]!=0) res[0][86]=a2;
   if (res[0]!=0) res[0][87]=a2;
   if (res[0]!=0) res[0][88]=a2;
-  a4=(a4*a1);
-  a1=(a4<a2);
+  a1=(a4*a1);
+  a6=(a1<a2);
+  a6=(!a6);
+  a6=(a6?a1:0);
+  if (res[0]!=0) res[0][89]=a6;
+  a6=arg[2]? arg[2][0] : 0;
+  a1=(a3<a6);
+  a5=(a1?a3:0);
   a1=(!a1);
-  a1=(a1?a4:0);
-  if (res[0]!=0) res[0][89]=a1;
-  a1=arg[2]? arg[2][0] : 0;
-  a4=(a3<a1);
-  a6=(a4?a3:0);
-  a4=(!a4);
-  a4=(a4?a1:0);
-  a6=(a6+a4);
-  if (res[0]!=0) res[0][90]=a6;
+  a1=(a1?a6:0);
+  a5=(a5+a1);
+  if (res[0]!=0) res[0][90]=a5;
   if (res[0]!=0) res[0][91]=a2;
   if (res[0]!=0) res[0][92]=a2;
   if (res[0]!=0) res[0][93]=a2;
@@ -29392,12 +29395,12 @@ static int casadi_f9(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   if (res[0]!=0) res[0][97]=a2;
   if (res[0]!=0) res[0][98]=a2;
   if (res[0]!=0) res[0][99]=a2;
-  a6=(a3<a1);
-  a4=(a6?a3:0);
-  a6=(!a6);
-  a6=(a6?a1:0);
-  a4=(a4+a6);
-  if (res[0]!=0) res[0][100]=a4;
+  a5=(a3<a6);
+  a1=(a5?a3:0);
+  a5=(!a5);
+  a5=(a5?a6:0);
+  a1=(a1+a5);
+  if (res[0]!=0) res[0][100]=a1;
   if (res[0]!=0) res[0][101]=a2;
   if (res[0]!=0) res[0][102]=a2;
   if (res[0]!=0) res[0][103]=a2;
@@ -29407,12 +29410,12 @@ static int casadi_f9(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   if (res[0]!=0) res[0][107]=a2;
   if (res[0]!=0) res[0][108]=a2;
   if (res[0]!=0) res[0][109]=a2;
-  a4=(a3<a1);
-  a6=(a4?a3:0);
-  a4=(!a4);
-  a4=(a4?a1:0);
-  a6=(a6+a4);
-  if (res[0]!=0) res[0][110]=a6;
+  a1=(a3<a6);
+  a5=(a1?a3:0);
+  a1=(!a1);
+  a1=(a1?a6:0);
+  a5=(a5+a1);
+  if (res[0]!=0) res[0][110]=a5;
   if (res[0]!=0) res[0][111]=a2;
   if (res[0]!=0) res[0][112]=a2;
   if (res[0]!=0) res[0][113]=a2;
@@ -29422,12 +29425,12 @@ static int casadi_f9(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   if (res[0]!=0) res[0][117]=a2;
   if (res[0]!=0) res[0][118]=a2;
   if (res[0]!=0) res[0][119]=a2;
-  a6=(a3<a1);
-  a4=(a6?a3:0);
-  a6=(!a6);
-  a6=(a6?a1:0);
-  a4=(a4+a6);
-  if (res[0]!=0) res[0][120]=a4;
+  a5=(a3<a6);
+  a1=(a5?a3:0);
+  a5=(!a5);
+  a5=(a5?a6:0);
+  a1=(a1+a5);
+  if (res[0]!=0) res[0][120]=a1;
   if (res[0]!=0) res[0][121]=a2;
   if (res[0]!=0) res[0][122]=a2;
   if (res[0]!=0) res[0][123]=a2;
@@ -29437,12 +29440,12 @@ static int casadi_f9(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   if (res[0]!=0) res[0][127]=a2;
   if (res[0]!=0) res[0][128]=a2;
   if (res[0]!=0) res[0][129]=a2;
-  a4=(a3<a1);
-  a6=(a4?a3:0);
-  a4=(!a4);
-  a4=(a4?a1:0);
-  a6=(a6+a4);
-  if (res[0]!=0) res[0][130]=a6;
+  a1=(a3<a6);
+  a5=(a1?a3:0);
+  a1=(!a1);
+  a1=(a1?a6:0);
+  a5=(a5+a1);
+  if (res[0]!=0) res[0][130]=a5;
   if (res[0]!=0) res[0][131]=a2;
   if (res[0]!=0) res[0][132]=a2;
   if (res[0]!=0) res[0][133]=a2;
@@ -29452,12 +29455,12 @@ static int casadi_f9(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   if (res[0]!=0) res[0][137]=a2;
   if (res[0]!=0) res[0][138]=a2;
   if (res[0]!=0) res[0][139]=a2;
-  a6=(a3<a1);
-  a4=(a6?a3:0);
-  a6=(!a6);
-  a6=(a6?a1:0);
-  a4=(a4+a6);
-  if (res[0]!=0) res[0][140]=a4;
+  a5=(a3<a6);
+  a1=(a5?a3:0);
+  a5=(!a5);
+  a5=(a5?a6:0);
+  a1=(a1+a5);
+  if (res[0]!=0) res[0][140]=a1;
   if (res[0]!=0) res[0][141]=a2;
   if (res[0]!=0) res[0][142]=a2;
   if (res[0]!=0) res[0][143]=a2;
@@ -29467,7 +29470,7 @@ static int casadi_f9(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   if (res[0]!=0) res[0][147]=a2;
   if (res[0]!=0) res[0][148]=a2;
   if (res[0]!=0) res[0][149]=a2;
-  if (res[0]!=0) res[0][150]=a1;
+  if (res[0]!=0) res[0][150]=a6;
   if (res[0]!=0) res[0][151]=a2;
   if (res[0]!=0) res[0][152]=a2;
   if (res[0]!=0) res[0][153]=a2;
@@ -29477,7 +29480,7 @@ static int casadi_f9(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   if (res[0]!=0) res[0][157]=a2;
   if (res[0]!=0) res[0][158]=a2;
   if (res[0]!=0) res[0][159]=a2;
-  if (res[0]!=0) res[0][160]=a1;
+  if (res[0]!=0) res[0][160]=a6;
   if (res[0]!=0) res[0][161]=a2;
   if (res[0]!=0) res[0][162]=a2;
   if (res[0]!=0) res[0][163]=a2;
@@ -29487,73 +29490,73 @@ static int casadi_f9(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   if (res[0]!=0) res[0][167]=a2;
   if (res[0]!=0) res[0][168]=a2;
   if (res[0]!=0) res[0][169]=a2;
-  if (res[0]!=0) res[0][170]=a1;
+  if (res[0]!=0) res[0][170]=a6;
   a1=arg[3]? arg[3][0] : 0;
-  a4=(a3<a1);
-  a6=(a4?a3:0);
-  a4=(!a4);
-  a4=(a4?a1:0);
-  a6=(a6+a4);
-  if (res[0]!=0) res[0][171]=a6;
+  a5=(a3<a1);
+  a0=(a5?a3:0);
+  a5=(!a5);
+  a5=(a5?a1:0);
+  a0=(a0+a5);
+  if (res[0]!=0) res[0][171]=a0;
   if (res[0]!=0) res[0][172]=a2;
   if (res[0]!=0) res[0][173]=a2;
   if (res[0]!=0) res[0][174]=a2;
   if (res[0]!=0) res[0][175]=a2;
   if (res[0]!=0) res[0][176]=a2;
   if (res[0]!=0) res[0][177]=a2;
-  a6=(a3<a1);
-  a4=(a6?a3:0);
-  a6=(!a6);
-  a6=(a6?a1:0);
-  a4=(a4+a6);
-  if (res[0]!=0) res[0][178]=a4;
+  a0=(a3<a1);
+  a5=(a0?a3:0);
+  a0=(!a0);
+  a0=(a0?a1:0);
+  a5=(a5+a0);
+  if (res[0]!=0) res[0][178]=a5;
   if (res[0]!=0) res[0][179]=a2;
   if (res[0]!=0) res[0][180]=a2;
   if (res[0]!=0) res[0][181]=a2;
   if (res[0]!=0) res[0][182]=a2;
   if (res[0]!=0) res[0][183]=a2;
   if (res[0]!=0) res[0][184]=a2;
-  a4=(a3<a1);
-  a6=(a4?a3:0);
-  a4=(!a4);
-  a4=(a4?a1:0);
-  a6=(a6+a4);
-  if (res[0]!=0) res[0][185]=a6;
+  a5=(a3<a1);
+  a0=(a5?a3:0);
+  a5=(!a5);
+  a5=(a5?a1:0);
+  a0=(a0+a5);
+  if (res[0]!=0) res[0][185]=a0;
   if (res[0]!=0) res[0][186]=a2;
   if (res[0]!=0) res[0][187]=a2;
   if (res[0]!=0) res[0][188]=a2;
   if (res[0]!=0) res[0][189]=a2;
   if (res[0]!=0) res[0][190]=a2;
   if (res[0]!=0) res[0][191]=a2;
-  a6=(a3<a1);
-  a4=(a6?a3:0);
-  a6=(!a6);
-  a6=(a6?a1:0);
-  a4=(a4+a6);
-  if (res[0]!=0) res[0][192]=a4;
+  a0=(a3<a1);
+  a5=(a0?a3:0);
+  a0=(!a0);
+  a0=(a0?a1:0);
+  a5=(a5+a0);
+  if (res[0]!=0) res[0][192]=a5;
   if (res[0]!=0) res[0][193]=a2;
   if (res[0]!=0) res[0][194]=a2;
   if (res[0]!=0) res[0][195]=a2;
   if (res[0]!=0) res[0][196]=a2;
   if (res[0]!=0) res[0][197]=a2;
   if (res[0]!=0) res[0][198]=a2;
-  a4=(a3<a1);
-  a6=(a4?a3:0);
-  a4=(!a4);
-  a4=(a4?a1:0);
-  a6=(a6+a4);
-  if (res[0]!=0) res[0][199]=a6;
+  a5=(a3<a1);
+  a0=(a5?a3:0);
+  a5=(!a5);
+  a5=(a5?a1:0);
+  a0=(a0+a5);
+  if (res[0]!=0) res[0][199]=a0;
   if (res[0]!=0) res[0][200]=a2;
   if (res[0]!=0) res[0][201]=a2;
   if (res[0]!=0) res[0][202]=a2;
   if (res[0]!=0) res[0][203]=a2;
   if (res[0]!=0) res[0][204]=a2;
   if (res[0]!=0) res[0][205]=a2;
-  a6=(a3<a1);
-  a3=(a6?a3:0);
-  a6=(!a6);
-  a6=(a6?a1:0);
-  a3=(a3+a6);
+  a0=(a3<a1);
+  a3=(a0?a3:0);
+  a0=(!a0);
+  a0=(a0?a1:0);
+  a3=(a3+a0);
   if (res[0]!=0) res[0][206]=a3;
   if (res[0]!=0) res[0][207]=a2;
   if (res[0]!=0) res[0][208]=a2;
@@ -29749,18 +29752,30 @@ static int casadi_f9(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   if (res[0]!=0) res[0][398]=a2;
   if (res[0]!=0) res[0][399]=a2;
   if (res[0]!=0) res[0][400]=a2;
-  a3=arg[4]? arg[4][0] : 0;
-  if (res[0]!=0) res[0][401]=a3;
-  a3=arg[5]? arg[5][0] : 0;
-  if (res[0]!=0) res[0][402]=a3;
-  a3=arg[6]? arg[6][0] : 0;
-  if (res[0]!=0) res[0][403]=a3;
+  if (res[0]!=0) res[0][401]=a2;
+  if (res[0]!=0) res[0][402]=a2;
+  if (res[0]!=0) res[0][403]=a2;
   if (res[0]!=0) res[0][404]=a2;
   if (res[0]!=0) res[0][405]=a2;
   if (res[0]!=0) res[0][406]=a2;
   if (res[0]!=0) res[0][407]=a2;
   if (res[0]!=0) res[0][408]=a2;
   if (res[0]!=0) res[0][409]=a2;
+  a3=arg[4]? arg[4][0] : 0;
+  if (res[0]!=0) res[0][410]=a3;
+  a3=arg[5]? arg[5][0] : 0;
+  if (res[0]!=0) res[0][411]=a3;
+  a3=arg[6]? arg[6][0] : 0;
+  if (res[0]!=0) res[0][412]=a3;
+  if (res[0]!=0) res[0][413]=a4;
+  if (res[0]!=0) res[0][414]=a6;
+  if (res[0]!=0) res[0][415]=a1;
+  if (res[0]!=0) res[0][416]=a2;
+  if (res[0]!=0) res[0][417]=a2;
+  if (res[0]!=0) res[0][418]=a2;
+  if (res[0]!=0) res[0][419]=a2;
+  if (res[0]!=0) res[0][420]=a2;
+  if (res[0]!=0) res[0][421]=a2;
   return 0;
 }
 
@@ -41935,8 +41950,327 @@ static int casadi_f17(const casadi_real** arg, casadi_real** res, casadi_int* iw
   return 0;
 }
 
-/* hinf_law:(xc[9],e[3],edot[3])->(xc_next[9],v_fb[3]) */
+/* rejoin:(rejoin[9],x_hat[6],x_hat_last[6],x_ref[6])->(rejoin_next[9],offset[9],jumped[3]) */
 static int casadi_f18(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
+  casadi_real a24, a25, a26, a27, a28, a29, a30, a31, a32, a33, a34;
+  a00=1.;
+  a01=arg[1]? arg[1][0] : 0;
+  a02=arg[2]? arg[2][0] : 0;
+  a02=(a01-a02);
+  a02=casadi_fabs(a02);
+  a02=(a00<a02);
+  a03=arg[1]? arg[1][3] : 0;
+  a04=arg[2]? arg[2][3] : 0;
+  a04=(a03-a04);
+  a04=casadi_fabs(a04);
+  a04=(a00<a04);
+  a02=(a02||a04);
+  a04=arg[3]? arg[3][0] : 0;
+  a01=(a01-a04);
+  a01=(a02?a01:0);
+  a04=(!a02);
+  a05=arg[0]? arg[0][0] : 0;
+  a04=(a04?a05:0);
+  a01=(a01+a04);
+  if (res[0]!=0) res[0][0]=a01;
+  a04=arg[1]? arg[1][1] : 0;
+  a05=arg[2]? arg[2][1] : 0;
+  a05=(a04-a05);
+  a05=casadi_fabs(a05);
+  a05=(a00<a05);
+  a06=arg[1]? arg[1][4] : 0;
+  a07=arg[2]? arg[2][4] : 0;
+  a07=(a06-a07);
+  a07=casadi_fabs(a07);
+  a07=(a00<a07);
+  a05=(a05||a07);
+  a07=arg[3]? arg[3][1] : 0;
+  a04=(a04-a07);
+  a04=(a05?a04:0);
+  a07=(!a05);
+  a08=arg[0]? arg[0][1] : 0;
+  a07=(a07?a08:0);
+  a04=(a04+a07);
+  if (res[0]!=0) res[0][1]=a04;
+  a07=arg[1]? arg[1][2] : 0;
+  a08=arg[2]? arg[2][2] : 0;
+  a08=(a07-a08);
+  a08=casadi_fabs(a08);
+  a08=(a00<a08);
+  a09=arg[1]? arg[1][5] : 0;
+  a10=arg[2]? arg[2][5] : 0;
+  a10=(a09-a10);
+  a10=casadi_fabs(a10);
+  a00=(a00<a10);
+  a08=(a08||a00);
+  a00=arg[3]? arg[3][2] : 0;
+  a07=(a07-a00);
+  a07=(a08?a07:0);
+  a00=(!a08);
+  a10=arg[0]? arg[0][2] : 0;
+  a00=(a00?a10:0);
+  a07=(a07+a00);
+  if (res[0]!=0) res[0][2]=a07;
+  a00=arg[3]? arg[3][3] : 0;
+  a03=(a03-a00);
+  a03=(a02?a03:0);
+  a00=(!a02);
+  a10=arg[0]? arg[0][3] : 0;
+  a00=(a00?a10:0);
+  a03=(a03+a00);
+  if (res[0]!=0) res[0][3]=a03;
+  a00=arg[3]? arg[3][4] : 0;
+  a06=(a06-a00);
+  a06=(a05?a06:0);
+  a00=(!a05);
+  a10=arg[0]? arg[0][4] : 0;
+  a00=(a00?a10:0);
+  a06=(a06+a00);
+  if (res[0]!=0) res[0][4]=a06;
+  a00=arg[3]? arg[3][5] : 0;
+  a09=(a09-a00);
+  a09=(a08?a09:0);
+  a00=(!a08);
+  a10=arg[0]? arg[0][5] : 0;
+  a00=(a00?a10:0);
+  a09=(a09+a00);
+  if (res[0]!=0) res[0][5]=a09;
+  a00=(!a02);
+  a10=arg[0]? arg[0][6] : 0;
+  a11=(a00?a10:0);
+  a12=8.0000000000000004e-01;
+  a13=(a11<a12);
+  a14=1.0000000000000000e-03;
+  a11=(a11+a14);
+  a11=(a13?a11:0);
+  a15=(!a13);
+  a15=(a15?a12:0);
+  a11=(a11+a15);
+  if (res[0]!=0) res[0][6]=a11;
+  a11=(!a05);
+  a15=arg[0]? arg[0][7] : 0;
+  a16=(a11?a15:0);
+  a17=(a16<a12);
+  a16=(a16+a14);
+  a16=(a17?a16:0);
+  a18=(!a17);
+  a18=(a18?a12:0);
+  a16=(a16+a18);
+  if (res[0]!=0) res[0][7]=a16;
+  a16=(!a08);
+  a18=arg[0]? arg[0][8] : 0;
+  a19=(a16?a18:0);
+  a20=(a19<a12);
+  a19=(a19+a14);
+  a19=(a20?a19:0);
+  a14=(!a20);
+  a14=(a14?a12:0);
+  a19=(a19+a14);
+  if (res[0]!=0) res[0][8]=a19;
+  a19=casadi_sq(a10);
+  a14=15.;
+  a12=(a14*a01);
+  a21=6.4000000000000004e+00;
+  a22=(a21*a03);
+  a12=(a12+a22);
+  a22=4.0960000000000008e-01;
+  a12=(a12/a22);
+  a23=6.;
+  a24=(a23*a01);
+  a25=2.4000000000000004e+00;
+  a26=(a25*a03);
+  a24=(a24+a26);
+  a26=3.2768000000000008e-01;
+  a24=(a24/a26);
+  a27=(a10*a24);
+  a27=(-a27);
+  a27=(a00?a27:0);
+  a27=(a12+a27);
+  a27=(a10*a27);
+  a27=(a00?a27:0);
+  a28=10.;
+  a29=(a28*a01);
+  a30=4.8000000000000007e+00;
+  a31=(a30*a03);
+  a29=(a29+a31);
+  a31=5.1200000000000012e-01;
+  a29=(a29/a31);
+  a27=(a27-a29);
+  a19=(a19*a27);
+  a19=(a00?a19:0);
+  a19=(a00?a19:0);
+  a19=(a03+a19);
+  a19=(a10*a19);
+  a19=(a00?a19:0);
+  a01=(a01+a19);
+  a01=(a13?a01:0);
+  if (res[1]!=0) res[1][0]=a01;
+  a01=casadi_sq(a15);
+  a19=(a14*a04);
+  a27=(a21*a06);
+  a19=(a19+a27);
+  a19=(a19/a22);
+  a27=(a23*a04);
+  a32=(a25*a06);
+  a27=(a27+a32);
+  a27=(a27/a26);
+  a32=(a15*a27);
+  a32=(-a32);
+  a32=(a11?a32:0);
+  a32=(a19+a32);
+  a32=(a15*a32);
+  a32=(a11?a32:0);
+  a33=(a28*a04);
+  a34=(a30*a06);
+  a33=(a33+a34);
+  a33=(a33/a31);
+  a32=(a32-a33);
+  a01=(a01*a32);
+  a01=(a11?a01:0);
+  a01=(a11?a01:0);
+  a01=(a06+a01);
+  a01=(a15*a01);
+  a01=(a11?a01:0);
+  a04=(a04+a01);
+  a04=(a17?a04:0);
+  if (res[1]!=0) res[1][1]=a04;
+  a04=casadi_sq(a18);
+  a14=(a14*a07);
+  a21=(a21*a09);
+  a14=(a14+a21);
+  a14=(a14/a22);
+  a22=(a23*a07);
+  a25=(a25*a09);
+  a22=(a22+a25);
+  a22=(a22/a26);
+  a26=(a18*a22);
+  a26=(-a26);
+  a26=(a16?a26:0);
+  a26=(a14+a26);
+  a26=(a18*a26);
+  a26=(a16?a26:0);
+  a28=(a28*a07);
+  a30=(a30*a09);
+  a28=(a28+a30);
+  a28=(a28/a31);
+  a26=(a26-a28);
+  a04=(a04*a26);
+  a04=(a16?a04:0);
+  a04=(a16?a04:0);
+  a04=(a09+a04);
+  a04=(a18*a04);
+  a04=(a16?a04:0);
+  a07=(a07+a04);
+  a07=(a20?a07:0);
+  if (res[1]!=0) res[1][2]=a07;
+  a07=casadi_sq(a10);
+  a04=4.;
+  a26=(a04*a12);
+  a31=5.;
+  a30=(a31*a10);
+  a30=(a30*a24);
+  a30=(-a30);
+  a30=(a00?a30:0);
+  a26=(a26+a30);
+  a26=(a10*a26);
+  a26=(a00?a26:0);
+  a30=3.;
+  a25=(a30*a29);
+  a26=(a26-a25);
+  a07=(a07*a26);
+  a07=(a00?a07:0);
+  a07=(a00?a07:0);
+  a03=(a03+a07);
+  a03=(a13?a03:0);
+  if (res[1]!=0) res[1][3]=a03;
+  a03=casadi_sq(a15);
+  a07=(a04*a19);
+  a26=(a31*a15);
+  a26=(a26*a27);
+  a26=(-a26);
+  a26=(a11?a26:0);
+  a07=(a07+a26);
+  a07=(a15*a07);
+  a07=(a11?a07:0);
+  a26=(a30*a33);
+  a07=(a07-a26);
+  a03=(a03*a07);
+  a03=(a11?a03:0);
+  a03=(a11?a03:0);
+  a06=(a06+a03);
+  a06=(a17?a06:0);
+  if (res[1]!=0) res[1][4]=a06;
+  a06=casadi_sq(a18);
+  a04=(a04*a14);
+  a31=(a31*a18);
+  a31=(a31*a22);
+  a31=(-a31);
+  a31=(a16?a31:0);
+  a04=(a04+a31);
+  a04=(a18*a04);
+  a04=(a16?a04:0);
+  a30=(a30*a28);
+  a04=(a04-a30);
+  a06=(a06*a04);
+  a06=(a16?a06:0);
+  a06=(a16?a06:0);
+  a09=(a09+a06);
+  a09=(a20?a09:0);
+  if (res[1]!=0) res[1][5]=a09;
+  a09=12.;
+  a12=(a09*a12);
+  a06=20.;
+  a04=(a06*a10);
+  a04=(a04*a24);
+  a04=(-a04);
+  a04=(a00?a04:0);
+  a12=(a12+a04);
+  a12=(a10*a12);
+  a12=(a00?a12:0);
+  a29=(a23*a29);
+  a12=(a12-a29);
+  a10=(a10*a12);
+  a00=(a00?a10:0);
+  a13=(a13?a00:0);
+  if (res[1]!=0) res[1][6]=a13;
+  a19=(a09*a19);
+  a13=(a06*a15);
+  a13=(a13*a27);
+  a13=(-a13);
+  a13=(a11?a13:0);
+  a19=(a19+a13);
+  a19=(a15*a19);
+  a19=(a11?a19:0);
+  a33=(a23*a33);
+  a19=(a19-a33);
+  a15=(a15*a19);
+  a11=(a11?a15:0);
+  a17=(a17?a11:0);
+  if (res[1]!=0) res[1][7]=a17;
+  a09=(a09*a14);
+  a06=(a06*a18);
+  a06=(a06*a22);
+  a06=(-a06);
+  a06=(a16?a06:0);
+  a09=(a09+a06);
+  a09=(a18*a09);
+  a09=(a16?a09:0);
+  a23=(a23*a28);
+  a09=(a09-a23);
+  a18=(a18*a09);
+  a16=(a16?a18:0);
+  a20=(a20?a16:0);
+  if (res[1]!=0) res[1][8]=a20;
+  if (res[2]!=0) res[2][0]=a02;
+  if (res[2]!=0) res[2][1]=a05;
+  if (res[2]!=0) res[2][2]=a08;
+  return 0;
+}
+
+/* hinf_law:(xc[9],e[3],edot[3])->(xc_next[9],v_fb[3]) */
+static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
   casadi_real a24, a25, a26, a27;
@@ -42099,7 +42433,7 @@ static int casadi_f18(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* feedback_linearisation:(theta[3],omega[3],v[3],rho[3])->(tau[3]) */
-static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f20(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22;
   a00=5.3270000000000006e-01;
@@ -42256,7 +42590,7 @@ static int casadi_f19(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* smc_law:(e[3],edot[3],alpha_ref[3])->(v[3]) */
-static int casadi_f20(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f21(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3, a4, a5, a6;
   a0=arg[2]? arg[2][0] : 0;
   a1=20.;
@@ -42305,7 +42639,7 @@ static int casadi_f20(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* ntsm_law:(e[3],edot[3],alpha_ref[3])->(v[3]) */
-static int casadi_f21(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f22(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   a00=arg[2]? arg[2][0] : 0;
   a01=6.;
@@ -42381,14 +42715,15 @@ static int casadi_f21(const casadi_real** arg, casadi_real** res, casadi_int* iw
   return 0;
 }
 
-/* hrftc_casadi_controller_step:(state[410],y[6],theta_ref[3],omega_ref[3],alpha_ref[3])->(state_next[410],tau[3],x_hat[6],rho_hat[3],residual[3],alarm[3],phi1,active_law,nis,guards[2],jumps[3],gated[6],gate_count[6]) */
+/* hrftc_casadi_controller_step:(state[422],y[6],theta_ref[3],omega_ref[3],alpha_ref[3])->(state_next[422],tau[3],x_hat[6],rho_hat[3],residual[3],alarm[3],phi1,active_law,nis,guards[2],jumps[3],gated[6],gate_count[6]) */
 static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_int i;
   casadi_real **res1=res+13, *rr, *w01=w+596, *w02=w+605, *w04=w+686, *w05=w+722, w06, *w07=w+900, *w08=w+903, *w09=w+909, *w10=w+918, *w11=w+999;
   casadi_real *w12=w+1080, *w13=w+1116, w14, w15, *w16=w+1294, *w17=w+1296, *w18=w+1299, *w19=w+1305, w20, w21, w22, w23;
-  casadi_real w24, w25, w26, *w27=w+1308, *w28=w+1311, w29, *w30=w+1314, *w31=w+1317, *w32=w+1320, *w33=w+1323, *w34=w+1326, *w35=w+1335;
-  casadi_real *w36=w+1338, *w37=w+1341, *w38=w+1344;
-  const casadi_real **arg1=arg+5, *cr, *cs, *wr00, *wr01, *wr02, *wr03, *wr04, *wr05, *wr07, *wr08;
+  casadi_real w24, w25, w26, *w27=w+1308, *w28=w+1311, w29, *w30=w+1314, *w31=w+1317, *w32=w+1320, *w33=w+1326, *w34=w+1329, *w35=w+1332;
+  casadi_real *w36=w+1338, *w37=w+1347, *w38=w+1356, *w39=w+1359, *w40=w+1362;
+  const casadi_real **arg1=arg+5, *cr, *cs, *wr00, *wr01, *wr02, *wr03, *wr04, *wr05, *wr07, *wr08, *wr09;
+  const casadi_real *wr27, *wr32, *wr38, *wr39, *wr40;
   /* #0: @0 = input[0][0] */
   wr00 = arg[0] ? arg[0] : casadi_zeros;
   /* #1: @1 = @0[:9] */
@@ -42472,14 +42807,14 @@ static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw
   w20 = -10000.;
   /* #29: @21 = 0 */
   w21 = 0.;
-  /* #30: @22 = @0[403] */
-  w22 = wr00[403];
+  /* #30: @22 = @0[412] */
+  w22 = wr00[412];
   /* #31: @21 = (@21==@22) */
   w21  = (w21==w22);
   /* #32: @7 = @0[398:401] */
   wr07 = wr00+398;
-  /* #33: @23 = @0[402] */
-  w23 = wr00[402];
+  /* #33: @23 = @0[411] */
+  w23 = wr00[411];
   /* #34: @24 = 1e-12 */
   w24 = 9.9999999999999998e-13;
   /* #35: @24 = (@23-@24) */
@@ -42494,8 +42829,8 @@ static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw
   w25 *= w14;
   /* #40: @24 = (@24<=@25) */
   w24  = (w24<=w25);
-  /* #41: @25 = @0[401] */
-  w25 = wr00[401];
+  /* #41: @25 = @0[410] */
+  w25 = wr00[410];
   /* #42: {@27, @28, @14} = fuzzy_switch(@19, @7, @24, @25) */
   arg1[0]=w19;
   arg1[1]=wr07;
@@ -42521,168 +42856,232 @@ static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw
   w21  = (w21?w26:0);
   /* #50: @14 = (@14+@21) */
   w14 += w21;
-  /* #51: @7 = @9[:3] */
-  for (rr=w07, cs=w09+0; cs!=w09+3; cs+=1) *rr++ = *cs;
-  /* #52: @30 = @9[3:6] */
-  for (rr=w30, cs=w09+3; cs!=w09+6; cs+=1) *rr++ = *cs;
+  /* #51: @7 = @1[:3] */
+  for (rr=w07, cs=w01+0; cs!=w01+3; cs+=1) *rr++ = *cs;
+  /* #52: @30 = @1[3:6] */
+  for (rr=w30, cs=w01+3; cs!=w01+6; cs+=1) *rr++ = *cs;
   /* #53: @31 = input[4][0] */
   casadi_copy(arg[4], 3, w31);
-  /* #54: @1 = @0[389:398] */
-  wr01 = wr00+389;
-  /* #55: @32 = input[2][0] */
-  casadi_copy(arg[2], 3, w32);
-  /* #56: @32 = (@7-@32) */
-  for (i=0, rr=w32, cr=w07, cs=w32; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  /* #57: @33 = input[3][0] */
-  casadi_copy(arg[3], 3, w33);
-  /* #58: @33 = (@30-@33) */
-  for (i=0, rr=w33, cr=w30, cs=w33; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  /* #59: {@34, @35} = hinf_law(@1, @32, @33) */
-  arg1[0]=wr01;
-  arg1[1]=w32;
-  arg1[2]=w33;
-  res1[0]=w34;
-  res1[1]=w35;
-  if (casadi_f18(arg1, res1, iw, w, 0)) return 1;
-  /* #60: @35 = (@31+@35) */
-  for (i=0, rr=w35, cr=w31, cs=w35; i<3; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  /* #61: @36 = zeros(3x1) */
-  casadi_clear(w36, 3);
-  /* #62: @37 = feedback_linearisation(@7, @30, @35, @36) */
-  arg1[0]=w07;
-  arg1[1]=w30;
-  arg1[2]=w35;
-  arg1[3]=w36;
-  res1[0]=w37;
-  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
-  /* #63: @37 = (@14*@37) */
-  for (i=0, rr=w37, cs=w37; i<3; ++i) (*rr++)  = (w14*(*cs++));
-  /* #64: @21 = 1 */
-  w21 = 1.;
-  /* #65: @21 = (@21-@14) */
-  w21 -= w14;
-  /* #66: @26 = 3 */
-  w26 = 3.;
-  /* #67: @26 = (@26==@22) */
-  w26  = (w26==w22);
-  /* #68: @35 = smc_law(@32, @33, @31) */
-  arg1[0]=w32;
-  arg1[1]=w33;
-  arg1[2]=w31;
-  res1[0]=w35;
-  if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
-  /* #69: @35 = (@26?@35:0) */
-  for (i=0, rr=w35, cs=w35; i<3; ++i) (*rr++)  = (w26?cs[i]:0);
-  /* #70: @26 = (!@26) */
-  w26 = (! w26 );
-  /* #71: @36 = ntsm_law(@32, @33, @31) */
-  arg1[0]=w32;
-  arg1[1]=w33;
-  arg1[2]=w31;
+  /* #54: @9 = @0[401:410] */
+  wr09 = wr00+401;
+  /* #55: @8 = @1[:6] */
+  for (rr=w08, cs=w01+0; cs!=w01+6; cs+=1) *rr++ = *cs;
+  /* #56: @32 = @0[:6] */
+  wr32 = wr00+0;
+  /* #57: @33 = input[2][0] */
+  casadi_copy(arg[2], 3, w33);
+  /* #58: @34 = input[3][0] */
+  casadi_copy(arg[3], 3, w34);
+  /* #59: @35 = vertcat(@33, @34) */
+  rr=w35;
+  for (i=0, cs=w33; i<3; ++i) *rr++ = *cs++;
+  for (i=0, cs=w34; i<3; ++i) *rr++ = *cs++;
+  /* #60: {@36, @37, @38} = rejoin(@9, @8, @32, @35) */
+  arg1[0]=wr09;
+  arg1[1]=w08;
+  arg1[2]=wr32;
+  arg1[3]=w35;
   res1[0]=w36;
-  if (casadi_f21(arg1, res1, iw, w, 0)) return 1;
-  /* #72: @36 = (@26?@36:0) */
-  for (i=0, rr=w36, cs=w36; i<3; ++i) (*rr++)  = (w26?cs[i]:0);
-  /* #73: @35 = (@35+@36) */
-  for (i=0, rr=w35, cs=w36; i<3; ++i) (*rr++) += (*cs++);
-  /* #74: @36 = ones(3x1) */
-  casadi_fill(w36, 3, 1.);
-  /* #75: @36 = (@36-@28) */
-  for (i=0, rr=w36, cs=w28; i<3; ++i) (*rr++) -= (*cs++);
-  /* #76: @28 = @9[6:9] */
-  for (rr=w28, cs=w09+6; cs!=w09+9; cs+=1) *rr++ = *cs;
-  /* #77: @36 = (@36*@28) */
-  for (i=0, rr=w36, cs=w28; i<3; ++i) (*rr++) *= (*cs++);
-  /* #78: @32 = feedback_linearisation(@7, @30, @35, @36) */
+  res1[1]=w37;
+  res1[2]=w38;
+  if (casadi_f18(arg1, res1, iw, w, 0)) return 1;
+  /* #61: @39 = @37[6:9] */
+  for (rr=w39, cs=w37+6; cs!=w37+9; cs+=1) *rr++ = *cs;
+  /* #62: @31 = (@31+@39) */
+  for (i=0, rr=w31, cs=w39; i<3; ++i) (*rr++) += (*cs++);
+  /* #63: @21 = @38[0] */
+  for (rr=(&w21), cs=w38+0; cs!=w38+1; cs+=1) *rr++ = *cs;
+  /* #64: @21 = (!@21) */
+  w21 = (! w21 );
+  /* #65: @39 = @0[389:392] */
+  wr39 = wr00+389;
+  /* #66: @39 = (@21?@39:0) */
+  for (i=0, rr=w39, cs=wr39; i<3; ++i) (*rr++)  = (w21?cs[i]:0);
+  /* #67: @21 = @38[1] */
+  for (rr=(&w21), cs=w38+1; cs!=w38+2; cs+=1) *rr++ = *cs;
+  /* #68: @21 = (!@21) */
+  w21 = (! w21 );
+  /* #69: @40 = @0[392:395] */
+  wr40 = wr00+392;
+  /* #70: @40 = (@21?@40:0) */
+  for (i=0, rr=w40, cs=wr40; i<3; ++i) (*rr++)  = (w21?cs[i]:0);
+  /* #71: @21 = @38[2] */
+  for (rr=(&w21), cs=w38+2; cs!=w38+3; cs+=1) *rr++ = *cs;
+  /* #72: @21 = (!@21) */
+  w21 = (! w21 );
+  /* #73: @38 = @0[395:398] */
+  wr38 = wr00+395;
+  /* #74: @38 = (@21?@38:0) */
+  for (i=0, rr=w38, cs=wr38; i<3; ++i) (*rr++)  = (w21?cs[i]:0);
+  /* #75: @9 = vertcat(@39, @40, @38) */
+  rr=w09;
+  for (i=0, cs=w39; i<3; ++i) *rr++ = *cs++;
+  for (i=0, cs=w40; i<3; ++i) *rr++ = *cs++;
+  for (i=0, cs=w38; i<3; ++i) *rr++ = *cs++;
+  /* #76: @39 = @37[:3] */
+  for (rr=w39, cs=w37+0; cs!=w37+3; cs+=1) *rr++ = *cs;
+  /* #77: @33 = (@33+@39) */
+  for (i=0, rr=w33, cs=w39; i<3; ++i) (*rr++) += (*cs++);
+  /* #78: @33 = (@7-@33) */
+  for (i=0, rr=w33, cr=w07, cs=w33; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
+  /* #79: @39 = @37[3:6] */
+  for (rr=w39, cs=w37+3; cs!=w37+6; cs+=1) *rr++ = *cs;
+  /* #80: @34 = (@34+@39) */
+  for (i=0, rr=w34, cs=w39; i<3; ++i) (*rr++) += (*cs++);
+  /* #81: @34 = (@30-@34) */
+  for (i=0, rr=w34, cr=w30, cs=w34; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
+  /* #82: {@37, @39} = hinf_law(@9, @33, @34) */
+  arg1[0]=w09;
+  arg1[1]=w33;
+  arg1[2]=w34;
+  res1[0]=w37;
+  res1[1]=w39;
+  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
+  /* #83: @39 = (@31+@39) */
+  for (i=0, rr=w39, cr=w31, cs=w39; i<3; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  /* #84: @40 = zeros(3x1) */
+  casadi_clear(w40, 3);
+  /* #85: @38 = feedback_linearisation(@7, @30, @39, @40) */
   arg1[0]=w07;
   arg1[1]=w30;
-  arg1[2]=w35;
-  arg1[3]=w36;
-  res1[0]=w32;
-  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
-  /* #79: @32 = (@21*@32) */
-  for (i=0, rr=w32, cs=w32; i<3; ++i) (*rr++)  = (w21*(*cs++));
-  /* #80: @37 = (@37+@32) */
-  for (i=0, rr=w37, cs=w32; i<3; ++i) (*rr++) += (*cs++);
-  /* #81: @37 = fmax(@20,@37) */
-  for (i=0, rr=w37, cs=w37; i<3; ++i) (*rr++)  = casadi_fmax(w20,(*cs++));
-  /* #82: @37 = fmin(@6,@37) */
-  for (i=0, rr=w37, cs=w37; i<3; ++i) (*rr++)  = casadi_fmin(w06,(*cs++));
-  /* #83: output[0][6] = @37 */
-  if (res[0]) casadi_copy(w37, 3, res[0]+386);
-  /* #84: output[0][7] = @34 */
-  if (res[0]) casadi_copy(w34, 9, res[0]+389);
-  /* #85: output[0][8] = @27 */
+  arg1[2]=w39;
+  arg1[3]=w40;
+  res1[0]=w38;
+  if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
+  /* #86: @38 = (@14*@38) */
+  for (i=0, rr=w38, cs=w38; i<3; ++i) (*rr++)  = (w14*(*cs++));
+  /* #87: @21 = 1 */
+  w21 = 1.;
+  /* #88: @21 = (@21-@14) */
+  w21 -= w14;
+  /* #89: @26 = 3 */
+  w26 = 3.;
+  /* #90: @26 = (@26==@22) */
+  w26  = (w26==w22);
+  /* #91: @39 = smc_law(@33, @34, @31) */
+  arg1[0]=w33;
+  arg1[1]=w34;
+  arg1[2]=w31;
+  res1[0]=w39;
+  if (casadi_f21(arg1, res1, iw, w, 0)) return 1;
+  /* #92: @39 = (@26?@39:0) */
+  for (i=0, rr=w39, cs=w39; i<3; ++i) (*rr++)  = (w26?cs[i]:0);
+  /* #93: @26 = (!@26) */
+  w26 = (! w26 );
+  /* #94: @40 = ntsm_law(@33, @34, @31) */
+  arg1[0]=w33;
+  arg1[1]=w34;
+  arg1[2]=w31;
+  res1[0]=w40;
+  if (casadi_f22(arg1, res1, iw, w, 0)) return 1;
+  /* #95: @40 = (@26?@40:0) */
+  for (i=0, rr=w40, cs=w40; i<3; ++i) (*rr++)  = (w26?cs[i]:0);
+  /* #96: @39 = (@39+@40) */
+  for (i=0, rr=w39, cs=w40; i<3; ++i) (*rr++) += (*cs++);
+  /* #97: @40 = ones(3x1) */
+  casadi_fill(w40, 3, 1.);
+  /* #98: @40 = (@40-@28) */
+  for (i=0, rr=w40, cs=w28; i<3; ++i) (*rr++) -= (*cs++);
+  /* #99: @28 = @1[6:9] */
+  for (rr=w28, cs=w01+6; cs!=w01+9; cs+=1) *rr++ = *cs;
+  /* #100: @40 = (@40*@28) */
+  for (i=0, rr=w40, cs=w28; i<3; ++i) (*rr++) *= (*cs++);
+  /* #101: @33 = feedback_linearisation(@7, @30, @39, @40) */
+  arg1[0]=w07;
+  arg1[1]=w30;
+  arg1[2]=w39;
+  arg1[3]=w40;
+  res1[0]=w33;
+  if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
+  /* #102: @33 = (@21*@33) */
+  for (i=0, rr=w33, cs=w33; i<3; ++i) (*rr++)  = (w21*(*cs++));
+  /* #103: @38 = (@38+@33) */
+  for (i=0, rr=w38, cs=w33; i<3; ++i) (*rr++) += (*cs++);
+  /* #104: @38 = fmax(@20,@38) */
+  for (i=0, rr=w38, cs=w38; i<3; ++i) (*rr++)  = casadi_fmax(w20,(*cs++));
+  /* #105: @38 = fmin(@6,@38) */
+  for (i=0, rr=w38, cs=w38; i<3; ++i) (*rr++)  = casadi_fmin(w06,(*cs++));
+  /* #106: output[0][6] = @38 */
+  if (res[0]) casadi_copy(w38, 3, res[0]+386);
+  /* #107: output[0][7] = @37 */
+  if (res[0]) casadi_copy(w37, 9, res[0]+389);
+  /* #108: output[0][8] = @27 */
   if (res[0]) casadi_copy(w27, 3, res[0]+398);
-  /* #86: output[0][9] = @25 */
-  if (res[0]) res[0][401] = w25;
-  /* #87: output[0][10] = @23 */
-  if (res[0]) res[0][402] = w23;
-  /* #88: output[0][11] = @22 */
-  if (res[0]) res[0][403] = w22;
-  /* #89: @8 = @0[404:410] */
-  wr08 = wr00+404;
-  /* #90: @22 = 0 */
+  /* #109: output[0][9] = @36 */
+  if (res[0]) casadi_copy(w36, 9, res[0]+401);
+  /* #110: output[0][10] = @25 */
+  if (res[0]) res[0][410] = w25;
+  /* #111: output[0][11] = @23 */
+  if (res[0]) res[0][411] = w23;
+  /* #112: output[0][12] = @22 */
+  if (res[0]) res[0][412] = w22;
+  /* #113: @27 = @0[413:416] */
+  wr27 = wr00+413;
+  /* #114: output[0][13] = @27 */
+  if (res[0]) casadi_copy(wr27, 3, res[0]+413);
+  /* #115: @8 = @0[416:422] */
+  wr08 = wr00+416;
+  /* #116: @22 = 0 */
   w22 = 0.;
-  /* #91: @38 = (@22<@18) */
-  for (i=0, rr=w38, cs=w18; i<6; ++i) (*rr++)  = (w22<(*cs++));
-  /* #92: @8 = (@8+@38) */
-  for (i=0, rr=w08, cr=wr08, cs=w38; i<6; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  /* #93: output[0][12] = @8 */
-  if (res[0]) casadi_copy(w08, 6, res[0]+404);
-  /* #94: output[1][0] = @37 */
-  casadi_copy(w37, 3, res[1]);
-  /* #95: @38 = @9[:6] */
-  for (rr=w38, cs=w09+0; cs!=w09+6; cs+=1) *rr++ = *cs;
-  /* #96: output[2][0] = @38 */
-  casadi_copy(w38, 6, res[2]);
-  /* #97: output[3][0] = @28 */
+  /* #117: @32 = (@22<@18) */
+  for (i=0, rr=w32, cs=w18; i<6; ++i) (*rr++)  = (w22<(*cs++));
+  /* #118: @8 = (@8+@32) */
+  for (i=0, rr=w08, cr=wr08, cs=w32; i<6; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  /* #119: output[0][14] = @8 */
+  if (res[0]) casadi_copy(w08, 6, res[0]+416);
+  /* #120: output[1][0] = @38 */
+  casadi_copy(w38, 3, res[1]);
+  /* #121: @32 = @1[:6] */
+  for (rr=w32, cs=w01+0; cs!=w01+6; cs+=1) *rr++ = *cs;
+  /* #122: output[2][0] = @32 */
+  casadi_copy(w32, 6, res[2]);
+  /* #123: output[3][0] = @28 */
   casadi_copy(w28, 3, res[3]);
-  /* #98: output[4][0] = @19 */
+  /* #124: output[4][0] = @19 */
   casadi_copy(w19, 3, res[4]);
-  /* #99: @19 = (@25<@19) */
+  /* #125: @19 = (@25<@19) */
   for (i=0, rr=w19, cs=w19; i<3; ++i) (*rr++)  = (w25<(*cs++));
-  /* #100: @19 = (@24*@19) */
+  /* #126: @19 = (@24*@19) */
   for (i=0, rr=w19, cs=w19; i<3; ++i) (*rr++)  = (w24*(*cs++));
-  /* #101: output[5][0] = @19 */
+  /* #127: output[5][0] = @19 */
   casadi_copy(w19, 3, res[5]);
-  /* #102: output[6][0] = @14 */
+  /* #128: output[6][0] = @14 */
   if (res[6]) res[6][0] = w14;
-  /* #103: @24 = 1 */
+  /* #129: @24 = 1 */
   w24 = 1.;
-  /* #104: @24 = (@24<=@14) */
+  /* #130: @24 = (@24<=@14) */
   w24  = (w24<=w14);
-  /* #105: @24 = (!@24) */
+  /* #131: @24 = (!@24) */
   w24 = (! w24 );
-  /* #106: @25 = 0 */
+  /* #132: @25 = 0 */
   w25 = 0.;
-  /* #107: @14 = (@14<=@25) */
+  /* #133: @14 = (@14<=@25) */
   w14  = (w14<=w25);
-  /* #108: @25 = 1 */
+  /* #134: @25 = 1 */
   w25 = 1.;
-  /* #109: @25 = (@14?@25:0) */
+  /* #135: @25 = (@14?@25:0) */
   w25  = (w14?w25:0);
-  /* #110: @14 = (!@14) */
+  /* #136: @14 = (!@14) */
   w14 = (! w14 );
-  /* #111: @22 = 2 */
+  /* #137: @22 = 2 */
   w22 = 2.;
-  /* #112: @14 = (@14?@22:0) */
+  /* #138: @14 = (@14?@22:0) */
   w14  = (w14?w22:0);
-  /* #113: @25 = (@25+@14) */
+  /* #139: @25 = (@25+@14) */
   w25 += w14;
-  /* #114: @24 = (@24?@25:0) */
+  /* #140: @24 = (@24?@25:0) */
   w24  = (w24?w25:0);
-  /* #115: output[7][0] = @24 */
+  /* #141: output[7][0] = @24 */
   if (res[7]) res[7][0] = w24;
-  /* #116: output[8][0] = @15 */
+  /* #142: output[8][0] = @15 */
   if (res[8]) res[8][0] = w15;
-  /* #117: output[9][0] = @16 */
+  /* #143: output[9][0] = @16 */
   casadi_copy(w16, 2, res[9]);
-  /* #118: output[10][0] = @17 */
+  /* #144: output[10][0] = @17 */
   casadi_copy(w17, 3, res[10]);
-  /* #119: output[11][0] = @18 */
+  /* #145: output[11][0] = @18 */
   casadi_copy(w18, 6, res[11]);
-  /* #120: output[12][0] = @8 */
+  /* #146: output[12][0] = @8 */
   casadi_copy(w08, 6, res[12]);
   return 0;
 }
@@ -42778,7 +43177,7 @@ int hrftc_casadi_controller_step_work(casadi_int *sz_arg, casadi_int* sz_res, ca
   if (sz_arg) *sz_arg = 13;
   if (sz_res) *sz_res = 24;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 1350;
+  if (sz_w) *sz_w = 1365;
   return 0;
 }
 
@@ -42786,12 +43185,12 @@ int hrftc_casadi_controller_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_r
   if (sz_arg) *sz_arg = 13*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 24*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 1350*sizeof(casadi_real);
+  if (sz_w) *sz_w = 1365*sizeof(casadi_real);
   return 0;
 }
 
-/* hrftc_casadi_controller_hold:(state[410])->(tau[3]) */
-static int casadi_f22(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* hrftc_casadi_controller_hold:(state[422])->(tau[3]) */
+static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_int i;
   casadi_real **res1=res+1, *rr, *w02=w+23, *w03=w+26, w04, w05, *w06=w+29, *w07=w+32, w09, *w10=w+35;
   const casadi_real **arg1=arg+1, *cs, *wr00, *wr01, *wr08, *wr10;
@@ -42805,8 +43204,8 @@ static int casadi_f22(const casadi_real** arg, casadi_real** res, casadi_int* iw
   casadi_clear(w03, 3);
   /* #4: @4 = 1 */
   w04 = 1.;
-  /* #5: @5 = @0[403] */
-  w05 = wr00[403];
+  /* #5: @5 = @0[412] */
+  w05 = wr00[412];
   /* #6: @4 = (@4==@5) */
   w04  = (w04==w05);
   /* #7: @4 = (!@4) */
@@ -42819,8 +43218,8 @@ static int casadi_f22(const casadi_real** arg, casadi_real** res, casadi_int* iw
   wr08 = wr00+398;
   /* #11: @5 = 0 */
   w05 = 0.;
-  /* #12: @9 = @0[401] */
-  w09 = wr00[401];
+  /* #12: @9 = @0[410] */
+  w09 = wr00[410];
   /* #13: {NULL, @10, NULL} = fuzzy_switch(@7, @8, @5, @9) */
   arg1[0]=w07;
   arg1[1]=wr08;
@@ -42844,14 +43243,14 @@ static int casadi_f22(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[2]=w03;
   arg1[3]=w06;
   res1[0]=w10;
-  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
   /* #19: output[0][0] = @10 */
   casadi_copy(w10, 3, res[0]);
   return 0;
 }
 
 int hrftc_casadi_controller_hold(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f22(arg, res, iw, w, mem);
+  return casadi_f23(arg, res, iw, w, mem);
 }
 
 int hrftc_casadi_controller_hold_checkout(void) {
@@ -42921,8 +43320,1537 @@ int hrftc_casadi_controller_hold_work_bytes(casadi_int *sz_arg, casadi_int* sz_r
   return 0;
 }
 
-/* hrftc_casadi_controller_init_jukf:(x_hat0[6],P0,Q0,R0,threshold,warmup,law)->(state[256]) */
-static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* hrftc_casadi_controller_recover:(state[422],usable[422],y[6],theta_ref[3],omega_ref[3],alpha_ref[3])->(state_next[422],tau[3],x_hat[6],rho_hat[3],residual[3],alarm[3],phi1,active_law,nis,guards[2],jumps[3],gated[6],gate_count[6]) */
+static int casadi_f24(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
+  casadi_real a24, a25, a26, a27, a28, a29, a30, a31, a32, a33, a34, a35;
+  casadi_real a36, a37, a38, a39, a40, a41, a42, a43, a44, a45, a46, a47;
+  casadi_real a48, a49, a50, a51, a52, a53, a54, a55, a56, a57, a58, a59;
+  casadi_real a60, a61, a62, a63, a64, a65, a66, a67, a68, a69, a70, a71;
+  casadi_real a72, a73, a74, a75, a76, a77, a78, a79, a80, a81, a82, a83;
+  casadi_real a84, a85, a86, a87, a88, a89, a90, a91, a92, a93, a94, a95;
+  a00=arg[2]? arg[2][0] : 0;
+  a01=casadi_fabs(a00);
+  a02=10000.;
+  a01=(a01<=a02);
+  a00=(a01?a00:0);
+  a03=(!a01);
+  a04=arg[0]? arg[0][0] : 0;
+  a05=1.;
+  a06=arg[1]? arg[1][0] : 0;
+  a06=(a05-a06);
+  a07=arg[3]? arg[3][0] : 0;
+  a06=(a06*a07);
+  a04=(a04+a06);
+  a03=(a03?a04:0);
+  a00=(a00+a03);
+  a03=-10000.;
+  a04=(a00<a03);
+  a06=(a04?a03:0);
+  a04=(!a04);
+  a08=(a02<a00);
+  a09=(a08?a02:0);
+  a08=(!a08);
+  a08=(a08?a00:0);
+  a09=(a09+a08);
+  a04=(a04?a09:0);
+  a06=(a06+a04);
+  if (res[0]!=0) res[0][0]=a06;
+  a04=arg[2]? arg[2][1] : 0;
+  a09=casadi_fabs(a04);
+  a09=(a09<=a02);
+  a04=(a09?a04:0);
+  a08=(!a09);
+  a10=arg[0]? arg[0][1] : 0;
+  a11=arg[1]? arg[1][1] : 0;
+  a11=(a05-a11);
+  a12=arg[3]? arg[3][1] : 0;
+  a11=(a11*a12);
+  a10=(a10+a11);
+  a08=(a08?a10:0);
+  a04=(a04+a08);
+  a08=(a04<a03);
+  a10=(a08?a03:0);
+  a08=(!a08);
+  a11=(a02<a04);
+  a13=(a11?a02:0);
+  a11=(!a11);
+  a11=(a11?a04:0);
+  a13=(a13+a11);
+  a08=(a08?a13:0);
+  a10=(a10+a08);
+  if (res[0]!=0) res[0][1]=a10;
+  a08=arg[2]? arg[2][2] : 0;
+  a13=casadi_fabs(a08);
+  a13=(a13<=a02);
+  a08=(a13?a08:0);
+  a11=(!a13);
+  a14=arg[0]? arg[0][2] : 0;
+  a15=arg[1]? arg[1][2] : 0;
+  a15=(a05-a15);
+  a16=arg[3]? arg[3][2] : 0;
+  a15=(a15*a16);
+  a14=(a14+a15);
+  a11=(a11?a14:0);
+  a08=(a08+a11);
+  a11=(a08<a03);
+  a14=(a11?a03:0);
+  a11=(!a11);
+  a15=(a02<a08);
+  a17=(a15?a02:0);
+  a15=(!a15);
+  a15=(a15?a08:0);
+  a17=(a17+a15);
+  a11=(a11?a17:0);
+  a14=(a14+a11);
+  if (res[0]!=0) res[0][2]=a14;
+  a11=arg[2]? arg[2][3] : 0;
+  a17=casadi_fabs(a11);
+  a15=1000.;
+  a17=(a17<=a15);
+  a11=(a17?a11:0);
+  a18=(!a17);
+  a19=arg[0]? arg[0][3] : 0;
+  a20=arg[1]? arg[1][3] : 0;
+  a20=(a05-a20);
+  a21=arg[4]? arg[4][0] : 0;
+  a20=(a20*a21);
+  a19=(a19+a20);
+  a18=(a18?a19:0);
+  a11=(a11+a18);
+  a18=-1000.;
+  a19=(a11<a18);
+  a20=(a19?a18:0);
+  a19=(!a19);
+  a22=(a15<a11);
+  a23=(a22?a15:0);
+  a22=(!a22);
+  a22=(a22?a11:0);
+  a23=(a23+a22);
+  a19=(a19?a23:0);
+  a20=(a20+a19);
+  if (res[0]!=0) res[0][3]=a20;
+  a19=arg[2]? arg[2][4] : 0;
+  a23=casadi_fabs(a19);
+  a23=(a23<=a15);
+  a19=(a23?a19:0);
+  a22=(!a23);
+  a24=arg[0]? arg[0][4] : 0;
+  a25=arg[1]? arg[1][4] : 0;
+  a25=(a05-a25);
+  a26=arg[4]? arg[4][1] : 0;
+  a25=(a25*a26);
+  a24=(a24+a25);
+  a22=(a22?a24:0);
+  a19=(a19+a22);
+  a22=(a19<a18);
+  a24=(a22?a18:0);
+  a22=(!a22);
+  a25=(a15<a19);
+  a27=(a25?a15:0);
+  a25=(!a25);
+  a25=(a25?a19:0);
+  a27=(a27+a25);
+  a22=(a22?a27:0);
+  a24=(a24+a22);
+  if (res[0]!=0) res[0][4]=a24;
+  a22=arg[2]? arg[2][5] : 0;
+  a27=casadi_fabs(a22);
+  a27=(a27<=a15);
+  a22=(a27?a22:0);
+  a25=(!a27);
+  a28=arg[0]? arg[0][5] : 0;
+  a29=arg[1]? arg[1][5] : 0;
+  a29=(a05-a29);
+  a30=arg[4]? arg[4][2] : 0;
+  a29=(a29*a30);
+  a28=(a28+a29);
+  a25=(a25?a28:0);
+  a22=(a22+a25);
+  a25=(a22<a18);
+  a28=(a25?a18:0);
+  a25=(!a25);
+  a29=(a15<a22);
+  a31=(a29?a15:0);
+  a29=(!a29);
+  a29=(a29?a22:0);
+  a31=(a31+a29);
+  a25=(a25?a31:0);
+  a28=(a28+a25);
+  if (res[0]!=0) res[0][5]=a28;
+  a25=arg[1]? arg[1][6] : 0;
+  a31=0.;
+  a29=arg[0]? arg[0][6] : 0;
+  a32=(a31<=a29);
+  a25=(a25*a32);
+  a32=(a29<a05);
+  a25=(a25*a32);
+  a29=(a25*a29);
+  a32=(a29<a18);
+  a33=(a32?a18:0);
+  a32=(!a32);
+  a34=(a15<a29);
+  a35=(a34?a15:0);
+  a34=(!a34);
+  a34=(a34?a29:0);
+  a35=(a35+a34);
+  a32=(a32?a35:0);
+  a33=(a33+a32);
+  if (res[0]!=0) res[0][6]=a33;
+  a32=arg[1]? arg[1][7] : 0;
+  a35=arg[0]? arg[0][7] : 0;
+  a34=(a31<=a35);
+  a32=(a32*a34);
+  a34=(a35<a05);
+  a32=(a32*a34);
+  a35=(a32*a35);
+  a34=(a35<a18);
+  a29=(a34?a18:0);
+  a34=(!a34);
+  a36=(a15<a35);
+  a37=(a36?a15:0);
+  a36=(!a36);
+  a36=(a36?a35:0);
+  a37=(a37+a36);
+  a34=(a34?a37:0);
+  a29=(a29+a34);
+  if (res[0]!=0) res[0][7]=a29;
+  a34=arg[1]? arg[1][8] : 0;
+  a37=arg[0]? arg[0][8] : 0;
+  a36=(a31<=a37);
+  a34=(a34*a36);
+  a36=(a37<a05);
+  a34=(a34*a36);
+  a37=(a34*a37);
+  a36=(a37<a18);
+  a18=(a36?a18:0);
+  a36=(!a36);
+  a35=(a15<a37);
+  a15=(a35?a15:0);
+  a35=(!a35);
+  a35=(a35?a37:0);
+  a15=(a15+a35);
+  a36=(a36?a15:0);
+  a18=(a18+a36);
+  if (res[0]!=0) res[0][8]=a18;
+  a36=arg[0]? arg[0][415] : 0;
+  a15=arg[1]? arg[1][415] : 0;
+  a15=(a05-a15);
+  a36=(a36+a15);
+  a15=(a01?a36:0);
+  a35=(!a01);
+  a37=arg[0]? arg[0][413] : 0;
+  a38=arg[1]? arg[1][413] : 0;
+  a38=(a05-a38);
+  a37=(a37+a38);
+  a35=(a35?a37:0);
+  a15=(a15+a35);
+  a35=999999999998.;
+  a38=casadi_sq(a15);
+  a39=(a09?a36:0);
+  a40=(!a09);
+  a40=(a40?a37:0);
+  a39=(a39+a40);
+  a40=casadi_sq(a39);
+  a38=(a38+a40);
+  a40=(a13?a36:0);
+  a41=(!a13);
+  a41=(a41?a37:0);
+  a40=(a40+a41);
+  a41=casadi_sq(a40);
+  a38=(a38+a41);
+  a41=(a17?a36:0);
+  a42=(!a17);
+  a42=(a42?a37:0);
+  a41=(a41+a42);
+  a42=casadi_sq(a41);
+  a38=(a38+a42);
+  a42=(a23?a36:0);
+  a43=(!a23);
+  a43=(a43?a37:0);
+  a42=(a42+a43);
+  a43=casadi_sq(a42);
+  a38=(a38+a43);
+  a43=(a27?a36:0);
+  a44=(!a27);
+  a44=(a44?a37:0);
+  a43=(a43+a44);
+  a44=casadi_sq(a43);
+  a38=(a38+a44);
+  a44=arg[1]? arg[1][69] : 0;
+  a25=(a25*a44);
+  a44=arg[0]? arg[0][69] : 0;
+  a45=(a31<a44);
+  a25=(a25*a45);
+  a45=(a44<a37);
+  a25=(a25*a45);
+  a44=(a25?a44:0);
+  a25=(!a25);
+  a25=(a25?a37:0);
+  a44=(a44+a25);
+  a25=casadi_sq(a44);
+  a38=(a38+a25);
+  a25=arg[1]? arg[1][79] : 0;
+  a32=(a32*a25);
+  a25=arg[0]? arg[0][79] : 0;
+  a45=(a31<a25);
+  a32=(a32*a45);
+  a45=(a25<a37);
+  a32=(a32*a45);
+  a25=(a32?a25:0);
+  a32=(!a32);
+  a32=(a32?a37:0);
+  a25=(a25+a32);
+  a32=casadi_sq(a25);
+  a38=(a38+a32);
+  a32=arg[1]? arg[1][89] : 0;
+  a34=(a34*a32);
+  a32=arg[0]? arg[0][89] : 0;
+  a45=(a31<a32);
+  a34=(a34*a45);
+  a45=(a32<a37);
+  a34=(a34*a45);
+  a32=(a34?a32:0);
+  a34=(!a34);
+  a34=(a34?a37:0);
+  a32=(a32+a34);
+  a34=casadi_sq(a32);
+  a38=(a38+a34);
+  a35=(a35<a38);
+  a34=9.9999999999899999e+05;
+  a38=sqrt(a38);
+  a38=(a34/a38);
+  a38=(a35?a38:0);
+  a35=(!a35);
+  a35=(a35?a05:0);
+  a38=(a38+a35);
+  a15=(a15*a38);
+  a35=(a15<a31);
+  a35=(!a35);
+  a35=(a35?a15:0);
+  if (res[0]!=0) res[0][9]=a35;
+  if (res[0]!=0) res[0][10]=a31;
+  if (res[0]!=0) res[0][11]=a31;
+  if (res[0]!=0) res[0][12]=a31;
+  if (res[0]!=0) res[0][13]=a31;
+  if (res[0]!=0) res[0][14]=a31;
+  if (res[0]!=0) res[0][15]=a31;
+  if (res[0]!=0) res[0][16]=a31;
+  if (res[0]!=0) res[0][17]=a31;
+  if (res[0]!=0) res[0][18]=a31;
+  a39=(a39*a38);
+  a35=(a39<a31);
+  a35=(!a35);
+  a35=(a35?a39:0);
+  if (res[0]!=0) res[0][19]=a35;
+  if (res[0]!=0) res[0][20]=a31;
+  if (res[0]!=0) res[0][21]=a31;
+  if (res[0]!=0) res[0][22]=a31;
+  if (res[0]!=0) res[0][23]=a31;
+  if (res[0]!=0) res[0][24]=a31;
+  if (res[0]!=0) res[0][25]=a31;
+  if (res[0]!=0) res[0][26]=a31;
+  if (res[0]!=0) res[0][27]=a31;
+  if (res[0]!=0) res[0][28]=a31;
+  a40=(a40*a38);
+  a35=(a40<a31);
+  a35=(!a35);
+  a35=(a35?a40:0);
+  if (res[0]!=0) res[0][29]=a35;
+  if (res[0]!=0) res[0][30]=a31;
+  if (res[0]!=0) res[0][31]=a31;
+  if (res[0]!=0) res[0][32]=a31;
+  if (res[0]!=0) res[0][33]=a31;
+  if (res[0]!=0) res[0][34]=a31;
+  if (res[0]!=0) res[0][35]=a31;
+  if (res[0]!=0) res[0][36]=a31;
+  if (res[0]!=0) res[0][37]=a31;
+  if (res[0]!=0) res[0][38]=a31;
+  a41=(a41*a38);
+  a35=(a41<a31);
+  a35=(!a35);
+  a35=(a35?a41:0);
+  if (res[0]!=0) res[0][39]=a35;
+  if (res[0]!=0) res[0][40]=a31;
+  if (res[0]!=0) res[0][41]=a31;
+  if (res[0]!=0) res[0][42]=a31;
+  if (res[0]!=0) res[0][43]=a31;
+  if (res[0]!=0) res[0][44]=a31;
+  if (res[0]!=0) res[0][45]=a31;
+  if (res[0]!=0) res[0][46]=a31;
+  if (res[0]!=0) res[0][47]=a31;
+  if (res[0]!=0) res[0][48]=a31;
+  a42=(a42*a38);
+  a35=(a42<a31);
+  a35=(!a35);
+  a35=(a35?a42:0);
+  if (res[0]!=0) res[0][49]=a35;
+  if (res[0]!=0) res[0][50]=a31;
+  if (res[0]!=0) res[0][51]=a31;
+  if (res[0]!=0) res[0][52]=a31;
+  if (res[0]!=0) res[0][53]=a31;
+  if (res[0]!=0) res[0][54]=a31;
+  if (res[0]!=0) res[0][55]=a31;
+  if (res[0]!=0) res[0][56]=a31;
+  if (res[0]!=0) res[0][57]=a31;
+  if (res[0]!=0) res[0][58]=a31;
+  a43=(a43*a38);
+  a35=(a43<a31);
+  a35=(!a35);
+  a35=(a35?a43:0);
+  if (res[0]!=0) res[0][59]=a35;
+  if (res[0]!=0) res[0][60]=a31;
+  if (res[0]!=0) res[0][61]=a31;
+  if (res[0]!=0) res[0][62]=a31;
+  if (res[0]!=0) res[0][63]=a31;
+  if (res[0]!=0) res[0][64]=a31;
+  if (res[0]!=0) res[0][65]=a31;
+  if (res[0]!=0) res[0][66]=a31;
+  if (res[0]!=0) res[0][67]=a31;
+  if (res[0]!=0) res[0][68]=a31;
+  a44=(a44*a38);
+  a35=(a44<a31);
+  a35=(!a35);
+  a35=(a35?a44:0);
+  if (res[0]!=0) res[0][69]=a35;
+  if (res[0]!=0) res[0][70]=a31;
+  if (res[0]!=0) res[0][71]=a31;
+  if (res[0]!=0) res[0][72]=a31;
+  if (res[0]!=0) res[0][73]=a31;
+  if (res[0]!=0) res[0][74]=a31;
+  if (res[0]!=0) res[0][75]=a31;
+  if (res[0]!=0) res[0][76]=a31;
+  if (res[0]!=0) res[0][77]=a31;
+  if (res[0]!=0) res[0][78]=a31;
+  a25=(a25*a38);
+  a44=(a25<a31);
+  a44=(!a44);
+  a44=(a44?a25:0);
+  if (res[0]!=0) res[0][79]=a44;
+  if (res[0]!=0) res[0][80]=a31;
+  if (res[0]!=0) res[0][81]=a31;
+  if (res[0]!=0) res[0][82]=a31;
+  if (res[0]!=0) res[0][83]=a31;
+  if (res[0]!=0) res[0][84]=a31;
+  if (res[0]!=0) res[0][85]=a31;
+  if (res[0]!=0) res[0][86]=a31;
+  if (res[0]!=0) res[0][87]=a31;
+  if (res[0]!=0) res[0][88]=a31;
+  a32=(a32*a38);
+  a38=(a32<a31);
+  a38=(!a38);
+  a38=(a38?a32:0);
+  if (res[0]!=0) res[0][89]=a38;
+  a32=arg[0]? arg[0][414] : 0;
+  a25=arg[1]? arg[1][414] : 0;
+  a25=(a05-a25);
+  a32=(a32+a25);
+  a25=(a34<a32);
+  a43=(a25?a34:0);
+  a25=(!a25);
+  a25=(a25?a32:0);
+  a43=(a43+a25);
+  if (res[0]!=0) res[0][90]=a43;
+  if (res[0]!=0) res[0][91]=a31;
+  if (res[0]!=0) res[0][92]=a31;
+  if (res[0]!=0) res[0][93]=a31;
+  if (res[0]!=0) res[0][94]=a31;
+  if (res[0]!=0) res[0][95]=a31;
+  if (res[0]!=0) res[0][96]=a31;
+  if (res[0]!=0) res[0][97]=a31;
+  if (res[0]!=0) res[0][98]=a31;
+  if (res[0]!=0) res[0][99]=a31;
+  a43=(a34<a32);
+  a25=(a43?a34:0);
+  a43=(!a43);
+  a43=(a43?a32:0);
+  a25=(a25+a43);
+  if (res[0]!=0) res[0][100]=a25;
+  if (res[0]!=0) res[0][101]=a31;
+  if (res[0]!=0) res[0][102]=a31;
+  if (res[0]!=0) res[0][103]=a31;
+  if (res[0]!=0) res[0][104]=a31;
+  if (res[0]!=0) res[0][105]=a31;
+  if (res[0]!=0) res[0][106]=a31;
+  if (res[0]!=0) res[0][107]=a31;
+  if (res[0]!=0) res[0][108]=a31;
+  if (res[0]!=0) res[0][109]=a31;
+  a25=(a34<a32);
+  a43=(a25?a34:0);
+  a25=(!a25);
+  a25=(a25?a32:0);
+  a43=(a43+a25);
+  if (res[0]!=0) res[0][110]=a43;
+  if (res[0]!=0) res[0][111]=a31;
+  if (res[0]!=0) res[0][112]=a31;
+  if (res[0]!=0) res[0][113]=a31;
+  if (res[0]!=0) res[0][114]=a31;
+  if (res[0]!=0) res[0][115]=a31;
+  if (res[0]!=0) res[0][116]=a31;
+  if (res[0]!=0) res[0][117]=a31;
+  if (res[0]!=0) res[0][118]=a31;
+  if (res[0]!=0) res[0][119]=a31;
+  a43=(a34<a32);
+  a25=(a43?a34:0);
+  a43=(!a43);
+  a43=(a43?a32:0);
+  a25=(a25+a43);
+  if (res[0]!=0) res[0][120]=a25;
+  if (res[0]!=0) res[0][121]=a31;
+  if (res[0]!=0) res[0][122]=a31;
+  if (res[0]!=0) res[0][123]=a31;
+  if (res[0]!=0) res[0][124]=a31;
+  if (res[0]!=0) res[0][125]=a31;
+  if (res[0]!=0) res[0][126]=a31;
+  if (res[0]!=0) res[0][127]=a31;
+  if (res[0]!=0) res[0][128]=a31;
+  if (res[0]!=0) res[0][129]=a31;
+  a25=(a34<a32);
+  a43=(a25?a34:0);
+  a25=(!a25);
+  a25=(a25?a32:0);
+  a43=(a43+a25);
+  if (res[0]!=0) res[0][130]=a43;
+  if (res[0]!=0) res[0][131]=a31;
+  if (res[0]!=0) res[0][132]=a31;
+  if (res[0]!=0) res[0][133]=a31;
+  if (res[0]!=0) res[0][134]=a31;
+  if (res[0]!=0) res[0][135]=a31;
+  if (res[0]!=0) res[0][136]=a31;
+  if (res[0]!=0) res[0][137]=a31;
+  if (res[0]!=0) res[0][138]=a31;
+  if (res[0]!=0) res[0][139]=a31;
+  a43=(a34<a32);
+  a25=(a43?a34:0);
+  a43=(!a43);
+  a43=(a43?a32:0);
+  a25=(a25+a43);
+  if (res[0]!=0) res[0][140]=a25;
+  if (res[0]!=0) res[0][141]=a31;
+  if (res[0]!=0) res[0][142]=a31;
+  if (res[0]!=0) res[0][143]=a31;
+  if (res[0]!=0) res[0][144]=a31;
+  if (res[0]!=0) res[0][145]=a31;
+  if (res[0]!=0) res[0][146]=a31;
+  if (res[0]!=0) res[0][147]=a31;
+  if (res[0]!=0) res[0][148]=a31;
+  if (res[0]!=0) res[0][149]=a31;
+  if (res[0]!=0) res[0][150]=a32;
+  if (res[0]!=0) res[0][151]=a31;
+  if (res[0]!=0) res[0][152]=a31;
+  if (res[0]!=0) res[0][153]=a31;
+  if (res[0]!=0) res[0][154]=a31;
+  if (res[0]!=0) res[0][155]=a31;
+  if (res[0]!=0) res[0][156]=a31;
+  if (res[0]!=0) res[0][157]=a31;
+  if (res[0]!=0) res[0][158]=a31;
+  if (res[0]!=0) res[0][159]=a31;
+  if (res[0]!=0) res[0][160]=a32;
+  if (res[0]!=0) res[0][161]=a31;
+  if (res[0]!=0) res[0][162]=a31;
+  if (res[0]!=0) res[0][163]=a31;
+  if (res[0]!=0) res[0][164]=a31;
+  if (res[0]!=0) res[0][165]=a31;
+  if (res[0]!=0) res[0][166]=a31;
+  if (res[0]!=0) res[0][167]=a31;
+  if (res[0]!=0) res[0][168]=a31;
+  if (res[0]!=0) res[0][169]=a31;
+  if (res[0]!=0) res[0][170]=a32;
+  a25=(a34<a36);
+  a43=(a25?a34:0);
+  a25=(!a25);
+  a25=(a25?a36:0);
+  a43=(a43+a25);
+  if (res[0]!=0) res[0][171]=a43;
+  if (res[0]!=0) res[0][172]=a31;
+  if (res[0]!=0) res[0][173]=a31;
+  if (res[0]!=0) res[0][174]=a31;
+  if (res[0]!=0) res[0][175]=a31;
+  if (res[0]!=0) res[0][176]=a31;
+  if (res[0]!=0) res[0][177]=a31;
+  a43=(a34<a36);
+  a25=(a43?a34:0);
+  a43=(!a43);
+  a43=(a43?a36:0);
+  a25=(a25+a43);
+  if (res[0]!=0) res[0][178]=a25;
+  if (res[0]!=0) res[0][179]=a31;
+  if (res[0]!=0) res[0][180]=a31;
+  if (res[0]!=0) res[0][181]=a31;
+  if (res[0]!=0) res[0][182]=a31;
+  if (res[0]!=0) res[0][183]=a31;
+  if (res[0]!=0) res[0][184]=a31;
+  a25=(a34<a36);
+  a43=(a25?a34:0);
+  a25=(!a25);
+  a25=(a25?a36:0);
+  a43=(a43+a25);
+  if (res[0]!=0) res[0][185]=a43;
+  if (res[0]!=0) res[0][186]=a31;
+  if (res[0]!=0) res[0][187]=a31;
+  if (res[0]!=0) res[0][188]=a31;
+  if (res[0]!=0) res[0][189]=a31;
+  if (res[0]!=0) res[0][190]=a31;
+  if (res[0]!=0) res[0][191]=a31;
+  a43=(a34<a36);
+  a25=(a43?a34:0);
+  a43=(!a43);
+  a43=(a43?a36:0);
+  a25=(a25+a43);
+  if (res[0]!=0) res[0][192]=a25;
+  if (res[0]!=0) res[0][193]=a31;
+  if (res[0]!=0) res[0][194]=a31;
+  if (res[0]!=0) res[0][195]=a31;
+  if (res[0]!=0) res[0][196]=a31;
+  if (res[0]!=0) res[0][197]=a31;
+  if (res[0]!=0) res[0][198]=a31;
+  a25=(a34<a36);
+  a43=(a25?a34:0);
+  a25=(!a25);
+  a25=(a25?a36:0);
+  a43=(a43+a25);
+  if (res[0]!=0) res[0][199]=a43;
+  if (res[0]!=0) res[0][200]=a31;
+  if (res[0]!=0) res[0][201]=a31;
+  if (res[0]!=0) res[0][202]=a31;
+  if (res[0]!=0) res[0][203]=a31;
+  if (res[0]!=0) res[0][204]=a31;
+  if (res[0]!=0) res[0][205]=a31;
+  a43=(a34<a36);
+  a34=(a43?a34:0);
+  a43=(!a43);
+  a43=(a43?a36:0);
+  a34=(a34+a43);
+  if (res[0]!=0) res[0][206]=a34;
+  if (res[0]!=0) res[0][207]=a31;
+  if (res[0]!=0) res[0][208]=a31;
+  if (res[0]!=0) res[0][209]=a31;
+  if (res[0]!=0) res[0][210]=a31;
+  if (res[0]!=0) res[0][211]=a31;
+  if (res[0]!=0) res[0][212]=a31;
+  if (res[0]!=0) res[0][213]=a31;
+  if (res[0]!=0) res[0][214]=a31;
+  if (res[0]!=0) res[0][215]=a31;
+  if (res[0]!=0) res[0][216]=a31;
+  if (res[0]!=0) res[0][217]=a31;
+  if (res[0]!=0) res[0][218]=a31;
+  if (res[0]!=0) res[0][219]=a31;
+  if (res[0]!=0) res[0][220]=a31;
+  if (res[0]!=0) res[0][221]=a31;
+  if (res[0]!=0) res[0][222]=a31;
+  if (res[0]!=0) res[0][223]=a31;
+  if (res[0]!=0) res[0][224]=a31;
+  if (res[0]!=0) res[0][225]=a31;
+  if (res[0]!=0) res[0][226]=a31;
+  if (res[0]!=0) res[0][227]=a31;
+  if (res[0]!=0) res[0][228]=a31;
+  if (res[0]!=0) res[0][229]=a31;
+  if (res[0]!=0) res[0][230]=a31;
+  if (res[0]!=0) res[0][231]=a31;
+  if (res[0]!=0) res[0][232]=a31;
+  if (res[0]!=0) res[0][233]=a31;
+  if (res[0]!=0) res[0][234]=a31;
+  if (res[0]!=0) res[0][235]=a31;
+  if (res[0]!=0) res[0][236]=a31;
+  if (res[0]!=0) res[0][237]=a31;
+  if (res[0]!=0) res[0][238]=a31;
+  if (res[0]!=0) res[0][239]=a31;
+  if (res[0]!=0) res[0][240]=a31;
+  if (res[0]!=0) res[0][241]=a31;
+  if (res[0]!=0) res[0][242]=a31;
+  if (res[0]!=0) res[0][243]=a31;
+  if (res[0]!=0) res[0][244]=a31;
+  if (res[0]!=0) res[0][245]=a31;
+  if (res[0]!=0) res[0][246]=a31;
+  if (res[0]!=0) res[0][247]=a31;
+  if (res[0]!=0) res[0][248]=a31;
+  if (res[0]!=0) res[0][249]=a31;
+  if (res[0]!=0) res[0][250]=a31;
+  if (res[0]!=0) res[0][251]=a31;
+  if (res[0]!=0) res[0][252]=a31;
+  if (res[0]!=0) res[0][253]=a31;
+  if (res[0]!=0) res[0][254]=a31;
+  if (res[0]!=0) res[0][255]=a31;
+  if (res[0]!=0) res[0][256]=a31;
+  if (res[0]!=0) res[0][257]=a31;
+  if (res[0]!=0) res[0][258]=a31;
+  if (res[0]!=0) res[0][259]=a31;
+  if (res[0]!=0) res[0][260]=a31;
+  if (res[0]!=0) res[0][261]=a31;
+  if (res[0]!=0) res[0][262]=a31;
+  if (res[0]!=0) res[0][263]=a31;
+  if (res[0]!=0) res[0][264]=a31;
+  if (res[0]!=0) res[0][265]=a31;
+  if (res[0]!=0) res[0][266]=a31;
+  if (res[0]!=0) res[0][267]=a31;
+  if (res[0]!=0) res[0][268]=a31;
+  if (res[0]!=0) res[0][269]=a31;
+  if (res[0]!=0) res[0][270]=a31;
+  if (res[0]!=0) res[0][271]=a31;
+  if (res[0]!=0) res[0][272]=a31;
+  if (res[0]!=0) res[0][273]=a31;
+  if (res[0]!=0) res[0][274]=a31;
+  if (res[0]!=0) res[0][275]=a31;
+  if (res[0]!=0) res[0][276]=a31;
+  if (res[0]!=0) res[0][277]=a31;
+  if (res[0]!=0) res[0][278]=a31;
+  if (res[0]!=0) res[0][279]=a31;
+  if (res[0]!=0) res[0][280]=a31;
+  if (res[0]!=0) res[0][281]=a31;
+  if (res[0]!=0) res[0][282]=a31;
+  if (res[0]!=0) res[0][283]=a31;
+  if (res[0]!=0) res[0][284]=a31;
+  if (res[0]!=0) res[0][285]=a31;
+  if (res[0]!=0) res[0][286]=a31;
+  if (res[0]!=0) res[0][287]=a31;
+  if (res[0]!=0) res[0][288]=a31;
+  if (res[0]!=0) res[0][289]=a31;
+  if (res[0]!=0) res[0][290]=a31;
+  if (res[0]!=0) res[0][291]=a31;
+  if (res[0]!=0) res[0][292]=a31;
+  if (res[0]!=0) res[0][293]=a31;
+  if (res[0]!=0) res[0][294]=a31;
+  if (res[0]!=0) res[0][295]=a31;
+  if (res[0]!=0) res[0][296]=a31;
+  if (res[0]!=0) res[0][297]=a31;
+  if (res[0]!=0) res[0][298]=a31;
+  if (res[0]!=0) res[0][299]=a31;
+  if (res[0]!=0) res[0][300]=a31;
+  if (res[0]!=0) res[0][301]=a31;
+  if (res[0]!=0) res[0][302]=a31;
+  if (res[0]!=0) res[0][303]=a31;
+  if (res[0]!=0) res[0][304]=a31;
+  if (res[0]!=0) res[0][305]=a31;
+  if (res[0]!=0) res[0][306]=a31;
+  if (res[0]!=0) res[0][307]=a31;
+  if (res[0]!=0) res[0][308]=a31;
+  if (res[0]!=0) res[0][309]=a31;
+  if (res[0]!=0) res[0][310]=a31;
+  if (res[0]!=0) res[0][311]=a31;
+  if (res[0]!=0) res[0][312]=a31;
+  if (res[0]!=0) res[0][313]=a31;
+  if (res[0]!=0) res[0][314]=a31;
+  if (res[0]!=0) res[0][315]=a31;
+  if (res[0]!=0) res[0][316]=a31;
+  if (res[0]!=0) res[0][317]=a31;
+  if (res[0]!=0) res[0][318]=a31;
+  if (res[0]!=0) res[0][319]=a31;
+  if (res[0]!=0) res[0][320]=a31;
+  if (res[0]!=0) res[0][321]=a31;
+  if (res[0]!=0) res[0][322]=a31;
+  if (res[0]!=0) res[0][323]=a31;
+  if (res[0]!=0) res[0][324]=a31;
+  if (res[0]!=0) res[0][325]=a31;
+  if (res[0]!=0) res[0][326]=a31;
+  if (res[0]!=0) res[0][327]=a31;
+  if (res[0]!=0) res[0][328]=a31;
+  if (res[0]!=0) res[0][329]=a31;
+  if (res[0]!=0) res[0][330]=a31;
+  if (res[0]!=0) res[0][331]=a31;
+  if (res[0]!=0) res[0][332]=a31;
+  if (res[0]!=0) res[0][333]=a31;
+  if (res[0]!=0) res[0][334]=a31;
+  if (res[0]!=0) res[0][335]=a31;
+  if (res[0]!=0) res[0][336]=a31;
+  if (res[0]!=0) res[0][337]=a31;
+  if (res[0]!=0) res[0][338]=a31;
+  if (res[0]!=0) res[0][339]=a31;
+  if (res[0]!=0) res[0][340]=a31;
+  if (res[0]!=0) res[0][341]=a31;
+  if (res[0]!=0) res[0][342]=a31;
+  if (res[0]!=0) res[0][343]=a31;
+  if (res[0]!=0) res[0][344]=a31;
+  if (res[0]!=0) res[0][345]=a31;
+  if (res[0]!=0) res[0][346]=a31;
+  if (res[0]!=0) res[0][347]=a31;
+  if (res[0]!=0) res[0][348]=a31;
+  if (res[0]!=0) res[0][349]=a31;
+  if (res[0]!=0) res[0][350]=a31;
+  if (res[0]!=0) res[0][351]=a31;
+  if (res[0]!=0) res[0][352]=a31;
+  if (res[0]!=0) res[0][353]=a31;
+  if (res[0]!=0) res[0][354]=a31;
+  if (res[0]!=0) res[0][355]=a31;
+  if (res[0]!=0) res[0][356]=a31;
+  if (res[0]!=0) res[0][357]=a31;
+  if (res[0]!=0) res[0][358]=a31;
+  if (res[0]!=0) res[0][359]=a31;
+  if (res[0]!=0) res[0][360]=a31;
+  if (res[0]!=0) res[0][361]=a31;
+  if (res[0]!=0) res[0][362]=a31;
+  if (res[0]!=0) res[0][363]=a31;
+  if (res[0]!=0) res[0][364]=a31;
+  if (res[0]!=0) res[0][365]=a31;
+  if (res[0]!=0) res[0][366]=a31;
+  if (res[0]!=0) res[0][367]=a31;
+  if (res[0]!=0) res[0][368]=a31;
+  if (res[0]!=0) res[0][369]=a31;
+  if (res[0]!=0) res[0][370]=a31;
+  if (res[0]!=0) res[0][371]=a31;
+  if (res[0]!=0) res[0][372]=a31;
+  if (res[0]!=0) res[0][373]=a31;
+  if (res[0]!=0) res[0][374]=a31;
+  if (res[0]!=0) res[0][375]=a31;
+  if (res[0]!=0) res[0][376]=a31;
+  if (res[0]!=0) res[0][377]=a31;
+  if (res[0]!=0) res[0][378]=a31;
+  if (res[0]!=0) res[0][379]=a31;
+  if (res[0]!=0) res[0][380]=a31;
+  if (res[0]!=0) res[0][381]=a31;
+  if (res[0]!=0) res[0][382]=a31;
+  if (res[0]!=0) res[0][383]=a31;
+  if (res[0]!=0) res[0][384]=a31;
+  if (res[0]!=0) res[0][385]=a05;
+  a34=arg[0]? arg[0][412] : 0;
+  a43=arg[1]? arg[1][412] : 0;
+  a43=(a05-a43);
+  a34=(a34+a43);
+  a43=(a34==a31);
+  a25=arg[0]? arg[0][411] : 0;
+  a42=9.9999999999999998e-13;
+  a41=(a25-a42);
+  a41=(a41<=a31);
+  a40=3.;
+  a35=sqrt(a35);
+  a35=(a40*a35);
+  a35=(a33-a35);
+  a39=casadi_fmax(a35,a31);
+  a39=(a41*a39);
+  a15=arg[0]? arg[0][398] : 0;
+  a45=(a05<a15);
+  a46=(a45?a05:0);
+  a45=(!a45);
+  a47=(a15<a31);
+  a47=(!a47);
+  a47=(a47?a15:0);
+  a45=(a45?a47:0);
+  a46=(a46+a45);
+  a45=2.0000000000000002e-05;
+  a46=(a46-a45);
+  a46=casadi_fmax(a31,a46);
+  a39=casadi_fmax(a39,a46);
+  a46=arg[0]? arg[0][410] : 0;
+  a47=arg[1]? arg[1][410] : 0;
+  a47=(a05-a47);
+  a46=(a46+a47);
+  a47=(a39-a46);
+  a42=casadi_fmax(a46,a42);
+  a47=(a47/a42);
+  a47=casadi_fmax(a31,a47);
+  a47=casadi_fmin(a05,a47);
+  a15=casadi_sq(a47);
+  a47=(2.*a47);
+  a47=(a40-a47);
+  a15=(a15*a47);
+  a15=(a05-a15);
+  a44=sqrt(a44);
+  a44=(a40*a44);
+  a44=(a29-a44);
+  a47=casadi_fmax(a44,a31);
+  a47=(a41*a47);
+  a48=arg[0]? arg[0][399] : 0;
+  a49=(a05<a48);
+  a50=(a49?a05:0);
+  a49=(!a49);
+  a51=(a48<a31);
+  a51=(!a51);
+  a51=(a51?a48:0);
+  a49=(a49?a51:0);
+  a50=(a50+a49);
+  a50=(a50-a45);
+  a50=casadi_fmax(a31,a50);
+  a47=casadi_fmax(a47,a50);
+  a50=(a47-a46);
+  a50=(a50/a42);
+  a50=casadi_fmax(a31,a50);
+  a50=casadi_fmin(a05,a50);
+  a49=casadi_sq(a50);
+  a50=(2.*a50);
+  a50=(a40-a50);
+  a49=(a49*a50);
+  a49=(a05-a49);
+  a50=casadi_fmin(a15,a49);
+  a38=sqrt(a38);
+  a38=(a40*a38);
+  a38=(a18-a38);
+  a51=casadi_fmax(a38,a31);
+  a51=(a41*a51);
+  a48=arg[0]? arg[0][400] : 0;
+  a52=(a05<a48);
+  a53=(a52?a05:0);
+  a52=(!a52);
+  a54=(a48<a31);
+  a54=(!a54);
+  a54=(a54?a48:0);
+  a52=(a52?a54:0);
+  a53=(a53+a52);
+  a53=(a53-a45);
+  a53=casadi_fmax(a31,a53);
+  a51=casadi_fmax(a51,a53);
+  a53=(a51-a46);
+  a53=(a53/a42);
+  a53=casadi_fmax(a31,a53);
+  a53=casadi_fmin(a05,a53);
+  a42=casadi_sq(a53);
+  a53=(2.*a53);
+  a53=(a40-a53);
+  a42=(a42*a53);
+  a42=(a05-a42);
+  a50=casadi_fmin(a50,a42);
+  a50=(a43?a50:0);
+  a43=(!a43);
+  a53=(a34==a05);
+  a53=(a53?a05:0);
+  a43=(a43?a53:0);
+  a50=(a50+a43);
+  a43=5.3270000000000006e-01;
+  a53=1.0940000000000000e-01;
+  a45=sin(a10);
+  a52=casadi_sq(a45);
+  a52=(a53*a52);
+  a52=(a43+a52);
+  a54=2.2900000000000000e-02;
+  a48=cos(a10);
+  a55=casadi_sq(a48);
+  a55=(a54*a55);
+  a52=(a52+a55);
+  a55=5.9100000000000000e-02;
+  a56=sin(a14);
+  a57=casadi_sq(a56);
+  a57=(a55*a57);
+  a52=(a52+a57);
+  a57=-5.4000000000000003e-03;
+  a58=cos(a14);
+  a59=casadi_sq(a58);
+  a59=(a57*a59);
+  a52=(a52+a59);
+  a59=3.0200000000000001e-02;
+  a60=(a59*a45);
+  a60=(a60*a56);
+  a52=(a52+a60);
+  a60=arg[5]? arg[5][0] : 0;
+  a61=-3.7824028016882977e-01;
+  a62=(a06-a00);
+  a63=(a61*a62);
+  a64=-1.1772137769230040e-01;
+  a65=(a20-a11);
+  a66=(a64*a65);
+  a63=(a63+a66);
+  a63=(a60+a63);
+  a52=(a52*a63);
+  a63=sin(a10);
+  a66=(a53*a63);
+  a67=cos(a10);
+  a66=(a66*a67);
+  a68=1.5100000000000001e-02;
+  a69=(a68*a67);
+  a70=sin(a14);
+  a69=(a69*a70);
+  a66=(a66+a69);
+  a66=(a66*a20);
+  a66=(a66*a24);
+  a69=(a68*a63);
+  a71=cos(a14);
+  a69=(a69*a71);
+  a72=(a55*a70);
+  a72=(a72*a71);
+  a69=(a69+a72);
+  a69=(a69*a20);
+  a69=(a69*a28);
+  a66=(a66+a69);
+  a52=(a52+a66);
+  a52=(a50*a52);
+  a66=(a05-a50);
+  a69=sin(a10);
+  a72=casadi_sq(a69);
+  a72=(a53*a72);
+  a43=(a43+a72);
+  a72=cos(a10);
+  a73=casadi_sq(a72);
+  a54=(a54*a73);
+  a43=(a43+a54);
+  a54=sin(a14);
+  a73=casadi_sq(a54);
+  a73=(a55*a73);
+  a43=(a43+a73);
+  a73=cos(a14);
+  a74=casadi_sq(a73);
+  a57=(a57*a74);
+  a43=(a43+a57);
+  a59=(a59*a69);
+  a59=(a59*a54);
+  a43=(a43+a59);
+  a40=(a34==a40);
+  a59=20.;
+  a57=(a59*a65);
+  a57=(a60-a57);
+  a74=40.;
+  a75=-1.;
+  a76=(a59*a62);
+  a76=(a65+a76);
+  a76=(2.*a76);
+  a76=casadi_fmax(a75,a76);
+  a76=casadi_fmin(a05,a76);
+  a76=(a74*a76);
+  a57=(a57-a76);
+  a57=(a40?a57:0);
+  a76=(!a40);
+  a77=6.;
+  a78=casadi_sign(a65);
+  a79=casadi_fabs(a65);
+  a80=3.3333333333333326e-01;
+  a79=pow(a79,a80);
+  a78=(a78*a79);
+  a78=(a77*a78);
+  a60=(a60-a78);
+  a78=casadi_sign(a65);
+  a79=casadi_fabs(a65);
+  a81=1.6666666666666667e+00;
+  a79=pow(a79,a81);
+  a78=(a78*a79);
+  a79=10.;
+  a78=(a78/a79);
+  a78=(a62+a78);
+  a82=5.0000000000000003e-02;
+  a78=(a78/a82);
+  a78=casadi_fmax(a75,a78);
+  a78=casadi_fmin(a05,a78);
+  a78=(a74*a78);
+  a60=(a60-a78);
+  a60=(a76?a60:0);
+  a57=(a57+a60);
+  a43=(a43*a57);
+  a57=sin(a10);
+  a53=(a53*a57);
+  a60=cos(a10);
+  a53=(a53*a60);
+  a78=(a68*a60);
+  a83=sin(a14);
+  a78=(a78*a83);
+  a53=(a53+a78);
+  a53=(a53*a20);
+  a53=(a53*a24);
+  a68=(a68*a57);
+  a78=cos(a14);
+  a68=(a68*a78);
+  a55=(a55*a83);
+  a55=(a55*a78);
+  a68=(a68+a55);
+  a68=(a68*a20);
+  a68=(a68*a28);
+  a53=(a53+a68);
+  a43=(a43+a53);
+  a53=9.4999999999999996e-01;
+  a15=(a05-a15);
+  a15=(a15*a33);
+  a15=casadi_fmax(a31,a15);
+  a15=casadi_fmin(a53,a15);
+  a15=(a05-a15);
+  a43=(a43/a15);
+  a43=(a66*a43);
+  a52=(a52+a43);
+  a52=casadi_fmax(a52,a03);
+  a52=casadi_fmin(a52,a02);
+  if (res[0]!=0) res[0][386]=a52;
+  a43=1.9910000000000000e-01;
+  a15=7.5500000000000003e-03;
+  a48=(a48*a58);
+  a45=(a45*a56);
+  a48=(a48+a45);
+  a45=(a15*a48);
+  a45=(a43+a45);
+  a56=arg[5]? arg[5][1] : 0;
+  a58=(a10-a04);
+  a68=(a61*a58);
+  a55=(a24-a19);
+  a84=(a64*a55);
+  a68=(a68+a84);
+  a68=(a56+a68);
+  a45=(a45*a68);
+  a84=6.0299999999999999e-02;
+  a85=(a15*a48);
+  a85=(a84+a85);
+  a86=arg[5]? arg[5][2] : 0;
+  a87=(a14-a08);
+  a61=(a61*a87);
+  a88=(a28-a22);
+  a64=(a64*a88);
+  a61=(a61+a64);
+  a61=(a86+a61);
+  a85=(a85*a61);
+  a45=(a45+a85);
+  a85=-7.5500000000000003e-03;
+  a64=(a63*a71);
+  a89=(a67*a70);
+  a64=(a64-a89);
+  a89=(a85*a64);
+  a89=(a89*a24);
+  a90=7.7410000000000001e-01;
+  a89=(a89+a90);
+  a89=(a89*a24);
+  a91=4.6899999999999997e-01;
+  a92=(a91*a63);
+  a92=(a92*a67);
+  a93=1.4620000000000000e-01;
+  a94=(a93*a70);
+  a94=(a94*a71);
+  a92=(a92+a94);
+  a94=(a63*a71);
+  a67=(a67*a70);
+  a94=(a94+a67);
+  a94=(a15*a94);
+  a92=(a92+a94);
+  a92=(a92*a20);
+  a92=(a92*a20);
+  a89=(a89-a92);
+  a92=(a15*a64);
+  a92=(a92*a28);
+  a92=(a92*a28);
+  a89=(a89+a92);
+  a45=(a45+a89);
+  a89=-5.1000000000000004e-03;
+  a92=sin(a10);
+  a92=(a89*a92);
+  a94=9.7000000000000003e-03;
+  a67=sin(a14);
+  a95=(a94*a67);
+  a92=(a92+a95);
+  a45=(a45+a92);
+  a45=(a50*a45);
+  a72=(a72*a73);
+  a69=(a69*a54);
+  a72=(a72+a69);
+  a69=(a15*a72);
+  a43=(a43+a69);
+  a69=(a59*a55);
+  a69=(a56-a69);
+  a54=(a59*a58);
+  a54=(a55+a54);
+  a54=(2.*a54);
+  a54=casadi_fmax(a75,a54);
+  a54=casadi_fmin(a05,a54);
+  a54=(a74*a54);
+  a69=(a69-a54);
+  a69=(a40?a69:0);
+  a54=casadi_sign(a55);
+  a73=casadi_fabs(a55);
+  a73=pow(a73,a80);
+  a54=(a54*a73);
+  a54=(a77*a54);
+  a56=(a56-a54);
+  a54=casadi_sign(a55);
+  a73=casadi_fabs(a55);
+  a73=pow(a73,a81);
+  a54=(a54*a73);
+  a54=(a54/a79);
+  a54=(a58+a54);
+  a54=(a54/a82);
+  a54=casadi_fmax(a75,a54);
+  a54=casadi_fmin(a05,a54);
+  a54=(a74*a54);
+  a56=(a56-a54);
+  a56=(a76?a56:0);
+  a69=(a69+a56);
+  a43=(a43*a69);
+  a56=(a15*a72);
+  a84=(a84+a56);
+  a56=(a59*a88);
+  a56=(a86-a56);
+  a59=(a59*a87);
+  a59=(a88+a59);
+  a59=(2.*a59);
+  a59=casadi_fmax(a75,a59);
+  a59=casadi_fmin(a05,a59);
+  a59=(a74*a59);
+  a56=(a56-a59);
+  a40=(a40?a56:0);
+  a56=casadi_sign(a88);
+  a59=casadi_fabs(a88);
+  a59=pow(a59,a80);
+  a56=(a56*a59);
+  a77=(a77*a56);
+  a86=(a86-a77);
+  a77=casadi_sign(a88);
+  a56=casadi_fabs(a88);
+  a56=pow(a56,a81);
+  a77=(a77*a56);
+  a77=(a77/a79);
+  a77=(a87+a77);
+  a77=(a77/a82);
+  a75=casadi_fmax(a75,a77);
+  a75=casadi_fmin(a05,a75);
+  a74=(a74*a75);
+  a86=(a86-a74);
+  a76=(a76?a86:0);
+  a40=(a40+a76);
+  a84=(a84*a40);
+  a43=(a43+a84);
+  a84=(a57*a78);
+  a76=(a60*a83);
+  a84=(a84-a76);
+  a76=(a85*a84);
+  a76=(a76*a24);
+  a76=(a76+a90);
+  a76=(a76*a24);
+  a91=(a91*a57);
+  a91=(a91*a60);
+  a90=(a93*a83);
+  a90=(a90*a78);
+  a91=(a91+a90);
+  a90=(a57*a78);
+  a60=(a60*a83);
+  a90=(a90+a60);
+  a90=(a15*a90);
+  a91=(a91+a90);
+  a91=(a91*a20);
+  a91=(a91*a20);
+  a76=(a76-a91);
+  a91=(a15*a84);
+  a91=(a91*a28);
+  a91=(a91*a28);
+  a76=(a76+a91);
+  a43=(a43+a76);
+  a76=sin(a10);
+  a89=(a89*a76);
+  a76=sin(a14);
+  a91=(a94*a76);
+  a89=(a89+a91);
+  a43=(a43+a89);
+  a49=(a05-a49);
+  a49=(a49*a29);
+  a49=casadi_fmax(a31,a49);
+  a49=casadi_fmin(a53,a49);
+  a49=(a05-a49);
+  a43=(a43/a49);
+  a43=(a66*a43);
+  a45=(a45+a43);
+  a45=casadi_fmax(a45,a03);
+  a45=casadi_fmin(a45,a02);
+  if (res[0]!=0) res[0][387]=a45;
+  a43=9.0600000000000000e-02;
+  a48=(a15*a48);
+  a48=(a43+a48);
+  a48=(a48*a68);
+  a68=1.0330000000000000e-01;
+  a61=(a68*a61);
+  a48=(a48+a61);
+  a64=(a85*a64);
+  a64=(a64*a24);
+  a64=(a64*a24);
+  a70=(a93*a70);
+  a70=(a70*a71);
+  a63=(a15*a63);
+  a63=(a63*a71);
+  a70=(a70+a63);
+  a70=(a70*a20);
+  a70=(a70*a20);
+  a64=(a64-a70);
+  a70=7.2180000000000000e-01;
+  a63=(a70*a28);
+  a64=(a64+a63);
+  a48=(a48+a64);
+  a67=(a94*a67);
+  a48=(a48+a67);
+  a48=(a50*a48);
+  a72=(a15*a72);
+  a43=(a43+a72);
+  a43=(a43*a69);
+  a68=(a68*a40);
+  a43=(a43+a68);
+  a85=(a85*a84);
+  a85=(a85*a24);
+  a85=(a85*a24);
+  a93=(a93*a83);
+  a93=(a93*a78);
+  a15=(a15*a57);
+  a15=(a15*a78);
+  a93=(a93+a15);
+  a93=(a93*a20);
+  a93=(a93*a20);
+  a85=(a85-a93);
+  a70=(a70*a28);
+  a85=(a85+a70);
+  a43=(a43+a85);
+  a94=(a94*a76);
+  a43=(a43+a94);
+  a42=(a05-a42);
+  a42=(a42*a18);
+  a42=casadi_fmax(a31,a42);
+  a53=casadi_fmin(a53,a42);
+  a53=(a05-a53);
+  a43=(a43/a53);
+  a66=(a66*a43);
+  a48=(a48+a66);
+  a48=casadi_fmax(a48,a03);
+  a48=casadi_fmin(a48,a02);
+  if (res[0]!=0) res[0][388]=a48;
+  a02=9.6918062841961274e-03;
+  a03=(a02*a62);
+  a66=7.6915568637444436e-04;
+  a43=(a66*a65);
+  a03=(a03+a43);
+  if (res[0]!=0) res[0][389]=a03;
+  a03=7.4956626329770223e-02;
+  a43=(a03*a62);
+  a53=3.1771100636777148e-02;
+  a42=(a53*a65);
+  a43=(a43+a42);
+  if (res[0]!=0) res[0][390]=a43;
+  a43=1.0006306960007850e-03;
+  a62=(a43*a62);
+  a42=3.8287994050506917e-08;
+  a65=(a42*a65);
+  a62=(a62+a65);
+  if (res[0]!=0) res[0][391]=a62;
+  a62=(a02*a58);
+  a65=(a66*a55);
+  a62=(a62+a65);
+  if (res[0]!=0) res[0][392]=a62;
+  a62=(a03*a58);
+  a65=(a53*a55);
+  a62=(a62+a65);
+  if (res[0]!=0) res[0][393]=a62;
+  a58=(a43*a58);
+  a55=(a42*a55);
+  a58=(a58+a55);
+  if (res[0]!=0) res[0][394]=a58;
+  a02=(a02*a87);
+  a66=(a66*a88);
+  a02=(a02+a66);
+  if (res[0]!=0) res[0][395]=a02;
+  a03=(a03*a87);
+  a53=(a53*a88);
+  a03=(a03+a53);
+  if (res[0]!=0) res[0][396]=a03;
+  a43=(a43*a87);
+  a42=(a42*a88);
+  a43=(a43+a42);
+  if (res[0]!=0) res[0][397]=a43;
+  if (res[0]!=0) res[0][398]=a39;
+  if (res[0]!=0) res[0][399]=a47;
+  if (res[0]!=0) res[0][400]=a51;
+  a00=(a00-a07);
+  if (res[0]!=0) res[0][401]=a00;
+  a04=(a04-a12);
+  if (res[0]!=0) res[0][402]=a04;
+  a08=(a08-a16);
+  if (res[0]!=0) res[0][403]=a08;
+  a11=(a11-a21);
+  if (res[0]!=0) res[0][404]=a11;
+  a19=(a19-a26);
+  if (res[0]!=0) res[0][405]=a19;
+  a22=(a22-a30);
+  if (res[0]!=0) res[0][406]=a22;
+  a22=1.0000000000000000e-03;
+  if (res[0]!=0) res[0][407]=a22;
+  if (res[0]!=0) res[0][408]=a22;
+  if (res[0]!=0) res[0][409]=a22;
+  if (res[0]!=0) res[0][410]=a46;
+  if (res[0]!=0) res[0][411]=a25;
+  if (res[0]!=0) res[0][412]=a34;
+  if (res[0]!=0) res[0][413]=a37;
+  if (res[0]!=0) res[0][414]=a32;
+  if (res[0]!=0) res[0][415]=a36;
+  a36=arg[0]? arg[0][416] : 0;
+  a01=(!a01);
+  a32=2.;
+  a01=(a01?a32:0);
+  a37=(a31<a01);
+  a36=(a36+a37);
+  if (res[0]!=0) res[0][416]=a36;
+  a37=arg[0]? arg[0][417] : 0;
+  a09=(!a09);
+  a09=(a09?a32:0);
+  a34=(a31<a09);
+  a37=(a37+a34);
+  if (res[0]!=0) res[0][417]=a37;
+  a34=arg[0]? arg[0][418] : 0;
+  a13=(!a13);
+  a13=(a13?a32:0);
+  a25=(a31<a13);
+  a34=(a34+a25);
+  if (res[0]!=0) res[0][418]=a34;
+  a25=arg[0]? arg[0][419] : 0;
+  a17=(!a17);
+  a17=(a17?a32:0);
+  a22=(a31<a17);
+  a25=(a25+a22);
+  if (res[0]!=0) res[0][419]=a25;
+  a22=arg[0]? arg[0][420] : 0;
+  a23=(!a23);
+  a23=(a23?a32:0);
+  a30=(a31<a23);
+  a22=(a22+a30);
+  if (res[0]!=0) res[0][420]=a22;
+  a30=arg[0]? arg[0][421] : 0;
+  a27=(!a27);
+  a27=(a27?a32:0);
+  a19=(a31<a27);
+  a30=(a30+a19);
+  if (res[0]!=0) res[0][421]=a30;
+  if (res[1]!=0) res[1][0]=a52;
+  if (res[1]!=0) res[1][1]=a45;
+  if (res[1]!=0) res[1][2]=a48;
+  if (res[2]!=0) res[2][0]=a06;
+  if (res[2]!=0) res[2][1]=a10;
+  if (res[2]!=0) res[2][2]=a14;
+  if (res[2]!=0) res[2][3]=a20;
+  if (res[2]!=0) res[2][4]=a24;
+  if (res[2]!=0) res[2][5]=a28;
+  if (res[3]!=0) res[3][0]=a33;
+  if (res[3]!=0) res[3][1]=a29;
+  if (res[3]!=0) res[3][2]=a18;
+  if (res[4]!=0) res[4][0]=a35;
+  if (res[4]!=0) res[4][1]=a44;
+  if (res[4]!=0) res[4][2]=a38;
+  a35=(a46<a35);
+  a35=(a41*a35);
+  if (res[5]!=0) res[5][0]=a35;
+  a44=(a46<a44);
+  a44=(a41*a44);
+  if (res[5]!=0) res[5][1]=a44;
+  a46=(a46<a38);
+  a41=(a41*a46);
+  if (res[5]!=0) res[5][2]=a41;
+  if (res[6]!=0) res[6][0]=a50;
+  a41=(a05<=a50);
+  a41=(!a41);
+  a50=(a50<=a31);
+  a05=(a50?a05:0);
+  a50=(!a50);
+  a50=(a50?a32:0);
+  a05=(a05+a50);
+  a41=(a41?a05:0);
+  if (res[7]!=0) res[7][0]=a41;
+  if (res[8]!=0) res[8][0]=a31;
+  if (res[9]!=0) res[9][0]=a31;
+  if (res[9]!=0) res[9][1]=a31;
+  if (res[10]!=0) res[10][0]=a31;
+  if (res[10]!=0) res[10][1]=a31;
+  if (res[10]!=0) res[10][2]=a31;
+  if (res[11]!=0) res[11][0]=a01;
+  if (res[11]!=0) res[11][1]=a09;
+  if (res[11]!=0) res[11][2]=a13;
+  if (res[11]!=0) res[11][3]=a17;
+  if (res[11]!=0) res[11][4]=a23;
+  if (res[11]!=0) res[11][5]=a27;
+  if (res[12]!=0) res[12][0]=a36;
+  if (res[12]!=0) res[12][1]=a37;
+  if (res[12]!=0) res[12][2]=a34;
+  if (res[12]!=0) res[12][3]=a25;
+  if (res[12]!=0) res[12][4]=a22;
+  if (res[12]!=0) res[12][5]=a30;
+  return 0;
+}
+
+int hrftc_casadi_controller_recover(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f24(arg, res, iw, w, mem);
+}
+
+int hrftc_casadi_controller_recover_checkout(void) {
+  return 0;
+}
+
+void hrftc_casadi_controller_recover_release(int mem) {
+}
+
+void hrftc_casadi_controller_recover_incref(void) {
+}
+
+void hrftc_casadi_controller_recover_decref(void) {
+}
+
+casadi_int hrftc_casadi_controller_recover_n_in(void) { return 6;}
+
+casadi_int hrftc_casadi_controller_recover_n_out(void) { return 13;}
+
+casadi_real hrftc_casadi_controller_recover_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_controller_recover_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "state";
+    case 1: return "usable";
+    case 2: return "y";
+    case 3: return "theta_ref";
+    case 4: return "omega_ref";
+    case 5: return "alpha_ref";
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_controller_recover_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "state_next";
+    case 1: return "tau";
+    case 2: return "x_hat";
+    case 3: return "rho_hat";
+    case 4: return "residual";
+    case 5: return "alarm";
+    case 6: return "phi1";
+    case 7: return "active_law";
+    case 8: return "nis";
+    case 9: return "guards";
+    case 10: return "jumps";
+    case 11: return "gated";
+    case 12: return "gate_count";
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_controller_recover_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s10;
+    case 1: return casadi_s10;
+    case 2: return casadi_s0;
+    case 3: return casadi_s4;
+    case 4: return casadi_s4;
+    case 5: return casadi_s4;
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_controller_recover_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s10;
+    case 1: return casadi_s4;
+    case 2: return casadi_s0;
+    case 3: return casadi_s4;
+    case 4: return casadi_s4;
+    case 5: return casadi_s4;
+    case 6: return casadi_s3;
+    case 7: return casadi_s3;
+    case 8: return casadi_s3;
+    case 9: return casadi_s5;
+    case 10: return casadi_s4;
+    case 11: return casadi_s0;
+    case 12: return casadi_s0;
+    default: return 0;
+  }
+}
+
+int hrftc_casadi_controller_recover_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 6;
+  if (sz_res) *sz_res = 13;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 0;
+  return 0;
+}
+
+int hrftc_casadi_controller_recover_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 6*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 13*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  return 0;
+}
+
+/* hrftc_casadi_controller_init_jukf:(x_hat0[6],P0,Q0,R0,threshold,warmup,law)->(state[268]) */
+static int casadi_f25(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3, a4, a5, a6;
   a0=arg[0]? arg[0][0] : 0;
   a1=-10000.;
@@ -43142,18 +45070,18 @@ static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw
   if (res[0]!=0) res[0][86]=a2;
   if (res[0]!=0) res[0][87]=a2;
   if (res[0]!=0) res[0][88]=a2;
-  a4=(a4*a1);
-  a1=(a4<a2);
+  a1=(a4*a1);
+  a6=(a1<a2);
+  a6=(!a6);
+  a6=(a6?a1:0);
+  if (res[0]!=0) res[0][89]=a6;
+  a6=arg[2]? arg[2][0] : 0;
+  a1=(a3<a6);
+  a5=(a1?a3:0);
   a1=(!a1);
-  a1=(a1?a4:0);
-  if (res[0]!=0) res[0][89]=a1;
-  a1=arg[2]? arg[2][0] : 0;
-  a4=(a3<a1);
-  a6=(a4?a3:0);
-  a4=(!a4);
-  a4=(a4?a1:0);
-  a6=(a6+a4);
-  if (res[0]!=0) res[0][90]=a6;
+  a1=(a1?a6:0);
+  a5=(a5+a1);
+  if (res[0]!=0) res[0][90]=a5;
   if (res[0]!=0) res[0][91]=a2;
   if (res[0]!=0) res[0][92]=a2;
   if (res[0]!=0) res[0][93]=a2;
@@ -43163,12 +45091,12 @@ static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw
   if (res[0]!=0) res[0][97]=a2;
   if (res[0]!=0) res[0][98]=a2;
   if (res[0]!=0) res[0][99]=a2;
-  a6=(a3<a1);
-  a4=(a6?a3:0);
-  a6=(!a6);
-  a6=(a6?a1:0);
-  a4=(a4+a6);
-  if (res[0]!=0) res[0][100]=a4;
+  a5=(a3<a6);
+  a1=(a5?a3:0);
+  a5=(!a5);
+  a5=(a5?a6:0);
+  a1=(a1+a5);
+  if (res[0]!=0) res[0][100]=a1;
   if (res[0]!=0) res[0][101]=a2;
   if (res[0]!=0) res[0][102]=a2;
   if (res[0]!=0) res[0][103]=a2;
@@ -43178,12 +45106,12 @@ static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw
   if (res[0]!=0) res[0][107]=a2;
   if (res[0]!=0) res[0][108]=a2;
   if (res[0]!=0) res[0][109]=a2;
-  a4=(a3<a1);
-  a6=(a4?a3:0);
-  a4=(!a4);
-  a4=(a4?a1:0);
-  a6=(a6+a4);
-  if (res[0]!=0) res[0][110]=a6;
+  a1=(a3<a6);
+  a5=(a1?a3:0);
+  a1=(!a1);
+  a1=(a1?a6:0);
+  a5=(a5+a1);
+  if (res[0]!=0) res[0][110]=a5;
   if (res[0]!=0) res[0][111]=a2;
   if (res[0]!=0) res[0][112]=a2;
   if (res[0]!=0) res[0][113]=a2;
@@ -43193,12 +45121,12 @@ static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw
   if (res[0]!=0) res[0][117]=a2;
   if (res[0]!=0) res[0][118]=a2;
   if (res[0]!=0) res[0][119]=a2;
-  a6=(a3<a1);
-  a4=(a6?a3:0);
-  a6=(!a6);
-  a6=(a6?a1:0);
-  a4=(a4+a6);
-  if (res[0]!=0) res[0][120]=a4;
+  a5=(a3<a6);
+  a1=(a5?a3:0);
+  a5=(!a5);
+  a5=(a5?a6:0);
+  a1=(a1+a5);
+  if (res[0]!=0) res[0][120]=a1;
   if (res[0]!=0) res[0][121]=a2;
   if (res[0]!=0) res[0][122]=a2;
   if (res[0]!=0) res[0][123]=a2;
@@ -43208,12 +45136,12 @@ static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw
   if (res[0]!=0) res[0][127]=a2;
   if (res[0]!=0) res[0][128]=a2;
   if (res[0]!=0) res[0][129]=a2;
-  a4=(a3<a1);
-  a6=(a4?a3:0);
-  a4=(!a4);
-  a4=(a4?a1:0);
-  a6=(a6+a4);
-  if (res[0]!=0) res[0][130]=a6;
+  a1=(a3<a6);
+  a5=(a1?a3:0);
+  a1=(!a1);
+  a1=(a1?a6:0);
+  a5=(a5+a1);
+  if (res[0]!=0) res[0][130]=a5;
   if (res[0]!=0) res[0][131]=a2;
   if (res[0]!=0) res[0][132]=a2;
   if (res[0]!=0) res[0][133]=a2;
@@ -43223,12 +45151,12 @@ static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw
   if (res[0]!=0) res[0][137]=a2;
   if (res[0]!=0) res[0][138]=a2;
   if (res[0]!=0) res[0][139]=a2;
-  a6=(a3<a1);
-  a4=(a6?a3:0);
-  a6=(!a6);
-  a6=(a6?a1:0);
-  a4=(a4+a6);
-  if (res[0]!=0) res[0][140]=a4;
+  a5=(a3<a6);
+  a1=(a5?a3:0);
+  a5=(!a5);
+  a5=(a5?a6:0);
+  a1=(a1+a5);
+  if (res[0]!=0) res[0][140]=a1;
   if (res[0]!=0) res[0][141]=a2;
   if (res[0]!=0) res[0][142]=a2;
   if (res[0]!=0) res[0][143]=a2;
@@ -43238,7 +45166,7 @@ static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw
   if (res[0]!=0) res[0][147]=a2;
   if (res[0]!=0) res[0][148]=a2;
   if (res[0]!=0) res[0][149]=a2;
-  if (res[0]!=0) res[0][150]=a1;
+  if (res[0]!=0) res[0][150]=a6;
   if (res[0]!=0) res[0][151]=a2;
   if (res[0]!=0) res[0][152]=a2;
   if (res[0]!=0) res[0][153]=a2;
@@ -43248,7 +45176,7 @@ static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw
   if (res[0]!=0) res[0][157]=a2;
   if (res[0]!=0) res[0][158]=a2;
   if (res[0]!=0) res[0][159]=a2;
-  if (res[0]!=0) res[0][160]=a1;
+  if (res[0]!=0) res[0][160]=a6;
   if (res[0]!=0) res[0][161]=a2;
   if (res[0]!=0) res[0][162]=a2;
   if (res[0]!=0) res[0][163]=a2;
@@ -43258,73 +45186,73 @@ static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw
   if (res[0]!=0) res[0][167]=a2;
   if (res[0]!=0) res[0][168]=a2;
   if (res[0]!=0) res[0][169]=a2;
-  if (res[0]!=0) res[0][170]=a1;
+  if (res[0]!=0) res[0][170]=a6;
   a1=arg[3]? arg[3][0] : 0;
-  a4=(a3<a1);
-  a6=(a4?a3:0);
-  a4=(!a4);
-  a4=(a4?a1:0);
-  a6=(a6+a4);
-  if (res[0]!=0) res[0][171]=a6;
+  a5=(a3<a1);
+  a0=(a5?a3:0);
+  a5=(!a5);
+  a5=(a5?a1:0);
+  a0=(a0+a5);
+  if (res[0]!=0) res[0][171]=a0;
   if (res[0]!=0) res[0][172]=a2;
   if (res[0]!=0) res[0][173]=a2;
   if (res[0]!=0) res[0][174]=a2;
   if (res[0]!=0) res[0][175]=a2;
   if (res[0]!=0) res[0][176]=a2;
   if (res[0]!=0) res[0][177]=a2;
-  a6=(a3<a1);
-  a4=(a6?a3:0);
-  a6=(!a6);
-  a6=(a6?a1:0);
-  a4=(a4+a6);
-  if (res[0]!=0) res[0][178]=a4;
+  a0=(a3<a1);
+  a5=(a0?a3:0);
+  a0=(!a0);
+  a0=(a0?a1:0);
+  a5=(a5+a0);
+  if (res[0]!=0) res[0][178]=a5;
   if (res[0]!=0) res[0][179]=a2;
   if (res[0]!=0) res[0][180]=a2;
   if (res[0]!=0) res[0][181]=a2;
   if (res[0]!=0) res[0][182]=a2;
   if (res[0]!=0) res[0][183]=a2;
   if (res[0]!=0) res[0][184]=a2;
-  a4=(a3<a1);
-  a6=(a4?a3:0);
-  a4=(!a4);
-  a4=(a4?a1:0);
-  a6=(a6+a4);
-  if (res[0]!=0) res[0][185]=a6;
+  a5=(a3<a1);
+  a0=(a5?a3:0);
+  a5=(!a5);
+  a5=(a5?a1:0);
+  a0=(a0+a5);
+  if (res[0]!=0) res[0][185]=a0;
   if (res[0]!=0) res[0][186]=a2;
   if (res[0]!=0) res[0][187]=a2;
   if (res[0]!=0) res[0][188]=a2;
   if (res[0]!=0) res[0][189]=a2;
   if (res[0]!=0) res[0][190]=a2;
   if (res[0]!=0) res[0][191]=a2;
-  a6=(a3<a1);
-  a4=(a6?a3:0);
-  a6=(!a6);
-  a6=(a6?a1:0);
-  a4=(a4+a6);
-  if (res[0]!=0) res[0][192]=a4;
+  a0=(a3<a1);
+  a5=(a0?a3:0);
+  a0=(!a0);
+  a0=(a0?a1:0);
+  a5=(a5+a0);
+  if (res[0]!=0) res[0][192]=a5;
   if (res[0]!=0) res[0][193]=a2;
   if (res[0]!=0) res[0][194]=a2;
   if (res[0]!=0) res[0][195]=a2;
   if (res[0]!=0) res[0][196]=a2;
   if (res[0]!=0) res[0][197]=a2;
   if (res[0]!=0) res[0][198]=a2;
-  a4=(a3<a1);
-  a6=(a4?a3:0);
-  a4=(!a4);
-  a4=(a4?a1:0);
-  a6=(a6+a4);
-  if (res[0]!=0) res[0][199]=a6;
+  a5=(a3<a1);
+  a0=(a5?a3:0);
+  a5=(!a5);
+  a5=(a5?a1:0);
+  a0=(a0+a5);
+  if (res[0]!=0) res[0][199]=a0;
   if (res[0]!=0) res[0][200]=a2;
   if (res[0]!=0) res[0][201]=a2;
   if (res[0]!=0) res[0][202]=a2;
   if (res[0]!=0) res[0][203]=a2;
   if (res[0]!=0) res[0][204]=a2;
   if (res[0]!=0) res[0][205]=a2;
-  a6=(a3<a1);
-  a3=(a6?a3:0);
-  a6=(!a6);
-  a6=(a6?a1:0);
-  a3=(a3+a6);
+  a0=(a3<a1);
+  a3=(a0?a3:0);
+  a0=(!a0);
+  a0=(a0?a1:0);
+  a3=(a3+a0);
   if (res[0]!=0) res[0][206]=a3;
   if (res[0]!=0) res[0][207]=a2;
   if (res[0]!=0) res[0][208]=a2;
@@ -43366,23 +45294,35 @@ static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw
   if (res[0]!=0) res[0][244]=a2;
   if (res[0]!=0) res[0][245]=a2;
   if (res[0]!=0) res[0][246]=a2;
-  a3=arg[4]? arg[4][0] : 0;
-  if (res[0]!=0) res[0][247]=a3;
-  a3=arg[5]? arg[5][0] : 0;
-  if (res[0]!=0) res[0][248]=a3;
-  a3=arg[6]? arg[6][0] : 0;
-  if (res[0]!=0) res[0][249]=a3;
+  if (res[0]!=0) res[0][247]=a2;
+  if (res[0]!=0) res[0][248]=a2;
+  if (res[0]!=0) res[0][249]=a2;
   if (res[0]!=0) res[0][250]=a2;
   if (res[0]!=0) res[0][251]=a2;
   if (res[0]!=0) res[0][252]=a2;
   if (res[0]!=0) res[0][253]=a2;
   if (res[0]!=0) res[0][254]=a2;
   if (res[0]!=0) res[0][255]=a2;
+  a3=arg[4]? arg[4][0] : 0;
+  if (res[0]!=0) res[0][256]=a3;
+  a3=arg[5]? arg[5][0] : 0;
+  if (res[0]!=0) res[0][257]=a3;
+  a3=arg[6]? arg[6][0] : 0;
+  if (res[0]!=0) res[0][258]=a3;
+  if (res[0]!=0) res[0][259]=a4;
+  if (res[0]!=0) res[0][260]=a6;
+  if (res[0]!=0) res[0][261]=a1;
+  if (res[0]!=0) res[0][262]=a2;
+  if (res[0]!=0) res[0][263]=a2;
+  if (res[0]!=0) res[0][264]=a2;
+  if (res[0]!=0) res[0][265]=a2;
+  if (res[0]!=0) res[0][266]=a2;
+  if (res[0]!=0) res[0][267]=a2;
   return 0;
 }
 
 int hrftc_casadi_controller_init_jukf(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f23(arg, res, iw, w, mem);
+  return casadi_f25(arg, res, iw, w, mem);
 }
 
 int hrftc_casadi_controller_init_jukf_checkout(void) {
@@ -43465,7 +45405,7 @@ int hrftc_casadi_controller_init_jukf_work_bytes(casadi_int *sz_arg, casadi_int*
 }
 
 /* jukf_step:(x_hat[9],P[9x9],Q_hat[9x9],R_hat[6x6],stats[24],k,tau[3],y[6])->(x_hat_next[9],P_next[9x9],Q_hat_next[9x9],R_hat_next[6x6],stats_next[24],k_next,nis,guards[2],jumps[3],gated[6],residual[3]) */
-static int casadi_f25(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f27(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a000, a001, a002, a003, a004, a005, a006, a007, a008, a009, a010, a011;
   casadi_real a012, a013, a014, a015, a016, a017, a018, a019, a020, a021, a022, a023;
   casadi_real a024, a025, a026, a027, a028, a029, a030, a031, a032, a033, a034, a035;
@@ -50899,7 +52839,7 @@ static int casadi_f25(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* within_x_hat:(i0[9])->(o0[9]) */
-static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f28(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3, a4, a5, a6;
   a0=arg[0]? arg[0][0] : 0;
   a1=-10000.;
@@ -51017,7 +52957,7 @@ static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* within_P:(i0[81])->(o0[81]) */
-static int casadi_f27(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f29(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
   casadi_real a24, a25, a26, a27, a28, a29, a30, a31, a32, a33, a34, a35;
@@ -51471,7 +53411,7 @@ static int casadi_f27(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* within_Q_hat:(i0[81])->(o0[81]) */
-static int casadi_f28(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3;
   a0=9.9999999999899999e+05;
   a1=arg[0]? arg[0][0] : 0;
@@ -51670,7 +53610,7 @@ static int casadi_f28(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* within_R_hat:(i0[36])->(o0[36]) */
-static int casadi_f29(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f31(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3;
   a0=9.9999999999899999e+05;
   a1=arg[0]? arg[0][0] : 0;
@@ -51779,7 +53719,7 @@ static int casadi_f29(const casadi_real** arg, casadi_real** res, casadi_int* iw
 }
 
 /* within_stats:(i0[24])->(o0[24]) */
-static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f32(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
   casadi_real a24, a25;
@@ -51907,14 +53847,15 @@ static int casadi_f30(const casadi_real** arg, casadi_real** res, casadi_int* iw
   return 0;
 }
 
-/* hrftc_casadi_controller_step_jukf:(state[256],y[6],theta_ref[3],omega_ref[3],alpha_ref[3])->(state_next[256],tau[3],x_hat[6],rho_hat[3],residual[3],alarm[3],phi1,active_law,nis,guards[2],jumps[3],gated[6],gate_count[6]) */
-static int casadi_f24(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* hrftc_casadi_controller_step_jukf:(state[268],y[6],theta_ref[3],omega_ref[3],alpha_ref[3])->(state_next[268],tau[3],x_hat[6],rho_hat[3],residual[3],alarm[3],phi1,active_law,nis,guards[2],jumps[3],gated[6],gate_count[6]) */
+static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_int i;
   casadi_real **res1=res+13, *rr, *w01=w+503, *w02=w+512, *w04=w+593, *w05=w+629, w06, *w07=w+653, *w08=w+656, *w09=w+662, *w10=w+671, *w11=w+752;
   casadi_real *w12=w+833, *w13=w+869, w14, w15, *w16=w+893, *w17=w+895, *w18=w+898, *w19=w+904, w20, w21, w22, w23;
-  casadi_real w24, w25, w26, *w27=w+907, *w28=w+910, w29, *w30=w+913, *w31=w+916, *w32=w+919, *w33=w+922, *w34=w+925, *w35=w+934;
-  casadi_real *w36=w+937, *w37=w+940, *w38=w+943;
-  const casadi_real **arg1=arg+5, *cr, *cs, *wr00, *wr01, *wr02, *wr03, *wr04, *wr05, *wr07, *wr08;
+  casadi_real w24, w25, w26, *w27=w+907, *w28=w+910, w29, *w30=w+913, *w31=w+916, *w32=w+919, *w33=w+925, *w34=w+928, *w35=w+931;
+  casadi_real *w36=w+937, *w37=w+946, *w38=w+955, *w39=w+958, *w40=w+961;
+  const casadi_real **arg1=arg+5, *cr, *cs, *wr00, *wr01, *wr02, *wr03, *wr04, *wr05, *wr07, *wr08, *wr09;
+  const casadi_real *wr27, *wr32, *wr38, *wr39, *wr40;
   /* #0: @0 = input[0][0] */
   wr00 = arg[0] ? arg[0] : casadi_zeros;
   /* #1: @1 = @0[:9] */
@@ -51956,38 +53897,38 @@ static int casadi_f24(const casadi_real** arg, casadi_real** res, casadi_int* iw
   res1[8]=w17;
   res1[9]=w18;
   res1[10]=w19;
-  if (casadi_f25(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f27(arg1, res1, iw, w, 0)) return 1;
   /* #13: @1 = within_x_hat(@9) */
   arg1[0]=w09;
   res1[0]=w01;
-  if (casadi_f26(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f28(arg1, res1, iw, w, 0)) return 1;
   /* #14: output[0][0] = @1 */
   casadi_copy(w01, 9, res[0]);
   /* #15: @10 = vec(@10) */
   /* #16: @2 = within_P(@10) */
   arg1[0]=w10;
   res1[0]=w02;
-  if (casadi_f27(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f29(arg1, res1, iw, w, 0)) return 1;
   /* #17: output[0][1] = @2 */
   if (res[0]) casadi_copy(w02, 81, res[0]+9);
   /* #18: @11 = vec(@11) */
   /* #19: @2 = within_Q_hat(@11) */
   arg1[0]=w11;
   res1[0]=w02;
-  if (casadi_f28(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f30(arg1, res1, iw, w, 0)) return 1;
   /* #20: output[0][2] = @2 */
   if (res[0]) casadi_copy(w02, 81, res[0]+90);
   /* #21: @12 = vec(@12) */
   /* #22: @4 = within_R_hat(@12) */
   arg1[0]=w12;
   res1[0]=w04;
-  if (casadi_f29(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f31(arg1, res1, iw, w, 0)) return 1;
   /* #23: output[0][3] = @4 */
   if (res[0]) casadi_copy(w04, 36, res[0]+171);
   /* #24: @5 = within_stats(@13) */
   arg1[0]=w13;
   res1[0]=w05;
-  if (casadi_f30(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f32(arg1, res1, iw, w, 0)) return 1;
   /* #25: output[0][4] = @5 */
   if (res[0]) casadi_copy(w05, 24, res[0]+207);
   /* #26: output[0][5] = @14 */
@@ -51998,14 +53939,14 @@ static int casadi_f24(const casadi_real** arg, casadi_real** res, casadi_int* iw
   w20 = -10000.;
   /* #29: @21 = 0 */
   w21 = 0.;
-  /* #30: @22 = @0[249] */
-  w22 = wr00[249];
+  /* #30: @22 = @0[258] */
+  w22 = wr00[258];
   /* #31: @21 = (@21==@22) */
   w21  = (w21==w22);
   /* #32: @7 = @0[244:247] */
   wr07 = wr00+244;
-  /* #33: @23 = @0[248] */
-  w23 = wr00[248];
+  /* #33: @23 = @0[257] */
+  w23 = wr00[257];
   /* #34: @24 = 1e-12 */
   w24 = 9.9999999999999998e-13;
   /* #35: @24 = (@23-@24) */
@@ -52020,8 +53961,8 @@ static int casadi_f24(const casadi_real** arg, casadi_real** res, casadi_int* iw
   w25 *= w14;
   /* #40: @24 = (@24<=@25) */
   w24  = (w24<=w25);
-  /* #41: @25 = @0[247] */
-  w25 = wr00[247];
+  /* #41: @25 = @0[256] */
+  w25 = wr00[256];
   /* #42: {@27, @28, @14} = fuzzy_switch(@19, @7, @24, @25) */
   arg1[0]=w19;
   arg1[1]=wr07;
@@ -52047,174 +53988,238 @@ static int casadi_f24(const casadi_real** arg, casadi_real** res, casadi_int* iw
   w21  = (w21?w26:0);
   /* #50: @14 = (@14+@21) */
   w14 += w21;
-  /* #51: @7 = @9[:3] */
-  for (rr=w07, cs=w09+0; cs!=w09+3; cs+=1) *rr++ = *cs;
-  /* #52: @30 = @9[3:6] */
-  for (rr=w30, cs=w09+3; cs!=w09+6; cs+=1) *rr++ = *cs;
+  /* #51: @7 = @1[:3] */
+  for (rr=w07, cs=w01+0; cs!=w01+3; cs+=1) *rr++ = *cs;
+  /* #52: @30 = @1[3:6] */
+  for (rr=w30, cs=w01+3; cs!=w01+6; cs+=1) *rr++ = *cs;
   /* #53: @31 = input[4][0] */
   casadi_copy(arg[4], 3, w31);
-  /* #54: @1 = @0[235:244] */
-  wr01 = wr00+235;
-  /* #55: @32 = input[2][0] */
-  casadi_copy(arg[2], 3, w32);
-  /* #56: @32 = (@7-@32) */
-  for (i=0, rr=w32, cr=w07, cs=w32; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  /* #57: @33 = input[3][0] */
-  casadi_copy(arg[3], 3, w33);
-  /* #58: @33 = (@30-@33) */
-  for (i=0, rr=w33, cr=w30, cs=w33; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  /* #59: {@34, @35} = hinf_law(@1, @32, @33) */
-  arg1[0]=wr01;
-  arg1[1]=w32;
-  arg1[2]=w33;
-  res1[0]=w34;
-  res1[1]=w35;
-  if (casadi_f18(arg1, res1, iw, w, 0)) return 1;
-  /* #60: @35 = (@31+@35) */
-  for (i=0, rr=w35, cr=w31, cs=w35; i<3; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  /* #61: @36 = zeros(3x1) */
-  casadi_clear(w36, 3);
-  /* #62: @37 = feedback_linearisation(@7, @30, @35, @36) */
-  arg1[0]=w07;
-  arg1[1]=w30;
-  arg1[2]=w35;
-  arg1[3]=w36;
-  res1[0]=w37;
-  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
-  /* #63: @37 = (@14*@37) */
-  for (i=0, rr=w37, cs=w37; i<3; ++i) (*rr++)  = (w14*(*cs++));
-  /* #64: @21 = 1 */
-  w21 = 1.;
-  /* #65: @21 = (@21-@14) */
-  w21 -= w14;
-  /* #66: @26 = 3 */
-  w26 = 3.;
-  /* #67: @26 = (@26==@22) */
-  w26  = (w26==w22);
-  /* #68: @35 = smc_law(@32, @33, @31) */
-  arg1[0]=w32;
-  arg1[1]=w33;
-  arg1[2]=w31;
-  res1[0]=w35;
-  if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
-  /* #69: @35 = (@26?@35:0) */
-  for (i=0, rr=w35, cs=w35; i<3; ++i) (*rr++)  = (w26?cs[i]:0);
-  /* #70: @26 = (!@26) */
-  w26 = (! w26 );
-  /* #71: @36 = ntsm_law(@32, @33, @31) */
-  arg1[0]=w32;
-  arg1[1]=w33;
-  arg1[2]=w31;
+  /* #54: @9 = @0[247:256] */
+  wr09 = wr00+247;
+  /* #55: @8 = @1[:6] */
+  for (rr=w08, cs=w01+0; cs!=w01+6; cs+=1) *rr++ = *cs;
+  /* #56: @32 = @0[:6] */
+  wr32 = wr00+0;
+  /* #57: @33 = input[2][0] */
+  casadi_copy(arg[2], 3, w33);
+  /* #58: @34 = input[3][0] */
+  casadi_copy(arg[3], 3, w34);
+  /* #59: @35 = vertcat(@33, @34) */
+  rr=w35;
+  for (i=0, cs=w33; i<3; ++i) *rr++ = *cs++;
+  for (i=0, cs=w34; i<3; ++i) *rr++ = *cs++;
+  /* #60: {@36, @37, @38} = rejoin(@9, @8, @32, @35) */
+  arg1[0]=wr09;
+  arg1[1]=w08;
+  arg1[2]=wr32;
+  arg1[3]=w35;
   res1[0]=w36;
-  if (casadi_f21(arg1, res1, iw, w, 0)) return 1;
-  /* #72: @36 = (@26?@36:0) */
-  for (i=0, rr=w36, cs=w36; i<3; ++i) (*rr++)  = (w26?cs[i]:0);
-  /* #73: @35 = (@35+@36) */
-  for (i=0, rr=w35, cs=w36; i<3; ++i) (*rr++) += (*cs++);
-  /* #74: @36 = ones(3x1) */
-  casadi_fill(w36, 3, 1.);
-  /* #75: @36 = (@36-@28) */
-  for (i=0, rr=w36, cs=w28; i<3; ++i) (*rr++) -= (*cs++);
-  /* #76: @28 = @9[6:9] */
-  for (rr=w28, cs=w09+6; cs!=w09+9; cs+=1) *rr++ = *cs;
-  /* #77: @36 = (@36*@28) */
-  for (i=0, rr=w36, cs=w28; i<3; ++i) (*rr++) *= (*cs++);
-  /* #78: @32 = feedback_linearisation(@7, @30, @35, @36) */
+  res1[1]=w37;
+  res1[2]=w38;
+  if (casadi_f18(arg1, res1, iw, w, 0)) return 1;
+  /* #61: @39 = @37[6:9] */
+  for (rr=w39, cs=w37+6; cs!=w37+9; cs+=1) *rr++ = *cs;
+  /* #62: @31 = (@31+@39) */
+  for (i=0, rr=w31, cs=w39; i<3; ++i) (*rr++) += (*cs++);
+  /* #63: @21 = @38[0] */
+  for (rr=(&w21), cs=w38+0; cs!=w38+1; cs+=1) *rr++ = *cs;
+  /* #64: @21 = (!@21) */
+  w21 = (! w21 );
+  /* #65: @39 = @0[235:238] */
+  wr39 = wr00+235;
+  /* #66: @39 = (@21?@39:0) */
+  for (i=0, rr=w39, cs=wr39; i<3; ++i) (*rr++)  = (w21?cs[i]:0);
+  /* #67: @21 = @38[1] */
+  for (rr=(&w21), cs=w38+1; cs!=w38+2; cs+=1) *rr++ = *cs;
+  /* #68: @21 = (!@21) */
+  w21 = (! w21 );
+  /* #69: @40 = @0[238:241] */
+  wr40 = wr00+238;
+  /* #70: @40 = (@21?@40:0) */
+  for (i=0, rr=w40, cs=wr40; i<3; ++i) (*rr++)  = (w21?cs[i]:0);
+  /* #71: @21 = @38[2] */
+  for (rr=(&w21), cs=w38+2; cs!=w38+3; cs+=1) *rr++ = *cs;
+  /* #72: @21 = (!@21) */
+  w21 = (! w21 );
+  /* #73: @38 = @0[241:244] */
+  wr38 = wr00+241;
+  /* #74: @38 = (@21?@38:0) */
+  for (i=0, rr=w38, cs=wr38; i<3; ++i) (*rr++)  = (w21?cs[i]:0);
+  /* #75: @9 = vertcat(@39, @40, @38) */
+  rr=w09;
+  for (i=0, cs=w39; i<3; ++i) *rr++ = *cs++;
+  for (i=0, cs=w40; i<3; ++i) *rr++ = *cs++;
+  for (i=0, cs=w38; i<3; ++i) *rr++ = *cs++;
+  /* #76: @39 = @37[:3] */
+  for (rr=w39, cs=w37+0; cs!=w37+3; cs+=1) *rr++ = *cs;
+  /* #77: @33 = (@33+@39) */
+  for (i=0, rr=w33, cs=w39; i<3; ++i) (*rr++) += (*cs++);
+  /* #78: @33 = (@7-@33) */
+  for (i=0, rr=w33, cr=w07, cs=w33; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
+  /* #79: @39 = @37[3:6] */
+  for (rr=w39, cs=w37+3; cs!=w37+6; cs+=1) *rr++ = *cs;
+  /* #80: @34 = (@34+@39) */
+  for (i=0, rr=w34, cs=w39; i<3; ++i) (*rr++) += (*cs++);
+  /* #81: @34 = (@30-@34) */
+  for (i=0, rr=w34, cr=w30, cs=w34; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
+  /* #82: {@37, @39} = hinf_law(@9, @33, @34) */
+  arg1[0]=w09;
+  arg1[1]=w33;
+  arg1[2]=w34;
+  res1[0]=w37;
+  res1[1]=w39;
+  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
+  /* #83: @39 = (@31+@39) */
+  for (i=0, rr=w39, cr=w31, cs=w39; i<3; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  /* #84: @40 = zeros(3x1) */
+  casadi_clear(w40, 3);
+  /* #85: @38 = feedback_linearisation(@7, @30, @39, @40) */
   arg1[0]=w07;
   arg1[1]=w30;
-  arg1[2]=w35;
-  arg1[3]=w36;
-  res1[0]=w32;
-  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
-  /* #79: @32 = (@21*@32) */
-  for (i=0, rr=w32, cs=w32; i<3; ++i) (*rr++)  = (w21*(*cs++));
-  /* #80: @37 = (@37+@32) */
-  for (i=0, rr=w37, cs=w32; i<3; ++i) (*rr++) += (*cs++);
-  /* #81: @37 = fmax(@20,@37) */
-  for (i=0, rr=w37, cs=w37; i<3; ++i) (*rr++)  = casadi_fmax(w20,(*cs++));
-  /* #82: @37 = fmin(@6,@37) */
-  for (i=0, rr=w37, cs=w37; i<3; ++i) (*rr++)  = casadi_fmin(w06,(*cs++));
-  /* #83: output[0][6] = @37 */
-  if (res[0]) casadi_copy(w37, 3, res[0]+232);
-  /* #84: output[0][7] = @34 */
-  if (res[0]) casadi_copy(w34, 9, res[0]+235);
-  /* #85: output[0][8] = @27 */
+  arg1[2]=w39;
+  arg1[3]=w40;
+  res1[0]=w38;
+  if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
+  /* #86: @38 = (@14*@38) */
+  for (i=0, rr=w38, cs=w38; i<3; ++i) (*rr++)  = (w14*(*cs++));
+  /* #87: @21 = 1 */
+  w21 = 1.;
+  /* #88: @21 = (@21-@14) */
+  w21 -= w14;
+  /* #89: @26 = 3 */
+  w26 = 3.;
+  /* #90: @26 = (@26==@22) */
+  w26  = (w26==w22);
+  /* #91: @39 = smc_law(@33, @34, @31) */
+  arg1[0]=w33;
+  arg1[1]=w34;
+  arg1[2]=w31;
+  res1[0]=w39;
+  if (casadi_f21(arg1, res1, iw, w, 0)) return 1;
+  /* #92: @39 = (@26?@39:0) */
+  for (i=0, rr=w39, cs=w39; i<3; ++i) (*rr++)  = (w26?cs[i]:0);
+  /* #93: @26 = (!@26) */
+  w26 = (! w26 );
+  /* #94: @40 = ntsm_law(@33, @34, @31) */
+  arg1[0]=w33;
+  arg1[1]=w34;
+  arg1[2]=w31;
+  res1[0]=w40;
+  if (casadi_f22(arg1, res1, iw, w, 0)) return 1;
+  /* #95: @40 = (@26?@40:0) */
+  for (i=0, rr=w40, cs=w40; i<3; ++i) (*rr++)  = (w26?cs[i]:0);
+  /* #96: @39 = (@39+@40) */
+  for (i=0, rr=w39, cs=w40; i<3; ++i) (*rr++) += (*cs++);
+  /* #97: @40 = ones(3x1) */
+  casadi_fill(w40, 3, 1.);
+  /* #98: @40 = (@40-@28) */
+  for (i=0, rr=w40, cs=w28; i<3; ++i) (*rr++) -= (*cs++);
+  /* #99: @28 = @1[6:9] */
+  for (rr=w28, cs=w01+6; cs!=w01+9; cs+=1) *rr++ = *cs;
+  /* #100: @40 = (@40*@28) */
+  for (i=0, rr=w40, cs=w28; i<3; ++i) (*rr++) *= (*cs++);
+  /* #101: @33 = feedback_linearisation(@7, @30, @39, @40) */
+  arg1[0]=w07;
+  arg1[1]=w30;
+  arg1[2]=w39;
+  arg1[3]=w40;
+  res1[0]=w33;
+  if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
+  /* #102: @33 = (@21*@33) */
+  for (i=0, rr=w33, cs=w33; i<3; ++i) (*rr++)  = (w21*(*cs++));
+  /* #103: @38 = (@38+@33) */
+  for (i=0, rr=w38, cs=w33; i<3; ++i) (*rr++) += (*cs++);
+  /* #104: @38 = fmax(@20,@38) */
+  for (i=0, rr=w38, cs=w38; i<3; ++i) (*rr++)  = casadi_fmax(w20,(*cs++));
+  /* #105: @38 = fmin(@6,@38) */
+  for (i=0, rr=w38, cs=w38; i<3; ++i) (*rr++)  = casadi_fmin(w06,(*cs++));
+  /* #106: output[0][6] = @38 */
+  if (res[0]) casadi_copy(w38, 3, res[0]+232);
+  /* #107: output[0][7] = @37 */
+  if (res[0]) casadi_copy(w37, 9, res[0]+235);
+  /* #108: output[0][8] = @27 */
   if (res[0]) casadi_copy(w27, 3, res[0]+244);
-  /* #86: output[0][9] = @25 */
-  if (res[0]) res[0][247] = w25;
-  /* #87: output[0][10] = @23 */
-  if (res[0]) res[0][248] = w23;
-  /* #88: output[0][11] = @22 */
-  if (res[0]) res[0][249] = w22;
-  /* #89: @8 = @0[250:256] */
-  wr08 = wr00+250;
-  /* #90: @22 = 0 */
+  /* #109: output[0][9] = @36 */
+  if (res[0]) casadi_copy(w36, 9, res[0]+247);
+  /* #110: output[0][10] = @25 */
+  if (res[0]) res[0][256] = w25;
+  /* #111: output[0][11] = @23 */
+  if (res[0]) res[0][257] = w23;
+  /* #112: output[0][12] = @22 */
+  if (res[0]) res[0][258] = w22;
+  /* #113: @27 = @0[259:262] */
+  wr27 = wr00+259;
+  /* #114: output[0][13] = @27 */
+  if (res[0]) casadi_copy(wr27, 3, res[0]+259);
+  /* #115: @8 = @0[262:268] */
+  wr08 = wr00+262;
+  /* #116: @22 = 0 */
   w22 = 0.;
-  /* #91: @38 = (@22<@18) */
-  for (i=0, rr=w38, cs=w18; i<6; ++i) (*rr++)  = (w22<(*cs++));
-  /* #92: @8 = (@8+@38) */
-  for (i=0, rr=w08, cr=wr08, cs=w38; i<6; ++i) (*rr++)  = ((*cr++)+(*cs++));
-  /* #93: output[0][12] = @8 */
-  if (res[0]) casadi_copy(w08, 6, res[0]+250);
-  /* #94: output[1][0] = @37 */
-  casadi_copy(w37, 3, res[1]);
-  /* #95: @38 = @9[:6] */
-  for (rr=w38, cs=w09+0; cs!=w09+6; cs+=1) *rr++ = *cs;
-  /* #96: output[2][0] = @38 */
-  casadi_copy(w38, 6, res[2]);
-  /* #97: output[3][0] = @28 */
+  /* #117: @32 = (@22<@18) */
+  for (i=0, rr=w32, cs=w18; i<6; ++i) (*rr++)  = (w22<(*cs++));
+  /* #118: @8 = (@8+@32) */
+  for (i=0, rr=w08, cr=wr08, cs=w32; i<6; ++i) (*rr++)  = ((*cr++)+(*cs++));
+  /* #119: output[0][14] = @8 */
+  if (res[0]) casadi_copy(w08, 6, res[0]+262);
+  /* #120: output[1][0] = @38 */
+  casadi_copy(w38, 3, res[1]);
+  /* #121: @32 = @1[:6] */
+  for (rr=w32, cs=w01+0; cs!=w01+6; cs+=1) *rr++ = *cs;
+  /* #122: output[2][0] = @32 */
+  casadi_copy(w32, 6, res[2]);
+  /* #123: output[3][0] = @28 */
   casadi_copy(w28, 3, res[3]);
-  /* #98: output[4][0] = @19 */
+  /* #124: output[4][0] = @19 */
   casadi_copy(w19, 3, res[4]);
-  /* #99: @19 = (@25<@19) */
+  /* #125: @19 = (@25<@19) */
   for (i=0, rr=w19, cs=w19; i<3; ++i) (*rr++)  = (w25<(*cs++));
-  /* #100: @19 = (@24*@19) */
+  /* #126: @19 = (@24*@19) */
   for (i=0, rr=w19, cs=w19; i<3; ++i) (*rr++)  = (w24*(*cs++));
-  /* #101: output[5][0] = @19 */
+  /* #127: output[5][0] = @19 */
   casadi_copy(w19, 3, res[5]);
-  /* #102: output[6][0] = @14 */
+  /* #128: output[6][0] = @14 */
   if (res[6]) res[6][0] = w14;
-  /* #103: @24 = 1 */
+  /* #129: @24 = 1 */
   w24 = 1.;
-  /* #104: @24 = (@24<=@14) */
+  /* #130: @24 = (@24<=@14) */
   w24  = (w24<=w14);
-  /* #105: @24 = (!@24) */
+  /* #131: @24 = (!@24) */
   w24 = (! w24 );
-  /* #106: @25 = 0 */
+  /* #132: @25 = 0 */
   w25 = 0.;
-  /* #107: @14 = (@14<=@25) */
+  /* #133: @14 = (@14<=@25) */
   w14  = (w14<=w25);
-  /* #108: @25 = 1 */
+  /* #134: @25 = 1 */
   w25 = 1.;
-  /* #109: @25 = (@14?@25:0) */
+  /* #135: @25 = (@14?@25:0) */
   w25  = (w14?w25:0);
-  /* #110: @14 = (!@14) */
+  /* #136: @14 = (!@14) */
   w14 = (! w14 );
-  /* #111: @22 = 2 */
+  /* #137: @22 = 2 */
   w22 = 2.;
-  /* #112: @14 = (@14?@22:0) */
+  /* #138: @14 = (@14?@22:0) */
   w14  = (w14?w22:0);
-  /* #113: @25 = (@25+@14) */
+  /* #139: @25 = (@25+@14) */
   w25 += w14;
-  /* #114: @24 = (@24?@25:0) */
+  /* #140: @24 = (@24?@25:0) */
   w24  = (w24?w25:0);
-  /* #115: output[7][0] = @24 */
+  /* #141: output[7][0] = @24 */
   if (res[7]) res[7][0] = w24;
-  /* #116: output[8][0] = @15 */
+  /* #142: output[8][0] = @15 */
   if (res[8]) res[8][0] = w15;
-  /* #117: output[9][0] = @16 */
+  /* #143: output[9][0] = @16 */
   casadi_copy(w16, 2, res[9]);
-  /* #118: output[10][0] = @17 */
+  /* #144: output[10][0] = @17 */
   casadi_copy(w17, 3, res[10]);
-  /* #119: output[11][0] = @18 */
+  /* #145: output[11][0] = @18 */
   casadi_copy(w18, 6, res[11]);
-  /* #120: output[12][0] = @8 */
+  /* #146: output[12][0] = @8 */
   casadi_copy(w08, 6, res[12]);
   return 0;
 }
 
 int hrftc_casadi_controller_step_jukf(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f24(arg, res, iw, w, mem);
+  return casadi_f26(arg, res, iw, w, mem);
 }
 
 int hrftc_casadi_controller_step_jukf_checkout(void) {
@@ -52304,7 +54309,7 @@ int hrftc_casadi_controller_step_jukf_work(casadi_int *sz_arg, casadi_int* sz_re
   if (sz_arg) *sz_arg = 13;
   if (sz_res) *sz_res = 24;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 949;
+  if (sz_w) *sz_w = 964;
   return 0;
 }
 
@@ -52312,12 +54317,12 @@ int hrftc_casadi_controller_step_jukf_work_bytes(casadi_int *sz_arg, casadi_int*
   if (sz_arg) *sz_arg = 13*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 24*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 949*sizeof(casadi_real);
+  if (sz_w) *sz_w = 964*sizeof(casadi_real);
   return 0;
 }
 
-/* hrftc_casadi_controller_hold_jukf:(state[256])->(tau[3]) */
-static int casadi_f31(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+/* hrftc_casadi_controller_hold_jukf:(state[268])->(tau[3]) */
+static int casadi_f33(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_int i;
   casadi_real **res1=res+1, *rr, *w02=w+23, *w03=w+26, w04, w05, *w06=w+29, *w07=w+32, w09, *w10=w+35;
   const casadi_real **arg1=arg+1, *cs, *wr00, *wr01, *wr08, *wr10;
@@ -52331,8 +54336,8 @@ static int casadi_f31(const casadi_real** arg, casadi_real** res, casadi_int* iw
   casadi_clear(w03, 3);
   /* #4: @4 = 1 */
   w04 = 1.;
-  /* #5: @5 = @0[249] */
-  w05 = wr00[249];
+  /* #5: @5 = @0[258] */
+  w05 = wr00[258];
   /* #6: @4 = (@4==@5) */
   w04  = (w04==w05);
   /* #7: @4 = (!@4) */
@@ -52345,8 +54350,8 @@ static int casadi_f31(const casadi_real** arg, casadi_real** res, casadi_int* iw
   wr08 = wr00+244;
   /* #11: @5 = 0 */
   w05 = 0.;
-  /* #12: @9 = @0[247] */
-  w09 = wr00[247];
+  /* #12: @9 = @0[256] */
+  w09 = wr00[256];
   /* #13: {NULL, @10, NULL} = fuzzy_switch(@7, @8, @5, @9) */
   arg1[0]=w07;
   arg1[1]=wr08;
@@ -52370,14 +54375,14 @@ static int casadi_f31(const casadi_real** arg, casadi_real** res, casadi_int* iw
   arg1[2]=w03;
   arg1[3]=w06;
   res1[0]=w10;
-  if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
+  if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
   /* #19: output[0][0] = @10 */
   casadi_copy(w10, 3, res[0]);
   return 0;
 }
 
 int hrftc_casadi_controller_hold_jukf(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f31(arg, res, iw, w, mem);
+  return casadi_f33(arg, res, iw, w, mem);
 }
 
 int hrftc_casadi_controller_hold_jukf_checkout(void) {
@@ -52444,6 +54449,1381 @@ int hrftc_casadi_controller_hold_jukf_work_bytes(casadi_int *sz_arg, casadi_int*
   if (sz_res) *sz_res = 4*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
   if (sz_w) *sz_w = 38*sizeof(casadi_real);
+  return 0;
+}
+
+/* hrftc_casadi_controller_recover_jukf:(state[268],usable[268],y[6],theta_ref[3],omega_ref[3],alpha_ref[3])->(state_next[268],tau[3],x_hat[6],rho_hat[3],residual[3],alarm[3],phi1,active_law,nis,guards[2],jumps[3],gated[6],gate_count[6]) */
+static int casadi_f34(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
+  casadi_real a24, a25, a26, a27, a28, a29, a30, a31, a32, a33, a34, a35;
+  casadi_real a36, a37, a38, a39, a40, a41, a42, a43, a44, a45, a46, a47;
+  casadi_real a48, a49, a50, a51, a52, a53, a54, a55, a56, a57, a58, a59;
+  casadi_real a60, a61, a62, a63, a64, a65, a66, a67, a68, a69, a70, a71;
+  casadi_real a72, a73, a74, a75, a76, a77, a78, a79, a80, a81, a82, a83;
+  casadi_real a84, a85, a86, a87, a88, a89, a90, a91, a92, a93, a94, a95;
+  a00=arg[2]? arg[2][0] : 0;
+  a01=casadi_fabs(a00);
+  a02=10000.;
+  a01=(a01<=a02);
+  a00=(a01?a00:0);
+  a03=(!a01);
+  a04=arg[0]? arg[0][0] : 0;
+  a05=1.;
+  a06=arg[1]? arg[1][0] : 0;
+  a06=(a05-a06);
+  a07=arg[3]? arg[3][0] : 0;
+  a06=(a06*a07);
+  a04=(a04+a06);
+  a03=(a03?a04:0);
+  a00=(a00+a03);
+  a03=-10000.;
+  a04=(a00<a03);
+  a06=(a04?a03:0);
+  a04=(!a04);
+  a08=(a02<a00);
+  a09=(a08?a02:0);
+  a08=(!a08);
+  a08=(a08?a00:0);
+  a09=(a09+a08);
+  a04=(a04?a09:0);
+  a06=(a06+a04);
+  if (res[0]!=0) res[0][0]=a06;
+  a04=arg[2]? arg[2][1] : 0;
+  a09=casadi_fabs(a04);
+  a09=(a09<=a02);
+  a04=(a09?a04:0);
+  a08=(!a09);
+  a10=arg[0]? arg[0][1] : 0;
+  a11=arg[1]? arg[1][1] : 0;
+  a11=(a05-a11);
+  a12=arg[3]? arg[3][1] : 0;
+  a11=(a11*a12);
+  a10=(a10+a11);
+  a08=(a08?a10:0);
+  a04=(a04+a08);
+  a08=(a04<a03);
+  a10=(a08?a03:0);
+  a08=(!a08);
+  a11=(a02<a04);
+  a13=(a11?a02:0);
+  a11=(!a11);
+  a11=(a11?a04:0);
+  a13=(a13+a11);
+  a08=(a08?a13:0);
+  a10=(a10+a08);
+  if (res[0]!=0) res[0][1]=a10;
+  a08=arg[2]? arg[2][2] : 0;
+  a13=casadi_fabs(a08);
+  a13=(a13<=a02);
+  a08=(a13?a08:0);
+  a11=(!a13);
+  a14=arg[0]? arg[0][2] : 0;
+  a15=arg[1]? arg[1][2] : 0;
+  a15=(a05-a15);
+  a16=arg[3]? arg[3][2] : 0;
+  a15=(a15*a16);
+  a14=(a14+a15);
+  a11=(a11?a14:0);
+  a08=(a08+a11);
+  a11=(a08<a03);
+  a14=(a11?a03:0);
+  a11=(!a11);
+  a15=(a02<a08);
+  a17=(a15?a02:0);
+  a15=(!a15);
+  a15=(a15?a08:0);
+  a17=(a17+a15);
+  a11=(a11?a17:0);
+  a14=(a14+a11);
+  if (res[0]!=0) res[0][2]=a14;
+  a11=arg[2]? arg[2][3] : 0;
+  a17=casadi_fabs(a11);
+  a15=1000.;
+  a17=(a17<=a15);
+  a11=(a17?a11:0);
+  a18=(!a17);
+  a19=arg[0]? arg[0][3] : 0;
+  a20=arg[1]? arg[1][3] : 0;
+  a20=(a05-a20);
+  a21=arg[4]? arg[4][0] : 0;
+  a20=(a20*a21);
+  a19=(a19+a20);
+  a18=(a18?a19:0);
+  a11=(a11+a18);
+  a18=-1000.;
+  a19=(a11<a18);
+  a20=(a19?a18:0);
+  a19=(!a19);
+  a22=(a15<a11);
+  a23=(a22?a15:0);
+  a22=(!a22);
+  a22=(a22?a11:0);
+  a23=(a23+a22);
+  a19=(a19?a23:0);
+  a20=(a20+a19);
+  if (res[0]!=0) res[0][3]=a20;
+  a19=arg[2]? arg[2][4] : 0;
+  a23=casadi_fabs(a19);
+  a23=(a23<=a15);
+  a19=(a23?a19:0);
+  a22=(!a23);
+  a24=arg[0]? arg[0][4] : 0;
+  a25=arg[1]? arg[1][4] : 0;
+  a25=(a05-a25);
+  a26=arg[4]? arg[4][1] : 0;
+  a25=(a25*a26);
+  a24=(a24+a25);
+  a22=(a22?a24:0);
+  a19=(a19+a22);
+  a22=(a19<a18);
+  a24=(a22?a18:0);
+  a22=(!a22);
+  a25=(a15<a19);
+  a27=(a25?a15:0);
+  a25=(!a25);
+  a25=(a25?a19:0);
+  a27=(a27+a25);
+  a22=(a22?a27:0);
+  a24=(a24+a22);
+  if (res[0]!=0) res[0][4]=a24;
+  a22=arg[2]? arg[2][5] : 0;
+  a27=casadi_fabs(a22);
+  a27=(a27<=a15);
+  a22=(a27?a22:0);
+  a25=(!a27);
+  a28=arg[0]? arg[0][5] : 0;
+  a29=arg[1]? arg[1][5] : 0;
+  a29=(a05-a29);
+  a30=arg[4]? arg[4][2] : 0;
+  a29=(a29*a30);
+  a28=(a28+a29);
+  a25=(a25?a28:0);
+  a22=(a22+a25);
+  a25=(a22<a18);
+  a28=(a25?a18:0);
+  a25=(!a25);
+  a29=(a15<a22);
+  a31=(a29?a15:0);
+  a29=(!a29);
+  a29=(a29?a22:0);
+  a31=(a31+a29);
+  a25=(a25?a31:0);
+  a28=(a28+a25);
+  if (res[0]!=0) res[0][5]=a28;
+  a25=arg[1]? arg[1][6] : 0;
+  a31=0.;
+  a29=arg[0]? arg[0][6] : 0;
+  a32=(a31<=a29);
+  a25=(a25*a32);
+  a32=(a29<a05);
+  a25=(a25*a32);
+  a29=(a25*a29);
+  a32=(a29<a18);
+  a33=(a32?a18:0);
+  a32=(!a32);
+  a34=(a15<a29);
+  a35=(a34?a15:0);
+  a34=(!a34);
+  a34=(a34?a29:0);
+  a35=(a35+a34);
+  a32=(a32?a35:0);
+  a33=(a33+a32);
+  if (res[0]!=0) res[0][6]=a33;
+  a32=arg[1]? arg[1][7] : 0;
+  a35=arg[0]? arg[0][7] : 0;
+  a34=(a31<=a35);
+  a32=(a32*a34);
+  a34=(a35<a05);
+  a32=(a32*a34);
+  a35=(a32*a35);
+  a34=(a35<a18);
+  a29=(a34?a18:0);
+  a34=(!a34);
+  a36=(a15<a35);
+  a37=(a36?a15:0);
+  a36=(!a36);
+  a36=(a36?a35:0);
+  a37=(a37+a36);
+  a34=(a34?a37:0);
+  a29=(a29+a34);
+  if (res[0]!=0) res[0][7]=a29;
+  a34=arg[1]? arg[1][8] : 0;
+  a37=arg[0]? arg[0][8] : 0;
+  a36=(a31<=a37);
+  a34=(a34*a36);
+  a36=(a37<a05);
+  a34=(a34*a36);
+  a37=(a34*a37);
+  a36=(a37<a18);
+  a18=(a36?a18:0);
+  a36=(!a36);
+  a35=(a15<a37);
+  a15=(a35?a15:0);
+  a35=(!a35);
+  a35=(a35?a37:0);
+  a15=(a15+a35);
+  a36=(a36?a15:0);
+  a18=(a18+a36);
+  if (res[0]!=0) res[0][8]=a18;
+  a36=arg[0]? arg[0][261] : 0;
+  a15=arg[1]? arg[1][261] : 0;
+  a15=(a05-a15);
+  a36=(a36+a15);
+  a15=(a01?a36:0);
+  a35=(!a01);
+  a37=arg[0]? arg[0][259] : 0;
+  a38=arg[1]? arg[1][259] : 0;
+  a38=(a05-a38);
+  a37=(a37+a38);
+  a35=(a35?a37:0);
+  a15=(a15+a35);
+  a35=999999999998.;
+  a38=casadi_sq(a15);
+  a39=(a09?a36:0);
+  a40=(!a09);
+  a40=(a40?a37:0);
+  a39=(a39+a40);
+  a40=casadi_sq(a39);
+  a38=(a38+a40);
+  a40=(a13?a36:0);
+  a41=(!a13);
+  a41=(a41?a37:0);
+  a40=(a40+a41);
+  a41=casadi_sq(a40);
+  a38=(a38+a41);
+  a41=(a17?a36:0);
+  a42=(!a17);
+  a42=(a42?a37:0);
+  a41=(a41+a42);
+  a42=casadi_sq(a41);
+  a38=(a38+a42);
+  a42=(a23?a36:0);
+  a43=(!a23);
+  a43=(a43?a37:0);
+  a42=(a42+a43);
+  a43=casadi_sq(a42);
+  a38=(a38+a43);
+  a43=(a27?a36:0);
+  a44=(!a27);
+  a44=(a44?a37:0);
+  a43=(a43+a44);
+  a44=casadi_sq(a43);
+  a38=(a38+a44);
+  a44=arg[1]? arg[1][69] : 0;
+  a25=(a25*a44);
+  a44=arg[0]? arg[0][69] : 0;
+  a45=(a31<a44);
+  a25=(a25*a45);
+  a45=(a44<a37);
+  a25=(a25*a45);
+  a44=(a25?a44:0);
+  a25=(!a25);
+  a25=(a25?a37:0);
+  a44=(a44+a25);
+  a25=casadi_sq(a44);
+  a38=(a38+a25);
+  a25=arg[1]? arg[1][79] : 0;
+  a32=(a32*a25);
+  a25=arg[0]? arg[0][79] : 0;
+  a45=(a31<a25);
+  a32=(a32*a45);
+  a45=(a25<a37);
+  a32=(a32*a45);
+  a25=(a32?a25:0);
+  a32=(!a32);
+  a32=(a32?a37:0);
+  a25=(a25+a32);
+  a32=casadi_sq(a25);
+  a38=(a38+a32);
+  a32=arg[1]? arg[1][89] : 0;
+  a34=(a34*a32);
+  a32=arg[0]? arg[0][89] : 0;
+  a45=(a31<a32);
+  a34=(a34*a45);
+  a45=(a32<a37);
+  a34=(a34*a45);
+  a32=(a34?a32:0);
+  a34=(!a34);
+  a34=(a34?a37:0);
+  a32=(a32+a34);
+  a34=casadi_sq(a32);
+  a38=(a38+a34);
+  a35=(a35<a38);
+  a34=9.9999999999899999e+05;
+  a38=sqrt(a38);
+  a38=(a34/a38);
+  a38=(a35?a38:0);
+  a35=(!a35);
+  a35=(a35?a05:0);
+  a38=(a38+a35);
+  a15=(a15*a38);
+  a35=(a15<a31);
+  a35=(!a35);
+  a35=(a35?a15:0);
+  if (res[0]!=0) res[0][9]=a35;
+  if (res[0]!=0) res[0][10]=a31;
+  if (res[0]!=0) res[0][11]=a31;
+  if (res[0]!=0) res[0][12]=a31;
+  if (res[0]!=0) res[0][13]=a31;
+  if (res[0]!=0) res[0][14]=a31;
+  if (res[0]!=0) res[0][15]=a31;
+  if (res[0]!=0) res[0][16]=a31;
+  if (res[0]!=0) res[0][17]=a31;
+  if (res[0]!=0) res[0][18]=a31;
+  a39=(a39*a38);
+  a35=(a39<a31);
+  a35=(!a35);
+  a35=(a35?a39:0);
+  if (res[0]!=0) res[0][19]=a35;
+  if (res[0]!=0) res[0][20]=a31;
+  if (res[0]!=0) res[0][21]=a31;
+  if (res[0]!=0) res[0][22]=a31;
+  if (res[0]!=0) res[0][23]=a31;
+  if (res[0]!=0) res[0][24]=a31;
+  if (res[0]!=0) res[0][25]=a31;
+  if (res[0]!=0) res[0][26]=a31;
+  if (res[0]!=0) res[0][27]=a31;
+  if (res[0]!=0) res[0][28]=a31;
+  a40=(a40*a38);
+  a35=(a40<a31);
+  a35=(!a35);
+  a35=(a35?a40:0);
+  if (res[0]!=0) res[0][29]=a35;
+  if (res[0]!=0) res[0][30]=a31;
+  if (res[0]!=0) res[0][31]=a31;
+  if (res[0]!=0) res[0][32]=a31;
+  if (res[0]!=0) res[0][33]=a31;
+  if (res[0]!=0) res[0][34]=a31;
+  if (res[0]!=0) res[0][35]=a31;
+  if (res[0]!=0) res[0][36]=a31;
+  if (res[0]!=0) res[0][37]=a31;
+  if (res[0]!=0) res[0][38]=a31;
+  a41=(a41*a38);
+  a35=(a41<a31);
+  a35=(!a35);
+  a35=(a35?a41:0);
+  if (res[0]!=0) res[0][39]=a35;
+  if (res[0]!=0) res[0][40]=a31;
+  if (res[0]!=0) res[0][41]=a31;
+  if (res[0]!=0) res[0][42]=a31;
+  if (res[0]!=0) res[0][43]=a31;
+  if (res[0]!=0) res[0][44]=a31;
+  if (res[0]!=0) res[0][45]=a31;
+  if (res[0]!=0) res[0][46]=a31;
+  if (res[0]!=0) res[0][47]=a31;
+  if (res[0]!=0) res[0][48]=a31;
+  a42=(a42*a38);
+  a35=(a42<a31);
+  a35=(!a35);
+  a35=(a35?a42:0);
+  if (res[0]!=0) res[0][49]=a35;
+  if (res[0]!=0) res[0][50]=a31;
+  if (res[0]!=0) res[0][51]=a31;
+  if (res[0]!=0) res[0][52]=a31;
+  if (res[0]!=0) res[0][53]=a31;
+  if (res[0]!=0) res[0][54]=a31;
+  if (res[0]!=0) res[0][55]=a31;
+  if (res[0]!=0) res[0][56]=a31;
+  if (res[0]!=0) res[0][57]=a31;
+  if (res[0]!=0) res[0][58]=a31;
+  a43=(a43*a38);
+  a35=(a43<a31);
+  a35=(!a35);
+  a35=(a35?a43:0);
+  if (res[0]!=0) res[0][59]=a35;
+  if (res[0]!=0) res[0][60]=a31;
+  if (res[0]!=0) res[0][61]=a31;
+  if (res[0]!=0) res[0][62]=a31;
+  if (res[0]!=0) res[0][63]=a31;
+  if (res[0]!=0) res[0][64]=a31;
+  if (res[0]!=0) res[0][65]=a31;
+  if (res[0]!=0) res[0][66]=a31;
+  if (res[0]!=0) res[0][67]=a31;
+  if (res[0]!=0) res[0][68]=a31;
+  a44=(a44*a38);
+  a35=(a44<a31);
+  a35=(!a35);
+  a35=(a35?a44:0);
+  if (res[0]!=0) res[0][69]=a35;
+  if (res[0]!=0) res[0][70]=a31;
+  if (res[0]!=0) res[0][71]=a31;
+  if (res[0]!=0) res[0][72]=a31;
+  if (res[0]!=0) res[0][73]=a31;
+  if (res[0]!=0) res[0][74]=a31;
+  if (res[0]!=0) res[0][75]=a31;
+  if (res[0]!=0) res[0][76]=a31;
+  if (res[0]!=0) res[0][77]=a31;
+  if (res[0]!=0) res[0][78]=a31;
+  a25=(a25*a38);
+  a44=(a25<a31);
+  a44=(!a44);
+  a44=(a44?a25:0);
+  if (res[0]!=0) res[0][79]=a44;
+  if (res[0]!=0) res[0][80]=a31;
+  if (res[0]!=0) res[0][81]=a31;
+  if (res[0]!=0) res[0][82]=a31;
+  if (res[0]!=0) res[0][83]=a31;
+  if (res[0]!=0) res[0][84]=a31;
+  if (res[0]!=0) res[0][85]=a31;
+  if (res[0]!=0) res[0][86]=a31;
+  if (res[0]!=0) res[0][87]=a31;
+  if (res[0]!=0) res[0][88]=a31;
+  a32=(a32*a38);
+  a38=(a32<a31);
+  a38=(!a38);
+  a38=(a38?a32:0);
+  if (res[0]!=0) res[0][89]=a38;
+  a32=arg[0]? arg[0][260] : 0;
+  a25=arg[1]? arg[1][260] : 0;
+  a25=(a05-a25);
+  a32=(a32+a25);
+  a25=(a34<a32);
+  a43=(a25?a34:0);
+  a25=(!a25);
+  a25=(a25?a32:0);
+  a43=(a43+a25);
+  if (res[0]!=0) res[0][90]=a43;
+  if (res[0]!=0) res[0][91]=a31;
+  if (res[0]!=0) res[0][92]=a31;
+  if (res[0]!=0) res[0][93]=a31;
+  if (res[0]!=0) res[0][94]=a31;
+  if (res[0]!=0) res[0][95]=a31;
+  if (res[0]!=0) res[0][96]=a31;
+  if (res[0]!=0) res[0][97]=a31;
+  if (res[0]!=0) res[0][98]=a31;
+  if (res[0]!=0) res[0][99]=a31;
+  a43=(a34<a32);
+  a25=(a43?a34:0);
+  a43=(!a43);
+  a43=(a43?a32:0);
+  a25=(a25+a43);
+  if (res[0]!=0) res[0][100]=a25;
+  if (res[0]!=0) res[0][101]=a31;
+  if (res[0]!=0) res[0][102]=a31;
+  if (res[0]!=0) res[0][103]=a31;
+  if (res[0]!=0) res[0][104]=a31;
+  if (res[0]!=0) res[0][105]=a31;
+  if (res[0]!=0) res[0][106]=a31;
+  if (res[0]!=0) res[0][107]=a31;
+  if (res[0]!=0) res[0][108]=a31;
+  if (res[0]!=0) res[0][109]=a31;
+  a25=(a34<a32);
+  a43=(a25?a34:0);
+  a25=(!a25);
+  a25=(a25?a32:0);
+  a43=(a43+a25);
+  if (res[0]!=0) res[0][110]=a43;
+  if (res[0]!=0) res[0][111]=a31;
+  if (res[0]!=0) res[0][112]=a31;
+  if (res[0]!=0) res[0][113]=a31;
+  if (res[0]!=0) res[0][114]=a31;
+  if (res[0]!=0) res[0][115]=a31;
+  if (res[0]!=0) res[0][116]=a31;
+  if (res[0]!=0) res[0][117]=a31;
+  if (res[0]!=0) res[0][118]=a31;
+  if (res[0]!=0) res[0][119]=a31;
+  a43=(a34<a32);
+  a25=(a43?a34:0);
+  a43=(!a43);
+  a43=(a43?a32:0);
+  a25=(a25+a43);
+  if (res[0]!=0) res[0][120]=a25;
+  if (res[0]!=0) res[0][121]=a31;
+  if (res[0]!=0) res[0][122]=a31;
+  if (res[0]!=0) res[0][123]=a31;
+  if (res[0]!=0) res[0][124]=a31;
+  if (res[0]!=0) res[0][125]=a31;
+  if (res[0]!=0) res[0][126]=a31;
+  if (res[0]!=0) res[0][127]=a31;
+  if (res[0]!=0) res[0][128]=a31;
+  if (res[0]!=0) res[0][129]=a31;
+  a25=(a34<a32);
+  a43=(a25?a34:0);
+  a25=(!a25);
+  a25=(a25?a32:0);
+  a43=(a43+a25);
+  if (res[0]!=0) res[0][130]=a43;
+  if (res[0]!=0) res[0][131]=a31;
+  if (res[0]!=0) res[0][132]=a31;
+  if (res[0]!=0) res[0][133]=a31;
+  if (res[0]!=0) res[0][134]=a31;
+  if (res[0]!=0) res[0][135]=a31;
+  if (res[0]!=0) res[0][136]=a31;
+  if (res[0]!=0) res[0][137]=a31;
+  if (res[0]!=0) res[0][138]=a31;
+  if (res[0]!=0) res[0][139]=a31;
+  a43=(a34<a32);
+  a25=(a43?a34:0);
+  a43=(!a43);
+  a43=(a43?a32:0);
+  a25=(a25+a43);
+  if (res[0]!=0) res[0][140]=a25;
+  if (res[0]!=0) res[0][141]=a31;
+  if (res[0]!=0) res[0][142]=a31;
+  if (res[0]!=0) res[0][143]=a31;
+  if (res[0]!=0) res[0][144]=a31;
+  if (res[0]!=0) res[0][145]=a31;
+  if (res[0]!=0) res[0][146]=a31;
+  if (res[0]!=0) res[0][147]=a31;
+  if (res[0]!=0) res[0][148]=a31;
+  if (res[0]!=0) res[0][149]=a31;
+  if (res[0]!=0) res[0][150]=a32;
+  if (res[0]!=0) res[0][151]=a31;
+  if (res[0]!=0) res[0][152]=a31;
+  if (res[0]!=0) res[0][153]=a31;
+  if (res[0]!=0) res[0][154]=a31;
+  if (res[0]!=0) res[0][155]=a31;
+  if (res[0]!=0) res[0][156]=a31;
+  if (res[0]!=0) res[0][157]=a31;
+  if (res[0]!=0) res[0][158]=a31;
+  if (res[0]!=0) res[0][159]=a31;
+  if (res[0]!=0) res[0][160]=a32;
+  if (res[0]!=0) res[0][161]=a31;
+  if (res[0]!=0) res[0][162]=a31;
+  if (res[0]!=0) res[0][163]=a31;
+  if (res[0]!=0) res[0][164]=a31;
+  if (res[0]!=0) res[0][165]=a31;
+  if (res[0]!=0) res[0][166]=a31;
+  if (res[0]!=0) res[0][167]=a31;
+  if (res[0]!=0) res[0][168]=a31;
+  if (res[0]!=0) res[0][169]=a31;
+  if (res[0]!=0) res[0][170]=a32;
+  a25=(a34<a36);
+  a43=(a25?a34:0);
+  a25=(!a25);
+  a25=(a25?a36:0);
+  a43=(a43+a25);
+  if (res[0]!=0) res[0][171]=a43;
+  if (res[0]!=0) res[0][172]=a31;
+  if (res[0]!=0) res[0][173]=a31;
+  if (res[0]!=0) res[0][174]=a31;
+  if (res[0]!=0) res[0][175]=a31;
+  if (res[0]!=0) res[0][176]=a31;
+  if (res[0]!=0) res[0][177]=a31;
+  a43=(a34<a36);
+  a25=(a43?a34:0);
+  a43=(!a43);
+  a43=(a43?a36:0);
+  a25=(a25+a43);
+  if (res[0]!=0) res[0][178]=a25;
+  if (res[0]!=0) res[0][179]=a31;
+  if (res[0]!=0) res[0][180]=a31;
+  if (res[0]!=0) res[0][181]=a31;
+  if (res[0]!=0) res[0][182]=a31;
+  if (res[0]!=0) res[0][183]=a31;
+  if (res[0]!=0) res[0][184]=a31;
+  a25=(a34<a36);
+  a43=(a25?a34:0);
+  a25=(!a25);
+  a25=(a25?a36:0);
+  a43=(a43+a25);
+  if (res[0]!=0) res[0][185]=a43;
+  if (res[0]!=0) res[0][186]=a31;
+  if (res[0]!=0) res[0][187]=a31;
+  if (res[0]!=0) res[0][188]=a31;
+  if (res[0]!=0) res[0][189]=a31;
+  if (res[0]!=0) res[0][190]=a31;
+  if (res[0]!=0) res[0][191]=a31;
+  a43=(a34<a36);
+  a25=(a43?a34:0);
+  a43=(!a43);
+  a43=(a43?a36:0);
+  a25=(a25+a43);
+  if (res[0]!=0) res[0][192]=a25;
+  if (res[0]!=0) res[0][193]=a31;
+  if (res[0]!=0) res[0][194]=a31;
+  if (res[0]!=0) res[0][195]=a31;
+  if (res[0]!=0) res[0][196]=a31;
+  if (res[0]!=0) res[0][197]=a31;
+  if (res[0]!=0) res[0][198]=a31;
+  a25=(a34<a36);
+  a43=(a25?a34:0);
+  a25=(!a25);
+  a25=(a25?a36:0);
+  a43=(a43+a25);
+  if (res[0]!=0) res[0][199]=a43;
+  if (res[0]!=0) res[0][200]=a31;
+  if (res[0]!=0) res[0][201]=a31;
+  if (res[0]!=0) res[0][202]=a31;
+  if (res[0]!=0) res[0][203]=a31;
+  if (res[0]!=0) res[0][204]=a31;
+  if (res[0]!=0) res[0][205]=a31;
+  a43=(a34<a36);
+  a34=(a43?a34:0);
+  a43=(!a43);
+  a43=(a43?a36:0);
+  a34=(a34+a43);
+  if (res[0]!=0) res[0][206]=a34;
+  if (res[0]!=0) res[0][207]=a31;
+  if (res[0]!=0) res[0][208]=a31;
+  if (res[0]!=0) res[0][209]=a31;
+  if (res[0]!=0) res[0][210]=a31;
+  if (res[0]!=0) res[0][211]=a31;
+  if (res[0]!=0) res[0][212]=a31;
+  if (res[0]!=0) res[0][213]=a31;
+  if (res[0]!=0) res[0][214]=a31;
+  if (res[0]!=0) res[0][215]=a31;
+  if (res[0]!=0) res[0][216]=a31;
+  if (res[0]!=0) res[0][217]=a31;
+  if (res[0]!=0) res[0][218]=a31;
+  if (res[0]!=0) res[0][219]=a31;
+  if (res[0]!=0) res[0][220]=a31;
+  if (res[0]!=0) res[0][221]=a31;
+  if (res[0]!=0) res[0][222]=a31;
+  if (res[0]!=0) res[0][223]=a31;
+  if (res[0]!=0) res[0][224]=a31;
+  if (res[0]!=0) res[0][225]=a31;
+  if (res[0]!=0) res[0][226]=a31;
+  if (res[0]!=0) res[0][227]=a31;
+  if (res[0]!=0) res[0][228]=a31;
+  if (res[0]!=0) res[0][229]=a31;
+  if (res[0]!=0) res[0][230]=a31;
+  if (res[0]!=0) res[0][231]=a05;
+  a34=arg[0]? arg[0][258] : 0;
+  a43=arg[1]? arg[1][258] : 0;
+  a43=(a05-a43);
+  a34=(a34+a43);
+  a43=(a34==a31);
+  a25=arg[0]? arg[0][257] : 0;
+  a42=9.9999999999999998e-13;
+  a41=(a25-a42);
+  a41=(a41<=a31);
+  a40=3.;
+  a35=sqrt(a35);
+  a35=(a40*a35);
+  a35=(a33-a35);
+  a39=casadi_fmax(a35,a31);
+  a39=(a41*a39);
+  a15=arg[0]? arg[0][244] : 0;
+  a45=(a05<a15);
+  a46=(a45?a05:0);
+  a45=(!a45);
+  a47=(a15<a31);
+  a47=(!a47);
+  a47=(a47?a15:0);
+  a45=(a45?a47:0);
+  a46=(a46+a45);
+  a45=2.0000000000000002e-05;
+  a46=(a46-a45);
+  a46=casadi_fmax(a31,a46);
+  a39=casadi_fmax(a39,a46);
+  a46=arg[0]? arg[0][256] : 0;
+  a47=arg[1]? arg[1][256] : 0;
+  a47=(a05-a47);
+  a46=(a46+a47);
+  a47=(a39-a46);
+  a42=casadi_fmax(a46,a42);
+  a47=(a47/a42);
+  a47=casadi_fmax(a31,a47);
+  a47=casadi_fmin(a05,a47);
+  a15=casadi_sq(a47);
+  a47=(2.*a47);
+  a47=(a40-a47);
+  a15=(a15*a47);
+  a15=(a05-a15);
+  a44=sqrt(a44);
+  a44=(a40*a44);
+  a44=(a29-a44);
+  a47=casadi_fmax(a44,a31);
+  a47=(a41*a47);
+  a48=arg[0]? arg[0][245] : 0;
+  a49=(a05<a48);
+  a50=(a49?a05:0);
+  a49=(!a49);
+  a51=(a48<a31);
+  a51=(!a51);
+  a51=(a51?a48:0);
+  a49=(a49?a51:0);
+  a50=(a50+a49);
+  a50=(a50-a45);
+  a50=casadi_fmax(a31,a50);
+  a47=casadi_fmax(a47,a50);
+  a50=(a47-a46);
+  a50=(a50/a42);
+  a50=casadi_fmax(a31,a50);
+  a50=casadi_fmin(a05,a50);
+  a49=casadi_sq(a50);
+  a50=(2.*a50);
+  a50=(a40-a50);
+  a49=(a49*a50);
+  a49=(a05-a49);
+  a50=casadi_fmin(a15,a49);
+  a38=sqrt(a38);
+  a38=(a40*a38);
+  a38=(a18-a38);
+  a51=casadi_fmax(a38,a31);
+  a51=(a41*a51);
+  a48=arg[0]? arg[0][246] : 0;
+  a52=(a05<a48);
+  a53=(a52?a05:0);
+  a52=(!a52);
+  a54=(a48<a31);
+  a54=(!a54);
+  a54=(a54?a48:0);
+  a52=(a52?a54:0);
+  a53=(a53+a52);
+  a53=(a53-a45);
+  a53=casadi_fmax(a31,a53);
+  a51=casadi_fmax(a51,a53);
+  a53=(a51-a46);
+  a53=(a53/a42);
+  a53=casadi_fmax(a31,a53);
+  a53=casadi_fmin(a05,a53);
+  a42=casadi_sq(a53);
+  a53=(2.*a53);
+  a53=(a40-a53);
+  a42=(a42*a53);
+  a42=(a05-a42);
+  a50=casadi_fmin(a50,a42);
+  a50=(a43?a50:0);
+  a43=(!a43);
+  a53=(a34==a05);
+  a53=(a53?a05:0);
+  a43=(a43?a53:0);
+  a50=(a50+a43);
+  a43=5.3270000000000006e-01;
+  a53=1.0940000000000000e-01;
+  a45=sin(a10);
+  a52=casadi_sq(a45);
+  a52=(a53*a52);
+  a52=(a43+a52);
+  a54=2.2900000000000000e-02;
+  a48=cos(a10);
+  a55=casadi_sq(a48);
+  a55=(a54*a55);
+  a52=(a52+a55);
+  a55=5.9100000000000000e-02;
+  a56=sin(a14);
+  a57=casadi_sq(a56);
+  a57=(a55*a57);
+  a52=(a52+a57);
+  a57=-5.4000000000000003e-03;
+  a58=cos(a14);
+  a59=casadi_sq(a58);
+  a59=(a57*a59);
+  a52=(a52+a59);
+  a59=3.0200000000000001e-02;
+  a60=(a59*a45);
+  a60=(a60*a56);
+  a52=(a52+a60);
+  a60=arg[5]? arg[5][0] : 0;
+  a61=-3.7824028016882977e-01;
+  a62=(a06-a00);
+  a63=(a61*a62);
+  a64=-1.1772137769230040e-01;
+  a65=(a20-a11);
+  a66=(a64*a65);
+  a63=(a63+a66);
+  a63=(a60+a63);
+  a52=(a52*a63);
+  a63=sin(a10);
+  a66=(a53*a63);
+  a67=cos(a10);
+  a66=(a66*a67);
+  a68=1.5100000000000001e-02;
+  a69=(a68*a67);
+  a70=sin(a14);
+  a69=(a69*a70);
+  a66=(a66+a69);
+  a66=(a66*a20);
+  a66=(a66*a24);
+  a69=(a68*a63);
+  a71=cos(a14);
+  a69=(a69*a71);
+  a72=(a55*a70);
+  a72=(a72*a71);
+  a69=(a69+a72);
+  a69=(a69*a20);
+  a69=(a69*a28);
+  a66=(a66+a69);
+  a52=(a52+a66);
+  a52=(a50*a52);
+  a66=(a05-a50);
+  a69=sin(a10);
+  a72=casadi_sq(a69);
+  a72=(a53*a72);
+  a43=(a43+a72);
+  a72=cos(a10);
+  a73=casadi_sq(a72);
+  a54=(a54*a73);
+  a43=(a43+a54);
+  a54=sin(a14);
+  a73=casadi_sq(a54);
+  a73=(a55*a73);
+  a43=(a43+a73);
+  a73=cos(a14);
+  a74=casadi_sq(a73);
+  a57=(a57*a74);
+  a43=(a43+a57);
+  a59=(a59*a69);
+  a59=(a59*a54);
+  a43=(a43+a59);
+  a40=(a34==a40);
+  a59=20.;
+  a57=(a59*a65);
+  a57=(a60-a57);
+  a74=40.;
+  a75=-1.;
+  a76=(a59*a62);
+  a76=(a65+a76);
+  a76=(2.*a76);
+  a76=casadi_fmax(a75,a76);
+  a76=casadi_fmin(a05,a76);
+  a76=(a74*a76);
+  a57=(a57-a76);
+  a57=(a40?a57:0);
+  a76=(!a40);
+  a77=6.;
+  a78=casadi_sign(a65);
+  a79=casadi_fabs(a65);
+  a80=3.3333333333333326e-01;
+  a79=pow(a79,a80);
+  a78=(a78*a79);
+  a78=(a77*a78);
+  a60=(a60-a78);
+  a78=casadi_sign(a65);
+  a79=casadi_fabs(a65);
+  a81=1.6666666666666667e+00;
+  a79=pow(a79,a81);
+  a78=(a78*a79);
+  a79=10.;
+  a78=(a78/a79);
+  a78=(a62+a78);
+  a82=5.0000000000000003e-02;
+  a78=(a78/a82);
+  a78=casadi_fmax(a75,a78);
+  a78=casadi_fmin(a05,a78);
+  a78=(a74*a78);
+  a60=(a60-a78);
+  a60=(a76?a60:0);
+  a57=(a57+a60);
+  a43=(a43*a57);
+  a57=sin(a10);
+  a53=(a53*a57);
+  a60=cos(a10);
+  a53=(a53*a60);
+  a78=(a68*a60);
+  a83=sin(a14);
+  a78=(a78*a83);
+  a53=(a53+a78);
+  a53=(a53*a20);
+  a53=(a53*a24);
+  a68=(a68*a57);
+  a78=cos(a14);
+  a68=(a68*a78);
+  a55=(a55*a83);
+  a55=(a55*a78);
+  a68=(a68+a55);
+  a68=(a68*a20);
+  a68=(a68*a28);
+  a53=(a53+a68);
+  a43=(a43+a53);
+  a53=9.4999999999999996e-01;
+  a15=(a05-a15);
+  a15=(a15*a33);
+  a15=casadi_fmax(a31,a15);
+  a15=casadi_fmin(a53,a15);
+  a15=(a05-a15);
+  a43=(a43/a15);
+  a43=(a66*a43);
+  a52=(a52+a43);
+  a52=casadi_fmax(a52,a03);
+  a52=casadi_fmin(a52,a02);
+  if (res[0]!=0) res[0][232]=a52;
+  a43=1.9910000000000000e-01;
+  a15=7.5500000000000003e-03;
+  a48=(a48*a58);
+  a45=(a45*a56);
+  a48=(a48+a45);
+  a45=(a15*a48);
+  a45=(a43+a45);
+  a56=arg[5]? arg[5][1] : 0;
+  a58=(a10-a04);
+  a68=(a61*a58);
+  a55=(a24-a19);
+  a84=(a64*a55);
+  a68=(a68+a84);
+  a68=(a56+a68);
+  a45=(a45*a68);
+  a84=6.0299999999999999e-02;
+  a85=(a15*a48);
+  a85=(a84+a85);
+  a86=arg[5]? arg[5][2] : 0;
+  a87=(a14-a08);
+  a61=(a61*a87);
+  a88=(a28-a22);
+  a64=(a64*a88);
+  a61=(a61+a64);
+  a61=(a86+a61);
+  a85=(a85*a61);
+  a45=(a45+a85);
+  a85=-7.5500000000000003e-03;
+  a64=(a63*a71);
+  a89=(a67*a70);
+  a64=(a64-a89);
+  a89=(a85*a64);
+  a89=(a89*a24);
+  a90=7.7410000000000001e-01;
+  a89=(a89+a90);
+  a89=(a89*a24);
+  a91=4.6899999999999997e-01;
+  a92=(a91*a63);
+  a92=(a92*a67);
+  a93=1.4620000000000000e-01;
+  a94=(a93*a70);
+  a94=(a94*a71);
+  a92=(a92+a94);
+  a94=(a63*a71);
+  a67=(a67*a70);
+  a94=(a94+a67);
+  a94=(a15*a94);
+  a92=(a92+a94);
+  a92=(a92*a20);
+  a92=(a92*a20);
+  a89=(a89-a92);
+  a92=(a15*a64);
+  a92=(a92*a28);
+  a92=(a92*a28);
+  a89=(a89+a92);
+  a45=(a45+a89);
+  a89=-5.1000000000000004e-03;
+  a92=sin(a10);
+  a92=(a89*a92);
+  a94=9.7000000000000003e-03;
+  a67=sin(a14);
+  a95=(a94*a67);
+  a92=(a92+a95);
+  a45=(a45+a92);
+  a45=(a50*a45);
+  a72=(a72*a73);
+  a69=(a69*a54);
+  a72=(a72+a69);
+  a69=(a15*a72);
+  a43=(a43+a69);
+  a69=(a59*a55);
+  a69=(a56-a69);
+  a54=(a59*a58);
+  a54=(a55+a54);
+  a54=(2.*a54);
+  a54=casadi_fmax(a75,a54);
+  a54=casadi_fmin(a05,a54);
+  a54=(a74*a54);
+  a69=(a69-a54);
+  a69=(a40?a69:0);
+  a54=casadi_sign(a55);
+  a73=casadi_fabs(a55);
+  a73=pow(a73,a80);
+  a54=(a54*a73);
+  a54=(a77*a54);
+  a56=(a56-a54);
+  a54=casadi_sign(a55);
+  a73=casadi_fabs(a55);
+  a73=pow(a73,a81);
+  a54=(a54*a73);
+  a54=(a54/a79);
+  a54=(a58+a54);
+  a54=(a54/a82);
+  a54=casadi_fmax(a75,a54);
+  a54=casadi_fmin(a05,a54);
+  a54=(a74*a54);
+  a56=(a56-a54);
+  a56=(a76?a56:0);
+  a69=(a69+a56);
+  a43=(a43*a69);
+  a56=(a15*a72);
+  a84=(a84+a56);
+  a56=(a59*a88);
+  a56=(a86-a56);
+  a59=(a59*a87);
+  a59=(a88+a59);
+  a59=(2.*a59);
+  a59=casadi_fmax(a75,a59);
+  a59=casadi_fmin(a05,a59);
+  a59=(a74*a59);
+  a56=(a56-a59);
+  a40=(a40?a56:0);
+  a56=casadi_sign(a88);
+  a59=casadi_fabs(a88);
+  a59=pow(a59,a80);
+  a56=(a56*a59);
+  a77=(a77*a56);
+  a86=(a86-a77);
+  a77=casadi_sign(a88);
+  a56=casadi_fabs(a88);
+  a56=pow(a56,a81);
+  a77=(a77*a56);
+  a77=(a77/a79);
+  a77=(a87+a77);
+  a77=(a77/a82);
+  a75=casadi_fmax(a75,a77);
+  a75=casadi_fmin(a05,a75);
+  a74=(a74*a75);
+  a86=(a86-a74);
+  a76=(a76?a86:0);
+  a40=(a40+a76);
+  a84=(a84*a40);
+  a43=(a43+a84);
+  a84=(a57*a78);
+  a76=(a60*a83);
+  a84=(a84-a76);
+  a76=(a85*a84);
+  a76=(a76*a24);
+  a76=(a76+a90);
+  a76=(a76*a24);
+  a91=(a91*a57);
+  a91=(a91*a60);
+  a90=(a93*a83);
+  a90=(a90*a78);
+  a91=(a91+a90);
+  a90=(a57*a78);
+  a60=(a60*a83);
+  a90=(a90+a60);
+  a90=(a15*a90);
+  a91=(a91+a90);
+  a91=(a91*a20);
+  a91=(a91*a20);
+  a76=(a76-a91);
+  a91=(a15*a84);
+  a91=(a91*a28);
+  a91=(a91*a28);
+  a76=(a76+a91);
+  a43=(a43+a76);
+  a76=sin(a10);
+  a89=(a89*a76);
+  a76=sin(a14);
+  a91=(a94*a76);
+  a89=(a89+a91);
+  a43=(a43+a89);
+  a49=(a05-a49);
+  a49=(a49*a29);
+  a49=casadi_fmax(a31,a49);
+  a49=casadi_fmin(a53,a49);
+  a49=(a05-a49);
+  a43=(a43/a49);
+  a43=(a66*a43);
+  a45=(a45+a43);
+  a45=casadi_fmax(a45,a03);
+  a45=casadi_fmin(a45,a02);
+  if (res[0]!=0) res[0][233]=a45;
+  a43=9.0600000000000000e-02;
+  a48=(a15*a48);
+  a48=(a43+a48);
+  a48=(a48*a68);
+  a68=1.0330000000000000e-01;
+  a61=(a68*a61);
+  a48=(a48+a61);
+  a64=(a85*a64);
+  a64=(a64*a24);
+  a64=(a64*a24);
+  a70=(a93*a70);
+  a70=(a70*a71);
+  a63=(a15*a63);
+  a63=(a63*a71);
+  a70=(a70+a63);
+  a70=(a70*a20);
+  a70=(a70*a20);
+  a64=(a64-a70);
+  a70=7.2180000000000000e-01;
+  a63=(a70*a28);
+  a64=(a64+a63);
+  a48=(a48+a64);
+  a67=(a94*a67);
+  a48=(a48+a67);
+  a48=(a50*a48);
+  a72=(a15*a72);
+  a43=(a43+a72);
+  a43=(a43*a69);
+  a68=(a68*a40);
+  a43=(a43+a68);
+  a85=(a85*a84);
+  a85=(a85*a24);
+  a85=(a85*a24);
+  a93=(a93*a83);
+  a93=(a93*a78);
+  a15=(a15*a57);
+  a15=(a15*a78);
+  a93=(a93+a15);
+  a93=(a93*a20);
+  a93=(a93*a20);
+  a85=(a85-a93);
+  a70=(a70*a28);
+  a85=(a85+a70);
+  a43=(a43+a85);
+  a94=(a94*a76);
+  a43=(a43+a94);
+  a42=(a05-a42);
+  a42=(a42*a18);
+  a42=casadi_fmax(a31,a42);
+  a53=casadi_fmin(a53,a42);
+  a53=(a05-a53);
+  a43=(a43/a53);
+  a66=(a66*a43);
+  a48=(a48+a66);
+  a48=casadi_fmax(a48,a03);
+  a48=casadi_fmin(a48,a02);
+  if (res[0]!=0) res[0][234]=a48;
+  a02=9.6918062841961274e-03;
+  a03=(a02*a62);
+  a66=7.6915568637444436e-04;
+  a43=(a66*a65);
+  a03=(a03+a43);
+  if (res[0]!=0) res[0][235]=a03;
+  a03=7.4956626329770223e-02;
+  a43=(a03*a62);
+  a53=3.1771100636777148e-02;
+  a42=(a53*a65);
+  a43=(a43+a42);
+  if (res[0]!=0) res[0][236]=a43;
+  a43=1.0006306960007850e-03;
+  a62=(a43*a62);
+  a42=3.8287994050506917e-08;
+  a65=(a42*a65);
+  a62=(a62+a65);
+  if (res[0]!=0) res[0][237]=a62;
+  a62=(a02*a58);
+  a65=(a66*a55);
+  a62=(a62+a65);
+  if (res[0]!=0) res[0][238]=a62;
+  a62=(a03*a58);
+  a65=(a53*a55);
+  a62=(a62+a65);
+  if (res[0]!=0) res[0][239]=a62;
+  a58=(a43*a58);
+  a55=(a42*a55);
+  a58=(a58+a55);
+  if (res[0]!=0) res[0][240]=a58;
+  a02=(a02*a87);
+  a66=(a66*a88);
+  a02=(a02+a66);
+  if (res[0]!=0) res[0][241]=a02;
+  a03=(a03*a87);
+  a53=(a53*a88);
+  a03=(a03+a53);
+  if (res[0]!=0) res[0][242]=a03;
+  a43=(a43*a87);
+  a42=(a42*a88);
+  a43=(a43+a42);
+  if (res[0]!=0) res[0][243]=a43;
+  if (res[0]!=0) res[0][244]=a39;
+  if (res[0]!=0) res[0][245]=a47;
+  if (res[0]!=0) res[0][246]=a51;
+  a00=(a00-a07);
+  if (res[0]!=0) res[0][247]=a00;
+  a04=(a04-a12);
+  if (res[0]!=0) res[0][248]=a04;
+  a08=(a08-a16);
+  if (res[0]!=0) res[0][249]=a08;
+  a11=(a11-a21);
+  if (res[0]!=0) res[0][250]=a11;
+  a19=(a19-a26);
+  if (res[0]!=0) res[0][251]=a19;
+  a22=(a22-a30);
+  if (res[0]!=0) res[0][252]=a22;
+  a22=1.0000000000000000e-03;
+  if (res[0]!=0) res[0][253]=a22;
+  if (res[0]!=0) res[0][254]=a22;
+  if (res[0]!=0) res[0][255]=a22;
+  if (res[0]!=0) res[0][256]=a46;
+  if (res[0]!=0) res[0][257]=a25;
+  if (res[0]!=0) res[0][258]=a34;
+  if (res[0]!=0) res[0][259]=a37;
+  if (res[0]!=0) res[0][260]=a32;
+  if (res[0]!=0) res[0][261]=a36;
+  a36=arg[0]? arg[0][262] : 0;
+  a01=(!a01);
+  a32=2.;
+  a01=(a01?a32:0);
+  a37=(a31<a01);
+  a36=(a36+a37);
+  if (res[0]!=0) res[0][262]=a36;
+  a37=arg[0]? arg[0][263] : 0;
+  a09=(!a09);
+  a09=(a09?a32:0);
+  a34=(a31<a09);
+  a37=(a37+a34);
+  if (res[0]!=0) res[0][263]=a37;
+  a34=arg[0]? arg[0][264] : 0;
+  a13=(!a13);
+  a13=(a13?a32:0);
+  a25=(a31<a13);
+  a34=(a34+a25);
+  if (res[0]!=0) res[0][264]=a34;
+  a25=arg[0]? arg[0][265] : 0;
+  a17=(!a17);
+  a17=(a17?a32:0);
+  a22=(a31<a17);
+  a25=(a25+a22);
+  if (res[0]!=0) res[0][265]=a25;
+  a22=arg[0]? arg[0][266] : 0;
+  a23=(!a23);
+  a23=(a23?a32:0);
+  a30=(a31<a23);
+  a22=(a22+a30);
+  if (res[0]!=0) res[0][266]=a22;
+  a30=arg[0]? arg[0][267] : 0;
+  a27=(!a27);
+  a27=(a27?a32:0);
+  a19=(a31<a27);
+  a30=(a30+a19);
+  if (res[0]!=0) res[0][267]=a30;
+  if (res[1]!=0) res[1][0]=a52;
+  if (res[1]!=0) res[1][1]=a45;
+  if (res[1]!=0) res[1][2]=a48;
+  if (res[2]!=0) res[2][0]=a06;
+  if (res[2]!=0) res[2][1]=a10;
+  if (res[2]!=0) res[2][2]=a14;
+  if (res[2]!=0) res[2][3]=a20;
+  if (res[2]!=0) res[2][4]=a24;
+  if (res[2]!=0) res[2][5]=a28;
+  if (res[3]!=0) res[3][0]=a33;
+  if (res[3]!=0) res[3][1]=a29;
+  if (res[3]!=0) res[3][2]=a18;
+  if (res[4]!=0) res[4][0]=a35;
+  if (res[4]!=0) res[4][1]=a44;
+  if (res[4]!=0) res[4][2]=a38;
+  a35=(a46<a35);
+  a35=(a41*a35);
+  if (res[5]!=0) res[5][0]=a35;
+  a44=(a46<a44);
+  a44=(a41*a44);
+  if (res[5]!=0) res[5][1]=a44;
+  a46=(a46<a38);
+  a41=(a41*a46);
+  if (res[5]!=0) res[5][2]=a41;
+  if (res[6]!=0) res[6][0]=a50;
+  a41=(a05<=a50);
+  a41=(!a41);
+  a50=(a50<=a31);
+  a05=(a50?a05:0);
+  a50=(!a50);
+  a50=(a50?a32:0);
+  a05=(a05+a50);
+  a41=(a41?a05:0);
+  if (res[7]!=0) res[7][0]=a41;
+  if (res[8]!=0) res[8][0]=a31;
+  if (res[9]!=0) res[9][0]=a31;
+  if (res[9]!=0) res[9][1]=a31;
+  if (res[10]!=0) res[10][0]=a31;
+  if (res[10]!=0) res[10][1]=a31;
+  if (res[10]!=0) res[10][2]=a31;
+  if (res[11]!=0) res[11][0]=a01;
+  if (res[11]!=0) res[11][1]=a09;
+  if (res[11]!=0) res[11][2]=a13;
+  if (res[11]!=0) res[11][3]=a17;
+  if (res[11]!=0) res[11][4]=a23;
+  if (res[11]!=0) res[11][5]=a27;
+  if (res[12]!=0) res[12][0]=a36;
+  if (res[12]!=0) res[12][1]=a37;
+  if (res[12]!=0) res[12][2]=a34;
+  if (res[12]!=0) res[12][3]=a25;
+  if (res[12]!=0) res[12][4]=a22;
+  if (res[12]!=0) res[12][5]=a30;
+  return 0;
+}
+
+int hrftc_casadi_controller_recover_jukf(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f34(arg, res, iw, w, mem);
+}
+
+int hrftc_casadi_controller_recover_jukf_checkout(void) {
+  return 0;
+}
+
+void hrftc_casadi_controller_recover_jukf_release(int mem) {
+}
+
+void hrftc_casadi_controller_recover_jukf_incref(void) {
+}
+
+void hrftc_casadi_controller_recover_jukf_decref(void) {
+}
+
+casadi_int hrftc_casadi_controller_recover_jukf_n_in(void) { return 6;}
+
+casadi_int hrftc_casadi_controller_recover_jukf_n_out(void) { return 13;}
+
+casadi_real hrftc_casadi_controller_recover_jukf_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_controller_recover_jukf_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "state";
+    case 1: return "usable";
+    case 2: return "y";
+    case 3: return "theta_ref";
+    case 4: return "omega_ref";
+    case 5: return "alpha_ref";
+    default: return 0;
+  }
+}
+
+const char* hrftc_casadi_controller_recover_jukf_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "state_next";
+    case 1: return "tau";
+    case 2: return "x_hat";
+    case 3: return "rho_hat";
+    case 4: return "residual";
+    case 5: return "alarm";
+    case 6: return "phi1";
+    case 7: return "active_law";
+    case 8: return "nis";
+    case 9: return "guards";
+    case 10: return "jumps";
+    case 11: return "gated";
+    case 12: return "gate_count";
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_controller_recover_jukf_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s11;
+    case 1: return casadi_s11;
+    case 2: return casadi_s0;
+    case 3: return casadi_s4;
+    case 4: return casadi_s4;
+    case 5: return casadi_s4;
+    default: return 0;
+  }
+}
+
+const casadi_int* hrftc_casadi_controller_recover_jukf_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s11;
+    case 1: return casadi_s4;
+    case 2: return casadi_s0;
+    case 3: return casadi_s4;
+    case 4: return casadi_s4;
+    case 5: return casadi_s4;
+    case 6: return casadi_s3;
+    case 7: return casadi_s3;
+    case 8: return casadi_s3;
+    case 9: return casadi_s5;
+    case 10: return casadi_s4;
+    case 11: return casadi_s0;
+    case 12: return casadi_s0;
+    default: return 0;
+  }
+}
+
+int hrftc_casadi_controller_recover_jukf_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 6;
+  if (sz_res) *sz_res = 13;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 0;
+  return 0;
+}
+
+int hrftc_casadi_controller_recover_jukf_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 6*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 13*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
   return 0;
 }
 

@@ -60,4 +60,12 @@ int hrftc_check_diagonal(const hrftc_real* matrix, int n, int status);
 int hrftc_check_choices(const hrftc_real* values, int n, const hrftc_real* choices, int count,
                         int status);
 
+/* The same checks entry by entry, for hrftc_step's recovery: usable[i] = 1 when values[i]
+ * passes (NaN does when nan_is_missing; a diagonal entry of a square-by-square matrix must be
+ * >= 0; with count > 0 it must be one of the choices), else 0. Returns the status folded as
+ * above. */
+int hrftc_mark_usable(const hrftc_real* values, int n, hrftc_real low, hrftc_real high,
+                      int nan_is_missing, int square, const hrftc_real* choices, int count,
+                      hrftc_real* usable, int status);
+
 #endif /* HRFTC_INTERNAL_H */

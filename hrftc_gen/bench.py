@@ -13,6 +13,8 @@
   Python model there is: it isolates filterpy's own cost); a vectorised numpy UKF with the
   emitted plant over all sigma points at once.
 - The batch engine: AJUKF filter steps per second over many open-loop runs on all cores.
+- Data-independent timing: each struct API step's median and worst time over the fuzz
+  driver's closed-loop inputs (:func:`step_time_spread`).
 - Footprint: sizeof of the structs, the deepest stack of each entry point (gcc
   ``-fcallgraph-info=su``), and the library's undefined symbols (no allocator among them: zero
   heap use).
@@ -105,6 +107,23 @@ def c_timings(folder: Path, build: Path, calls: int, trials: int) -> tuple[list[
             row = json.loads(line)
             entries.append(_entry(row["name"], impl, (row["ns_min"] / 1e3, row["ns_median"] / 1e3)))
     return entries, o2
+
+
+def step_time_spread(folder: Path, build: Path, calls: int, seed: int = 1) -> list[dict]:
+    """Each struct API step's time over the fuzz driver's closed-loop inputs (good samples,
+    dropouts, a full dropout, subnormal covariances, bad measurements and references,
+    corrupted states), built at -O2 without sanitizers: per call the least of a few repeats
+    from the same state (so what varies is what the data does, not the machine), then the
+    median and the worst over the calls."""
+    out = build / "fuzz-timing"
+    out.mkdir(parents=True, exist_ok=True)
+    program = out / "hrftc_fuzz"
+    sources = [str(folder / "fuzz_main.c")] + [str(s) for s in library_sources(folder, batch=False)]
+    _run_compiler([find_compiler(), "-std=c99", "-O2", "-Wall", "-Wextra", *sources, "-lm",
+                   "-o", str(program)])
+    lines = subprocess.run([str(program), "--time", str(seed), str(calls)], capture_output=True,
+                           text=True, check=True).stdout.splitlines()
+    return [json.loads(line) for line in lines]
 
 
 def callgrind_instructions(program: Path, names: list[str], calls: int) -> dict[str, float]:
@@ -386,6 +405,7 @@ def bench(config: GeneratorConfig | None = None, quick: bool = False) -> dict:
                 entry["instructions"] = (round(instructions[entry["name"]])
                                          if entry["name"] in instructions else None)
         memory = footprint(program)
+        spread = step_time_spread(folder, build, 1000 if quick else 5000)
     entries += casadi_timings(config, names, 50 if quick else 200, 3 if quick else 7)
     comparators = comparator_timings(config, 20 if quick else 100, 2 if quick else 3)
     entries += comparators
@@ -406,9 +426,12 @@ def bench(config: GeneratorConfig | None = None, quick: bool = False) -> dict:
     ratios[f"{loop}: symbolic / c"] = us(loop, "symbolic") / us(loop, "c (batch engine loop)")
     ratios[f"{loop}: symbolic / c per-sample"] = (us(loop, "symbolic")
                                                   / us(loop, "c (per-sample calls from Python)"))
+    for row in spread:
+        ratios[f"{row['name']}: worst / median over fuzz inputs"] = (row["worst_ns"]
+                                                                     / row["median_ns"])
     return {"entries": entries, "ratios": {k: round(v, 2) for k, v in ratios.items()},
             "footprint": memory, "batch": throughput, "closed_loop": agreement,
-            "quick": quick}
+            "step_time_over_fuzz_inputs": spread, "quick": quick}
 
 
 def format_bench(report: dict) -> str:
@@ -431,6 +454,11 @@ def format_bench(report: dict) -> str:
     lines.append("heap: " + ("none (no allocator among the library's undefined symbols: "
                              + " ".join(f["undefined_symbols"]) + ")" if f["zero_heap"]
                              else "calls " + " ".join(f["heap_functions_called"])))
+    for row in report["step_time_over_fuzz_inputs"]:
+        lines.append(f"{row['name']} over the fuzz driver's {row['calls']} closed-loop inputs: "
+                     f"median {row['median_ns'] / 1e3:.2f} µs, worst {row['worst_ns'] / 1e3:.2f}"
+                     f" µs ({row['worst_kind']}), worst/median "
+                     f"{row['worst_ns'] / row['median_ns']:.2f}")
     agreement = report["closed_loop"]["max_abs_state_difference_vs_symbolic"]
     lines.append("closed loop, max |x - x_symbolic|: "
                  + ", ".join(f"{k} {v:.2e}" for k, v in agreement.items()))

@@ -35,7 +35,7 @@ import jinja2
 from . import __version__
 from .config import GeneratorConfig
 from .control import LAWS
-from .controller import STRUCT_OUTPUTS
+from .controller import CONTRADICTED, STRUCT_OUTPUTS
 from .estimation import VARIANTS
 from .errors import InputError
 from .files import check_replaceable, replace_folder
@@ -62,6 +62,8 @@ STATUSES = (
     Status("HRFTC_ERR_EVALUATION", -4, "the generated maths reported a failure"),
     Status("HRFTC_ERR_INVALID_SETTING", -5, "a setting is outside its range"),
     Status("HRFTC_ERR_INPUT_RANGE", -6, "an input is outside its accepted range"),
+    Status("HRFTC_RECOVERED", 1,
+           "hrftc_step found its state unusable, re-initialised it from the measurement and ran"),
 )
 
 
@@ -166,7 +168,15 @@ def controller_api(entries: tuple[Emitted, ...]) -> list[dict]:
             "init": f"hrftc_init{suffix}", "step": f"hrftc_step{suffix}",
             "flat_init": f"hrftc_{step.init_name}", "flat_step": f"hrftc_{step.name}",
             "flat_hold": f"hrftc_{step.hold_name}",
+            "flat_recover": f"hrftc_{step.recover_name}",
+            "contradicted": {part: _c_real(value) for part, value in CONTRADICTED.items()},
             "state_size": step.size,
+            "state_checks": input_checks(entry, "state")[0],
+            "input_checks": [{"name": name, "checks": input_checks(entry, name)[0]}
+                             for name in entry.function.name_in()[1:]],
+            "settings": [{"offset": step.offsets()[name].start, "size": field.size}
+                         for name in step.SETTINGS
+                         for field in step.layout if field.name == name],
             "fields": [{"name": f.name, "size": f.size, "doc": f.doc,
                         "offset": step.offsets()[f.name].start} for f in step.layout],
             "outputs": [{"name": n, "size": size} for n, size in STRUCT_OUTPUTS],
@@ -253,7 +263,19 @@ def _casadi_source(group: str, entries: list[Emitted]) -> str:
         generator.add(maths_function(entry))
     with tempfile.TemporaryDirectory(prefix="hrftc-casadi-") as scratch:
         path = generator.generate(scratch + os.sep)
-        return Path(path).read_text(encoding="utf-8")
+        source = Path(path).read_text(encoding="utf-8")
+    for call, inline in INLINE_MIN_MAX.items():
+        if call in source:
+            assert source.count(call) == 1, f"CasADi's {call!r} is no longer one helper"
+            source = source.replace(call, inline)
+    return source
+
+
+#: CasADi's casadi_fmax and casadi_fmin call libm's fmax and fmin, which no compiler inlines
+#: (their NaN rule): a call each, about 80 per hrftc_step. The same C99 rule (a NaN operand
+#: gives the other) in place, spelled as the lanes engine spells it (sx_emit).
+INLINE_MIN_MAX = {"return fmax(x, y);": "return x >= y || y != y ? x : y;",
+                  "return fmin(x, y);": "return x <= y || y != y ? x : y;"}
 
 
 #: hrftc_real (CasADi's casadi_real) for each --precision.

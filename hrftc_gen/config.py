@@ -150,7 +150,8 @@ def _control_options(section: TableReader) -> ControlOptions:
                 for name in ("hinf_bandwidth", "hinf_disturbance", "hinf_effort",
                              "hinf_noise_position", "hinf_noise_velocity", "ntsm_beta",
                              "ntsm_gain", "ntsm_boundary", "smc_lambda", "smc_gain",
-                             "smc_boundary", "switch_band", "switch_recovery_rate")}
+                             "smc_boundary", "switch_band", "switch_recovery_rate",
+                             "rejoin_jump")}
     p = section.integer("ntsm_p", d.ntsm_p, low=1, high=99)
     q = section.integer("ntsm_q", d.ntsm_q, low=1, high=99)
     if p % 2 == 0 or q % 2 == 0 or not 1 < p / q < 2:
@@ -163,4 +164,5 @@ def _control_options(section: TableReader) -> ControlOptions:
                                          low_open=True, high=0.5),
         hinf_gamma_margin=section.number("hinf_gamma_margin", d.hinf_gamma_margin, low=1.0,
                                          low_open=True, high=100.0),
-        loss_bound=section.number("loss_bound", d.loss_bound, low=0.0, high=0.99))
+        loss_bound=section.number("loss_bound", d.loss_bound, low=0.0, high=0.99),
+        rejoin_time=section.number("rejoin_time", d.rejoin_time, low=0.01, high=60.0))

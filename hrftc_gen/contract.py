@@ -57,10 +57,20 @@ MEMORY = Accepted(-MEMORY_LIMIT, MEMORY_LIMIT)
 COUNT = Accepted(0.0, COUNT_LIMIT)
 #: The initial P0, Q0, R0: below 1e-12 (the noise estimates' own floor) the filter's gains and
 #: normalised statistics overflow within a hundred steps (P0 = 1e-25, R0 = 1e-188 gave NaN).
-POSITIVE_VARIANCE = Accepted(1e-12, COVARIANCE_LIMIT)
+#: Above: Q0 is also the losses' random-walk variance per sample, which the filter keeps; from
+#: Q0 = 1 on, three of its standard deviations exceed any threshold and no fault is ever
+#: detected (at 1e-2 detection was 90 ms late). An R0 of 1e4 rad² let the arm wander by 1.4
+#: rad. So Q0 up to 1e-4 (the largest process noise the scenario family draws) and R0 up to 1
+#: (a standard deviation of 1 rad), where the closed loop holds its tracking and detections.
+INITIAL_COVARIANCE = Accepted(1e-12, COVARIANCE_LIMIT)
+INITIAL_PROCESS_NOISE = Accepted(1e-12, 1e-4)
+INITIAL_MEASUREMENT_NOISE = Accepted(1e-12, 1.0)
 THRESHOLD = Accepted(1e-300, 1.0)
 WARMUP = Accepted(0.0, 1e6)  # s
 FLAG = Accepted(0.0, 1.0, choices=(0.0, 1.0))
+#: hrftc_step's marks of what in a state is usable: 1 or 0, checked as a range (a choice per
+#: entry of a 400-entry mask costs more than the recovery it guards).
+MASK = Accepted(0.0, 1.0)
 
 
 def covariance(n: int) -> Accepted:
@@ -85,7 +95,13 @@ def measurements(angles: int, velocities: int) -> tuple[tuple[int, Accepted], ..
 #: law, one of the laws) may hold: the filter's memory, its step count, the last torque, the
 #: H∞ states, the held residuals and the settings init checked.
 STATE_FIELDS = {"stats": MEMORY, "k": COUNT, "tau": TORQUES, "xc": MEMORY, "held": LOSSES,
-                "threshold": THRESHOLD, "warmup": WARMUP, "gate_count": COUNT}
+                "rejoin": ((3, Accepted(-2 * ANGLE_LIMIT, 2 * ANGLE_LIMIT)),
+                           (3, Accepted(-2 * VELOCITY_LIMIT, 2 * VELOCITY_LIMIT)),
+                           (3, Accepted(0.0, 1e6))),
+                "threshold": THRESHOLD, "warmup": WARMUP,
+                "start": ((1, INITIAL_COVARIANCE), (1, INITIAL_PROCESS_NOISE),
+                          (1, INITIAL_MEASUREMENT_NOISE)),
+                "gate_count": COUNT}
 
 
 def arm_state(joints: int) -> tuple[tuple[int, Accepted], ...]:

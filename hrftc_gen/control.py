@@ -68,6 +68,9 @@ class ControlOptions:
     # Switch: membership falls from 1 at the threshold to 0 at (1 + band) · threshold.
     switch_band: float = 1.0
     switch_recovery_rate: float = 0.02   # 1/s: how fast a held residual may fall
+    # Re-joining the reference after the estimate jumps (see ControlLaws.rejoin).
+    rejoin_jump: float = 1.0             # rad, rad/s: a jump of the estimate in one sample
+    rejoin_time: float = 0.8             # s: how long the laws take to lead the arm back
 
 
 @dataclass(frozen=True)
@@ -313,6 +316,56 @@ class ControlLaws:
                            [held_next, membership, phi1],
                            ["residual", "held", "armed", "threshold"],
                            ["held_next", "membership", "phi1"])
+
+    @cached_property
+    def rejoin(self) -> ca.Function:
+        """(rejoin, x_hat, x_hat_last, x_ref) -> (rejoin_next, offset, jumped): the reference
+        the laws track, re-joined from where the arm is after its estimate jumped.
+
+        When the sensors come back after a blackout (or ``hrftc_step`` recovers its state), the
+        estimate jumps to where the arm drifted, rad away from the reference: fed to the laws
+        at once, that error saturates them and winds up the H∞ integrator (a 10 s blackout
+        left 8 rad, and the arm overshot by 4 rad on its way back). Instead, when θ̂j or ω̂j
+        moves by more than ``rejoin_jump`` in one sample (never a motion: that is 1000 rad/s
+        or 1000 rad/s²), joint j tracks θdj + oj(t), where o is the quintic that starts at the
+        arm's error (e0, ė0, zero acceleration) and reaches 0 with zero velocity and
+        acceleration after ``rejoin_time``; then o is 0 exactly, as it is in every run without
+        a jump. ``rejoin`` holds (e0, ė0, time since the jump) per joint; ``offset`` is
+        [o; ȯ; ö], added to the reference's angle, velocity and acceleration; ``jumped`` (1/0
+        per joint) restarts that joint's H∞ states, whose memory of the error before the jump
+        would push the arm off the re-join (a 0.25 rad overshoot after a blackout).
+        """
+        o, Te, n = self.options, self.arm.Te, N_JOINTS
+        memory = ca.SX.sym("rejoin", 3 * n)
+        x_hat, x_last, x_ref = (ca.SX.sym(name, 2 * n)
+                                for name in ("x_hat", "x_hat_last", "x_ref"))
+        T = o.rejoin_time
+        e0, v0, elapsed, offsets, jumps = [], [], [], [[], [], []], []
+        for j in range(n):
+            jumped = ca.logic_or(ca.fabs(x_hat[j] - x_last[j]) > o.rejoin_jump,
+                                 ca.fabs(x_hat[n + j] - x_last[n + j]) > o.rejoin_jump)
+            p0 = ca.if_else(jumped, x_hat[j] - x_ref[j], memory[j])
+            q0 = ca.if_else(jumped, x_hat[n + j] - x_ref[n + j], memory[n + j])
+            t = ca.if_else(jumped, 0, memory[2 * n + j])
+            jumps.append(jumped)
+            # The quintic from (p0, q0, 0) at t = 0 to (0, 0, 0) at t = T.
+            c3 = -(10 * p0 + 6 * q0 * T) / T ** 3
+            c4 = (15 * p0 + 8 * q0 * T) / T ** 4
+            c5 = -(6 * p0 + 3 * q0 * T) / T ** 5
+            active = t < T
+            value = p0 + t * (q0 + t * t * (c3 + t * (c4 + t * c5)))
+            rate = q0 + t * t * (3 * c3 + t * (4 * c4 + t * 5 * c5))
+            acceleration = t * (6 * c3 + t * (12 * c4 + t * 20 * c5))
+            for part, v in zip(offsets, (value, rate, acceleration)):
+                part.append(ca.if_else(active, v, 0))
+            e0.append(p0)
+            v0.append(q0)
+            elapsed.append(ca.if_else(active, t + Te, T))  # held at T: inactive
+        return ca.Function("rejoin", [memory, x_hat, x_last, x_ref],
+                           [ca.vertcat(*e0, *v0, *elapsed),
+                            ca.vertcat(*offsets[0], *offsets[1], *offsets[2]), ca.vertcat(*jumps)],
+                           ["rejoin", "x_hat", "x_hat_last", "x_ref"],
+                           ["rejoin_next", "offset", "jumped"])
 
     def functions(self) -> tuple[ca.Function, ...]:
         return (self.feedback_linearisation, self.hinf_law, self.ntsm_law, self.smc_law,

@@ -44,6 +44,15 @@ LOG_OUTPUTS = (("x_hat", N_STATES), ("rho_hat", N_JOINTS), ("residual", N_JOINTS
 #: What the C struct ``hrftc_output`` holds: the torque, then the logs.
 STRUCT_OUTPUTS = (("tau", N_JOINTS),) + LOG_OUTPUTS
 
+#: rad (angles), rad/s (velocities): ``hrftc_step`` counts its state unusable, and recovers it,
+#: when a measured channel and the reference agree and the estimate contradicts both: farther
+#: than this from the measurement, and farther from the reference than the measurement is by
+#: more than this. A sensor glitch is the other way round (the estimate and the reference
+#: agree), which the filter's gate handles. A run's angle estimate follows its measurement
+#: within a few of the noise's standard deviations (mrad); a velocity estimate fed torques the
+#: arm did not get (verify's open trajectory, the JUKF) was 1 rad/s off.
+CONTRADICTED = {"angle": 1.0, "velocity": 10.0}
+
 #: Values of the ``active_law`` output.
 ACTIVE_HINF, ACTIVE_FTC, ACTIVE_BLEND = 0.0, 1.0, 2.0
 
@@ -84,9 +93,12 @@ class ControllerStep:
             Field("tau", N_JOINTS, "torque of the last step, applied until the next"),
             Field("xc", order * N_JOINTS, "H-infinity controller states, per joint"),
             Field("held", N_JOINTS, "held residuals the switch reads"),
+            Field("rejoin", 3 * N_JOINTS,
+                  "re-join of the reference after a jump of the estimate: error, rate, time"),
             Field("threshold", 1, "detection threshold on the residual (rho_hat_j less 3 sd)"),
             Field("warmup", 1, "s: no alarm before this time"),
             Field("law", 1, "0 hrftc, 1 hinf, 2 ntsm-ftc, 3 smc-ftc"),
+            Field("start", 3, "P0, Q0, R0 of init: what a recovery restarts the filter from"),
             Field("gate_count", N_MEASUREMENTS,
                   "samples each measurement channel was left out (gated or not delivered)"),
         )
@@ -183,25 +195,113 @@ class ControllerStep:
         """The named parts of a flat state (CasADi or numpy)."""
         return {name: state[part] for name, part in self.offsets().items()}
 
+    def _start(self, x_hat0, P0, Q0, R0, threshold, warmup, law) -> dict:
+        """The parts of a state at start (init's, a recovery's): the filter at [x_hat0; 0]
+        with P0 I, Q0 I, R0 I and the settings; the parts not named here start at 0."""
+        n = self.filter.n
+        return self.within_contract({
+            "x_hat": ca.vertcat(x_hat0, ca.SX.zeros(n - N_STATES)),
+            "P": ca.vec(P0 * ca.SX.eye(n)), "Q_hat": ca.vec(Q0 * ca.SX.eye(n)),
+            "R_hat": ca.vec(R0 * ca.SX.eye(N_MEASUREMENTS)),
+            "threshold": threshold, "warmup": warmup, "law": law,
+            "start": ca.vertcat(P0, Q0, R0)})
+
     @cached_property
     def init(self) -> ca.Function:
         """(x_hat0, P0, Q0, R0, threshold, warmup, law) -> state: the filter starts at
         [x_hat0; 0] with P0 I, Q0 I, R0 I, every other state at 0."""
-        n = self.filter.n
         x0 = ca.SX.sym("x_hat0", N_STATES)
         P0, Q0, R0 = ca.SX.sym("P0"), ca.SX.sym("Q0"), ca.SX.sym("R0")
         threshold, warmup, law = ca.SX.sym("threshold"), ca.SX.sym("warmup"), ca.SX.sym("law")
-        parts = {
-            "x_hat": ca.vertcat(x0, ca.SX.zeros(n - N_STATES)),
-            "P": ca.vec(P0 * ca.SX.eye(n)), "Q_hat": ca.vec(Q0 * ca.SX.eye(n)),
-            "R_hat": ca.vec(R0 * ca.SX.eye(N_MEASUREMENTS)),
-            "threshold": threshold, "warmup": warmup, "law": law,
-        }
-        parts = self.within_contract(parts)
+        parts = self._start(x0, P0, Q0, R0, threshold, warmup, law)
         state = ca.vertcat(*[parts.get(f.name, ca.SX.zeros(f.size)) for f in self.layout])
         return ca.Function(self.init_name, [x0, P0, Q0, R0, threshold, warmup, law],
                            [ca.densify(state)],
                            ["x_hat0", "P0", "Q0", "R0", "threshold", "warmup", "law"], ["state"])
+
+    @property
+    def recover_name(self) -> str:
+        return self.name.replace("step", "recover")
+
+    #: What a recovery puts in a setting it cannot read. Such a state is not recoverable (the
+    #: settings are the caller's, never guessed): these only let the safe torque be computed,
+    #: and compensate no loss (law hinf).
+    UNREADABLE_SETTINGS = {"threshold": 1.0, "warmup": 0.0, "law": 1.0, "start": 1.0}
+    SETTINGS = tuple(UNREADABLE_SETTINGS)
+
+    @cached_property
+    def recover(self) -> ca.Function:
+        """(state, usable, y, theta_ref, omega_ref, alpha_ref) -> (state_next, tau, logs...), as
+        :attr:`function`: the step of a state it cannot use, re-initialised from the
+        measurement (a covariance reset) instead of filtered.
+
+        ``usable`` marks, entry by entry, what of the state passed its contract, and ``state``
+        holds 0 wherever it did not (``hrftc_step`` prepares both). The filter restarts as init
+        starts it, from the state's ``start`` (P0, Q0, R0), but at the measurement: x̂ = y on
+        every channel measured, with R0 as its variance; the old estimate where a channel is
+        not measured and the estimate is usable, else the reference, with P0. Kept: the
+        diagnosed losses where they are valid (in [0, 1)), with their old variance when that is
+        usable and below P0 (else 0 with P0), the held residuals (so the switch and the
+        compensation) clipped to [0, 1], the gate counts. Restarted as at init: the noise
+        estimates (Q0 I, R0 I: an adapted estimate from a corrupted memory is not to be
+        trusted), the filter's memory and clock (so the detector's warm-up runs again), the H∞
+        states. From that estimate the detector, switch and laws decide the torque as in a
+        step, the laws re-joining the reference from where the arm is measured
+        (:meth:`ControlLaws.rejoin`). No filter step: the measurement is the estimate, and a
+        recovery costs less than a step."""
+        n, m = self.filter.n, N_MEASUREMENTS
+        state, usable = ca.SX.sym("state", self.size), ca.SX.sym("usable", self.size)
+        y = ca.SX.sym("y", m)
+        theta_ref, omega_ref, alpha_ref = (ca.SX.sym(name, N_JOINTS)
+                                           for name in ("theta_ref", "omega_ref", "alpha_ref"))
+        s, u = self.split(state), self.split(usable)
+
+        def kept(name, default):  # the field where usable, else the default (s is 0 there)
+            return s[name] + (1 - u[name]) * default
+
+        settings = {name: kept(name, value) for name, value in self.UNREADABLE_SETTINGS.items()}
+        P0, Q0, R0 = ca.vertsplit(settings["start"])
+        parts = self._start(ca.SX.zeros(N_STATES), P0, Q0, R0, settings["threshold"],
+                            settings["warmup"], settings["law"])
+        measured = ca.fabs(y) <= ca.DM(accepted.measurement_limits(N_JOINTS, N_JOINTS))
+        x_old = kept("x_hat", ca.vertcat(theta_ref, omega_ref, ca.SX.zeros(n - N_STATES)))
+        x_hat, variances = [], []
+        for i in range(N_STATES):
+            x_hat.append(ca.if_else(measured[i], y[i], x_old[i]))
+            variances.append(ca.if_else(measured[i], R0, P0))
+        for j in range(N_STATES, n):
+            rho, old = s["x_hat"][j], s["P"][j * (n + 1)]
+            valid = u["x_hat"][j] * (rho >= 0) * (rho < 1)
+            x_hat.append(valid * rho)
+            variances.append(ca.if_else(valid * u["P"][j * (n + 1)] * (old > 0) * (old < P0),
+                                        old, P0))
+        held = s["held"]
+        x_ref = ca.vertcat(theta_ref, omega_ref)
+        parts.update(self.within_contract({
+            "x_hat": ca.vertcat(*x_hat), "P": ca.vec(ca.diag(ca.vertcat(*variances))),
+            "held": ca.if_else(held > 1, 1, ca.if_else(held < 0, 0, held)),
+            "rejoin": ca.vertcat(*[x_hat[i] - x_ref[i] for i in range(N_STATES)],
+                                 ca.SX.zeros(N_JOINTS)),  # the laws re-join from here
+            "xc": ca.SX.zeros(self.laws.hinf.order * N_JOINTS),
+            "k": ca.SX(1),  # as after init's first step
+            "gate_count": s["gate_count"]}))
+        x_new = parts["x_hat"]
+        sd = ca.sqrt(ca.diag(ca.reshape(parts["P"], n, n))[N_STATES:])
+        residual = x_new[N_STATES:] - self.filter.options.residual_sigmas * sd
+        decided, logs = self._decide(parts, x_new, residual, parts["k"], theta_ref, omega_ref,
+                                     alpha_ref)
+        gated = ca.if_else(measured, 0, 2)
+        parts.update(self.within_contract({**decided,
+                                           "gate_count": s["gate_count"] + (gated > 0)}))
+        logs.update(residual=residual, nis=0, guards=ca.SX.zeros(2), jumps=ca.SX.zeros(N_JOINTS),
+                    gated=gated, gate_count=parts["gate_count"])
+        state_next = ca.vertcat(*[parts.get(f.name, ca.SX.zeros(f.size)) for f in self.layout])
+        return ca.Function(
+            self.recover_name, [state, usable, y, theta_ref, omega_ref, alpha_ref],
+            [ca.densify(v) for v in [state_next, decided["tau"]]
+             + [logs[name] for name, _ in LOG_OUTPUTS]],
+            ["state", "usable", "y", "theta_ref", "omega_ref", "alpha_ref"],
+            ["state_next", "tau"] + [name for name, _ in LOG_OUTPUTS])
 
     @cached_property
     def function(self) -> ca.Function:
@@ -217,6 +317,29 @@ class ControllerStep:
         (x_hat, P_next, Q_next, R_next, stats, k, nis, guards, jumps, gated, residual
          ) = self.filter.function(s["x_hat"], P, Q_hat, R_hat, s["stats"], s["k"], s["tau"], y)
 
+        # The laws act on the estimate within its contract (as the next step reads it), so the
+        # re-join's errors, taken from it, are within theirs.
+        x_hat = self.within_contract({"x_hat": x_hat})["x_hat"]
+        decided, logs = self._decide(s, x_hat, residual, k, theta_ref, omega_ref, alpha_ref)
+        parts = self.within_contract({"P": ca.vec(P_next), "Q_hat": ca.vec(Q_next),
+                                      "R_hat": ca.vec(R_next), "stats": stats, "k": k, **decided,
+                                      "gate_count": s["gate_count"] + (gated > 0)})
+        parts["x_hat"] = x_hat
+        state_next = ca.vertcat(*[parts.get(f.name, s[f.name]) for f in self.layout])
+        logs.update(residual=residual, nis=nis, guards=guards, jumps=jumps, gated=gated,
+                    gate_count=parts["gate_count"])
+        return ca.Function(
+            self.name, [state, y, theta_ref, omega_ref, alpha_ref],
+            [state_next, decided["tau"]] + [logs[name] for name, _ in LOG_OUTPUTS],
+            ["state", "y", "theta_ref", "omega_ref", "alpha_ref"],
+            ["state_next", "tau"] + [name for name, _ in LOG_OUTPUTS])
+
+    def _decide(self, s: dict, x_hat, residual, k, theta_ref, omega_ref, alpha_ref):
+        """Steps 2-4 of the module's docstring, from the estimate x̂ = [θ̂; ω̂; ρ̂] at k and the
+        detector's residual: the parts of the next state they write (tau, xc, held, rejoin) and
+        their logs. ``s`` is the state's parts (its x̂ the estimate at k − 1)."""
+        laws = self.laws
+        zeros = type(x_hat).zeros
         theta, omega, rho_hat = x_hat[:N_JOINTS], x_hat[N_JOINTS:N_STATES], x_hat[N_STATES:]
         t = (k - 1) * self.filter.arm.Te  # the first step estimates x(0)
         armed = t >= s["warmup"] - 1e-12
@@ -226,13 +349,23 @@ class ControllerStep:
         law = s["law"]
         phi1 = ca.if_else(law == 0, phi1_switch, ca.if_else(law == 1, 1.0, 0.0))
 
-        e, edot = theta - theta_ref, omega - omega_ref
-        xc, v_hinf = laws.hinf_law(s["xc"], e, edot)
-        v_ftc = ca.if_else(law == 3, laws.smc_law(e, edot, alpha_ref),
-                           laws.ntsm_law(e, edot, alpha_ref))
+        # The reference the laws track: re-joined from where the arm is after a jump of the
+        # estimate (a re-acquisition), the reference itself otherwise.
+        rejoin, offset, jumped = laws.rejoin(s["rejoin"], x_hat[:N_STATES], s["x_hat"][:N_STATES],
+                                             ca.vertcat(theta_ref, omega_ref))
+        order = laws.hinf.order
+        xc_last = ca.vertcat(*[ca.if_else(jumped[j], zeros(order),
+                                          s["xc"][j * order:(j + 1) * order])
+                               for j in range(N_JOINTS)])
+        e = theta - (theta_ref + offset[:N_JOINTS])
+        edot = omega - (omega_ref + offset[N_JOINTS:2 * N_JOINTS])
+        alpha_d = alpha_ref + offset[2 * N_JOINTS:]
+        xc, v_hinf = laws.hinf_law(xc_last, e, edot)
+        v_ftc = ca.if_else(law == 3, laws.smc_law(e, edot, alpha_d),
+                           laws.ntsm_law(e, edot, alpha_d))
         compensated = (1.0 - membership) * rho_hat
-        tau_hinf = laws.feedback_linearisation(theta, omega, alpha_ref + v_hinf,
-                                               ca.MX.zeros(N_JOINTS))
+        tau_hinf = laws.feedback_linearisation(theta, omega, alpha_d + v_hinf,
+                                               zeros(N_JOINTS))
         tau_ftc = laws.feedback_linearisation(theta, omega, v_ftc, compensated)
         # Within what the plant and the next step accept (a compensation 1 / (1 - rho) of a
         # wild loss estimate would ask for more): far beyond any torque a run asks for.
@@ -241,20 +374,9 @@ class ControllerStep:
         active = ca.if_else(phi1 >= 1.0, ACTIVE_HINF,
                             ca.if_else(phi1 <= 0.0, ACTIVE_FTC, ACTIVE_BLEND))
 
-        parts = {"x_hat": x_hat, "P": ca.vec(P_next), "Q_hat": ca.vec(Q_next),
-                 "R_hat": ca.vec(R_next), "stats": stats, "k": k, "tau": tau, "xc": xc,
-                 "held": held, "gate_count": s["gate_count"] + (gated > 0)}
-        parts = self.within_contract(parts)
-        state_next = ca.vertcat(*[parts.get(f.name, s[f.name]) for f in self.layout])
-        logs = {"x_hat": x_hat[:N_STATES], "rho_hat": rho_hat, "residual": residual,
-                "alarm": alarm, "phi1": phi1, "active_law": active, "nis": nis,
-                "guards": guards, "jumps": jumps, "gated": gated,
-                "gate_count": parts["gate_count"]}
-        return ca.Function(
-            self.name, [state, y, theta_ref, omega_ref, alpha_ref],
-            [state_next, tau] + [logs[name] for name, _ in LOG_OUTPUTS],
-            ["state", "y", "theta_ref", "omega_ref", "alpha_ref"],
-            ["state_next", "tau"] + [name for name, _ in LOG_OUTPUTS])
+        return ({"tau": tau, "xc": xc, "held": held, "rejoin": rejoin},
+                {"x_hat": x_hat[:N_STATES], "rho_hat": rho_hat, "alarm": alarm, "phi1": phi1,
+                 "active_law": active})
 
     @property
     def hold_name(self) -> str:

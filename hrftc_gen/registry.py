@@ -58,6 +58,17 @@ class Choice:
 
 
 @dataclass(frozen=True)
+class Flags:
+    """n flags of 0 or 1, each 1 with a probability drawn per sample (a mask: mostly ones in
+    some samples, mostly zeros in others)."""
+
+    n: int
+
+    def sample(self, rng: np.random.Generator, count: int) -> np.ndarray:
+        return (rng.uniform(size=(count, self.n)) < rng.uniform(size=(count, 1))).astype(float)
+
+
+@dataclass(frozen=True)
 class Covariance:
     """Symmetric positive definite n×n inputs, column-major: A Aᵀ + εI with A's entries of size
     ``scale`` (what a filter meets: every covariance it is handed is one)."""
@@ -95,9 +106,9 @@ SIGNAL_CONTRACTS: dict[str, Accepted | Contract] = {
     "alpha": accepted.ACCELERATIONS, "alpha_ref": accepted.ACCELERATIONS,
     "v": accepted.ACCELERATIONS,
     "e": Accepted(-ERROR_LIMIT, ERROR_LIMIT), "edot": Accepted(-ERROR_LIMIT, ERROR_LIMIT),
-    "armed": accepted.FLAG,
-    "P0": accepted.POSITIVE_VARIANCE, "Q0": accepted.POSITIVE_VARIANCE,
-    "R0": accepted.POSITIVE_VARIANCE,
+    "armed": accepted.FLAG, "usable": accepted.MASK,
+    "P0": accepted.INITIAL_COVARIANCE, "Q0": accepted.INITIAL_PROCESS_NOISE,
+    "R0": accepted.INITIAL_MEASUREMENT_NOISE,
     **accepted.STATE_FIELDS,  # the controller's state fields, as inputs of the other steps
     "law": accepted.law_choice(len(LAWS)),
 }
@@ -238,13 +249,16 @@ def _law_entries(laws: ControlLaws) -> tuple[Emitted, ...]:
     )
 
 
-def _controller_entries(step: ControllerStep) -> tuple[Emitted, Emitted, Emitted]:
+def _controller_entries(step: ControllerStep) -> tuple[Emitted, ...]:
     filter_domains = _filter_domains(step.filter)
     order = step.laws.hinf.order
     parts = {"tau": SIGNAL_DOMAINS["tau"],
              "xc": Box((-1.0,) * order * N_JOINTS, (1.0,) * order * N_JOINTS),
              "held": Box((0.0,) * N_JOINTS, (0.5,) * N_JOINTS), "threshold": THRESHOLDS,
              "warmup": Box((0.0,), (3.0,)), "law": Choice(tuple(range(len(LAWS)))),
+             "start": Box((1e-3, 1e-10, 1e-10), (10.0, 1e-4, 1e-2)),
+             "rejoin": Box((-2.0,) * 3 + (-5.0,) * 3 + (0.0,) * 3,
+                           (2.0,) * 3 + (5.0,) * 3 + (1.0,) * 3),
              "gate_count": Box((0.0,) * 6, (1e4,) * 6)}
     state = Stacked(tuple(filter_domains.get(f.name) or parts[f.name] for f in step.layout))
     state_contract = {"state": step.state_contract}
@@ -253,7 +267,7 @@ def _controller_entries(step: ControllerStep) -> tuple[Emitted, Emitted, Emitted
     init = Emitted(step.init, "controller",
                    f"the state of {step.name} at start: filter at [x_hat0; 0], P0 I, Q0 I, R0 I",
                    {"x_hat0": SIGNAL_DOMAINS["x"], "P0": Box((1e-3,), (10.0,)),
-                    "Q0": Box((1e-10,), (1e-3,)), "R0": Box((1e-10,), (1e-2,)),
+                    "Q0": Box((1e-10,), (1e-4,)), "R0": Box((1e-10,), (1e-2,)),
                     "threshold": THRESHOLDS, "warmup": Box((0.0,), (3.0,)),
                     "law": Choice(tuple(range(len(LAWS))))})
     variant = step.filter.name.removesuffix("_step").upper()
@@ -267,4 +281,19 @@ def _controller_entries(step: ControllerStep) -> tuple[Emitted, Emitted, Emitted
                    " on a rejected call: gravity compensation of the diagnosed arm",
                    {"state": state}, along=trajectory,
                    accepts=state_contract)
-    return init, run, hold
+    # The recovery is handed a state with 0 wherever its mask says unusable; drawn from the
+    # same states, masked at random (along the run: every entry usable).
+    recover = Emitted(step.recover, "controller",
+                      f"a state hrftc_step{step.name.removeprefix('controller_step')} cannot use,"
+                      " re-initialised from the measurement (HRFTC_RECOVERED)",
+                      {"state": state, "usable": Flags(step.size), "y": filter_domains["y"],
+                       **references},
+                      along=lambda run: _recovering(trajectory(run)),
+                      accepts={"state": ((step.size, accepted.Accepted(-accepted.COUNT_LIMIT,
+                                                                       accepted.COUNT_LIMIT)),)})
+    return init, run, hold, recover
+
+
+def _recovering(trajectory: dict) -> dict:
+    """The recovery's inputs along the controller's run: its states, every entry usable."""
+    return {**trajectory, "usable": np.ones_like(trajectory["state"])}

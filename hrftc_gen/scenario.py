@@ -48,7 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .contract import POSITIVE_VARIANCE
+from .contract import INITIAL_COVARIANCE, INITIAL_MEASUREMENT_NOISE, INITIAL_PROCESS_NOISE
 from .errors import InputError
 from .model import N_JOINTS, N_STATES
 from .tomlfile import TableReader, load_packaged_or_file
@@ -237,10 +237,12 @@ def scenario_from_dict(data: dict, where: str) -> Scenario:
     f = FilterStart()
     filter_start = FilterStart(
         x0=fil.vector("x0", f.x0, size=N_STATES, low=-100.0, high=100.0),
-        # no less than the C's hrftc_init accepts
-        P0=fil.number("P0", f.P0, low=POSITIVE_VARIANCE.low, high=1e6),
-        Q0=fil.number("Q0", f.Q0, low=POSITIVE_VARIANCE.low, high=1e3),
-        R0=fil.number("R0", f.R0, low=POSITIVE_VARIANCE.low, high=1e3))
+        # what the C's hrftc_init accepts
+        P0=fil.number("P0", f.P0, low=INITIAL_COVARIANCE.low, high=INITIAL_COVARIANCE.high),
+        Q0=fil.number("Q0", f.Q0, low=INITIAL_PROCESS_NOISE.low,
+                      high=INITIAL_PROCESS_NOISE.high),
+        R0=fil.number("R0", f.R0, low=INITIAL_MEASUREMENT_NOISE.low,
+                      high=INITIAL_MEASUREMENT_NOISE.high))
 
     det = root.sub("detector")
     det.reject_unknown(("threshold", "warmup"))

@@ -248,12 +248,12 @@ def compare(entry: Emitted, inputs: list[np.ndarray], c_out: list[np.ndarray],
 def struct_types(step, double: type = ctypes.c_double) -> tuple[type, type]:
     """ctypes twins of the C structs of ``step``'s struct API (``hrftc_state``,
     ``hrftc_output``; ``double`` the ctypes hrftc_real): the named arrays of the layout, then
-    the count of rejections."""
-    count = ("rejections", ctypes.c_ulong)
+    the counts of rejections and of recoveries."""
+    counts = [("rejections", ctypes.c_ulong), ("resets", ctypes.c_ulong)]
     state = type("State", (ctypes.Structure,),
-                 {"_fields_": [(f.name, double * f.size) for f in step.layout] + [count]})
+                 {"_fields_": [(f.name, double * f.size) for f in step.layout] + counts})
     output = type("Output", (ctypes.Structure,),
-                  {"_fields_": [(name, double * size) for name, size in STRUCT_OUTPUTS] + [count]})
+                  {"_fields_": [(name, double * size) for name, size in STRUCT_OUTPUTS] + counts})
     return state, output
 
 

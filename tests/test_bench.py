@@ -161,3 +161,16 @@ def test_benchmark_driver_times_and_counts_every_step(bench_program, require_too
     require_tool("valgrind")
     count = callgrind_instructions(program, ["plant_step"], 50)["plant_step"]
     assert 1000 < count < 10000
+
+
+def test_step_time_spread_times_every_kind_of_closed_loop_input(committed_generated, tmp_path):
+    """bench's data-independence figure: the fuzz driver, built without sanitizers, times each
+    struct API call over its closed loops (no assertion on the times: the machine is noisy;
+    `hrftc-gen bench` prints the worst/median ratio)."""
+    from hrftc_gen.bench import step_time_spread
+
+    rows = step_time_spread(committed_generated, tmp_path, 300)
+    assert [r["name"] for r in rows] == ["hrftc_step", "hrftc_step_jukf"]
+    for row in rows:
+        assert row["calls"] == 300 and 0 < row["median_ns"] <= row["worst_ns"]
+        assert isinstance(row["worst_kind"], str) and row["worst_kind"]

@@ -115,8 +115,7 @@ def _started(struct_api, steps=300):
     return state, out
 
 
-@pytest.mark.parametrize("bad", ["y_inf", "y_huge", "ref_nan", "ref_huge", "state_nan",
-                                 "state_law"])
+@pytest.mark.parametrize("bad", ["y_inf", "y_huge", "ref_nan", "ref_huge", "state_law"])
 def test_a_rejected_step_keeps_the_state_and_holds_a_safe_torque(struct_api, c_engine, bad):
     step, State, Output, lib = struct_api
     state, out = _started(struct_api)
@@ -130,9 +129,7 @@ def test_a_rejected_step_keeps_the_state_and_holds_a_safe_torque(struct_api, c_e
         ref[1] = np.nan
     elif bad == "ref_huge":
         zero = np.array([0.0, 0.0, 5e4])
-    elif bad == "state_nan":
-        state.P[40] = np.nan
-    elif bad == "state_law":
+    elif bad == "state_law":  # a setting: never guessed, so the state is not recovered
         state.law[0] = 1.5
     before = bytes(state)
     flat = np.concatenate([np.ctypeslib.as_array(getattr(state, f.name)) for f in step.layout])
@@ -140,14 +137,18 @@ def test_a_rejected_step_keeps_the_state_and_holds_a_safe_torque(struct_api, c_e
     arrays = [_c(v) for v in (y, ref, np.zeros(3), zero)]
     for count in (1, 2, 3):  # consecutive rejections are counted
         status = lib.hrftc_step(ctypes.byref(state), *[p for _, p in arrays], ctypes.byref(out))
-        assert status == (NONFINITE_INPUT if bad in ("y_inf", "ref_nan", "state_nan")
-                          else INPUT_RANGE)
+        assert status == (NONFINITE_INPUT if bad in ("y_inf", "ref_nan") else INPUT_RANGE)
         after = bytes(state)
         assert after[:State.rejections.offset] == before[:State.rejections.offset]
         assert state.rejections == count and out.rejections == count
         assert bytes(out)[24:Output.rejections.offset] == logs_before  # only tau was written
-    if bad.startswith("state"):
-        assert list(out.tau) == [0.0, 0.0, 0.0]  # not even the state is usable
+    if bad.startswith("state"):  # gravity compensation at the measured angles
+        assert np.all(np.isfinite(out.tau)) and np.all(np.array(out.tau)[1:] != 0)
+        fine = flat.copy()
+        fine[step.offsets()["law"]] = 1.0  # hinf: the law's code compensates nothing
+        fine[step.offsets()["x_hat"]][:6] = y
+        (measured,) = c_engine.evaluate("controller_hold", fine)
+        assert np.allclose(np.array(out.tau), measured, rtol=1e-9, atol=1e-9)
     else:  # gravity compensation of the last accepted estimate, as the generated hold says
         (hold,) = c_engine.evaluate("controller_hold", flat)
         assert np.array_equal(np.array(out.tau), hold) and np.all(hold[1:] != 0)

@@ -131,20 +131,33 @@ def test_bad_sensor_events_are_one_line_errors(event, fragment):
 
 
 def test_channels_back_from_a_long_blackout_are_readmitted_not_gated(default_config):
-    """Every sensor dark for 10 s: the estimate drifts from the arm meanwhile, so the first
-    readings back are large innovations. They are used (re-acquisition), not gated as spikes
-    for up to gate_patience samples, and raise no alarm (before: θ3 gated for 1 s in 4 of 20
-    seeds, three of them alarming)."""
+    """Every sensor dark for 10 s, 20 seeds: the estimate drifts from the arm meanwhile (by up
+    to 21 rad), so the first readings back are large innovations. They are used
+    (re-acquisition), not gated as spikes for up to gate_patience samples, and raise no alarm
+    (before: θ3 gated for 1 s in 4 of 20 seeds, three of them alarming); the laws re-join the
+    reference from where the arm is (before: back within 0.1 rad 1.5-2.9 s after the return,
+    overshooting by up to 4 rad on the way). From 1 s after the return the arm stays within
+    0.1 rad of the reference in 19 of the 20 seeds; the 20th, back from 21 rad (54 rad/s on the
+    way), at 1.27 s: what the arm's coupling leaves for the H∞ law to reject. The process noise
+    is 1e-7, at which the healthy arm tracks within 0.03 rad; at paper-table2's 1e-5 the H∞
+    law's own tracking error reaches 0.18-0.25 rad without any blackout."""
     from hrftc_gen.batch import BatchEngine
+    from hrftc_gen.scenario import NoisePhase
     from hrftc_gen.sim import batch_closed_loops
-    base = replace(load_scenario("paper-table2"), duration=15.0, faults=())
+    base = replace(load_scenario("paper-table2"), duration=16.0, faults=(),
+                   noise=(NoisePhase(0.0, 1e-7, 1e-5),))
     dark = tuple(SensorEvent("dropout", channel, 3.0, 10.0) for channel in range(1, 7))
-    scenarios = [replace(base, seed=3000 + s, sensors=dark) for s in (5, 6, 11, 17)]
+    scenarios = [replace(base, seed=3000 + s, sensors=dark) for s in range(20)]
     runs = batch_closed_loops(BatchEngine(default_config), default_config, scenarios, "hrftc",
                               "ajukf", load_threshold(), keep_states=False)
+    drift, back = [], []
     for truth, estimates, log in runs:
-        back = truth.t >= 13.0 - 1e-9
-        assert np.all(estimates.gated[back] == 0)
-        assert not log.alarm[back].any()
+        returned = truth.t >= 13.0 - 1e-9
+        assert np.all(estimates.gated[returned] == 0)
+        assert not log.alarm[returned].any()
         error = np.abs(truth.x[:, :3] - truth.theta_ref).max(axis=1)
-        assert np.any(error[back & (truth.t <= 15.0)] < 0.1)
+        drift.append(error[np.searchsorted(truth.t, 13.0)])
+        outside = truth.t[returned & (error >= 0.1)]
+        back.append(outside[-1] - 13.0 if outside.size else 0.0)
+    assert sum(b <= 1.0 for b in back) >= 19 and max(back) <= 1.3, back
+    assert max(drift) > 3.0  # the blackout did leave the arm far off

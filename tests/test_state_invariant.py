@@ -31,9 +31,9 @@ def _random_runs(rng, count):
     base = replace(load_scenario("paper-table2"), duration=DURATION)
     runs = []
     for i in range(count):
-        settings = {name: _log_uniform(rng, accepted.POSITIVE_VARIANCE.low,
-                                       accepted.POSITIVE_VARIANCE.high)
-                    for name in ("P0", "Q0", "R0")}
+        settings = {name: _log_uniform(rng, spec.low, spec.high) for name, spec in (
+            ("P0", accepted.INITIAL_COVARIANCE), ("Q0", accepted.INITIAL_PROCESS_NOISE),
+            ("R0", accepted.INITIAL_MEASUREMENT_NOISE))}
         faults = tuple(Fault(j + 1, float(rng.uniform(0.1, DURATION)), float(rng.uniform(0, 0.95)))
                        for j in range(3) if rng.random() < 0.5)
         noise = (NoisePhase(0.0, _log_uniform(rng, 1e-10, 1e-3), _log_uniform(rng, 1e-8, 1e-3)),)
@@ -113,9 +113,12 @@ def test_the_step_writes_a_state_its_contract_accepts(default_config):
     three at their least, whose statistics overflowed theirs at 1e-16) and a measurement a thousand
     rad off: every state the symbolic step writes is within the state's contract."""
     step = controller_step(default_config, "ajukf")
-    low = accepted.POSITIVE_VARIANCE.low
-    for P0, Q0, R0 in ((10, 1e6, 0.01), (low, low, low), (low, 1e6, low),
-                       (1e6, 1e6, 1e6)):
+    low = accepted.INITIAL_COVARIANCE.low
+    P_high, Q_high, R_high = (spec.high for spec in (accepted.INITIAL_COVARIANCE,
+                                                     accepted.INITIAL_PROCESS_NOISE,
+                                                     accepted.INITIAL_MEASUREMENT_NOISE))
+    for P0, Q0, R0 in ((P_high, Q_high, 0.01), (low, low, low), (low, Q_high, low),
+                       (P_high, Q_high, R_high)):
         state = step.initial_state(np.zeros(6), P0, Q0, R0, 0.045, 2.0, "hrftc")
         for k in range(20):
             assert contract_verdict(step.state_contract, state) == 0, (P0, Q0, R0, k)
