@@ -757,11 +757,12 @@ typedef struct {
   unsigned long resets;  /* recoveries since init, this one included */
 } hrftc_output;
 
-/* Start the controller: filter estimate [x_hat0; 0] with covariance P0 I, noise estimates
- * Q0 I and R0 I (all in [1e-12, 1e6]), alarm when the residual (rho_hat_j less three of its
- * standard deviations) exceeds threshold (in (0, 1]) after warmup (in [0, 1e6]) s, and law
- * one of HRFTC_LAW_*; x_hat0 as the x of hrftc_plant_step. Returns
- * HRFTC_ERR_INVALID_SETTING (state untouched) for anything out of range. */
+/* Start the controller: filter estimate [x_hat0; 0] with covariance P0 I (P0 in [1e-12, 1e+06]),
+ * noise estimates Q0 I and R0 I (Q0 in [1e-12, 0.0001], R0 in [1e-12, 1]), alarm when the
+ * residual (rho_hat_j less three of its standard deviations) exceeds threshold (in (0, 1])
+ * after warmup (in [0, 1e6]) s, and law one of HRFTC_LAW_*; x_hat0 as the x of
+ * hrftc_plant_step. Returns HRFTC_ERR_INVALID_SETTING (state untouched) for anything out of
+ * range. */
 int hrftc_init(hrftc_state* state, const hrftc_real x_hat0[HRFTC_N_STATES], hrftc_real P0,
     hrftc_real Q0, hrftc_real R0, hrftc_real threshold, hrftc_real warmup, int law);
 
@@ -812,11 +813,12 @@ typedef struct {
   unsigned long resets;  /* recoveries since init, this one included */
 } hrftc_jukf_output;
 
-/* Start the controller: filter estimate [x_hat0; 0] with covariance P0 I, noise estimates
- * Q0 I and R0 I (all in [1e-12, 1e6]), alarm when the residual (rho_hat_j less three of its
- * standard deviations) exceeds threshold (in (0, 1]) after warmup (in [0, 1e6]) s, and law
- * one of HRFTC_LAW_*; x_hat0 as the x of hrftc_plant_step. Returns
- * HRFTC_ERR_INVALID_SETTING (state untouched) for anything out of range. */
+/* Start the controller: filter estimate [x_hat0; 0] with covariance P0 I (P0 in [1e-12, 1e+06]),
+ * noise estimates Q0 I and R0 I (Q0 in [1e-12, 0.0001], R0 in [1e-12, 1]), alarm when the
+ * residual (rho_hat_j less three of its standard deviations) exceeds threshold (in (0, 1])
+ * after warmup (in [0, 1e6]) s, and law one of HRFTC_LAW_*; x_hat0 as the x of
+ * hrftc_plant_step. Returns HRFTC_ERR_INVALID_SETTING (state untouched) for anything out of
+ * range. */
 int hrftc_init_jukf(hrftc_jukf_state* state, const hrftc_real x_hat0[HRFTC_N_STATES], hrftc_real P0,
     hrftc_real Q0, hrftc_real R0, hrftc_real threshold, hrftc_real warmup, int law);
 

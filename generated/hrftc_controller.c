@@ -626,7 +626,7 @@ int hrftc_controller_step(const hrftc_real state[422], const hrftc_real y[6], co
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[24];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1879];
+  casadi_real cas_w[1883];
   hrftc_real tmp_state_next[422];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];
@@ -861,7 +861,7 @@ int hrftc_controller_recover(const hrftc_real state[422], const hrftc_real usabl
   const casadi_real* cas_arg[6];
   casadi_real* cas_res[13];
   casadi_int cas_iw[1];
-  casadi_real cas_w[96];
+  casadi_real cas_w[75];
   hrftc_real tmp_state_next[422];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];
@@ -1000,7 +1000,7 @@ int hrftc_controller_step_jukf(const hrftc_real state[268], const hrftc_real y[6
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[24];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1324];
+  casadi_real cas_w[1328];
   hrftc_real tmp_state_next[268];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];
@@ -1235,7 +1235,7 @@ int hrftc_controller_recover_jukf(const hrftc_real state[268], const hrftc_real 
   const casadi_real* cas_arg[6];
   casadi_real* cas_res[13];
   casadi_int cas_iw[1];
-  casadi_real cas_w[96];
+  casadi_real cas_w[75];
   hrftc_real tmp_state_next[268];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];

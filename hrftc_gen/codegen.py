@@ -170,6 +170,7 @@ def controller_api(entries: tuple[Emitted, ...]) -> list[dict]:
             "flat_hold": f"hrftc_{step.hold_name}",
             "flat_recover": f"hrftc_{step.recover_name}",
             "contradicted": {part: _c_real(value) for part, value in CONTRADICTED.items()},
+            "start_ranges": [spec.describe() for _, spec in step.field_contracts["start"]],
             "state_size": step.size,
             "state_checks": input_checks(entry, "state")[0],
             "input_checks": [{"name": name, "checks": input_checks(entry, name)[0]}

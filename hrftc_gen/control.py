@@ -325,15 +325,16 @@ class ControlLaws:
         When the sensors come back after a blackout (or ``hrftc_step`` recovers its state), the
         estimate jumps to where the arm drifted, rad away from the reference: fed to the laws
         at once, that error saturates them and winds up the H∞ integrator (a 10 s blackout
-        left 8 rad, and the arm overshot by 4 rad on its way back). Instead, when θ̂j or ω̂j
-        moves by more than ``rejoin_jump`` in one sample (never a motion: that is 1000 rad/s
-        or 1000 rad/s²), joint j tracks θdj + oj(t), where o is the quintic that starts at the
-        arm's error (e0, ė0, zero acceleration) and reaches 0 with zero velocity and
-        acceleration after ``rejoin_time``; then o is 0 exactly, as it is in every run without
-        a jump. ``rejoin`` holds (e0, ė0, time since the jump) per joint; ``offset`` is
+        left 8 rad, and the arm overshot by 4 rad on its way back). Instead, when any θ̂j or
+        ω̂j moves by more than ``rejoin_jump`` in one sample (never a motion: that is 1000
+        rad/s or 1000 rad/s²), every joint j tracks θdj + oj(t), where o is the quintic that
+        starts at the joint's error (e0, ė0, zero acceleration) and reaches 0 with zero
+        velocity and acceleration after ``rejoin_time``; then o is 0 exactly, as it is in
+        every run without a jump. ``rejoin`` holds (e0, ė0, time since the jump) per joint; ``offset`` is
         [o; ȯ; ö], added to the reference's angle, velocity and acceleration; ``jumped`` (1/0
         per joint) restarts that joint's H∞ states, whose memory of the error before the jump
-        would push the arm off the re-join (a 0.25 rad overshoot after a blackout).
+        would push the arm off the re-join (a 0.25 rad overshoot after a blackout). While a
+        joint re-joins, the controller step drives it by the sliding-mode law.
         """
         o, Te, n = self.options, self.arm.Te, N_JOINTS
         memory = ca.SX.sym("rejoin", 3 * n)
@@ -341,9 +342,10 @@ class ControlLaws:
                                 for name in ("x_hat", "x_hat_last", "x_ref"))
         T = o.rejoin_time
         e0, v0, elapsed, offsets, jumps = [], [], [], [[], [], []], []
+        # One joint's jump re-joins them all: their estimates drifted with it (by less, and an
+        # error under rejoin_jump took the H∞ law more than a second to take back).
+        jumped = ca.mmax(ca.fabs(x_hat - x_last)) > o.rejoin_jump
         for j in range(n):
-            jumped = ca.logic_or(ca.fabs(x_hat[j] - x_last[j]) > o.rejoin_jump,
-                                 ca.fabs(x_hat[n + j] - x_last[n + j]) > o.rejoin_jump)
             p0 = ca.if_else(jumped, x_hat[j] - x_ref[j], memory[j])
             q0 = ca.if_else(jumped, x_hat[n + j] - x_ref[n + j], memory[n + j])
             t = ca.if_else(jumped, 0, memory[2 * n + j])

@@ -204,7 +204,10 @@ class ControllerStep:
             "P": ca.vec(P0 * ca.SX.eye(n)), "Q_hat": ca.vec(Q0 * ca.SX.eye(n)),
             "R_hat": ca.vec(R0 * ca.SX.eye(N_MEASUREMENTS)),
             "threshold": threshold, "warmup": warmup, "law": law,
-            "start": ca.vertcat(P0, Q0, R0)})
+            "start": ca.vertcat(P0, Q0, R0),
+            # no re-join under way: its time since the jump at its end
+            "rejoin": ca.vertcat(ca.SX.zeros(N_STATES),
+                                 self.laws.options.rejoin_time * ca.SX.ones(N_JOINTS))})
 
     @cached_property
     def init(self) -> ca.Function:
@@ -369,7 +372,12 @@ class ControllerStep:
         tau_ftc = laws.feedback_linearisation(theta, omega, v_ftc, compensated)
         # Within what the plant and the next step accept (a compensation 1 / (1 - rho) of a
         # wild loss estimate would ask for more): far beyond any torque a run asks for.
-        tau = ca.fmin(ca.fmax(phi1 * tau_hinf + (1.0 - phi1) * tau_ftc, accepted.TORQUES.low),
+        # While a joint re-joins, the sliding-mode law holds it on the re-joined reference: the
+        # coupling of a fast re-join disturbs the other joints more than the H∞ law rejects.
+        T = laws.options.rejoin_time
+        phi = ca.vertcat(*[ca.if_else(rejoin[2 * N_JOINTS + j] < T, 0.0, phi1)
+                           for j in range(N_JOINTS)])
+        tau = ca.fmin(ca.fmax(phi * tau_hinf + (1.0 - phi) * tau_ftc, accepted.TORQUES.low),
                       accepted.TORQUES.high)
         active = ca.if_else(phi1 >= 1.0, ACTIVE_HINF,
                             ca.if_else(phi1 <= 0.0, ACTIVE_FTC, ACTIVE_BLEND))

@@ -135,12 +135,11 @@ def test_channels_back_from_a_long_blackout_are_readmitted_not_gated(default_con
     to 21 rad), so the first readings back are large innovations. They are used
     (re-acquisition), not gated as spikes for up to gate_patience samples, and raise no alarm
     (before: θ3 gated for 1 s in 4 of 20 seeds, three of them alarming); the laws re-join the
-    reference from where the arm is (before: back within 0.1 rad 1.5-2.9 s after the return,
-    overshooting by up to 4 rad on the way). From 1 s after the return the arm stays within
-    0.1 rad of the reference in 19 of the 20 seeds; the 20th, back from 21 rad (54 rad/s on the
-    way), at 1.27 s: what the arm's coupling leaves for the H∞ law to reject. The process noise
-    is 1e-7, at which the healthy arm tracks within 0.03 rad; at paper-table2's 1e-5 the H∞
-    law's own tracking error reaches 0.18-0.25 rad without any blackout."""
+    reference from where the arm is, the sliding-mode law holding each joint on the re-joined
+    reference meanwhile, and the arm is within 0.1 rad of the reference from 0.74 s after the
+    return on in every seed (before: 1.5-2.9 s, overshooting by up to 4 rad on the way). The
+    process noise is 1e-7, at which the healthy arm tracks within 0.03 rad; at paper-table2's
+    1e-5 the H∞ law's own tracking error reaches 0.18-0.25 rad without any blackout."""
     from hrftc_gen.batch import BatchEngine
     from hrftc_gen.scenario import NoisePhase
     from hrftc_gen.sim import batch_closed_loops
@@ -159,5 +158,5 @@ def test_channels_back_from_a_long_blackout_are_readmitted_not_gated(default_con
         drift.append(error[np.searchsorted(truth.t, 13.0)])
         outside = truth.t[returned & (error >= 0.1)]
         back.append(outside[-1] - 13.0 if outside.size else 0.0)
-    assert sum(b <= 1.0 for b in back) >= 19 and max(back) <= 1.3, back
+    assert max(back) <= 1.0, back
     assert max(drift) > 3.0  # the blackout did leave the arm far off
