@@ -491,7 +491,7 @@ static const segment segments_fuzzy_switch_armed[] = {
   {0, 1, 0.0, 1.0, 0, 0, 0, 2, choices_fuzzy_switch_armed_0},
 };
 static const segment segments_fuzzy_switch_threshold[] = {
-  {0, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
+  {0, 1, 1e-30, 1.0, 0, 0, 0, 0, NULL},
 };
 static const argument inputs_fuzzy_switch[] = {
   {"residual", 3, 1, segments_fuzzy_switch_residual},
@@ -519,7 +519,7 @@ static const segment segments_controller_init_R0[] = {
   {0, 1, 1e-12, 1.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_init_threshold[] = {
-  {0, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
+  {0, 1, 1e-30, 1.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_init_warmup[] = {
   {0, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
@@ -559,7 +559,7 @@ static const segment segments_controller_step_state[] = {
   {401, 3, -20000.0, 20000.0, 0, 0, 0, 0, NULL},
   {404, 3, -2000.0, 2000.0, 0, 0, 0, 0, NULL},
   {407, 3, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
-  {410, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
+  {410, 1, 1e-30, 1.0, 0, 0, 0, 0, NULL},
   {411, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
   {412, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_step_state_16},
   {413, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},
@@ -609,7 +609,7 @@ static const segment segments_controller_hold_state[] = {
   {401, 3, -20000.0, 20000.0, 0, 0, 0, 0, NULL},
   {404, 3, -2000.0, 2000.0, 0, 0, 0, 0, NULL},
   {407, 3, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
-  {410, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
+  {410, 1, 1e-30, 1.0, 0, 0, 0, 0, NULL},
   {411, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
   {412, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_hold_state_16},
   {413, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},
@@ -673,7 +673,7 @@ static const segment segments_controller_init_jukf_R0[] = {
   {0, 1, 1e-12, 1.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_init_jukf_threshold[] = {
-  {0, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
+  {0, 1, 1e-30, 1.0, 0, 0, 0, 0, NULL},
 };
 static const segment segments_controller_init_jukf_warmup[] = {
   {0, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
@@ -713,7 +713,7 @@ static const segment segments_controller_step_jukf_state[] = {
   {247, 3, -20000.0, 20000.0, 0, 0, 0, 0, NULL},
   {250, 3, -2000.0, 2000.0, 0, 0, 0, 0, NULL},
   {253, 3, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
-  {256, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
+  {256, 1, 1e-30, 1.0, 0, 0, 0, 0, NULL},
   {257, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
   {258, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_step_jukf_state_16},
   {259, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},
@@ -763,7 +763,7 @@ static const segment segments_controller_hold_jukf_state[] = {
   {247, 3, -20000.0, 20000.0, 0, 0, 0, 0, NULL},
   {250, 3, -2000.0, 2000.0, 0, 0, 0, 0, NULL},
   {253, 3, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
-  {256, 1, 1e-300, 1.0, 0, 0, 0, 0, NULL},
+  {256, 1, 1e-30, 1.0, 0, 0, 0, 0, NULL},
   {257, 1, 0.0, 1000000.0, 0, 0, 0, 0, NULL},
   {258, 1, 0.0, 3.0, 0, 0, 0, 4, choices_controller_hold_jukf_state_16},
   {259, 1, 1e-12, 1000000.0, 0, 0, 0, 0, NULL},

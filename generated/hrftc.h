@@ -393,7 +393,7 @@ int hrftc_smc_law(const hrftc_real e[3], const hrftc_real edot[3], const hrftc_r
  *   in  residual [3]: in [-1000, 1000]
  *   in  held     [3]: in [-1000, 1000]
  *   in  armed    [1]: one of 0, 1
- *   in  threshold [1]: in [1e-300, 1]
+ *   in  threshold [1]: in [1e-30, 1]
  *   out held_next [3]
  *   out membership [3]
  *   out phi1     [1]
@@ -413,7 +413,7 @@ int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], c
  *   in  P0       [1]: in [1e-12, 1e+06]
  *   in  Q0       [1]: in [1e-12, 0.0001]
  *   in  R0       [1]: in [1e-12, 1]
- *   in  threshold [1]: in [1e-300, 1]
+ *   in  threshold [1]: in [1e-30, 1]
  *   in  warmup   [1]: in [0, 1e+06]
  *   in  law      [1]: one of 0, 1, 2, 3
  *   out state    [422]
@@ -435,7 +435,7 @@ int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], co
  *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:385] in [-1e+12, 1e+12];
  *       [385:386] in [0, 1e+15]; [386:389] in [-10000, 10000]; [389:398] in [-1e+12,
  *       1e+12]; [398:401] in [-1000, 1000]; [401:404] in [-20000, 20000]; [404:407] in
- *       [-2000, 2000]; [407:410] in [0, 1e+06]; [410:411] in [1e-300, 1]; [411:412] in
+ *       [-2000, 2000]; [407:410] in [0, 1e+06]; [410:411] in [1e-30, 1]; [411:412] in
  *       [0, 1e+06]; [412:413] one of 0, 1, 2, 3; [413:414] in [1e-12, 1e+06]; [414:415]
  *       in [1e-12, 0.0001]; [415:416] in [1e-12, 1]; [416:422] in [0, 1e+15]
  *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
@@ -484,7 +484,7 @@ int hrftc_controller_step(const hrftc_real state[422], const hrftc_real y[6], co
  *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:385] in [-1e+12, 1e+12];
  *       [385:386] in [0, 1e+15]; [386:389] in [-10000, 10000]; [389:398] in [-1e+12,
  *       1e+12]; [398:401] in [-1000, 1000]; [401:404] in [-20000, 20000]; [404:407] in
- *       [-2000, 2000]; [407:410] in [0, 1e+06]; [410:411] in [1e-300, 1]; [411:412] in
+ *       [-2000, 2000]; [407:410] in [0, 1e+06]; [410:411] in [1e-30, 1]; [411:412] in
  *       [0, 1e+06]; [412:413] one of 0, 1, 2, 3; [413:414] in [1e-12, 1e+06]; [414:415]
  *       in [1e-12, 0.0001]; [415:416] in [1e-12, 1]; [416:422] in [0, 1e+15]
  *   out tau      [3]
@@ -543,7 +543,7 @@ int hrftc_controller_recover(const hrftc_real state[422], const hrftc_real usabl
  *   in  P0       [1]: in [1e-12, 1e+06]
  *   in  Q0       [1]: in [1e-12, 0.0001]
  *   in  R0       [1]: in [1e-12, 1]
- *   in  threshold [1]: in [1e-300, 1]
+ *   in  threshold [1]: in [1e-30, 1]
  *   in  warmup   [1]: in [0, 1e+06]
  *   in  law      [1]: one of 0, 1, 2, 3
  *   out state    [268]
@@ -565,7 +565,7 @@ int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1
  *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:231] in [-1e+12, 1e+12];
  *       [231:232] in [0, 1e+15]; [232:235] in [-10000, 10000]; [235:244] in [-1e+12,
  *       1e+12]; [244:247] in [-1000, 1000]; [247:250] in [-20000, 20000]; [250:253] in
- *       [-2000, 2000]; [253:256] in [0, 1e+06]; [256:257] in [1e-300, 1]; [257:258] in
+ *       [-2000, 2000]; [253:256] in [0, 1e+06]; [256:257] in [1e-30, 1]; [257:258] in
  *       [0, 1e+06]; [258:259] one of 0, 1, 2, 3; [259:260] in [1e-12, 1e+06]; [260:261]
  *       in [1e-12, 0.0001]; [261:262] in [1e-12, 1]; [262:268] in [0, 1e+15]
  *   in  y        [6]: [0:3] in [-10000, 10000] or NaN (not measured); [3:6] in [-1000, 1000] or NaN
@@ -614,7 +614,7 @@ int hrftc_controller_step_jukf(const hrftc_real state[268], const hrftc_real y[6
  *       [171:207] in [-1e+06, 1e+06], diagonal >= 0; [207:231] in [-1e+12, 1e+12];
  *       [231:232] in [0, 1e+15]; [232:235] in [-10000, 10000]; [235:244] in [-1e+12,
  *       1e+12]; [244:247] in [-1000, 1000]; [247:250] in [-20000, 20000]; [250:253] in
- *       [-2000, 2000]; [253:256] in [0, 1e+06]; [256:257] in [1e-300, 1]; [257:258] in
+ *       [-2000, 2000]; [253:256] in [0, 1e+06]; [256:257] in [1e-30, 1]; [257:258] in
  *       [0, 1e+06]; [258:259] one of 0, 1, 2, 3; [259:260] in [1e-12, 1e+06]; [260:261]
  *       in [1e-12, 0.0001]; [261:262] in [1e-12, 1]; [262:268] in [0, 1e+15]
  *   out tau      [3]
@@ -759,7 +759,7 @@ typedef struct {
 
 /* Start the controller: filter estimate [x_hat0; 0] with covariance P0 I (P0 in [1e-12, 1e+06]),
  * noise estimates Q0 I and R0 I (Q0 in [1e-12, 0.0001], R0 in [1e-12, 1]), alarm when the
- * residual (rho_hat_j less three of its standard deviations) exceeds threshold (in (0, 1])
+ * residual (rho_hat_j less three of its standard deviations) exceeds threshold (in [1e-30, 1])
  * after warmup (in [0, 1e6]) s, and law one of HRFTC_LAW_*; x_hat0 as the x of
  * hrftc_plant_step. Returns HRFTC_ERR_INVALID_SETTING (state untouched) for anything out of
  * range. */
@@ -815,7 +815,7 @@ typedef struct {
 
 /* Start the controller: filter estimate [x_hat0; 0] with covariance P0 I (P0 in [1e-12, 1e+06]),
  * noise estimates Q0 I and R0 I (Q0 in [1e-12, 0.0001], R0 in [1e-12, 1]), alarm when the
- * residual (rho_hat_j less three of its standard deviations) exceeds threshold (in (0, 1])
+ * residual (rho_hat_j less three of its standard deviations) exceeds threshold (in [1e-30, 1])
  * after warmup (in [0, 1e6]) s, and law one of HRFTC_LAW_*; x_hat0 as the x of
  * hrftc_plant_step. Returns HRFTC_ERR_INVALID_SETTING (state untouched) for anything out of
  * range. */

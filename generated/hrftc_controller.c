@@ -553,8 +553,8 @@ int hrftc_fuzzy_switch(const hrftc_real residual[3], const hrftc_real held[3], c
     bad = hrftc_check_range(armed + 0, 1, 0.0, 1.0, 0, bad);
   }
   bad = hrftc_check_choices(armed + 0, 1, (const hrftc_real[]){0.0, 1.0}, 2, bad);
-  if (!hrftc_all_inside(threshold + 0, 1, 1e-300, 1.0)) {
-    bad = hrftc_check_range(threshold + 0, 1, 1e-300, 1.0, 0, bad);
+  if (!hrftc_all_inside(threshold + 0, 1, 1e-30, 1.0)) {
+    bad = hrftc_check_range(threshold + 0, 1, 1e-30, 1.0, 0, bad);
   }
   if (bad != HRFTC_OK) return bad;
   cas_arg[0] = residual;
@@ -597,8 +597,8 @@ int hrftc_controller_init(const hrftc_real x_hat0[6], const hrftc_real P0[1], co
   if (!hrftc_all_inside(R0 + 0, 1, 1e-12, 1.0)) {
     bad = hrftc_check_range(R0 + 0, 1, 1e-12, 1.0, 0, bad);
   }
-  if (!hrftc_all_inside(threshold + 0, 1, 1e-300, 1.0)) {
-    bad = hrftc_check_range(threshold + 0, 1, 1e-300, 1.0, 0, bad);
+  if (!hrftc_all_inside(threshold + 0, 1, 1e-30, 1.0)) {
+    bad = hrftc_check_range(threshold + 0, 1, 1e-30, 1.0, 0, bad);
   }
   if (!hrftc_all_inside(warmup + 0, 1, 0.0, 1000000.0)) {
     bad = hrftc_check_range(warmup + 0, 1, 0.0, 1000000.0, 0, bad);
@@ -687,8 +687,8 @@ int hrftc_controller_step(const hrftc_real state[422], const hrftc_real y[6], co
   if (!hrftc_all_inside(state + 407, 3, 0.0, 1000000.0)) {
     bad = hrftc_check_range(state + 407, 3, 0.0, 1000000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 410, 1, 1e-300, 1.0)) {
-    bad = hrftc_check_range(state + 410, 1, 1e-300, 1.0, 0, bad);
+  if (!hrftc_all_inside(state + 410, 1, 1e-30, 1.0)) {
+    bad = hrftc_check_range(state + 410, 1, 1e-30, 1.0, 0, bad);
   }
   if (!hrftc_all_inside(state + 411, 1, 0.0, 1000000.0)) {
     bad = hrftc_check_range(state + 411, 1, 0.0, 1000000.0, 0, bad);
@@ -826,8 +826,8 @@ int hrftc_controller_hold(const hrftc_real state[422], hrftc_real tau[3]) {
   if (!hrftc_all_inside(state + 407, 3, 0.0, 1000000.0)) {
     bad = hrftc_check_range(state + 407, 3, 0.0, 1000000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 410, 1, 1e-300, 1.0)) {
-    bad = hrftc_check_range(state + 410, 1, 1e-300, 1.0, 0, bad);
+  if (!hrftc_all_inside(state + 410, 1, 1e-30, 1.0)) {
+    bad = hrftc_check_range(state + 410, 1, 1e-30, 1.0, 0, bad);
   }
   if (!hrftc_all_inside(state + 411, 1, 0.0, 1000000.0)) {
     bad = hrftc_check_range(state + 411, 1, 0.0, 1000000.0, 0, bad);
@@ -971,8 +971,8 @@ int hrftc_controller_init_jukf(const hrftc_real x_hat0[6], const hrftc_real P0[1
   if (!hrftc_all_inside(R0 + 0, 1, 1e-12, 1.0)) {
     bad = hrftc_check_range(R0 + 0, 1, 1e-12, 1.0, 0, bad);
   }
-  if (!hrftc_all_inside(threshold + 0, 1, 1e-300, 1.0)) {
-    bad = hrftc_check_range(threshold + 0, 1, 1e-300, 1.0, 0, bad);
+  if (!hrftc_all_inside(threshold + 0, 1, 1e-30, 1.0)) {
+    bad = hrftc_check_range(threshold + 0, 1, 1e-30, 1.0, 0, bad);
   }
   if (!hrftc_all_inside(warmup + 0, 1, 0.0, 1000000.0)) {
     bad = hrftc_check_range(warmup + 0, 1, 0.0, 1000000.0, 0, bad);
@@ -1061,8 +1061,8 @@ int hrftc_controller_step_jukf(const hrftc_real state[268], const hrftc_real y[6
   if (!hrftc_all_inside(state + 253, 3, 0.0, 1000000.0)) {
     bad = hrftc_check_range(state + 253, 3, 0.0, 1000000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 256, 1, 1e-300, 1.0)) {
-    bad = hrftc_check_range(state + 256, 1, 1e-300, 1.0, 0, bad);
+  if (!hrftc_all_inside(state + 256, 1, 1e-30, 1.0)) {
+    bad = hrftc_check_range(state + 256, 1, 1e-30, 1.0, 0, bad);
   }
   if (!hrftc_all_inside(state + 257, 1, 0.0, 1000000.0)) {
     bad = hrftc_check_range(state + 257, 1, 0.0, 1000000.0, 0, bad);
@@ -1200,8 +1200,8 @@ int hrftc_controller_hold_jukf(const hrftc_real state[268], hrftc_real tau[3]) {
   if (!hrftc_all_inside(state + 253, 3, 0.0, 1000000.0)) {
     bad = hrftc_check_range(state + 253, 3, 0.0, 1000000.0, 0, bad);
   }
-  if (!hrftc_all_inside(state + 256, 1, 1e-300, 1.0)) {
-    bad = hrftc_check_range(state + 256, 1, 1e-300, 1.0, 0, bad);
+  if (!hrftc_all_inside(state + 256, 1, 1e-30, 1.0)) {
+    bad = hrftc_check_range(state + 256, 1, 1e-30, 1.0, 0, bad);
   }
   if (!hrftc_all_inside(state + 257, 1, 0.0, 1000000.0)) {
     bad = hrftc_check_range(state + 257, 1, 0.0, 1000000.0, 0, bad);

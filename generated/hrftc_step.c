@@ -130,7 +130,7 @@ static int hrftc_step_recover(hrftc_state* state, const hrftc_real flat[422],
   status = hrftc_mark_usable(flat + 401, 3, -20000.0, 20000.0, 0, 0, 0, 0, usable + 401, status);
   status = hrftc_mark_usable(flat + 404, 3, -2000.0, 2000.0, 0, 0, 0, 0, usable + 404, status);
   status = hrftc_mark_usable(flat + 407, 3, 0.0, 1000000.0, 0, 0, 0, 0, usable + 407, status);
-  status = hrftc_mark_usable(flat + 410, 1, 1e-300, 1.0, 0, 0, 0, 0, usable + 410, status);
+  status = hrftc_mark_usable(flat + 410, 1, 1e-30, 1.0, 0, 0, 0, 0, usable + 410, status);
   status = hrftc_mark_usable(flat + 411, 1, 0.0, 1000000.0, 0, 0, 0, 0, usable + 411, status);
   status = hrftc_mark_usable(flat + 412, 1, 0.0, 3.0, 0, 0, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, usable + 412, status);
   status = hrftc_mark_usable(flat + 413, 1, 1e-12, 1000000.0, 0, 0, 0, 0, usable + 413, status);
@@ -306,7 +306,7 @@ static int hrftc_step_jukf_recover(hrftc_jukf_state* state, const hrftc_real fla
   status = hrftc_mark_usable(flat + 247, 3, -20000.0, 20000.0, 0, 0, 0, 0, usable + 247, status);
   status = hrftc_mark_usable(flat + 250, 3, -2000.0, 2000.0, 0, 0, 0, 0, usable + 250, status);
   status = hrftc_mark_usable(flat + 253, 3, 0.0, 1000000.0, 0, 0, 0, 0, usable + 253, status);
-  status = hrftc_mark_usable(flat + 256, 1, 1e-300, 1.0, 0, 0, 0, 0, usable + 256, status);
+  status = hrftc_mark_usable(flat + 256, 1, 1e-30, 1.0, 0, 0, 0, 0, usable + 256, status);
   status = hrftc_mark_usable(flat + 257, 1, 0.0, 1000000.0, 0, 0, 0, 0, usable + 257, status);
   status = hrftc_mark_usable(flat + 258, 1, 0.0, 3.0, 0, 0, (const hrftc_real[]){0.0, 1.0, 2.0, 3.0}, 4, usable + 258, status);
   status = hrftc_mark_usable(flat + 259, 1, 1e-12, 1000000.0, 0, 0, 0, 0, usable + 259, status);

@@ -65,7 +65,7 @@ COUNT = Accepted(0.0, COUNT_LIMIT)
 INITIAL_COVARIANCE = Accepted(1e-12, COVARIANCE_LIMIT)
 INITIAL_PROCESS_NOISE = Accepted(1e-12, 1e-4)
 INITIAL_MEASUREMENT_NOISE = Accepted(1e-12, 1.0)
-THRESHOLD = Accepted(1e-300, 1.0)
+THRESHOLD = Accepted(1e-30, 1.0)  # > 0 in single precision too (1e-300 rounds to 0.0f)
 WARMUP = Accepted(0.0, 1e6)  # s
 FLAG = Accepted(0.0, 1.0, choices=(0.0, 1.0))
 #: hrftc_step's marks of what in a state is usable: 1 or 0, checked as a range (a choice per

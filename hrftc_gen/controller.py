@@ -229,7 +229,8 @@ class ControllerStep:
     #: What a recovery puts in a setting it cannot read. Such a state is not recoverable (the
     #: settings are the caller's, never guessed): these only let the safe torque be computed,
     #: and compensate no loss (law hinf).
-    UNREADABLE_SETTINGS = {"threshold": 1.0, "warmup": 0.0, "law": 1.0, "start": 1.0}
+    UNREADABLE_SETTINGS = {"threshold": 1.0, "warmup": 0.0, "law": 1.0,
+                           "start": ca.DM([10.0, 1e-10, 0.01])}  # the paper's start: in range
     SETTINGS = tuple(UNREADABLE_SETTINGS)
 
     @cached_property

@@ -197,3 +197,27 @@ def test_subnormal_correlations_are_stepped_as_zeros(api, c_engine):
         loop.run(5)
         results.append(bytes(loop.state))
     assert results[0] == results[1]
+
+
+@pytest.mark.parametrize("corrupt", ["Q0 of start NaN", "threshold 0", "never initialised"])
+def test_an_unrecoverable_state_still_holds_the_arm_up(api, corrupt):
+    """Settings unreadable (or a struct never initialised): rejected, and the safe torque is the
+    gravity compensation at the measured angles, not zero (a corrupted Q0 once gave zero:
+    the default put in its place was outside Q0's own range)."""
+    loop = Loop(api, 1)
+    assert loop.init() == OK
+    loop.run(200)
+    if corrupt == "Q0 of start NaN":
+        loop.field("start")[1] = np.nan
+    elif corrupt == "threshold 0":
+        loop.field("threshold")[0] = 0.0
+    else:
+        ctypes.memset(ctypes.byref(loop.state), 0, ctypes.sizeof(loop.state))
+    status, tau, _ = loop.run(3)
+    assert np.all(status < 0) and loop.state.rejections == 3
+    assert np.all(np.isfinite(tau)) and np.all(np.abs(tau[:, 1:]) > 1e-4), tau
+
+
+def test_the_least_threshold_is_positive_in_single_precision():
+    """1e-300 rounded to 0.0f, so a float build accepted a threshold of 0."""
+    assert np.float32(accepted.THRESHOLD.low) > 0

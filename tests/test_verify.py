@@ -141,8 +141,11 @@ def test_contract_verdict_mirrors_the_c_checks():
     flag = ((1, accepted.FLAG),)
     assert contract_verdict(flag, [1.0]) == 0 and contract_verdict(flag, [0.5]) == INPUT_RANGE
     # single precision: the bounds are compared as floats, as the C does
-    tiny = ((1, accepted.THRESHOLD),)  # (1e-300, 1]: 1e-300 is 0 as a float
+    tiny = ((1, accepted.Accepted(1e-300, 1.0)),)  # 1e-300 is 0 as a float
     assert contract_verdict(tiny, [0.0], np.float32) == 0 and contract_verdict(tiny, [0.0]) != 0
+    # which is why the threshold's least value is 1e-30: a float build refuses 0 too
+    threshold = ((1, accepted.THRESHOLD),)
+    assert contract_verdict(threshold, [0.0], np.float32) == INPUT_RANGE
 
 
 def test_verify_reports_a_missing_folder(tmp_path, capsys):
