@@ -251,9 +251,7 @@ def _axis_limits(axis: str, warmup: float, duration: float) -> tuple[float, floa
 def spec_from_dict(data: dict, where: str) -> CampaignSpec:
     root = TableReader(data, where)
     root.reject_unknown(TOP_KEYS)
-    name = data.get("name", Path(where).stem)
-    if not isinstance(name, str) or not name or "/" in name:
-        raise root.fail("name", "a non-empty string without '/'")
+    name = root.output_name(Path(where).stem)
     description = data.get("description", "")
     if not isinstance(description, str):
         raise root.fail("description", "a string")

@@ -362,10 +362,26 @@ def _is_generated_folder(path: Path) -> bool:
         manifest = json.loads((path / MANIFEST).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return False
-    return isinstance(manifest, dict) and manifest.get("generator") == "hrftc-gen"
+    if not (isinstance(manifest, dict) and manifest.get("generator") == "hrftc-gen"
+            and isinstance(manifest.get("files"), dict)):
+        return False
+    # Only what generate wrote and what its Makefile builds: a file of the user's beside
+    # them is never deleted.
+    ours = set(manifest["files"]) | {MANIFEST}
+    try:
+        return all(p.name in ours or p.suffix in BUILD_SUFFIXES or p.name in BUILD_PRODUCTS
+                   for p in path.iterdir())
+    except OSError:
+        return False
 
 
-GENERATED_WHAT = f"hrftc-gen output (with a hrftc-gen {MANIFEST})"
+#: What `make` leaves in a generated folder (its `clean` rule's list).
+BUILD_SUFFIXES = (".o", ".a")
+BUILD_PRODUCTS = ("hrftc_example", "hrftc_bench", "hrftc_fuzz", "hrftc_libfuzzer")
+
+
+GENERATED_WHAT = (f"hrftc-gen output (with a hrftc-gen {MANIFEST}, and no file beside those"
+                  " it lists and their build products)")
 
 
 def write_folder(files: dict[str, bytes], out_dir: str | Path) -> Path:

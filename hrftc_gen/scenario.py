@@ -200,9 +200,7 @@ TOP_KEYS = ("name", "description", "duration", "seed", "plant", "reference", "no
 def scenario_from_dict(data: dict, where: str) -> Scenario:
     root = TableReader(data, where)
     root.reject_unknown(TOP_KEYS)
-    name = data.get("name", Path(where).stem)
-    if not isinstance(name, str) or not name:
-        raise root.fail("name", "a non-empty string")
+    name = root.output_name(Path(where).stem)
     description = data.get("description", "")
     if not isinstance(description, str):
         raise root.fail("description", "a string")

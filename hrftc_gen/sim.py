@@ -609,11 +609,23 @@ def trajectory_csv(truth: Truth, estimates: Estimates, alarm: np.ndarray,
     return buffer.getvalue().encode()
 
 
+#: What a run writes into its folder: anything else there is someone else's, never deleted.
+RUN_FILES = ("trajectory.csv", "summary.json")
+
+
 def _is_run_folder(path: Path) -> bool:
+    """A folder ``simulate`` wrote: its summary.json one of ours (an object naming the
+    scenario, backend, controller and actuators: not merely a file mentioning "scenario"),
+    and nothing beside the run's own files and figures."""
     try:
-        return "scenario" in json.loads((path / "summary.json").read_text())
+        summary = json.loads((path / "summary.json").read_text())
+        files = [p.relative_to(path) for p in path.rglob("*") if not p.is_dir()]
     except (OSError, ValueError, TypeError):
         return False
+    ours = (isinstance(summary, dict) and isinstance(summary.get("scenario"), str)
+            and all(key in summary for key in ("backend", "controller", "actuators")))
+    return ours and all(str(f) in RUN_FILES or (len(f.parts) == 2 and f.parts[0] == "figures"
+                                                and f.suffix == ".png") for f in files)
 
 
 def check_run_folder(out_dir: str | Path) -> None:

@@ -61,8 +61,22 @@ class TableReader:
         return f"{self.prefix}{name}"
 
     def fail(self, name: str, expected: str) -> InputError:
-        got = self.table.get(name, None)
-        return InputError(f"{self.where}: {self.key(name)}: expected {expected}, got {got!r}")
+        got = repr(self.table.get(name, None))
+        if len(got) > 80:  # a 10 MB string is not a one-line error
+            got = got[:60] + f"... ({len(got)} characters)"
+        return InputError(f"{self.where}: {self.key(name)}: expected {expected}, got {got}")
+
+    def output_name(self, default: str) -> str:
+        """``name``: what an output folder is called (results/<name>/), so it must stay one:
+        1 to 100 characters, no path separator, NUL or control character, not starting with
+        '.' (no '..', no hidden folder) and no space at either end."""
+        name = self.table.get("name", default)
+        if not (isinstance(name, str) and 0 < len(name) <= 100 and not name.startswith(".")
+                and name == name.strip() and not any(c in name for c in "/\\")
+                and all(c.isprintable() for c in name)):
+            raise self.fail("name", "1 to 100 printable characters without '/' or '\\', not"
+                            " starting with '.' (it names the output folder)")
+        return name
 
     def reject_unknown(self, allowed: tuple[str, ...] | list[str]) -> None:
         for name in self.table:

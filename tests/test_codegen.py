@@ -123,7 +123,9 @@ def test_write_folder_refuses_a_foreign_folder_and_keeps_it(tmp_path, default_co
 
 def test_write_folder_replaces_earlier_output_whole(tmp_path):
     out = tmp_path / "out"
-    write_folder({"manifest.json": b'{"generator": "hrftc-gen"}', "stale.c": b""}, out)
-    write_folder({"manifest.json": b'{"generator": "hrftc-gen"}', "new.c": b"x"}, out)
+    write_folder({"manifest.json": b'{"generator": "hrftc-gen", "files": {"stale.c": ""}}',
+                  "stale.c": b""}, out)
+    write_folder({"manifest.json": b'{"generator": "hrftc-gen", "files": {"new.c": ""}}',
+                  "new.c": b"x"}, out)
     assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "new.c"]
     assert [p.name for p in tmp_path.iterdir()] == ["out"]  # no scratch folder left behind

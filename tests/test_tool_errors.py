@@ -3,6 +3,7 @@ nothing (half-)written. Bad scenario and config keys, values and types, unwritab
 a missing C compiler; a hand-edited generated/ is in test_verify.py."""
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 
@@ -144,3 +145,66 @@ def test_a_missing_c_compiler_is_one_line_and_exit_3(tmp_path, committed_generat
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no C compiler" in err and "no-such-cc" in err
     assert not (tmp_path / "run").exists()
+
+
+BAD_NAMES = ["../../../../tmp/x", "..", ".", ".hidden", "a/b", "a\\b", "x" * 101, "a\x00b",
+             "two\nlines", " padded", "", 7]
+
+
+@pytest.mark.parametrize("name", BAD_NAMES, ids=repr)
+def test_a_name_that_would_leave_its_output_folder_is_refused(name):
+    """Issue 18: a scenario or campaign name is an output folder's name (results/<name>/): a
+    path, '..', a 10 MB string or a NUL in it is one line, naming what was expected."""
+    from hrftc_gen.campaign import spec_from_dict
+
+    for read in (scenario_from_dict, spec_from_dict):
+        with pytest.raises(InputError) as error:
+            read({"name": name}, "s.toml")
+        message = str(error.value)
+        assert message.startswith("s.toml: name: expected") and "\n" not in message
+        assert len(message) < 300
+
+
+def test_simulate_with_a_traversing_name_writes_nothing(tmp_path, capsys, monkeypatch):
+    scenario = tmp_path / "s.toml"
+    scenario.write_text('name = "../../../../tmp/hrftc-escaped"\nduration = 0.1\n')
+    monkeypatch.chdir(tmp_path)
+    assert main(["simulate", "--scenario", str(scenario), "--no-plots"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "name: expected" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.toml"]
+
+
+def test_a_folder_that_merely_mentions_a_scenario_is_not_replaced(tmp_path, capsys):
+    """Issue 18: simulate replaced a folder whose summary.json held the text "my scenario
+    notes" (the ownership check was a substring test); and a run folder with a user's file
+    beside the run's own is not the tool's to delete either."""
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "summary.json").write_text('"my scenario notes"')
+    (victim / "thesis.tex").write_text("years of work")
+    argv = ["simulate", "--scenario", "paper-table2", "--no-plots", "--out", str(victim)]
+    assert main(argv) == 2
+    assert "refusing to replace" in capsys.readouterr().err
+    assert (victim / "thesis.tex").read_text() == "years of work"
+    run = tmp_path / "run"
+    short = tmp_path / "short.toml"
+    short.write_text('name = "short"\nduration = 3.0\n')
+    argv = ["simulate", "--scenario", str(short), "--no-plots", "--out", str(run)]
+    assert main(argv) == 0 and main(argv) == 0  # its own folder: replaced
+    (run / "notes.txt").write_text("mine")
+    assert main(argv) == 2 and (run / "notes.txt").read_text() == "mine"
+
+
+def test_generate_does_not_replace_a_folder_holding_a_users_file(committed_generated, tmp_path,
+                                                                capsys):
+    import shutil
+
+    folder = Path(shutil.copytree(committed_generated, tmp_path / "gen"))
+    (folder / "hrftc_step.o").write_bytes(b"built")  # what make leaves is the tool's
+    from hrftc_gen.codegen import _is_generated_folder
+    assert _is_generated_folder(folder)
+    (folder / "my_driver.c").write_text("int main(void) { return 0; }\n")
+    assert main(["generate", "--out", str(folder)]) == 2
+    assert "refusing to replace" in capsys.readouterr().err
+    assert (folder / "my_driver.c").exists()
