@@ -122,17 +122,18 @@ def format_run(summary: dict) -> str:
                      f" {show(a['detected_time'], '9.3f')} {show(delay, '9.0f')}"
                      f" {show(a['estimated_loss'], '9.4f')} {'YES' if a['false_alarm'] else 'no':>12}")
     e, h = summary["estimation"], summary["health"]
-    lines.append("position error RMS after 2 s: "
-                 + ", ".join(f"{v:.2e}" for v in e["position_rms_after_2s"])
-                 + f" rad; {100 * e['fraction_within_3sigma_after_2s']:.2f} % of samples within"
-                   " 3 sigma of the measurement noise")
+    if e["position_rms_after_2s"] is not None:
+        lines.append("position error RMS after 2 s: "
+                     + ", ".join(f"{v:.2e}" for v in e["position_rms_after_2s"])
+                     + f" rad; {100 * e['fraction_within_3sigma_after_2s']:.2f} % of samples"
+                       " within 3 sigma of the measurement noise")
     lines.append(f"health: finite {h['finite']}, P positive definite {h['P_positive_definite']},"
                  f" Cholesky guards fired {h['guards']['cholesky_P'] + h['guards']['cholesky_Pyy']}")
     if any(h["gated"]) or any(h["not_delivered"]):
         lines.append(f"measurement channels theta1..omega3: samples gated {h['gated']},"
                      f" not delivered {h['not_delivered']}")
     control = summary.get("control")
-    if control:
+    if control and control["tracking_rms_after_warmup"] is not None:
         lines.append(f"tracking RMS after the warm-up {control['tracking_rms_after_warmup']:.4f}"
                      f" rad, effort {control['effort_after_warmup']:.4g}, phi1 min"
                      f" {control['phi1_min_after_warmup']:.3f}")

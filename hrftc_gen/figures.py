@@ -108,7 +108,9 @@ def control_figures(truth, log, summary: dict, comparisons: dict) -> dict[str, b
         ax.set_ylabel(f"tau{j + 1}")
         ax.legend(loc="upper right", fontsize=7)
     axes[-1].set_xlabel("time (s)")
-    axes[0].set_title(f"{title}: torques, phi1 min {summary['control']['phi1_min_after_warmup']:.2f}")
+    phi1_min = summary["control"]["phi1_min_after_warmup"]
+    axes[0].set_title(f"{title}: torques" + ("" if phi1_min is None
+                                             else f", phi1 min {phi1_min:.2f}"))
     figures["torques.png"] = png_bytes(fig)
 
     if "ntsm-ftc" in runs and "smc-ftc" in runs:

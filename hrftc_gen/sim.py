@@ -481,7 +481,7 @@ def summarize(scenario: Scenario, truth: Truth, estimates: Estimates, *, backend
     sigma_v = np.sqrt(truth.measurement)
     inside = np.all(np.abs(position_error) <= 3 * sigma_v[:, None], axis=1)
     settled = t >= 2.0
-    window = max(1, int(round(0.1 / (t[1] - t[0]))))
+    window = min(len(t), max(1, int(round(0.1 / (t[1] - t[0])))))
     kernel = np.ones(window) / window
     moving_rms = np.sqrt(np.stack([np.convolve(position_error[:, j] ** 2, kernel, "same")
                                    for j in range(N_JOINTS)], axis=1))
@@ -498,16 +498,20 @@ def summarize(scenario: Scenario, truth: Truth, estimates: Estimates, *, backend
         "actuators": actuators,
         "tracking_rms": {"pre_fault": rms(pre), "post_fault": rms(post)},
         "max_abs_tau": [float(v) for v in np.abs(truth.tau[:-1]).max(axis=0)],
+        # null, not NaN (which is not JSON), for a run that ends before 2 s
         "estimation": {
             "position_rms_after_2s": [float(v) for v in
-                                      np.sqrt(np.mean(position_error[settled] ** 2, axis=0))],
+                                      np.sqrt(np.mean(position_error[settled] ** 2, axis=0))]
+            if settled.any() else None,
             "velocity_rms_after_2s": [float(v) for v in np.sqrt(np.mean(
                 (estimates.x_hat[settled, N_JOINTS:N_STATES] - truth.x[settled, N_JOINTS:]) ** 2,
-                axis=0))],
-            "fraction_within_3sigma_after_2s": float(np.mean(inside[settled])),
+                axis=0))] if settled.any() else None,
+            "fraction_within_3sigma_after_2s": float(np.mean(inside[settled]))
+            if settled.any() else None,
             "within_3sigma_from": settled_from(t, inside),
             "moving_rms_within_3sigma_from": settled_from(t, rms_inside),
-            "nis_mean_after_2s": float(np.nanmean(estimates.nis[settled])),
+            "nis_mean_after_2s": float(np.nanmean(estimates.nis[settled]))
+            if np.isfinite(estimates.nis[settled]).any() else None,
             "noise_phases": noise_phase_table(scenario, t, position_error, inside),
         },
         "health": {
@@ -577,11 +581,13 @@ def control_summary(scenario: Scenario, truth: Truth, log: ControllerLog) -> dic
         })
     leaves = np.flatnonzero((log.phi1[1:] < 1.0) & (log.phi1[:-1] >= 1.0)) + 1
     returns = np.flatnonzero((log.phi1[1:] >= 1.0) & (log.phi1[:-1] < 1.0)) + 1
+    warm = after_warmup.any()  # else null, not NaN: a run that ends in its warm-up
     return {
         "faults": faults,
-        "tracking_rms_after_warmup": float(np.sqrt(np.mean(error[after_warmup] ** 2))),
+        "tracking_rms_after_warmup": float(np.sqrt(np.mean(error[after_warmup] ** 2)))
+        if warm else None,
         "effort_after_warmup": float(np.sum(effort[after_warmup]) * Te),
-        "phi1_min_after_warmup": float(log.phi1[after_warmup].min()),
+        "phi1_min_after_warmup": float(log.phi1[after_warmup].min()) if warm else None,
         "switch_to_ftc": [round(float(v), 9) for v in t[leaves]],
         "switch_to_hinf": [round(float(v), 9) for v in t[returns]],
     }

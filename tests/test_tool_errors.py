@@ -208,3 +208,22 @@ def test_generate_does_not_replace_a_folder_holding_a_users_file(committed_gener
     assert main(["generate", "--out", str(folder)]) == 2
     assert "refusing to replace" in capsys.readouterr().err
     assert (folder / "my_driver.c").exists()
+
+
+@pytest.mark.parametrize("controller", ["feedforward", "hrftc"])
+def test_a_run_shorter_than_the_warm_up_writes_valid_json(tmp_path, controller):
+    """Issue 18: a 0.05 s run raised a ValueError in its summary (a 0.1 s moving window over 51
+    samples), and its after-2 s figures were NaN, which is not JSON: now null."""
+    import json
+
+    scenario = tmp_path / "short.toml"
+    scenario.write_text('name = "short"\nduration = 0.05\n')
+    out = tmp_path / "run"
+    assert main(["simulate", "--scenario", str(scenario), "--controller", controller,
+                 "--no-plots", "--out", str(out)]) == 0
+
+    def refuse(constant):
+        raise AssertionError(f"{constant} in summary.json")
+
+    summary = json.loads((out / "summary.json").read_text(), parse_constant=refuse)
+    assert summary["estimation"]["position_rms_after_2s"] is None
