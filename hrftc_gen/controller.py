@@ -32,7 +32,7 @@ import numpy as np
 
 from . import contract as accepted
 from .control import LAWS, ControlLaws
-from .estimation import N_MEASUREMENTS, FilterStep
+from .estimation import N_MEASUREMENTS, FilterStep, measured_channels
 from .model import N_JOINTS, N_STATES
 
 #: The step's logged outputs after the next state and the torque, with their sizes.
@@ -267,7 +267,7 @@ class ControllerStep:
         P0, Q0, R0 = ca.vertsplit(settings["start"])
         parts = self._start(ca.SX.zeros(N_STATES), P0, Q0, R0, settings["threshold"],
                             settings["warmup"], settings["law"])
-        measured = ca.fabs(y) <= ca.DM(accepted.measurement_limits(N_JOINTS, N_JOINTS))
+        measured = measured_channels(y)
         x_old = kept("x_hat", ca.vertcat(theta_ref, omega_ref, ca.SX.zeros(n - N_STATES)))
         x_hat, variances = [], []
         for i in range(N_STATES):
@@ -310,7 +310,7 @@ class ControllerStep:
     @cached_property
     def function(self) -> ca.Function:
         """(state, y, theta_ref, omega_ref, alpha_ref) -> (state_next, tau, logs...)."""
-        n, m, laws = self.filter.n, N_MEASUREMENTS, self.laws
+        n, m = self.filter.n, N_MEASUREMENTS
         state = ca.MX.sym("state", self.size)
         y = ca.MX.sym("y", m)
         theta_ref, omega_ref, alpha_ref = (ca.MX.sym(name, N_JOINTS)

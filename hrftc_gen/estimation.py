@@ -72,6 +72,12 @@ from .model import A465, INTEGRATORS, N_JOINTS, N_STATES
 N_MEASUREMENTS = N_STATES  # y = [θ; ω] + v
 
 
+def measured_channels(y):
+    """1 for each channel of y = [θ; ω] the sensor delivered: within its limit (false for NaN,
+    ±Inf and anything beyond, which is not a reading)."""
+    return ca.fabs(y) <= ca.DM(measurement_limits(N_JOINTS, N_JOINTS))
+
+
 def _option(default, low: float | None = None, high: float | None = None, *,
             low_open: bool = False, size: tuple[int, int] | None = None,
             choices: tuple[str, ...] | None = None):
@@ -400,7 +406,7 @@ class FilterStep:
         # Measurement update (eqs. 8-11) on the channels the gate lets through: linear
         # measurement, Cholesky gain, Joseph form.
         Pyy_all = P_pred[:m, :m] + R_used  # H P⁻ Hᵀ + R̂
-        finite = ca.fabs(y) <= ca.DM(measurement_limits(N_JOINTS, N_JOINTS))  # false for NaN
+        finite = measured_channels(y)
         # A reading repeated exactly is stale (a stuck sensor or a frozen bus): a noisy sensor
         # never repeats itself to the last bit. Quantised sensors set stale_check = False.
         fresh = ca.logic_not(ca.logic_and(k >= 1, y == memory["y_last"])) if o.stale_check else 1
