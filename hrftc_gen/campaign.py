@@ -30,18 +30,27 @@ time: halfway between the warm-up and the end). Runs are numbered draw by draw, 
 runs controller by controller, the draws grid point by grid point; so a run's values depend on
 the spec alone, never on how the runs are scheduled. A chunk is one call of the batch engine's
 vector loop per controller (:func:`run_chunk`); chunks run on a local process pool or on a Dask
-cluster and each is written as its own file when done, so an interrupted campaign resumes with
-the chunks it has not written.
+cluster and each is written as its own file when done, its sha256 beside it (in ``sha256sum``'s
+format), so an interrupted campaign resumes with the chunks it has not written. A chunk is reused
+only when it holds the rows it should and its bytes are those it was written with; one that was
+cut short, edited or grew is run again (and said so on stderr), never merged.
+
+A spec asks for at most :data:`MAX_RUNS` runs, in chunks of at most :data:`CHUNK_RUN_SECONDS`
+seconds of simulated time; a local worker dies with the campaign process, however that dies.
 """
 
 from __future__ import annotations
 
 import csv
+import ctypes
 import dataclasses
+import hashlib
 import io
 import json
 import math
+import multiprocessing
 import os
+import signal
 import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -98,7 +107,15 @@ FAMILY_COLUMNS = (
     "process", "measurement", "process_max", "measurement_max", "noise_changes",
     "process_change", "measurement_change", "glitches",
     "finite", "status", "tracking_rms", "peak_torque")
-MAX_RUNS = 100_000_000
+#: The most runs a spec may ask for: 74 times the largest packaged spec (13,500 runs); about
+#: 5 core-hours of robustness-small's 6 s runs; and a table of a few hundred MB, which the merge
+#: and the report hold in memory (10^8 runs would be 20 core-days and tens of GB).
+MAX_RUNS = 1_000_000
+#: The most simulated seconds a chunk may hold (chunk x duration): its runs are in memory
+#: together, measured at 0.75 MB a run-second (3.7 MB in a family, whose feed-forward runs keep
+#: the filter's covariances), so a worker needs at most about 4 GB; 3 times the packaged
+#: specs' largest chunk (32 runs of 10 s).
+CHUNK_RUN_SECONDS = 1000.0
 SPEC_FILE, TABLE_FILE, CHUNKS = "campaign.json", "runs.csv", "chunks"
 DETECTION_WINDOW = 0.05  # s: "detected within 50 ms" (the detector's target)
 
@@ -131,6 +148,13 @@ class CampaignSpec:
     @property
     def chunks(self) -> int:
         return -(-self.runs // self.chunk)
+
+    @property
+    def rows_per_run(self) -> int:
+        return N_JOINTS if self.family is not None else 1  # a family's: one per actuator
+
+    def rows_of_chunk(self, index: int) -> int:
+        return len(self.runs_of_chunk(index)) * self.rows_per_run
 
     @property
     def columns(self) -> tuple[str, ...]:
@@ -230,8 +254,8 @@ def _strings(root: TableReader, name: str, default: tuple[str, ...],
     if name not in root.table:
         return default
     value = root.table[name]
-    if (not isinstance(value, list) or not value or len(set(value)) != len(value)
-            or not all(v in allowed for v in value)):
+    if (not isinstance(value, list) or not value or not all(v in allowed for v in value)
+            or len(set(value)) != len(value)):  # only names are hashed
         raise root.fail(name, "a non-empty list of distinct names from "
                         + ", ".join(repr(a) for a in allowed))
     return tuple(value)
@@ -259,7 +283,7 @@ def spec_from_dict(data: dict, where: str) -> CampaignSpec:
     if not isinstance(base_name, str):
         raise root.fail("base", "a scenario name or file")
     base = load_scenario(base_name)
-    duration = root.number("duration", base.duration, low=0.0, low_open=True, high=3600.0)
+    duration = root.number("duration", base.duration, low=0.01, high=3600.0)  # as a scenario's
     warmup = root.number("warmup", base.detector.warmup, low=0.0, high=duration)
     base = dataclasses.replace(base, duration=duration,
                                detector=Detector(base.detector.threshold, warmup))
@@ -309,7 +333,14 @@ def spec_from_dict(data: dict, where: str) -> CampaignSpec:
     spec = CampaignSpec(name, base, base_name, controllers, estimator, threshold, repeats, seed,
                         chunk, metrics, grid, random, description, family)
     if spec.runs > MAX_RUNS:
-        raise InputError(f"{where}: {spec.runs} runs: expected at most {MAX_RUNS}")
+        grid_points = f"{spec.grid_points} grid points × " if grid else ""
+        raise InputError(f"{where}: {'grid, ' if grid else ''}repeats: expected at most"
+                         f" {MAX_RUNS} runs, got {grid_points}{repeats} repeats ×"
+                         f" {len(controllers)} controllers = {spec.runs}")
+    if chunk * duration > CHUNK_RUN_SECONDS:
+        raise InputError(f"{where}: chunk, duration: expected at most {CHUNK_RUN_SECONDS:g} s"
+                         f" of runs a chunk (chunk × duration: its runs are in memory"
+                         f" together), got {chunk} × {duration:g} s")
     return spec
 
 
@@ -530,6 +561,36 @@ def _chunk_path(out_dir: Path, index: int) -> Path:
     return out_dir / CHUNKS / f"chunk-{index:06d}.csv"
 
 
+def _checksum_path(out_dir: Path, index: int) -> Path:
+    """The chunk's sha256, in ``sha256sum``'s format (``sha256sum -c`` checks it)."""
+    return _chunk_path(out_dir, index).with_suffix(".sha256")
+
+
+class _UnusableChunk(Exception):
+    """A chunk file that is not what the campaign wrote there; the message says how."""
+
+
+def _chunk_rows(out_dir: Path, spec: CampaignSpec, index: int) -> bytes:
+    """The rows of chunk ``index`` (its bytes after the header), checked: as many as the chunk's
+    runs make, and the file's sha256 the one recorded when it was written."""
+    path = _chunk_path(out_dir, index)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise _UnusableChunk(f"unreadable ({exc.strerror})") from None
+    rows = data.partition(b"\n")[2]
+    count, expected = rows.count(b"\n"), spec.rows_of_chunk(index)  # no cell holds a newline
+    if count != expected:
+        raise _UnusableChunk(f"{count} of {expected} rows")
+    try:
+        recorded = _checksum_path(out_dir, index).read_text().split()[0]
+    except (OSError, ValueError, IndexError):  # absent, unreadable or empty
+        raise _UnusableChunk("no checksum recorded") from None
+    if hashlib.sha256(data).hexdigest() != recorded:
+        raise _UnusableChunk("its sha256 differs from the one recorded when it was written")
+    return rows
+
+
 def _record(spec: CampaignSpec, config: GeneratorConfig) -> dict:
     """What ``campaign.json`` holds, as read back (JSON has lists where the spec has tuples)."""
     return json.loads(json.dumps({"spec": spec.as_dict(),
@@ -538,8 +599,9 @@ def _record(spec: CampaignSpec, config: GeneratorConfig) -> dict:
 
 
 def prepare_folder(out_dir: Path, spec: CampaignSpec, config: GeneratorConfig) -> list[int]:
-    """Check ``out_dir`` (new, empty, or this campaign's) and return the chunks still to run.
-    Writes nothing: the first finished chunk creates the folder."""
+    """Check ``out_dir`` (new, empty, or this campaign's) and return the chunks still to run:
+    those not written and those whose file is not as written (:func:`_chunk_rows`; said on
+    stderr). Writes nothing: the first finished chunk creates the folder."""
     check_writable(out_dir)
     record = _record(spec, config)
     if out_dir.exists():
@@ -558,7 +620,17 @@ def prepare_folder(out_dir: Path, spec: CampaignSpec, config: GeneratorConfig) -
         elif any(out_dir.iterdir()):
             raise InputError(f"{out_dir}: refusing to write into a folder that is not a"
                              " campaign's (expected an empty folder or one this command wrote)")
-    return [i for i in range(spec.chunks) if not _chunk_path(out_dir, i).exists()]
+    todo = []
+    for index in range(spec.chunks):
+        if not _chunk_path(out_dir, index).exists():
+            todo.append(index)
+            continue
+        try:
+            _chunk_rows(out_dir, spec, index)
+        except _UnusableChunk as problem:
+            print(f"chunk {index}: {problem}, re-running", file=sys.stderr)
+            todo.append(index)
+    return todo
 
 
 def _write_chunk(out_dir: Path, spec: CampaignSpec, config: GeneratorConfig, index: int,
@@ -566,18 +638,31 @@ def _write_chunk(out_dir: Path, spec: CampaignSpec, config: GeneratorConfig, ind
     if not (out_dir / SPEC_FILE).exists():
         record = {**_record(spec, config), "generator_version": __version__}
         write_file(out_dir / SPEC_FILE, (json.dumps(record, indent=2) + "\n").encode())
-    write_file(_chunk_path(out_dir, index), table_text(spec.columns, rows).encode())
+    data, path = table_text(spec.columns, rows).encode(), _chunk_path(out_dir, index)
+    # The checksum first: a chunk file once there has its checksum beside it (a kill between
+    # the two leaves a checksum without its chunk, or beside the chunk it replaces: re-run).
+    write_file(_checksum_path(out_dir, index),
+               f"{hashlib.sha256(data).hexdigest()}  {path.name}\n".encode())
+    write_file(path, data)
 
 
 def merge_chunks(out_dir: Path, spec: CampaignSpec) -> Path:
-    """runs.csv: every chunk's rows in run order (written whole, once all chunks exist)."""
+    """runs.csv: every chunk's rows in run order, each checked as it is read (a chunk changed
+    since it was checked is an error, never merged); written whole, with as many rows as the
+    spec's runs make."""
     parts = []
     for index in range(spec.chunks):
-        text = _chunk_path(out_dir, index).read_text()
-        parts.append(text.split("\n", 1)[1])
+        try:
+            parts.append(_chunk_rows(out_dir, spec, index))
+        except _UnusableChunk as problem:
+            raise InputError(f"{_chunk_path(out_dir, index)}: {problem} (it changed while the"
+                             " campaign ran; run the campaign again to redo it)") from None
+    rows = b"".join(parts)
+    count, expected = rows.count(b"\n"), spec.runs * spec.rows_per_run
+    if count != expected:  # not an assert: python -O would drop it
+        raise RuntimeError(f"merge_chunks: {count} rows, expected {expected}")
     target = out_dir / TABLE_FILE
-    write_file(target, (table_text(spec.columns, [])
-                        + "".join(parts)).encode())
+    write_file(target, table_text(spec.columns, []).encode() + rows)
     return target
 
 
@@ -593,6 +678,8 @@ def run_campaign(spec: CampaignSpec, out_dir: str | Path, config: GeneratorConfi
     """Run the chunks of ``spec`` not yet in ``out_dir``, writing each as it finishes, then the
     table. ``scheduler``: a dask.distributed scheduler's address, else a local process pool of
     ``workers`` processes (all cores by default; 1: in this process)."""
+    if spec.runs > MAX_RUNS:  # spec_from_dict checks a file's; calibrate makes one from hours
+        raise InputError(f"{spec.name}: {spec.runs} runs: expected at most {MAX_RUNS}")
     config = config or GeneratorConfig()
     out_dir = Path(out_dir)
     todo = prepare_folder(out_dir, spec, config)
@@ -621,7 +708,7 @@ def _chunks(spec, config, todo, workers, scheduler):
             yield run_chunk(spec, config, index)
         return
     compiled_library(config)  # compile once, before the workers look for the library
-    with ProcessPoolExecutor(min(workers, len(todo))) as pool:
+    with _local_pool(min(workers, len(todo))) as pool:
         futures = [pool.submit(run_chunk, spec, config, index) for index in todo]
         try:
             for future in as_completed(futures):
@@ -630,6 +717,35 @@ def _chunks(spec, config, todo, workers, scheduler):
             for future in futures:
                 future.cancel()
             raise
+
+
+#: prctl's option: the signal the kernel sends a process when its parent dies (linux/prctl.h).
+PR_SET_PDEATHSIG = 1
+
+
+def _local_pool(workers: int) -> ProcessPoolExecutor:
+    """A process pool whose workers die with this process, however it dies (``kill -9``
+    leaves it no moment to stop them). On Linux the kernel sends each worker SIGKILL when its
+    parent goes (:func:`_die_with_parent`): nothing polls, and it reaches a worker deep in the
+    C engine. The workers are forked, as by default on Linux up to Python 3.13, so that this
+    process is their parent (under forkserver, the default from 3.14, the server would be)
+    and they start at once on the modules already imported (spawned, each would import them
+    again: 1.4 s and 115 MB here). Elsewhere, a pool as the platform makes it."""
+    if sys.platform != "linux":
+        return ProcessPoolExecutor(workers)
+    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"),
+                               initializer=_die_with_parent, initargs=(os.getpid(),))
+
+
+def _die_with_parent(parent: int) -> None:
+    """A worker's first act (Linux): be killed when ``parent`` exits. The kernel's parent is
+    the thread that forked the worker: the one running the campaign, which outlives the pool."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl.argtypes = [ctypes.c_int] + [ctypes.c_ulong] * 4
+    if libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) != 0:
+        raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG)")
+    if os.getppid() != parent:  # it died before the prctl: no signal will come
+        os._exit(1)
 
 
 def _dask_chunks(spec, config, todo, scheduler):

@@ -5,9 +5,10 @@ From ``DIR/runs.csv`` (:mod:`hrftc_gen.campaign`) into ``DIR/report/``:
 - ``detection-delay.png``: detection delay against loss size, per actuator (median and the
   10-90 % band of the detected runs; the share missed within the run written above);
 - ``estimation-error.png``: |ρ̂ − ρ| a second before the end against loss size, per actuator;
-- ``false-alarms.png``: the share of runs with a false alarm against the threshold, per band
-  of measurement noise, and the ROC (detected within 50 ms against false alarms) the paper's
-  "trial and error" stands for: one threshold a point, from each run's peak residuals;
+- ``false-alarms.png``: the per cent of runs with a false alarm against the threshold, per
+  band of measurement noise (R / I, :data:`NOISE_UNITS`), and the ROC (per cent detected within
+  50 ms against per cent with a false alarm) the paper's "trial and error" stands for: one
+  threshold a point, from each run's peak residuals;
 - ``tracking.png``: the tracking RMS in the second after the fault against loss size, per
   controller (HRFTC against H∞ alone on the same draws);
 - ``summary.md``: the same as tables.
@@ -28,6 +29,9 @@ from .errors import InputError
 from .files import replace_folder
 
 BINS = 6  # bands of a random axis (quantiles); a grid axis is shown value by value
+#: The units of a noise level Q / I or R / I: the variance of the noise on each measured state
+#: in a sample (scenario.py: Q = process · I, R = measurement · I over θ1..θ3, ω1..ω3).
+NOISE_UNITS = "variance per sample: rad² on angles, (rad/s)² on velocities"
 
 
 def _groups(values: np.ndarray) -> list[tuple[float, np.ndarray]]:
@@ -160,23 +164,24 @@ def _figures(spec: dict, t: dict[str, np.ndarray], tables: dict) -> dict[str, by
         for label, band in _noise_bands(t["measurement"]):
             rows = band & first
             peaks = t["peak_residual_healthy"][rows]
-            false = np.array([np.mean(peaks > h) for h in thresholds])
+            false = np.array([100 * np.mean(peaks > h) for h in thresholds])
             left.plot(thresholds, false, label=label)
             if "peak_residual_fault_50ms" in t:
                 hit = t["peak_residual_fault_50ms"][rows & (t["loss"] > 0)]
                 hit = hit[np.isfinite(hit)]
                 if hit.size:
-                    right.plot(false, [np.mean(hit > h) for h in thresholds], label=label)
+                    right.plot(false, [100 * np.mean(hit > h) for h in thresholds], label=label)
         left.axvline(spec["threshold"], color="k", lw=0.8, ls="--", label="threshold")
         left.set_xscale("log")
         left.set_xlabel("threshold on ρ̂")
-        left.set_ylabel("runs with a false alarm")
-        left.legend(fontsize=8)
-        right.set_xlabel("runs with a false alarm")
-        right.set_ylabel(f"faults detected within {1000 * DETECTION_WINDOW:.0f} ms")
-        right.set_xscale("symlog", linthresh=1e-3)
+        left.set_ylabel("runs with a false alarm (%)")
+        legend_title = "measurement noise R / I\n(" + NOISE_UNITS + ")"
+        left.legend(fontsize=8, title=legend_title, title_fontsize=8)
+        right.set_xlabel("runs with a false alarm (%)")
+        right.set_ylabel(f"faults detected within {1000 * DETECTION_WINDOW:.0f} ms (%)")
+        right.set_xscale("symlog", linthresh=0.1)  # per cent: linear below one run in 1000
         right.set_title("ROC over the threshold")
-        right.legend(fontsize=8)
+        right.legend(fontsize=8, title=legend_title, title_fontsize=8)
         figures["false-alarms.png"] = _png(fig)
     if tables["tracking"]:
         actuators = sorted({row["actuator"] for row in tables["tracking"]})
@@ -221,7 +226,8 @@ def summary_markdown(spec: dict, t: dict[str, np.ndarray], tables: dict,
         lines.append("")
     if tables["false_alarms"]:
         lines += ["## False alarms at the campaign's threshold", "",
-                  "| measurement noise | runs | runs with a false alarm |", "|---|---|---|"]
+                  f"| measurement noise R / I ({NOISE_UNITS}) | runs | runs with a false"
+                  " alarm |", "|---|---|---|"]
         lines += [f"| {r['noise']} | {r['runs']} | {r['with_false_alarm']} |"
                   for r in tables["false_alarms"]]
         lines.append("")
@@ -380,8 +386,9 @@ def _family_figures(spec: dict, t: dict[str, np.ndarray], visible: float) -> dic
             entry[4] += fa
         table = np.array([[v[1], v[2], v[3], v[4]] for v in runs.values()])
         names = np.array([v[0] for v in runs.values()])
-        for ax, column, label in ((axes[0], 0, "largest process noise Q / I"),
-                                  (axes[1], 1, "largest measurement noise R / I"),
+        for ax, column, label in ((axes[0], 0, f"largest process noise Q / I\n({NOISE_UNITS})"),
+                                  (axes[1], 1,
+                                   f"largest measurement noise R / I\n({NOISE_UNITS})"),
                                   (axes[2], 2, "largest factor of one noise change")):
             for law in laws:
                 mine = table[names == law]

@@ -77,7 +77,7 @@ def test_packaged_specs_load():
     ({"colour": "red"}, "unknown key 'colour'"),
     ({"grid": {"loss": []}}, "grid.loss: expected a list of 1 to 10000 finite numbers"),
     ({"random": {"fault_time": [0.7, 0.5]}}, "random.fault_time: expected [low, high] with low <= high"),
-    ({"repeats": -3}, "repeats: expected an integer in 1..100000000"),
+    ({"repeats": -3}, "repeats: expected an integer in 1..1000000"),
     ({"chunk": 0}, "chunk: expected an integer in 1..4096"),
     ({"controllers": ["hrftc", "pid"]}, "controllers: expected a non-empty list of distinct names"),
     ({"random": {"loss": [0.1, 0.2]}}, "loss: in both [grid] and [random]"),
