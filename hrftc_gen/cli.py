@@ -23,7 +23,7 @@ def _generate(args: argparse.Namespace) -> int:
 def _verify(args: argparse.Namespace) -> int:
     from .verify import format_report, verify_folder
 
-    report = verify_folder(args.out, samples=args.samples, seed=args.seed)
+    report = verify_folder(args.folder, samples=args.samples, seed=args.seed)
     if args.json:
         print(json.dumps(report.as_dict(), indent=2))
     else:
@@ -70,9 +70,7 @@ def _simulate(args: argparse.Namespace) -> int:
     from .calibrate import load_threshold
     from .config import load_config
     from .scenario import load_scenario
-    from .control import LAWS
-    from .sim import (CLOSED_LOOP_ESTIMATORS, check_run_folder, run_closed_loop, run_estimation,
-                      simulate_closed_loop, write_run)
+    from .sim import CLOSED_LOOP_ESTIMATORS, check_run_folder, simulate_to_folder
 
     config = load_config(args.config)
     scenario = load_scenario(args.scenario)
@@ -81,7 +79,7 @@ def _simulate(args: argparse.Namespace) -> int:
         scenario = replace(scenario, seed=args.seed)
     threshold = (scenario.detector.threshold if scenario.detector.threshold is not None
                  else load_threshold(args.detector))
-    out = args.out or f"results/{scenario.name}"
+    out = args.out or default_run_folder(scenario.name, args)
     closed_loop = args.controller != "feedforward"
     if closed_loop and args.estimator not in CLOSED_LOOP_ESTIMATORS:
         raise InputError(f"--estimator {args.estimator}: expected one of"
@@ -89,24 +87,25 @@ def _simulate(args: argparse.Namespace) -> int:
                          f" {args.controller} (the controller needs the estimated losses)")
     check_run_folder(out)
     engine = simulation_engine(args.backend, config)
-    if not closed_loop:
-        truth, estimates, summary = run_estimation(engine, config, scenario, args.estimator,
-                                                   backend=args.backend, threshold=threshold)
-        write_run(out, truth, estimates, summary, plots=not args.no_plots)
-    else:
-        truth, estimates, log, summary = run_closed_loop(
-            engine, config, scenario, args.controller, args.estimator, backend=args.backend,
-            threshold=threshold)
-        comparisons = {}
-        if not args.no_plots:  # the paper's figures set the laws side by side
-            comparisons = {law: simulate_closed_loop(engine, config, scenario, law,
-                                                     args.estimator, threshold)[0]
-                           for law in LAWS if law != args.controller}
-        write_run(out, truth, estimates, summary, plots=not args.no_plots, log=log,
-                  comparisons=comparisons)
+    summary = simulate_to_folder(engine, config, scenario, args.controller, args.estimator,
+                                 threshold, backend=args.backend, out_dir=out,
+                                 plots=not args.no_plots)
     print(format_run(summary))
     print(f"wrote {out}/")
-    return 0
+    # A run the C stopped wrote what it simulated, but not the run asked for: a finding (1),
+    # as verify's mismatch is, not a usage error (2).
+    return 1 if "stopped" in summary else 0
+
+
+def default_run_folder(scenario: str, args: argparse.Namespace) -> str:
+    """``results/<scenario>/`` for the default run (feed-forward, AJUKF, C, the scenario's
+    seed), else named after what differs (``results/paper-table2-hrftc/``,
+    ``...-hinf-jukf-symbolic-seed5/``): a run never replaces another setup's."""
+    differs = [args.controller if args.controller != "feedforward" else "",
+               args.estimator if args.estimator != "ajukf" else "",
+               args.backend if args.backend != "c" else "",
+               f"seed{args.seed}" if args.seed is not None else ""]
+    return "results/" + "-".join([scenario] + [part for part in differs if part])
 
 
 def format_run(summary: dict) -> str:
@@ -114,9 +113,15 @@ def format_run(summary: dict) -> str:
              f" {summary['backend']} backend, threshold {summary['threshold']:.4g}",
              f"{'actuator':>8} {'fault at':>9} {'loss':>6} {'detected':>9} {'delay ms':>9}"
              f" {'estimate':>9} {'false alarm':>12}"]
+    stopped = summary.get("stopped")
+    if stopped:
+        lines.insert(1, f"STOPPED at {stopped['time']:g} s of {stopped['duration']:g} s (sample"
+                        f" {stopped['sample']}): {stopped['reason']}; what follows is of the"
+                        " samples before")
+
+    def show(value, fmt):
+        return format(value, fmt) if value is not None else "-"
     for a in summary["actuators"]:
-        def show(value, fmt):
-            return format(value, fmt) if value is not None else "-"
         delay = a["detection_delay"] * 1000 if a["detection_delay"] is not None else None
         lines.append(f"{a['index']:>8} {show(a['fault_time'], '9.3f')} {show(a['fault_loss'], '6.3f')}"
                      f" {show(a['detected_time'], '9.3f')} {show(delay, '9.0f')}"
@@ -141,7 +146,8 @@ def format_run(summary: dict) -> str:
             recovery = (f"{1000 * f['recovery_time']:.0f} ms" if f["recovery_time"] is not None
                         else "not within the run")
             lines.append(f"  fault {f['actuator']} at {f['time']:g} s: tracking RMS next second"
-                         f" {f['tracking_rms_next_second']:.4f} rad, recovered in {recovery}")
+                         f" {show(f['tracking_rms_next_second'], '.4f')} rad, recovered in"
+                         f" {recovery}")
     return "\n".join(lines)
 
 
@@ -218,7 +224,9 @@ def _campaign(args: argparse.Namespace) -> int:
         print(f"wrote {written}")
         return 0
     if not args.spec:
-        raise InputError("--spec: expected a campaign spec (robustness-small or a .toml file)")
+        from .campaign import PACKAGED_CAMPAIGNS
+        raise InputError(f"--spec: expected a campaign spec ({', '.join(PACKAGED_CAMPAIGNS)}"
+                         " or a .toml file)")
     from .calibrate import load_threshold
     from .campaign import load_spec, run_campaign
     from .config import load_config
@@ -237,6 +245,11 @@ def _campaign(args: argparse.Namespace) -> int:
     return 0
 
 
+def _shown(value, fmt: str) -> str:
+    """``value`` formatted, or "-" when the run had nothing to measure it on (null)."""
+    return "-" if value is None else format(value, fmt)
+
+
 def format_soak(r: dict) -> str:
     g, e = r["guards"], r["events"]
     return "\n".join([
@@ -246,15 +259,15 @@ def format_soak(r: dict) -> str:
         f" {r['steps']} steps in {r['wall_time_s']:g} s; {e['faults']} loss changes,"
         f" {e['noise_changes']} noise changes, {e['sensor_glitches']} sensor glitches",
         f"non-finite samples {r['nonfinite_samples']}; P positive definite"
-        f" {r['P']['positive_definite']} (least eigenvalue {r['P']['min_eigenvalue']:.3g})",
+        f" {r['P']['positive_definite']} (least eigenvalue {_shown(r['P']['min_eigenvalue'], '.3g')})",
         f"guards: Cholesky pivots raised P {g['cholesky_P']}, Pyy {g['cholesky_Pyy']};"
         f" samples gated per channel {g['gated']}, not delivered {g['not_delivered']}",
-        f"max |rho_hat - rho| {r['loss_error_after_settling']['max']:.4f} once settled"
+        f"max |rho_hat - rho| {_shown(r['loss_error_after_settling']['max'], '.4f')} once settled"
         f" ({r['loss_error_after_settling']['settle']:g} s after a change); tracking error max"
-        f" {r['tracking_error']['max']:.4f} rad, RMS {r['tracking_error']['rms']:.4f} rad;"
+        f" {_shown(r['tracking_error']['max'], '.4f')} rad, RMS {_shown(r['tracking_error']['rms'], '.4f')} rad;"
         f" alarm samples on healthy actuators {r['alarm_samples_on_healthy_actuators']}",
         f"largest loss jump on a healthy actuator"
-        f" {r['largest_jump_on_healthy_actuator']['size']:.4f}"
+        f" {_shown(r['largest_jump_on_healthy_actuator']['size'], '.4f')}"
         + (f" at {r['largest_jump_on_healthy_actuator']['at']:g} s"
            if r['largest_jump_on_healthy_actuator']['at'] is not None else ""),
     ])
@@ -275,15 +288,27 @@ def _number(convert, inside, expected: str):
 
 
 _probability = _number(float, lambda v: 0 < v < 1, "a number in (0, 1)")
-_positive_float = _number(float, lambda v: 0 < v <= 1e6, "a number of seconds in (0, 1e6]")
 _noise_level = _number(float, lambda v: 1e-6 <= v <= 1e-2, "a variance in [1e-6, 1e-2]")
 _rate = _number(float, lambda v: 0 < v <= 1e6, "a rate per hour in (0, 1e6]")
 _hours = _number(float, lambda v: 0 < v <= 1e4, "a number of hours in (0, 1e4]")
 _positive_int = _number(int, lambda v: v >= 1, "a positive integer")
+_seed = _number(int, lambda v: 0 <= v < 2 ** 32, "an integer in 0..4294967295")
+# at most 100,000 random points per function (about 1 GB for the filters' inputs)
+_verify_samples = _number(int, lambda v: 1 <= v <= 100_000, "an integer in 1..100000")
+_soak_seconds = _number(float, lambda v: 1 <= v <= 86_400,
+                        "a number of seconds in [1, 86400] (one second to a day)")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, with its errors on one line like every other error of the tool (the usage it
+    would print first is one --help away)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def parser() -> argparse.ArgumentParser:
-    top = argparse.ArgumentParser(
+    top = _Parser(
         prog="hrftc-gen",
         description="Hybrid robust fault-tolerant control of the A465 arm: CasADi model to"
                     " verified C99.")
@@ -299,28 +324,36 @@ def parser() -> argparse.ArgumentParser:
 
     ver = commands.add_parser("verify", help="compile the C and compare it with the symbolic"
                                              " model; exit 1 on any mismatch")
-    ver.add_argument("--out", metavar="DIR", default="generated", help="folder to verify")
-    ver.add_argument("--samples", metavar="N", type=_positive_int, default=1000,
-                     help="random points per function (plus a 10 s trajectory); default 1000")
-    ver.add_argument("--seed", type=int, default=0, help="seed of the random points")
+    ver.add_argument("--folder", "--out", metavar="DIR", dest="folder", default="generated",
+                     help="the generated folder to verify (default generated/; --out is the"
+                          " older spelling)")
+    ver.add_argument("--samples", metavar="N", type=_verify_samples, default=1000,
+                     help="random points per function, 1 to 100000 (plus a 10 s trajectory);"
+                          " default 1000")
+    ver.add_argument("--seed", type=_seed, default=0, help="seed of the random points")
     ver.add_argument("--json", action="store_true", help="print the report as JSON")
     ver.set_defaults(run=_verify)
 
+    from .campaign import PACKAGED_CAMPAIGNS
+    from .scenario import PACKAGED as PACKAGED_SCENARIOS
     from .sim import CONTROLLERS, ESTIMATORS
     sim = commands.add_parser("simulate", help="run a scenario: the arm, its faults and noise,"
                                                " the filter and the detector")
     sim.add_argument("--scenario", required=True, metavar="NAME|FILE",
-                     help="a packaged scenario (paper-table2, paper-table4, paper-unknown-noise,"
-                          " paper-varying-noise) or a TOML file")
+                     help=f"a packaged scenario ({', '.join(PACKAGED_SCENARIOS)}) or a TOML"
+                          " file")
     sim.add_argument("--backend", choices=("c", "symbolic"), default="c")
     sim.add_argument("--controller", choices=CONTROLLERS, default="feedforward",
                      help="hrftc: H-infinity, switched to NTSM-FTC on a fault; hinf, ntsm-ftc,"
                           " smc-ftc: one law throughout; feedforward (default): open loop on"
                           " the reference's inverse dynamics")
     sim.add_argument("--estimator", choices=ESTIMATORS, default="ajukf")
-    sim.add_argument("--out", metavar="DIR", help="output folder (default results/<scenario>/)")
+    sim.add_argument("--out", metavar="DIR",
+                     help="output folder (default results/<scenario>/, with -<controller>,"
+                          " -<estimator>, -<backend>, -seed<N> added for what is not the"
+                          " default)")
     sim.add_argument("--no-plots", action="store_true", help="skip figures/*.png")
-    sim.add_argument("--seed", type=int, help="override the scenario's seed")
+    sim.add_argument("--seed", type=_seed, help="override the scenario's seed")
     sim.add_argument("--config", metavar="FILE", help="generator config (as for generate)")
     sim.add_argument("--detector", metavar="FILE",
                      help="threshold file from `calibrate` (default: the packaged calibration)")
@@ -365,9 +398,9 @@ def parser() -> argparse.ArgumentParser:
 
     soak_ = commands.add_parser("soak", help="a long closed-loop run under random faults, noise"
                                              " changes and sensor glitches, checked for health")
-    soak_.add_argument("--duration", metavar="S", type=_positive_float, default=3600.0,
-                       help="simulated seconds (default 3600: 3.6 million steps)")
-    soak_.add_argument("--seed", type=int, default=1, help="draws the events and the noise")
+    soak_.add_argument("--duration", metavar="S", type=_soak_seconds, default=3600.0,
+                       help="simulated seconds, 1 to 86400 (default 3600: 3.6 million steps)")
+    soak_.add_argument("--seed", type=_seed, default=1, help="draws the events and the noise")
     soak_.add_argument("--controller", choices=CONTROLLERS[1:], default="hrftc")
     soak_.add_argument("--estimator", choices=("ajukf", "jukf"), default="ajukf")
     soak_.add_argument("--backend", choices=("c", "symbolic"), default="c")
@@ -389,7 +422,7 @@ def parser() -> argparse.ArgumentParser:
     camp.add_argument("action", nargs="*", metavar="report DIR",
                       help="draw the maps and the summary of a finished campaign folder")
     camp.add_argument("--spec", metavar="NAME|FILE",
-                      help="a packaged spec (robustness-small) or a TOML file")
+                      help=f"a packaged spec ({', '.join(PACKAGED_CAMPAIGNS)}) or a TOML file")
     camp.add_argument("--out", metavar="DIR",
                       help="campaign folder (default results/campaigns/<name>/); a folder of"
                            " the same campaign is resumed")

@@ -1,4 +1,6 @@
-"""Figures of a run, as PNG bytes (matplotlib, no display needed)."""
+"""Figures of a run, as PNG bytes (matplotlib, no display needed), drawn from its decimated
+curves (:class:`~hrftc_gen.sim.FigureCurves`: at most ~20,000 points a curve, each bucket of
+samples kept as its least and its largest value)."""
 
 from __future__ import annotations
 
@@ -8,9 +10,14 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 
 from .model import N_JOINTS, N_STATES  # noqa: E402
+
+#: Below this largest difference (rad) the NTSM-FTC and SM-FTC curves overlap on the figure:
+#: about a line's width on its ±0.15 rad axes.
+OVERLAP = 0.002
+LAW_NAMES = {"hrftc": "HRFTC", "hinf": "H-infinity alone", "ntsm-ftc": "NTSM-FTC",
+             "smc-ftc": "SM-FTC"}
 
 
 def png_bytes(figure) -> bytes:
@@ -21,16 +28,35 @@ def png_bytes(figure) -> bytes:
     return buffer.getvalue()
 
 
-def estimation_figures(truth, estimates, summary: dict, alarm: np.ndarray) -> dict[str, bytes]:
-    """losses.png (Fig. 6), position_error.png (Figs. 4, 5), noise.png (Q̂, R̂ against truth)."""
-    t = truth.t
-    figures = {}
+def _title(summary: dict) -> str:
     title = f"{summary['scenario']}: {summary['estimator'].upper()} ({summary['backend']})"
-    if estimates.x_hat.shape[1] > N_STATES:
+    stopped = summary.get("stopped")
+    return title if stopped is None else f"{title}, stopped at {stopped['time']:g} s"
+
+
+def _time_label(run) -> str:
+    if run.bucket == 1:
+        return "time (s)"
+    return f"time (s); least and largest of every {run.bucket} samples drawn"
+
+
+def _mark_faults(ax, summary: dict) -> None:
+    """Vertical lines at the scenario's fault times, one legend entry for them all."""
+    faults = sorted({a["fault_time"] for a in summary["actuators"] if a["fault_time"] is not None})
+    label = f"fault{'s' if len(faults) > 1 else ''} at {', '.join(f'{f:g}' for f in faults)} s"
+    for k, time in enumerate(faults):
+        ax.axvline(time, color="0.4", lw=0.8, ls="-.", label=label if k == 0 else None)
+
+
+def estimation_figures(run, summary: dict) -> dict[str, bytes]:
+    """losses.png (Fig. 6), position_error.png (Figs. 4, 5), noise.png (Q̂, R̂ against truth)."""
+    figures = {}
+    title = _title(summary)
+    if "rho_hat" in run.envelopes:
         fig, axes = plt.subplots(N_JOINTS, 1, sharex=True, figsize=(8, 7))
         for j, ax in enumerate(axes):
-            ax.plot(t, truth.rho[:, j], "k--", lw=1.2, label="true loss")
-            ax.plot(t, estimates.x_hat[:, N_STATES + j], lw=1.0, label="estimated loss")
+            ax.plot(*run.curve("rho", j), "k--", lw=1.2, label="true loss")
+            ax.plot(*run.curve("rho_hat", j), lw=1.0, label="estimated loss")
             ax.axhline(summary["threshold"], color="tab:red", lw=0.8, ls=":", label="threshold")
             detected = summary["actuators"][j]["detected_time"]
             if detected is not None:
@@ -38,93 +64,100 @@ def estimation_figures(truth, estimates, summary: dict, alarm: np.ndarray) -> di
             ax.set_ylabel(f"rho{j + 1}")
             ax.set_ylim(-0.1, 1.05)
             ax.legend(loc="upper left", fontsize=7)
-        axes[-1].set_xlabel("time (s)")
+        axes[-1].set_xlabel(_time_label(run))
         axes[0].set_title(title)
         figures["losses.png"] = png_bytes(fig)
 
     fig, axes = plt.subplots(N_JOINTS, 1, sharex=True, figsize=(8, 7))
-    sigma = np.sqrt(truth.measurement)
+    t_sigma, sigma = run.curve("sigma")
     for j, ax in enumerate(axes):
-        ax.plot(t, estimates.x_hat[:, j] - truth.x[:, j], lw=0.6, label="estimate - truth")
-        ax.plot(t, 3 * sigma, "r:", lw=0.8, label="±3σ of the measurement noise")
-        ax.plot(t, -3 * sigma, "r:", lw=0.8)
+        ax.plot(*run.curve("position_error", j), lw=0.6, label="estimate - truth")
+        ax.plot(t_sigma, 3 * sigma, "r:", lw=0.8, label="±3σ of the measurement noise")
+        ax.plot(t_sigma, -3 * sigma, "r:", lw=0.8)
         ax.set_ylabel(f"theta{j + 1} error (rad)")
         ax.set_ylim(-12 * sigma.max(), 12 * sigma.max())
         ax.legend(loc="upper right", fontsize=7)
-    axes[-1].set_xlabel("time (s)")
+    axes[-1].set_xlabel(_time_label(run))
     axes[0].set_title(title)
     figures["position_error.png"] = png_bytes(fig)
 
     fig, (ax_q, ax_r) = plt.subplots(2, 1, sharex=True, figsize=(8, 6))
-    q_hat = np.einsum("kii->ki", estimates.Q_hat)[:, :N_STATES]
-    r_hat = np.einsum("kii->ki", estimates.R_hat)
-    ax_q.semilogy(t, q_hat, lw=0.7)
-    ax_q.semilogy(t, truth.process, "k--", lw=1.2, label="true")
+    for i in range(N_STATES):
+        ax_q.semilogy(*run.curve("q_hat", i), lw=0.7)
+        ax_r.semilogy(*run.curve("r_hat", i), lw=0.7)
+    ax_q.semilogy(*run.curve("process"), "k--", lw=1.2, label="true")
     ax_q.set_ylabel("diag Q-hat")
     ax_q.legend(loc="upper right", fontsize=7)
-    ax_r.semilogy(t, r_hat, lw=0.7)
-    ax_r.semilogy(t, truth.measurement, "k--", lw=1.2, label="true")
+    ax_r.semilogy(*run.curve("measurement"), "k--", lw=1.2, label="true")
     ax_r.set_ylabel("diag R-hat")
-    ax_r.set_xlabel("time (s)")
+    ax_r.set_xlabel(_time_label(run))
     ax_r.legend(loc="upper right", fontsize=7)
     ax_q.set_title(title)
     figures["noise.png"] = png_bytes(fig)
     return figures
 
 
-def control_figures(truth, log, summary: dict, comparisons: dict) -> dict[str, bytes]:
+def control_figures(run, comparisons: dict, summary: dict,
+                    ftc_gap: float | None) -> dict[str, bytes]:
     """tracking.png (Fig. 7), torques.png (Fig. 8), ftc_comparison.png (Fig. 9).
 
-    ``comparisons`` holds the same scenario under other laws (Truth by law name); the figures
-    set this run beside them where the paper does."""
-    t = truth.t
+    ``comparisons`` holds the curves of the same scenario under other laws, by law name; the
+    figures set this run beside them where the paper does. ``ftc_gap``: the largest difference
+    between the NTSM-FTC and SM-FTC runs' tracking errors after the warm-up."""
     law = summary["controller"]
-    runs = {law: truth, **comparisons}
-    title = f"{summary['scenario']}: {summary['estimator'].upper()} ({summary['backend']})"
+    runs = {law: run, **comparisons}
+    title = _title(summary)
     switches = summary["control"]["switch_to_ftc"]
     figures = {}
 
     fig, axes = plt.subplots(N_JOINTS, 1, sharex=True, figsize=(8, 7))
     for j, ax in enumerate(axes):
-        ax.plot(t, truth.theta_ref[:, j], "k--", lw=1.2, label="reference")
-        for name in ("hrftc", "hinf"):
-            if name in runs:
-                ax.plot(t, runs[name].x[:, j], lw=0.8, label={"hrftc": "HRFTC",
-                                                              "hinf": "H-infinity alone"}[name])
-        if law not in ("hrftc", "hinf"):
-            ax.plot(t, truth.x[:, j], lw=0.8, label=law)
+        ax.plot(*run.curve("theta_ref", j), "k--", lw=1.2, label="reference")
+        for name in [name for name in ("hrftc", "hinf") if name in runs] + (
+                [] if law in ("hrftc", "hinf") else [law]):
+            ax.plot(*runs[name].curve("theta", j), lw=0.8, label=LAW_NAMES[name])
+        _mark_faults(ax, summary)
         ax.set_ylabel(f"theta{j + 1} (rad)")
         ax.legend(loc="upper right", fontsize=7)
-    axes[-1].set_xlabel("time (s)")
+    axes[-1].set_xlabel(_time_label(run))
     axes[0].set_title(f"{title}: tracking")
     figures["tracking.png"] = png_bytes(fig)
 
     fig, axes = plt.subplots(N_JOINTS, 1, sharex=True, figsize=(8, 7))
     for j, ax in enumerate(axes):
-        ax.plot(t, truth.tau[:, j], lw=0.6, label=f"tau{j + 1} ({law})")
+        ax.plot(*run.curve("tau", j), lw=0.6, label=f"tau{j + 1} ({LAW_NAMES[law]})")
         for k, instant in enumerate(switches):
             ax.axvline(instant, color="tab:red", lw=0.8, ls=":",
                        label="switch to the FTC law" if k == 0 else None)
-        ax.set_ylabel(f"tau{j + 1}")
+        ax.set_ylabel(f"tau{j + 1}, torque (N·m)")
         ax.legend(loc="upper right", fontsize=7)
-    axes[-1].set_xlabel("time (s)")
+    axes[-1].set_xlabel(_time_label(run))
     phi1_min = summary["control"]["phi1_min_after_warmup"]
-    axes[0].set_title(f"{title}: torques" + ("" if phi1_min is None
-                                             else f", phi1 min {phi1_min:.2f}"))
+    axes[0].set_title(f"{title}: torques" + ("" if phi1_min is None else
+                                             "\nleast weight of the H-infinity law after the"
+                                             f" warm-up (phi1; 0: the FTC law alone): {phi1_min:.2f}"))
     figures["torques.png"] = png_bytes(fig)
 
     if "ntsm-ftc" in runs and "smc-ftc" in runs:
         fig, axes = plt.subplots(N_JOINTS, 1, sharex=True, figsize=(8, 7))
         for j, ax in enumerate(axes):
-            for name, label in (("smc-ftc", "SM-FTC"), ("ntsm-ftc", "NTSM-FTC")):
-                run = runs[name]
-                ax.plot(t, run.x[:, j] - run.theta_ref[:, j], lw=0.6, label=label)
-            ax.axhline(0.01, color="k", lw=0.6, ls=":")
-            ax.axhline(-0.01, color="k", lw=0.6, ls=":")
+            ax.plot(*runs["smc-ftc"].curve("error", j), color="tab:blue", lw=2.4, alpha=0.45,
+                    label="SM-FTC (wide, pale)")
+            ax.plot(*runs["ntsm-ftc"].curve("error", j), color="black", lw=0.6, ls="--",
+                    label="NTSM-FTC (thin, dashed)")
+            ax.axhline(0.01, color="tab:red", lw=0.6, ls=":", label="|e| = 0.01 rad")
+            ax.axhline(-0.01, color="tab:red", lw=0.6, ls=":")
+            _mark_faults(ax, summary)
             ax.set_ylabel(f"e{j + 1} (rad)")
             ax.set_ylim(-0.15, 0.15)
             ax.legend(loc="upper right", fontsize=7)
-        axes[-1].set_xlabel("time (s)")
-        axes[0].set_title(f"{summary['scenario']}: NTSM-FTC against SM-FTC, tracking error")
+        axes[-1].set_xlabel(_time_label(run))
+        if ftc_gap is None:
+            gap = ""
+        elif ftc_gap < OVERLAP:
+            gap = f"\nafter the warm-up the curves overlap within {ftc_gap:.2g} rad"
+        else:
+            gap = f"\nafter the warm-up they differ by up to {ftc_gap:.2g} rad"
+        axes[0].set_title(f"{summary['scenario']}: NTSM-FTC against SM-FTC, tracking error{gap}")
         figures["ftc_comparison.png"] = png_bytes(fig)
     return figures

@@ -22,6 +22,11 @@ def check_writable(target: Path) -> None:
         raise InputError(f"{target}: cannot write there ({ancestor} is a file, not a folder)")
     if not os.access(ancestor, os.W_OK | os.X_OK):
         raise InputError(f"{target}: cannot write there ({ancestor} is not writable)")
+    try:  # os.access says yes to root everywhere, /proc included: try it
+        probe = Path(tempfile.mkdtemp(prefix=".hrftc-probe-", dir=ancestor))
+    except OSError as exc:
+        raise InputError(f"{target}: cannot write there ({ancestor}: {exc.strerror})") from None
+    probe.rmdir()
 
 
 def check_writable_file(target: Path) -> None:
@@ -75,20 +80,26 @@ def replace_folder(files: dict[str, bytes], out_dir: str | Path,
             target = stage / name
             target.parent.mkdir(parents=True, exist_ok=True)
             target.write_bytes(data)
-        os.chmod(stage, 0o755)
-        if out_dir.exists():
-            backup = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old.", dir=parent))
-            backup.rmdir()
-            os.rename(out_dir, backup)
-            try:
-                os.rename(stage, out_dir)
-            except OSError:
-                os.rename(backup, out_dir)
-                raise
-            shutil.rmtree(backup)
-        else:
-            os.rename(stage, out_dir)
+        swap_in(stage, out_dir)
     except OSError as exc:
         shutil.rmtree(stage, ignore_errors=True)
         raise InputError(f"{out_dir}: cannot write there ({exc.strerror})") from None
     return out_dir
+
+
+def swap_in(stage: Path, out_dir: Path) -> None:
+    """Put the finished folder ``stage`` (a sibling of ``out_dir``) in place of ``out_dir`` by
+    renames, the previous folder put back if that fails (an OSError for the caller)."""
+    os.chmod(stage, 0o755)
+    if not out_dir.exists():
+        os.rename(stage, out_dir)
+        return
+    backup = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old.", dir=stage.parent))
+    backup.rmdir()
+    os.rename(out_dir, backup)
+    try:
+        os.rename(stage, out_dir)
+    except OSError:
+        os.rename(backup, out_dir)
+        raise
+    shutil.rmtree(backup)
