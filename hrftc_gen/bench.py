@@ -23,6 +23,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import re
 import shutil
@@ -50,6 +51,9 @@ from .sim import (controller_step, feedforward_torque, initial_filter_state,
 from .verify import reference_trajectory
 
 C_BUILDS = {"c -O2": ("-O2",), "c -O3 -march=native": ("-O3", "-march=native")}
+#: Calls per step callgrind counts (the average over the driver's run along the trajectory).
+INSTRUCTION_CALLS = 1000
+FILTERPY_INSTALLED = importlib.util.find_spec("filterpy") is not None
 ALLOCATORS = ("malloc", "calloc", "realloc", "free", "aligned_alloc", "posix_memalign",
               "valloc", "memalign", "reallocarray")
 
@@ -306,10 +310,9 @@ def comparator_timings(config: GeneratorConfig, steps: int, trials: int) -> list
 
     entries = [_entry("jukf_step", "numpy, vectorised", tuple(v / steps for v in
                                                              _timed(numpy_run, 1, trials)))]
-    try:
-        from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
-    except ImportError:
+    if not FILTERPY_INSTALLED:
         return entries
+    from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
     o = ukf.options
     points = MerweScaledSigmaPoints(n, alpha=o.alpha, beta=o.beta, kappa=o.kappa)
     models = {"filterpy, hand-written model": HandWrittenA465(arm, o.integrator).plant_step,
@@ -390,6 +393,18 @@ def closed_loop_timings(config: GeneratorConfig, duration: float) -> tuple[list[
     return entries, {"max_abs_state_difference_vs_symbolic": agreement}
 
 
+def not_measured() -> list[str]:
+    """What this machine cannot measure, and how to make it: said, not silently left out."""
+    missing = []
+    if not FILTERPY_INSTALLED:
+        missing.append("the filterpy rows and ratios: filterpy is not installed"
+                       " (pip install '.[bench]')")
+    if shutil.which("valgrind") is None:
+        missing.append("instructions per step: valgrind is not installed"
+                       " (apt-get install valgrind)")
+    return missing
+
+
 def bench(config: GeneratorConfig | None = None, quick: bool = False) -> dict:
     config = config or GeneratorConfig()
     calls, trials = (500, 5) if quick else (2000, 21)
@@ -399,7 +414,8 @@ def bench(config: GeneratorConfig | None = None, quick: bool = False) -> dict:
         build = Path(scratch)
         entries, program = c_timings(folder, build, calls, trials)
         steps = names + ["hrftc_step", "hrftc_step_jukf"]
-        instructions = callgrind_instructions(program, steps, 200 if quick else 1000)
+        # the same calls quick or not: a count is the code's, not a timing to hurry
+        instructions = callgrind_instructions(program, steps, INSTRUCTION_CALLS)
         for entry in entries:
             if entry["impl"] == "c -O2":
                 entry["instructions"] = (round(instructions[entry["name"]])
@@ -431,11 +447,13 @@ def bench(config: GeneratorConfig | None = None, quick: bool = False) -> dict:
                                                                      / row["median_ns"])
     return {"entries": entries, "ratios": {k: round(v, 2) for k, v in ratios.items()},
             "footprint": memory, "batch": throughput, "closed_loop": agreement,
-            "step_time_over_fuzz_inputs": spread, "quick": quick}
+            "step_time_over_fuzz_inputs": spread, "quick": quick,
+            "not_measured": not_measured()}
 
 
 def format_bench(report: dict) -> str:
-    lines = [f"{'step':<20} {'implementation':<34} {'min µs':>10} {'median µs':>10} {'instr':>8}"]
+    lines = [f"not measured: {what}" for what in report["not_measured"]]
+    lines += [f"{'step':<20} {'implementation':<34} {'min µs':>10} {'median µs':>10} {'instr':>8}"]
     for e in report["entries"]:
         instructions = "" if e["instructions"] is None else str(e["instructions"])
         lines.append(f"{e['name']:<20} {e['impl']:<34} {e['us_min']:>10.3f} {e['us_median']:>10.3f}"

@@ -15,6 +15,7 @@ import os
 import re
 import shutil
 import subprocess
+import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -104,6 +105,9 @@ def compile_shared_library(folder: str | Path, build_dir: str | Path,
         if not obj.exists():
             commands.append(([compiler, *flags, *threads, "-fPIC", "-c", str(source), "-o"], obj))
         objects.append(obj)
+    if commands:  # the first use of a configuration: say why nothing seems to happen
+        print(f"hrftc-gen: compiling {len(commands)} C source(s) of {folder.name} into"
+              f" {build_dir} (once per configuration, up to a minute or two)", file=sys.stderr)
     # The sources compile independently: one compiler per core (the controller's and the
     # batch engine's are the long ones).
     with ThreadPoolExecutor(max(1, min(len(commands), os.cpu_count() or 1))) as pool:

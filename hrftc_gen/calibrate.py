@@ -36,11 +36,13 @@ from scipy.stats import beta
 
 from . import __version__
 from .batch import BatchEngine
-from .campaign import DETECTION_WINDOW, CampaignSpec, read_table, run_campaign, run_draws
+from .campaign import (DETECTION_WINDOW, MAX_RUNS, CampaignSpec, read_table, run_campaign,
+                       run_draws)
 from .config import GeneratorConfig
 from .errors import InputError
 from .scenario import load_scenario
 from .sim import actuator_outcomes
+from .tomlfile import read_text
 
 DETECTOR_FILE = "detector.json"
 VALIDATION_SEED_BASE = 200_000
@@ -62,18 +64,16 @@ def packaged_detector_path():
 
 def load_threshold(path: str | Path | None = None) -> float:
     """The threshold in ``path`` (a calibrate output), or the packaged calibration's."""
+    where = path or "packaged " + DETECTOR_FILE
     try:
-        text = (Path(path).read_text() if path is not None
-                else packaged_detector_path().read_text())
-        data = json.loads(text)
+        data = json.loads(read_text(path if path is not None else packaged_detector_path(),
+                                    "a JSON file written by `hrftc-gen calibrate`"))
         threshold = float(data["threshold"])
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except (ValueError, KeyError, TypeError):
-        raise InputError(f"{path or 'packaged ' + DETECTOR_FILE}: expected a JSON file written"
-                         " by `hrftc-gen calibrate` with a numeric 'threshold'") from None
+    except (ValueError, KeyError, TypeError, RecursionError):
+        raise InputError(f"{where}: expected a JSON file written by `hrftc-gen calibrate` with"
+                         " a numeric 'threshold'") from None
     if not 0 < threshold < 1:
-        raise InputError(f"{path}: threshold: expected a number in (0, 1), got {threshold}")
+        raise InputError(f"{where}: threshold: expected a number in (0, 1), got {threshold}")
     return threshold
 
 
@@ -100,6 +100,11 @@ def healthy_runs(spec: CampaignSpec, hours: float) -> CampaignSpec:
                          " faults = [0, 0]), such as generalisation-healthy-tuning")
     armed = spec.base.duration - spec.base.detector.warmup
     repeats = max(1, math.ceil(hours * 3600 / armed))
+    if repeats > MAX_RUNS:
+        raise InputError(f"{spec.name}: {hours:.3g} hours armed (--hours, or what"
+                         " --false-alarm-rate needs at the confidence) would be"
+                         f" {repeats:.3g} runs of {armed:g} s; expected at most {MAX_RUNS:,}"
+                         f" runs ({MAX_RUNS * armed / 3600:,.0f} hours)")
     return dataclasses.replace(spec, name=f"{spec.name}-calibration", threshold=1.0,
                                controllers=spec.controllers[:1], repeats=repeats)
 

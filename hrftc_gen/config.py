@@ -27,12 +27,10 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from .errors import InputError
 from .control import ControlOptions, design_hinf
 from .estimation import FilterOptions
-from .model import A465, A465Parameters, Discretisation
+from .model import A465, A465Parameters, Discretisation, mass_matrix_least_pivots
 from .tomlfile import TableReader, load_toml
 
 SECTIONS = ("parameters", "discretisation", "filter", "control")
@@ -75,13 +73,16 @@ def config_from_dict(data: dict, where: str) -> GeneratorConfig:
     section = root.sub("parameters")
     section.reject_unknown(A465Parameters.names())
     defaults = A465Parameters()
-    parameters = A465Parameters(**{name: section.number(name, getattr(defaults, name))
+    parameters = A465Parameters(**{name: section.number(name, getattr(defaults, name),
+                                                        low=-PARAMETER_BOUND,
+                                                        high=PARAMETER_BOUND)
                                    for name in A465Parameters.names()})
 
     section = root.sub("discretisation")
     section.reject_unknown(("Te", "substeps"))
     discretisation = Discretisation(
-        Te=section.number("Te", Discretisation.Te, low=0.0, low_open=True, high=0.1),
+        # 0.1 ms to 10 ms: with the scenarios' 3,600 s at most, a run is 10 to 3.6e7 samples
+        Te=section.number("Te", Discretisation.Te, low=1e-4, high=0.01),
         substeps=section.integer("substeps", Discretisation.substeps, low=1, high=100))
 
     filter_options = _filter_options(root.sub("filter"))
@@ -99,18 +100,28 @@ def load_config(path: str | Path | None) -> GeneratorConfig:
     return config_from_dict(load_toml(path), str(path))
 
 
+#: The largest magnitude of a parameter b1..b17: a thousand times Table 1's largest (0.77),
+#: far beyond any arm the model's form describes, well short of overflowing the C.
+PARAMETER_BOUND = 1e3
+#: How small D's pivots may get relative to its size before D counts as singular: a smaller
+#: one would make ω̇ a millionfold amplification of the torque.
+PIVOT_RATIO = 1e-6
+
+
 def _check_mass_matrix_invertible(config: GeneratorConfig, where: str) -> None:
-    # D depends on θ2, θ3 only. A parameter set whose det D reaches zero on a fine grid gives a
-    # plant that neither the filter's model nor the linearising controller can invert.
-    grid = np.linspace(-np.pi, np.pi, 73)
-    t2, t3 = np.meshgrid(grid, grid)
-    theta = np.vstack([np.zeros(t2.size), t2.ravel(), t3.ravel()])
-    D = np.asarray(config.plant().mass_matrix.map(theta.shape[1])(theta))
-    D = D.reshape(3, theta.shape[1], 3).transpose(1, 0, 2)  # (N, 3, 3)
-    det = np.linalg.det(D)
-    if not (np.all(det > 0) and np.all(D[:, 0, 0] > 0)):
-        raise InputError(f"{where}: parameters: expected values for which the mass matrix D(θ)"
-                         f" is invertible for every θ, got min det D = {det.min():.3g}")
+    """Reject parameters for which D(θ) is singular, or nearly so, at some θ: neither the
+    filter's model nor the linearising controller could invert it. The least pivots are exact
+    (:func:`model.mass_matrix_least_pivots`), not sampled on a grid."""
+    p = config.parameters
+    least_d11, least_block = mass_matrix_least_pivots(p)
+    size_d11 = abs(p.b1 + p.b5) + abs(p.b2) + abs(p.b4) + abs(p.b6) + abs(p.b7) + 2 * abs(p.b3)
+    size_block = (abs(p.b13) + abs(p.b14) + abs(p.b16) + abs(p.b17) + abs(p.b3)) ** 2
+    for least, size, what in ((least_d11, size_d11, "D11"),
+                              (least_block, size_block, "det of D's lower 2x2 block")):
+        if not least > PIVOT_RATIO * size:
+            raise InputError(f"{where}: parameters: expected values for which the mass matrix"
+                             f" D(θ) is invertible for every θ, got {what} = {least:.3g} at some θ"
+                             f" (needs > {PIVOT_RATIO:g} x its size, {size:.3g})")
 
 
 def _filter_options(section: TableReader) -> FilterOptions:
@@ -130,6 +141,8 @@ def _filter_options(section: TableReader) -> FilterOptions:
         elif isinstance(default, tuple) and isinstance(default[0], int):
             values[name] = section.integers(name, default, size=spec["size"][0], low=low,
                                             high=high)
+        elif isinstance(default, int):
+            values[name] = section.integer(name, default, low=int(low), high=int(high))
         elif isinstance(default, tuple):
             values[name] = section.vector(name, default, low=low, high=high,
                                           min_size=spec["size"][0], max_size=spec["size"][1])
@@ -146,7 +159,8 @@ def _filter_options(section: TableReader) -> FilterOptions:
 def _control_options(section: TableReader) -> ControlOptions:
     d = ControlOptions()
     section.reject_unknown([f.name for f in dataclasses.fields(ControlOptions)])
-    positive = {name: section.number(name, getattr(d, name), low=0.0, low_open=True)
+    # [1e-6, 1e6] holds every useful gain, weight and rate, far from 0 and from overflow
+    positive = {name: section.number(name, getattr(d, name), low=1e-6, high=1e6)
                 for name in ("hinf_bandwidth", "hinf_disturbance", "hinf_effort",
                              "hinf_noise_position", "hinf_noise_velocity", "ntsm_beta",
                              "ntsm_gain", "ntsm_boundary", "smc_lambda", "smc_gain",
@@ -159,7 +173,7 @@ def _control_options(section: TableReader) -> ControlOptions:
                          f" with 1 < p/q < 2 (eq. 34), got p = {p}, q = {q}")
     return ControlOptions(
         **positive, ntsm_p=p, ntsm_q=q,
-        hinf_peak=section.number("hinf_peak", d.hinf_peak, low=1.0, low_open=True),
+        hinf_peak=section.number("hinf_peak", d.hinf_peak, low=1.0, low_open=True, high=1e3),
         hinf_steady_error=section.number("hinf_steady_error", d.hinf_steady_error, low=0.0,
                                          low_open=True, high=0.5),
         hinf_gamma_margin=section.number("hinf_gamma_margin", d.hinf_gamma_margin, low=1.0,

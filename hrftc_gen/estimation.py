@@ -95,8 +95,8 @@ class FilterOptions:
     joint: bool = True          # augment the state with ρ (JUKF, AJUKF)
     adaptive: bool = True       # estimate Q̂, R̂ online (AUKF, AJUKF)
     alpha: float = _option(0.15, 0.0, 1.0, low_open=True)  # sigma-point spread (paper)
-    beta: float = _option(2.0, 0.0)   # prior-distribution weight (paper: Gaussian; ≥ α²)
-    kappa: float = _option(0.0, 0.0)  # secondary scaling (paper)
+    beta: float = _option(2.0, 0.0, 100.0)   # prior-distribution weight (paper: Gaussian; ≥ α²)
+    kappa: float = _option(0.0, 0.0, 100.0)  # secondary scaling (paper)
     # ϱ of Γk = (1 − ϱ)/(1 − ϱᵏ), for the noise of x and y
     forgetting: float = _option(0.999, 0.0, 0.99999, low_open=True)
     noise_floor: float = _option(1e-12, 0.0, 1.0, low_open=True)  # least entry of Q̂ and R̂
@@ -114,8 +114,8 @@ class FilterOptions:
     settle_samples: float = _option(100.0, 0.0, 1e9)
     # ν* of the CUSUMs that open the loss-jump test's windows
     jump_drifts: tuple[float, ...] = _option((0.05,), 1e-3, 1.0, size=(1, 4))
-    jump_threshold: float = _option(25.0, 1.0)  # χ²(1) level at which a jump is accepted
-    jump_pair: float = _option(25.0, 0.0)       # χ²(1) by which two overlapping jumps beat one
+    jump_threshold: float = _option(25.0, 1.0, 1e6)  # χ²(1) level at which a jump is accepted
+    jump_pair: float = _option(25.0, 0.0, 1e6)       # χ²(1) by which two overlapping jumps beat one
     # samples in a row a jump must be proposed before it is made
     jump_confirm: float = _option(2.0, 1.0, 1000.0)
     # level at which a window's drift left unexplained is not white
@@ -124,20 +124,20 @@ class FilterOptions:
     jump_mismatch: float = _option(0.3, 0.0, 10.0)
     witness_fast: float = _option(0.7, 0.0, 0.9999)   # memory of the angles' fast NIS average
     witness_slow: float = _option(0.98, 0.0, 0.9999)  # ... and of the slow one, the noise scale
-    witness_bound: float = _option(3.0, 1.0)   # fast / slow above which the test holds off
-    witness_limit: float = _option(2.0, 1.0)   # ... and the slow average above which it does
-    witness_lag: float = _option(0.3, 0.0)     # ... and the angles' lag-one correlation
+    witness_bound: float = _option(3.0, 1.0, 1e6)   # fast / slow above which the test holds off
+    witness_limit: float = _option(2.0, 1.0, 1e6)   # ... and the slow average above which it does
+    witness_lag: float = _option(0.3, 0.0, 1.0)     # ... and the angles' lag-one correlation
     witness_release: float = _option(20.0, 0.0, 1e9)  # quiet samples before the test resumes
     # the residual is ρ̂ less this many standard deviations
     residual_sigmas: float = _option(3.0, 0.0, 100.0)
     # median angle-channel NIS above which the gate's bound is scaled
-    gate_nis_tolerance: float = _option(1.0, 1.0)
+    gate_nis_tolerance: float = _option(1.0, 1.0, 1e6)
     jump_slack: float = _option(0.2, 0.0, 10.0)  # ρ̂ is kept in (−slack, 1 + slack)
     jump_margin: float = _option(0.1, 0.0, 10.0)  # a jump lands ρ̂ within it of [0, 1]
     # statistic by which a jump must beat an overlapping rival's
-    jump_isolation: float = _option(10.0, 0.0)
+    jump_isolation: float = _option(10.0, 0.0, 1e6)
     pivot_floor: float = _option(1e-14, 0.0, 1e-3, low_open=True)  # relative Cholesky floor
-    gate_bound: float = _option(25.0, 1.0)  # χ²(1) of a channel's NIS beyond which an outlier
+    gate_bound: float = _option(25.0, 1.0, 1e9)  # χ²(1) of a channel's NIS beyond which an outlier
     # Samples in a row a channel may be gated (θ, then ω channels): a loss shows first as a
     # burst of velocity innovations, which the filter must see, so ω is not gated (NaN only).
     gate_patience: tuple[int, ...] = _option((1000,) * N_JOINTS + (0,) * N_JOINTS, 0, 10 ** 9,

@@ -72,7 +72,8 @@ class Discretisation:
 
 
 def mass_matrix_expr(p: A465Parameters, theta: ca.SX) -> ca.SX:
-    """D(θ) of eq. (43) in the reading of docs/model.md (identified row by row, not symmetric)."""
+    """D(θ) of eq. (43) in the reading of docs/method.md (identified row by row, not
+    symmetric)."""
     s2, s3 = ca.sin(theta[1]), ca.sin(theta[2])
     c2, c3 = ca.cos(theta[1]), ca.cos(theta[2])
     c23 = c2 * c3 + s2 * s3  # cos(θ2 − θ3)
@@ -84,6 +85,39 @@ def mass_matrix_expr(p: A465Parameters, theta: ca.SX) -> ca.SX:
         [zero, p.b13 + 0.5 * p.b3 * c23, p.b14 + 0.5 * p.b3 * c23],
         [zero, p.b17 + 0.5 * p.b3 * c23, ca.SX(p.b16)],
     ])
+
+
+def _least_on_square(constant: float, aa: float, bb: float, ab: float) -> float:
+    """The least of q(a, b) = constant + aa·a² + bb·b² + 2·ab·a·b over the square [−1, 1]²,
+    exactly: a quadratic's minimum over a box lies at a critical point of its restriction to
+    the interior, an edge or a corner, and these are few and known."""
+    def on_edge(fixed_sq: float, fixed_lin: float, curvature: float) -> list[float]:
+        # q along an edge: constant + fixed_sq + curvature·u² + 2·fixed_lin·u, u in [−1, 1]
+        points = [-1.0, 1.0]
+        if curvature > 0 and abs(fixed_lin / curvature) <= 1:
+            points.append(-fixed_lin / curvature)
+        return [constant + fixed_sq + curvature * u * u + 2 * fixed_lin * u for u in points]
+
+    values = [constant]  # the centre: the interior's one critical point (or on its line)
+    for side in (-1.0, 1.0):
+        values += on_edge(aa, ab * side, bb)  # a = side
+        values += on_edge(bb, ab * side, aa)  # b = side
+    return min(values)
+
+
+def mass_matrix_least_pivots(p: A465Parameters) -> tuple[float, float]:
+    """The least values over every θ of D(θ)'s two independent blocks (eq. 43): D11 and the
+    determinant of the lower 2×2 block, exactly, from the form of :func:`mass_matrix_expr`
+    (no grid). D11 = b1 + b5 + b6 + b7 + (b2 − b6) s2² + (b4 − b7) s3² + 2 b3 s2 s3 with
+    s2 = sin θ2 and s3 = sin θ3 free in [−1, 1]² (θ2 and θ3 are independent); the block's
+    entries move together with m = b3/2 · cos(θ2 − θ3), which takes every value in
+    [−|b3|/2, |b3|/2], and its determinant (b13 + m) b16 − (b14 + m)(b17 + m) is concave in m,
+    so its least value is at one end. D is invertible for every θ iff both stay away from 0
+    (they start positive at the paper's parameters, and are continuous)."""
+    least_d11 = _least_on_square(p.b1 + p.b5 + p.b6 + p.b7, p.b2 - p.b6, p.b4 - p.b7, p.b3)
+    ends = (-0.5 * abs(p.b3), 0.5 * abs(p.b3))
+    least_block = min((p.b13 + m) * p.b16 - (p.b14 + m) * (p.b17 + m) for m in ends)
+    return least_d11, least_block
 
 
 def coriolis_matrix_expr(p: A465Parameters, theta: ca.SX, omega: ca.SX) -> ca.SX:

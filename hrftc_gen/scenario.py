@@ -204,7 +204,8 @@ def scenario_from_dict(data: dict, where: str) -> Scenario:
     description = data.get("description", "")
     if not isinstance(description, str):
         raise root.fail("description", "a string")
-    duration = root.number("duration", 10.0, low=0.0, low_open=True, high=3600.0)
+    # at least one sample of the longest Te a config may set (10 ms)
+    duration = root.number("duration", 10.0, low=0.01, high=3600.0)
     seed = root.integer("seed", 7, low=0, high=2 ** 32 - 1)
 
     plant = root.sub("plant")

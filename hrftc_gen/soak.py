@@ -99,7 +99,7 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
     gated, missing = np.zeros(N_STATES, dtype=int), np.zeros(N_STATES, dtype=int)
     nonfinite = 0
     min_eig, max_asym = np.inf, 0.0
-    worst_loss, worst_loss_at = 0.0, None
+    worst_loss, worst_loss_at, judged = 0.0, None, 0  # judged: samples of a settled ρ̂j
     worst_tracking, squares, counted = 0.0, 0.0, 0
     healthy_alarms = 0
     worst_jump, worst_jump_at = 0.0, None  # the largest loss jump on a healthy actuator
@@ -143,6 +143,7 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
             settled = t >= np.maximum(np.maximum(since, noise_since) + SETTLE,
                                       scenario.detector.warmup)
             error = np.where(settled, np.abs(rho_hat[:, j] - rho[:, j]), 0.0)
+            judged += int(np.sum(settled))
             if np.nanmax(error, initial=0.0) > worst_loss:
                 at = int(np.nanargmax(error))
                 worst_loss, worst_loss_at = float(error[at]), float(t[at])
@@ -177,8 +178,10 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
         "P": {"min_eigenvalue": min_eig, "max_relative_asymmetry": max_asym,
               "positive_definite": bool(min_eig > 0 and nonfinite == 0),
               "checked_every": check_every},
-        "loss_error_after_settling": {"max": worst_loss, "at": worst_loss_at, "settle": SETTLE},
-        "tracking_error": {"max": worst_tracking,
+        # null: a run too short to have a settled estimate or a sample after the warm-up
+        "loss_error_after_settling": {"max": worst_loss if judged else None, "at": worst_loss_at,
+                                      "settle": SETTLE},
+        "tracking_error": {"max": worst_tracking if counted else None,
                            "rms": float(np.sqrt(squares / counted)) if counted else None},
         "alarm_samples_on_healthy_actuators": healthy_alarms,
         "largest_jump_on_healthy_actuator": {"size": worst_jump, "at": worst_jump_at},

@@ -20,18 +20,59 @@ else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
 
-def load_toml(path: str | Path) -> dict[str, Any]:
-    """Parse ``path``; a missing or malformed file is an :class:`InputError`."""
+#: The largest TOML file read: the packaged ones are a few kB, so 1 MB is a mistake (or
+#: /dev/zero), never a scenario.
+MAX_FILE_BYTES = 1_000_000
+#: How deeply arrays and tables may nest: the readers use two levels, tomllib recurses per level.
+MAX_NESTING = 20
+
+
+def read_text(path: str | Path, expected: str) -> str:
+    """The UTF-8 text of ``path``, at most ``MAX_FILE_BYTES`` of it read whatever the file is
+    (/dev/zero included); ``expected`` ("a TOML file") names what it should have been."""
     path = Path(path)
     try:
         with path.open("rb") as handle:
-            return tomllib.load(handle)
+            data = handle.read(MAX_FILE_BYTES + 1)
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
     except IsADirectoryError:
-        raise InputError(f"{path}: is a folder, expected a TOML file") from None
+        raise InputError(f"{path}: is a folder, expected {expected}") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read it ({exc.strerror}), expected {expected}") from None
+    if len(data) > MAX_FILE_BYTES:
+        raise InputError(f"{path}: larger than {MAX_FILE_BYTES:,} bytes, expected {expected}"
+                         " of a few kB")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: not UTF-8 (byte {exc.start}), expected {expected}") from None
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    """Parse ``path``; a missing, oversized, non-UTF-8, too deeply nested or malformed file is
+    an :class:`InputError`."""
+    text = read_text(path, "a TOML file")
+    try:
+        document = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{path}: not valid TOML ({exc})") from None
+    except RecursionError:  # tomllib parses nested arrays by recursion
+        raise InputError(f"{path}: arrays or tables nested too deeply, expected at most"
+                         f" {MAX_NESTING} levels") from None
+    if _nesting_depth(document) > MAX_NESTING:
+        raise InputError(f"{path}: arrays or tables nested {_nesting_depth(document)} deep,"
+                         f" expected at most {MAX_NESTING}")
+    return document
+
+
+def _nesting_depth(value: Any) -> int:
+    """How deeply ``value``'s lists and tables nest (a scalar is 0)."""
+    if isinstance(value, dict):
+        return 1 + max(map(_nesting_depth, value.values()), default=0)
+    if isinstance(value, list):
+        return 1 + max(map(_nesting_depth, value), default=0)
+    return 0
 
 
 def load_packaged_or_file(text: str, folder: str, packaged: tuple[str, ...],
@@ -49,6 +90,14 @@ def load_packaged_or_file(text: str, folder: str, packaged: tuple[str, ...],
     return load_toml(path), str(path)
 
 
+def shown(text: str, limit: int = 60) -> str:
+    """``text`` as an error message may show it: on one line (a control character escaped, as
+    repr escapes it) and at most about ``limit`` characters (a 10 MB string is not a line)."""
+    if not text.isprintable():
+        text = repr(text)[1:-1]
+    return text if len(text) <= limit else text[:limit] + f"... ({len(text)} characters)"
+
+
 class TableReader:
     """Checked access to one TOML table; ``where`` is the file name used in messages."""
 
@@ -58,13 +107,12 @@ class TableReader:
         self.table, self.where, self.prefix = table, where, prefix
 
     def key(self, name: str) -> str:
-        return f"{self.prefix}{name}"
+        """The dotted key, as it may be shown on one line."""
+        return f"{self.prefix}{shown(name)}"
 
     def fail(self, name: str, expected: str) -> InputError:
-        got = repr(self.table.get(name, None))
-        if len(got) > 80:  # a 10 MB string is not a one-line error
-            got = got[:60] + f"... ({len(got)} characters)"
-        return InputError(f"{self.where}: {self.key(name)}: expected {expected}, got {got}")
+        return InputError(f"{self.where}: {self.key(name)}: expected {expected},"
+                          f" got {shown(repr(self.table.get(name, None)))}")
 
     def output_name(self, default: str) -> str:
         """``name``: what an output folder is called (results/<name>/), so it must stay one:

@@ -24,7 +24,7 @@ import ctypes
 import hashlib
 import json
 import tempfile
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import NamedTuple
 
@@ -71,6 +71,7 @@ class FunctionReport:
     max_rel_diff: float
     passed: bool
     worst: str  # where the largest scaled difference was, with both values
+    largest_value: float  # the largest |symbolic| output: what the absolute difference is of
 
 
 @dataclass(frozen=True)
@@ -232,7 +233,7 @@ def compare(entry: Emitted, inputs: list[np.ndarray], c_out: list[np.ndarray],
         point = ", ".join(f"{name}={np.array2string(block[k], precision=4)}"
                           for name, block in zip(f.name_in(), inputs))
         return FunctionReport(entry.name, n, float("inf"), float("inf"), False,
-                              f"sample {k}: status {status[k]} at {point}")
+                              f"sample {k}: status {status[k]} at {point}", float("nan"))
     max_abs, max_rel, worst = 0.0, 0.0, "exact"
     for i, (c, s) in enumerate(zip(c_out, symbolic)):
         diff = np.abs(c - s)
@@ -242,7 +243,8 @@ def compare(entry: Emitted, inputs: list[np.ndarray], c_out: list[np.ndarray],
         if rel[k, j] > max_rel:
             max_rel = float(rel[k, j])
             worst = f"{f.name_out(i)}[{j}] at sample {k}: C {c[k, j]!r}, symbolic {s[k, j]!r}"
-    return FunctionReport(entry.name, n, max_abs, max_rel, max_rel <= tolerance, worst)
+    largest = max(float(np.abs(s).max()) for s in symbolic)
+    return FunctionReport(entry.name, n, max_abs, max_rel, max_rel <= tolerance, worst, largest)
 
 
 def struct_types(step, double: type = ctypes.c_double) -> tuple[type, type]:
@@ -296,8 +298,7 @@ def verify_struct_api(library: ctypes.CDLL, entry: Emitted, inputs: list[np.ndar
             c_out[i + 1][k] = np.ctypeslib.as_array(getattr(out, name))
     report = compare(entry, inputs, c_out, status, symbolic, tolerance,
                      single_precision_scales(entry, symbolic) if by_part else None)
-    return FunctionReport(f"hrftc_step{suffix}", report.samples, report.max_abs_diff,
-                          report.max_rel_diff, report.passed, report.worst)
+    return replace(report, name=f"hrftc_step{suffix}")
 
 
 STATUS_CODES = {status.macro: status.code for status in STATUSES}
@@ -487,10 +488,12 @@ def format_report(report: VerifyReport) -> str:
              + (" largest in its part" if PRECISIONS[report.precision].by_part else "")
              + (", struct runs step by step)" if PRECISIONS[report.precision].step_by_step
                 else ")"),
-             f"{'function':<24} {'samples':>8} {'max abs diff':>13} {'max rel diff':>13}  pass"]
+             f"{'function':<24} {'samples':>8} {'max abs diff':>13} {'of |value| to':>13}"
+             f" {'max rel diff':>13}  pass"]
     for row in report.functions:
         lines.append(f"{row.name:<24} {row.samples:>8} {row.max_abs_diff:>13.3e}"
-                     f" {row.max_rel_diff:>13.3e}  {'yes' if row.passed else 'NO'}")
+                     f" {row.largest_value:>13.3e} {row.max_rel_diff:>13.3e}"
+                     f"  {'yes' if row.passed else 'NO'}")
     failed = [row for row in report.functions if not row.passed]
     for row in failed:
         lines.append(f"mismatch in {row.name}: {row.worst}")

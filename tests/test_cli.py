@@ -33,7 +33,7 @@ def test_generate_writes_a_folder(tmp_path, capsys):
 @pytest.mark.parametrize("text, fragment", [
     ("[parameters]\nb99 = 1.0\n", "unknown key 'parameters.b99'"),
     ("[parameters]\nb1 = 'heavy'\n", "parameters.b1: expected a finite number"),
-    ("[discretisation]\nTe = 0.0\n", "discretisation.Te: expected a finite number > 0"),
+    ("[discretisation]\nTe = 0.0\n", "discretisation.Te: expected a finite number >= 0.0001, <= 0.01"),
     ("[solver]\n", "unknown key 'solver'"),
     ("not toml at all", "not valid TOML"),
 ])
@@ -63,4 +63,4 @@ def test_bad_samples_argument_exits_2(capsys):
     with pytest.raises(SystemExit) as stop:
         main(["verify", "--samples", "0"])
     assert stop.value.code == 2
-    assert "expected a positive integer" in capsys.readouterr().err
+    assert "expected an integer in 1..100000" in capsys.readouterr().err

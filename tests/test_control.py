@@ -36,7 +36,7 @@ def test_gamma_iteration_finds_the_optimum(laws):
     assert _suboptimal_controller(P, 0.99 * laws.hinf.gamma_opt) is None
 
 
-@pytest.mark.parametrize("key, value", [("hinf_noise_position", 1e-12),
+@pytest.mark.parametrize("key, value", [("hinf_noise_position", 1e6),
                                         ("hinf_steady_error", 1e-9)])
 def test_infeasible_weights_are_a_clear_error(key, value):
     with pytest.raises(InputError) as error:

@@ -41,7 +41,7 @@ def test_reference_is_smooth_and_consistent():
 
 @pytest.mark.parametrize("data, fragment", [
     ({"nmae": "x"}, "unknown key 'nmae'"),
-    ({"duration": "ten"}, "duration: expected a finite number > 0"),
+    ({"duration": "ten"}, "duration: expected a finite number >= 0.01, <= 3600"),
     ({"faults": [{"actuator": 4, "time": 1.0, "loss": 0.2}]}, "faults[0].actuator: expected an integer in 1..3"),
     ({"faults": [{"actuator": 1, "time": 1.0, "loss": 1.0}]}, "faults[0].loss: expected a number in [0, 1)"),
     ({"faults": [{"actuator": 1, "time": 1.0, "loss": -0.1}]}, "faults[0].loss: expected a finite number >= 0"),

@@ -227,3 +227,118 @@ def test_a_run_shorter_than_the_warm_up_writes_valid_json(tmp_path, controller):
 
     summary = json.loads((out / "summary.json").read_text(), parse_constant=refuse)
     assert summary["estimation"]["position_rms_after_2s"] is None
+
+
+# Issue 18's cases that were tracebacks, unbounded or accepted: each is one line and exit 2
+# before any work, nothing written. (files to write in the working folder, argv, what the
+# message says). A 10 MB name and 100,000-deep arrays are refused for the file's size and
+# depth before anything reads a key.
+D_SINGULAR = ("[parameters]\nb1 = 0.0005\nb5 = 0.0005\nb2 = 0\nb6 = 0\nb7 = 0\nb4 = 1\n"
+              "b3 = 0.04362\n")  # passed a 73x73 grid; det D = -1.4e-5 at (0, 90°, -2.5°)
+REFUSED = {
+    "scenario not UTF-8": ({"s.toml": b'name = "x"\nduration = 1.0 # \xff\xfe\n'},
+                           ["simulate", "--scenario", "s.toml"], "not UTF-8 (byte 28)"),
+    "nested 100,000 deep": ({"s.toml": b"a = " + b"[" * 100_000 + b"]" * 100_000 + b"\n"},
+                            ["simulate", "--scenario", "s.toml"], "nested too deeply"),
+    "nested 30 deep": ({"s.toml": b"plant.x0 = " + b"[" * 30 + b"]" * 30 + b"\n"},
+                       ["simulate", "--scenario", "s.toml"], "nested 32 deep, expected at most 20"),
+    "a 10 MB name": ({"s.toml": b'name = "' + b"x" * 10_000_000 + b'"\n'},
+                     ["simulate", "--scenario", "s.toml"], "larger than 1,000,000 bytes"),
+    "a NUL in the name": ({"s.toml": b'name = "a\\u0000b"\n'}, ["simulate", "--scenario", "s.toml"],
+                          "name: expected 1 to 100 printable characters"),
+    "duration 1e-300": ({"s.toml": b'name = "x"\nduration = 1e-300\n'},
+                        ["simulate", "--scenario", "s.toml"],
+                        "duration: expected a finite number >= 0.01, <= 3600"),
+    "scenario /dev/zero": ({}, ["simulate", "--scenario", "/dev/zero"], "larger than 1,000,000"),
+    "config /dev/zero": ({}, ["generate", "--config", "/dev/zero", "--out", "g"],
+                         "larger than 1,000,000"),
+    "detector /dev/zero": ({}, ["simulate", "--scenario", "paper-table2", "--detector",
+                                "/dev/zero"], "larger than 1,000,000"),
+    "detector a folder": ({"d/x": b""}, ["simulate", "--scenario", "paper-table2", "--detector",
+                                         "d"], "d: is a folder, expected a JSON file"),
+    "detector not JSON": ({"d.json": b"[[[["}, ["soak", "--detector", "d.json"],
+                          "expected a JSON file written by `hrftc-gen calibrate`"),
+    "config Te 1e-300": ({"c.toml": b"[discretisation]\nTe = 1e-300\n"},
+                         ["generate", "--config", "c.toml", "--out", "g"],
+                         "discretisation.Te: expected a finite number >= 0.0001, <= 0.01"),
+    "config Te 1e-7": ({"c.toml": b"[discretisation]\nTe = 1e-7\n"},
+                       ["simulate", "--scenario", "paper-table2", "--config", "c.toml"],
+                       "discretisation.Te: expected a finite number >= 0.0001"),
+    "D singular between grid points": ({"c.toml": D_SINGULAR.encode()},
+                                       ["generate", "--config", "c.toml", "--out", "g"],
+                                       "invertible for every θ, got D11 = -0.000903 at some θ"),
+    "b1 = b5 = 1e308": ({"c.toml": b"[parameters]\nb1 = 1e308\nb5 = 1e308\n"},
+                        ["generate", "--config", "c.toml", "--out", "g"],
+                        "parameters.b1: expected a finite number >= -1000, <= 1000"),
+    "filter beta 1e308": ({"c.toml": b"[filter]\nbeta = 1e308\n"},
+                          ["generate", "--config", "c.toml", "--out", "g"],
+                          "filter.beta: expected a finite number >= 0, <= 100"),
+    "ntsm_beta 1e308": ({"c.toml": b"[control]\nntsm_beta = 1e308\n"},
+                        ["generate", "--config", "c.toml", "--out", "g"],
+                        "control.ntsm_beta: expected a finite number >= 1e-06, <= 1e+06"),
+    "campaign of 1e8 runs": ({"c.toml": b'name = "big"\nrepeats = 100000\n[grid]\n'
+                              b'loss = [' + b"0.1, " * 999 + b'0.1]\n'},
+                             ["campaign", "--spec", "c.toml"], "expected at most 1000000 runs"),
+    "calibrate for 1e-30 an hour": ({}, ["calibrate", "--false-alarm-rate", "1e-30"],
+                                    "expected at most 1,000,000 runs"),
+    "simulate --seed -1": ({}, ["simulate", "--scenario", "paper-table2", "--seed", "-1"],
+                           "--seed: expected an integer in 0..4294967295, got '-1'"),
+    "verify --seed -1": ({}, ["verify", "--seed", "-1"], "--seed: expected an integer in 0.."),
+    "verify --samples 1e9": ({}, ["verify", "--samples", "1000000000"],
+                             "--samples: expected an integer in 1..100000"),
+    "soak --duration 0.5": ({}, ["soak", "--duration", "0.5"],
+                            "--duration: expected a number of seconds in [1, 86400]"),
+    "soak --duration 1e-9": ({}, ["soak", "--duration", "1e-9"], "--duration: expected a number"),
+    "calibrate rate nan": ({}, ["calibrate", "--false-alarm-rate", "nan"],
+                           "--false-alarm-rate: expected a rate per hour in (0, 1e6]"),
+    "calibrate rate -1": ({}, ["calibrate", "--false-alarm-rate", "-1"],
+                          "--false-alarm-rate: expected a rate per hour"),
+    "simulate --out /proc/x": ({}, ["simulate", "--scenario", "paper-table2", "--out",
+                                    "/proc/hrftc-x"], "/proc/hrftc-x: cannot write there"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(REFUSED))
+def test_issue_18_inputs_are_one_line_and_exit_2_before_any_work(case, tmp_path, monkeypatch,
+                                                                 capsys):
+    files, argv, fragment = REFUSED[case]
+    for name, data in files.items():
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_bytes(data)
+    monkeypatch.chdir(tmp_path)
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    try:
+        code = main(argv)
+    except SystemExit as stop:  # argparse's refusal of an option
+        code = stop.code
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert fragment in err, err
+    lines = [line for line in err.splitlines() if not line.startswith("usage:")]
+    assert len(lines) == 1 and len(lines[0]) < 400, err
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+
+
+@pytest.mark.parametrize("seconds", ["1", "1.5"])
+def test_a_soak_shorter_than_the_warm_up_reports_what_it_has(seconds, capsys):
+    """`soak --duration 1` raised a TypeError formatting its report: a second has no sample
+    after the 2 s warm-up, so its tracking and settled-loss figures are null, shown as '-'."""
+    assert main(["soak", "--duration", seconds]) == 0
+    out = capsys.readouterr().out
+    assert "tracking error max - rad, RMS - rad" in out and "rho| - once settled" in out
+
+
+@pytest.mark.parametrize("options, folder", [
+    ([], "results/paper-table2"),
+    (["--controller", "hrftc"], "results/paper-table2-hrftc"),
+    (["--controller", "hrftc", "--estimator", "jukf"], "results/paper-table2-hrftc-jukf"),
+    (["--estimator", "ukf", "--backend", "symbolic", "--seed", "5"],
+     "results/paper-table2-ukf-symbolic-seed5"),
+])
+def test_a_run_of_another_setup_gets_its_own_default_folder(options, folder):
+    """Issue 18: results/<scenario>/ was replaced when only the controller or the estimator
+    changed; the default folder now names what differs from the defaults."""
+    from hrftc_gen.cli import default_run_folder, parser
+
+    args = parser().parse_args(["simulate", "--scenario", "paper-table2", *options])
+    assert default_run_folder("paper-table2", args) == folder
