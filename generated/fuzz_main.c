@@ -1504,7 +1504,7 @@ static const char* const status_names[N_STATUS] = {
 static void print_row(const char* name, const tally* t, int with_kinds) {
   int i;
   printf("%-26s %8ld", name, t->calls);
-  for (i = 0; i < N_CODES; ++i) printf(" %9ld", t->by_status[i]);
+  for (i = 0; i < N_CODES; ++i) printf(" %15ld", t->by_status[i]);
   printf("\n");
   if (with_kinds) {
     printf("%-26s         ", "");
@@ -1519,7 +1519,7 @@ static int run(unsigned long long seed, long calls) {
   rng_state = seed;
   printf("seed %llu, %ld calls per entry point (+ NULL-pointer calls)\n", seed, calls);
   printf("%-26s %8s", "entry point", "calls");
-  for (i = 0; i < N_CODES; ++i) printf(" %9.9s", status_names[i]);
+  for (i = 0; i < N_CODES; ++i) printf(" %15s", status_names[i]); /* the longest's width */
   printf("\n");
   for (i = 0; i < N_ENTRIES; ++i) {
     fuzz_entry(&entries[i], calls, &tallies[i]);

@@ -26,6 +26,8 @@ assembly into one step per sample is :mod:`hrftc_gen.controller`.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
 import warnings
 from dataclasses import dataclass
 from functools import cached_property
@@ -174,11 +176,14 @@ def optimal_gamma(P, where: str) -> float:
     return high
 
 
+@functools.lru_cache(maxsize=16)
 def design_hinf(options: ControlOptions, Te: float, where: str = "config") -> HinfDesign:
     """Synthesise, check and discretise the per-joint H∞ controller (eqs. 27–32).
 
     Weights for which no controller exists, or whose controller fails the checks, are an
-    :class:`InputError` naming ``where`` (the config file) and the ``[control]`` keys."""
+    :class:`InputError` naming ``where`` (the config file) and the ``[control]`` keys. Kept
+    for the last few settings: reading a config checks the design and building the laws uses
+    it, and a synthesis takes most of a tenth of a second."""
     import control
 
     P = generalised_plant(options)
@@ -198,9 +203,33 @@ def design_hinf(options: ControlOptions, Te: float, where: str = "config") -> Hi
     if not norm < gamma:
         raise InputError(f"{where}: closed-loop norm {norm:.4g} is not below gamma {gamma:.4g}")
     Kd = control.c2d(K, Te, "tustin")
-    return HinfDesign(float(gamma_opt), gamma, norm, float(phase_margin), float(crossover),
-                      float(gain_margin), (Ak, Bk, Ck, Dk),
-                      tuple(np.asarray(M, dtype=float) for M in (Kd.A, Kd.B, Kd.C, Kd.D)), Te)
+    figures = map(_significant, (gamma_opt, gamma, norm, phase_margin, crossover, gain_margin))
+    return HinfDesign(*figures, tuple(map(_rounded, (Ak, Bk, Ck, Dk))),
+                      tuple(map(_rounded, (Kd.A, Kd.B, Kd.C, Kd.D))), Te)
+
+
+#: Significant digits the design keeps, relative to each matrix's largest entry. SB10FD's
+#: realisation of the controller is ill-conditioned: two BLAS builds (one CPU with AVX-512, one
+#: without) agreed to 4e-11 of it. Rounded to 1e-8, the controller (changed by at most 5e-9 of
+#: it) and so the generated C are the same on every machine, as `generated/` must be.
+DESIGN_DIGITS = 8
+
+
+def _rounded(matrix) -> np.ndarray:
+    """``matrix`` rounded to :data:`DESIGN_DIGITS` digits of its largest entry, read-only (the
+    design is shared by every caller of its cache)."""
+    rounded = np.array(matrix, dtype=float)
+    largest = float(np.abs(rounded).max(initial=0.0))
+    if largest > 0:
+        quantum = 10.0 ** (math.floor(math.log10(largest)) - DESIGN_DIGITS)
+        rounded = np.round(rounded / quantum) * quantum
+    rounded.setflags(write=False)
+    return rounded
+
+
+def _significant(value: float) -> float:
+    """A figure of the design as the manifest records it: :data:`DESIGN_DIGITS` digits."""
+    return float(f"{value:.{DESIGN_DIGITS}g}")
 
 
 def signed_power(z: ca.SX, exponent: float) -> ca.SX:
@@ -293,7 +322,8 @@ class ControlLaws:
     def fuzzy_switch(self) -> ca.Function:
         """(residual, held, armed, threshold) -> (held_next, membership, phi1), eqs. (25), (26).
 
-        The residual of actuator j is ρ̂j. What the membership reads is a *held* residual,
+        The residual of actuator j is the detector's, ρ̂j less three of its standard
+        deviations (docs/estimation.md). What the membership reads is a *held* residual,
         ``h(k) = max(armed · ε(k), h(k−1) − r Te)``: it follows a rise at once but falls at
         most at the recovery rate r. The membership of "normal" is
         ``μ = 1 − smoothstep((h − T) / (b T))`` (T the detection threshold, b the band): 1 up to

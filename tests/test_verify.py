@@ -85,9 +85,21 @@ def test_verify_catches_a_perturbed_source(committed_report, generated_copy, cap
     assert failed == {"mass_matrix"}
     row = next(r for r in report.functions if r.name == "mass_matrix")
     assert row.max_abs_diff > 1e-12 and "D[" in row.worst and "symbolic" in row.worst
-    assert main(["verify", "--out", str(generated_copy), "--samples", "20"]) == 1
+    _exits_1_printing(report, generated_copy, capsys, "mismatch in mass_matrix",
+                      r"1 of \d+ functions differ")
+
+
+def _exits_1_printing(report, folder, capsys, *patterns):
+    """`hrftc-gen verify` on the report a test just computed: exit 1 and the patterns printed.
+    (The report is handed to the command instead of computed again: a verify is the suite's
+    costliest step, and what it computes is the test's own.)"""
+    import hrftc_gen.verify
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(hrftc_gen.verify, "verify_folder", lambda folder, **_: report)
+        assert main(["verify", "--folder", str(folder)]) == 1
     out = capsys.readouterr().out
-    assert "mismatch in mass_matrix" in out and re.search(r"1 of \d+ functions differ", out)
+    assert all(re.search(pattern, out) for pattern in patterns), out
 
 
 def _rehash(folder, path):
@@ -116,8 +128,7 @@ def test_verify_catches_a_widened_range_check(generated_copy, capsys):
     assert all(row.passed for row in report.functions) and not report.passed
     assert report.contract.disagreeing > 0
     assert "the contract says -6, the C returned 0" in report.contract.disagreements[0]
-    assert main(["verify", "--out", str(generated_copy), "--samples", "5"]) == 1
-    assert "contract mismatch: hrftc_" in capsys.readouterr().out
+    _exits_1_printing(report, generated_copy, capsys, "contract mismatch: hrftc_")
 
 
 def test_verify_refuses_a_source_file_its_manifest_does_not_list(generated_copy, capsys):
