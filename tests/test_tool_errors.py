@@ -342,3 +342,32 @@ def test_a_run_of_another_setup_gets_its_own_default_folder(options, folder):
 
     args = parser().parse_args(["simulate", "--scenario", "paper-table2", *options])
     assert default_run_folder("paper-table2", args) == folder
+
+
+def test_help_names_every_packaged_scenario_and_campaign(capsys):
+    from hrftc_gen.campaign import PACKAGED_CAMPAIGNS
+    from hrftc_gen.scenario import PACKAGED
+
+    for command, names in (("simulate", PACKAGED), ("campaign", PACKAGED_CAMPAIGNS)):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        text = "".join(capsys.readouterr().out.split())  # argparse wraps lines, at hyphens too
+        assert all(name in text for name in names), (command, text)
+
+
+def test_verify_reads_its_folder_from_folder_and_out_is_an_alias():
+    from hrftc_gen.cli import parser
+
+    for option in ("--folder", "--out"):
+        assert parser().parse_args(["verify", option, "gen"]).folder == "gen"
+
+
+def test_bench_says_what_it_could_not_measure(monkeypatch):
+    """`bench` dropped filterpy's rows (the headline ratio) silently without `.[bench]`."""
+    from hrftc_gen import bench
+
+    monkeypatch.setattr(bench, "FILTERPY_INSTALLED", False)
+    monkeypatch.setattr(bench.shutil, "which", lambda name: None)
+    missing = bench.not_measured()
+    assert any("filterpy is not installed (pip install '.[bench]')" in m for m in missing)
+    assert any("valgrind is not installed" in m for m in missing)
