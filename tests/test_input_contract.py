@@ -183,6 +183,9 @@ def test_sanitized_fuzz_driver_finds_nothing(generated_copy, require_tool):
     assert "FINDING" not in result.stderr and "runtime error" not in result.stderr
     assert result.stdout.rstrip().endswith("findings: 0")
     lines = result.stdout.splitlines()
+    header = next(line for line in lines if line.startswith("entry point"))
+    for status in ("nonfinite in", "nonfinite out", "invalid setting", "recovered"):
+        assert f" {status}" in header, header  # was cut to 9 characters
     rows = {line.split()[0]: (line.split(), lines[i + 1]) for i, line in enumerate(lines[:-1])
             if line and not line.startswith(" ")}
     manifest = json.loads((generated_copy / "manifest.json").read_text())

@@ -201,6 +201,9 @@ def test_single_precision_c_agrees_at_its_stated_tolerance(single_generated):
     assert {"hrftc_step", "hrftc_step_jukf", "ajukf_step"} <= set(rows)
     assert 1e-9 < rows["plant_step"].max_rel_diff < 1e-5  # float's rounding, not double's
     assert "largest in its part, struct runs step by step" in format_report(report)
+    # an absolute difference of thousands, on values of millions, is shown with them
+    assert "of |value| to" in format_report(report).splitlines()[1]
+    assert all(row.largest_value >= row.max_abs_diff for row in report.functions)
 
 
 def test_single_precision_scales_are_per_part_and_can_fail(default_config):
