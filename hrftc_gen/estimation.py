@@ -59,7 +59,7 @@ The AJUKF follows a fault's step in ρ with a likelihood-ratio test for a jump o
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import casadi as ca

@@ -1278,7 +1278,7 @@ class Envelope:
 def figure_columns(chunk: Chunk, comparison: bool = False) -> dict[str, np.ndarray]:
     """A chunk's samples of the curves the figures draw, by name (``comparison``: only those of
     a law run beside the main one)."""
-    truth, estimates, log = chunk.truth, chunk.estimates, chunk.log
+    truth, estimates = chunk.truth, chunk.estimates
     columns = {"theta": truth.x[:, :N_JOINTS], "error": truth.x[:, :N_JOINTS] - truth.theta_ref}
     if comparison:
         return columns
