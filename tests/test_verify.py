@@ -80,7 +80,7 @@ def test_verify_catches_a_perturbed_source(committed_report, generated_copy, cap
     # Same process as a passing run: a stale library under the same name would hide the change.
     assert committed_report.passed
     _perturb_first_literal_of(generated_copy, "mass_matrix", rehash=True)
-    report = verify_folder(generated_copy, samples=20)
+    report = verify_folder(generated_copy, samples=20, trajectory_duration=1.0)
     failed = {row.name for row in report.functions if not row.passed}
     assert failed == {"mass_matrix"}
     row = next(r for r in report.functions if r.name == "mass_matrix")
@@ -124,7 +124,7 @@ def test_verify_catches_a_widened_range_check(generated_copy, capsys):
     widened = text[first:line_end].replace("-10000.0, 10000.0", "-20000.0, 20000.0")
     path.write_text(text[:first] + widened + text[line_end:])
     _rehash(generated_copy, path)
-    report = verify_folder(generated_copy, samples=5)
+    report = verify_folder(generated_copy, samples=5, trajectory_duration=1.0)
     assert all(row.passed for row in report.functions) and not report.passed
     assert report.contract.disagreeing > 0
     assert "the contract says -6, the C returned 0" in report.contract.disagreements[0]
