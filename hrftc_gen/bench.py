@@ -99,9 +99,12 @@ def build_benchmark(folder: Path, build: Path, flags: tuple[str, ...], target: s
     return program
 
 
-def c_timings(folder: Path, build: Path, calls: int, trials: int) -> tuple[list[dict], Path]:
+def c_timings(folder: Path, build: Path, calls: int, trials: int,
+              builds: tuple[str, ...] = tuple(C_BUILDS)) -> tuple[list[dict], Path]:
+    """Per-call times of each C build in ``builds`` (the first is -O2, whose program the
+    instruction counts and the footprint use)."""
     entries, o2 = [], None
-    for impl, flags in C_BUILDS.items():
+    for impl, flags in ((impl, C_BUILDS[impl]) for impl in builds):
         # The -O2 build's objects carry the call graph the footprint reads.
         program = build_benchmark(folder, build, flags, flags[0].lstrip("-"), callgraph=o2 is None)
         o2 = o2 or program
@@ -393,9 +396,9 @@ def closed_loop_timings(config: GeneratorConfig, duration: float) -> tuple[list[
     return entries, {"max_abs_state_difference_vs_symbolic": agreement}
 
 
-def not_measured() -> list[str]:
-    """What this machine cannot measure, and how to make it: said, not silently left out."""
-    missing = []
+def not_measured(quick: bool = False) -> list[str]:
+    """What this run does not measure, and how to make it: said, not silently left out."""
+    missing = ["the -O3 -march=native build: --quick builds -O2 only"] if quick else []
     if not FILTERPY_INSTALLED:
         missing.append("the filterpy rows and ratios: filterpy is not installed"
                        " (pip install '.[bench]')")
@@ -412,7 +415,9 @@ def bench(config: GeneratorConfig | None = None, quick: bool = False) -> dict:
     folder = rendered_folder(config)
     with tempfile.TemporaryDirectory(prefix="hrftc-bench-") as scratch:
         build = Path(scratch)
-        entries, program = c_timings(folder, build, calls, trials)
+        # --quick builds the library once less: a build is most of a quick run
+        entries, program = c_timings(folder, build, calls, trials,
+                                     ("c -O2",) if quick else tuple(C_BUILDS))
         steps = names + ["hrftc_step", "hrftc_step_jukf"]
         # the same calls quick or not: a count is the code's, not a timing to hurry
         instructions = callgrind_instructions(program, steps, INSTRUCTION_CALLS)
@@ -448,7 +453,7 @@ def bench(config: GeneratorConfig | None = None, quick: bool = False) -> dict:
     return {"entries": entries, "ratios": {k: round(v, 2) for k, v in ratios.items()},
             "footprint": memory, "batch": throughput, "closed_loop": agreement,
             "step_time_over_fuzz_inputs": spread, "quick": quick,
-            "not_measured": not_measured()}
+            "not_measured": not_measured(quick)}
 
 
 def format_bench(report: dict) -> str:

@@ -391,7 +391,9 @@ def parser() -> argparse.ArgumentParser:
     ben = commands.add_parser("bench", help="per-step timings of the generated C, CasADi,"
                                             " filterpy and numpy side by side; footprint")
     ben.add_argument("--json", action="store_true", help="print the report as JSON")
-    ben.add_argument("--quick", action="store_true", help="fewer calls and trials (about a minute)")
+    ben.add_argument("--quick", action="store_true",
+                     help="fewer calls and trials, the -O2 build alone; the same instruction"
+                          " counts")
     ben.add_argument("--config", metavar="FILE", help="generator config (as for generate)")
     ben.add_argument("--out", metavar="FILE", help="also write the JSON report there")
     ben.set_defaults(run=_bench)

@@ -371,3 +371,17 @@ def test_bench_says_what_it_could_not_measure(monkeypatch):
     missing = bench.not_measured()
     assert any("filterpy is not installed (pip install '.[bench]')" in m for m in missing)
     assert any("valgrind is not installed" in m for m in missing)
+
+
+def test_the_first_build_says_it_is_compiling(generated_copy, tmp_path, monkeypatch, capsys):
+    """The first `simulate` stalled about a minute, silently, while it built the C."""
+    from hrftc_gen import build
+
+    def pretend(folder, command, target):  # no compiler run: the message is what is tested
+        target.write_bytes(b"")
+    monkeypatch.setattr(build, "_run", pretend)
+    build.compile_shared_library(generated_copy, tmp_path / "cache")
+    err = capsys.readouterr().err
+    assert err.startswith("hrftc-gen: compiling ") and "once per configuration" in err
+    build.compile_shared_library(generated_copy, tmp_path / "cache")  # built: nothing said
+    assert capsys.readouterr().err == ""
