@@ -108,6 +108,11 @@ def default_run_folder(scenario: str, args: argparse.Namespace) -> str:
     return "results/" + "-".join([scenario] + [part for part in differs if part])
 
 
+def _shown(value, fmt: str) -> str:
+    """``value`` formatted, or "-" when the run had nothing to measure it on (null)."""
+    return "-" if value is None else format(value, fmt)
+
+
 def format_run(summary: dict) -> str:
     lines = [f"{summary['scenario']}: {summary['controller']} with {summary['estimator']} on the"
              f" {summary['backend']} backend, threshold {summary['threshold']:.4g}",
@@ -118,14 +123,12 @@ def format_run(summary: dict) -> str:
         lines.insert(1, f"STOPPED at {stopped['time']:g} s of {stopped['duration']:g} s (sample"
                         f" {stopped['sample']}): {stopped['reason']}; what follows is of the"
                         " samples before")
-
-    def show(value, fmt):
-        return format(value, fmt) if value is not None else "-"
     for a in summary["actuators"]:
         delay = a["detection_delay"] * 1000 if a["detection_delay"] is not None else None
-        lines.append(f"{a['index']:>8} {show(a['fault_time'], '9.3f')} {show(a['fault_loss'], '6.3f')}"
-                     f" {show(a['detected_time'], '9.3f')} {show(delay, '9.0f')}"
-                     f" {show(a['estimated_loss'], '9.4f')} {'YES' if a['false_alarm'] else 'no':>12}")
+        lines.append(f"{a['index']:>8} {_shown(a['fault_time'], '9.3f')}"
+                     f" {_shown(a['fault_loss'], '6.3f')} {_shown(a['detected_time'], '9.3f')}"
+                     f" {_shown(delay, '9.0f')} {_shown(a['estimated_loss'], '9.4f')}"
+                     f" {'YES' if a['false_alarm'] else 'no':>12}")
     e, h = summary["estimation"], summary["health"]
     if e["position_rms_after_2s"] is not None:
         lines.append("position error RMS after 2 s: "
@@ -146,7 +149,7 @@ def format_run(summary: dict) -> str:
             recovery = (f"{1000 * f['recovery_time']:.0f} ms" if f["recovery_time"] is not None
                         else "not within the run")
             lines.append(f"  fault {f['actuator']} at {f['time']:g} s: tracking RMS next second"
-                         f" {show(f['tracking_rms_next_second'], '.4f')} rad, recovered in"
+                         f" {_shown(f['tracking_rms_next_second'], '.4f')} rad, recovered in"
                          f" {recovery}")
     return "\n".join(lines)
 
@@ -245,11 +248,6 @@ def _campaign(args: argparse.Namespace) -> int:
     return 0
 
 
-def _shown(value, fmt: str) -> str:
-    """``value`` formatted, or "-" when the run had nothing to measure it on (null)."""
-    return "-" if value is None else format(value, fmt)
-
-
 def format_soak(r: dict) -> str:
     g, e = r["guards"], r["events"]
     return "\n".join([
@@ -259,12 +257,15 @@ def format_soak(r: dict) -> str:
         f" {r['steps']} steps in {r['wall_time_s']:g} s; {e['faults']} loss changes,"
         f" {e['noise_changes']} noise changes, {e['sensor_glitches']} sensor glitches",
         f"non-finite samples {r['nonfinite_samples']}; P positive definite"
-        f" {r['P']['positive_definite']} (least eigenvalue {_shown(r['P']['min_eigenvalue'], '.3g')})",
+        f" {r['P']['positive_definite']} (least eigenvalue"
+        f" {_shown(r['P']['min_eigenvalue'], '.3g')})",
         f"guards: Cholesky pivots raised P {g['cholesky_P']}, Pyy {g['cholesky_Pyy']};"
         f" samples gated per channel {g['gated']}, not delivered {g['not_delivered']}",
-        f"max |rho_hat - rho| {_shown(r['loss_error_after_settling']['max'], '.4f')} once settled"
+        f"max |rho_hat - rho| {_shown(r['loss_error_after_settling']['max'], '.4f')} once"
+        " settled"
         f" ({r['loss_error_after_settling']['settle']:g} s after a change); tracking error max"
-        f" {_shown(r['tracking_error']['max'], '.4f')} rad, RMS {_shown(r['tracking_error']['rms'], '.4f')} rad;"
+        f" {_shown(r['tracking_error']['max'], '.4f')} rad,"
+        f" RMS {_shown(r['tracking_error']['rms'], '.4f')} rad;"
         f" alarm samples on healthy actuators {r['alarm_samples_on_healthy_actuators']}",
         f"largest loss jump on a healthy actuator"
         f" {_shown(r['largest_jump_on_healthy_actuator']['size'], '.4f')}"

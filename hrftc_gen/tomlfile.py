@@ -60,9 +60,10 @@ def load_toml(path: str | Path) -> dict[str, Any]:
     except RecursionError:  # tomllib parses nested arrays by recursion
         raise InputError(f"{path}: arrays or tables nested too deeply, expected at most"
                          f" {MAX_NESTING} levels") from None
-    if _nesting_depth(document) > MAX_NESTING:
-        raise InputError(f"{path}: arrays or tables nested {_nesting_depth(document)} deep,"
-                         f" expected at most {MAX_NESTING}")
+    depth = _nesting_depth(document)
+    if depth > MAX_NESTING:
+        raise InputError(f"{path}: arrays or tables nested {depth} deep, expected at most"
+                         f" {MAX_NESTING}")
     return document
 
 
