@@ -91,24 +91,6 @@ def feedforward_torque(arm, reference: Reference, t: np.ndarray) -> np.ndarray:
     return np.asarray(arm.inverse_dynamics.map(len(t))(theta_d.T, omega_d.T, alpha_d.T)).T
 
 
-def simulate_open_loop(engine, config: GeneratorConfig, scenario: Scenario) -> Truth:
-    """The arm under the feed-forward torque of the scenario's reference, with the true noise
-    drawn from the scenario's seed."""
-    t, rho, q, r, w, v = _true_signals(scenario, config.discretisation.Te)
-    steps = len(t) - 1
-    theta_d = scenario.reference.evaluate(t)[0]
-    tau = feedforward_torque(config.plant(), scenario.reference, t)
-    x = np.empty((steps + 1, N_STATES))
-    y = np.empty((steps + 1, N_STATES))
-    x[0] = scenario.x0
-    y[0] = x[0] + v[0]  # recorded; the filter starts from its own x̂0 and takes y(1) first
-    last = np.full(N_STATES, np.nan)  # what the filter was delivered last
-    for k in range(steps):
-        x[k + 1], last = _arm_sample(engine, x[k], tau[k], rho[k], w[k], last, v[k + 1])
-        y[k + 1] = last
-    return Truth(t, x, y, tau, rho, theta_d, q, r)
-
-
 def _arm_sample(engine, x, tau, rho, w, last, v) -> tuple[np.ndarray, np.ndarray]:
     """The open-loop arm's next state from ``x`` under ``tau``, ``rho`` and process noise ``w``,
     and what its sensors deliver of it with noise ``v`` (``last``: their previous reading)."""
@@ -124,36 +106,6 @@ def initial_filter_state(scenario: Scenario, n: int, n_stats: int) -> list[np.nd
             (scenario.filter.Q0 * eye).ravel(order="F"),
             (scenario.filter.R0 * np.eye(N_STATES)).ravel(order="F"), np.zeros(n_stats),
             np.zeros(1)]
-
-
-def run_filter(engine, config: GeneratorConfig, estimator: str, scenario: Scenario,
-               truth: Truth) -> Estimates:
-    step = filter_step(config.plant(), estimator, config.filter)
-    n, steps = step.n, len(truth.t) - 1
-    state = initial_filter_state(scenario, n, step.n_stats)
-    x_hat, P, Q, R = (np.empty((steps + 1, *shape)) for shape in ((n,), (n, n), (n, n), (6, 6)))
-    nis, guards, jumps = np.full(steps + 1, np.nan), np.zeros((steps + 1, 2)), np.zeros((steps + 1, 3))
-    gated = np.zeros((steps + 1, N_STATES))
-    residual = np.full((steps + 1, N_JOINTS), -np.inf)  # k = 0: no residual yet
-
-    def record(k, s):
-        x_hat[k] = s[0]
-        P[k] = s[1].reshape(n, n, order="F")
-        Q[k] = s[2].reshape(n, n, order="F")
-        R[k] = s[3].reshape(6, 6, order="F")
-
-    record(0, state)
-    name = step.name
-    for k in range(1, steps + 1):
-        out = engine.evaluate(name, *state, truth.tau[k - 1], truth.y[k])
-        state = out[:6]
-        record(k, state)
-        nis[k] = out[6][0]
-        guards[k] = out[7]
-        jumps[k] = out[8]
-        gated[k] = out[9]
-        residual[k] = out[10]
-    return Estimates(x_hat, P, Q, R, nis, guards, jumps, gated, residual)
 
 
 def run_estimation(engine, config: GeneratorConfig, scenario: Scenario, estimator: str, *,
@@ -269,8 +221,8 @@ def batch_estimations(batch: BatchEngine, config: GeneratorConfig, scenarios: li
                       estimator: str, lanes: bool = False, stopped: bool = False
                       ) -> list[tuple[Truth, Estimates]]:
     """Estimation-only runs of ``scenarios`` (same duration) side by side in
-    the batch engine: the numbers of :func:`simulate_open_loop` and :func:`run_filter` (to
-    rounding with ``lanes``, the vector loop)."""
+    the batch engine: the numbers of :func:`open_loop_chunks` call by call (to rounding with
+    ``lanes``, the vector loop)."""
     arm = config.plant()
     step = filter_step(arm, estimator, config.filter)
     loop, Te = batch.loops[step.name], config.discretisation.Te
@@ -504,10 +456,11 @@ def _logged(runs) -> int:
 
 def open_loop_chunks(engine, config: GeneratorConfig, scenario: Scenario, estimator: str,
                      chunk: int | None = CHUNK_SAMPLES):
-    """The records of an estimation-only run (:func:`simulate_open_loop`, :func:`run_filter`),
-    ``chunk`` samples at a time (None: all at once), the same numbers: the batch engine runs
-    a block a chunk, each carrying on from the state the last one left. Ends with a
-    :class:`Stop` at a sample the C refuses."""
+    """The records of an estimation-only run: the arm under the feed-forward torque of the
+    scenario's reference with the true noise drawn from its seed, and the filter on what its
+    sensors deliver, ``chunk`` samples at a time (None: all at once), the same numbers: the
+    batch engine runs a block a chunk, each carrying on from the state the last one left; any
+    other engine, call by call. Ends with a :class:`Stop` at a sample the C refuses."""
     arm = config.plant()
     step = filter_step(arm, estimator, config.filter)
     batch, backend = _engines(engine)

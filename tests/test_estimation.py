@@ -93,7 +93,7 @@ def test_nees_and_nis_inside_chi_square_bounds_with_known_noise(c_engine, defaul
     from dataclasses import replace
 
     from hrftc_gen.scenario import FilterStart, load_scenario
-    from hrftc_gen.sim import run_filter, simulate_open_loop
+    from hrftc_gen.sim import open_loop_chunks
 
     base = load_scenario("paper-unknown-noise")
     start = FilterStart(x0=base.x0, P0=1e-4, Q0=1e-5, R0=1e-5)  # the truth, told to the filter
@@ -101,8 +101,8 @@ def test_nees_and_nis_inside_chi_square_bounds_with_known_noise(c_engine, defaul
     nees, nis = [], []
     for seed in range(runs):
         scenario = replace(base, duration=3.0, filter=start, seed=seed)
-        truth = simulate_open_loop(c_engine, default_config, scenario)
-        est = run_filter(c_engine, default_config, "ukf", scenario, truth)
+        (run,) = open_loop_chunks(c_engine, default_config, scenario, "ukf", chunk=None)
+        truth, est = run.truth, run.estimates
         e = est.x_hat - truth.x
         nees.append(np.einsum("ki,kij,kj->k", e, np.linalg.inv(est.P), e))
         nis.append(est.nis)
