@@ -626,7 +626,7 @@ int hrftc_controller_step(const hrftc_real state[422], const hrftc_real y[6], co
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[24];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1883];
+  casadi_real cas_w[1887];
   hrftc_real tmp_state_next[422];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];
@@ -777,7 +777,7 @@ int hrftc_controller_hold(const hrftc_real state[422], hrftc_real tau[3]) {
   const casadi_real* cas_arg[5];
   casadi_real* cas_res[4];
   casadi_int cas_iw[1];
-  casadi_real cas_w[469];
+  casadi_real cas_w[475];
   hrftc_real tmp_tau[3];
   int bad = HRFTC_OK;
   if (!state || !tau) return HRFTC_ERR_NULL_POINTER;
@@ -1000,7 +1000,7 @@ int hrftc_controller_step_jukf(const hrftc_real state[268], const hrftc_real y[6
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[24];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1328];
+  casadi_real cas_w[1332];
   hrftc_real tmp_state_next[268];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];
@@ -1151,7 +1151,7 @@ int hrftc_controller_hold_jukf(const hrftc_real state[268], hrftc_real tau[3]) {
   const casadi_real* cas_arg[5];
   casadi_real* cas_res[4];
   casadi_int cas_iw[1];
-  casadi_real cas_w[315];
+  casadi_real cas_w[321];
   hrftc_real tmp_tau[3];
   int bad = HRFTC_OK;
   if (!state || !tau) return HRFTC_ERR_NULL_POINTER;

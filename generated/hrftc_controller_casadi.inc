@@ -128,17 +128,17 @@ void casadi_copy(const casadi_real* x, casadi_int n, casadi_real* y) {
   }
 }
 
-void casadi_clear(casadi_real* x, casadi_int n) {
-  casadi_int i;
-  if (x) {
-    for (i=0; i<n; ++i) *x++ = 0;
-  }
-}
-
 void casadi_fill(casadi_real* x, casadi_int n, casadi_real alpha) {
   casadi_int i;
   if (x) {
     for (i=0; i<n; ++i) *x++ = alpha;
+  }
+}
+
+void casadi_clear(casadi_real* x, casadi_int n) {
+  casadi_int i;
+  if (x) {
+    for (i=0; i<n; ++i) *x++ = 0;
   }
 }
 
@@ -42717,11 +42717,11 @@ static int casadi_f22(const casadi_real** arg, casadi_real** res, casadi_int* iw
 static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_int i;
   casadi_real **res1=res+13, *rr, *w01=w+596, *w02=w+605, *w04=w+686, *w05=w+722, w06, *w07=w+900, *w08=w+903, *w09=w+909, *w10=w+918, *w11=w+999;
-  casadi_real *w12=w+1080, *w13=w+1116, w14, w15, *w16=w+1294, *w17=w+1296, *w18=w+1299, *w19=w+1305, w20, *w21=w+1308, *w22=w+1314, *w23=w+1317;
-  casadi_real *w24=w+1323, *w25=w+1332, *w26=w+1341, w27, w28, w29, *w30=w+1344, w31, w32, w33, w34, *w35=w+1347;
-  casadi_real *w36=w+1350, w37, *w38=w+1353, *w39=w+1356, *w40=w+1359, *w41=w+1362, *w42=w+1365;
+  casadi_real *w12=w+1080, *w13=w+1116, w14, w15, *w16=w+1294, *w17=w+1296, *w18=w+1299, *w19=w+1305, *w20=w+1308, *w21=w+1311, *w22=w+1317, *w23=w+1320;
+  casadi_real *w24=w+1323, *w25=w+1329, *w26=w+1338, *w27=w+1347, w28, w29, *w30=w+1350, w31, w32, w33, w34, *w35=w+1353;
+  casadi_real *w36=w+1356, w37, *w38=w+1359, *w39=w+1362, *w40=w+1365, *w41=w+1368, *w42=w+1371;
   const casadi_real **arg1=arg+5, *cr, *cs, *wr00, *wr01, *wr02, *wr03, *wr04, *wr05, *wr07, *wr08, *wr09;
-  const casadi_real *wr21, *wr26, *wr30, *wr35, *wr41, *wr42;
+  const casadi_real *wr21, *wr27, *wr30, *wr35, *wr41, *wr42;
   /* #0: @0 = input[0][0] */
   wr00 = arg[0] ? arg[0] : casadi_zeros;
   /* #1: @1 = @0[:9] */
@@ -42799,41 +42799,41 @@ static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw
   if (res[0]) casadi_copy(w05, 178, res[0]+207);
   /* #26: output[0][5] = @14 */
   if (res[0]) res[0][385] = w14;
-  /* #27: @6 = 10000 */
-  w06 = 10000.;
-  /* #28: @20 = -10000 */
-  w20 = -10000.;
+  /* #27: @7 = all_10000(3x1) */
+  casadi_fill(w07, 3, 10000.);
+  /* #28: @20 = all_-10000(3x1) */
+  casadi_fill(w20, 3, -10000.);
   /* #29: @9 = @0[401:410] */
   wr09 = wr00+401;
   /* #30: @8 = @1[:6] */
   for (rr=w08, cs=w01+0; cs!=w01+6; cs+=1) *rr++ = *cs;
   /* #31: @21 = @0[:6] */
   wr21 = wr00+0;
-  /* #32: @7 = input[2][0] */
-  casadi_copy(arg[2], 3, w07);
-  /* #33: @22 = input[3][0] */
-  casadi_copy(arg[3], 3, w22);
-  /* #34: @23 = vertcat(@7, @22) */
-  rr=w23;
-  for (i=0, cs=w07; i<3; ++i) *rr++ = *cs++;
+  /* #32: @22 = input[2][0] */
+  casadi_copy(arg[2], 3, w22);
+  /* #33: @23 = input[3][0] */
+  casadi_copy(arg[3], 3, w23);
+  /* #34: @24 = vertcat(@22, @23) */
+  rr=w24;
   for (i=0, cs=w22; i<3; ++i) *rr++ = *cs++;
-  /* #35: {@24, @25, @26} = rejoin(@9, @8, @21, @23) */
+  for (i=0, cs=w23; i<3; ++i) *rr++ = *cs++;
+  /* #35: {@25, @26, @27} = rejoin(@9, @8, @21, @24) */
   arg1[0]=wr09;
   arg1[1]=w08;
   arg1[2]=wr21;
-  arg1[3]=w23;
-  res1[0]=w24;
-  res1[1]=w25;
-  res1[2]=w26;
+  arg1[3]=w24;
+  res1[0]=w25;
+  res1[1]=w26;
+  res1[2]=w27;
   if (casadi_f17(arg1, res1, iw, w, 0)) return 1;
-  /* #36: @27 = @24[6] */
-  for (rr=(&w27), cs=w24+6; cs!=w24+7; cs+=1) *rr++ = *cs;
+  /* #36: @6 = @25[6] */
+  for (rr=(&w06), cs=w25+6; cs!=w25+7; cs+=1) *rr++ = *cs;
   /* #37: @28 = 0.8 */
   w28 = 8.0000000000000004e-01;
-  /* #38: @27 = (@27<@28) */
-  w27  = (w27<w28);
-  /* #39: @27 = (!@27) */
-  w27 = (! w27 );
+  /* #38: @6 = (@6<@28) */
+  w06  = (w06<w28);
+  /* #39: @6 = (!@6) */
+  w06 = (! w06 );
   /* #40: @28 = 0 */
   w28 = 0.;
   /* #41: @29 = @0[412] */
@@ -42885,10 +42885,10 @@ static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw
   w28  = (w28?w34:0);
   /* #61: @14 = (@14+@28) */
   w14 += w28;
-  /* #62: @27 = (@27?@14:0) */
-  w27  = (w27?w14:0);
-  /* #63: @28 = @24[7] */
-  for (rr=(&w28), cs=w24+7; cs!=w24+8; cs+=1) *rr++ = *cs;
+  /* #62: @6 = (@6?@14:0) */
+  w06  = (w06?w14:0);
+  /* #63: @28 = @25[7] */
+  for (rr=(&w28), cs=w25+7; cs!=w25+8; cs+=1) *rr++ = *cs;
   /* #64: @34 = 0.8 */
   w34 = 8.0000000000000004e-01;
   /* #65: @28 = (@28<@34) */
@@ -42897,8 +42897,8 @@ static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw
   w28 = (! w28 );
   /* #67: @28 = (@28?@14:0) */
   w28  = (w28?w14:0);
-  /* #68: @34 = @24[8] */
-  for (rr=(&w34), cs=w24+8; cs!=w24+9; cs+=1) *rr++ = *cs;
+  /* #68: @34 = @25[8] */
+  for (rr=(&w34), cs=w25+8; cs!=w25+9; cs+=1) *rr++ = *cs;
   /* #69: @37 = 0.8 */
   w37 = 8.0000000000000004e-01;
   /* #70: @34 = (@34<@37) */
@@ -42907,9 +42907,9 @@ static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw
   w34 = (! w34 );
   /* #72: @34 = (@34?@14:0) */
   w34  = (w34?w14:0);
-  /* #73: @30 = vertcat(@27, @28, @34) */
+  /* #73: @30 = vertcat(@6, @28, @34) */
   rr=w30;
-  *rr++ = w27;
+  *rr++ = w06;
   *rr++ = w28;
   *rr++ = w34;
   /* #74: @38 = @1[:3] */
@@ -42918,97 +42918,97 @@ static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw
   for (rr=w39, cs=w01+3; cs!=w01+6; cs+=1) *rr++ = *cs;
   /* #76: @40 = input[4][0] */
   casadi_copy(arg[4], 3, w40);
-  /* #77: @41 = @25[6:9] */
-  for (rr=w41, cs=w25+6; cs!=w25+9; cs+=1) *rr++ = *cs;
+  /* #77: @41 = @26[6:9] */
+  for (rr=w41, cs=w26+6; cs!=w26+9; cs+=1) *rr++ = *cs;
   /* #78: @40 = (@40+@41) */
   for (i=0, rr=w40, cs=w41; i<3; ++i) (*rr++) += (*cs++);
-  /* #79: @27 = @26[0] */
-  for (rr=(&w27), cs=w26+0; cs!=w26+1; cs+=1) *rr++ = *cs;
-  /* #80: @27 = (!@27) */
-  w27 = (! w27 );
+  /* #79: @6 = @27[0] */
+  for (rr=(&w06), cs=w27+0; cs!=w27+1; cs+=1) *rr++ = *cs;
+  /* #80: @6 = (!@6) */
+  w06 = (! w06 );
   /* #81: @41 = @0[389:392] */
   wr41 = wr00+389;
-  /* #82: @41 = (@27?@41:0) */
-  for (i=0, rr=w41, cs=wr41; i<3; ++i) (*rr++)  = (w27?cs[i]:0);
-  /* #83: @27 = @26[1] */
-  for (rr=(&w27), cs=w26+1; cs!=w26+2; cs+=1) *rr++ = *cs;
-  /* #84: @27 = (!@27) */
-  w27 = (! w27 );
+  /* #82: @41 = (@6?@41:0) */
+  for (i=0, rr=w41, cs=wr41; i<3; ++i) (*rr++)  = (w06?cs[i]:0);
+  /* #83: @6 = @27[1] */
+  for (rr=(&w06), cs=w27+1; cs!=w27+2; cs+=1) *rr++ = *cs;
+  /* #84: @6 = (!@6) */
+  w06 = (! w06 );
   /* #85: @42 = @0[392:395] */
   wr42 = wr00+392;
-  /* #86: @42 = (@27?@42:0) */
-  for (i=0, rr=w42, cs=wr42; i<3; ++i) (*rr++)  = (w27?cs[i]:0);
-  /* #87: @27 = @26[2] */
-  for (rr=(&w27), cs=w26+2; cs!=w26+3; cs+=1) *rr++ = *cs;
-  /* #88: @27 = (!@27) */
-  w27 = (! w27 );
-  /* #89: @26 = @0[395:398] */
-  wr26 = wr00+395;
-  /* #90: @26 = (@27?@26:0) */
-  for (i=0, rr=w26, cs=wr26; i<3; ++i) (*rr++)  = (w27?cs[i]:0);
-  /* #91: @9 = vertcat(@41, @42, @26) */
+  /* #86: @42 = (@6?@42:0) */
+  for (i=0, rr=w42, cs=wr42; i<3; ++i) (*rr++)  = (w06?cs[i]:0);
+  /* #87: @6 = @27[2] */
+  for (rr=(&w06), cs=w27+2; cs!=w27+3; cs+=1) *rr++ = *cs;
+  /* #88: @6 = (!@6) */
+  w06 = (! w06 );
+  /* #89: @27 = @0[395:398] */
+  wr27 = wr00+395;
+  /* #90: @27 = (@6?@27:0) */
+  for (i=0, rr=w27, cs=wr27; i<3; ++i) (*rr++)  = (w06?cs[i]:0);
+  /* #91: @9 = vertcat(@41, @42, @27) */
   rr=w09;
   for (i=0, cs=w41; i<3; ++i) *rr++ = *cs++;
   for (i=0, cs=w42; i<3; ++i) *rr++ = *cs++;
-  for (i=0, cs=w26; i<3; ++i) *rr++ = *cs++;
-  /* #92: @41 = @25[:3] */
-  for (rr=w41, cs=w25+0; cs!=w25+3; cs+=1) *rr++ = *cs;
-  /* #93: @7 = (@7+@41) */
-  for (i=0, rr=w07, cs=w41; i<3; ++i) (*rr++) += (*cs++);
-  /* #94: @7 = (@38-@7) */
-  for (i=0, rr=w07, cr=w38, cs=w07; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  /* #95: @41 = @25[3:6] */
-  for (rr=w41, cs=w25+3; cs!=w25+6; cs+=1) *rr++ = *cs;
-  /* #96: @22 = (@22+@41) */
+  for (i=0, cs=w27; i<3; ++i) *rr++ = *cs++;
+  /* #92: @41 = @26[:3] */
+  for (rr=w41, cs=w26+0; cs!=w26+3; cs+=1) *rr++ = *cs;
+  /* #93: @22 = (@22+@41) */
   for (i=0, rr=w22, cs=w41; i<3; ++i) (*rr++) += (*cs++);
-  /* #97: @22 = (@39-@22) */
-  for (i=0, rr=w22, cr=w39, cs=w22; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  /* #98: {@25, @41} = hinf_law(@9, @7, @22) */
+  /* #94: @22 = (@38-@22) */
+  for (i=0, rr=w22, cr=w38, cs=w22; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
+  /* #95: @41 = @26[3:6] */
+  for (rr=w41, cs=w26+3; cs!=w26+6; cs+=1) *rr++ = *cs;
+  /* #96: @23 = (@23+@41) */
+  for (i=0, rr=w23, cs=w41; i<3; ++i) (*rr++) += (*cs++);
+  /* #97: @23 = (@39-@23) */
+  for (i=0, rr=w23, cr=w39, cs=w23; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
+  /* #98: {@26, @41} = hinf_law(@9, @22, @23) */
   arg1[0]=w09;
-  arg1[1]=w07;
-  arg1[2]=w22;
-  res1[0]=w25;
+  arg1[1]=w22;
+  arg1[2]=w23;
+  res1[0]=w26;
   res1[1]=w41;
   if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
   /* #99: @41 = (@40+@41) */
   for (i=0, rr=w41, cr=w40, cs=w41; i<3; ++i) (*rr++)  = ((*cr++)+(*cs++));
   /* #100: @42 = zeros(3x1) */
   casadi_clear(w42, 3);
-  /* #101: @26 = feedback_linearisation(@38, @39, @41, @42) */
+  /* #101: @27 = feedback_linearisation(@38, @39, @41, @42) */
   arg1[0]=w38;
   arg1[1]=w39;
   arg1[2]=w41;
   arg1[3]=w42;
-  res1[0]=w26;
+  res1[0]=w27;
   if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
-  /* #102: @26 = (@30*@26) */
-  for (i=0, rr=w26, cr=w30, cs=w26; i<3; ++i) (*rr++)  = ((*cr++)*(*cs++));
+  /* #102: @27 = (@30*@27) */
+  for (i=0, rr=w27, cr=w30, cs=w27; i<3; ++i) (*rr++)  = ((*cr++)*(*cs++));
   /* #103: @41 = ones(3x1) */
   casadi_fill(w41, 3, 1.);
   /* #104: @41 = (@41-@30) */
   for (i=0, rr=w41, cs=w30; i<3; ++i) (*rr++) -= (*cs++);
-  /* #105: @27 = 3 */
-  w27 = 3.;
-  /* #106: @27 = (@27==@29) */
-  w27  = (w27==w29);
-  /* #107: @30 = smc_law(@7, @22, @40) */
-  arg1[0]=w07;
-  arg1[1]=w22;
+  /* #105: @6 = 3 */
+  w06 = 3.;
+  /* #106: @6 = (@6==@29) */
+  w06  = (w06==w29);
+  /* #107: @30 = smc_law(@22, @23, @40) */
+  arg1[0]=w22;
+  arg1[1]=w23;
   arg1[2]=w40;
   res1[0]=w30;
   if (casadi_f21(arg1, res1, iw, w, 0)) return 1;
-  /* #108: @30 = (@27?@30:0) */
-  for (i=0, rr=w30, cs=w30; i<3; ++i) (*rr++)  = (w27?cs[i]:0);
-  /* #109: @27 = (!@27) */
-  w27 = (! w27 );
-  /* #110: @42 = ntsm_law(@7, @22, @40) */
-  arg1[0]=w07;
-  arg1[1]=w22;
+  /* #108: @30 = (@6?@30:0) */
+  for (i=0, rr=w30, cs=w30; i<3; ++i) (*rr++)  = (w06?cs[i]:0);
+  /* #109: @6 = (!@6) */
+  w06 = (! w06 );
+  /* #110: @42 = ntsm_law(@22, @23, @40) */
+  arg1[0]=w22;
+  arg1[1]=w23;
   arg1[2]=w40;
   res1[0]=w42;
   if (casadi_f22(arg1, res1, iw, w, 0)) return 1;
-  /* #111: @42 = (@27?@42:0) */
-  for (i=0, rr=w42, cs=w42; i<3; ++i) (*rr++)  = (w27?cs[i]:0);
+  /* #111: @42 = (@6?@42:0) */
+  for (i=0, rr=w42, cs=w42; i<3; ++i) (*rr++)  = (w06?cs[i]:0);
   /* #112: @30 = (@30+@42) */
   for (i=0, rr=w30, cs=w42; i<3; ++i) (*rr++) += (*cs++);
   /* #113: @42 = ones(3x1) */
@@ -43019,29 +43019,29 @@ static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw
   for (rr=w36, cs=w01+6; cs!=w01+9; cs+=1) *rr++ = *cs;
   /* #116: @42 = (@42*@36) */
   for (i=0, rr=w42, cs=w36; i<3; ++i) (*rr++) *= (*cs++);
-  /* #117: @7 = feedback_linearisation(@38, @39, @30, @42) */
+  /* #117: @22 = feedback_linearisation(@38, @39, @30, @42) */
   arg1[0]=w38;
   arg1[1]=w39;
   arg1[2]=w30;
   arg1[3]=w42;
-  res1[0]=w07;
+  res1[0]=w22;
   if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
-  /* #118: @41 = (@41*@7) */
-  for (i=0, rr=w41, cs=w07; i<3; ++i) (*rr++) *= (*cs++);
-  /* #119: @26 = (@26+@41) */
-  for (i=0, rr=w26, cs=w41; i<3; ++i) (*rr++) += (*cs++);
-  /* #120: @26 = fmax(@20,@26) */
-  for (i=0, rr=w26, cs=w26; i<3; ++i) (*rr++)  = casadi_fmax(w20,(*cs++));
-  /* #121: @26 = fmin(@6,@26) */
-  for (i=0, rr=w26, cs=w26; i<3; ++i) (*rr++)  = casadi_fmin(w06,(*cs++));
-  /* #122: output[0][6] = @26 */
-  if (res[0]) casadi_copy(w26, 3, res[0]+386);
-  /* #123: output[0][7] = @25 */
-  if (res[0]) casadi_copy(w25, 9, res[0]+389);
+  /* #118: @41 = (@41*@22) */
+  for (i=0, rr=w41, cs=w22; i<3; ++i) (*rr++) *= (*cs++);
+  /* #119: @27 = (@27+@41) */
+  for (i=0, rr=w27, cs=w41; i<3; ++i) (*rr++) += (*cs++);
+  /* #120: @20 = fmax(@20,@27) */
+  for (i=0, rr=w20, cr=w20, cs=w27; i<3; ++i) (*rr++)  = casadi_fmax((*cr++),(*cs++));
+  /* #121: @7 = fmin(@7,@20) */
+  for (i=0, rr=w07, cr=w07, cs=w20; i<3; ++i) (*rr++)  = casadi_fmin((*cr++),(*cs++));
+  /* #122: output[0][6] = @7 */
+  if (res[0]) casadi_copy(w07, 3, res[0]+386);
+  /* #123: output[0][7] = @26 */
+  if (res[0]) casadi_copy(w26, 9, res[0]+389);
   /* #124: output[0][8] = @35 */
   if (res[0]) casadi_copy(w35, 3, res[0]+398);
-  /* #125: output[0][9] = @24 */
-  if (res[0]) casadi_copy(w24, 9, res[0]+401);
+  /* #125: output[0][9] = @25 */
+  if (res[0]) casadi_copy(w25, 9, res[0]+401);
   /* #126: output[0][10] = @33 */
   if (res[0]) res[0][410] = w33;
   /* #127: output[0][11] = @31 */
@@ -43062,8 +43062,8 @@ static int casadi_f10(const casadi_real** arg, casadi_real** res, casadi_int* iw
   for (i=0, rr=w08, cr=wr08, cs=w21; i<6; ++i) (*rr++)  = ((*cr++)+(*cs++));
   /* #135: output[0][14] = @8 */
   if (res[0]) casadi_copy(w08, 6, res[0]+416);
-  /* #136: output[1][0] = @26 */
-  casadi_copy(w26, 3, res[1]);
+  /* #136: output[1][0] = @7 */
+  casadi_copy(w07, 3, res[1]);
   /* #137: @21 = @1[:6] */
   for (rr=w21, cs=w01+0; cs!=w01+6; cs+=1) *rr++ = *cs;
   /* #138: output[2][0] = @21 */
@@ -43210,7 +43210,7 @@ int hrftc_casadi_controller_step_work(casadi_int *sz_arg, casadi_int* sz_res, ca
   if (sz_arg) *sz_arg = 13;
   if (sz_res) *sz_res = 24;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 1368;
+  if (sz_w) *sz_w = 1374;
   return 0;
 }
 
@@ -43218,67 +43218,75 @@ int hrftc_casadi_controller_step_work_bytes(casadi_int *sz_arg, casadi_int* sz_r
   if (sz_arg) *sz_arg = 13*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 24*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 1368*sizeof(casadi_real);
+  if (sz_w) *sz_w = 1374*sizeof(casadi_real);
   return 0;
 }
 
 /* hrftc_casadi_controller_hold:(state[422])->(tau[3]) */
 static int casadi_f23(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_int i;
-  casadi_real **res1=res+1, *rr, *w02=w+23, *w03=w+26, w04, w05, *w06=w+29, *w07=w+32, w09, *w10=w+35;
-  const casadi_real **arg1=arg+1, *cs, *wr00, *wr01, *wr08, *wr10;
-  /* #0: @0 = input[0][0] */
-  wr00 = arg[0] ? arg[0] : casadi_zeros;
-  /* #1: @1 = @0[:3] */
-  wr01 = wr00+0;
-  /* #2: @2 = zeros(3x1) */
-  casadi_clear(w02, 3);
-  /* #3: @3 = zeros(3x1) */
-  casadi_clear(w03, 3);
-  /* #4: @4 = 1 */
-  w04 = 1.;
-  /* #5: @5 = @0[412] */
-  w05 = wr00[412];
-  /* #6: @4 = (@4==@5) */
-  w04  = (w04==w05);
-  /* #7: @4 = (!@4) */
-  w04 = (! w04 );
-  /* #8: @6 = ones(3x1) */
-  casadi_fill(w06, 3, 1.);
-  /* #9: @7 = zeros(3x1) */
-  casadi_clear(w07, 3);
-  /* #10: @8 = @0[398:401] */
-  wr08 = wr00+398;
-  /* #11: @5 = 0 */
-  w05 = 0.;
-  /* #12: @9 = @0[410] */
-  w09 = wr00[410];
-  /* #13: {NULL, @10, NULL} = fuzzy_switch(@7, @8, @5, @9) */
-  arg1[0]=w07;
-  arg1[1]=wr08;
-  arg1[2]=(&w05);
-  arg1[3]=(&w09);
+  casadi_real **res1=res+1, *rr, *w00=w+23, *w01=w+26, *w04=w+29, *w05=w+32, w06, w07, *w08=w+35, *w09=w+38, w11, *w12=w+41;
+  const casadi_real **arg1=arg+1, *cr, *cs, *wr02, *wr03, *wr10, *wr12;
+  /* #0: @0 = all_10000(3x1) */
+  casadi_fill(w00, 3, 10000.);
+  /* #1: @1 = all_-10000(3x1) */
+  casadi_fill(w01, 3, -10000.);
+  /* #2: @2 = input[0][0] */
+  wr02 = arg[0] ? arg[0] : casadi_zeros;
+  /* #3: @3 = @2[:3] */
+  wr03 = wr02+0;
+  /* #4: @4 = zeros(3x1) */
+  casadi_clear(w04, 3);
+  /* #5: @5 = zeros(3x1) */
+  casadi_clear(w05, 3);
+  /* #6: @6 = 1 */
+  w06 = 1.;
+  /* #7: @7 = @2[412] */
+  w07 = wr02[412];
+  /* #8: @6 = (@6==@7) */
+  w06  = (w06==w07);
+  /* #9: @6 = (!@6) */
+  w06 = (! w06 );
+  /* #10: @8 = ones(3x1) */
+  casadi_fill(w08, 3, 1.);
+  /* #11: @9 = zeros(3x1) */
+  casadi_clear(w09, 3);
+  /* #12: @10 = @2[398:401] */
+  wr10 = wr02+398;
+  /* #13: @7 = 0 */
+  w07 = 0.;
+  /* #14: @11 = @2[410] */
+  w11 = wr02[410];
+  /* #15: {NULL, @12, NULL} = fuzzy_switch(@9, @10, @7, @11) */
+  arg1[0]=w09;
+  arg1[1]=wr10;
+  arg1[2]=(&w07);
+  arg1[3]=(&w11);
   res1[0]=0;
-  res1[1]=w10;
+  res1[1]=w12;
   res1[2]=0;
   if (casadi_f18(arg1, res1, iw, w, 0)) return 1;
-  /* #14: @6 = (@6-@10) */
-  for (i=0, rr=w06, cs=w10; i<3; ++i) (*rr++) -= (*cs++);
-  /* #15: @10 = @0[6:9] */
-  wr10 = wr00+6;
-  /* #16: @6 = (@6*@10) */
-  for (i=0, rr=w06, cs=wr10; i<3; ++i) (*rr++) *= (*cs++);
-  /* #17: @6 = (@4?@6:0) */
-  for (i=0, rr=w06, cs=w06; i<3; ++i) (*rr++)  = (w04?cs[i]:0);
-  /* #18: @10 = feedback_linearisation(@1, @2, @3, @6) */
-  arg1[0]=wr01;
-  arg1[1]=w02;
-  arg1[2]=w03;
-  arg1[3]=w06;
-  res1[0]=w10;
+  /* #16: @8 = (@8-@12) */
+  for (i=0, rr=w08, cs=w12; i<3; ++i) (*rr++) -= (*cs++);
+  /* #17: @12 = @2[6:9] */
+  wr12 = wr02+6;
+  /* #18: @8 = (@8*@12) */
+  for (i=0, rr=w08, cs=wr12; i<3; ++i) (*rr++) *= (*cs++);
+  /* #19: @8 = (@6?@8:0) */
+  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w06?cs[i]:0);
+  /* #20: @12 = feedback_linearisation(@3, @4, @5, @8) */
+  arg1[0]=wr03;
+  arg1[1]=w04;
+  arg1[2]=w05;
+  arg1[3]=w08;
+  res1[0]=w12;
   if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
-  /* #19: output[0][0] = @10 */
-  casadi_copy(w10, 3, res[0]);
+  /* #21: @1 = fmax(@1,@12) */
+  for (i=0, rr=w01, cr=w01, cs=w12; i<3; ++i) (*rr++)  = casadi_fmax((*cr++),(*cs++));
+  /* #22: @0 = fmin(@0,@1) */
+  for (i=0, rr=w00, cr=w00, cs=w01; i<3; ++i) (*rr++)  = casadi_fmin((*cr++),(*cs++));
+  /* #23: output[0][0] = @0 */
+  casadi_copy(w00, 3, res[0]);
   return 0;
 }
 
@@ -43341,7 +43349,7 @@ int hrftc_casadi_controller_hold_work(casadi_int *sz_arg, casadi_int* sz_res, ca
   if (sz_arg) *sz_arg = 5;
   if (sz_res) *sz_res = 4;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 38;
+  if (sz_w) *sz_w = 44;
   return 0;
 }
 
@@ -43349,7 +43357,7 @@ int hrftc_casadi_controller_hold_work_bytes(casadi_int *sz_arg, casadi_int* sz_r
   if (sz_arg) *sz_arg = 5*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 4*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 38*sizeof(casadi_real);
+  if (sz_w) *sz_w = 44*sizeof(casadi_real);
   return 0;
 }
 
@@ -53763,11 +53771,11 @@ static int casadi_f32(const casadi_real** arg, casadi_real** res, casadi_int* iw
 static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_int i;
   casadi_real **res1=res+13, *rr, *w01=w+503, *w02=w+512, *w04=w+593, *w05=w+629, w06, *w07=w+653, *w08=w+656, *w09=w+662, *w10=w+671, *w11=w+752;
-  casadi_real *w12=w+833, *w13=w+869, w14, w15, *w16=w+893, *w17=w+895, *w18=w+898, *w19=w+904, w20, *w21=w+907, *w22=w+913, *w23=w+916;
-  casadi_real *w24=w+922, *w25=w+931, *w26=w+940, w27, w28, w29, *w30=w+943, w31, w32, w33, w34, *w35=w+946;
-  casadi_real *w36=w+949, w37, *w38=w+952, *w39=w+955, *w40=w+958, *w41=w+961, *w42=w+964;
+  casadi_real *w12=w+833, *w13=w+869, w14, w15, *w16=w+893, *w17=w+895, *w18=w+898, *w19=w+904, *w20=w+907, *w21=w+910, *w22=w+916, *w23=w+919;
+  casadi_real *w24=w+922, *w25=w+928, *w26=w+937, *w27=w+946, w28, w29, *w30=w+949, w31, w32, w33, w34, *w35=w+952;
+  casadi_real *w36=w+955, w37, *w38=w+958, *w39=w+961, *w40=w+964, *w41=w+967, *w42=w+970;
   const casadi_real **arg1=arg+5, *cr, *cs, *wr00, *wr01, *wr02, *wr03, *wr04, *wr05, *wr07, *wr08, *wr09;
-  const casadi_real *wr21, *wr26, *wr30, *wr35, *wr41, *wr42;
+  const casadi_real *wr21, *wr27, *wr30, *wr35, *wr41, *wr42;
   /* #0: @0 = input[0][0] */
   wr00 = arg[0] ? arg[0] : casadi_zeros;
   /* #1: @1 = @0[:9] */
@@ -53845,41 +53853,41 @@ static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw
   if (res[0]) casadi_copy(w05, 24, res[0]+207);
   /* #26: output[0][5] = @14 */
   if (res[0]) res[0][231] = w14;
-  /* #27: @6 = 10000 */
-  w06 = 10000.;
-  /* #28: @20 = -10000 */
-  w20 = -10000.;
+  /* #27: @7 = all_10000(3x1) */
+  casadi_fill(w07, 3, 10000.);
+  /* #28: @20 = all_-10000(3x1) */
+  casadi_fill(w20, 3, -10000.);
   /* #29: @9 = @0[247:256] */
   wr09 = wr00+247;
   /* #30: @8 = @1[:6] */
   for (rr=w08, cs=w01+0; cs!=w01+6; cs+=1) *rr++ = *cs;
   /* #31: @21 = @0[:6] */
   wr21 = wr00+0;
-  /* #32: @7 = input[2][0] */
-  casadi_copy(arg[2], 3, w07);
-  /* #33: @22 = input[3][0] */
-  casadi_copy(arg[3], 3, w22);
-  /* #34: @23 = vertcat(@7, @22) */
-  rr=w23;
-  for (i=0, cs=w07; i<3; ++i) *rr++ = *cs++;
+  /* #32: @22 = input[2][0] */
+  casadi_copy(arg[2], 3, w22);
+  /* #33: @23 = input[3][0] */
+  casadi_copy(arg[3], 3, w23);
+  /* #34: @24 = vertcat(@22, @23) */
+  rr=w24;
   for (i=0, cs=w22; i<3; ++i) *rr++ = *cs++;
-  /* #35: {@24, @25, @26} = rejoin(@9, @8, @21, @23) */
+  for (i=0, cs=w23; i<3; ++i) *rr++ = *cs++;
+  /* #35: {@25, @26, @27} = rejoin(@9, @8, @21, @24) */
   arg1[0]=wr09;
   arg1[1]=w08;
   arg1[2]=wr21;
-  arg1[3]=w23;
-  res1[0]=w24;
-  res1[1]=w25;
-  res1[2]=w26;
+  arg1[3]=w24;
+  res1[0]=w25;
+  res1[1]=w26;
+  res1[2]=w27;
   if (casadi_f17(arg1, res1, iw, w, 0)) return 1;
-  /* #36: @27 = @24[6] */
-  for (rr=(&w27), cs=w24+6; cs!=w24+7; cs+=1) *rr++ = *cs;
+  /* #36: @6 = @25[6] */
+  for (rr=(&w06), cs=w25+6; cs!=w25+7; cs+=1) *rr++ = *cs;
   /* #37: @28 = 0.8 */
   w28 = 8.0000000000000004e-01;
-  /* #38: @27 = (@27<@28) */
-  w27  = (w27<w28);
-  /* #39: @27 = (!@27) */
-  w27 = (! w27 );
+  /* #38: @6 = (@6<@28) */
+  w06  = (w06<w28);
+  /* #39: @6 = (!@6) */
+  w06 = (! w06 );
   /* #40: @28 = 0 */
   w28 = 0.;
   /* #41: @29 = @0[258] */
@@ -53931,10 +53939,10 @@ static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw
   w28  = (w28?w34:0);
   /* #61: @14 = (@14+@28) */
   w14 += w28;
-  /* #62: @27 = (@27?@14:0) */
-  w27  = (w27?w14:0);
-  /* #63: @28 = @24[7] */
-  for (rr=(&w28), cs=w24+7; cs!=w24+8; cs+=1) *rr++ = *cs;
+  /* #62: @6 = (@6?@14:0) */
+  w06  = (w06?w14:0);
+  /* #63: @28 = @25[7] */
+  for (rr=(&w28), cs=w25+7; cs!=w25+8; cs+=1) *rr++ = *cs;
   /* #64: @34 = 0.8 */
   w34 = 8.0000000000000004e-01;
   /* #65: @28 = (@28<@34) */
@@ -53943,8 +53951,8 @@ static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw
   w28 = (! w28 );
   /* #67: @28 = (@28?@14:0) */
   w28  = (w28?w14:0);
-  /* #68: @34 = @24[8] */
-  for (rr=(&w34), cs=w24+8; cs!=w24+9; cs+=1) *rr++ = *cs;
+  /* #68: @34 = @25[8] */
+  for (rr=(&w34), cs=w25+8; cs!=w25+9; cs+=1) *rr++ = *cs;
   /* #69: @37 = 0.8 */
   w37 = 8.0000000000000004e-01;
   /* #70: @34 = (@34<@37) */
@@ -53953,9 +53961,9 @@ static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw
   w34 = (! w34 );
   /* #72: @34 = (@34?@14:0) */
   w34  = (w34?w14:0);
-  /* #73: @30 = vertcat(@27, @28, @34) */
+  /* #73: @30 = vertcat(@6, @28, @34) */
   rr=w30;
-  *rr++ = w27;
+  *rr++ = w06;
   *rr++ = w28;
   *rr++ = w34;
   /* #74: @38 = @1[:3] */
@@ -53964,97 +53972,97 @@ static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw
   for (rr=w39, cs=w01+3; cs!=w01+6; cs+=1) *rr++ = *cs;
   /* #76: @40 = input[4][0] */
   casadi_copy(arg[4], 3, w40);
-  /* #77: @41 = @25[6:9] */
-  for (rr=w41, cs=w25+6; cs!=w25+9; cs+=1) *rr++ = *cs;
+  /* #77: @41 = @26[6:9] */
+  for (rr=w41, cs=w26+6; cs!=w26+9; cs+=1) *rr++ = *cs;
   /* #78: @40 = (@40+@41) */
   for (i=0, rr=w40, cs=w41; i<3; ++i) (*rr++) += (*cs++);
-  /* #79: @27 = @26[0] */
-  for (rr=(&w27), cs=w26+0; cs!=w26+1; cs+=1) *rr++ = *cs;
-  /* #80: @27 = (!@27) */
-  w27 = (! w27 );
+  /* #79: @6 = @27[0] */
+  for (rr=(&w06), cs=w27+0; cs!=w27+1; cs+=1) *rr++ = *cs;
+  /* #80: @6 = (!@6) */
+  w06 = (! w06 );
   /* #81: @41 = @0[235:238] */
   wr41 = wr00+235;
-  /* #82: @41 = (@27?@41:0) */
-  for (i=0, rr=w41, cs=wr41; i<3; ++i) (*rr++)  = (w27?cs[i]:0);
-  /* #83: @27 = @26[1] */
-  for (rr=(&w27), cs=w26+1; cs!=w26+2; cs+=1) *rr++ = *cs;
-  /* #84: @27 = (!@27) */
-  w27 = (! w27 );
+  /* #82: @41 = (@6?@41:0) */
+  for (i=0, rr=w41, cs=wr41; i<3; ++i) (*rr++)  = (w06?cs[i]:0);
+  /* #83: @6 = @27[1] */
+  for (rr=(&w06), cs=w27+1; cs!=w27+2; cs+=1) *rr++ = *cs;
+  /* #84: @6 = (!@6) */
+  w06 = (! w06 );
   /* #85: @42 = @0[238:241] */
   wr42 = wr00+238;
-  /* #86: @42 = (@27?@42:0) */
-  for (i=0, rr=w42, cs=wr42; i<3; ++i) (*rr++)  = (w27?cs[i]:0);
-  /* #87: @27 = @26[2] */
-  for (rr=(&w27), cs=w26+2; cs!=w26+3; cs+=1) *rr++ = *cs;
-  /* #88: @27 = (!@27) */
-  w27 = (! w27 );
-  /* #89: @26 = @0[241:244] */
-  wr26 = wr00+241;
-  /* #90: @26 = (@27?@26:0) */
-  for (i=0, rr=w26, cs=wr26; i<3; ++i) (*rr++)  = (w27?cs[i]:0);
-  /* #91: @9 = vertcat(@41, @42, @26) */
+  /* #86: @42 = (@6?@42:0) */
+  for (i=0, rr=w42, cs=wr42; i<3; ++i) (*rr++)  = (w06?cs[i]:0);
+  /* #87: @6 = @27[2] */
+  for (rr=(&w06), cs=w27+2; cs!=w27+3; cs+=1) *rr++ = *cs;
+  /* #88: @6 = (!@6) */
+  w06 = (! w06 );
+  /* #89: @27 = @0[241:244] */
+  wr27 = wr00+241;
+  /* #90: @27 = (@6?@27:0) */
+  for (i=0, rr=w27, cs=wr27; i<3; ++i) (*rr++)  = (w06?cs[i]:0);
+  /* #91: @9 = vertcat(@41, @42, @27) */
   rr=w09;
   for (i=0, cs=w41; i<3; ++i) *rr++ = *cs++;
   for (i=0, cs=w42; i<3; ++i) *rr++ = *cs++;
-  for (i=0, cs=w26; i<3; ++i) *rr++ = *cs++;
-  /* #92: @41 = @25[:3] */
-  for (rr=w41, cs=w25+0; cs!=w25+3; cs+=1) *rr++ = *cs;
-  /* #93: @7 = (@7+@41) */
-  for (i=0, rr=w07, cs=w41; i<3; ++i) (*rr++) += (*cs++);
-  /* #94: @7 = (@38-@7) */
-  for (i=0, rr=w07, cr=w38, cs=w07; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  /* #95: @41 = @25[3:6] */
-  for (rr=w41, cs=w25+3; cs!=w25+6; cs+=1) *rr++ = *cs;
-  /* #96: @22 = (@22+@41) */
+  for (i=0, cs=w27; i<3; ++i) *rr++ = *cs++;
+  /* #92: @41 = @26[:3] */
+  for (rr=w41, cs=w26+0; cs!=w26+3; cs+=1) *rr++ = *cs;
+  /* #93: @22 = (@22+@41) */
   for (i=0, rr=w22, cs=w41; i<3; ++i) (*rr++) += (*cs++);
-  /* #97: @22 = (@39-@22) */
-  for (i=0, rr=w22, cr=w39, cs=w22; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
-  /* #98: {@25, @41} = hinf_law(@9, @7, @22) */
+  /* #94: @22 = (@38-@22) */
+  for (i=0, rr=w22, cr=w38, cs=w22; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
+  /* #95: @41 = @26[3:6] */
+  for (rr=w41, cs=w26+3; cs!=w26+6; cs+=1) *rr++ = *cs;
+  /* #96: @23 = (@23+@41) */
+  for (i=0, rr=w23, cs=w41; i<3; ++i) (*rr++) += (*cs++);
+  /* #97: @23 = (@39-@23) */
+  for (i=0, rr=w23, cr=w39, cs=w23; i<3; ++i) (*rr++)  = ((*cr++)-(*cs++));
+  /* #98: {@26, @41} = hinf_law(@9, @22, @23) */
   arg1[0]=w09;
-  arg1[1]=w07;
-  arg1[2]=w22;
-  res1[0]=w25;
+  arg1[1]=w22;
+  arg1[2]=w23;
+  res1[0]=w26;
   res1[1]=w41;
   if (casadi_f19(arg1, res1, iw, w, 0)) return 1;
   /* #99: @41 = (@40+@41) */
   for (i=0, rr=w41, cr=w40, cs=w41; i<3; ++i) (*rr++)  = ((*cr++)+(*cs++));
   /* #100: @42 = zeros(3x1) */
   casadi_clear(w42, 3);
-  /* #101: @26 = feedback_linearisation(@38, @39, @41, @42) */
+  /* #101: @27 = feedback_linearisation(@38, @39, @41, @42) */
   arg1[0]=w38;
   arg1[1]=w39;
   arg1[2]=w41;
   arg1[3]=w42;
-  res1[0]=w26;
+  res1[0]=w27;
   if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
-  /* #102: @26 = (@30*@26) */
-  for (i=0, rr=w26, cr=w30, cs=w26; i<3; ++i) (*rr++)  = ((*cr++)*(*cs++));
+  /* #102: @27 = (@30*@27) */
+  for (i=0, rr=w27, cr=w30, cs=w27; i<3; ++i) (*rr++)  = ((*cr++)*(*cs++));
   /* #103: @41 = ones(3x1) */
   casadi_fill(w41, 3, 1.);
   /* #104: @41 = (@41-@30) */
   for (i=0, rr=w41, cs=w30; i<3; ++i) (*rr++) -= (*cs++);
-  /* #105: @27 = 3 */
-  w27 = 3.;
-  /* #106: @27 = (@27==@29) */
-  w27  = (w27==w29);
-  /* #107: @30 = smc_law(@7, @22, @40) */
-  arg1[0]=w07;
-  arg1[1]=w22;
+  /* #105: @6 = 3 */
+  w06 = 3.;
+  /* #106: @6 = (@6==@29) */
+  w06  = (w06==w29);
+  /* #107: @30 = smc_law(@22, @23, @40) */
+  arg1[0]=w22;
+  arg1[1]=w23;
   arg1[2]=w40;
   res1[0]=w30;
   if (casadi_f21(arg1, res1, iw, w, 0)) return 1;
-  /* #108: @30 = (@27?@30:0) */
-  for (i=0, rr=w30, cs=w30; i<3; ++i) (*rr++)  = (w27?cs[i]:0);
-  /* #109: @27 = (!@27) */
-  w27 = (! w27 );
-  /* #110: @42 = ntsm_law(@7, @22, @40) */
-  arg1[0]=w07;
-  arg1[1]=w22;
+  /* #108: @30 = (@6?@30:0) */
+  for (i=0, rr=w30, cs=w30; i<3; ++i) (*rr++)  = (w06?cs[i]:0);
+  /* #109: @6 = (!@6) */
+  w06 = (! w06 );
+  /* #110: @42 = ntsm_law(@22, @23, @40) */
+  arg1[0]=w22;
+  arg1[1]=w23;
   arg1[2]=w40;
   res1[0]=w42;
   if (casadi_f22(arg1, res1, iw, w, 0)) return 1;
-  /* #111: @42 = (@27?@42:0) */
-  for (i=0, rr=w42, cs=w42; i<3; ++i) (*rr++)  = (w27?cs[i]:0);
+  /* #111: @42 = (@6?@42:0) */
+  for (i=0, rr=w42, cs=w42; i<3; ++i) (*rr++)  = (w06?cs[i]:0);
   /* #112: @30 = (@30+@42) */
   for (i=0, rr=w30, cs=w42; i<3; ++i) (*rr++) += (*cs++);
   /* #113: @42 = ones(3x1) */
@@ -54065,29 +54073,29 @@ static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw
   for (rr=w36, cs=w01+6; cs!=w01+9; cs+=1) *rr++ = *cs;
   /* #116: @42 = (@42*@36) */
   for (i=0, rr=w42, cs=w36; i<3; ++i) (*rr++) *= (*cs++);
-  /* #117: @7 = feedback_linearisation(@38, @39, @30, @42) */
+  /* #117: @22 = feedback_linearisation(@38, @39, @30, @42) */
   arg1[0]=w38;
   arg1[1]=w39;
   arg1[2]=w30;
   arg1[3]=w42;
-  res1[0]=w07;
+  res1[0]=w22;
   if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
-  /* #118: @41 = (@41*@7) */
-  for (i=0, rr=w41, cs=w07; i<3; ++i) (*rr++) *= (*cs++);
-  /* #119: @26 = (@26+@41) */
-  for (i=0, rr=w26, cs=w41; i<3; ++i) (*rr++) += (*cs++);
-  /* #120: @26 = fmax(@20,@26) */
-  for (i=0, rr=w26, cs=w26; i<3; ++i) (*rr++)  = casadi_fmax(w20,(*cs++));
-  /* #121: @26 = fmin(@6,@26) */
-  for (i=0, rr=w26, cs=w26; i<3; ++i) (*rr++)  = casadi_fmin(w06,(*cs++));
-  /* #122: output[0][6] = @26 */
-  if (res[0]) casadi_copy(w26, 3, res[0]+232);
-  /* #123: output[0][7] = @25 */
-  if (res[0]) casadi_copy(w25, 9, res[0]+235);
+  /* #118: @41 = (@41*@22) */
+  for (i=0, rr=w41, cs=w22; i<3; ++i) (*rr++) *= (*cs++);
+  /* #119: @27 = (@27+@41) */
+  for (i=0, rr=w27, cs=w41; i<3; ++i) (*rr++) += (*cs++);
+  /* #120: @20 = fmax(@20,@27) */
+  for (i=0, rr=w20, cr=w20, cs=w27; i<3; ++i) (*rr++)  = casadi_fmax((*cr++),(*cs++));
+  /* #121: @7 = fmin(@7,@20) */
+  for (i=0, rr=w07, cr=w07, cs=w20; i<3; ++i) (*rr++)  = casadi_fmin((*cr++),(*cs++));
+  /* #122: output[0][6] = @7 */
+  if (res[0]) casadi_copy(w07, 3, res[0]+232);
+  /* #123: output[0][7] = @26 */
+  if (res[0]) casadi_copy(w26, 9, res[0]+235);
   /* #124: output[0][8] = @35 */
   if (res[0]) casadi_copy(w35, 3, res[0]+244);
-  /* #125: output[0][9] = @24 */
-  if (res[0]) casadi_copy(w24, 9, res[0]+247);
+  /* #125: output[0][9] = @25 */
+  if (res[0]) casadi_copy(w25, 9, res[0]+247);
   /* #126: output[0][10] = @33 */
   if (res[0]) res[0][256] = w33;
   /* #127: output[0][11] = @31 */
@@ -54108,8 +54116,8 @@ static int casadi_f26(const casadi_real** arg, casadi_real** res, casadi_int* iw
   for (i=0, rr=w08, cr=wr08, cs=w21; i<6; ++i) (*rr++)  = ((*cr++)+(*cs++));
   /* #135: output[0][14] = @8 */
   if (res[0]) casadi_copy(w08, 6, res[0]+262);
-  /* #136: output[1][0] = @26 */
-  casadi_copy(w26, 3, res[1]);
+  /* #136: output[1][0] = @7 */
+  casadi_copy(w07, 3, res[1]);
   /* #137: @21 = @1[:6] */
   for (rr=w21, cs=w01+0; cs!=w01+6; cs+=1) *rr++ = *cs;
   /* #138: output[2][0] = @21 */
@@ -54256,7 +54264,7 @@ int hrftc_casadi_controller_step_jukf_work(casadi_int *sz_arg, casadi_int* sz_re
   if (sz_arg) *sz_arg = 13;
   if (sz_res) *sz_res = 24;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 967;
+  if (sz_w) *sz_w = 973;
   return 0;
 }
 
@@ -54264,67 +54272,75 @@ int hrftc_casadi_controller_step_jukf_work_bytes(casadi_int *sz_arg, casadi_int*
   if (sz_arg) *sz_arg = 13*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 24*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 967*sizeof(casadi_real);
+  if (sz_w) *sz_w = 973*sizeof(casadi_real);
   return 0;
 }
 
 /* hrftc_casadi_controller_hold_jukf:(state[268])->(tau[3]) */
 static int casadi_f33(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_int i;
-  casadi_real **res1=res+1, *rr, *w02=w+23, *w03=w+26, w04, w05, *w06=w+29, *w07=w+32, w09, *w10=w+35;
-  const casadi_real **arg1=arg+1, *cs, *wr00, *wr01, *wr08, *wr10;
-  /* #0: @0 = input[0][0] */
-  wr00 = arg[0] ? arg[0] : casadi_zeros;
-  /* #1: @1 = @0[:3] */
-  wr01 = wr00+0;
-  /* #2: @2 = zeros(3x1) */
-  casadi_clear(w02, 3);
-  /* #3: @3 = zeros(3x1) */
-  casadi_clear(w03, 3);
-  /* #4: @4 = 1 */
-  w04 = 1.;
-  /* #5: @5 = @0[258] */
-  w05 = wr00[258];
-  /* #6: @4 = (@4==@5) */
-  w04  = (w04==w05);
-  /* #7: @4 = (!@4) */
-  w04 = (! w04 );
-  /* #8: @6 = ones(3x1) */
-  casadi_fill(w06, 3, 1.);
-  /* #9: @7 = zeros(3x1) */
-  casadi_clear(w07, 3);
-  /* #10: @8 = @0[244:247] */
-  wr08 = wr00+244;
-  /* #11: @5 = 0 */
-  w05 = 0.;
-  /* #12: @9 = @0[256] */
-  w09 = wr00[256];
-  /* #13: {NULL, @10, NULL} = fuzzy_switch(@7, @8, @5, @9) */
-  arg1[0]=w07;
-  arg1[1]=wr08;
-  arg1[2]=(&w05);
-  arg1[3]=(&w09);
+  casadi_real **res1=res+1, *rr, *w00=w+23, *w01=w+26, *w04=w+29, *w05=w+32, w06, w07, *w08=w+35, *w09=w+38, w11, *w12=w+41;
+  const casadi_real **arg1=arg+1, *cr, *cs, *wr02, *wr03, *wr10, *wr12;
+  /* #0: @0 = all_10000(3x1) */
+  casadi_fill(w00, 3, 10000.);
+  /* #1: @1 = all_-10000(3x1) */
+  casadi_fill(w01, 3, -10000.);
+  /* #2: @2 = input[0][0] */
+  wr02 = arg[0] ? arg[0] : casadi_zeros;
+  /* #3: @3 = @2[:3] */
+  wr03 = wr02+0;
+  /* #4: @4 = zeros(3x1) */
+  casadi_clear(w04, 3);
+  /* #5: @5 = zeros(3x1) */
+  casadi_clear(w05, 3);
+  /* #6: @6 = 1 */
+  w06 = 1.;
+  /* #7: @7 = @2[258] */
+  w07 = wr02[258];
+  /* #8: @6 = (@6==@7) */
+  w06  = (w06==w07);
+  /* #9: @6 = (!@6) */
+  w06 = (! w06 );
+  /* #10: @8 = ones(3x1) */
+  casadi_fill(w08, 3, 1.);
+  /* #11: @9 = zeros(3x1) */
+  casadi_clear(w09, 3);
+  /* #12: @10 = @2[244:247] */
+  wr10 = wr02+244;
+  /* #13: @7 = 0 */
+  w07 = 0.;
+  /* #14: @11 = @2[256] */
+  w11 = wr02[256];
+  /* #15: {NULL, @12, NULL} = fuzzy_switch(@9, @10, @7, @11) */
+  arg1[0]=w09;
+  arg1[1]=wr10;
+  arg1[2]=(&w07);
+  arg1[3]=(&w11);
   res1[0]=0;
-  res1[1]=w10;
+  res1[1]=w12;
   res1[2]=0;
   if (casadi_f18(arg1, res1, iw, w, 0)) return 1;
-  /* #14: @6 = (@6-@10) */
-  for (i=0, rr=w06, cs=w10; i<3; ++i) (*rr++) -= (*cs++);
-  /* #15: @10 = @0[6:9] */
-  wr10 = wr00+6;
-  /* #16: @6 = (@6*@10) */
-  for (i=0, rr=w06, cs=wr10; i<3; ++i) (*rr++) *= (*cs++);
-  /* #17: @6 = (@4?@6:0) */
-  for (i=0, rr=w06, cs=w06; i<3; ++i) (*rr++)  = (w04?cs[i]:0);
-  /* #18: @10 = feedback_linearisation(@1, @2, @3, @6) */
-  arg1[0]=wr01;
-  arg1[1]=w02;
-  arg1[2]=w03;
-  arg1[3]=w06;
-  res1[0]=w10;
+  /* #16: @8 = (@8-@12) */
+  for (i=0, rr=w08, cs=w12; i<3; ++i) (*rr++) -= (*cs++);
+  /* #17: @12 = @2[6:9] */
+  wr12 = wr02+6;
+  /* #18: @8 = (@8*@12) */
+  for (i=0, rr=w08, cs=wr12; i<3; ++i) (*rr++) *= (*cs++);
+  /* #19: @8 = (@6?@8:0) */
+  for (i=0, rr=w08, cs=w08; i<3; ++i) (*rr++)  = (w06?cs[i]:0);
+  /* #20: @12 = feedback_linearisation(@3, @4, @5, @8) */
+  arg1[0]=wr03;
+  arg1[1]=w04;
+  arg1[2]=w05;
+  arg1[3]=w08;
+  res1[0]=w12;
   if (casadi_f20(arg1, res1, iw, w, 0)) return 1;
-  /* #19: output[0][0] = @10 */
-  casadi_copy(w10, 3, res[0]);
+  /* #21: @1 = fmax(@1,@12) */
+  for (i=0, rr=w01, cr=w01, cs=w12; i<3; ++i) (*rr++)  = casadi_fmax((*cr++),(*cs++));
+  /* #22: @0 = fmin(@0,@1) */
+  for (i=0, rr=w00, cr=w00, cs=w01; i<3; ++i) (*rr++)  = casadi_fmin((*cr++),(*cs++));
+  /* #23: output[0][0] = @0 */
+  casadi_copy(w00, 3, res[0]);
   return 0;
 }
 
@@ -54387,7 +54403,7 @@ int hrftc_casadi_controller_hold_jukf_work(casadi_int *sz_arg, casadi_int* sz_re
   if (sz_arg) *sz_arg = 5;
   if (sz_res) *sz_res = 4;
   if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = 38;
+  if (sz_w) *sz_w = 44;
   return 0;
 }
 
@@ -54395,7 +54411,7 @@ int hrftc_casadi_controller_hold_jukf_work_bytes(casadi_int *sz_arg, casadi_int*
   if (sz_arg) *sz_arg = 5*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 4*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
-  if (sz_w) *sz_w = 38*sizeof(casadi_real);
+  if (sz_w) *sz_w = 44*sizeof(casadi_real);
   return 0;
 }
 

@@ -28,8 +28,10 @@
 #define HRFTC_RESTORE_MODE() ((void)0)
 #endif
 
-/* The state structs are the flat state vectors, field after field (copied with memcpy): a
- * compiler that padded them would fail here, at compile time. */
+/* The state structs begin with the flat state vectors, field after field (copied with
+ * memcpy), and the counters follow (after padding to their alignment, where an odd number of
+ * floats leaves some): a compiler that padded between the fields would fail here, at compile
+ * time. */
 #define HRFTC_LAYOUT(name, holds) typedef char name[(holds) ? 1 : -1]
 HRFTC_LAYOUT(hrftc_state_x_hat_at, offsetof(hrftc_state, x_hat) == 0 * sizeof(hrftc_real));
 HRFTC_LAYOUT(hrftc_state_P_at, offsetof(hrftc_state, P) == 9 * sizeof(hrftc_real));
@@ -46,7 +48,7 @@ HRFTC_LAYOUT(hrftc_state_warmup_at, offsetof(hrftc_state, warmup) == 411 * sizeo
 HRFTC_LAYOUT(hrftc_state_law_at, offsetof(hrftc_state, law) == 412 * sizeof(hrftc_real));
 HRFTC_LAYOUT(hrftc_state_start_at, offsetof(hrftc_state, start) == 413 * sizeof(hrftc_real));
 HRFTC_LAYOUT(hrftc_state_gate_count_at, offsetof(hrftc_state, gate_count) == 416 * sizeof(hrftc_real));
-HRFTC_LAYOUT(hrftc_state_is_flat, offsetof(hrftc_state, rejections) == 422 * sizeof(hrftc_real));
+HRFTC_LAYOUT(hrftc_state_is_flat, offsetof(hrftc_state, rejections) >= 422 * sizeof(hrftc_real));
 HRFTC_LAYOUT(hrftc_jukf_state_x_hat_at, offsetof(hrftc_jukf_state, x_hat) == 0 * sizeof(hrftc_real));
 HRFTC_LAYOUT(hrftc_jukf_state_P_at, offsetof(hrftc_jukf_state, P) == 9 * sizeof(hrftc_real));
 HRFTC_LAYOUT(hrftc_jukf_state_Q_hat_at, offsetof(hrftc_jukf_state, Q_hat) == 90 * sizeof(hrftc_real));
@@ -62,7 +64,7 @@ HRFTC_LAYOUT(hrftc_jukf_state_warmup_at, offsetof(hrftc_jukf_state, warmup) == 2
 HRFTC_LAYOUT(hrftc_jukf_state_law_at, offsetof(hrftc_jukf_state, law) == 258 * sizeof(hrftc_real));
 HRFTC_LAYOUT(hrftc_jukf_state_start_at, offsetof(hrftc_jukf_state, start) == 259 * sizeof(hrftc_real));
 HRFTC_LAYOUT(hrftc_jukf_state_gate_count_at, offsetof(hrftc_jukf_state, gate_count) == 262 * sizeof(hrftc_real));
-HRFTC_LAYOUT(hrftc_jukf_state_is_flat, offsetof(hrftc_jukf_state, rejections) == 268 * sizeof(hrftc_real));
+HRFTC_LAYOUT(hrftc_jukf_state_is_flat, offsetof(hrftc_jukf_state, rejections) >= 268 * sizeof(hrftc_real));
 
 int hrftc_init(hrftc_state* state, const hrftc_real x_hat0[HRFTC_N_STATES], hrftc_real P0,
     hrftc_real Q0, hrftc_real R0, hrftc_real threshold, hrftc_real warmup, int law) {

@@ -27,10 +27,11 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .contract import TORQUE_LIMIT
 from .errors import InputError
 from .control import ControlOptions, design_hinf
 from .estimation import FilterOptions
-from .model import A465, A465Parameters, Discretisation, mass_matrix_least_pivots
+from .model import N_JOINTS, A465, A465Parameters, Discretisation, mass_matrix_least_pivots
 from .tomlfile import TableReader, load_toml
 
 SECTIONS = ("parameters", "discretisation", "filter", "control")
@@ -179,4 +180,7 @@ def _control_options(section: TableReader) -> ControlOptions:
         hinf_gamma_margin=section.number("hinf_gamma_margin", d.hinf_gamma_margin, low=1.0,
                                          low_open=True, high=100.0),
         loss_bound=section.number("loss_bound", d.loss_bound, low=0.0, high=0.99),
+        ftc_smoothing=section.number("ftc_smoothing", d.ftc_smoothing, low=0.0, high=1.0),
+        tau_max=section.vector("tau_max", d.tau_max, size=N_JOINTS, low=1e-3,
+                               high=TORQUE_LIMIT),
         rejoin_time=section.number("rejoin_time", d.rejoin_time, low=0.01, high=60.0))

@@ -94,7 +94,8 @@ def measurements(angles: int, velocities: int) -> tuple[tuple[int, Accepted], ..
 #: What the controller state's fields beside the filter's estimate and covariances (and the
 #: law, one of the laws) may hold: the filter's memory, its step count, the last torque, the
 #: H∞ states, the held residuals and the settings init checked.
-STATE_FIELDS = {"stats": MEMORY, "k": COUNT, "tau": TORQUES, "xc": MEMORY, "held": LOSSES,
+STATE_FIELDS = {"stats": MEMORY, "k": COUNT, "tau": TORQUES, "xc": MEMORY,
+                "v_ftc": ACCELERATIONS, "held": LOSSES,
                 "rejoin": ((3, Accepted(-2 * ANGLE_LIMIT, 2 * ANGLE_LIMIT)),
                            (3, Accepted(-2 * VELOCITY_LIMIT, 2 * VELOCITY_LIMIT)),
                            (3, Accepted(0.0, 1e6))),

@@ -35,6 +35,7 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
+from .contract import ACCELERATION_LIMIT, TORQUE_LIMIT
 from .errors import InputError
 from .model import A465, N_JOINTS
 
@@ -66,7 +67,14 @@ class ControlOptions:
     smc_lambda: float = 20.0             # 1/s
     smc_gain: float = 40.0               # rad/s²
     smc_boundary: float = 0.5            # rad/s
+    # s: time constant of the first-order low-pass on the sliding-mode laws' command v (0:
+    # none): their boundary layer passes the estimate's sample-to-sample noise at a gain of
+    # hundreds (docs/control.md measures 0.02 s).
+    ftc_smoothing: float = 0.0
     loss_bound: float = 0.95             # largest ρ̂ compensated
+    # per actuator, in the model's torque units: what it can deliver (every law saturates; the
+    # default is the range the C accepts, which no run reaches).
+    tau_max: tuple[float, ...] = (TORQUE_LIMIT,) * N_JOINTS
     # Switch: membership falls from 1 at the threshold to 0 at (1 + band) · threshold.
     switch_band: float = 1.0
     switch_recovery_rate: float = 0.02   # 1/s: how fast a held residual may fall
@@ -283,6 +291,33 @@ class ControlLaws:
             v.append(Cd @ xj + Dd @ yj)
         return ca.Function("hinf_law", [xc, e, edot], [ca.vertcat(*xc_next), ca.vertcat(*v)],
                            ["xc", "e", "edot"], ["xc_next", "v_fb"])
+
+    def smoothed_command(self, v_last, v_law):
+        """(command, memory): the sliding-mode command through a first-order low-pass of time
+        constant ``ftc_smoothing`` (exact discretisation at Te), clipped to the accelerations
+        the state accepts, and what the state keeps of it (None without the low-pass: the
+        controller's state then has no ``v_ftc``). The boundary layer's gain (ntsm_gain / ntsm_boundary = 800 rad/s² per rad)
+        passes the estimate's sample-to-sample noise into the torque; the low-pass takes the part
+        above ~30 Hz out and leaves the law's response to a fault (tens of ms) as it was."""
+        T = self.options.ftc_smoothing
+        if T == 0:
+            return v_law, None  # nothing to remember: the state has no such field
+        a = math.exp(-self.arm.Te / T)
+        v = ca.fmin(ca.fmax(a * v_last + (1.0 - a) * v_law, -ACCELERATION_LIMIT),
+                    ACCELERATION_LIMIT)
+        return v, v
+
+    @property
+    def limits_torque(self) -> bool:
+        """Whether ``tau_max`` is below the range the C accepts anyway (the default): only
+        then can an actuator saturate, and the H∞ states need their anti-windup."""
+        return min(self.options.tau_max) < TORQUE_LIMIT
+
+    def torque_limit(self, tau):
+        """τ clipped per actuator to ±``tau_max``: what every law's torque becomes, so what the
+        filter is told was applied."""
+        limit = ca.DM(self.options.tau_max)
+        return ca.fmin(ca.fmax(tau, -limit), limit)
 
     def sliding_mode_law(self, surface: str) -> ca.Function:
         """(e, edot, alpha_ref) -> v, the acceleration the sliding-mode law asks for.

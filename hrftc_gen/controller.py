@@ -92,6 +92,8 @@ class ControllerStep:
             Field("k", 1, "filter steps taken"),
             Field("tau", N_JOINTS, "torque of the last step, applied until the next"),
             Field("xc", order * N_JOINTS, "H-infinity controller states, per joint"),
+            *([Field("v_ftc", N_JOINTS, "rad/s^2: the sliding-mode law's command, low-pass filtered")]
+              if self.laws.options.ftc_smoothing > 0 else []),
             Field("held", N_JOINTS, "held residuals the switch reads"),
             Field("rejoin", 3 * N_JOINTS,
                   "re-join of the reference after a jump of the estimate: error, rate, time"),
@@ -267,6 +269,8 @@ class ControllerStep:
         P0, Q0, R0 = ca.vertsplit(settings["start"])
         parts = self._start(ca.SX.zeros(N_STATES), P0, Q0, R0, settings["threshold"],
                             settings["warmup"], settings["law"])
+        if "v_ftc" in s:  # kept where usable (else 0): no dip in a sliding-mode torque
+            parts["v_ftc"] = s["v_ftc"]
         measured = measured_channels(y)
         x_old = kept("x_hat", ca.vertcat(theta_ref, omega_ref, ca.SX.zeros(n - N_STATES)))
         x_hat, variances = [], []
@@ -365,25 +369,30 @@ class ControllerStep:
         edot = omega - (omega_ref + offset[N_JOINTS:2 * N_JOINTS])
         alpha_d = alpha_ref + offset[2 * N_JOINTS:]
         xc, v_hinf = laws.hinf_law(xc_last, e, edot)
-        v_ftc = ca.if_else(law == 3, laws.smc_law(e, edot, alpha_d),
+        v_law = ca.if_else(law == 3, laws.smc_law(e, edot, alpha_d),
                            laws.ntsm_law(e, edot, alpha_d))
+        v_ftc, v_kept = laws.smoothed_command(s.get("v_ftc"), v_law)
         compensated = (1.0 - membership) * rho_hat
         tau_hinf = laws.feedback_linearisation(theta, omega, alpha_d + v_hinf,
                                                zeros(N_JOINTS))
         tau_ftc = laws.feedback_linearisation(theta, omega, v_ftc, compensated)
-        # Within what the plant and the next step accept (a compensation 1 / (1 - rho) of a
-        # wild loss estimate would ask for more): far beyond any torque a run asks for.
         # While a joint re-joins, the sliding-mode law holds it on the re-joined reference: the
         # coupling of a fast re-join disturbs the other joints more than the H∞ law rejects.
         T = laws.options.rejoin_time
         phi = ca.vertcat(*[ca.if_else(rejoin[2 * N_JOINTS + j] < T, 0.0, phi1)
                            for j in range(N_JOINTS)])
-        tau = ca.fmin(ca.fmax(phi * tau_hinf + (1.0 - phi) * tau_ftc, accepted.TORQUES.low),
-                      accepted.TORQUES.high)
+        wanted = phi * tau_hinf + (1.0 - phi) * tau_ftc
+        tau = laws.torque_limit(wanted)
+        if laws.limits_torque:
+            # Anti-windup: while an actuator saturates, the H∞ states hold (conditional
+            # integration); the arm cannot follow what they would integrate.
+            saturated = ca.mmax(ca.fabs(wanted - tau)) > 0
+            xc = ca.if_else(saturated, xc_last, xc)
         active = ca.if_else(phi1 >= 1.0, ACTIVE_HINF,
                             ca.if_else(phi1 <= 0.0, ACTIVE_FTC, ACTIVE_BLEND))
 
-        return ({"tau": tau, "xc": xc, "held": held, "rejoin": rejoin},
+        kept = {} if v_kept is None else {"v_ftc": v_kept}
+        return ({"tau": tau, "xc": xc, **kept, "held": held, "rejoin": rejoin},
                 {"x_hat": x_hat[:N_STATES], "rho_hat": rho_hat, "alarm": alarm, "phi1": phi1,
                  "active_law": active})
 
@@ -410,7 +419,7 @@ class ControllerStep:
         diagnosed = ca.if_else(s["law"] == 1, ca.MX.zeros(N_JOINTS), (1.0 - membership) * rho_hat)
         tau = laws.feedback_linearisation(theta, ca.MX.zeros(N_JOINTS), ca.MX.zeros(N_JOINTS),
                                           diagnosed)
-        return ca.Function(self.hold_name, [state], [tau], ["state"], ["tau"])
+        return ca.Function(self.hold_name, [state], [laws.torque_limit(tau)], ["state"], ["tau"])
 
     def initial_state(self, x_hat0, P0: float, Q0: float, R0: float, threshold: float,
                       warmup: float, law: str) -> np.ndarray:

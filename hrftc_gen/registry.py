@@ -254,6 +254,7 @@ def _controller_entries(step: ControllerStep) -> tuple[Emitted, ...]:
     order = step.laws.hinf.order
     parts = {"tau": SIGNAL_DOMAINS["tau"],
              "xc": Box((-1.0,) * order * N_JOINTS, (1.0,) * order * N_JOINTS),
+             "v_ftc": SIGNAL_DOMAINS["alpha"],
              "held": Box((0.0,) * N_JOINTS, (0.5,) * N_JOINTS), "threshold": THRESHOLDS,
              "warmup": Box((0.0,), (3.0,)), "law": Choice(tuple(range(len(LAWS)))),
              "start": Box((1e-3, 1e-10, 1e-10), (10.0, 1e-4, 1e-2)),

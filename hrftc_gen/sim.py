@@ -641,6 +641,57 @@ def actuator_outcomes(scenario: Scenario, t: np.ndarray, alarm: np.ndarray,
 RECOVERY_BOUND = 0.01  # rad: the issue's |e| bound
 RECOVERY_WINDOW = 0.1  # s: trailing RMS window of the error
 RECOVERY_HOLD = 0.2    # s: the error must stay recovered this long
+SMOOTHNESS_WINDOW = 21  # samples: the torque's sample-to-sample part is τ less this centred mean
+
+
+class _TorqueSmoothness:
+    """Per actuator, the torque's sample-to-sample part (τ less its centred mean over
+    :data:`SMOOTHNESS_WINDOW` samples) as a share of the torque's RMS, over two periods: after
+    the warm-up while the switch has not yet left the H∞ law (``before_switch``), and from the
+    first sample after the warm-up with φ1 < 1 on (``after_switch``). The last half-window of
+    a run, whose mean is not centred, is left out. Streamed: each sum is the whole run's."""
+
+    def __init__(self):
+        self.mean = _MovingMean(SMOOTHNESS_WINDOW)
+        self.rows = np.empty((0, N_JOINTS))  # τ of the samples whose mean is not given yet
+        self.periods = np.empty(0, dtype=int)  # their period: -1 neither, 0 before, 1 after
+        self.since = 0  # sample index of rows[0]
+        self.switched = False
+        self.sums = {period: (np.zeros(N_JOINTS), np.zeros(N_JOINTS)) for period in (0, 1)}
+
+    def add(self, tau: np.ndarray, phi1: np.ndarray, after_warmup: np.ndarray) -> None:
+        left = after_warmup & (phi1 < 1.0)
+        first_left = int(np.argmax(left)) if (left.any() and not self.switched) else None
+        period = np.where(after_warmup, 0 if not self.switched else 1, -1)
+        if first_left is not None:
+            period[first_left:] = np.where(after_warmup[first_left:], 1, -1)
+            self.switched = True
+        self.rows = np.vstack([self.rows, tau])
+        self.periods = np.concatenate([self.periods, period])
+        self._take(*self.mean.add(tau))
+
+    def _take(self, first: int, means: np.ndarray) -> None:
+        if not len(means):
+            return
+        at = slice(first - self.since, first - self.since + len(means))
+        tau, period = self.rows[at], self.periods[at]
+        for p, (wiggle, power) in self.sums.items():
+            mine = period == p
+            self.sums[p] = (_add_rows(wiggle, (tau[mine] - means[mine]) ** 2),
+                            _add_rows(power, tau[mine] ** 2))
+        drop = at.stop
+        self.rows, self.periods, self.since = self.rows[drop:], self.periods[drop:], first + len(means)
+
+    def result(self) -> dict:
+        first, means = self.mean.finish()
+        keep = max(0, len(means) - SMOOTHNESS_WINDOW // 2)  # the last half-window: not centred
+        self._take(first, means[:keep])
+        out = {}
+        for p, name in ((0, "before_switch"), (1, "after_switch")):
+            wiggle, power = self.sums[p]
+            out[name] = ([float(v) for v in np.sqrt(wiggle / power)] if np.all(power > 0)
+                         else None)
+        return out
 
 
 def chunk_alarms(chunk: Chunk, threshold: float, warmup: float) -> np.ndarray:
@@ -1077,6 +1128,7 @@ class _ControlSummary:
         self.effort = _PlannedSum(planned_after_warmup)
         self.phi1_min, self.phi1_before = None, np.empty(0)
         self.switch_to_ftc, self.switch_to_hinf = [], []
+        self.smoothness = _TorqueSmoothness()
         self.samples = 0
 
     def add(self, truth: Truth, log: ControllerLog, error: np.ndarray,
@@ -1100,6 +1152,7 @@ class _ControlSummary:
             self.phi1_min = least if self.phi1_min is None else min(self.phi1_min, least)
         self.tracking.add(error[after_warmup] ** 2)
         self.effort.add(effort[after_warmup])
+        self.smoothness.add(truth.tau, log.phi1, after_warmup)
         phi1 = np.concatenate([self.phi1_before, log.phi1])
         shift = 1 - len(self.phi1_before)  # from a transition's index in phi1 to its sample in t
         self.switch_to_ftc += [round(float(v), 9) for v in
@@ -1138,6 +1191,7 @@ class _ControlSummary:
             "phi1_min_after_warmup": self.phi1_min if warm else None,
             "switch_to_ftc": self.switch_to_ftc,
             "switch_to_hinf": self.switch_to_hinf,
+            "torque_sample_to_sample": self.smoothness.result(),
         }
 
 
