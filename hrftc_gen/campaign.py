@@ -71,12 +71,13 @@ from .files import check_writable, write_file
 from .model import N_JOINTS
 from .scenario import Detector, Fault, NoisePhase, Scenario, load_scenario
 from .sim import (CLOSED_LOOP_ESTIMATORS, ControllerLog, Estimates, Truth, actuator_outcomes,
-                  alarms, batch_closed_loops, batch_estimations)
+                  alarms, batch_closed_loops, batch_estimations, control_figures,
+                  torque_sample_to_sample)
 from .tomlfile import TableReader, load_packaged_or_file
 
 PACKAGED_CAMPAIGNS = ("robustness-small", "paper-noise", "generalisation",
                       "generalisation-tuning", "generalisation-healthy",
-                      "generalisation-healthy-tuning", "generalisation-glitches")
+                      "generalisation-healthy-tuning", "generalisation-glitches", "ftc-comparison")
 AXES = ("actuator", "loss", "fault_time", "process", "measurement", "x0_offset")
 #: Defaults of axes a spec does not name (fault_time: see :meth:`CampaignSpec.default`).
 AXIS_DEFAULTS = {"actuator": 1, "loss": 0.0, "process": 1e-5, "measurement": 1e-5,
@@ -88,8 +89,14 @@ METRICS = {
     "estimation": ("estimated_loss", "estimation_error"),
     "false_alarm": ("false_alarm", "peak_residual_healthy"),
     "tracking": ("tracking_rms_before", "tracking_rms_after", "tracking_rms_second_after"),
-    "torque": ("peak_torque", "peak_torque_after"),
+    "torque": ("peak_torque", "peak_torque_after", "torque_sample_to_sample_before",
+               "torque_sample_to_sample_after"),
+    "recovery": ("recovery_time", "effort_second_after"),
 }
+#: What a spec without ``metrics`` collects: all but the recovery, whose bound (1.5 × the
+#: faulted joint's usual error over the run) suits laws that recover; for a law that does not
+#: (H∞ alone after a large loss) the usual error is the degraded one and it "recovers" at once.
+DEFAULT_METRICS = tuple(name for name in METRICS if name != "recovery")
 IDENTITY = ("run", "draw", "controller", "seed") + AXES
 TOP_KEYS = ("name", "description", "extends", "base", "duration", "warmup", "controllers",
             "estimator", "threshold", "repeats", "seed", "chunk", "metrics", "grid", "random",
@@ -106,7 +113,7 @@ FAMILY_COLUMNS = (
     "false_alarm", "false_alarms", "first_false_alarm", "healthy_time", "peak_residual_healthy",
     "process", "measurement", "process_max", "measurement_max", "noise_changes",
     "process_change", "measurement_change", "glitches",
-    "finite", "status", "tracking_rms", "peak_torque")
+    "finite", "status", "tracking_rms", "peak_torque", "torque_sample_to_sample")
 #: The most runs a spec may ask for: 74 times the largest packaged spec (13,500 runs); about
 #: 5 core-hours of robustness-small's 6 s runs; and a table of a few hundred MB, which the merge
 #: and the report hold in memory (10^8 runs would be 20 core-days and tens of GB).
@@ -294,7 +301,7 @@ def spec_from_dict(data: dict, where: str) -> CampaignSpec:
     repeats = root.integer("repeats", 1, low=1, high=MAX_RUNS)
     seed = root.integer("seed", 1, low=0, high=2 ** 32 - 1)
     chunk = root.integer("chunk", 32, low=1, high=4096)
-    metrics = _strings(root, "metrics", tuple(METRICS), tuple(METRICS))
+    metrics = _strings(root, "metrics", DEFAULT_METRICS, tuple(METRICS))
 
     grid_table, random_table = root.sub("grid"), root.sub("random")
     grid_table.reject_unknown(AXES)
@@ -451,6 +458,17 @@ def run_metrics(spec: CampaignSpec, scenario: Scenario, values: dict, truth: Tru
         tau = np.abs(truth.tau[:-1])
         out["peak_torque"] = float(tau.max())
         out["peak_torque_after"] = float(tau[after[:-1]].max()) if faulted else nan
+        # the largest over the actuators, before the fault and from it on
+        shares = torque_sample_to_sample(truth.tau[:-1], after[:-1], warm[:-1])
+        for name, share in zip(("before", "after"), shares):
+            out[f"torque_sample_to_sample_{name}"] = max(share) if share else nan
+    if "recovery" in spec.metrics:
+        # the run's summary: from the fault until the faulted joint's error is back to its
+        # usual level (docs/interfaces.md), and ∫‖τ‖² dt in the second after it
+        fault = control_figures(scenario, truth, log)["faults"] if faulted else [{}]
+        recovery = fault[0].get("recovery_time")
+        out["recovery_time"] = nan if recovery is None else recovery
+        out["effort_second_after"] = fault[0].get("effort_next_second", nan)
     return out
 
 
@@ -462,7 +480,8 @@ def family_rows(config: GeneratorConfig, scenario: Scenario, truth: Truth,
     such alarms that began (rising edges), ``healthy_time`` the seconds it was healthy with
     the detector armed; the excitation (:mod:`hrftc_gen.excitation`) of a fault over the 30 ms,
     50 ms and 1 s after it; the noise columns are the run's (its first levels, largest levels,
-    number of changes and the largest factor of one change)."""
+    number of changes and the largest factor of one change); ``torque_sample_to_sample`` is the
+    actuator's share over the run after the warm-up (:func:`~hrftc_gen.sim.torque_sample_to_sample`)."""
     t, Te = truth.t, truth.t[1] - truth.t[0]
     warm = t >= scenario.detector.warmup - 1e-12
     arm = config.plant()
@@ -483,6 +502,8 @@ def family_rows(config: GeneratorConfig, scenario: Scenario, truth: Truth,
               "peak_torque": float(np.nanmax(np.abs(truth.tau[:-1]))), **noise}
     residual = estimates.residual
     nan, rows = float("nan"), []
+    smoothness, _ = torque_sample_to_sample(truth.tau[:-1], np.zeros(len(t) - 1, dtype=bool),
+                                            warm[:-1])
     for j, (fault, detected, estimate, _) in enumerate(outcomes):
         healthy = warm & (t < (fault.time - 1e-12 if fault else np.inf))
         alarm = log.alarm[:, j] & healthy
@@ -500,7 +521,8 @@ def family_rows(config: GeneratorConfig, scenario: Scenario, truth: Truth,
                "first_false_alarm": float(t[onsets[0]]) if onsets.size else nan,
                "healthy_time": float(np.sum(healthy) * Te),
                "peak_residual_healthy": float(residual[healthy, j].max()) if healthy.any()
-               else nan, **shared}
+               else nan, **shared,
+               "torque_sample_to_sample": smoothness[j] if smoothness else nan}
         excitation = (fault_excitation(arm, t, truth.x, truth.tau, truth.process,
                                        truth.measurement, fault.actuator, fault.time, fault.loss)
                       if fault else {})

@@ -82,7 +82,11 @@ def summary_tables(spec: dict, t: dict[str, np.ndarray]) -> dict:
     first = spec["controllers"][0]
     mine = t["controller"] == first
     faulted = t["loss"] > 0
-    out = {"detection": [], "tracking": [], "false_alarms": []}
+    out = {"detection": [], "false_alarms": [],
+           "tracking": _per_law(spec, t, "tracking_rms_second_after"),
+           "smoothness": _per_law(spec, t, "torque_sample_to_sample_after"),
+           "recovery": _per_law(spec, t, "recovery_time"),
+           "effort": _per_law(spec, t, "effort_second_after")}
     if "detected" in t:
         for actuator in sorted(set(t["actuator"][faulted & mine].astype(int))):
             for loss, group in _groups(t["loss"][faulted & mine & (t["actuator"] == actuator)]):
@@ -97,20 +101,29 @@ def summary_tables(spec: dict, t: dict[str, np.ndarray]) -> dict:
                     "within_50ms": int(np.sum(delays[detected] <= DETECTION_WINDOW + 1e-9)),
                     "delay_ms": [1000 * v for v in _percentiles(delays[detected])],
                     "abs_error": _percentiles(errors[np.isfinite(errors)])})
-    if "tracking_rms_second_after" in t:
-        for actuator in sorted(set(t["actuator"][faulted].astype(int))):
-            for loss, group in _groups(t["loss"][faulted & (t["actuator"] == actuator)]):
-                rows = np.flatnonzero(faulted & (t["actuator"] == actuator))[group]
-                entry = {"actuator": actuator, "loss": loss}
-                for law in spec["controllers"]:
-                    values = t["tracking_rms_second_after"][rows][t["controller"][rows] == law]
-                    entry[law] = _percentiles(values[np.isfinite(values)])
-                out["tracking"].append(entry)
     if "false_alarm" in t:
         for label, band in _noise_bands(t["measurement"]):
             rows = band & mine
             out["false_alarms"].append({"noise": label, "runs": int(rows.sum()),
                                         "with_false_alarm": int(t["false_alarm"][rows].sum())})
+    return out
+
+
+def _per_law(spec: dict, t: dict[str, np.ndarray], column: str) -> list[dict]:
+    """Per actuator and loss group of the faulty runs, each controller's 10/50/90 percentiles
+    of ``column`` (none when the campaign did not collect it)."""
+    out = []
+    if column not in t:
+        return out
+    faulted = t["loss"] > 0
+    for actuator in sorted(set(t["actuator"][faulted].astype(int))):
+        for loss, group in _groups(t["loss"][faulted & (t["actuator"] == actuator)]):
+            rows = np.flatnonzero(faulted & (t["actuator"] == actuator))[group]
+            entry = {"actuator": actuator, "loss": loss}
+            for law in spec["controllers"]:
+                values = t[column][rows][t["controller"][rows] == law]
+                entry[law] = _percentiles(values[np.isfinite(values)])
+            out.append(entry)
     return out
 
 
@@ -183,20 +196,27 @@ def _figures(spec: dict, t: dict[str, np.ndarray], tables: dict) -> dict[str, by
         right.set_title("ROC over the threshold")
         right.legend(fontsize=8, title=legend_title, title_fontsize=8)
         figures["false-alarms.png"] = _png(fig)
-    if tables["tracking"]:
-        actuators = sorted({row["actuator"] for row in tables["tracking"]})
+    for key, name, label in (
+            ("tracking", "tracking.png", "tracking RMS, second after the fault (rad)"),
+            ("smoothness", "torque-smoothness.png",
+             "τ's sample-to-sample part after the fault\n(share of its RMS, largest actuator)"),
+            ("recovery", "recovery.png", "recovery time after the fault (s)"),
+            ("effort", "effort.png", "effort ∫‖τ‖² dt, second after the fault")):
+        if not tables[key]:
+            continue
+        actuators = sorted({row["actuator"] for row in tables[key]})
         fig, axes = plt.subplots(1, len(actuators), figsize=(4 * len(actuators), 3.4),
                                  sharey=True, squeeze=False)
         for ax, actuator in zip(axes[0], actuators):
-            rows = [r for r in tables["tracking"] if r["actuator"] == actuator]
+            rows = [r for r in tables[key] if r["actuator"] == actuator]
             for law in spec["controllers"]:
                 ax.plot([r["loss"] for r in rows], [r[law][1] for r in rows], "o-", label=law)
             ax.set_yscale("log")
             ax.set_title(f"actuator {actuator}")
             ax.set_xlabel("loss of effectiveness ρ")
-        axes[0][0].set_ylabel("tracking RMS, second after the fault (rad)")
+        axes[0][0].set_ylabel(label)
         axes[0][0].legend(fontsize=8)
-        figures["tracking.png"] = _png(fig)
+        figures[name] = _png(fig)
     return figures
 
 
@@ -231,12 +251,17 @@ def summary_markdown(spec: dict, t: dict[str, np.ndarray], tables: dict,
         lines += [f"| {r['noise']} | {r['runs']} | {r['with_false_alarm']} |"
                   for r in tables["false_alarms"]]
         lines.append("")
-    if tables["tracking"]:
+    for key, title in (("tracking", "Tracking in the second after the fault (median RMS, rad)"),
+                       ("smoothness", "The torque's sample-to-sample part after the fault"
+                                      " (median share of its RMS, largest actuator)"),
+                       ("recovery", "Recovery time after the fault (median, s)"),
+                       ("effort", "Effort in the second after the fault (median ∫‖τ‖² dt)")):
+        if not tables[key]:
+            continue
         laws = spec["controllers"]
-        lines += ["## Tracking in the second after the fault (median RMS, rad)", "",
-                  "| actuator | loss | " + " | ".join(laws) + " |",
+        lines += [f"## {title}", "", "| actuator | loss | " + " | ".join(laws) + " |",
                   "|---|---|" + "---|" * len(laws)]
-        for r in tables["tracking"]:
+        for r in tables[key]:
             lines.append(f"| {r['actuator']} | {r['loss']:.3g} | "
                          + " | ".join(_fmt(r[law][1], ".4f") for law in laws) + " |")
         lines.append("")

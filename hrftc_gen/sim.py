@@ -646,10 +646,10 @@ SMOOTHNESS_WINDOW = 21  # samples: the torque's sample-to-sample part is τ less
 
 class _TorqueSmoothness:
     """Per actuator, the torque's sample-to-sample part (τ less its centred mean over
-    :data:`SMOOTHNESS_WINDOW` samples) as a share of the torque's RMS, over two periods: after
-    the warm-up while the switch has not yet left the H∞ law (``before_switch``), and from the
-    first sample after the warm-up with φ1 < 1 on (``after_switch``). The last half-window of
-    a run, whose mean is not centred, is left out. Streamed: each sum is the whole run's."""
+    :data:`SMOOTHNESS_WINDOW` samples) as a share of the torque's RMS, over two periods after
+    the warm-up: before and from the first sample marked ``later`` on (the summary: φ1 < 1,
+    the switch has left the H∞ law; a campaign row: the fault). The last half-window of a
+    run, whose mean is not centred, is left out. Streamed: each sum is the whole run's."""
 
     def __init__(self):
         self.mean = _MovingMean(SMOOTHNESS_WINDOW)
@@ -659,8 +659,8 @@ class _TorqueSmoothness:
         self.switched = False
         self.sums = {period: (np.zeros(N_JOINTS), np.zeros(N_JOINTS)) for period in (0, 1)}
 
-    def add(self, tau: np.ndarray, phi1: np.ndarray, after_warmup: np.ndarray) -> None:
-        left = after_warmup & (phi1 < 1.0)
+    def add(self, tau: np.ndarray, later: np.ndarray, after_warmup: np.ndarray) -> None:
+        left = after_warmup & later
         first_left = int(np.argmax(left)) if (left.any() and not self.switched) else None
         period = np.where(after_warmup, 0 if not self.switched else 1, -1)
         if first_left is not None:
@@ -682,16 +682,26 @@ class _TorqueSmoothness:
         drop = at.stop
         self.rows, self.periods, self.since = self.rows[drop:], self.periods[drop:], first + len(means)
 
-    def result(self) -> dict:
+    def result(self) -> tuple[list[float] | None, list[float] | None]:
+        """The shares per actuator before and from the mark (None: an empty period)."""
         first, means = self.mean.finish()
         keep = max(0, len(means) - SMOOTHNESS_WINDOW // 2)  # the last half-window: not centred
         self._take(first, means[:keep])
-        out = {}
-        for p, name in ((0, "before_switch"), (1, "after_switch")):
+        out = []
+        for p in (0, 1):
             wiggle, power = self.sums[p]
-            out[name] = ([float(v) for v in np.sqrt(wiggle / power)] if np.all(power > 0)
-                         else None)
-        return out
+            out.append([float(v) for v in np.sqrt(wiggle / power)] if np.all(power > 0)
+                       else None)
+        return tuple(out)
+
+
+def torque_sample_to_sample(tau: np.ndarray, later: np.ndarray, after_warmup: np.ndarray
+                            ) -> tuple[list[float] | None, list[float] | None]:
+    """:class:`_TorqueSmoothness` of a whole run: per actuator, before and from the first
+    sample after the warm-up marked ``later``."""
+    smoothness = _TorqueSmoothness()
+    smoothness.add(tau, later, after_warmup)
+    return smoothness.result()
 
 
 def chunk_alarms(chunk: Chunk, threshold: float, warmup: float) -> np.ndarray:
@@ -1152,7 +1162,7 @@ class _ControlSummary:
             self.phi1_min = least if self.phi1_min is None else min(self.phi1_min, least)
         self.tracking.add(error[after_warmup] ** 2)
         self.effort.add(effort[after_warmup])
-        self.smoothness.add(truth.tau, log.phi1, after_warmup)
+        self.smoothness.add(truth.tau, log.phi1 < 1.0, after_warmup)
         phi1 = np.concatenate([self.phi1_before, log.phi1])
         shift = 1 - len(self.phi1_before)  # from a transition's index in phi1 to its sample in t
         self.switch_to_ftc += [round(float(v), 9) for v in
@@ -1191,8 +1201,19 @@ class _ControlSummary:
             "phi1_min_after_warmup": self.phi1_min if warm else None,
             "switch_to_ftc": self.switch_to_ftc,
             "switch_to_hinf": self.switch_to_hinf,
-            "torque_sample_to_sample": self.smoothness.result(),
+            "torque_sample_to_sample": dict(zip(("before_switch", "after_switch"),
+                                                self.smoothness.result())),
         }
+
+
+def control_figures(scenario: Scenario, truth: Truth, log: ControllerLog) -> dict:
+    """The ``control`` section of a closed-loop run's summary (recovery, effort, tracking,
+    switching, smoothness: :class:`_ControlSummary`) from the run held whole."""
+    after_warmup = truth.t >= scenario.detector.warmup - 1e-12
+    control = _ControlSummary(scenario, float(truth.t[1] - truth.t[0]),
+                              int(np.count_nonzero(after_warmup)), None)
+    control.add(truth, log, truth.x[:, :N_JOINTS] - truth.theta_ref, after_warmup)
+    return control.result()
 
 
 def summarize(scenario: Scenario, truth: Truth, estimates: Estimates,

@@ -27,6 +27,7 @@ repeats = 2
 seed = 5
 chunk = 3
 threshold = 0.04
+metrics = ["detection", "estimation", "false_alarm", "tracking", "torque", "recovery"]
 [grid]
 actuator = [1, 2]
 loss = [0.0, 0.5]
@@ -151,7 +152,7 @@ def test_report_draws_the_maps_and_the_summary(reference_run):
     report = out / "report"
     names = {p.name for p in report.iterdir()}
     assert {"detection-delay.png", "estimation-error.png", "false-alarms.png", "tracking.png",
-            "summary.md"} <= names
+            "torque-smoothness.png", "recovery.png", "effort.png", "summary.md"} <= names
     summary = (report / "summary.md").read_text()
     assert "| actuator | loss | runs | detected |" in summary and "hinf" in summary
     table = read_table(out / TABLE_FILE)
@@ -159,6 +160,13 @@ def test_report_draws_the_maps_and_the_summary(reference_run):
     faulted = table["loss"] > 0
     assert np.all(np.isnan(table["fault_time"][~faulted]))
     assert np.all(np.isnan(table["detection_delay"][~faulted]))
+    # the torque's sample-to-sample share before and from the fault, its effort after it
+    assert np.all(table["torque_sample_to_sample_before"] > 0)
+    assert np.all(table["torque_sample_to_sample_after"][faulted] > 0)
+    assert np.all(np.isnan(table["torque_sample_to_sample_after"][~faulted]))
+    assert np.all(table["effort_second_after"][faulted] > 0)
+    assert np.all(np.isnan(table["recovery_time"][~faulted]))
+    assert "sample-to-sample part after the fault" in summary
 
 
 @pytest.fixture

@@ -12,7 +12,8 @@ from hrftc_gen.config import config_from_dict
 from hrftc_gen.control import ControlLaws
 from hrftc_gen.errors import InputError
 from hrftc_gen.scenario import load_scenario
-from hrftc_gen.sim import SMOOTHNESS_WINDOW, _TorqueSmoothness, run_closed_loop
+from hrftc_gen.sim import (SMOOTHNESS_WINDOW, _TorqueSmoothness, run_closed_loop,
+                           torque_sample_to_sample)
 
 THRESHOLD = 0.045
 
@@ -59,25 +60,18 @@ def test_smoothness_is_the_same_streamed_and_whole():
     tau = rng.normal(size=(1000, 3)) + np.linspace(0, 5, 1000)[:, None]
     phi1 = np.where(np.arange(1000) < 400, 1.0, 0.3)
     warm = np.arange(1000) >= 100
-    whole = _TorqueSmoothness()
-    whole.add(tau, phi1, warm)
+    later = phi1 < 1
     streamed = _TorqueSmoothness()
     for start in range(0, 1000, 37):
-        streamed.add(tau[start:start + 37], phi1[start:start + 37], warm[start:start + 37])
-    assert whole.result() == streamed.result()
+        streamed.add(tau[start:start + 37], later[start:start + 37], warm[start:start + 37])
+    assert torque_sample_to_sample(tau, later, warm) == streamed.result()
     # against numpy: the centred mean, the last half-window left out
     kernel = np.ones(SMOOTHNESS_WINDOW) / SMOOTHNESS_WINDOW
     mean = np.stack([np.convolve(c, kernel, "same") for c in tau.T], axis=1)
     keep = np.arange(1000) < 1000 - SMOOTHNESS_WINDOW // 2
     after = (np.arange(1000) >= 400) & keep
     expected = np.sqrt(((tau - mean)[after] ** 2).sum(0) / (tau[after] ** 2).sum(0))
-    assert np.allclose(smoothness_of(tau, phi1, warm)["after_switch"], expected)
-
-
-def smoothness_of(tau, phi1, warm):
-    summary = _TorqueSmoothness()
-    summary.add(tau, phi1, warm)
-    return summary.result()
+    assert np.allclose(torque_sample_to_sample(tau, later, warm)[1], expected)
 
 
 @pytest.fixture(scope="module")
