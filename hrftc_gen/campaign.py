@@ -481,7 +481,8 @@ def family_rows(config: GeneratorConfig, scenario: Scenario, truth: Truth,
     the detector armed; the excitation (:mod:`hrftc_gen.excitation`) of a fault over the 30 ms,
     50 ms and 1 s after it; the noise columns are the run's (its first levels, largest levels,
     number of changes and the largest factor of one change); ``torque_sample_to_sample`` is the
-    actuator's share over the run after the warm-up (:func:`~hrftc_gen.sim.torque_sample_to_sample`)."""
+    actuator's share over the run after the warm-up
+    (:func:`~hrftc_gen.sim.torque_sample_to_sample`)."""
     t, Te = truth.t, truth.t[1] - truth.t[0]
     warm = t >= scenario.detector.warmup - 1e-12
     arm = config.plant()

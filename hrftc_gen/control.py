@@ -296,9 +296,10 @@ class ControlLaws:
         """(command, memory): the sliding-mode command through a first-order low-pass of time
         constant ``ftc_smoothing`` (exact discretisation at Te), clipped to the accelerations
         the state accepts, and what the state keeps of it (None without the low-pass: the
-        controller's state then has no ``v_ftc``). The boundary layer's gain (ntsm_gain / ntsm_boundary = 800 rad/s² per rad)
-        passes the estimate's sample-to-sample noise into the torque; the low-pass takes the part
-        above ~30 Hz out and leaves the law's response to a fault (tens of ms) as it was."""
+        controller's state then has no ``v_ftc``). The boundary layer's gain (ntsm_gain /
+        ntsm_boundary = 800 rad/s² per rad) passes the estimate's sample-to-sample noise into
+        the torque; a low-pass of 20 ms takes out most of what changes within 21 samples and
+        slows the law's response to a fault by about as much (docs/control.md)."""
         T = self.options.ftc_smoothing
         if T == 0:
             return v_law, None  # nothing to remember: the state has no such field
@@ -315,7 +316,9 @@ class ControlLaws:
 
     def torque_limit(self, tau):
         """τ clipped per actuator to ±``tau_max``: what every law's torque becomes, so what the
-        filter is told was applied."""
+        filter is told was applied. The default, the range the C accepts, also keeps τ inside
+        the next step's contract (a compensation 1 / (1 − ρ̃) of a wild loss estimate would
+        ask for more)."""
         limit = ca.DM(self.options.tau_max)
         return ca.fmin(ca.fmax(tau, -limit), limit)
 

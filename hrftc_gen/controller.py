@@ -92,7 +92,8 @@ class ControllerStep:
             Field("k", 1, "filter steps taken"),
             Field("tau", N_JOINTS, "torque of the last step, applied until the next"),
             Field("xc", order * N_JOINTS, "H-infinity controller states, per joint"),
-            *([Field("v_ftc", N_JOINTS, "rad/s^2: the sliding-mode law's command, low-pass filtered")]
+            *([Field("v_ftc", N_JOINTS,
+                     "rad/s^2: the sliding-mode law's command, low-pass filtered")]
               if self.laws.options.ftc_smoothing > 0 else []),
             Field("held", N_JOINTS, "held residuals the switch reads"),
             Field("rejoin", 3 * N_JOINTS,

@@ -679,8 +679,9 @@ class _TorqueSmoothness:
             mine = period == p
             self.sums[p] = (_add_rows(wiggle, (tau[mine] - means[mine]) ** 2),
                             _add_rows(power, tau[mine] ** 2))
-        drop = at.stop
-        self.rows, self.periods, self.since = self.rows[drop:], self.periods[drop:], first + len(means)
+        drop = at.stop  # given out: no later mean needs these samples' own values
+        self.rows, self.periods = self.rows[drop:], self.periods[drop:]
+        self.since = first + len(means)
 
     def result(self) -> tuple[list[float] | None, list[float] | None]:
         """The shares per actuator before and from the mark (None: an empty period)."""
