@@ -123,9 +123,15 @@ def control_figures(run, comparisons: dict, summary: dict,
     axes[0].set_title(f"{title}: tracking")
     figures["tracking.png"] = png_bytes(fig)
 
+    shares = summary["control"]["torque_sample_to_sample"]
     fig, axes = plt.subplots(N_JOINTS, 1, sharex=True, figsize=(8, 7))
     for j, ax in enumerate(axes):
-        ax.plot(*run.curve("tau", j), lw=0.6, label=f"tau{j + 1} ({LAW_NAMES[law]})")
+        parts = [f"{shares[key][j]:.1%} {when}" for key, when in
+                 (("before_switch", "before"), ("after_switch", "after the switch"))
+                 if shares[key] is not None]
+        smoothness = f"; sample-to-sample part {' / '.join(parts)}" if parts else ""
+        ax.plot(*run.curve("tau", j), lw=0.6,
+                label=f"tau{j + 1} ({LAW_NAMES[law]}){smoothness}")
         for k, instant in enumerate(switches):
             ax.axvline(instant, color="tab:red", lw=0.8, ls=":",
                        label="switch to the FTC law" if k == 0 else None)

@@ -648,26 +648,34 @@ class _TorqueSmoothness:
     """Per actuator, the torque's sample-to-sample part (τ less its centred mean over
     :data:`SMOOTHNESS_WINDOW` samples) as a share of the torque's RMS, over two periods after
     the warm-up: before and from the first sample marked ``later`` on (the summary: φ1 < 1,
-    the switch has left the H∞ law; a campaign row: the fault). The last half-window of a
-    run, whose mean is not centred, is left out. Streamed: each sum is the whole run's."""
+    the switch has left the H∞ law; a campaign row: the fault). Left out: the samples within
+    half a window of the mark, whose means mix the two periods (a switch steps the torque),
+    and the last half-window of a run, whose mean is not centred. Streamed: each sum is the
+    whole run's."""
 
     def __init__(self):
         self.mean = _MovingMean(SMOOTHNESS_WINDOW)
         self.rows = np.empty((0, N_JOINTS))  # τ of the samples whose mean is not given yet
         self.periods = np.empty(0, dtype=int)  # their period: -1 neither, 0 before, 1 after
         self.since = 0  # sample index of rows[0]
-        self.switched = False
+        self.mark = None  # sample index of the first sample marked
         self.sums = {period: (np.zeros(N_JOINTS), np.zeros(N_JOINTS)) for period in (0, 1)}
 
     def add(self, tau: np.ndarray, later: np.ndarray, after_warmup: np.ndarray) -> None:
+        start = self.since + len(self.rows)  # sample index of tau[0]
         left = after_warmup & later
-        first_left = int(np.argmax(left)) if (left.any() and not self.switched) else None
-        period = np.where(after_warmup, 0 if not self.switched else 1, -1)
-        if first_left is not None:
+        period = np.where(after_warmup, 0 if self.mark is None else 1, -1)
+        if self.mark is None and left.any():
+            first_left = int(np.argmax(left))
             period[first_left:] = np.where(after_warmup[first_left:], 1, -1)
-            self.switched = True
+            self.mark = start + first_left
         self.rows = np.vstack([self.rows, tau])
         self.periods = np.concatenate([self.periods, period])
+        if self.mark is not None:  # the samples near the mark still waiting for their mean
+            half = SMOOTHNESS_WINDOW // 2
+            low = max(0, self.mark - half - self.since)
+            high = max(0, self.mark + half + 1 - self.since)
+            self.periods[low:high] = -1
         self._take(*self.mean.add(tau))
 
     def _take(self, first: int, means: np.ndarray) -> None:

@@ -68,10 +68,21 @@ def test_smoothness_is_the_same_streamed_and_whole():
     # against numpy: the centred mean, the last half-window left out
     kernel = np.ones(SMOOTHNESS_WINDOW) / SMOOTHNESS_WINDOW
     mean = np.stack([np.convolve(c, kernel, "same") for c in tau.T], axis=1)
-    keep = np.arange(1000) < 1000 - SMOOTHNESS_WINDOW // 2
-    after = (np.arange(1000) >= 400) & keep
+    half, k = SMOOTHNESS_WINDOW // 2, np.arange(1000)
+    keep = (k < 1000 - half) & (np.abs(k - 400) > half)  # not near the end or the mark
+    after = (k >= 400) & keep
+    before = (k >= 100) & (k < 400) & keep
     expected = np.sqrt(((tau - mean)[after] ** 2).sum(0) / (tau[after] ** 2).sum(0))
     assert np.allclose(torque_sample_to_sample(tau, later, warm)[1], expected)
+    expected = np.sqrt(((tau - mean)[before] ** 2).sum(0) / (tau[before] ** 2).sum(0))
+    assert np.allclose(torque_sample_to_sample(tau, later, warm)[0], expected)
+    # the mark at a chunk's edge: the samples before it were given out in the chunk before
+    for size in (400, 395, 405, 410, 411):
+        streamed = _TorqueSmoothness()
+        for start in range(0, 1000, size):
+            streamed.add(tau[start:start + size], later[start:start + size],
+                         warm[start:start + size])
+        assert torque_sample_to_sample(tau, later, warm) == streamed.result()
 
 
 @pytest.fixture(scope="module")
