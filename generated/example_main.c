@@ -145,7 +145,8 @@ int main(void) {
   y[1] = INFINITY;
   before = state;
   status = hrftc_step(&state, y, theta_ref, omega_ref, alpha_ref, &out);
-  same = memcmp(&state, &before, offsetof(hrftc_state, rejections)) == 0;
+  /* the reals up to the last one (gate_count): not the padding before the counters */
+  same = memcmp(&state, &before, offsetof(hrftc_state, gate_count) + sizeof state.gate_count) == 0;
   ok = status == HRFTC_ERR_NONFINITE_INPUT && same && out.rejections == 1;
   printf("hrftc_step with an infinite angle: %s; state %s, safe torque %+.3f %+.3f %+.3f\n",
          hrftc_status_string(status), same ? "unchanged" : "CHANGED", (double)out.tau[0],

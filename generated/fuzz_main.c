@@ -1198,7 +1198,8 @@ static void fuzz_entry(const entry* e, long calls, tally* t) {
 /* ---- hrftc_init / hrftc_step: closed loops with bad input mixed in ----------------------- */
 
 static int state_members_equal(const hrftc_state* a, const hrftc_state* b) {
-  return memcmp(a, b, offsetof(hrftc_state, rejections)) == 0;
+  /* the reals, not the padding a single-precision struct may have before its counters */
+  return memcmp(a, b, 422 * sizeof(hrftc_real)) == 0;
 }
 
 static void fuzz_struct_api(long calls, tally* t_init, tally* t_step, long* by_step_kind) {
@@ -1349,7 +1350,8 @@ static void fuzz_struct_api(long calls, tally* t_init, tally* t_step, long* by_s
 /* ---- hrftc_init_jukf / hrftc_step_jukf: closed loops with bad input mixed in ----------------------- */
 
 static int state_members_equal_jukf(const hrftc_jukf_state* a, const hrftc_jukf_state* b) {
-  return memcmp(a, b, offsetof(hrftc_jukf_state, rejections)) == 0;
+  /* the reals, not the padding a single-precision struct may have before its counters */
+  return memcmp(a, b, 268 * sizeof(hrftc_real)) == 0;
 }
 
 static void fuzz_struct_api_jukf(long calls, tally* t_init, tally* t_step, long* by_step_kind) {

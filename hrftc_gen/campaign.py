@@ -71,7 +71,7 @@ from .files import check_writable, write_file
 from .model import N_JOINTS
 from .scenario import Detector, Fault, NoisePhase, Scenario, load_scenario
 from .sim import (CLOSED_LOOP_ESTIMATORS, ControllerLog, Estimates, Truth, actuator_outcomes,
-                  alarms, batch_closed_loops, batch_estimations, control_figures,
+                  alarms, batch_closed_loops, batch_estimations, control_summary,
                   torque_sample_to_sample)
 from .tomlfile import TableReader, load_packaged_or_file
 
@@ -457,18 +457,23 @@ def run_metrics(spec: CampaignSpec, scenario: Scenario, values: dict, truth: Tru
     if "torque" in spec.metrics:
         tau = np.abs(truth.tau[:-1])
         out["peak_torque"] = float(tau.max())
-        out["peak_torque_after"] = float(tau[after[:-1]].max()) if faulted else nan
+        # NaN also for a fault after the run's last sample (a spec's fault_time may be there)
+        out["peak_torque_after"] = (float(tau[after[:-1]].max()) if faulted and after[:-1].any()
+                                    else nan)
         # the largest over the actuators, before the fault and from it on
         shares = torque_sample_to_sample(truth.tau[:-1], after[:-1], warm[:-1])
         for name, share in zip(("before", "after"), shares):
             out[f"torque_sample_to_sample_{name}"] = max(share) if share else nan
     if "recovery" in spec.metrics:
         # the run's summary: from the fault until the faulted joint's error is back to its
-        # usual level (docs/interfaces.md), and ∫‖τ‖² dt in the second after it
-        fault = control_figures(scenario, truth, log)["faults"] if faulted else [{}]
-        recovery = fault[0].get("recovery_time")
-        out["recovery_time"] = nan if recovery is None else recovery
-        out["effort_second_after"] = fault[0].get("effort_next_second", nan)
+        # usual level (docs/interfaces.md; inf: never within the run), and ∫‖τ‖² dt in the
+        # second after it
+        out["recovery_time"] = out["effort_second_after"] = nan
+        fault = control_summary(scenario, truth, log)["faults"][0] if faulted else {}
+        if fault.get("effort_next_second") is not None:  # the fault came within the run
+            recovery = fault["recovery_time"]
+            out["recovery_time"] = math.inf if recovery is None else recovery
+            out["effort_second_after"] = fault["effort_next_second"]
     return out
 
 

@@ -11,6 +11,10 @@ From ``DIR/runs.csv`` (:mod:`hrftc_gen.campaign`) into ``DIR/report/``:
   threshold a point, from each run's peak residuals;
 - ``tracking.png``: the tracking RMS in the second after the fault against loss size, per
   controller (HRFTC against H∞ alone on the same draws);
+- ``torque-smoothness.png``: the torque's sample-to-sample share after the fault (largest
+  actuator) against loss size, per controller;
+- ``recovery.png``, ``effort.png`` (a spec collecting ``recovery``): the recovery time and the
+  effort in the second after the fault, per controller;
 - ``summary.md``: the same as tables.
 
 The ROC is read off the closed-loop runs at the campaign's threshold: at another threshold the
@@ -111,7 +115,8 @@ def summary_tables(spec: dict, t: dict[str, np.ndarray]) -> dict:
 
 def _per_law(spec: dict, t: dict[str, np.ndarray], column: str) -> list[dict]:
     """Per actuator and loss group of the faulty runs, each controller's 10/50/90 percentiles
-    of ``column`` (none when the campaign did not collect it)."""
+    of ``column`` over its finite values (none when the campaign did not collect it), and
+    under ``"never"`` per controller how many are infinite (a recovery that did not come)."""
     out = []
     if column not in t:
         return out
@@ -119,10 +124,11 @@ def _per_law(spec: dict, t: dict[str, np.ndarray], column: str) -> list[dict]:
     for actuator in sorted(set(t["actuator"][faulted].astype(int))):
         for loss, group in _groups(t["loss"][faulted & (t["actuator"] == actuator)]):
             rows = np.flatnonzero(faulted & (t["actuator"] == actuator))[group]
-            entry = {"actuator": actuator, "loss": loss}
+            entry = {"actuator": actuator, "loss": loss, "never": {}}
             for law in spec["controllers"]:
                 values = t[column][rows][t["controller"][rows] == law]
                 entry[law] = _percentiles(values[np.isfinite(values)])
+                entry["never"][law] = int(np.sum(np.isinf(values)))
             out.append(entry)
     return out
 
@@ -144,9 +150,10 @@ def _figures(spec: dict, t: dict[str, np.ndarray], tables: dict) -> dict[str, by
     figures = {}
     actuators = sorted({row["actuator"] for row in tables["detection"]})
     if tables["detection"]:
-        for name, key, scale, label in (
-                ("detection-delay.png", "delay_ms", 1.0, "detection delay (ms)"),
-                ("estimation-error.png", "abs_error", 1.0, "|estimated loss − loss|")):
+        maps = [("detection-delay.png", "delay_ms", 1.0, "detection delay (ms)")]
+        if "estimation_error" in t:
+            maps.append(("estimation-error.png", "abs_error", 1.0, "|estimated loss − loss|"))
+        for name, key, scale, label in maps:
             fig, axes = plt.subplots(1, len(actuators), figsize=(4 * len(actuators), 3.4),
                                      sharey=True, squeeze=False)
             for ax, actuator in zip(axes[0], actuators):
@@ -254,16 +261,21 @@ def summary_markdown(spec: dict, t: dict[str, np.ndarray], tables: dict,
     for key, title in (("tracking", "Tracking in the second after the fault (median RMS, rad)"),
                        ("smoothness", "The torque's sample-to-sample part after the fault"
                                       " (median share of its RMS, largest actuator)"),
-                       ("recovery", "Recovery time after the fault (median, s)"),
+                       ("recovery", "Recovery time after the fault (median of the runs"
+                                    " that recovered, s; and how many never did)"),
                        ("effort", "Effort in the second after the fault (median ∫‖τ‖² dt)")):
         if not tables[key]:
             continue
         laws = spec["controllers"]
         lines += [f"## {title}", "", "| actuator | loss | " + " | ".join(laws) + " |",
                   "|---|---|" + "---|" * len(laws)]
+        def cell(r, law):
+            never = r["never"][law]
+            return _fmt(r[law][1], ".4f") + (f" ({never} never)" if never else "")
+
         for r in tables[key]:
             lines.append(f"| {r['actuator']} | {r['loss']:.3g} | "
-                         + " | ".join(_fmt(r[law][1], ".4f") for law in laws) + " |")
+                         + " | ".join(cell(r, law) for law in laws) + " |")
         lines.append("")
     finite = int(np.sum(t["finite"]))
     lines.append(f"Runs with every estimate finite: {finite} of {len(t['finite'])}.")

@@ -249,7 +249,8 @@ class ControllerStep:
         not measured and the estimate is usable, else the reference, with P0. Kept: the
         diagnosed losses where they are valid (in [0, 1)), with their old variance when that is
         usable and below P0 (else 0 with P0), the held residuals (so the switch and the
-        compensation) clipped to [0, 1], the gate counts. Restarted as at init: the noise
+        compensation) clipped to [0, 1], the low-passed sliding-mode command where the state
+        has one (0 where unusable), the gate counts. Restarted as at init: the noise
         estimates (Q0 I, R0 I: an adapted estimate from a corrupted memory is not to be
         trusted), the filter's memory and clock (so the detector's warm-up runs again), the H∞
         states. From that estimate the detector, switch and laws decide the torque as in a

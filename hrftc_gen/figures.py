@@ -126,10 +126,14 @@ def control_figures(run, comparisons: dict, summary: dict,
     shares = summary["control"]["torque_sample_to_sample"]
     fig, axes = plt.subplots(N_JOINTS, 1, sharex=True, figsize=(8, 7))
     for j, ax in enumerate(axes):
-        parts = [f"{shares[key][j]:.1%} {when}" for key, when in
-                 (("before_switch", "before"), ("after_switch", "after the switch"))
-                 if shares[key] is not None]
-        smoothness = f"; sample-to-sample part {' / '.join(parts)}" if parts else ""
+        before, after = shares["before_switch"], shares["after_switch"]
+        if before is not None and after is not None:
+            smoothness = f"{before[j]:.1%} before / {after[j]:.1%} after the switch"
+        elif before is not None or after is not None:  # no switch: one law throughout
+            smoothness = f"{(before or after)[j]:.1%} after the warm-up"
+        else:
+            smoothness = ""
+        smoothness = smoothness and f"; sample-to-sample part {smoothness}"
         ax.plot(*run.curve("tau", j), lw=0.6,
                 label=f"tau{j + 1} ({LAW_NAMES[law]}){smoothness}")
         for k, instant in enumerate(switches):

@@ -650,8 +650,8 @@ class _TorqueSmoothness:
     the warm-up: before and from the first sample marked ``later`` on (the summary: φ1 < 1,
     the switch has left the H∞ law; a campaign row: the fault). Left out: the samples within
     half a window of the mark, whose means mix the two periods (a switch steps the torque),
-    and the last half-window of a run, whose mean is not centred. Streamed: each sum is the
-    whole run's."""
+    and the first and last half-windows of a run, whose means are not centred. Streamed: each
+    sum is the whole run's."""
 
     def __init__(self):
         self.mean = _MovingMean(SMOOTHNESS_WINDOW)
@@ -669,6 +669,7 @@ class _TorqueSmoothness:
             first_left = int(np.argmax(left))
             period[first_left:] = np.where(after_warmup[first_left:], 1, -1)
             self.mark = start + first_left
+        period[:max(0, SMOOTHNESS_WINDOW // 2 - start)] = -1  # the first half-window: not centred
         self.rows = np.vstack([self.rows, tau])
         self.periods = np.concatenate([self.periods, period])
         if self.mark is not None:  # the samples near the mark still waiting for their mean
@@ -1215,7 +1216,7 @@ class _ControlSummary:
         }
 
 
-def control_figures(scenario: Scenario, truth: Truth, log: ControllerLog) -> dict:
+def control_summary(scenario: Scenario, truth: Truth, log: ControllerLog) -> dict:
     """The ``control`` section of a closed-loop run's summary (recovery, effort, tracking,
     switching, smoothness: :class:`_ControlSummary`) from the run held whole."""
     after_warmup = truth.t >= scenario.detector.warmup - 1e-12

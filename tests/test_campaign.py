@@ -242,3 +242,24 @@ def test_the_packaged_family_splits_tuning_from_validation_seeds():
         assert load_spec(validation).family == load_spec(tuning).family
     assert load_spec("generalisation-healthy").family.faults == (0, 0)
     assert load_spec("generalisation-glitches").family.glitches == (0, 3)
+
+
+def test_a_recovery_that_never_comes_is_counted_and_a_fault_past_the_end_is_empty(tmp_path):
+    # A fault within 0.2 s of the end cannot stay recovered for 0.2 s: never (inf), and the
+    # report says how many; a fault after the last sample is a row with empty cells.
+    for name, duration, fault_time in (("late", 3.0, 2.9), ("past", 2.5004, 2.5003)):
+        spec = tmp_path / f"{name}.toml"
+        spec.write_text(f'name = "{name}"\nbase = "paper-table2"\nduration = {duration}\n'
+                        'controllers = ["ntsm-ftc"]\nrepeats = 1\nseed = 3\nthreshold = 0.045\n'
+                        'metrics = ["torque", "recovery"]\n[grid]\nactuator = [1]\n'
+                        f'loss = [0.9]\nfault_time = [{fault_time}]\n')
+        out = tmp_path / name
+        run_campaign(load_spec(spec), out, workers=1, progress=False)
+        table = read_table(out / TABLE_FILE)
+        assert main(["campaign", "report", str(out)]) == 0
+        summary = (out / "report" / "summary.md").read_text()
+        if name == "late":
+            assert np.isinf(table["recovery_time"][0]) and table["effort_second_after"][0] > 0
+            assert "(1 never)" in summary
+        else:
+            assert np.isnan(table["recovery_time"][0]) and np.isnan(table["peak_torque_after"][0])

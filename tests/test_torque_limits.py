@@ -55,6 +55,12 @@ def test_the_state_holds_the_low_pass_only_when_there_is_one(default_config):
     assert "v_ftc" in [f.name for f in controller_step(smooth, "ajukf").layout]
 
 
+def test_a_steady_torque_has_no_sample_to_sample_part():
+    # the run's first and last half-windows, whose means are not centred, are left out
+    steady, k = np.full((600, 3), 10.0), np.arange(600)
+    assert torque_sample_to_sample(steady, k >= 300, k >= 0) == ([0.0] * 3, [0.0] * 3)
+
+
 def test_smoothness_is_the_same_streamed_and_whole():
     rng = np.random.default_rng(3)
     tau = rng.normal(size=(1000, 3)) + np.linspace(0, 5, 1000)[:, None]
@@ -69,7 +75,7 @@ def test_smoothness_is_the_same_streamed_and_whole():
     kernel = np.ones(SMOOTHNESS_WINDOW) / SMOOTHNESS_WINDOW
     mean = np.stack([np.convolve(c, kernel, "same") for c in tau.T], axis=1)
     half, k = SMOOTHNESS_WINDOW // 2, np.arange(1000)
-    keep = (k < 1000 - half) & (np.abs(k - 400) > half)  # not near the end or the mark
+    keep = (k >= half) & (k < 1000 - half) & (np.abs(k - 400) > half)  # not near an end, the mark
     after = (k >= 400) & keep
     before = (k >= 100) & (k < 400) & keep
     expected = np.sqrt(((tau - mean)[after] ** 2).sum(0) / (tau[after] ** 2).sum(0))
