@@ -231,6 +231,12 @@ def _fmt(value: float, digits: str = ".0f") -> str:
     return "-" if not np.isfinite(value) else format(value, digits)
 
 
+def _median_cell(row: dict, law: str) -> str:
+    """A :func:`_per_law` row's median for ``law``, and how many of its runs never got there."""
+    never = row["never"][law]
+    return _fmt(row[law][1], ".4f") + (f" ({never} never)" if never else "")
+
+
 def summary_markdown(spec: dict, t: dict[str, np.ndarray], tables: dict,
                      figures: list[str]) -> str:
     lines = [f"# Campaign `{spec['name']}`", "",
@@ -269,13 +275,9 @@ def summary_markdown(spec: dict, t: dict[str, np.ndarray], tables: dict,
         laws = spec["controllers"]
         lines += [f"## {title}", "", "| actuator | loss | " + " | ".join(laws) + " |",
                   "|---|---|" + "---|" * len(laws)]
-        def cell(r, law):
-            never = r["never"][law]
-            return _fmt(r[law][1], ".4f") + (f" ({never} never)" if never else "")
-
         for r in tables[key]:
             lines.append(f"| {r['actuator']} | {r['loss']:.3g} | "
-                         + " | ".join(cell(r, law) for law in laws) + " |")
+                         + " | ".join(_median_cell(r, law) for law in laws) + " |")
         lines.append("")
     finite = int(np.sum(t["finite"]))
     lines.append(f"Runs with every estimate finite: {finite} of {len(t['finite'])}.")

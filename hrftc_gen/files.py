@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import tempfile
@@ -68,6 +69,20 @@ def replace_folder(files: dict[str, bytes], out_dir: str | Path,
     error message).
     """
     out_dir = Path(out_dir)
+    with staged_folder(out_dir, is_ours, what) as stage:
+        for name, data in files.items():
+            target = stage / name
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_bytes(data)
+    return out_dir
+
+
+@contextlib.contextmanager
+def staged_folder(out_dir: Path, is_ours: Callable[[Path], bool], what: str):
+    """A sibling scratch folder to write ``out_dir``'s new contents into (as a long run writes
+    them, as it goes), put in place of ``out_dir`` when the block ends (:func:`swap_in`) and
+    removed if it raises. ``out_dir`` must be replaceable (:func:`check_replaceable`) before
+    and again at the swap: the writing may take a while. An OSError is an InputError."""
     check_replaceable(out_dir, is_ours, what)
     parent = out_dir.resolve().parent
     try:
@@ -76,15 +91,15 @@ def replace_folder(files: dict[str, bytes], out_dir: str | Path,
     except OSError as exc:
         raise InputError(f"{out_dir}: cannot write there ({exc.strerror})") from None
     try:
-        for name, data in files.items():
-            target = stage / name
-            target.parent.mkdir(parents=True, exist_ok=True)
-            target.write_bytes(data)
+        yield stage
+        check_replaceable(out_dir, is_ours, what)
         swap_in(stage, out_dir)
     except OSError as exc:
         shutil.rmtree(stage, ignore_errors=True)
         raise InputError(f"{out_dir}: cannot write there ({exc.strerror})") from None
-    return out_dir
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
 
 
 def swap_in(stage: Path, out_dir: Path) -> None:

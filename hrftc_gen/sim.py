@@ -25,7 +25,6 @@ import io
 import json
 import os
 import re
-import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,9 +38,8 @@ from .config import GeneratorConfig
 from .contract import ANGLE_LIMIT, VELOCITY_LIMIT
 from .control import LAWS, ControlLaws
 from .controller import LOG_OUTPUTS, ControllerStep
-from .errors import InputError
 from .estimation import VARIANTS, filter_step
-from .files import check_replaceable, swap_in
+from .files import check_replaceable, staged_folder
 from .model import N_JOINTS, N_STATES
 from .scenario import Reference, Scenario, glitched_noise, sensor_reading
 
@@ -656,40 +654,41 @@ class _TorqueSmoothness:
     def __init__(self):
         self.mean = _MovingMean(SMOOTHNESS_WINDOW)
         self.rows = np.empty((0, N_JOINTS))  # τ of the samples whose mean is not given yet
-        self.periods = np.empty(0, dtype=int)  # their period: -1 neither, 0 before, 1 after
         self.since = 0  # sample index of rows[0]
-        self.mark = None  # sample index of the first sample marked
+        # sample indices of the first sample after the warm-up and of the first marked one
+        # (the masks are monotone: t ≥ a time)
+        self.warm, self.mark = None, None
         self.sums = {period: (np.zeros(N_JOINTS), np.zeros(N_JOINTS)) for period in (0, 1)}
 
     def add(self, tau: np.ndarray, later: np.ndarray, after_warmup: np.ndarray) -> None:
         start = self.since + len(self.rows)  # sample index of tau[0]
-        left = after_warmup & later
-        period = np.where(after_warmup, 0 if self.mark is None else 1, -1)
-        if self.mark is None and left.any():
-            first_left = int(np.argmax(left))
-            period[first_left:] = np.where(after_warmup[first_left:], 1, -1)
-            self.mark = start + first_left
-        period[:max(0, SMOOTHNESS_WINDOW // 2 - start)] = -1  # the first half-window: not centred
+        if self.warm is None and after_warmup.any():
+            self.warm = start + int(np.argmax(after_warmup))
+        if self.mark is None and (after_warmup & later).any():
+            self.mark = start + int(np.argmax(after_warmup & later))
         self.rows = np.vstack([self.rows, tau])
-        self.periods = np.concatenate([self.periods, period])
-        if self.mark is not None:  # the samples near the mark still waiting for their mean
-            half = SMOOTHNESS_WINDOW // 2
-            low = max(0, self.mark - half - self.since)
-            high = max(0, self.mark + half + 1 - self.since)
-            self.periods[low:high] = -1
         self._take(*self.mean.add(tau))
+
+    def _periods(self, k: np.ndarray) -> np.ndarray:
+        """The period of samples ``k``: 0 before the mark, 1 from it on, −1 left out. A mean is
+        given out only once the samples half a window after it have come, so the warm-up's end
+        and the mark are known for every sample given out."""
+        half = SMOOTHNESS_WINDOW // 2
+        mark = np.inf if self.mark is None else self.mark
+        out = (k < half) | (k < (np.inf if self.warm is None else self.warm)) | (
+            np.abs(k - mark) <= half)
+        return np.where(out, -1, np.where(k >= mark, 1, 0))
 
     def _take(self, first: int, means: np.ndarray) -> None:
         if not len(means):
             return
         at = slice(first - self.since, first - self.since + len(means))
-        tau, period = self.rows[at], self.periods[at]
+        tau, period = self.rows[at], self._periods(np.arange(first, first + len(means)))
         for p, (wiggle, power) in self.sums.items():
             mine = period == p
             self.sums[p] = (_add_rows(wiggle, (tau[mine] - means[mine]) ** 2),
                             _add_rows(power, tau[mine] ** 2))
-        drop = at.stop  # given out: no later mean needs these samples' own values
-        self.rows, self.periods = self.rows[drop:], self.periods[drop:]
+        self.rows = self.rows[at.stop:]  # given out: no later mean needs these samples' own values
         self.since = first + len(means)
 
     def result(self) -> tuple[list[float] | None, list[float] | None]:
@@ -1354,6 +1353,7 @@ class FigureCurves:
 
 #: What a run writes into its folder: anything else there is someone else's, never deleted.
 RUN_FILES = ("trajectory.csv", "summary.json")
+RUN_FOLDER = "a simulation output folder"  # what the error messages call one
 
 
 def _is_run_folder(path: Path) -> bool:
@@ -1373,14 +1373,7 @@ def _is_run_folder(path: Path) -> bool:
 
 def check_run_folder(out_dir: str | Path) -> None:
     """Fail before a run, not after it, when its output folder may not be replaced."""
-    check_replaceable(Path(out_dir), _is_run_folder, "a simulation output folder")
-
-
-def _swap_in(stage: Path, out_dir: Path) -> None:
-    """:func:`~hrftc_gen.files.swap_in` of the run's folder, written as it ran (a long run's
-    trajectory is too large for :func:`~hrftc_gen.files.replace_folder`'s bytes)."""
-    check_run_folder(out_dir)  # again: the run took a while
-    swap_in(stage, out_dir)
+    check_replaceable(Path(out_dir), _is_run_folder, RUN_FOLDER)
 
 
 def simulate_to_folder(engine, config: GeneratorConfig, scenario: Scenario, law: str,
@@ -1391,16 +1384,12 @@ def simulate_to_folder(engine, config: GeneratorConfig, scenario: Scenario, law:
     (of a closed loop, the other laws run on the same seed beside it, chunk for chunk, for the
     figures that compare them). Returns the summary; a run the C stopped has "stopped"."""
     out_dir = Path(out_dir)
-    check_run_folder(out_dir)
     Te = config.discretisation.Te
     samples = _steps(scenario, Te) + 1
     closed_loop = law != "feedforward"
-    try:
-        out_dir.resolve().parent.mkdir(parents=True, exist_ok=True)
-        stage = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.resolve().parent))
-    except OSError as exc:
-        raise InputError(f"{out_dir}: cannot write there ({exc.strerror})") from None
-    try:
+    # written as the run goes (a long run's trajectory is too large for replace_folder's
+    # bytes), swapped in when it is done
+    with staged_folder(out_dir, _is_run_folder, RUN_FOLDER) as stage:
         summary = RunSummary(scenario, Te, backend=backend, controller=law, estimator=estimator,
                              threshold=threshold, closed_loop=closed_loop, scratch=stage)
         if closed_loop:
@@ -1440,13 +1429,6 @@ def simulate_to_folder(engine, config: GeneratorConfig, scenario: Scenario, law:
             (stage / "figures").mkdir()
             for name, png in figures.items():
                 (stage / "figures" / name).write_bytes(png)
-        _swap_in(stage, out_dir)
-    except OSError as exc:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise InputError(f"{out_dir}: cannot write there ({exc.strerror})") from None
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise
     return result
 
 
