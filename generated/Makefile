@@ -64,7 +64,96 @@ hrftc_libfuzzer: fuzz_main.c $(SOURCES) hrftc.h hrftc_internal.h
 libfuzzer: hrftc_libfuzzer
 	./hrftc_libfuzzer -max_total_time=$(FUZZ_SECONDS)
 
+# Cortex-M (hard float): `make cortex-m` cross-compiles the library with gcc-arm-none-eabi for
+# each of CORTEX_M_CPUS with -Werror, links the deployment image (cortex_m_firmware.c: one
+# filter's step, CORTEX_M_FILTER ajukf or jukf, with the law CORTEX_M_LAW; the linker drops
+# the rest) into the 256 KB flash / 32 KB RAM of cortex_m.ld, and reports its flash, RAM and
+# worst stack (from GCC's call graphs). Meant for a folder generated with --precision single:
+# the M4F's FPU has no double precision. `make cortex-m-run` runs example_main.c under QEMU
+# (ARM's MPS2 boards, semihosting) and `make cortex-m-check` compares its detections with the
+# host build's.
+ARM_CC ?= arm-none-eabi-gcc
+ARM_SIZE ?= arm-none-eabi-size
+QEMU ?= qemu-system-arm
+CORTEX_M_CPUS ?= m7 m4f
+CORTEX_M_FILTER ?= ajukf
+CORTEX_M_LAW ?= HRFTC_LAW_HRFTC
+CORTEX_M_CFLAGS ?= -std=c99 -O2 -Wall -Wextra -Werror
+CORTEX_M_FLAGS_m7 = -mcpu=cortex-m7 -mfpu=fpv5-d16 -mfloat-abi=hard
+CORTEX_M_FLAGS_m4f = -mcpu=cortex-m4 -mfpu=fpv4-sp-d16 -mfloat-abi=hard
+CORTEX_M_BOARD_m7 = mps2-an500
+CORTEX_M_BOARD_m4f = mps2-an386
+CORTEX_M_ROOTS_ajukf = hrftc_init hrftc_step
+CORTEX_M_ROOTS_jukf = hrftc_init_jukf hrftc_step_jukf
+CORTEX_M_FIRMWARE_ajukf =
+CORTEX_M_FIRMWARE_jukf = -DHRFTC_FIRMWARE_JUKF
+LIBRARY_SOURCES = hrftc_common.c hrftc_model.c hrftc_controller.c hrftc_step.c
+CM_DIR = cortex-$(CORTEX_M_CPU)
+CM_FLAGS = $(CORTEX_M_CFLAGS) -mthumb $(CORTEX_M_FLAGS_$(CORTEX_M_CPU)) -ffunction-sections -fdata-sections
+CM_LINK = -nostartfiles -Wl,--gc-sections -Wl,-T,cortex_m.ld
+CM_OBJECTS = $(LIBRARY_SOURCES:%.c=$(CM_DIR)/%.o)
+
+# Each CPU's targets run in a make of their own (CORTEX_M_CPU set), side by side under -j.
+CM_REPORTS = $(CORTEX_M_CPUS:%=cortex-m-report-%)
+CM_RUNS = $(CORTEX_M_CPUS:%=cortex-m-qemu-%)
+CM_COMPARES = $(CORTEX_M_CPUS:%=cortex-m-compare-%)
+
+cortex-m: $(CM_REPORTS)
+cortex-m-run: $(CM_RUNS)
+cortex-m-check: $(CM_COMPARES)
+
+$(CM_REPORTS): cortex-m-report-%:
+	@$(MAKE) --no-print-directory cortex-m-report CORTEX_M_CPU=$*
+
+$(CM_RUNS): cortex-m-qemu-%:
+	@$(MAKE) --no-print-directory cortex-m-qemu CORTEX_M_CPU=$*
+
+# the host's output is made once, before the CPUs' makes compare with it
+$(CM_COMPARES): cortex-m-compare-%: example_host.txt
+	@$(MAKE) --no-print-directory cortex-m-compare CORTEX_M_CPU=$*
+
+example_host.txt: hrftc_example
+	./hrftc_example > $@
+
+# The deployment image's own object and name carry the filter and the law it was built for.
+CM_IMAGE = $(CM_DIR)/firmware_$(CORTEX_M_FILTER)_$(CORTEX_M_LAW)
+
+$(CM_DIR)/%.o: %.c hrftc.h hrftc_internal.h $(wildcard hrftc_*_casadi.inc)
+	@mkdir -p $(CM_DIR)
+	$(ARM_CC) $(CM_FLAGS) -fcallgraph-info=su -c $< -o $@
+
+$(CM_IMAGE).o: cortex_m_firmware.c hrftc.h
+	@mkdir -p $(CM_DIR)
+	$(ARM_CC) $(CM_FLAGS) -fcallgraph-info=su $(CORTEX_M_FIRMWARE_$(CORTEX_M_FILTER)) -DHRFTC_FIRMWARE_LAW=$(CORTEX_M_LAW) -c $< -o $@
+
+$(CM_DIR)/cortex_m_semihosting.o: cortex_m_startup.c
+	@mkdir -p $(CM_DIR)
+	$(ARM_CC) $(CM_FLAGS) -DHRFTC_SEMIHOSTING -c $< -o $@
+
+$(CM_IMAGE).elf: $(CM_OBJECTS) $(CM_DIR)/cortex_m_startup.o $(CM_IMAGE).o cortex_m.ld
+	$(ARM_CC) $(CM_FLAGS) $(CM_LINK) --specs=nano.specs --specs=nosys.specs $(CM_DIR)/cortex_m_startup.o $(CM_IMAGE).o $(CM_OBJECTS) -lm -o $@
+
+$(CM_DIR)/hrftc_example.elf: $(CM_OBJECTS) $(CM_DIR)/cortex_m_semihosting.o example_main.c cortex_m.ld
+	$(ARM_CC) $(CM_FLAGS) -Wl,--defsym=STACK_SIZE=24576 $(CM_LINK) --specs=rdimon.specs $(CM_DIR)/cortex_m_semihosting.o example_main.c $(CM_OBJECTS) -lm -lrdimon -o $@
+
+cortex-m-report: $(CM_IMAGE).elf
+	@$(ARM_SIZE) $< | awk 'NR == 2 { printf "cortex-$(CORTEX_M_CPU) ($(CORTEX_M_FILTER), $(CORTEX_M_LAW)): flash %d bytes (code and constants %d, data %d), static RAM %d bytes (data %d, bss %d)\n", $$1 + $$2, $$1, $$2, $$2 + $$3, $$2, $$3 }' > $(CM_IMAGE).txt
+	@awk -v ROOTS="main $(CORTEX_M_ROOTS_$(CORTEX_M_FILTER))" -f cortex_m_stack.awk $(CM_OBJECTS:.o=.ci) $(CM_DIR)/cortex_m_startup.ci $(CM_IMAGE).ci >> $(CM_IMAGE).txt
+	@cat $(CM_IMAGE).txt
+
+CM_QEMU = $(QEMU) -machine $(CORTEX_M_BOARD_$(CORTEX_M_CPU)) -nographic -monitor none -serial none -semihosting-config enable=on,target=native -kernel $(CM_DIR)/hrftc_example.elf
+
+cortex-m-qemu: $(CM_DIR)/hrftc_example.elf
+	$(CM_QEMU)
+
+cortex-m-compare: $(CM_DIR)/hrftc_example.elf example_host.txt
+	$(CM_QEMU) > example_$(CM_DIR).txt
+	@grep -v '^stack:' example_$(CM_DIR).txt | diff example_host.txt - > /dev/null \
+	  || { echo "cortex-m-check: the $(CORTEX_M_CPU) run differs from the host's (example_$(CM_DIR).txt, example_host.txt)"; exit 1; }
+	@echo "cortex-m-check: $(CM_DIR) under QEMU ($(CORTEX_M_BOARD_$(CORTEX_M_CPU))) prints what the host prints; $$(grep '^stack:' example_$(CM_DIR).txt)"
+
 clean:
 	rm -f $(OBJECTS) batch_engine.o libhrftc.a libhrftc_batch.a hrftc_example hrftc_bench hrftc_fuzz hrftc_libfuzzer
+	rm -rf $(CORTEX_M_CPUS:%=cortex-%) example_host.txt $(CORTEX_M_CPUS:%=example_cortex-%.txt)
 
-.PHONY: all bench clean fuzz libfuzzer
+.PHONY: all bench clean cortex-m cortex-m-run cortex-m-check cortex-m-report cortex-m-qemu cortex-m-compare $(CM_REPORTS) $(CM_RUNS) $(CM_COMPARES) fuzz libfuzzer

@@ -15,14 +15,15 @@
  * NaN otherwise, so the sum of them is 0 exactly when all are finite. */
 static inline int hrftc_all_finite(const hrftc_real* values, int n) {
   hrftc_real a = 0, b = 0, c = 0, d = 0;
+  const int whole = n - n % 4; /* not `i + 4 <= n`: GCC for 32-bit ARM then warns of an overflow */
   int i;
-  for (i = 0; i + 4 <= n; i += 4) {
+  for (i = 0; i < whole; i += 4) {
     a += values[i] * 0;
     b += values[i + 1] * 0;
     c += values[i + 2] * 0;
     d += values[i + 3] * 0;
   }
-  for (; i < n; ++i) a += values[i] * 0;
+  for (i = whole; i < n; ++i) a += values[i] * 0;
   return a + b + c + d == 0;
 }
 
@@ -35,13 +36,14 @@ static inline int hrftc_all_inside(const hrftc_real* values, int n, hrftc_real l
   int i;
   if (low == -high) {
     hrftc_real a = 0, b = 0, c = 0, d = 0;
-    for (i = 0; i + 4 <= n; i += 4) {
+    const int whole = n - n % 4;
+    for (i = 0; i < whole; i += 4) {
       a += fabs(values[i]);
       b += fabs(values[i + 1]);
       c += fabs(values[i + 2]);
       d += fabs(values[i + 3]);
     }
-    for (; i < n; ++i) a += fabs(values[i]);
+    for (i = whole; i < n; ++i) a += fabs(values[i]);
     if ((a + b) + (c + d) <= high) return 1;
   }
   for (i = 0; i < n; ++i) {

@@ -24,7 +24,7 @@
 #define HRFTC_FLUSH_SUBNORMALS() const unsigned int hrftc_mode = _mm_getcsr(); _mm_setcsr(hrftc_mode | 0x8040u)
 #define HRFTC_RESTORE_MODE() _mm_setcsr(hrftc_mode)
 #else
-#define HRFTC_FLUSH_SUBNORMALS() typedef int hrftc_mode_kept
+#define HRFTC_FLUSH_SUBNORMALS() ((void)0)
 #define HRFTC_RESTORE_MODE() ((void)0)
 #endif
 

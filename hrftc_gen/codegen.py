@@ -24,6 +24,7 @@ import hashlib
 import importlib.resources
 import json
 import os
+import re
 import tempfile
 from dataclasses import dataclass
 from importlib.resources.abc import Traversable
@@ -98,10 +99,18 @@ def template_root() -> Traversable:
         return Path(__file__).resolve().parent.parent / "templates"
 
 
-def _template_files() -> dict[str, str]:
+def template_files() -> dict[str, str]:
     return {entry.name: entry.read_text(encoding="utf-8")
             for entry in sorted(template_root().iterdir(), key=lambda e: e.name)
             if entry.name.endswith(".j2")}
+
+
+def template_environment(templates: dict[str, str]) -> jinja2.Environment:
+    """jinja2 as every template is written for: strict, no autoescape, block tags that leave
+    no blank lines."""
+    return jinja2.Environment(loader=jinja2.DictLoader(templates), undefined=jinja2.StrictUndefined,
+                              trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True,
+                              autoescape=False)
 
 
 def _sha256(data: bytes) -> str:
@@ -255,8 +264,9 @@ def lanes_source(entries: tuple[Emitted, ...]) -> str:
     return header + "\n".join(lanes_c_source(e.function, f"hrftc_lanes_{e.name}") for e in chosen)
 
 
-def _casadi_source(group: str, entries: list[Emitted]) -> str:
-    """CasADi's C for the group's Functions (written to a scratch folder, read back)."""
+def _casadi_source(group: str, entries: list[Emitted], precision: str) -> str:
+    """CasADi's C for the group's Functions (written to a scratch folder, read back); in single
+    precision its libm calls are their float versions (:data:`FLOAT_MATHS`)."""
     name = f"hrftc_{group}_casadi"
     generator = ca.CodeGenerator(f"{name}.inc", {"with_header": False, "casadi_real": "hrftc_real",
                                                   "with_export": False})
@@ -269,7 +279,18 @@ def _casadi_source(group: str, entries: list[Emitted]) -> str:
         if call in source:
             assert source.count(call) == 1, f"CasADi's {call!r} is no longer one helper"
             source = source.replace(call, inline)
+    if precision == "single":
+        source = FLOAT_MATHS.sub(r"\1f(", source)
     return source
+
+
+#: The libm calls CasADi writes for its operations. Its C calls the double functions whatever
+#: casadi_real is: on a float they convert to double and back, which a Cortex-M4F, whose FPU
+#: has no double precision, does in software. (C99's <tgmath.h> would choose the float ones,
+#: but newlib's needs complex functions it does not have.)
+FLOAT_MATHS = re.compile(r"\b(sin|cos|tan|asin|acos|atan|atan2|sinh|cosh|tanh|asinh|acosh|atanh"
+                         r"|exp|expm1|log|log1p|log10|sqrt|cbrt|pow|hypot|fabs|floor|ceil|fmod"
+                         r"|erf|erfc|copysign|round|trunc)\(")
 
 
 #: CasADi's casadi_fmax and casadi_fmin call libm's fmax and fmin, which no compiler inlines
@@ -295,10 +316,8 @@ def render(config: GeneratorConfig, precision: str = "double") -> dict[str, byte
         groups.setdefault(entry.group, []).append(entry)
 
     specs = {e.name: function_spec(e) for e in entries}
-    templates = _template_files()
-    env = jinja2.Environment(loader=jinja2.DictLoader(templates), undefined=jinja2.StrictUndefined,
-                             trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True,
-                             autoescape=False)
+    templates = template_files()
+    env = template_environment(templates)
     sources = [{"source": "hrftc_common.c", "object": "hrftc_common.o",
                 "depends": ["hrftc.h", "hrftc_internal.h"]}]
     sources += [{"source": f"hrftc_{g}.c", "object": f"hrftc_{g}.o",
@@ -310,7 +329,8 @@ def render(config: GeneratorConfig, precision: str = "double") -> dict[str, byte
     laws = next(e.controller.laws for e in entries if e.controller is not None)
     context = {
         "generator_version": __version__, "casadi_version": ca.__version__,
-        "real_type": PRECISIONS[precision], "fuzz": precision == "double", "statuses": STATUSES, "n_joints": N_JOINTS, "n_states": N_STATES,
+        "real_type": PRECISIONS[precision], "maths_suffix": "f" if precision == "single" else "",
+        "fuzz": precision == "double", "statuses": STATUSES, "n_joints": N_JOINTS, "n_states": N_STATES,
         "Te": repr(config.discretisation.Te), "functions": list(specs.values()),
         "sources": sources, "controllers": controllers,
         "laws": [{"macro": "HRFTC_LAW_" + law.upper().replace("-", "_"), "name": law, "code": i}
@@ -323,7 +343,8 @@ def render(config: GeneratorConfig, precision: str = "double") -> dict[str, byte
     context["max_args"] = max(max(len(spec["inputs"]), len(spec["outputs"])) for spec in specs.values())
     context["batch_loops"] = batch_loops(entries)
     targets = ["hrftc.h", "hrftc_internal.h", "hrftc_common.c", "hrftc_step.c", "hrftc_batch.h",
-               "batch_engine.c", "bench_main.c", "example_main.c", "Makefile", "CMakeLists.txt"]
+               "batch_engine.c", "bench_main.c", "example_main.c", "Makefile", "CMakeLists.txt",
+               "cortex_m_startup.c", "cortex_m_firmware.c", "cortex_m.ld", "cortex_m_stack.awk"]
     for target in targets + (["fuzz_main.c"] if context["fuzz"] else []):
         files[target] = env.get_template(f"{target}.j2").render(context)
     files["hrftc_lanes.inc"] = (env.from_string('{% import "util.j2" as util with context %}'
@@ -331,7 +352,7 @@ def render(config: GeneratorConfig, precision: str = "double") -> dict[str, byte
                                 + lanes_source(entries))
     for group, members in groups.items():
         maths_file = f"hrftc_{group}_casadi.inc"
-        files[maths_file] = _casadi_source(group, members)
+        files[maths_file] = _casadi_source(group, members, precision)
         files[f"hrftc_{group}.c"] = env.get_template("hrftc_group.c.j2").render(
             context, group=group, maths_file=maths_file,
             functions=[specs[e.name] for e in members])
@@ -377,7 +398,9 @@ def _is_generated_folder(path: Path) -> bool:
 
 #: What `make` leaves in a generated folder (its `clean` rule's list).
 BUILD_SUFFIXES = (".o", ".a")
-BUILD_PRODUCTS = ("hrftc_example", "hrftc_bench", "hrftc_fuzz", "hrftc_libfuzzer")
+BUILD_PRODUCTS = ("hrftc_example", "hrftc_bench", "hrftc_fuzz", "hrftc_libfuzzer",
+                  "cortex-m7", "cortex-m4f", "example_host.txt", "example_cortex-m7.txt",
+                  "example_cortex-m4f.txt")
 
 
 GENERATED_WHAT = (f"hrftc-gen output (with a hrftc-gen {MANIFEST}, and no file beside those"

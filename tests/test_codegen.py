@@ -84,7 +84,9 @@ def _compile_objects(folder, tmp_path):
         return obj
 
     with ThreadPoolExecutor(os.cpu_count() or 1) as pool:  # independent compiles: every core
-        return list(pool.map(compiled, sorted(folder.glob("*.c"))))
+        # The Cortex-M start-up and firmware are ARM code: test_cortex_m cross-compiles them.
+        sources = sorted(p for p in folder.glob("*.c") if not p.name.startswith("cortex_m_"))
+        return list(pool.map(compiled, sources))
 
 
 @pytest.fixture(scope="module")
