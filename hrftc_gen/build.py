@@ -81,17 +81,13 @@ def default_build_dir() -> Path | None:
     return Path(cache) if cache else None
 
 
-def compile_shared_library(folder: str | Path, build_dir: str | Path,
-                           flags: tuple[str, ...] = STRICT_FLAGS, batch: bool = True) -> Path:
-    """Compile ``folder``'s library sources into ``build_dir/libhrftc_<hash>.so``.
-
-    Each object is named after the hash of its source, the files it includes and the flags,
-    and the library after the hash of its objects, so an unchanged source is not compiled again
-    (editing the model's maths does not recompile the controller) and a changed one always
-    gives a new library name.
-    """
+def compile_objects(folder: str | Path, build_dir: str | Path, sources: list[Path],
+                    flags: tuple[str, ...] = STRICT_FLAGS) -> list[Path]:
+    """Compile ``sources`` (files of ``folder``) into position-independent objects in
+    ``build_dir``, each named after the hash of its source, the files it includes and the
+    flags, so that an unchanged source is not compiled again (editing the model's maths does
+    not recompile the controller) and a changed one always gives a new name."""
     folder, build_dir = Path(folder), Path(build_dir)
-    sources = library_sources(folder, batch)
     build_dir.mkdir(parents=True, exist_ok=True)
     compiler = find_compiler()
     common = hashlib.sha256(" ".join(flags).encode() + b"\0")
@@ -113,12 +109,21 @@ def compile_shared_library(folder: str | Path, build_dir: str | Path,
     with ThreadPoolExecutor(max(1, min(len(commands), os.cpu_count() or 1))) as pool:
         for done in [pool.submit(_run, folder, command, obj) for command, obj in commands]:
             done.result()
+    return objects
+
+
+def compile_shared_library(folder: str | Path, build_dir: str | Path,
+                           flags: tuple[str, ...] = STRICT_FLAGS, batch: bool = True) -> Path:
+    """Compile ``folder``'s library sources into ``build_dir/libhrftc_<hash>.so``
+    (:func:`compile_objects`; the library is named after the hash of its objects)."""
+    folder, build_dir = Path(folder), Path(build_dir)
+    objects = compile_objects(folder, build_dir, library_sources(folder, batch), flags)
     name = hashlib.sha256(b"".join(o.name.encode() for o in objects)).hexdigest()[:16]
     target = build_dir / f"libhrftc_{name}.so"
     if not target.exists():
         vector_maths = ["-lmvec"] if "-DHRFTC_LIBMVEC" in batch_flags() else []
-        _run(folder, [compiler, "-shared", *map(str, objects), "-pthread", *vector_maths, "-lm",
-                      "-o"], target)
+        _run(folder, [find_compiler(), "-shared", *map(str, objects), "-pthread", *vector_maths,
+                      "-lm", "-o"], target)
     return target
 
 

@@ -20,6 +20,43 @@ def _generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _fmu(args: argparse.Namespace) -> int:
+    from .calibrate import load_threshold
+    from .config import load_config
+    from .fmu import build_fmus
+    from .scenario import Detector, FilterStart, Scenario, load_scenario
+
+    config = load_config(args.config)
+    start, detector = FilterStart(), Detector()
+    starts = {"x_hat0": start.x0, "P0": start.P0, "Q0": start.Q0, "R0": start.R0,
+              "threshold": load_threshold(args.detector), "warmup": detector.warmup,
+              "x0": Scenario.x0}
+    if args.check and args.precision != "double":
+        raise InputError("--check compares with `simulate`, which runs the double-precision C:"
+                         " expected --precision double with --check")
+    scenario = load_scenario(args.check) if args.check else None
+    for path in build_fmus(config, args.out, starts, args.precision):
+        print(f"wrote {path} ({path.stat().st_size // 1024} KB)")
+    if scenario is None:
+        return 0
+    from .cosim import TORQUE_TOLERANCE, compare_with_simulate
+
+    report = compare_with_simulate(args.out, config, scenario, starts["threshold"])
+    for name, problems in report["validation"].items():
+        print(f"fmpy validate_fmu {name}: " + ("; ".join(problems) if problems else "no problem"))
+    print(f"{scenario.name}: the two FMUs in an fmpy master loop against `simulate`: largest"
+          f" torque difference {report['max_torque_difference']:.3g} (tolerance"
+          f" {TORQUE_TOLERANCE:g}), largest state difference"
+          f" {report['max_state_difference']:.3g}, alarms"
+          f" {'identical' if report['alarms_identical'] else 'DIFFERENT'}")
+    def when(t):
+        return "none" if t is None else f"{t:.3f} s"
+
+    for j, (a, b) in enumerate(zip(report["first_alarm_fmu"], report["first_alarm_simulate"])):
+        print(f"  actuator {j + 1}: first alarm {when(a)} (FMUs), {when(b)} (simulate)")
+    return 0 if report["passed"] else 1
+
+
 def _verify(args: argparse.Namespace) -> int:
     from .verify import format_report, verify_folder
 
@@ -322,6 +359,21 @@ def parser() -> argparse.ArgumentParser:
     gen.add_argument("--precision", choices=("double", "single"), default="double",
                      help="hrftc_real of the emitted C (default double)")
     gen.set_defaults(run=_generate)
+
+    fmu = commands.add_parser("fmu", help="FMI 2.0 co-simulation FMUs of the controller and the"
+                                          " arm (needs fmpy for the FMI headers)")
+    fmu.add_argument("--config", metavar="FILE", help="TOML file overriding the defaults")
+    fmu.add_argument("--out", metavar="DIR", default="fmu", help="output folder (default fmu/)")
+    fmu.add_argument("--precision", choices=("double", "single"), default="double",
+                     help="hrftc_real of the compiled C (default double)")
+    fmu.add_argument("--detector", metavar="FILE",
+                     help="a calibrate output for the threshold's start value (default: the"
+                          " packaged calibration)")
+    fmu.add_argument("--check", metavar="SCENARIO",
+                     help="then validate both FMUs with fmpy and run them in closed loop on"
+                          " SCENARIO (a name or a file) against `simulate`; exit 1 on a"
+                          " mismatch")
+    fmu.set_defaults(run=_fmu)
 
     ver = commands.add_parser("verify", help="compile the C and compare it with the symbolic"
                                              " model; exit 1 on any mismatch")
