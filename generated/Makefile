@@ -68,16 +68,18 @@ libfuzzer: hrftc_libfuzzer
 # each of CORTEX_M_CPUS with -Werror, links the deployment image (cortex_m_firmware.c: one
 # filter's step, CORTEX_M_FILTER ajukf or jukf, with the law CORTEX_M_LAW; the linker drops
 # the rest) into the 256 KB flash / 32 KB RAM of cortex_m.ld, and reports its flash, RAM and
-# worst stack (from GCC's call graphs). Meant for a folder generated with --precision single:
-# the M4F's FPU has no double precision. `make cortex-m-run` runs example_main.c under QEMU
-# (ARM's MPS2 boards, semihosting) and `make cortex-m-check` compares its detections with the
-# host build's.
+# worst stack (from GCC's call graphs; more than the stack reserve fails). Meant for a folder
+# generated with --precision single: the M4F's FPU has no double precision. `make
+# cortex-m-run` runs example_main.c under QEMU (ARM's MPS2 boards, semihosting; at most
+# QEMU_TIMEOUT s) and `make cortex-m-check` compares its output with the host build's.
 ARM_CC ?= arm-none-eabi-gcc
 ARM_SIZE ?= arm-none-eabi-size
 QEMU ?= qemu-system-arm
+QEMU_TIMEOUT ?= 300
 CORTEX_M_CPUS ?= m7 m4f
 CORTEX_M_FILTER ?= ajukf
 CORTEX_M_LAW ?= HRFTC_LAW_HRFTC
+CORTEX_M_CLOCK_HZ ?= 25000000
 CORTEX_M_CFLAGS ?= -std=c99 -O2 -Wall -Wextra -Werror
 CORTEX_M_FLAGS_m7 = -mcpu=cortex-m7 -mfpu=fpv5-d16 -mfloat-abi=hard
 CORTEX_M_FLAGS_m4f = -mcpu=cortex-m4 -mfpu=fpv4-sp-d16 -mfloat-abi=hard
@@ -87,47 +89,78 @@ CORTEX_M_ROOTS_ajukf = hrftc_init hrftc_step
 CORTEX_M_ROOTS_jukf = hrftc_init_jukf hrftc_step_jukf
 CORTEX_M_FIRMWARE_ajukf =
 CORTEX_M_FIRMWARE_jukf = -DHRFTC_FIRMWARE_JUKF
+CORTEX_M_LAWS = HRFTC_LAW_HRFTC HRFTC_LAW_HINF HRFTC_LAW_NTSM_FTC HRFTC_LAW_SMC_FTC
+# the stack reserve of cortex_m.ld, and what an interrupt adds on top of the deepest call: the
+# exception frame with the FPU's registers (26 words) and the SysTick handler's own frame
+STACK_SIZE = 16384
+INTERRUPT_FRAME = 104
 LIBRARY_SOURCES = hrftc_common.c hrftc_model.c hrftc_controller.c hrftc_step.c
+
+ifneq ($(filter cortex-m%,$(MAKECMDGOALS)),)
+ifneq ($(filter-out m7 m4f,$(CORTEX_M_CPUS) $(CORTEX_M_CPU)),)
+$(error CORTEX_M_CPUS=$(CORTEX_M_CPUS): expected m7, m4f or both)
+endif
+ifeq ($(filter ajukf jukf,$(CORTEX_M_FILTER)),)
+$(error CORTEX_M_FILTER=$(CORTEX_M_FILTER): expected ajukf or jukf)
+endif
+ifeq ($(filter $(CORTEX_M_LAWS),$(CORTEX_M_LAW)),)
+$(error CORTEX_M_LAW=$(CORTEX_M_LAW): expected one of $(CORTEX_M_LAWS))
+endif
+endif
+
 CM_DIR = cortex-$(CORTEX_M_CPU)
 CM_FLAGS = $(CORTEX_M_CFLAGS) -mthumb $(CORTEX_M_FLAGS_$(CORTEX_M_CPU)) -ffunction-sections -fdata-sections
 CM_LINK = -nostartfiles -Wl,--gc-sections -Wl,-T,cortex_m.ld
 CM_OBJECTS = $(LIBRARY_SOURCES:%.c=$(CM_DIR)/%.o)
 
-# Each CPU's targets run in a make of their own (CORTEX_M_CPU set), side by side under -j.
+# Each CPU's targets run in a make of their own (CORTEX_M_CPU set), side by side under -j;
+# its library objects are built first, once, for all of them.
+CM_STAGES = $(CORTEX_M_CPUS:%=cortex-m-objects-%)
 CM_REPORTS = $(CORTEX_M_CPUS:%=cortex-m-report-%)
 CM_RUNS = $(CORTEX_M_CPUS:%=cortex-m-qemu-%)
 CM_COMPARES = $(CORTEX_M_CPUS:%=cortex-m-compare-%)
 
 cortex-m: $(CM_REPORTS)
+$(CM_STAGES): cortex-m-double-note
+
+cortex-m-double-note:
+	@echo "note: this folder's hrftc_real is double: the M4F's FPU has none, so its build does every double operation in software and may not fit the 256 KB flash; hrftc-gen generate --precision single gives the deployment build"
 cortex-m-run: $(CM_RUNS)
 cortex-m-check: $(CM_COMPARES)
 
-$(CM_REPORTS): cortex-m-report-%:
+$(CM_STAGES): cortex-m-objects-%:
+	@$(MAKE) --no-print-directory cortex-m-objects CORTEX_M_CPU=$*
+
+$(CM_REPORTS): cortex-m-report-%: cortex-m-objects-%
 	@$(MAKE) --no-print-directory cortex-m-report CORTEX_M_CPU=$*
 
-$(CM_RUNS): cortex-m-qemu-%:
+$(CM_RUNS): cortex-m-qemu-%: cortex-m-objects-%
 	@$(MAKE) --no-print-directory cortex-m-qemu CORTEX_M_CPU=$*
 
 # the host's output is made once, before the CPUs' makes compare with it
-$(CM_COMPARES): cortex-m-compare-%: example_host.txt
+$(CM_COMPARES): cortex-m-compare-%: cortex-m-objects-% example_host.txt
 	@$(MAKE) --no-print-directory cortex-m-compare CORTEX_M_CPU=$*
 
 example_host.txt: hrftc_example
 	./hrftc_example > $@
 
-# The deployment image's own object and name carry the filter and the law it was built for.
+# The deployment image's own object and name carry the filter and the law it was built for;
+# the objects are rebuilt when the flags change (flags.txt holds the last ones).
 CM_IMAGE = $(CM_DIR)/firmware_$(CORTEX_M_FILTER)_$(CORTEX_M_LAW)
 
-$(CM_DIR)/%.o: %.c hrftc.h hrftc_internal.h $(wildcard hrftc_*_casadi.inc)
+cortex-m-objects: $(CM_OBJECTS)
+
+$(CM_DIR)/flags.txt: cortex-m-flags-force
 	@mkdir -p $(CM_DIR)
+	@echo '$(CM_FLAGS)' | cmp -s - $@ || echo '$(CM_FLAGS)' > $@
+
+$(CM_DIR)/%.o: %.c hrftc.h hrftc_internal.h $(wildcard hrftc_*_casadi.inc) $(CM_DIR)/flags.txt
 	$(ARM_CC) $(CM_FLAGS) -fcallgraph-info=su -c $< -o $@
 
-$(CM_IMAGE).o: cortex_m_firmware.c hrftc.h
-	@mkdir -p $(CM_DIR)
-	$(ARM_CC) $(CM_FLAGS) -fcallgraph-info=su $(CORTEX_M_FIRMWARE_$(CORTEX_M_FILTER)) -DHRFTC_FIRMWARE_LAW=$(CORTEX_M_LAW) -c $< -o $@
+$(CM_IMAGE).o: cortex_m_firmware.c hrftc.h $(CM_DIR)/flags.txt
+	$(ARM_CC) $(CM_FLAGS) -fcallgraph-info=su $(CORTEX_M_FIRMWARE_$(CORTEX_M_FILTER)) -DHRFTC_FIRMWARE_LAW=$(CORTEX_M_LAW) -DHRFTC_CLOCK_HZ=$(CORTEX_M_CLOCK_HZ) -c $< -o $@
 
-$(CM_DIR)/cortex_m_semihosting.o: cortex_m_startup.c
-	@mkdir -p $(CM_DIR)
+$(CM_DIR)/cortex_m_semihosting.o: cortex_m_startup.c $(CM_DIR)/flags.txt
 	$(ARM_CC) $(CM_FLAGS) -DHRFTC_SEMIHOSTING -c $< -o $@
 
 $(CM_IMAGE).elf: $(CM_OBJECTS) $(CM_DIR)/cortex_m_startup.o $(CM_IMAGE).o cortex_m.ld
@@ -138,10 +171,10 @@ $(CM_DIR)/hrftc_example.elf: $(CM_OBJECTS) $(CM_DIR)/cortex_m_semihosting.o exam
 
 cortex-m-report: $(CM_IMAGE).elf
 	@$(ARM_SIZE) $< | awk 'NR == 2 { printf "cortex-$(CORTEX_M_CPU) ($(CORTEX_M_FILTER), $(CORTEX_M_LAW)): flash %d bytes (code and constants %d, data %d), static RAM %d bytes (data %d, bss %d)\n", $$1 + $$2, $$1, $$2, $$2 + $$3, $$2, $$3 }' > $(CM_IMAGE).txt
-	@awk -v ROOTS="main $(CORTEX_M_ROOTS_$(CORTEX_M_FILTER))" -f cortex_m_stack.awk $(CM_OBJECTS:.o=.ci) $(CM_DIR)/cortex_m_startup.ci $(CM_IMAGE).ci >> $(CM_IMAGE).txt
+	@awk -v ROOTS="Reset_Handler $(CORTEX_M_ROOTS_$(CORTEX_M_FILTER))" -v INTERRUPT="SysTick_Handler" -v FRAME=$(INTERRUPT_FRAME) -v LIMIT=$(STACK_SIZE) -f cortex_m_stack.awk $(CM_OBJECTS:.o=.ci) $(CM_DIR)/cortex_m_startup.ci $(CM_IMAGE).ci >> $(CM_IMAGE).txt || { cat $(CM_IMAGE).txt; exit 1; }
 	@cat $(CM_IMAGE).txt
 
-CM_QEMU = $(QEMU) -machine $(CORTEX_M_BOARD_$(CORTEX_M_CPU)) -nographic -monitor none -serial none -semihosting-config enable=on,target=native -kernel $(CM_DIR)/hrftc_example.elf
+CM_QEMU = timeout $(QEMU_TIMEOUT) $(QEMU) -machine $(CORTEX_M_BOARD_$(CORTEX_M_CPU)) -nographic -monitor none -serial none -semihosting-config enable=on,target=native -kernel $(CM_DIR)/hrftc_example.elf
 
 cortex-m-qemu: $(CM_DIR)/hrftc_example.elf
 	$(CM_QEMU)
@@ -156,4 +189,4 @@ clean:
 	rm -f $(OBJECTS) batch_engine.o libhrftc.a libhrftc_batch.a hrftc_example hrftc_bench hrftc_fuzz hrftc_libfuzzer
 	rm -rf $(CORTEX_M_CPUS:%=cortex-%) example_host.txt $(CORTEX_M_CPUS:%=example_cortex-%.txt)
 
-.PHONY: all bench clean cortex-m cortex-m-run cortex-m-check cortex-m-report cortex-m-qemu cortex-m-compare $(CM_REPORTS) $(CM_RUNS) $(CM_COMPARES) fuzz libfuzzer
+.PHONY: all bench clean cortex-m-double-note cortex-m cortex-m-run cortex-m-check cortex-m-objects cortex-m-report cortex-m-qemu cortex-m-compare cortex-m-flags-force $(CM_STAGES) $(CM_REPORTS) $(CM_RUNS) $(CM_COMPARES) fuzz libfuzzer

@@ -3,7 +3,10 @@
 # (-fcallgraph-info=su, one .ci file per object): the function's frame plus its deepest
 # callee's, over every path (the generated code has no recursion and no calls through
 # pointers). Functions without a frame in the graphs (the C library's) count 0 and are named.
-# Usage: awk -v ROOTS="hrftc_init hrftc_step" -f cortex_m_stack.awk DIR/*.ci
+# With INTERRUPT (a handler), FRAME (bytes an exception stacks) and LIMIT (the stack reserve):
+# the worst is the deepest root plus FRAME plus the handler's depth, and more than LIMIT fails.
+# Usage: awk -v ROOTS="Reset_Handler hrftc_step" -v INTERRUPT=SysTick_Handler -v FRAME=104 \
+#            -v LIMIT=16384 -f cortex_m_stack.awk DIR/*.ci
 /^node:/ {
   split($0, part, "\"")
   if (match(part[4], /[0-9]+ bytes/)) frame[part[2]] = substr(part[4], RSTART, RLENGTH) + 0
@@ -27,15 +30,25 @@ function depth(name,    callees, n, i, d, best) {
 }
 END {
   n = split(ROOTS, root, " ")
-  worst = 0
+  deepest = 0
   for (i = 1; i <= n; ++i) {
     d = depth(root[i])
     printf "  %-22s %6d bytes of stack at most\n", root[i], d
-    if (d > worst) worst = d
+    if (d > deepest) deepest = d
+  }
+  worst = deepest
+  if (INTERRUPT != "") {
+    worst = deepest + FRAME + depth(INTERRUPT)
+    printf "  worst %d bytes: the deepest %d, an interrupt's exception frame %d and %s's %d\n", \
+      worst, deepest, FRAME, INTERRUPT, depth(INTERRUPT)
   }
   for (name in unbounded) printf "  warning: %s has an unbounded (dynamic) frame\n", name
   list = ""
   for (name in outside) list = list " " name
   if (list != "") printf "  (not counted, no frame known:%s)\n", list
-  if (worst == 0) exit 1
+  if (deepest == 0) exit 1
+  if (LIMIT != "" && worst > LIMIT + 0) {
+    printf "  the worst stack exceeds the %d-byte reserve (STACK_SIZE of cortex_m.ld)\n", LIMIT
+    exit 1
+  }
 }

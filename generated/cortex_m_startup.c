@@ -12,6 +12,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 void initialise_monitor_handles(void); /* librdimon */
+void _exit(int status);               /* librdimon: semihosting's exit, the status to the host */
 #endif
 
 /* Symbols of cortex_m.ld. */
@@ -23,15 +24,27 @@ void Reset_Handler(void);
 #define STACK_PATTERN 0x5A5A5A5Au
 #define CPACR (*(volatile uint32_t*)0xE000ED88u) /* coprocessor access control */
 
+/* An exception nobody handles: a fault. Under QEMU the run ends with status 70 (so a test
+ * fails instead of hanging); on a board the core stops here for the debugger. */
 static void Default_Handler(void) {
+#ifdef HRFTC_SEMIHOSTING
+  _exit(70);
+#else
   for (;;) {
   }
+#endif
 }
 
-/* Initial stack pointer, reset, NMI, hard fault, memory management, bus and usage faults. */
-__attribute__((section(".vectors"), used)) static void (*const vectors[7])(void) = {
+/* The sample clock's interrupt: the firmware's (cortex_m_firmware.c) where it has one. */
+void SysTick_Handler(void) __attribute__((weak, alias("Default_Handler")));
+
+/* The Cortex-M system exceptions: initial stack pointer, reset, NMI, hard fault, memory
+ * management, bus and usage faults, four reserved, SVCall, debug monitor, one reserved,
+ * PendSV, SysTick. No device interrupt is enabled, so the table stops there. */
+__attribute__((section(".vectors"), used)) static void (*const vectors[16])(void) = {
     (void (*)(void))(uintptr_t)_estack, Reset_Handler, Default_Handler, Default_Handler,
-    Default_Handler, Default_Handler, Default_Handler};
+    Default_Handler, Default_Handler, Default_Handler, 0, 0, 0, 0, Default_Handler,
+    Default_Handler, 0, Default_Handler, SysTick_Handler};
 
 /* Bytes of the stack reserve written since reset: the first word from its bottom that no
  * longer holds the pattern. */

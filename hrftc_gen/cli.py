@@ -44,16 +44,23 @@ def _fmu(args: argparse.Namespace) -> int:
     report = compare_with_simulate(args.out, config, scenario, starts["threshold"])
     for name, problems in report["validation"].items():
         print(f"fmpy validate_fmu {name}: " + ("; ".join(problems) if problems else "no problem"))
-    print(f"{scenario.name}: the two FMUs in an fmpy master loop against `simulate`: largest"
-          f" torque difference {report['max_torque_difference']:.3g} (tolerance"
+    span = ("the whole run" if not report["recoveries"] else
+            f"the run up to {report['compared_until']:.3f} s, where hrftc_step first recovered"
+            f" its state ({report['recoveries']} recoveries in all; `simulate` runs the"
+            " controller's step, which has no recovery, so the runs part there)")
+    print(f"{scenario.name}: the two FMUs in an fmpy master loop against `simulate` over {span}:"
+          f" largest torque difference {report['max_torque_difference']:.3g} (tolerance"
           f" {TORQUE_TOLERANCE:g}), largest state difference"
           f" {report['max_state_difference']:.3g}, alarms"
           f" {'identical' if report['alarms_identical'] else 'DIFFERENT'}")
+
     def when(t):
         return "none" if t is None else f"{t:.3f} s"
 
     for j, (a, b) in enumerate(zip(report["first_alarm_fmu"], report["first_alarm_simulate"])):
         print(f"  actuator {j + 1}: first alarm {when(a)} (FMUs), {when(b)} (simulate)")
+    print("check passed: the FMUs compute what simulate computes" if report["passed"] else
+          "check FAILED")
     return 0 if report["passed"] else 1
 
 

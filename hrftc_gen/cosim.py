@@ -130,6 +130,9 @@ def _loop(controller: _Slave, plant: _Slave, scenario: Scenario, Te: float, thre
     return run
 
 
+#: hrftc_step's status for a step that re-initialised an unusable state (hrftc.h).
+RECOVERED = 1
+
 #: The largest torque difference the double-precision FMUs may show against `simulate`.
 TORQUE_TOLERANCE = 1e-9
 
@@ -139,7 +142,12 @@ def compare_with_simulate(folder: str | Path, config, scenario: Scenario, thresh
     """The FMUs' loop against `simulate` (C backend, AJUKF) on ``scenario``: fmpy's validation
     of each FMU, the largest torque and state differences, and the first alarm of each
     actuator in both; ``passed`` when both FMUs validate, the torques agree within
-    :data:`TORQUE_TOLERANCE` and every alarm sample is the same."""
+    :data:`TORQUE_TOLERANCE` and every alarm sample is the same.
+
+    The FMU runs ``hrftc_step``, which re-initialises a state it finds unusable (status
+    HRFTC_RECOVERED); `simulate` runs the controller's step, which has no such recovery, so
+    from a first recovery on the two are different controllers: they are compared up to it
+    (``compared_until``) and the check does not pass."""
     from fmpy.validation import validate_fmu
 
     from .backends import engine_for
@@ -151,17 +159,22 @@ def compare_with_simulate(folder: str | Path, config, scenario: Scenario, thresh
     run = run_fmus(folder, scenario, config.discretisation.Te, threshold, law)
     truth, _, log = simulate_closed_loop(engine_for("c", config), config, scenario, law,
                                          "ajukf", threshold)
+    recovered = np.flatnonzero(run.status == RECOVERED)
+    until = min(int(recovered[0]) if len(recovered) else len(run.t), len(truth.t))
 
     def first_alarms(alarm):
-        return [float(run.t[np.argmax(alarm[:, j])]) if alarm[:, j].any() else None
+        return [float(run.t[np.argmax(alarm[:until, j])]) if alarm[:until, j].any() else None
                 for j in range(N_JOINTS)]
 
     report = {"scenario": scenario.name, "validation": problems,
-              "max_torque_difference": float(np.abs(truth.tau - run.tau).max()),
-              "max_state_difference": float(np.abs(truth.x - run.x).max()),
-              "alarms_identical": bool((log.alarm == run.alarm).all()),
+              "recoveries": int(len(recovered)),
+              "compared_until": float(run.t[until - 1]) if until else 0.0,
+              "max_torque_difference": float(np.abs(truth.tau[:until] - run.tau[:until]).max()),
+              "max_state_difference": float(np.abs(truth.x[:until] - run.x[:until]).max()),
+              "alarms_identical": bool((log.alarm[:until] == run.alarm[:until]).all()),
               "first_alarm_fmu": first_alarms(run.alarm),
               "first_alarm_simulate": first_alarms(log.alarm)}
-    report["passed"] = (not any(problems.values()) and report["alarms_identical"]
+    report["passed"] = (not any(problems.values()) and not len(recovered)
+                        and len(truth.t) == len(run.t) and report["alarms_identical"]
                         and report["max_torque_difference"] <= TORQUE_TOLERANCE)
     return report

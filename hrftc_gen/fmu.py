@@ -232,8 +232,10 @@ def fmi_headers() -> dict[str, bytes]:
 
 
 def _guid(fmu: Fmu, config: GeneratorConfig, precision: str) -> str:
-    """A GUID fixed by what the FMU computes: rebuilding the same config gives the same."""
-    text = json.dumps([fmu.identifier, config.sha256(), precision, __version__, ca.__version__])
+    """A GUID fixed by what the FMU is (its variables and their start values, the config, the
+    precision, the versions): rebuilding the same gives the same, any change another."""
+    text = json.dumps([fmu.identifier, repr(fmu.parts), config.sha256(), precision, __version__,
+                       ca.__version__])
     return "{" + str(uuid.uuid5(uuid.NAMESPACE_URL, "hrftc-gen:" + text)) + "}"
 
 

@@ -31,7 +31,7 @@ def firmware_folder(default_config, tmp_path_factory):
 
 def _make(folder, *targets):
     result = subprocess.run(["make", "-j2", "--no-print-directory", *targets], cwd=folder,
-                            capture_output=True, text=True, check=False)
+                            capture_output=True, text=True, check=False, timeout=900)
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
     return result.stdout
 
@@ -59,7 +59,7 @@ def test_the_deployment_image_fits_the_budget(report, cpu):
                      rf" (\d+) bytes", report)
     assert line, report
     flash, static_ram = map(int, line.groups())
-    stack = int(re.search(rf"cortex-{cpu} .*?\n  main +(\d+) bytes of stack", report, re.S).group(1))
+    stack = int(re.search(rf"cortex-{cpu} .*?\n  worst (\d+) bytes", report, re.S).group(1))
     assert 50_000 < flash <= FLASH_BUDGET
     assert static_ram + stack <= RAM_BUDGET
 
@@ -94,3 +94,11 @@ def test_qemu_run_detects_as_the_host_run(report, firmware_folder):
         used, reserved = map(int, re.search(r"stack: (\d+) of (\d+)", (
             firmware_folder / f"example_cortex-{cpu}.txt").read_text()).groups())
         assert 0 < used < reserved
+
+
+@needs_cross
+def test_a_setting_that_is_no_choice_stops_make(firmware_folder):
+    for setting in ("CORTEX_M_FILTER=ukf", "CORTEX_M_LAW=7", "CORTEX_M_CPUS=m3"):
+        result = subprocess.run(["make", "--no-print-directory", "cortex-m", setting],
+                                cwd=firmware_folder, capture_output=True, text=True)
+        assert result.returncode != 0 and setting.split("=")[0] in result.stderr, setting

@@ -146,6 +146,7 @@ def test_the_sources_build_with_fmpy(fmus, tmp_path, require_tool):
         archive.extractall(folder)
     shipped = fmpy.simulate_fmu(str(folder), stop_time=0.02, step_size=0.001)
     (folder / "binaries" / "linux64" / "hrftc_plant.so").unlink()
+    (tmp_path / "build").mkdir()
     build_platform_binary(folder, build_dir=tmp_path / "build")
     rebuilt = fmpy.simulate_fmu(str(folder), stop_time=0.02, step_size=0.001)
     for name in shipped.dtype.names:
@@ -161,3 +162,48 @@ def test_only_the_fmi_functions_are_exported(fmus, tmp_path, require_tool):
                            capture_output=True, text=True, check=True).stdout
     names = [line.split()[-1] for line in table.splitlines()]
     assert "fmi2DoStep" in names and all(n.startswith("fmi2") for n in names)
+
+
+def test_reset_forgets_the_run(controller):
+    c = _initialise(controller, **{f"x_hat0[{i}]": 0.1 for i in range(1, 7)})
+    for k in range(5):
+        c.doStep(currentCommunicationPoint=k * 0.001, communicationStepSize=0.001)
+    c.reset()
+    c = _initialise(controller)
+    c.setReal([controller.refs["y[1]"]], [np.inf])  # rejected: the outputs it does not write
+    c.doStep(currentCommunicationPoint=0.0, communicationStepSize=0.001)
+    assert c.getReal([controller.refs[f"x_hat[{i}]"] for i in range(1, 7)]) == [0.0] * 6
+
+
+def test_initial_outputs_are_calculated_in_initialisation_mode(fmus):
+    plant = _Slave(fmus / "hrftc_plant.fmu", "test")
+    try:
+        p = plant.slave
+        p.setupExperiment(startTime=0.0)
+        p.enterInitializationMode()
+        p.setReal([plant.refs["x0[1]"], plant.refs["x0[4]"]], [0.25, -1.5])
+        assert p.getReal([plant.refs["theta[1]"], plant.refs["omega[1]"]]) == [0.25, -1.5]
+        p.exitInitializationMode()
+        assert p.getReal([plant.refs["theta[1]"]]) == [0.25]
+    finally:
+        plant.close()
+
+
+def test_the_guid_changes_with_the_start_values(default_config):
+    from hrftc_gen.fmu import _guid, controller_fmu
+
+    starts = {"x_hat0": (0.0,) * 6, "P0": 10.0, "Q0": 1e-10, "R0": 0.01, "threshold": 0.045,
+              "warmup": 2.0}
+    other = dict(starts, threshold=0.03)
+    assert (_guid(controller_fmu(starts), default_config, "double")
+            != _guid(controller_fmu(other), default_config, "double"))
+
+
+def test_check_says_where_a_recovery_parts_the_runs(fmus, default_config):
+    """hrftc_step recovers an unusable state; simulate's controller step has no recovery: the
+    check compares up to the first recovery and does not pass."""
+    report = compare_with_simulate(fmus, default_config, load_scenario("paper-varying-noise"),
+                                   load_threshold())
+    assert report["recoveries"] > 0 and not report["passed"]
+    assert 4.0 < report["compared_until"] < 8.0  # inside the noisy phase
+    assert report["max_torque_difference"] <= TORQUE_TOLERANCE and report["alarms_identical"]
