@@ -1,0 +1,157 @@
+"""The model of a serial arm from its URDF (hrftc_gen/urdf.py, through adam-robotics) against
+Pinocchio, an independent implementation of the same rigid-body algorithms."""
+
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+pytest.importorskip("adam", reason="adam-robotics (the urdf extra) is not installed")
+pin = pytest.importorskip("pinocchio", reason="Pinocchio is not installed (pip install '.[oracle]')")
+
+from hrftc_gen.errors import InputError  # noqa: E402
+from hrftc_gen.urdf import GRAVITY, UrdfArm  # noqa: E402
+
+ROBOTS = Path(__file__).resolve().parents[1] / "hrftc_gen" / "robots"
+STATES = 1000
+
+#: A 4-joint arm written here and nowhere else: a yaw joint, pitch joints about tilted axes (one
+#: continuous), offsets and inertias off the axes, a fixed tool link with its own mass.
+FOUR_JOINTS = """<?xml version="1.0"?>
+<robot name="unseen4">
+  <link name="world"/>
+  <link name="a"><inertial><origin xyz="0.01 0.02 0.1" rpy="0.1 0 0.2"/><mass value="3.1"/>
+    <inertia ixx="0.03" ixy="0.001" ixz="-0.002" iyy="0.028" iyz="0.0005" izz="0.011"/></inertial></link>
+  <link name="b"><inertial><origin xyz="0.2 -0.01 0.02" rpy="0 0.3 0"/><mass value="2.2"/>
+    <inertia ixx="0.004" ixy="0" ixz="0.0002" iyy="0.05" iyz="0" izz="0.049"/></inertial></link>
+  <link name="c"><inertial><origin xyz="0.15 0 -0.01" rpy="0 0 0"/><mass value="1.3"/>
+    <inertia ixx="0.002" ixy="0" ixz="0" iyy="0.02" iyz="0.0001" izz="0.021"/></inertial></link>
+  <link name="d"><inertial><origin xyz="0 0 0.05" rpy="0 0 0"/><mass value="0.6"/>
+    <inertia ixx="0.001" ixy="0" ixz="0" iyy="0.001" iyz="0" izz="0.0004"/></inertial></link>
+  <link name="tool"><inertial><origin xyz="0 0 0.02" rpy="0 0 0"/><mass value="0.3"/>
+    <inertia ixx="0.0002" ixy="0" ixz="0" iyy="0.0002" iyz="0" izz="0.0001"/></inertial></link>
+  <joint name="yaw" type="revolute"><parent link="world"/><child link="a"/>
+    <origin xyz="0 0 0.1" rpy="0 0 0"/><axis xyz="0 0 1"/><limit lower="-3" upper="3" effort="50" velocity="2"/></joint>
+  <joint name="pitch1" type="revolute"><parent link="a"/><child link="b"/>
+    <origin xyz="0 0.05 0.2" rpy="0.2 0 0"/><axis xyz="0 1 0"/><limit lower="-2" upper="2" effort="50" velocity="2"/></joint>
+  <joint name="pitch2" type="continuous"><parent link="b"/><child link="c"/>
+    <origin xyz="0.4 0 0" rpy="0 0 0.1"/><axis xyz="0 0.6 0.8"/></joint>
+  <joint name="roll" type="revolute"><parent link="c"/><child link="d"/>
+    <origin xyz="0.3 0 0" rpy="0 0.4 0"/><axis xyz="1 0 0"/><limit lower="-3" upper="3" effort="50" velocity="1"/></joint>
+  <joint name="tool_mount" type="fixed"><parent link="d"/><child link="tool"/>
+    <origin xyz="0 0 0.1" rpy="0 0 0"/></joint>
+</robot>
+"""
+
+
+def _urdfs(tmp_path_factory):
+    unseen = tmp_path_factory.mktemp("urdf") / "unseen4.urdf"
+    unseen.write_text(FOUR_JOINTS)
+    return [ROBOTS / "planar2.urdf", ROBOTS / "arm6.urdf", unseen]
+
+
+@pytest.fixture(scope="module", params=["planar2", "arm6", "unseen4"])
+def robot(request, tmp_path_factory):
+    path = {p.stem: p for p in _urdfs(tmp_path_factory)}[request.param]
+    # Pinocchio gives a continuous joint the configuration (cos q, sin q); as a revolute joint
+    # it has the same kinematics and the angle q itself.
+    text = path.read_text().replace('type="continuous"', 'type="revolute"').replace(
+        '<axis xyz="0 0.6 0.8"/>', '<axis xyz="0 0.6 0.8"/><limit lower="-9" upper="9"'
+        ' effort="50" velocity="2"/>')
+    model = pin.buildModelFromXML(text)
+    model.gravity.linear = np.array([0.0, 0.0, -GRAVITY])
+    return UrdfArm(path), model
+
+
+def _states(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(-np.pi, np.pi, (STATES, n)), rng.uniform(-3.0, 3.0, (STATES, n))
+
+
+def test_the_model_equals_pinocchios(robot):
+    """D = crba, C q̇ + g = rnea(q, q̇, 0), g = computeGeneralizedGravity and the Christoffel
+    C = computeCoriolisMatrix, to 1e-10 at 1,000 random states (the joints' damping and
+    friction, which Pinocchio's algorithms leave out, taken off)."""
+    arm, model = robot
+    data = model.createData()
+    assert model.nq == model.nv == arm.n
+    q, qd = _states(arm.n)
+    many = STATES
+    # a mapped matrix output is the matrices side by side: (n, n * many)
+    D = np.asarray(arm.mass_matrix.map(many)(q.T)).reshape(arm.n, arm.n, many, order="F")
+    h = np.asarray(arm.bias.map(many)(q.T, qd.T)).T
+    g = np.asarray(arm.gravity.map(many)(q.T)).T
+    C = np.asarray(arm.coriolis_matrix.map(many)(q.T, qd.T)).reshape(arm.n, arm.n, many,
+                                                                      order="F")
+    friction = np.asarray(ca.Function("f", [arm._qd], [arm.joint_friction_expr(arm._qd)])
+                          .map(many)(qd.T)).T
+    worst = {"D": 0.0, "h": 0.0, "g": 0.0, "C": 0.0}
+    for k in range(many):
+        M = pin.crba(model, data, q[k])
+        M = np.triu(M) + np.triu(M, 1).T  # crba fills the upper triangle
+        worst["D"] = max(worst["D"], np.abs(D[:, :, k] - M).max())
+        worst["h"] = max(worst["h"], np.abs(h[k] - friction[k]
+                                            - pin.rnea(model, data, q[k], qd[k],
+                                                       np.zeros(arm.n))).max())
+        worst["g"] = max(worst["g"], np.abs(g[k] - pin.computeGeneralizedGravity(
+            model, data, q[k])).max())
+        worst["C"] = max(worst["C"], np.abs(C[:, :, k] - pin.computeCoriolisMatrix(
+            model, data, q[k], qd[k])).max())
+    assert max(worst.values()) < 1e-10, worst
+
+
+def test_damping_and_friction_come_from_the_urdf():
+    arm = UrdfArm(ROBOTS / "planar2.urdf")
+    assert [j.damping for j in arm.chain] == [0.5, 0.3]
+    q, qd = np.zeros(2), np.array([0.2, -0.1])
+    still = np.asarray(arm.bias(q, np.zeros(2))).ravel()
+    moving = np.asarray(arm.bias(q, qd)).ravel()
+    expected = np.asarray(arm.coriolis_matrix(q, qd) @ qd).ravel()
+    assert np.allclose(moving - still - expected, [0.5 * 0.2, 0.3 * -0.1], atol=1e-12)
+
+
+def test_a_chosen_chain_holds_the_other_joints_fixed(tmp_path):
+    path = tmp_path / "unseen4.urdf"
+    path.write_text(FOUR_JOINTS)
+    arm = UrdfArm(path, joints=("pitch1", "pitch2"))
+    assert arm.n == 2 and arm.joints == ("pitch1", "pitch2")
+
+
+BROKEN = {
+    "branch": (FOUR_JOINTS.replace(
+        '</robot>', '<link name="e"><inertial><mass value="1"/><inertia ixx="1" ixy="0" ixz="0"'
+        ' iyy="1" iyz="0" izz="1"/></inertial></link><joint name="side" type="revolute">'
+        '<parent link="a"/><child link="e"/><axis xyz="1 0 0"/><limit lower="-1" upper="1"'
+        ' effort="1" velocity="1"/></joint></robot>'), "not a serial chain"),
+    "floating": (FOUR_JOINTS.replace('name="roll" type="revolute"', 'name="roll" type="floating"'),
+                 "joint 'roll' is floating"),
+    "prismatic": (FOUR_JOINTS.replace('name="roll" type="revolute"', 'name="roll" type="prismatic"'),
+                  "prismatic joints are not supported yet"),
+    "no inertia": (FOUR_JOINTS.replace(
+        '<link name="c"><inertial><origin xyz="0.15 0 -0.01" rpy="0 0 0"/><mass value="1.3"/>\n'
+        '    <inertia ixx="0.002" ixy="0" ixz="0" iyy="0.02" iyz="0.0001" izz="0.021"/></inertial></link>',
+        '<link name="c"/>'), "link 'c'"),
+    "not xml": ("<robot name='x'><link", "expected a URDF"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BROKEN))
+def test_a_urdf_the_model_cannot_take_is_one_line(case, tmp_path):
+    text, message = BROKEN[case]
+    path = tmp_path / "broken.urdf"
+    path.write_text(text)
+    with pytest.raises(InputError) as error:
+        UrdfArm(path)
+    assert message in str(error.value) and "\n" not in str(error.value)
+
+
+def test_unknown_joint_and_missing_file(tmp_path):
+    path = tmp_path / "unseen4.urdf"
+    path.write_text(FOUR_JOINTS)
+    with pytest.raises(InputError, match="no joint named 'wrist'"):
+        UrdfArm(path, joints=("yaw", "wrist"))
+    with pytest.raises(InputError, match="does not hang below"):
+        UrdfArm(path, joints=("pitch2", "pitch1"))
+    with pytest.raises(InputError, match="cannot read"):
+        UrdfArm(tmp_path / "absent.urdf")
