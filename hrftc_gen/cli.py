@@ -45,9 +45,10 @@ def _fmu(args: argparse.Namespace) -> int:
     for name, problems in report["validation"].items():
         print(f"fmpy validate_fmu {name}: " + ("; ".join(problems) if problems else "no problem"))
     span = ("the whole run" if not report["recoveries"] else
-            f"the run up to {report['compared_until']:.3f} s, where hrftc_step first recovered"
-            f" its state ({report['recoveries']} recoveries in all; `simulate` runs the"
-            " controller's step, which has no recovery, so the runs part there)")
+            f"the run up to {report['compared_until']:.3f} s (hrftc_step first recovered its"
+            f" state at {report['first_recovery']:.3f} s, {report['recoveries']} recoveries in"
+            " all; `simulate` runs the controller's step, which has no recovery, so the runs"
+            " part there)")
     print(f"{scenario.name}: the two FMUs in an fmpy master loop against `simulate` over {span}:"
           f" largest torque difference {report['max_torque_difference']:.3g} (tolerance"
           f" {TORQUE_TOLERANCE:g}), largest state difference"
@@ -60,7 +61,7 @@ def _fmu(args: argparse.Namespace) -> int:
     for j, (a, b) in enumerate(zip(report["first_alarm_fmu"], report["first_alarm_simulate"])):
         print(f"  actuator {j + 1}: first alarm {when(a)} (FMUs), {when(b)} (simulate)")
     print("check passed: the FMUs compute what simulate computes" if report["passed"] else
-          "check FAILED")
+          "check FAILED: " + "; ".join(report["failures"]))
     return 0 if report["passed"] else 1
 
 

@@ -168,13 +168,19 @@ def compare_with_simulate(folder: str | Path, config, scenario: Scenario, thresh
 
     report = {"scenario": scenario.name, "validation": problems,
               "recoveries": int(len(recovered)),
+              "first_recovery": float(run.t[recovered[0]]) if len(recovered) else None,
               "compared_until": float(run.t[until - 1]) if until else 0.0,
               "max_torque_difference": float(np.abs(truth.tau[:until] - run.tau[:until]).max()),
               "max_state_difference": float(np.abs(truth.x[:until] - run.x[:until]).max()),
               "alarms_identical": bool((log.alarm[:until] == run.alarm[:until]).all()),
               "first_alarm_fmu": first_alarms(run.alarm),
               "first_alarm_simulate": first_alarms(log.alarm)}
-    report["passed"] = (not any(problems.values()) and not len(recovered)
-                        and len(truth.t) == len(run.t) and report["alarms_identical"]
-                        and report["max_torque_difference"] <= TORQUE_TOLERANCE)
+    report["failures"] = [reason for reason, failed in (
+        ("an FMU does not validate", any(problems.values())),
+        ("hrftc_step recovered its state, which simulate's step cannot", len(recovered) > 0),
+        ("simulate's run stopped early", len(truth.t) != len(run.t)),
+        ("the alarms differ", not report["alarms_identical"]),
+        ("the torques differ beyond the tolerance",
+         report["max_torque_difference"] > TORQUE_TOLERANCE)) if failed]
+    report["passed"] = not report["failures"]
     return report

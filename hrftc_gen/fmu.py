@@ -32,10 +32,13 @@ import casadi as ca
 
 from . import __version__
 from .build import compile_objects, default_build_dir, find_compiler
-from .codegen import render, template_environment, template_files
+from .codegen import PRECISIONS, render, template_environment, template_files
 from .config import GeneratorConfig
 from .errors import BuildError, InputError
 from .files import check_replaceable, replace_folder
+from .contract import (ACCELERATIONS, ANGLES, INITIAL_COVARIANCE, INITIAL_MEASUREMENT_NOISE,
+                       INITIAL_PROCESS_NOISE, THRESHOLD, TORQUES, VELOCITIES, WARMUP, Accepted)
+from .control import LAWS
 from .model import N_JOINTS, N_STATES
 
 #: Value references: Reals from 0, Integers and Booleans from these (unique across types).
@@ -71,8 +74,7 @@ class Part:
     description: str    # with {j}: the element's number
     units: tuple = (None,)
     start: tuple = (None,)
-    low: object = None
-    high: object = None
+    ranges: tuple = (None,)  # Accepted ranges of hrftc_gen.contract, element by element
 
 
 @dataclass(frozen=True)
@@ -86,15 +88,18 @@ class Fmu:
     sources: tuple[str, ...]
 
 
-def _joint_parts(macro, name, causality, what, unit, start=0.0) -> Part:
+def _joint_parts(macro, name, causality, what, unit, start=0.0, accepted=None) -> Part:
     return Part(macro, name, N_JOINTS, "Real", causality, what + " of joint {j}", (unit,),
-                (start,))
+                (start,), (accepted,))
+
+
+STATE_UNITS = ("rad",) * N_JOINTS + ("rad/s",) * N_JOINTS
+STATE_RANGES = (ANGLES,) * N_JOINTS + (VELOCITIES,) * N_JOINTS
 
 
 def controller_fmu(starts: dict) -> Fmu:
     """The controller's variables; ``starts`` the parameters' start values (the packaged
     scenarios' filter start, the packaged threshold and warm-up)."""
-    state_units = ("rad",) * N_JOINTS + ("rad/s",) * N_JOINTS
     return Fmu(
         "controller", "hrftc_controller", "HRFTC controller (AJUKF filter)",
         "Hybrid robust fault-tolerant control of the A465 arm: AJUKF, fault detector, fuzzy"
@@ -102,30 +107,34 @@ def controller_fmu(starts: dict) -> Fmu:
         "Each step calls hrftc_step on the inputs (y and the reference at the step's start);\n"
         " * the outputs after it are the torque to hold until the next step and the diagnosis.",
         (Part("Y", "y", N_STATES, "Real", "input",
-              "measured [theta; omega], element {j} (NaN: not delivered)", state_units, (0.0,)),
-         _joint_parts("THETA_REF", "theta_ref", "input", "reference angle", "rad"),
-         _joint_parts("OMEGA_REF", "omega_ref", "input", "reference velocity", "rad/s"),
-         _joint_parts("ALPHA_REF", "alpha_ref", "input", "reference acceleration", "rad/s2"),
+              "measured [theta; omega], element {j} (NaN: not delivered; out of range: the step"
+              " is rejected and tau is the safe torque)", STATE_UNITS, (0.0,), STATE_RANGES),
+         _joint_parts("THETA_REF", "theta_ref", "input", "reference angle", "rad", 0.0, ANGLES),
+         _joint_parts("OMEGA_REF", "omega_ref", "input", "reference velocity", "rad/s", 0.0,
+                      VELOCITIES),
+         _joint_parts("ALPHA_REF", "alpha_ref", "input", "reference acceleration", "rad/s2", 0.0,
+                      ACCELERATIONS),
          Part("X_HAT0", "x_hat0", N_STATES, "Real", "parameter",
-              "filter's initial estimate of [theta; omega], element {j}", state_units,
-              tuple(starts["x_hat0"])),
+              "filter's initial estimate of [theta; omega], element {j}", STATE_UNITS,
+              tuple(starts["x_hat0"]), STATE_RANGES),
          Part("P0", "P0", 1, "Real", "parameter", "initial covariance P0 I",
-              start=(starts["P0"],), low=1e-12, high=1e6),
+              start=(starts["P0"],), ranges=(INITIAL_COVARIANCE,)),
          Part("Q0", "Q0", 1, "Real", "parameter", "initial process noise estimate Q0 I",
-              start=(starts["Q0"],), low=1e-12, high=1e-4),
+              start=(starts["Q0"],), ranges=(INITIAL_PROCESS_NOISE,)),
          Part("R0", "R0", 1, "Real", "parameter", "initial measurement noise estimate R0 I",
-              start=(starts["R0"],), low=1e-12, high=1.0),
+              start=(starts["R0"],), ranges=(INITIAL_MEASUREMENT_NOISE,)),
          Part("THRESHOLD", "threshold", 1, "Real", "parameter",
               "detection threshold on the residual (loss estimate less 3 sd)",
-              start=(starts["threshold"],), low=1e-30, high=1.0),
+              start=(starts["threshold"],), ranges=(THRESHOLD,)),
          Part("WARMUP", "warmup", 1, "Real", "parameter", "no alarm before this time", ("s",),
-              (starts["warmup"],), low=0.0, high=1e6),
+              (starts["warmup"],), (WARMUP,)),
          Part("LAW", "law", 1, "Integer", "parameter",
-              "0 hrftc (switched), 1 hinf, 2 ntsm-ftc, 3 smc-ftc", start=(0,), low=0, high=3),
+              "0 hrftc (switched), 1 hinf, 2 ntsm-ftc, 3 smc-ftc", start=(0,),
+              ranges=(Accepted(0, len(LAWS) - 1),)),
          _joint_parts("TAU", "tau", "output", "torque to apply until the next step",
                       "A465.torque"),
          Part("X_HAT", "x_hat", N_STATES, "Real", "output",
-              "estimated [theta; omega], element {j}", state_units),
+              "estimated [theta; omega], element {j}", STATE_UNITS),
          Part("RHO_HAT", "rho_hat", N_JOINTS, "Real", "output",
               "estimated loss of effectiveness of actuator {j}"),
          Part("RESIDUAL", "residual", N_JOINTS, "Real", "output",
@@ -149,19 +158,20 @@ def plant_fmu(starts: dict) -> Fmu:
         " (hrftc_plant_step) under the torque and the actuators' losses",
         "Each step moves the arm one RK4 sample under tau and rho (held), then adds w;\n"
         " * the outputs after it are the arm's angles and velocities at the step's end.",
-        (_joint_parts("TAU", "tau", "input", "commanded torque", "A465.torque"),
+        (_joint_parts("TAU", "tau", "input", "commanded torque", "A465.torque", 0.0, TORQUES),
          Part("RHO", "rho", N_JOINTS, "Real", "input",
-              "loss of effectiveness of actuator {j} (0 healthy)", start=(0.0,), low=0.0,
-              high=1.0),
+              "loss of effectiveness of actuator {j} (0 healthy)", start=(0.0,),
+              ranges=(Accepted(0.0, 1.0),)),
          Part("W", "w", N_STATES, "Real", "input",
-              "process noise added to [theta; omega] element {j} after the step",
-              ("rad",) * N_JOINTS + ("rad/s",) * N_JOINTS, (0.0,)),
+              "process noise added to [theta; omega] element {j} after the step", STATE_UNITS,
+              (0.0,)),
          Part("X0", "x0", N_STATES, "Real", "parameter", "initial [theta; omega], element {j}",
-              ("rad",) * N_JOINTS + ("rad/s",) * N_JOINTS, tuple(starts["x0"])),
+              STATE_UNITS, tuple(starts["x0"]), STATE_RANGES),
          _joint_parts("THETA", "theta", "output", "angle", "rad", None),
          _joint_parts("OMEGA", "omega", "output", "velocity", "rad/s", None),
          Part("STATUS", "status", 1, "Integer", "output",
-              "status of the last hrftc_plant_step (0 ok, < 0 input rejected)")),
+              "status of the last hrftc_plant_step (0 ok; an input out of its range fails the"
+              " step with fmi2Error and this code)")),
         PLANT_SOURCES)
 
 
@@ -176,6 +186,7 @@ def _variables(fmu: Fmu) -> tuple[list[dict], list[dict]]:
         for i in range(part.count):
             output = part.causality == "output"
             given = part.start[i % len(part.start)]
+            accepted = part.ranges[i % len(part.ranges)]
             start = (None if output else given if given is not None
                      else 0.0 if part.type == "Real" else 0)
             variables.append({
@@ -184,7 +195,11 @@ def _variables(fmu: Fmu) -> tuple[list[dict], list[dict]]:
                 "causality": part.causality, "variability": _variability(fmu, part),
                 "initial": "calculated" if output else None,
                 "description": part.description.format(j=i + 1),
-                "unit": part.units[i % len(part.units)], "low": part.low, "high": part.high,
+                "unit": part.units[i % len(part.units)],
+                "low": None if accepted is None else _xml_value(accepted.low),
+                "high": None if accepted is None else _xml_value(accepted.high),
+                "c_low": "-INFINITY" if accepted is None else _c_value(float(accepted.low)),
+                "c_high": "INFINITY" if accepted is None else _c_value(float(accepted.high)),
                 "start": start, "xml_start": None if start is None else _xml_value(start),
                 "c_start": _c_value(0 if start is None else start),
                 "setter": SET_NEVER if output else SET_PARAMETER if part.causality == "parameter"
@@ -251,7 +266,8 @@ def render_fmu(fmu: Fmu, library: dict[str, bytes], headers: dict[str, bytes],
         "integer_base": INTEGER_BASE, "boolean_base": BOOLEAN_BASE, "units": UNITS,
         "Te": repr(config.discretisation.Te),
         "fmu": {"kind": fmu.kind, "identifier": fmu.identifier, "what": fmu.what,
-                "description": fmu.description, "step_doc": fmu.step_doc,
+                "description": fmu.description + f"; {precision} precision ({PRECISIONS[precision]})",
+                "step_doc": fmu.step_doc,
                 "guid": _guid(fmu, config, precision), "variables": variables,
                 "reals": by_type["Real"], "integers": by_type["Integer"],
                 "booleans": by_type["Boolean"], "parts": parts,

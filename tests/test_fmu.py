@@ -205,5 +205,29 @@ def test_check_says_where_a_recovery_parts_the_runs(fmus, default_config):
     report = compare_with_simulate(fmus, default_config, load_scenario("paper-varying-noise"),
                                    load_threshold())
     assert report["recoveries"] > 0 and not report["passed"]
+    assert report["failures"] == ["hrftc_step recovered its state, which simulate's step cannot"]
     assert 4.0 < report["compared_until"] < 8.0  # inside the noisy phase
     assert report["max_torque_difference"] <= TORQUE_TOLERANCE and report["alarms_identical"]
+
+
+def test_the_plant_refuses_a_loss_outside_its_range(fmus):
+    plant = _Slave(fmus / "hrftc_plant.fmu", "test")
+    try:
+        p = plant.slave
+        p.setupExperiment(startTime=0.0)
+        p.enterInitializationMode()
+        p.exitInitializationMode()
+        before = p.getReal([plant.refs["theta[1]"]])
+        p.setReal([plant.refs["rho[1]"]], [1.5])
+        with pytest.raises(FMICallException):
+            p.doStep(currentCommunicationPoint=0.0, communicationStepSize=0.001)
+        assert p.getReal([plant.refs["theta[1]"]]) == before
+        assert p.getInteger([plant.refs["status"]])[0] < 0
+    finally:
+        plant.close()
+
+
+def test_before_the_first_step_the_law_is_h_infinity(controller):
+    c = _initialise(controller)
+    assert c.getReal([controller.refs["phi1"]]) == [1.0]
+    assert c.getInteger([controller.refs["active_law"]]) == [0]
