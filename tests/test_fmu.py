@@ -81,13 +81,13 @@ def controller(fmus):
     slave.close()
 
 
-def _initialise(controller, **settings):
+def _initialise(fmu, **settings):
     """Through initialisation to stepping, with ``settings`` (Real parameters) set on the way."""
-    c = controller.slave
+    c = fmu.slave
     c.setupExperiment(startTime=0.0)
     c.enterInitializationMode()
     if settings:
-        c.setReal([controller.refs[name] for name in settings], list(settings.values()))
+        c.setReal([fmu.refs[name] for name in settings], list(settings.values()))
     c.exitInitializationMode()
     return c
 
@@ -175,18 +175,21 @@ def test_reset_forgets_the_run(controller):
     assert c.getReal([controller.refs[f"x_hat[{i}]"] for i in range(1, 7)]) == [0.0] * 6
 
 
-def test_initial_outputs_are_calculated_in_initialisation_mode(fmus):
-    plant = _Slave(fmus / "hrftc_plant.fmu", "test")
-    try:
-        p = plant.slave
-        p.setupExperiment(startTime=0.0)
-        p.enterInitializationMode()
-        p.setReal([plant.refs["x0[1]"], plant.refs["x0[4]"]], [0.25, -1.5])
-        assert p.getReal([plant.refs["theta[1]"], plant.refs["omega[1]"]]) == [0.25, -1.5]
-        p.exitInitializationMode()
-        assert p.getReal([plant.refs["theta[1]"]]) == [0.25]
-    finally:
-        plant.close()
+@pytest.fixture
+def plant(fmus):
+    slave = _Slave(fmus / "hrftc_plant.fmu", "test")
+    yield slave
+    slave.close()
+
+
+def test_initial_outputs_are_calculated_in_initialisation_mode(plant):
+    p = plant.slave
+    p.setupExperiment(startTime=0.0)
+    p.enterInitializationMode()
+    p.setReal([plant.refs["x0[1]"], plant.refs["x0[4]"]], [0.25, -1.5])
+    assert p.getReal([plant.refs["theta[1]"], plant.refs["omega[1]"]]) == [0.25, -1.5]
+    p.exitInitializationMode()
+    assert p.getReal([plant.refs["theta[1]"]]) == [0.25]
 
 
 def test_the_guid_changes_with_the_start_values(default_config):
@@ -210,21 +213,14 @@ def test_check_says_where_a_recovery_parts_the_runs(fmus, default_config):
     assert report["max_torque_difference"] <= TORQUE_TOLERANCE and report["alarms_identical"]
 
 
-def test_the_plant_refuses_a_loss_outside_its_range(fmus):
-    plant = _Slave(fmus / "hrftc_plant.fmu", "test")
-    try:
-        p = plant.slave
-        p.setupExperiment(startTime=0.0)
-        p.enterInitializationMode()
-        p.exitInitializationMode()
-        before = p.getReal([plant.refs["theta[1]"]])
-        p.setReal([plant.refs["rho[1]"]], [1.5])
-        with pytest.raises(FMICallException):
-            p.doStep(currentCommunicationPoint=0.0, communicationStepSize=0.001)
-        assert p.getReal([plant.refs["theta[1]"]]) == before
-        assert p.getInteger([plant.refs["status"]])[0] < 0
-    finally:
-        plant.close()
+def test_the_plant_refuses_a_loss_outside_its_range(plant):
+    p = _initialise(plant)
+    before = p.getReal([plant.refs["theta[1]"]])
+    p.setReal([plant.refs["rho[1]"]], [1.5])
+    with pytest.raises(FMICallException):
+        p.doStep(currentCommunicationPoint=0.0, communicationStepSize=0.001)
+    assert p.getReal([plant.refs["theta[1]"]]) == before
+    assert p.getInteger([plant.refs["status"]])[0] < 0
 
 
 def test_before_the_first_step_the_law_is_h_infinity(controller):
