@@ -11,9 +11,9 @@ that the filter's sigma points see a differentiable model.
 
 A URDF is refused with a one-line :class:`~hrftc_gen.errors.InputError` when it cannot be
 read, when the actuated joints (all movable ones, or those named) do not form one serial chain
-from the root, when one of them is not revolute (continuous included; prismatic joints wait for
-a fix in adam-robotics, :data:`PRISMATIC_UNSUPPORTED`), or when a link they move has no
-inertia. tests/test_urdf.py holds the model to Pinocchio's.
+from the root, when one of them is neither revolute (continuous included) nor prismatic (a
+prismatic one with an unrotated origin: :func:`_rigid_body_algorithms`), or when a link they
+move has no inertia. tests/test_urdf.py holds the model to Pinocchio's.
 """
 
 from __future__ import annotations
@@ -30,22 +30,16 @@ from .errors import InputError
 #: Gravity along -z of the URDF's root frame (m/s², the value both adam and Pinocchio take).
 GRAVITY = 9.80665
 
-#: The velocity (rad/s) over which Coulomb friction reaches 76 % of its level.
+#: The velocity (rad/s, or m/s) over which Coulomb friction reaches 76 % of its level.
 FRICTION_VELOCITY = 0.01
 
-MOVING_JOINTS = {"revolute": "revolute", "continuous": "revolute"}
-
-#: Why a prismatic joint is refused for now: adam-robotics 0.5.0 builds its motion subspace with
-#: 12 rows instead of 6 (std_joint.py: the axis stacked on three 3-vectors of zeros), so its
-#: CRBA fails on any arm with one.
-PRISMATIC_UNSUPPORTED = ("prismatic joints are not supported yet (adam-robotics 0.5.0's motion"
-                         " subspace of a prismatic joint is malformed)")
+MOVING_JOINTS = {"revolute": "revolute", "continuous": "revolute", "prismatic": "prismatic"}
 
 
 @dataclass(frozen=True)
 class ChainJoint:
     name: str
-    kind: str          # revolute
+    kind: str          # revolute or prismatic
     child: str         # the link it moves
     damping: float
     friction: float
@@ -93,11 +87,16 @@ def serial_chain(path: str | Path, robot, names: tuple[str, ...] | None) -> tupl
     chain = []
     for name in names:
         joint = joints[name]
-        if joint.type == "prismatic":
-            raise InputError(f"{path}: joint {name!r}: {PRISMATIC_UNSUPPORTED}")
+        if joint.type == "prismatic" and joint.origin is not None and any(
+                abs(a) > 0 for a in (joint.origin.rpy or ())):
+            raise InputError(f"{path}: prismatic joint {name!r} has a rotated origin (rpy"
+                             f" {' '.join(f'{a:g}' for a in joint.origin.rpy)}): not supported"
+                             " yet (adam-robotics 0.5.0 moves such a joint along its axis in"
+                             " the parent's frame, not its own); rotate the parent link's"
+                             " frame instead")
         if joint.type not in MOVING_JOINTS:
-            raise InputError(f"{path}: joint {name!r} is {joint.type}: expected revolute or"
-                             " continuous on the actuated chain")
+            raise InputError(f"{path}: joint {name!r} is {joint.type}: expected revolute,"
+                             " continuous or prismatic on the actuated chain")
         chain.append(joint)
     # One chain: each joint's parent link lies below the previous joint's child link.
     for before, after in zip(chain, chain[1:]):
@@ -139,9 +138,37 @@ def _below(link: str, ancestor: str, parent_joint: dict) -> bool:
         link = parent_joint[link].parent
 
 
+def _rigid_body_algorithms(text: str, joints: tuple[str, ...]):
+    """adam's CRBA and RNEA on the URDF ``text`` with ``joints`` actuated (what its
+    KinDynComputations builds), each prismatic joint's motion subspace corrected first:
+    adam-robotics 0.5.0 stacks the axis on three 3-vectors of zeros (12 rows, not 6), so its
+    CRBA fails on any arm with one. The spatial algebra is adam's: linear part first. (Its
+    prismatic transform also adds q·axis in the parent's frame, right only for an unrotated
+    origin: :func:`serial_chain` refuses the others.)"""
+    from adam.casadi.casadi_like import SpatialMath
+    from adam.core import RBDAlgorithms
+    from adam.model import Model, build_model_factory
+
+    math = SpatialMath()
+    model = Model.build(factory=build_model_factory(description=text, math=math),
+                        joints_name_list=list(joints))
+    for joint in model.joints.values():
+        if joint.type == "prismatic":
+            joint.motion_subspace = _prismatic_subspace(joint, math)
+    return RBDAlgorithms(model=model, math=math)
+
+
+def _prismatic_subspace(joint, math):
+    def motion_subspace():
+        zero = math.zeros(1)
+        return math.vertcat(joint.axis[0], joint.axis[1], joint.axis[2], zero, zero, zero)
+    return motion_subspace
+
+
 class UrdfArm:
     """A serial arm of n joints from a URDF (module docstring): its model as CasADi Functions
-    of the joint angles q (rad) and velocities q̇ (rad/s)."""
+    of the joint positions q and velocities q̇ (rad and rad/s for a revolute joint, m and m/s
+    for a prismatic one)."""
 
     def __init__(self, path: str | Path, joints: tuple[str, ...] | None = None):
         self.path = Path(path)
@@ -151,21 +178,18 @@ class UrdfArm:
         self.chain = serial_chain(path, robot, tuple(joints) if joints else None)
         self.joints = tuple(j.name for j in self.chain)
         self.n = len(self.chain)
-        from adam.casadi import KinDynComputations
-
-        self._adam = KinDynComputations(text, list(self.joints),
-                                        gravity=np.array([0, 0, -GRAVITY, 0, 0, 0]))
+        self._rbd = _rigid_body_algorithms(text, self.joints)
         self._q = ca.SX.sym("q", self.n)
         self._qd = ca.SX.sym("qd", self.n)
 
     # -- expressions ---------------------------------------------------------------------------
     def mass_matrix_expr(self, q: ca.SX) -> ca.SX:
         """D(q), n × n, symmetric (CRBA)."""
-        mass, _ = self._adam.rbdalgos.crba(ca.SX.eye(4), q)
+        mass, _ = self._rbd.crba(ca.SX.eye(4), q)
         return ca.SX(mass.array)[6:, 6:]
 
     def _rnea(self, q: ca.SX, qd: ca.SX, gravity) -> ca.SX:
-        h = self._adam.rbdalgos.rnea(ca.SX.eye(4), q, ca.SX.zeros(6), qd, gravity)
+        h = self._rbd.rnea(ca.SX.eye(4), q, ca.SX.zeros(6), qd, gravity)
         return ca.SX(h.array)[6:]
 
     def gravity_expr(self, q: ca.SX) -> ca.SX:

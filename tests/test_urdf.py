@@ -16,8 +16,9 @@ from hrftc_gen.urdf import GRAVITY, UrdfArm  # noqa: E402
 ROBOTS = Path(__file__).resolve().parents[1] / "hrftc_gen" / "robots"
 STATES = 1000
 
-#: A 4-joint arm written here and nowhere else: a yaw joint, pitch joints about tilted axes (one
-#: continuous), offsets and inertias off the axes, a fixed tool link with its own mass.
+#: A 4-joint arm written here and nowhere else: a yaw joint, a pitch joint, a continuous one about
+#: a tilted axis and a prismatic one, offsets and inertias off the axes, a fixed tool link with
+#: its own mass.
 FOUR_JOINTS = """<?xml version="1.0"?>
 <robot name="unseen4">
   <link name="world"/>
@@ -37,8 +38,8 @@ FOUR_JOINTS = """<?xml version="1.0"?>
     <origin xyz="0 0.05 0.2" rpy="0.2 0 0"/><axis xyz="0 1 0"/><limit lower="-2" upper="2" effort="50" velocity="2"/></joint>
   <joint name="pitch2" type="continuous"><parent link="b"/><child link="c"/>
     <origin xyz="0.4 0 0" rpy="0 0 0.1"/><axis xyz="0 0.6 0.8"/></joint>
-  <joint name="roll" type="revolute"><parent link="c"/><child link="d"/>
-    <origin xyz="0.3 0 0" rpy="0 0.4 0"/><axis xyz="1 0 0"/><limit lower="-3" upper="3" effort="50" velocity="1"/></joint>
+  <joint name="slide" type="prismatic"><parent link="c"/><child link="d"/>
+    <origin xyz="0.3 0 0" rpy="0 0 0"/><axis xyz="0.8 0 0.6"/><limit lower="0" upper="0.2" effort="50" velocity="1"/></joint>
   <joint name="tool_mount" type="fixed"><parent link="d"/><child link="tool"/>
     <origin xyz="0 0 0.1" rpy="0 0 0"/></joint>
 </robot>
@@ -124,10 +125,13 @@ BROKEN = {
         ' iyy="1" iyz="0" izz="1"/></inertial></link><joint name="side" type="revolute">'
         '<parent link="a"/><child link="e"/><axis xyz="1 0 0"/><limit lower="-1" upper="1"'
         ' effort="1" velocity="1"/></joint></robot>'), "not a serial chain"),
-    "floating": (FOUR_JOINTS.replace('name="roll" type="revolute"', 'name="roll" type="floating"'),
-                 "joint 'roll' is floating"),
-    "prismatic": (FOUR_JOINTS.replace('name="roll" type="revolute"', 'name="roll" type="prismatic"'),
-                  "prismatic joints are not supported yet"),
+    "floating": (FOUR_JOINTS.replace('name="slide" type="prismatic"',
+                                     'name="slide" type="floating"'), "joint 'slide' is floating"),
+    "planar": (FOUR_JOINTS.replace('name="slide" type="prismatic"', 'name="slide" type="planar"'),
+               "joint 'slide' is planar"),
+    "rotated slide": (FOUR_JOINTS.replace('<origin xyz="0.3 0 0" rpy="0 0 0"/><axis xyz="0.8 0 0.6"/>',
+                                          '<origin xyz="0.3 0 0" rpy="0 0.4 0"/><axis xyz="0.8 0 0.6"/>'),
+                      "prismatic joint 'slide' has a rotated origin"),
     "no inertia": (FOUR_JOINTS.replace(
         '<link name="c"><inertial><origin xyz="0.15 0 -0.01" rpy="0 0 0"/><mass value="1.3"/>\n'
         '    <inertia ixx="0.002" ixy="0" ixz="0" iyy="0.02" iyz="0.0001" izz="0.021"/></inertial></link>',
