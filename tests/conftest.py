@@ -27,6 +27,20 @@ def single_generated(default_config, tmp_path_factory) -> Path:
     return folder
 
 
+@pytest.fixture(scope="session")
+def single_example(single_generated, tmp_path_factory) -> Path:
+    """A copy of the single-precision folder with its host example built (``make
+    hrftc_example`` under -Werror), once for the session: a test that needs it copies the
+    folder (``shutil.copytree`` keeps the times, so make finds the example up to date)."""
+    import subprocess
+
+    folder = Path(shutil.copytree(single_generated, tmp_path_factory.mktemp("single-built")
+                                  / "single"))
+    subprocess.run(["make", "-s", "hrftc_example", "CFLAGS=-std=c99 -O2 -Wall -Wextra -Werror"],
+                   cwd=folder, check=True, capture_output=True)
+    return folder
+
+
 @pytest.fixture
 def generated_copy(committed_generated, tmp_path) -> Path:
     """A scratch copy of generated/ that a test may build in or edit."""

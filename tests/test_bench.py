@@ -1,10 +1,8 @@
 """The batch engine gives the sample-by-sample numbers; the benchmark's pieces measure what
 they say; single precision really is single."""
 
-import shutil
 import subprocess
 from dataclasses import replace
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -133,14 +131,11 @@ def test_footprint_finds_no_allocator_and_reports_stack(bench_program, require_t
     assert report["sizeof"]["hrftc_state"] > 8 * 300
 
 
-def test_single_precision_emits_float(committed_generated, single_generated, tmp_path):
+def test_single_precision_emits_float(committed_generated, single_generated, single_example):
     assert "typedef float hrftc_real;" in (single_generated / "hrftc.h").read_text()
     assert "typedef double hrftc_real;" in (committed_generated / "hrftc.h").read_text()
     assert not (single_generated / "fuzz_main.c").exists()  # its range oracle works in double
-    folder = Path(shutil.copytree(single_generated, tmp_path / "single"))
-    subprocess.run(["make", "-s", "hrftc_example", "CFLAGS=-std=c99 -O2 -Wall -Wextra -Werror"],
-                   cwd=folder, check=True, capture_output=True)
-    assert subprocess.run(["./hrftc_example"], cwd=folder).returncode == 0
+    assert subprocess.run(["./hrftc_example"], cwd=single_example).returncode == 0
 
 
 def test_benchmark_driver_times_and_counts_every_step(bench_program, require_tool):

@@ -5,10 +5,10 @@ example's closed loop under QEMU printing what the host build prints."""
 import re
 import shutil
 import subprocess
+from pathlib import Path
 
 import pytest
 
-from hrftc_gen.codegen import render
 
 FLASH_BUDGET, RAM_BUDGET = 256 * 1024, 32 * 1024
 
@@ -22,11 +22,10 @@ needs_qemu = pytest.mark.skipif(
 
 
 @pytest.fixture(scope="module")
-def firmware_folder(default_config, tmp_path_factory):
-    folder = tmp_path_factory.mktemp("cortex-m")
-    for name, data in render(default_config, "single").items():
-        (folder / name).write_bytes(data)
-    return folder
+def firmware_folder(single_example, tmp_path_factory):
+    """A single-precision folder whose host example is built already (cortex-m-check compares
+    with its output)."""
+    return Path(shutil.copytree(single_example, tmp_path_factory.mktemp("cortex-m") / "fw"))
 
 
 def _make(folder, *targets):
