@@ -107,7 +107,7 @@ def compile_objects(folder: str | Path, build_dir: str | Path, sources: list[Pat
     # The sources compile independently: one compiler per core (the controller's and the
     # batch engine's are the long ones).
     with ThreadPoolExecutor(max(1, min(len(commands), os.cpu_count() or 1))) as pool:
-        for done in [pool.submit(_run, folder, command, obj) for command, obj in commands]:
+        for done in [pool.submit(run_compiler, folder, command, obj) for command, obj in commands]:
             done.result()
     return objects
 
@@ -122,12 +122,12 @@ def compile_shared_library(folder: str | Path, build_dir: str | Path,
     target = build_dir / f"libhrftc_{name}.so"
     if not target.exists():
         vector_maths = ["-lmvec"] if "-DHRFTC_LIBMVEC" in batch_flags() else []
-        _run(folder, [find_compiler(), "-shared", *map(str, objects), "-pthread", *vector_maths,
+        run_compiler(folder, [find_compiler(), "-shared", *map(str, objects), "-pthread", *vector_maths,
                       "-lm", "-o"], target)
     return target
 
 
-def _run(folder: Path, command: list[str], target: Path) -> None:
+def run_compiler(folder: Path, command: list[str], target: Path) -> None:
     """Run ``command`` + [partial file], then rename it to ``target``: no half-built file."""
     partial = target.with_name(target.name + f".{os.getpid()}.partial")
     result = subprocess.run(command + [str(partial)], capture_output=True, text=True, check=False)

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .fmu import FMU_NAMES
 from .model import N_JOINTS, N_STATES
 from .scenario import Scenario, sensor_reading
 from .control import LAWS
@@ -67,7 +68,7 @@ def run_fmus(folder: str | Path, scenario: Scenario, Te: float, threshold: float
     (module docstring): the controller's start from the scenario's filter start, ``threshold``
     and the scenario's warm-up, running ``law``."""
     folder = Path(folder)
-    for name in ("hrftc_controller.fmu", "hrftc_plant.fmu"):
+    for name in FMU_NAMES:
         if not (folder / name).is_file():
             raise InputError(f"{folder}: no {name} (expected the output of `hrftc-gen fmu`)")
     controller = _Slave(folder / "hrftc_controller.fmu", "controller")
@@ -155,7 +156,7 @@ def compare_with_simulate(folder: str | Path, config, scenario: Scenario, thresh
 
     folder = Path(folder)
     problems = {name: validate_fmu(str(folder / name))
-                for name in ("hrftc_controller.fmu", "hrftc_plant.fmu")}
+                for name in FMU_NAMES}
     run = run_fmus(folder, scenario, config.discretisation.Te, threshold, law)
     truth, _, log = simulate_closed_loop(engine_for("c", config), config, scenario, law,
                                          "ajukf", threshold)

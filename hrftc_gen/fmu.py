@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import io
 import json
-import subprocess
 import tempfile
 import uuid
 import zipfile
@@ -31,10 +30,10 @@ from pathlib import Path
 import casadi as ca
 
 from . import __version__
-from .build import compile_objects, default_build_dir, find_compiler
-from .codegen import PRECISIONS, render, template_environment, template_files
+from .build import compile_objects, default_build_dir, find_compiler, run_compiler
+from .codegen import PRECISIONS, _c_real, render, template_environment, template_files
 from .config import GeneratorConfig
-from .errors import BuildError, InputError
+from .errors import InputError
 from .files import check_replaceable, replace_folder
 from .contract import (ACCELERATIONS, ANGLES, INITIAL_COVARIANCE, INITIAL_MEASUREMENT_NOISE,
                        INITIAL_PROCESS_NOISE, THRESHOLD, TORQUES, VELOCITIES, WARMUP, Accepted)
@@ -196,12 +195,12 @@ def _variables(fmu: Fmu) -> tuple[list[dict], list[dict]]:
                 "initial": "calculated" if output else None,
                 "description": part.description.format(j=i + 1),
                 "unit": part.units[i % len(part.units)],
-                "low": None if accepted is None else _xml_value(accepted.low),
-                "high": None if accepted is None else _xml_value(accepted.high),
-                "c_low": "-INFINITY" if accepted is None else _c_value(float(accepted.low)),
-                "c_high": "INFINITY" if accepted is None else _c_value(float(accepted.high)),
-                "start": start, "xml_start": None if start is None else _xml_value(start),
-                "c_start": _c_value(0 if start is None else start),
+                "low": None if accepted is None else _literal(accepted.low),
+                "high": None if accepted is None else _literal(accepted.high),
+                "c_low": "-INFINITY" if accepted is None else _literal(float(accepted.low)),
+                "c_high": "INFINITY" if accepted is None else _literal(float(accepted.high)),
+                "start": start, "xml_start": None if start is None else _literal(start),
+                "c_start": _literal(0 if start is None else start),
                 "setter": SET_NEVER if output else SET_PARAMETER if part.causality == "parameter"
                 else SET_INPUT})
             counts[part.type] += 1
@@ -223,12 +222,10 @@ def _variability(fmu: Fmu, part: Part) -> str:
     return "continuous"
 
 
-def _xml_value(value) -> str:
-    return repr(float(value)) if isinstance(value, float) else str(value)
-
-
-def _c_value(value) -> str:
-    return repr(float(value)) if isinstance(value, float) else str(int(value))
+def _literal(value) -> str:
+    """A number as modelDescription.xml and C both read it back: a float exactly (codegen's
+    double literal), an integer as one."""
+    return _c_real(value) if isinstance(value, float) else str(int(value))
 
 
 def fmi_headers() -> dict[str, bytes]:
@@ -298,13 +295,9 @@ def compile_binary(fmu: Fmu, files: dict[str, bytes]) -> bytes:
         objects = compile_objects(root, default_build_dir() or root / "objects", sources)
         (root / "exports.map").write_text("{ global: fmi2*; local: *; };\n")
         target = root / f"{fmu.identifier}.so"
-        result = subprocess.run([find_compiler(), "-shared", *map(str, objects),
-                                 "-Wl,--version-script=" + str(root / "exports.map"), "-lm",
-                                 "-o", str(target)], capture_output=True, text=True, check=False)
-        if result.returncode != 0 or result.stderr.strip():
-            first = next((line for line in result.stderr.splitlines() if line.strip()),
-                         "no message")
-            raise BuildError(f"linking the {fmu.identifier} FMU failed: {first}")
+        run_compiler(root, [find_compiler(), "-shared", *map(str, objects),
+                            "-Wl,--version-script=" + str(root / "exports.map"), "-lm", "-o"],
+                     target)
         return target.read_bytes()
 
 
