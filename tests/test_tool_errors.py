@@ -379,7 +379,7 @@ def test_the_first_build_says_it_is_compiling(generated_copy, tmp_path, monkeypa
 
     def pretend(folder, command, target):  # no compiler run: the message is what is tested
         target.write_bytes(b"")
-    monkeypatch.setattr(build, "_run", pretend)
+    monkeypatch.setattr(build, "run_compiler", pretend)
     build.compile_shared_library(generated_copy, tmp_path / "cache")
     err = capsys.readouterr().err
     assert err.startswith("hrftc-gen: compiling ") and "once per configuration" in err
