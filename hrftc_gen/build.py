@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import fcntl
 import functools
 import hashlib
 import os
@@ -21,8 +22,9 @@ from pathlib import Path
 
 from .errors import BuildError, InputError
 
-#: What the generated C must compile cleanly under (issue 2's acceptance).
-STRICT_FLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror")
+#: What the generated C must compile cleanly under (issue 2's acceptance); the host library is
+#: built under them too, so the strictness check reuses its objects.
+STRICT_FLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic")
 
 
 def find_compiler() -> str:
@@ -107,9 +109,19 @@ def compile_objects(folder: str | Path, build_dir: str | Path, sources: list[Pat
     # The sources compile independently: one compiler per core (the controller's and the
     # batch engine's are the long ones).
     with ThreadPoolExecutor(max(1, min(len(commands), os.cpu_count() or 1))) as pool:
-        for done in [pool.submit(run_compiler, folder, command, obj) for command, obj in commands]:
+        for done in [pool.submit(_compile_once, folder, command, obj) for command, obj in commands]:
             done.result()
     return objects
+
+
+def _compile_once(folder: Path, command: list[str], obj: Path) -> None:
+    """Compile ``obj`` unless another process sharing the build folder (a campaign's workers,
+    parallel test sessions) has: the first takes the object's lock and compiles, the others
+    wait for it and find the object made."""
+    with open(obj.with_name(obj.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not obj.exists():
+            run_compiler(folder, command, obj)
 
 
 def compile_shared_library(folder: str | Path, build_dir: str | Path,

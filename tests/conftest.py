@@ -70,9 +70,15 @@ def require_tool():
 
 @pytest.fixture(scope="session", autouse=True)
 def shared_build_cache(tmp_path_factory):
-    """One build cache for the session: each generated source is compiled once."""
+    """One build cache for the session: each generated source is compiled once. Under
+    pytest-xdist the workers share it (their temporary folders sit in one), and build's
+    per-object lock lets the first worker to need an object compile it while the others wait."""
     import os
-    cache = tmp_path_factory.mktemp("build-cache")
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        cache = tmp_path_factory.getbasetemp().parent / "build-cache"
+        cache.mkdir(exist_ok=True)
+    else:
+        cache = tmp_path_factory.mktemp("build-cache")
     previous = os.environ.get("HRFTC_GEN_BUILD_CACHE")
     os.environ["HRFTC_GEN_BUILD_CACHE"] = str(cache)
     yield cache

@@ -12,7 +12,8 @@ import casadi as ca
 import pytest
 
 from hrftc_gen import __version__
-from hrftc_gen.build import STRICT_FLAGS, find_compiler
+from hrftc_gen.build import (STRICT_FLAGS, compile_objects, default_build_dir, find_compiler,
+                             library_sources)
 from hrftc_gen.codegen import MANIFEST, generate, render, write_folder
 from hrftc_gen.errors import InputError
 from hrftc_gen.registry import registry
@@ -74,24 +75,30 @@ def test_no_heap_use(committed_generated):
 
 
 def _compile_objects(folder, tmp_path):
+    """The library's objects as every host build compiles them (build.compile_objects, under
+    STRICT_FLAGS, so the session's build cache has them already), and the example, bench and
+    fuzz programs beside them under the same flags."""
     cc = find_compiler()
 
     def compiled(source):
         obj = tmp_path / (source.stem + ".o")
-        result = subprocess.run([cc, *STRICT_FLAGS, "-pedantic", "-c", str(source), "-o", str(obj)],
+        result = subprocess.run([cc, *STRICT_FLAGS, "-c", str(source), "-o", str(obj)],
                                 capture_output=True, text=True)
         assert result.returncode == 0 and not result.stderr, f"{source.name}:\n{result.stderr}"
         return obj
 
+    library = library_sources(folder)
+    objects = compile_objects(folder, default_build_dir() or tmp_path, library)
+    # The Cortex-M start-up and firmware are ARM code: test_cortex_m cross-compiles them.
+    programs = sorted(p for p in folder.glob("*.c")
+                      if p not in library and not p.name.startswith("cortex_m_"))
     with ThreadPoolExecutor(os.cpu_count() or 1) as pool:  # independent compiles: every core
-        # The Cortex-M start-up and firmware are ARM code: test_cortex_m cross-compiles them.
-        sources = sorted(p for p in folder.glob("*.c") if not p.name.startswith("cortex_m_"))
-        return list(pool.map(compiled, sources))
+        return objects + list(pool.map(compiled, programs))
 
 
 @pytest.fixture(scope="module")
 def strict_objects(committed_generated, tmp_path_factory):
-    """Every .c of generated/ compiled once under the strict flags and -pedantic."""
+    """Every .c of generated/ compiled once under the strict flags (-pedantic among them)."""
     return _compile_objects(committed_generated, tmp_path_factory.mktemp("strict"))
 
 

@@ -44,7 +44,9 @@ def _run_example(binary):
 
 def test_makefile_builds_library_and_example(generated_copy, require_tool):
     make = require_tool("make")
-    result = subprocess.run([make, "CFLAGS=-std=c99 -pedantic -O2 -Wall -Wextra -Werror"],
+    # The rules are what is tested here: -O0 keeps the compile short (the strict -O2 build of the
+    # same sources is test_codegen's), and the example's numbers are the same on this host.
+    result = subprocess.run([make, "-j2", "CFLAGS=-std=c99 -pedantic -O0 -Wall -Wextra -Werror"],
                             cwd=generated_copy, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "warning" not in result.stderr
