@@ -272,11 +272,11 @@ class NumpyJointUKF:
                        (("x", N_STATES), ("tau", N_JOINTS), ("rho", N_JOINTS)))
         model = arm.plant_step_expr(x, tau, rho, self.options.integrator)
         self.plant = numpy_function(ca.Function("plant", [x, tau, rho], [ca.cse(model)]))
-        w0m, w0c, wi = self.options.weights
+        w0m, w0c, wi = step.weights
         self.Wm = np.full(2 * self.n + 1, wi)
         self.Wc = self.Wm.copy()
         self.Wm[0], self.Wc[0] = w0m, w0c
-        self.spread = self.options.spread
+        self.spread = step.spread
 
     def transition(self, X: np.ndarray, tau: np.ndarray) -> np.ndarray:
         x, rho = X[:N_STATES], X[N_STATES:]
@@ -396,8 +396,21 @@ def closed_loop_timings(config: GeneratorConfig, duration: float) -> tuple[list[
     return entries, {"max_abs_state_difference_vs_symbolic": agreement}
 
 
-def not_measured(quick: bool = False) -> list[str]:
+#: What `bench --robot` leaves out: the rows that are the A465's alone.
+NOT_FOR_A_ROBOT = [
+    "the hand-written and filterpy comparators, the closed loop through `simulate` and the batch"
+    " engine's throughput: the A465's (eq. 43) only; other arms run from `generate --robot`",
+    "the step time over the fuzz driver's inputs: a second build of the controller's source"
+    " (minutes for six joints); `make fuzz` in a generated folder runs the driver",
+    "the -O3 -march=native build: an arm from a URDF builds -O2 only",
+]
+
+
+def not_measured(quick: bool = False, robot: bool = False) -> list[str]:
     """What this run does not measure, and how to make it: said, not silently left out."""
+    if robot:
+        return list(NOT_FOR_A_ROBOT) + ([] if shutil.which("valgrind") else [
+            "instructions per step: valgrind is not installed (apt-get install valgrind)"])
     missing = ["the -O3 -march=native build: --quick builds -O2 only"] if quick else []
     if not FILTERPY_INSTALLED:
         missing.append("the filterpy rows and ratios: filterpy is not installed"
@@ -408,8 +421,38 @@ def not_measured(quick: bool = False) -> list[str]:
     return missing
 
 
+def robot_bench(config: GeneratorConfig, quick: bool = False) -> dict:
+    """`bench --robot`: the generated C of another arm: per-call times at -O2, instructions per
+    step, the footprint, and CasADi's VM beside them (:data:`NOT_FOR_A_ROBOT` says what is
+    left out)."""
+    calls, trials = (200, 3) if quick else (1000, 11)
+    names = ["plant_step", "ukf_step", "aukf_step", "jukf_step", "ajukf_step"]
+    folder = rendered_folder(config)
+    with tempfile.TemporaryDirectory(prefix="hrftc-bench-") as scratch:
+        entries, program = c_timings(folder, Path(scratch), calls, trials, ("c -O2",))
+        instructions = callgrind_instructions(program, names + ["hrftc_step", "hrftc_step_jukf"],
+                                              INSTRUCTION_CALLS)
+        for entry in entries:
+            entry["instructions"] = (round(instructions[entry["name"]])
+                                     if entry["name"] in instructions else None)
+        memory = footprint(program)
+    entries += casadi_timings(config, names, 20 if quick else 100, 3 if quick else 5)
+
+    def us(name, impl):
+        return next(e["us_min"] for e in entries if e["name"] == name and e["impl"] == impl)
+
+    ratios = {f"{name}: casadi vm per call / c": us(name, "casadi vm, per call") / us(name, "c -O2")
+              for name in names}
+    arm = config.plant()
+    return {"robot": {"name": arm.name, "joints": list(arm.joints), "n": arm.n},
+            "entries": entries, "ratios": {k: round(v, 2) for k, v in ratios.items()},
+            "footprint": memory, "quick": quick, "not_measured": not_measured(quick, robot=True)}
+
+
 def bench(config: GeneratorConfig | None = None, quick: bool = False) -> dict:
     config = config or GeneratorConfig()
+    if config.robot is not None:
+        return robot_bench(config, quick)
     calls, trials = (500, 5) if quick else (2000, 21)
     names = ["plant_step", "ukf_step", "aukf_step", "jukf_step", "ajukf_step"]
     folder = rendered_folder(config)
@@ -465,10 +508,11 @@ def format_bench(report: dict) -> str:
                      f" {instructions:>8}")
     lines.append("")
     lines += [f"{name:<52} {value:>10.1f}" for name, value in report["ratios"].items()]
-    b = report["batch"]
-    lines += ["", f"batch engine: {b['filter_steps_per_second']:,} AJUKF filter steps/s, "
-                  f"{b['closed_loop_steps_per_second']:,} closed-loop HRFTC steps/s "
-                  f"({b['runs']} runs x {b['samples']} samples on {b['threads']} threads, lanes)"]
+    if "robot" in report:
+        r = report["robot"]
+        lines.insert(0, f"arm {r['name']}: {r['n']} joints ({', '.join(r['joints'])})")
+    else:
+        lines += _host_rows(report)
     f = report["footprint"]
     lines.append("sizeof: " + ", ".join(f"{k} {v} B" for k, v in f["sizeof"].items()))
     lines.append("max stack: " + ", ".join(f"{k} {v} B" for k, v in f["max_stack_bytes"].items()
@@ -477,6 +521,20 @@ def format_bench(report: dict) -> str:
     lines.append("heap: " + ("none (no allocator among the library's undefined symbols: "
                              + " ".join(f["undefined_symbols"]) + ")" if f["zero_heap"]
                              else "calls " + " ".join(f["heap_functions_called"])))
+    if "robot" not in report:
+        lines += _spread_rows(report)
+    return "\n".join(lines)
+
+
+def _host_rows(report: dict) -> list[str]:
+    b = report["batch"]
+    return ["", f"batch engine: {b['filter_steps_per_second']:,} AJUKF filter steps/s, "
+                f"{b['closed_loop_steps_per_second']:,} closed-loop HRFTC steps/s "
+                f"({b['runs']} runs x {b['samples']} samples on {b['threads']} threads, lanes)"]
+
+
+def _spread_rows(report: dict) -> list[str]:
+    lines = []
     for row in report["step_time_over_fuzz_inputs"]:
         lines.append(f"{row['name']} over the fuzz driver's {row['calls']} closed-loop inputs: "
                      f"median {row['median_ns'] / 1e3:.2f} µs, worst {row['worst_ns'] / 1e3:.2f}"
@@ -485,4 +543,4 @@ def format_bench(report: dict) -> str:
     agreement = report["closed_loop"]["max_abs_state_difference_vs_symbolic"]
     lines.append("closed loop, max |x - x_symbolic|: "
                  + ", ".join(f"{k} {v:.2e}" for k, v in agreement.items()))
-    return "\n".join(lines)
+    return lines

@@ -139,11 +139,17 @@ def compile_shared_library(folder: str | Path, build_dir: str | Path,
     return target
 
 
+#: A line of the compiler's output that is a warning or an error, not a note.
+COMPILER_COMPLAINT = re.compile(r":\s*(warning|error|fatal error):")
+
+
 def run_compiler(folder: Path, command: list[str], target: Path) -> None:
     """Run ``command`` + [partial file], then rename it to ``target``: no half-built file."""
     partial = target.with_name(target.name + f".{os.getpid()}.partial")
     result = subprocess.run(command + [str(partial)], capture_output=True, text=True, check=False)
-    if result.returncode != 0 or result.stderr.strip():
+    # Any warning fails the build; a note alone does not (gcc notes that it stops tracking
+    # columns in a source of some megabytes, the maths of a 6-joint arm).
+    if result.returncode != 0 or COMPILER_COMPLAINT.search(result.stderr):
         partial.unlink(missing_ok=True)
         first = next((line for line in result.stderr.splitlines() if line.strip()), "no message")
         raise BuildError(f"compiling {folder} failed: {first}")

@@ -10,23 +10,56 @@ from . import __version__
 from .errors import HrftcError, InputError
 
 
+def _config(args: argparse.Namespace):
+    """The generator config of ``--config`` with ``--robot``/``--joints`` (they replace the
+    file's [robot])."""
+    from .config import load_config, robot_from_file
+
+    joints = getattr(args, "joints", None)
+    if joints is not None and getattr(args, "robot", None) is None:
+        raise InputError("--joints names the actuated chain of --robot: expected --robot FILE"
+                         " with it")
+    robot = None
+    if getattr(args, "robot", None) is not None:
+        names = tuple(j.strip() for j in joints.split(",")) if joints is not None else None
+        if names is not None and not all(names):
+            raise InputError(f"--joints {joints}: expected joint names separated by commas")
+        robot = robot_from_file(args.robot, names)
+    return load_config(args.config, robot)
+
+
+def _a465_config(args: argparse.Namespace, command: str):
+    """The generator config of ``--config`` for a command that runs the A465 alone so far."""
+    config = _config(args)
+    if config.robot is not None:
+        raise InputError(f"{args.config}: [robot]: `{command}` runs the A465 only so far;"
+                         " another arm is taken by generate, verify and bench")
+    return config
+
+
 def _generate(args: argparse.Namespace) -> int:
     from .codegen import generate
-    from .config import load_config
 
-    config = load_config(args.config)
+    config = _config(args)
     out = generate(config, args.out, args.precision)
-    print(f"wrote {out}/ (config {config.sha256()[:12]}, {args.precision} precision)")
+    arm = "" if config.robot is None else f", {config.plant().name}: {config.n_joints} joints"
+    print(f"wrote {out}/ (config {config.sha256()[:12]}, {args.precision} precision{arm})")
     return 0
+
+
+def _robot_arguments(command: argparse.ArgumentParser) -> None:
+    command.add_argument("--robot", metavar="FILE.urdf",
+                         help="another arm than the A465: its URDF (docs/model.md)")
+    command.add_argument("--joints", metavar="A,B,...",
+                         help="the URDF's actuated joints, root first (default: every movable)")
 
 
 def _fmu(args: argparse.Namespace) -> int:
     from .calibrate import load_threshold
-    from .config import load_config
     from .fmu import build_fmus
     from .scenario import Detector, FilterStart, Scenario, load_scenario
 
-    config = load_config(args.config)
+    config = _a465_config(args, "fmu")
     start, detector = FilterStart(), Detector()
     starts = {"x_hat0": start.x0, "P0": start.P0, "Q0": start.Q0, "R0": start.R0,
               "threshold": load_threshold(args.detector), "warmup": detector.warmup,
@@ -103,21 +136,19 @@ def _report(report: dict, out, as_json: bool, formatted) -> None:
 
 def _bench(args: argparse.Namespace) -> int:
     from .bench import bench, format_bench
-    from .config import load_config
 
     out = _report_file(args)
-    _report(bench(load_config(args.config), quick=args.quick), out, args.json, format_bench)
+    _report(bench(_config(args), quick=args.quick), out, args.json, format_bench)
     return 0
 
 
 def _simulate(args: argparse.Namespace) -> int:
     from .batch import simulation_engine
     from .calibrate import load_threshold
-    from .config import load_config
     from .scenario import load_scenario
     from .sim import CLOSED_LOOP_ESTIMATORS, check_run_folder, simulate_to_folder
 
-    config = load_config(args.config)
+    config = _a465_config(args, "simulate")
     scenario = load_scenario(args.scenario)
     if args.seed is not None:
         from dataclasses import replace
@@ -204,10 +235,9 @@ def _calibrate(args: argparse.Namespace) -> int:
 
     from .calibrate import calibrate, validate
     from .campaign import load_spec
-    from .config import load_config
     from .files import check_writable_file, write_file
 
-    config = load_config(args.config)
+    config = _a465_config(args, "calibrate")
     out = Path(args.out)
     check_writable_file(out)
     spec = load_spec(args.campaign)
@@ -235,10 +265,9 @@ def _calibrate(args: argparse.Namespace) -> int:
 def _soak(args: argparse.Namespace) -> int:
     from .backends import engine_for
     from .calibrate import load_threshold
-    from .config import load_config
     from .soak import SoakPlan, soak
 
-    config = load_config(args.config)
+    config = _a465_config(args, "soak")
     threshold = load_threshold(args.detector)
     out = _report_file(args)
     engine = engine_for(args.backend, config)
@@ -277,10 +306,9 @@ def _campaign(args: argparse.Namespace) -> int:
                          " or a .toml file)")
     from .calibrate import load_threshold
     from .campaign import load_spec, run_campaign
-    from .config import load_config
 
     spec = load_spec(args.spec)
-    config = load_config(args.config)
+    config = _a465_config(args, "campaign")
     if spec.threshold is None:
         from dataclasses import replace
         spec = replace(spec, threshold=load_threshold(args.detector))
@@ -366,6 +394,7 @@ def parser() -> argparse.ArgumentParser:
     gen.add_argument("--out", metavar="DIR", default="generated", help="output folder")
     gen.add_argument("--precision", choices=("double", "single"), default="double",
                      help="hrftc_real of the emitted C (default double)")
+    _robot_arguments(gen)
     gen.set_defaults(run=_generate)
 
     fmu = commands.add_parser("fmu", help="FMI 2.0 co-simulation FMUs of the controller and the"
@@ -456,6 +485,7 @@ def parser() -> argparse.ArgumentParser:
                      help="fewer calls and trials, the -O2 build alone; the same instruction"
                           " counts")
     ben.add_argument("--config", metavar="FILE", help="generator config (as for generate)")
+    _robot_arguments(ben)
     ben.add_argument("--out", metavar="FILE", help="also write the JSON report there")
     ben.set_defaults(run=_bench)
 

@@ -36,11 +36,10 @@ import jinja2
 from . import __version__
 from .config import GeneratorConfig
 from .control import LAWS
-from .controller import CONTRADICTED, STRUCT_OUTPUTS
+from .controller import CONTRADICTED, struct_outputs
 from .estimation import VARIANTS
 from .errors import InputError
 from .files import check_replaceable, replace_folder
-from .model import N_JOINTS, N_STATES
 from .registry import Emitted, registry
 from .sx_emit import lanes_c_source
 
@@ -189,7 +188,7 @@ def controller_api(entries: tuple[Emitted, ...]) -> list[dict]:
                          for field in step.layout if field.name == name],
             "fields": [{"name": f.name, "size": f.size, "doc": f.doc,
                         "offset": step.offsets()[f.name].start} for f in step.layout],
-            "outputs": [{"name": n, "size": size} for n, size in STRUCT_OUTPUTS],
+            "outputs": [{"name": n, "size": size} for n, size in struct_outputs(step.nj)],
         })
     return api
 
@@ -241,9 +240,9 @@ def batch_loops(entries: tuple[Emitted, ...]) -> list[dict]:
         state_parts = _parts(f.name_in()[:count], [f.numel_in(i) for i in range(count)])
         out_parts = _parts(f.name_out()[count:], [f.numel_out(i) for i in range(count, f.n_out())])
         if kind == "controller":
-            drive, summary = 3 * N_JOINTS, f"closed loops around hrftc_{entry.name}"
+            drive, summary = 3 * entry.joints, f"closed loops around hrftc_{entry.name}"
         else:
-            drive, summary = N_JOINTS, f"hrftc_{entry.name} on the arm in open loop"
+            drive, summary = entry.joints, f"hrftc_{entry.name} on the arm in open loop"
         loops.append({"name": entry.name, "kind": kind, "step": f"hrftc_{entry.name}",
                       "lanes": has_lanes(entry),
                       "summary": summary, "drive_size": drive,
@@ -300,6 +299,24 @@ INLINE_MIN_MAX = {"return fmax(x, y);": "return x >= y || y != y ? x : y;",
                   "return fmin(x, y);": "return x <= y || y != y ? x : y;"}
 
 
+def example_run(config: GeneratorConfig) -> dict:
+    """What example_main.c runs, as C literals per joint: the A465 under the paper's Table 2
+    (losses 0.3, 0.7, 0.9 from 3, 4, 6 s on its reference); another arm under a loss of 0.5 of
+    each actuator in turn, from 3 s a second apart (closer when more than six must fit before
+    8 s), on waves of 0.8 rad (0.1 m for a prismatic joint)."""
+    if config.robot is None:
+        return {"paper": True, "arm": "A465", "fault_time": ["3.0", "4.0", "6.0"],
+                "fault_loss": ["0.3", "0.7", "0.9"], "amplitude": ["0.8"] * 3,
+                "frequency": ["0.8", "0.6", "0.8"]}
+    arm = config.plant()
+    n = arm.n
+    return {"paper": False, "arm": arm.name,
+            "fault_time": [f"{3.0 + j * min(1.0, 5.0 / max(1, n - 1)):.3f}" for j in range(n)],
+            "fault_loss": ["0.5"] * n,
+            "amplitude": ["0.1" if kind == "prismatic" else "0.8" for kind in arm.joint_kinds],
+            "frequency": [("0.8", "0.6")[j % 2] for j in range(n)]}
+
+
 #: hrftc_real (CasADi's casadi_real) for each --precision.
 PRECISIONS = {"double": "double", "single": "float"}
 
@@ -330,8 +347,10 @@ def render(config: GeneratorConfig, precision: str = "double") -> dict[str, byte
     context = {
         "generator_version": __version__, "casadi_version": ca.__version__,
         "real_type": PRECISIONS[precision], "maths_suffix": "f" if precision == "single" else "",
-        "fuzz": precision == "double", "statuses": STATUSES, "n_joints": N_JOINTS, "n_states": N_STATES,
+        "fuzz": precision == "double", "statuses": STATUSES, "n_joints": laws.nj,
+        "n_states": 2 * laws.nj,
         "Te": repr(config.discretisation.Te), "functions": list(specs.values()),
+        "example": example_run(config),
         "sources": sources, "controllers": controllers,
         "laws": [{"macro": "HRFTC_LAW_" + law.upper().replace("-", "_"), "name": law, "code": i}
                  for i, law in enumerate(LAWS)],

@@ -91,18 +91,19 @@ def measurements(angles: int, velocities: int) -> tuple[tuple[int, Accepted], ..
             (velocities, Accepted(VELOCITIES.low, VELOCITIES.high, **missing)))
 
 
-#: What the controller state's fields beside the filter's estimate and covariances (and the
-#: law, one of the laws) may hold: the filter's memory, its step count, the last torque, the
-#: H∞ states, the held residuals and the settings init checked.
-STATE_FIELDS = {"stats": MEMORY, "k": COUNT, "tau": TORQUES, "xc": MEMORY,
-                "v_ftc": ACCELERATIONS, "held": LOSSES,
-                "rejoin": ((3, Accepted(-2 * ANGLE_LIMIT, 2 * ANGLE_LIMIT)),
-                           (3, Accepted(-2 * VELOCITY_LIMIT, 2 * VELOCITY_LIMIT)),
-                           (3, Accepted(0.0, 1e6))),
-                "threshold": THRESHOLD, "warmup": WARMUP,
-                "start": ((1, INITIAL_COVARIANCE), (1, INITIAL_PROCESS_NOISE),
-                          (1, INITIAL_MEASUREMENT_NOISE)),
-                "gate_count": COUNT}
+def state_fields(joints: int) -> dict:
+    """What the controller state's fields beside the filter's estimate and covariances (and
+    the law, one of the laws) may hold on an arm of ``joints``: the filter's memory, its step
+    count, the last torque, the H∞ states, the held residuals and the settings init checked."""
+    return {"stats": MEMORY, "k": COUNT, "tau": TORQUES, "xc": MEMORY,
+            "v_ftc": ACCELERATIONS, "held": LOSSES,
+            "rejoin": ((joints, Accepted(-2 * ANGLE_LIMIT, 2 * ANGLE_LIMIT)),
+                       (joints, Accepted(-2 * VELOCITY_LIMIT, 2 * VELOCITY_LIMIT)),
+                       (joints, Accepted(0.0, 1e6))),
+            "threshold": THRESHOLD, "warmup": WARMUP,
+            "start": ((1, INITIAL_COVARIANCE), (1, INITIAL_PROCESS_NOISE),
+                      (1, INITIAL_MEASUREMENT_NOISE)),
+            "gate_count": COUNT}
 
 
 def arm_state(joints: int) -> tuple[tuple[int, Accepted], ...]:

@@ -37,7 +37,7 @@ import numpy as np
 
 from .contract import ACCELERATION_LIMIT, TORQUE_LIMIT
 from .errors import InputError
-from .model import A465, N_JOINTS
+from .model import N_JOINTS, SerialArm
 
 #: The laws a controller step can run, by their CLI names; the index is the C enum value.
 LAWS = ("hrftc", "hinf", "ntsm-ftc", "smc-ftc")
@@ -73,7 +73,8 @@ class ControlOptions:
     ftc_smoothing: float = 0.0
     loss_bound: float = 0.95             # largest ρ̂ compensated
     # per actuator, in the model's torque units: what it can deliver (every law saturates; the
-    # default is the range the C accepts, which no run reaches).
+    # default is the range the C accepts, which no run reaches; the A465's three here,
+    # GeneratorConfig sizes it to its arm).
     tau_max: tuple[float, ...] = (TORQUE_LIMIT,) * N_JOINTS
     # Switch: membership falls from 1 at the threshold to 0 at (1 + band) · threshold.
     switch_band: float = 1.0
@@ -259,9 +260,13 @@ def smoothstep(z: ca.SX) -> ca.SX:
 class ControlLaws:
     """The laws of §3 for ``arm``, each a cached CasADi Function (dense column vectors)."""
 
-    def __init__(self, arm: A465, options: ControlOptions | None = None):
+    def __init__(self, arm: SerialArm, options: ControlOptions | None = None):
         self.arm = arm
         self.options = options if options is not None else ControlOptions()
+        self.nj = arm.n
+        if len(self.options.tau_max) != arm.n:
+            raise ValueError(f"tau_max has {len(self.options.tau_max)} entries for an arm of"
+                             f" {arm.n} joints")
 
     @cached_property
     def hinf(self) -> HinfDesign:
@@ -270,8 +275,8 @@ class ControlLaws:
     @cached_property
     def feedback_linearisation(self) -> ca.Function:
         """(theta, omega, v, rho) -> tau = (I − ρ̃)⁻¹ (D v + C ω + g), ρ̃ = clip(ρ, 0, bound)."""
-        theta, omega = ca.SX.sym("theta", N_JOINTS), ca.SX.sym("omega", N_JOINTS)
-        v, rho = ca.SX.sym("v", N_JOINTS), ca.SX.sym("rho", N_JOINTS)
+        theta, omega = ca.SX.sym("theta", self.nj), ca.SX.sym("omega", self.nj)
+        v, rho = ca.SX.sym("v", self.nj), ca.SX.sym("rho", self.nj)
         healthy = self.arm.inverse_dynamics(theta, omega, v)
         kept = 1.0 - ca.fmin(self.options.loss_bound, ca.fmax(0.0, rho))
         return ca.Function("feedback_linearisation", [theta, omega, v, rho], [healthy / kept],
@@ -282,10 +287,10 @@ class ControlLaws:
         """(xc, e, edot) -> (xc_next, v_fb): the discrete H∞ controller of each joint."""
         Ad, Bd, Cd, Dd = (ca.DM(M) for M in self.hinf.discrete)
         order = self.hinf.order
-        xc = ca.SX.sym("xc", order * N_JOINTS)
-        e, edot = ca.SX.sym("e", N_JOINTS), ca.SX.sym("edot", N_JOINTS)
+        xc = ca.SX.sym("xc", order * self.nj)
+        e, edot = ca.SX.sym("e", self.nj), ca.SX.sym("edot", self.nj)
         xc_next, v = [], []
-        for j in range(N_JOINTS):
+        for j in range(self.nj):
             xj, yj = xc[j * order:(j + 1) * order], ca.vertcat(e[j], edot[j])
             xc_next.append(Ad @ xj + Bd @ yj)
             v.append(Cd @ xj + Dd @ yj)
@@ -331,8 +336,8 @@ class ControlLaws:
         :attr:`feedback_linearisation` with ρ̂ gives the fault-tolerant torque of eq. (40).
         """
         o = self.options
-        e, edot = ca.SX.sym("e", N_JOINTS), ca.SX.sym("edot", N_JOINTS)
-        alpha_ref = ca.SX.sym("alpha_ref", N_JOINTS)
+        e, edot = ca.SX.sym("e", self.nj), ca.SX.sym("edot", self.nj)
+        alpha_ref = ca.SX.sym("alpha_ref", self.nj)
         if surface == "terminal":
             ratio = o.ntsm_p / o.ntsm_q
             s = e + signed_power(edot, ratio) / o.ntsm_beta
@@ -372,7 +377,7 @@ class ControlLaws:
         since h never falls faster than r. ``armed`` is 0 during the detector's warm-up.
         """
         o = self.options
-        residual, held = ca.SX.sym("residual", N_JOINTS), ca.SX.sym("held", N_JOINTS)
+        residual, held = ca.SX.sym("residual", self.nj), ca.SX.sym("held", self.nj)
         armed, threshold = ca.SX.sym("armed"), ca.SX.sym("threshold")
         held_next = ca.fmax(armed * ca.fmax(residual, 0.0),
                             ca.fmax(0.0, held - o.switch_recovery_rate * self.arm.Te))
@@ -404,7 +409,7 @@ class ControlLaws:
         would push the arm off the re-join (a 0.25 rad overshoot after a blackout). While a
         joint re-joins, the controller step drives it by the sliding-mode law.
         """
-        o, Te, n = self.options, self.arm.Te, N_JOINTS
+        o, Te, n = self.options, self.arm.Te, self.nj
         memory = ca.SX.sym("rejoin", 3 * n)
         x_hat, x_last, x_ref = (ca.SX.sym(name, 2 * n)
                                 for name in ("x_hat", "x_hat_last", "x_ref"))

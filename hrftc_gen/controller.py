@@ -32,17 +32,26 @@ import numpy as np
 
 from . import contract as accepted
 from .control import LAWS, ControlLaws
-from .estimation import N_MEASUREMENTS, FilterStep, measured_channels
-from .model import N_JOINTS, N_STATES
+from .estimation import FilterStep, measured_channels
+from .model import N_JOINTS
 
-#: The step's logged outputs after the next state and the torque, with their sizes.
-LOG_OUTPUTS = (("x_hat", N_STATES), ("rho_hat", N_JOINTS), ("residual", N_JOINTS),
-               ("alarm", N_JOINTS), ("phi1", 1), ("active_law", 1), ("nis", 1),
-               ("guards", 2), ("jumps", N_JOINTS), ("gated", N_MEASUREMENTS),
-               ("gate_count", N_MEASUREMENTS))
 
-#: What the C struct ``hrftc_output`` holds: the torque, then the logs.
-STRUCT_OUTPUTS = (("tau", N_JOINTS),) + LOG_OUTPUTS
+def log_outputs(joints: int) -> tuple[tuple[str, int], ...]:
+    """The step's logged outputs after the next state and the torque, with their sizes, on an
+    arm of ``joints`` (2 ``joints`` measured channels)."""
+    m = 2 * joints
+    return (("x_hat", m), ("rho_hat", joints), ("residual", joints),
+            ("alarm", joints), ("phi1", 1), ("active_law", 1), ("nis", 1),
+            ("guards", 2), ("jumps", joints), ("gated", m), ("gate_count", m))
+
+
+def struct_outputs(joints: int) -> tuple[tuple[str, int], ...]:
+    """What the C struct ``hrftc_output`` holds: the torque, then the logs."""
+    return (("tau", joints),) + log_outputs(joints)
+
+
+#: The A465's (three joints).
+LOG_OUTPUTS = log_outputs(N_JOINTS)
 
 #: rad (angles), rad/s (velocities): ``hrftc_step`` counts its state unusable, and recovers it,
 #: when a measured channel and the reference agree and the estimate contradicts both: farther
@@ -77,32 +86,44 @@ class ControllerStep:
             raise ValueError(f"{self.filter.name}: the controller needs a filter that estimates ρ")
 
     @property
+    def nj(self) -> int:
+        return self.filter.nj
+
+    @property
+    def log_outputs(self) -> tuple[tuple[str, int], ...]:
+        return log_outputs(self.nj)
+
+    @property
+    def struct_outputs(self) -> tuple[tuple[str, int], ...]:
+        return struct_outputs(self.nj)
+
+    @property
     def init_name(self) -> str:
         return self.name.replace("step", "init")
 
     @cached_property
     def layout(self) -> tuple[Field, ...]:
-        n, order = self.filter.n, self.laws.hinf.order
+        n, order, nj, m = self.filter.n, self.laws.hinf.order, self.nj, self.filter.nx
         return (
             Field("x_hat", n, "filter estimate [theta; omega; rho]"),
             Field("P", n * n, "its covariance, column-major"),
             Field("Q_hat", n * n, "estimated process noise covariance"),
-            Field("R_hat", N_MEASUREMENTS * N_MEASUREMENTS, "estimated measurement noise covariance"),
+            Field("R_hat", m * m, "estimated measurement noise covariance"),
             Field("stats", self.filter.n_stats, "the filter's adaptation memory"),
             Field("k", 1, "filter steps taken"),
-            Field("tau", N_JOINTS, "torque of the last step, applied until the next"),
-            Field("xc", order * N_JOINTS, "H-infinity controller states, per joint"),
-            *([Field("v_ftc", N_JOINTS,
+            Field("tau", nj, "torque of the last step, applied until the next"),
+            Field("xc", order * nj, "H-infinity controller states, per joint"),
+            *([Field("v_ftc", nj,
                      "rad/s^2: the sliding-mode law's command, low-pass filtered")]
               if self.laws.options.ftc_smoothing > 0 else []),
-            Field("held", N_JOINTS, "held residuals the switch reads"),
-            Field("rejoin", 3 * N_JOINTS,
+            Field("held", nj, "held residuals the switch reads"),
+            Field("rejoin", 3 * nj,
                   "re-join of the reference after a jump of the estimate: error, rate, time"),
             Field("threshold", 1, "detection threshold on the residual (rho_hat_j less 3 sd)"),
             Field("warmup", 1, "s: no alarm before this time"),
             Field("law", 1, "0 hrftc, 1 hinf, 2 ntsm-ftc, 3 smc-ftc"),
             Field("start", 3, "P0, Q0, R0 of init: what a recovery restarts the filter from"),
-            Field("gate_count", N_MEASUREMENTS,
+            Field("gate_count", m,
                   "samples each measurement channel was left out (gated or not delivered)"),
         )
 
@@ -113,7 +134,7 @@ class ControllerStep:
     @cached_property
     def field_contracts(self) -> dict[str, tuple[tuple[int, accepted.Accepted], ...]]:
         """What the C accepts for each field of the state, as (size, Accepted) segments."""
-        specs = {**accepted.filter_state(self.filter.n, N_JOINTS), **accepted.STATE_FIELDS,
+        specs = {**accepted.filter_state(self.filter.n, self.nj), **accepted.state_fields(self.nj),
                  "law": accepted.law_choice(len(LAWS))}
         out = {}
         for f in self.layout:
@@ -154,7 +175,7 @@ class ControllerStep:
             else:
                 # The noise estimates are diagonal and floored at noise_floor by the filter;
                 # the losses' block of Q-hat is Q0's, kept: the adapted entries below fit.
-                adapted = diagonal(m)[:N_STATES]
+                adapted = diagonal(m)[:self.filter.nx]
                 v = ca.vertcat(*[ca.if_else(x[i] > fit, fit, x[i]) if i in adapted else x[i]
                                  for i in range(size)])
             out[name] = ca.Function(f"within_{name}", [x], [v])
@@ -201,22 +222,22 @@ class ControllerStep:
     def _start(self, x_hat0, P0, Q0, R0, threshold, warmup, law) -> dict:
         """The parts of a state at start (init's, a recovery's): the filter at [x_hat0; 0]
         with P0 I, Q0 I, R0 I and the settings; the parts not named here start at 0."""
-        n = self.filter.n
+        n, nx = self.filter.n, self.filter.nx
         return self.within_contract({
-            "x_hat": ca.vertcat(x_hat0, ca.SX.zeros(n - N_STATES)),
+            "x_hat": ca.vertcat(x_hat0, ca.SX.zeros(n - nx)),
             "P": ca.vec(P0 * ca.SX.eye(n)), "Q_hat": ca.vec(Q0 * ca.SX.eye(n)),
-            "R_hat": ca.vec(R0 * ca.SX.eye(N_MEASUREMENTS)),
+            "R_hat": ca.vec(R0 * ca.SX.eye(nx)),
             "threshold": threshold, "warmup": warmup, "law": law,
             "start": ca.vertcat(P0, Q0, R0),
             # no re-join under way: its time since the jump at its end
-            "rejoin": ca.vertcat(ca.SX.zeros(N_STATES),
-                                 self.laws.options.rejoin_time * ca.SX.ones(N_JOINTS))})
+            "rejoin": ca.vertcat(ca.SX.zeros(nx),
+                                 self.laws.options.rejoin_time * ca.SX.ones(self.nj))})
 
     @cached_property
     def init(self) -> ca.Function:
         """(x_hat0, P0, Q0, R0, threshold, warmup, law) -> state: the filter starts at
         [x_hat0; 0] with P0 I, Q0 I, R0 I, every other state at 0."""
-        x0 = ca.SX.sym("x_hat0", N_STATES)
+        x0 = ca.SX.sym("x_hat0", self.filter.nx)
         P0, Q0, R0 = ca.SX.sym("P0"), ca.SX.sym("Q0"), ca.SX.sym("R0")
         threshold, warmup, law = ca.SX.sym("threshold"), ca.SX.sym("warmup"), ca.SX.sym("law")
         parts = self._start(x0, P0, Q0, R0, threshold, warmup, law)
@@ -257,10 +278,10 @@ class ControllerStep:
         step, the laws re-joining the reference from where the arm is measured
         (:meth:`ControlLaws.rejoin`). No filter step: the measurement is the estimate, and a
         recovery costs less than a step."""
-        n, m = self.filter.n, N_MEASUREMENTS
+        n, m, nj = self.filter.n, self.filter.nx, self.nj
         state, usable = ca.SX.sym("state", self.size), ca.SX.sym("usable", self.size)
         y = ca.SX.sym("y", m)
-        theta_ref, omega_ref, alpha_ref = (ca.SX.sym(name, N_JOINTS)
+        theta_ref, omega_ref, alpha_ref = (ca.SX.sym(name, nj)
                                            for name in ("theta_ref", "omega_ref", "alpha_ref"))
         s, u = self.split(state), self.split(usable)
 
@@ -269,17 +290,17 @@ class ControllerStep:
 
         settings = {name: kept(name, value) for name, value in self.UNREADABLE_SETTINGS.items()}
         P0, Q0, R0 = ca.vertsplit(settings["start"])
-        parts = self._start(ca.SX.zeros(N_STATES), P0, Q0, R0, settings["threshold"],
+        parts = self._start(ca.SX.zeros(m), P0, Q0, R0, settings["threshold"],
                             settings["warmup"], settings["law"])
         if "v_ftc" in s:  # kept where usable (else 0): no dip in a sliding-mode torque
             parts["v_ftc"] = s["v_ftc"]
         measured = measured_channels(y)
-        x_old = kept("x_hat", ca.vertcat(theta_ref, omega_ref, ca.SX.zeros(n - N_STATES)))
+        x_old = kept("x_hat", ca.vertcat(theta_ref, omega_ref, ca.SX.zeros(n - m)))
         x_hat, variances = [], []
-        for i in range(N_STATES):
+        for i in range(m):
             x_hat.append(ca.if_else(measured[i], y[i], x_old[i]))
             variances.append(ca.if_else(measured[i], R0, P0))
-        for j in range(N_STATES, n):
+        for j in range(m, n):
             rho, old = s["x_hat"][j], s["P"][j * (n + 1)]
             valid = u["x_hat"][j] * (rho >= 0) * (rho < 1)
             x_hat.append(valid * rho)
@@ -290,36 +311,36 @@ class ControllerStep:
         parts.update(self.within_contract({
             "x_hat": ca.vertcat(*x_hat), "P": ca.vec(ca.diag(ca.vertcat(*variances))),
             "held": ca.if_else(held > 1, 1, ca.if_else(held < 0, 0, held)),
-            "rejoin": ca.vertcat(*[x_hat[i] - x_ref[i] for i in range(N_STATES)],
-                                 ca.SX.zeros(N_JOINTS)),  # the laws re-join from here
-            "xc": ca.SX.zeros(self.laws.hinf.order * N_JOINTS),
+            "rejoin": ca.vertcat(*[x_hat[i] - x_ref[i] for i in range(m)],
+                                 ca.SX.zeros(nj)),  # the laws re-join from here
+            "xc": ca.SX.zeros(self.laws.hinf.order * nj),
             "k": ca.SX(1),  # as after init's first step
             "gate_count": s["gate_count"]}))
         x_new = parts["x_hat"]
-        sd = ca.sqrt(ca.diag(ca.reshape(parts["P"], n, n))[N_STATES:])
-        residual = x_new[N_STATES:] - self.filter.options.residual_sigmas * sd
+        sd = ca.sqrt(ca.diag(ca.reshape(parts["P"], n, n))[m:])
+        residual = x_new[m:] - self.filter.options.residual_sigmas * sd
         decided, logs = self._decide(parts, x_new, residual, parts["k"], theta_ref, omega_ref,
                                      alpha_ref)
         gated = ca.if_else(measured, 0, 2)
         parts.update(self.within_contract({**decided,
                                            "gate_count": s["gate_count"] + (gated > 0)}))
-        logs.update(residual=residual, nis=0, guards=ca.SX.zeros(2), jumps=ca.SX.zeros(N_JOINTS),
+        logs.update(residual=residual, nis=0, guards=ca.SX.zeros(2), jumps=ca.SX.zeros(nj),
                     gated=gated, gate_count=parts["gate_count"])
         state_next = ca.vertcat(*[parts.get(f.name, ca.SX.zeros(f.size)) for f in self.layout])
         return ca.Function(
             self.recover_name, [state, usable, y, theta_ref, omega_ref, alpha_ref],
             [ca.densify(v) for v in [state_next, decided["tau"]]
-             + [logs[name] for name, _ in LOG_OUTPUTS]],
+             + [logs[name] for name, _ in self.log_outputs]],
             ["state", "usable", "y", "theta_ref", "omega_ref", "alpha_ref"],
-            ["state_next", "tau"] + [name for name, _ in LOG_OUTPUTS])
+            ["state_next", "tau"] + [name for name, _ in self.log_outputs])
 
     @cached_property
     def function(self) -> ca.Function:
         """(state, y, theta_ref, omega_ref, alpha_ref) -> (state_next, tau, logs...)."""
-        n, m = self.filter.n, N_MEASUREMENTS
+        n, m = self.filter.n, self.filter.nx
         state = ca.MX.sym("state", self.size)
         y = ca.MX.sym("y", m)
-        theta_ref, omega_ref, alpha_ref = (ca.MX.sym(name, N_JOINTS)
+        theta_ref, omega_ref, alpha_ref = (ca.MX.sym(name, self.nj)
                                            for name in ("theta_ref", "omega_ref", "alpha_ref"))
         s = self.split(state)
         P, Q_hat = ca.reshape(s["P"], n, n), ca.reshape(s["Q_hat"], n, n)
@@ -340,17 +361,17 @@ class ControllerStep:
                     gate_count=parts["gate_count"])
         return ca.Function(
             self.name, [state, y, theta_ref, omega_ref, alpha_ref],
-            [state_next, decided["tau"]] + [logs[name] for name, _ in LOG_OUTPUTS],
+            [state_next, decided["tau"]] + [logs[name] for name, _ in self.log_outputs],
             ["state", "y", "theta_ref", "omega_ref", "alpha_ref"],
-            ["state_next", "tau"] + [name for name, _ in LOG_OUTPUTS])
+            ["state_next", "tau"] + [name for name, _ in self.log_outputs])
 
     def _decide(self, s: dict, x_hat, residual, k, theta_ref, omega_ref, alpha_ref):
         """Steps 2-4 of the module's docstring, from the estimate x̂ = [θ̂; ω̂; ρ̂] at k and the
         detector's residual: the parts of the next state they write (tau, xc, held, rejoin) and
         their logs. ``s`` is the state's parts (its x̂ the estimate at k − 1)."""
-        laws = self.laws
+        laws, nj, nx = self.laws, self.nj, self.filter.nx
         zeros = type(x_hat).zeros
-        theta, omega, rho_hat = x_hat[:N_JOINTS], x_hat[N_JOINTS:N_STATES], x_hat[N_STATES:]
+        theta, omega, rho_hat = x_hat[:nj], x_hat[nj:nx], x_hat[nx:]
         t = (k - 1) * self.filter.arm.Te  # the first step estimates x(0)
         armed = t >= s["warmup"] - 1e-12
         alarm = armed * (residual > s["threshold"])
@@ -361,28 +382,28 @@ class ControllerStep:
 
         # The reference the laws track: re-joined from where the arm is after a jump of the
         # estimate (a re-acquisition), the reference itself otherwise.
-        rejoin, offset, jumped = laws.rejoin(s["rejoin"], x_hat[:N_STATES], s["x_hat"][:N_STATES],
+        rejoin, offset, jumped = laws.rejoin(s["rejoin"], x_hat[:nx], s["x_hat"][:nx],
                                              ca.vertcat(theta_ref, omega_ref))
         order = laws.hinf.order
         xc_last = ca.vertcat(*[ca.if_else(jumped[j], zeros(order),
                                           s["xc"][j * order:(j + 1) * order])
-                               for j in range(N_JOINTS)])
-        e = theta - (theta_ref + offset[:N_JOINTS])
-        edot = omega - (omega_ref + offset[N_JOINTS:2 * N_JOINTS])
-        alpha_d = alpha_ref + offset[2 * N_JOINTS:]
+                               for j in range(nj)])
+        e = theta - (theta_ref + offset[:nj])
+        edot = omega - (omega_ref + offset[nj:2 * nj])
+        alpha_d = alpha_ref + offset[2 * nj:]
         xc, v_hinf = laws.hinf_law(xc_last, e, edot)
         v_law = ca.if_else(law == 3, laws.smc_law(e, edot, alpha_d),
                            laws.ntsm_law(e, edot, alpha_d))
         v_ftc, v_kept = laws.smoothed_command(s.get("v_ftc"), v_law)
         compensated = (1.0 - membership) * rho_hat
         tau_hinf = laws.feedback_linearisation(theta, omega, alpha_d + v_hinf,
-                                               zeros(N_JOINTS))
+                                               zeros(nj))
         tau_ftc = laws.feedback_linearisation(theta, omega, v_ftc, compensated)
         # While a joint re-joins, the sliding-mode law holds it on the re-joined reference: the
         # coupling of a fast re-join disturbs the other joints more than the H∞ law rejects.
         T = laws.options.rejoin_time
-        phi = ca.vertcat(*[ca.if_else(rejoin[2 * N_JOINTS + j] < T, 0.0, phi1)
-                           for j in range(N_JOINTS)])
+        phi = ca.vertcat(*[ca.if_else(rejoin[2 * nj + j] < T, 0.0, phi1)
+                           for j in range(nj)])
         wanted = phi * tau_hinf + (1.0 - phi) * tau_ftc
         tau = laws.torque_limit(wanted)
         if laws.limits_torque:
@@ -395,7 +416,7 @@ class ControllerStep:
 
         kept = {} if v_kept is None else {"v_ftc": v_kept}
         return ({"tau": tau, "xc": xc, **kept, "held": held, "rejoin": rejoin},
-                {"x_hat": x_hat[:N_STATES], "rho_hat": rho_hat, "alarm": alarm, "phi1": phi1,
+                {"x_hat": x_hat[:nx], "rho_hat": rho_hat, "alarm": alarm, "phi1": phi1,
                  "active_law": active})
 
     @property
@@ -412,14 +433,14 @@ class ControllerStep:
         torque would keep pushing along a trajectory the controller no longer follows; zero
         torque would let the arm fall.
         """
-        n, laws = self.filter.n, self.laws
+        n, laws, nj = self.filter.n, self.laws, self.nj
         state = ca.MX.sym("state", self.size)
         s = self.split(state)
-        theta, rho_hat = s["x_hat"][:N_JOINTS], s["x_hat"][N_STATES:n]
-        _, membership, _ = laws.fuzzy_switch(ca.MX.zeros(N_JOINTS), s["held"], 0.0,
+        theta, rho_hat = s["x_hat"][:nj], s["x_hat"][self.filter.nx:n]
+        _, membership, _ = laws.fuzzy_switch(ca.MX.zeros(nj), s["held"], 0.0,
                                              s["threshold"])
-        diagnosed = ca.if_else(s["law"] == 1, ca.MX.zeros(N_JOINTS), (1.0 - membership) * rho_hat)
-        tau = laws.feedback_linearisation(theta, ca.MX.zeros(N_JOINTS), ca.MX.zeros(N_JOINTS),
+        diagnosed = ca.if_else(s["law"] == 1, ca.MX.zeros(nj), (1.0 - membership) * rho_hat)
+        tau = laws.feedback_linearisation(theta, ca.MX.zeros(nj), ca.MX.zeros(nj),
                                           diagnosed)
         return ca.Function(self.hold_name, [state], [laws.torque_limit(tau)], ["state"], ["tau"])
 
@@ -435,6 +456,17 @@ class ControllerStep:
 TRAJECTORY_START = (10.0, 1e-10, 0.01, 0.04, 2.0)
 
 
+def trajectory_start(step: ControllerStep) -> tuple[float, ...]:
+    """:data:`TRAJECTORY_START` for an adaptive filter; a filter with fixed noise (the JUKF) is
+    given the run's own, 1e-5 (with Q0 = 1e-10 it trusts its model, and on an arm other than
+    the A465 verify's run took its estimate so far from the measurement that ``hrftc_step``
+    recovered, which the flat step, without a recovery, does not)."""
+    if step.filter.options.adaptive:
+        return TRAJECTORY_START
+    P0, _, _, threshold, warmup = TRAJECTORY_START
+    return P0, 1e-5, 1e-5, threshold, warmup
+
+
 def controller_trajectory(step: ControllerStep, run: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The step's inputs at every sample of a run (verify's): measurements ``run["y"]`` and
     references ``run["theta_ref"]``, ``run["omega_ref"]``, ``run["alpha_ref"]``, each (N, size),
@@ -442,12 +474,12 @@ def controller_trajectory(step: ControllerStep, run: dict[str, np.ndarray]) -> d
     in one CasADi ``mapaccum``; the torques it returns are not applied (the run is given)."""
     f = step.function
     state = ca.MX.sym("state", step.size)
-    drive = ca.MX.sym("drive", N_MEASUREMENTS + 3 * N_JOINTS)
-    refs = ca.vertsplit(drive, [0, N_MEASUREMENTS, N_MEASUREMENTS + N_JOINTS,
-                                N_MEASUREMENTS + 2 * N_JOINTS, N_MEASUREMENTS + 3 * N_JOINTS])
+    nj = step.nj
+    drive = ca.MX.sym("drive", 5 * nj)  # y = [θ; ω], then the three references
+    refs = ca.vertsplit(drive, [0, 2 * nj, 3 * nj, 4 * nj, 5 * nj])
     advance = ca.Function("advance", [state, drive], [f(state, *refs)[0]])
     signals = np.hstack([run["y"], run["theta_ref"], run["omega_ref"], run["alpha_ref"]])
-    start = step.initial_state(run["y"][0], *TRAJECTORY_START, "hrftc")
+    start = step.initial_state(run["y"][0], *trajectory_start(step), "hrftc")
     states = np.asarray(advance.mapaccum(len(signals) - 1)(start, signals[:-1].T)).T
     return {"state": np.vstack([start, states]), "y": run["y"], "theta_ref": run["theta_ref"],
             "omega_ref": run["omega_ref"], "alpha_ref": run["alpha_ref"]}

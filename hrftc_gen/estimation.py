@@ -67,15 +67,14 @@ import numpy as np
 from scipy.stats import chi2
 
 from .contract import measurement_limits
-from .model import A465, INTEGRATORS, N_JOINTS, N_STATES
-
-N_MEASUREMENTS = N_STATES  # y = [θ; ω] + v
+from .model import INTEGRATORS, N_JOINTS, SerialArm
 
 
 def measured_channels(y):
     """1 for each channel of y = [θ; ω] the sensor delivered: within its limit (false for NaN,
     ±Inf and anything beyond, which is not a reading)."""
-    return ca.fabs(y) <= ca.DM(measurement_limits(N_JOINTS, N_JOINTS))
+    joints = y.numel() // 2
+    return ca.fabs(y) <= ca.DM(measurement_limits(joints, joints))
 
 
 def _option(default, low: float | None = None, high: float | None = None, *,
@@ -140,6 +139,7 @@ class FilterOptions:
     gate_bound: float = _option(25.0, 1.0, 1e9)  # χ²(1) of a channel's NIS beyond which an outlier
     # Samples in a row a channel may be gated (θ, then ω channels): a loss shows first as a
     # burst of velocity innovations, which the filter must see, so ω is not gated (NaN only).
+    # (The default is the A465's; GeneratorConfig sizes it to its arm: default_gate_patience.)
     gate_patience: tuple[int, ...] = _option((1000,) * N_JOINTS + (0,) * N_JOINTS, 0, 10 ** 9,
                                              size=(2 * N_JOINTS, 2 * N_JOINTS))
     # Samples a channel may be dark (not delivered) and still be tested as a spike when it
@@ -160,22 +160,27 @@ class FilterOptions:
     # of P) and for the loss signature (point 8).
     covariance_integrator: str = _option("euler", choices=tuple(INTEGRATORS))
 
-    @property
-    def n(self) -> int:
-        return N_STATES + (N_JOINTS if self.joint else 0)
+    @staticmethod
+    def default_gate_patience(joints: int) -> tuple[int, ...]:
+        """``gate_patience``'s default for an arm of ``joints``: 1000 for the angles, 0 for
+        the velocities."""
+        return (1000,) * joints + (0,) * joints
 
-    @property
-    def weights(self) -> tuple[float, float, float]:
-        """(W0m, W0c, Wi) of eq. (5)."""
-        n, a = self.n, self.alpha
+    def size(self, joints: int) -> int:
+        """The filter's state size on an arm of ``joints``: [θ; ω] (and ρ for a joint
+        filter)."""
+        return 2 * joints + (joints if self.joint else 0)
+
+    def weights(self, n: int) -> tuple[float, float, float]:
+        """(W0m, W0c, Wi) of eq. (5) for a state of size n."""
+        a = self.alpha
         lam = a * a * (n + self.kappa) - n
         w0m = lam / (n + lam)
         return w0m, w0m + 1 - a * a + self.beta, 1.0 / (2 * (n + lam))
 
-    @property
-    def spread(self) -> float:
+    def spread(self, n: int) -> float:
         """sqrt(n + λ): how far the sigma points stand from the mean, in Cholesky columns."""
-        return (self.alpha ** 2 * (self.n + self.kappa)) ** 0.5
+        return (self.alpha ** 2 * (n + self.kappa)) ** 0.5
 
 
 VARIANTS: dict[str, FilterOptions] = {
@@ -271,18 +276,36 @@ def cholesky_solve(L: ca.SX, B: ca.SX) -> ca.SX:
 class FilterStep:
     """The filter step of one variant of ``arm``; ``function`` is its CasADi Function."""
 
-    arm: A465
+    arm: SerialArm
     options: FilterOptions
     name: str
 
     @property
+    def nj(self) -> int:
+        """The arm's joints (actuators, losses)."""
+        return self.arm.n
+
+    @property
+    def nx(self) -> int:
+        """The arm's states [θ; ω], the measured channels too: y = [θ; ω] + v."""
+        return 2 * self.arm.n
+
+    @property
     def n(self) -> int:
-        return self.options.n
+        return self.options.size(self.arm.n)
+
+    @property
+    def weights(self) -> tuple[float, float, float]:
+        return self.options.weights(self.n)
+
+    @property
+    def spread(self) -> float:
+        return self.options.spread(self.n)
 
     @cached_property
     def stats_layout(self) -> tuple[tuple[str, int], ...]:
         """The parts of the filter's memory ``stats``, in order, with their sizes."""
-        m, nj = N_MEASUREMENTS, N_JOINTS
+        m, nj = self.nx, self.nj
         parts = [("channel_nis", m),   # recent mean of each channel's NIS (the gate's scale)
                  ("outlier_run", m),   # samples in a row each channel has been an outlier
                  ("innovation_last", m),  # each channel's innovation when it was last used
@@ -297,7 +320,7 @@ class FilterStep:
                       ("usable", 2)]         # y_prev, r_prev came from fully used samples
             if self.options.joint:
                 m, start = self.window_starts[-1]
-                parts += [("signature", N_STATES * nj),
+                parts += [("signature", self.nx * nj),
                           # the loss-jump test's windows, block by block (window_starts)
                           ("windows", start + self.window_size(m)),
                           ("pending", nj)]  # samples in a row each jump has been proposed
@@ -355,21 +378,21 @@ class FilterStep:
         by ``integrator`` (default: the options')."""
         integrator = integrator or self.options.integrator
         if self.options.joint:
-            x, rho = X[:N_STATES], X[N_STATES:]
+            x, rho = X[:self.nx], X[self.nx:]
             return ca.vertcat(self.arm.plant_step_expr(x, tau, rho, integrator), rho)
-        return self.arm.plant_step_expr(X, tau, ca.SX.zeros(N_JOINTS), integrator)
+        return self.arm.plant_step_expr(X, tau, ca.SX.zeros(self.nj), integrator)
 
     @cached_property
     def function(self) -> ca.Function:
         """The step: (x̂, P, Q̂, R̂, stats, k, τ(k−1), y(k)) -> the same at k, NIS, guards,
         jumps, gated. ``y`` may hold NaN: a channel not delivered at this sample."""
-        o, n, m = self.options, self.n, N_MEASUREMENTS
+        o, n, m, nx = self.options, self.n, self.nx, self.nx
         x_hat, P = ca.SX.sym("x_hat", n), ca.SX.sym("P", n, n)
         Q_hat, R_hat = ca.SX.sym("Q_hat", n, n), ca.SX.sym("R_hat", m, m)
         stats = ca.SX.sym("stats", self.n_stats)
-        k, tau, y = ca.SX.sym("k"), ca.SX.sym("tau", N_JOINTS), ca.SX.sym("y", m)
+        k, tau, y = ca.SX.sym("k"), ca.SX.sym("tau", self.nj), ca.SX.sym("y", m)
         memory = self.split_stats(stats)
-        W0m, W0c, Wi = o.weights
+        W0m, W0c, Wi = self.weights
         H = ca.horzcat(ca.SX.eye(m), ca.SX.zeros(m, n - m))
 
         # Time update (eqs. 3-5): sigma points about x̂, propagated through the model.
@@ -378,7 +401,7 @@ class FilterStep:
         # central point's sines, cosines and mass matrix (any square root of P gives the UT).
         order = self.sigma_order
         L, raised_P = guarded_cholesky(symmetrise(P)[order, order], o.pivot_floor)
-        spread = o.spread * L[sorted(range(n), key=order.__getitem__), :]
+        spread = self.spread * L[sorted(range(n), key=order.__getitem__), :]
         gamma0 = self.transition(x_hat, tau)
         # The offsets di = γi − γ0 by the spread's scheme, about its own central point (the
         # same γ0 when the schemes are one).
@@ -423,7 +446,7 @@ class FilterStep:
             # While the states settle from their start, their errors are not a loss: the losses
             # keep their prior (zero gain rows; the Joseph form holds for any gain).
             settled = k >= o.settle_samples
-            K = ca.vertcat(K[:N_STATES, :], settled * K[N_STATES:, :])
+            K = ca.vertcat(K[:nx, :], settled * K[nx:, :])
         x_new = x_pred + K @ xi
         I_KH = ca.SX.eye(n) - K @ H
         P_new = (symmetric_product(I_KH, I_KH, P_pred, structured=o.structured)
@@ -431,7 +454,7 @@ class FilterStep:
         nis = ca.sumsqr(forward_substitution(Lyy, xi))
 
         k_new = k + 1
-        jumps = ca.SX.zeros(N_JOINTS)
+        jumps = ca.SX.zeros(self.nj)
         scale = ca.SX(1)  # how far the innovations exceed what the filter expects (≥ 1)
         stats_new = [gate_memory]
         if o.adaptive:
@@ -449,12 +472,12 @@ class FilterStep:
         if o.joint:
             # A loss lies in [0, 1]: the estimate is kept within ``jump_slack`` of it (while the
             # filter converges from P0, the losses' wide prior takes up the states' errors).
-            rho_kept = ca.fmin(ca.fmax(x_new[N_STATES:], -o.jump_slack), 1 + o.jump_slack)
-            x_new = ca.vertcat(x_new[:N_STATES], rho_kept)
+            rho_kept = ca.fmin(ca.fmax(x_new[nx:], -o.jump_slack), 1 + o.jump_slack)
+            x_new = ca.vertcat(x_new[:nx], rho_kept)
         # The detector's residual: the loss's lower confidence bound, ρ̂ less
         # ``residual_sigmas`` standard deviations (P's, widened by the noise scale).
-        residual = (x_new[N_STATES:] - o.residual_sigmas * ca.sqrt(
-            ca.fmax(0, ca.diag(P_new)[N_STATES:]) * scale) if o.joint else ca.SX.zeros(N_JOINTS))
+        residual = (x_new[nx:] - o.residual_sigmas * ca.sqrt(
+            ca.fmax(0, ca.diag(P_new)[nx:]) * scale) if o.joint else ca.SX.zeros(self.nj))
 
         outputs = [ca.densify(v) for v in (x_new, P_new, Q_new, R_new, ca.vertcat(*stats_new),
                                            k_new, nis, ca.vertcat(raised_P, raised_yy), jumps,
@@ -475,8 +498,8 @@ class FilterStep:
         sums over sigma points. The lower triangles are formed and mirrored. In exact
         arithmetic this is the plain formulation's result.
         """
-        o, n = self.options, self.n
-        W0m, W0c, Wi = o.weights
+        n = self.n
+        W0m, W0c, Wi = self.weights
         jacobian = ca.jacobian(centre, x_hat)
         affine = [i for i in range(n)
                   if not ca.depends_on(jacobian[i, :], ca.vertcat(x_hat, tau))]
@@ -531,7 +554,7 @@ class FilterStep:
         """
         o, parts = self.options, memory
         ratio = xi ** 2 / ca.diag(Pyy)
-        witness = slice(0, N_JOINTS)  # the angle channels: a loss does not reach them at first
+        witness = slice(0, self.nj)  # the angle channels: a loss does not reach them at first
         inflation = ca.fmax(1, ca.fmax(median_value(parts["channel_nis"][witness]),
                                        median_value(ratio[witness])) / o.gate_nis_tolerance)
         excess = ca.fmax(0, ca.fabs(xi) - ca.fabs(parts["innovation_last"]))
@@ -572,7 +595,7 @@ class FilterStep:
         of Q̂ is kept as it is: their changes are handled by :meth:`_loss_jump`.
         """
         o, parts = self.options, memory
-        rho_hat = x_hat[N_STATES:] if o.joint else ca.SX.zeros(N_JOINTS)
+        rho_hat = x_hat[self.nx:] if o.joint else ca.SX.zeros(self.nj)
         all_used = ca.mmin(used)  # 1 when no channel is left out
         y_prev_ok, r_prev_ok = parts["usable"][0], parts["usable"][1]
         r_ok = ca.logic_and(all_used, y_prev_ok)
@@ -614,9 +637,9 @@ class FilterStep:
         # the other: a variance estimated at 0 makes the filter trust what it cannot.
         R_diag = ca.if_else(known, ca.fmax(R_lag, o.noise_resolution * Q_sum), ca.diag(R_hat))
         Q_diag = ca.if_else(known, ca.fmax(Q_sum, o.noise_resolution * R_diag),
-                            ca.diag(Q_hat)[:N_STATES])
+                            ca.diag(Q_hat)[:self.nx])
         if o.joint:
-            Q_diag = ca.vertcat(Q_diag, ca.diag(Q_hat)[N_STATES:])
+            Q_diag = ca.vertcat(Q_diag, ca.diag(Q_hat)[self.nx:])
         memory_new = ca.vertcat(y_safe, ca.if_else(r_ok, r, parts["r_prev"]), c1, r_sum, cs,
                                 n0, n1, all_used, r_ok)
         return ca.diag(Q_diag), ca.diag(R_diag), memory_new
@@ -628,7 +651,7 @@ class FilterStep:
         The slow average is the noise ``scale`` (the innovations' variance over what the filter
         expects, at least 1); the fast one ``witness_bound`` times above it is a change of the
         noise (or the filter's start) that the estimates have not caught up with: ``hold``."""
-        o, a = self.options, slice(0, N_JOINTS)
+        o, a = self.options, slice(0, self.nj)
         used_angles = used[a]
         count = ca.sum1(used_angles)
         fast_prev, slow_prev, lag_prev = (memory["witness"][i] for i in range(3))
@@ -699,7 +722,7 @@ class FilterStep:
         positive definite), and restarts the block's windows. Channels the gate left out
         (``U`` = diag(used)) add neither evidence nor information.
         """
-        o, nx, nj = self.options, N_STATES, N_JOINTS
+        o, nx, nj = self.options, self.nx, self.nj
         sig = ca.reshape(memory["signature"], nx, nj)
         rho = x_hat[nx:]
         # Σ⁻ = A Σ + B at this sample (Σ is stored after the update), A and B the Jacobians of
@@ -716,8 +739,8 @@ class FilterStep:
         weight = ca.if_else(hold, 0, 1 / witness["scale"])  # a held sample adds nothing
         root = ca.sqrt(weight)
         z_angles = root * witness["z"]
-        w = slice(N_JOINTS, N_STATES)  # the velocity channels
-        gain = ca.sum1(ca.diag(Kx[w, w])) / N_JOINTS
+        w = slice(nj, nx)  # the velocity channels
+        gain = ca.sum1(ca.diag(Kx[w, w])) / nj
         used_sig = U @ sig_pred
         pending = memory["pending"]  # samples in a row each jump has been proposed
         windows = memory["windows"]
@@ -726,15 +749,18 @@ class FilterStep:
         offset = 0
         for block in self.actuator_blocks:
             m = len(block)
-            rows = [N_JOINTS + i for i in block]  # the block's velocity channels
+            rows = [nj + i for i in block]  # the block's velocity channels
             L_b, _ = guarded_cholesky(Pyy[rows, rows], o.pivot_floor)
             W = root * forward_substitution(L_b, used_sig[rows, list(block)])
             z = root * forward_substitution(L_b, xi[rows])
             g, I = W.T @ z, symmetrise(W.T @ W)
-            sets = [A for size in range(1, min(m, 2) + 1)
-                    for A in itertools.combinations(range(m), size)]
+            # A window opened by actuator j's CUSUM tests every single jump and the pairs with j
+            # (the pairs without j have their own actuators' windows): every set of a block of
+            # two, 2m − 1 of the m(m + 1)/2 in a larger one.
+            singles = [(i,) for i in range(m)]
             answers, restarted = [], []
             for j in range(m):
+                sets = singles + [A for A in itertools.combinations(range(m), 2) if j in A]
                 for drift in (sign * d for d in o.jump_drifts for sign in (1.0, -1.0)):
                     memo = {name: windows[at]
                             for name, at in self.window_slices(m, offset).items()}
@@ -780,7 +806,7 @@ class FilterStep:
             new_windows += [(1 - block_accept) * memo for memo in restarted]
         sig_new = (ca.SX.eye(nx) - Kx) @ sig_pred    # Σ after this sample's update
         jump = accept * nu
-        x_new = x_new + ca.vertcat(ca.SX.zeros(N_JOINTS), sig_new[w, :] @ shown, jump)
+        x_new = x_new + ca.vertcat(ca.SX.zeros(nj), sig_new[w, :] @ shown, jump)
         P_new = P_new + ca.diag(ca.vertcat(ca.SX.zeros(nx),
                                            accept * ca.fmax(0, var - ca.diag(P_new)[nx:])))
         packed = [ca.vec(sig_new), *new_windows, proposed * (1 - accept) * (pending + 1)]
@@ -790,7 +816,7 @@ class FilterStep:
         """A window's best set of jumps of the block (see :meth:`_loss_jump`) from its sums (by
         :meth:`window_parts` name): (score, acceptable, jumps and variances over all
         actuators)."""
-        o, nj = self.options, N_JOINTS
+        o, nj = self.options, self.nj
         G, J = sums["G"], ca.reshape(sums["J"], m, m)
         angles, z_sum, weight = sums["angles"], sums["velocities"], sums["weight"]
         S = ca.reshape(sums["S"], m, m)
@@ -817,7 +843,7 @@ class FilterStep:
                 det_M = M[0, 0] * M[1, 1] - M[0, 1] ** 2 + 1e-300
                 along = (M[1, 1] * c[0] ** 2 - 2 * M[0, 1] * c[0] * c[1]
                          + M[0, 0] * c[1] ** 2) / det_M
-            white = weight * chi2.isf(o.jump_drift_p, N_JOINTS + m - len(idx))
+            white = weight * chi2.isf(o.jump_drift_p, nj + m - len(idx))
             quiet = drift_total - along <= white + o.jump_mismatch * explained
             jumps, variance = ca.SX.zeros(nj), ca.SX.zeros(nj)
             for row, i in enumerate(idx):
@@ -845,10 +871,10 @@ class FilterStep:
         """The actuators whose velocities the mass matrix couples, as blocks (the connected
         components of D(θ)'s structural nonzeros): a loss shows only in its block's
         velocities. The A465: (0,), (1, 2)."""
-        theta = ca.SX.sym("theta", N_JOINTS)
+        theta = ca.SX.sym("theta", self.nj)
         D = self.arm.mass_matrix(theta)
         blocks, seen = [], set()
-        for start in range(N_JOINTS):
+        for start in range(self.nj):
             if start in seen:
                 continue
             block, todo = set(), [start]
@@ -857,7 +883,7 @@ class FilterStep:
                 if i in block:
                     continue
                 block.add(i)
-                todo += [j for j in range(N_JOINTS)
+                todo += [j for j in range(self.nj)
                          if not (D[i, j].is_zero() and D[j, i].is_zero())]
             seen |= block
             blocks.append(tuple(sorted(block)))
@@ -875,24 +901,21 @@ class FilterStep:
                 offset += self.window_size(len(block))
         return tuple(out)
 
-    @staticmethod
-    def window_parts(m: int) -> tuple[tuple[str, int], ...]:
+    def window_parts(self, m: int) -> tuple[tuple[str, int], ...]:
         """The memory of one loss-jump window of a block of m actuators, in order: the CUSUM
         level, the part of its jump not yet shown, G, J, the angles' sums, the velocities',
         the signature's direction S and Σ c²."""
-        return (("level", 1), ("unseen", 1), ("G", m), ("J", m * m), ("angles", N_JOINTS),
+        return (("level", 1), ("unseen", 1), ("G", m), ("J", m * m), ("angles", self.nj),
                 ("velocities", m), ("S", m * m), ("weight", 1))
 
-    @classmethod
-    def window_size(cls, m: int) -> int:
-        return sum(size for _, size in cls.window_parts(m))
+    def window_size(self, m: int) -> int:
+        return sum(size for _, size in self.window_parts(m))
 
-    @classmethod
-    def window_slices(cls, m: int, start: int = 0) -> dict[str, slice]:
+    def window_slices(self, m: int, start: int = 0) -> dict[str, slice]:
         """Where each of :meth:`window_parts` lies in a memory whose window begins at
         ``start``."""
         out = {}
-        for name, size in cls.window_parts(m):
+        for name, size in self.window_parts(m):
             out[name] = slice(start, start + size)
             start += size
         return out
@@ -918,15 +941,16 @@ def filter_trajectory(step: FilterStep, tau: np.ndarray, y: np.ndarray, *, P0: f
     sizes = [f.numel_in(i) for i in range(6)]
     packed = ca.SX.sym("state", sum(sizes))
     parts = ca.vertsplit(packed, np.cumsum([0] + sizes).tolist())
-    drive = ca.SX.sym("drive", N_JOINTS + N_MEASUREMENTS)
+    nj, nx = step.nj, step.nx
+    drive = ca.SX.sym("drive", nj + nx)
     args = [ca.reshape(p, *f.size_in(i)) for i, p in enumerate(parts)]
-    out = f(*args, drive[:N_JOINTS], drive[N_JOINTS:])
+    out = f(*args, drive[:nj], drive[nj:])
     advance = ca.Function("advance", [packed, drive],
                           [ca.vertcat(*[ca.vec(o) for o in out[:6]])]).mapaccum(len(y) - 1)
     x0 = np.zeros(n)
-    x0[:N_STATES] = y[0]
+    x0[:nx] = y[0]
     start = np.concatenate([x0, (P0 * np.eye(n)).ravel(), (Q0 * np.eye(n)).ravel(),
-                            (R0 * np.eye(N_MEASUREMENTS)).ravel(), np.zeros(step.n_stats), [0.0]])
+                            (R0 * np.eye(nx)).ravel(), np.zeros(step.n_stats), [0.0]])
     states = np.asarray(advance(start, np.hstack([tau[:-1], y[1:]]).T)).T  # after steps 1..N
     before = np.vstack([start, states[:-1]])                               # inputs of steps 1..N
     offsets = np.cumsum([0] + sizes)
@@ -936,7 +960,7 @@ def filter_trajectory(step: FilterStep, tau: np.ndarray, y: np.ndarray, *, P0: f
     return signals
 
 
-def filter_step(arm: A465, variant: str, options: FilterOptions | None = None) -> FilterStep:
+def filter_step(arm: SerialArm, variant: str, options: FilterOptions | None = None) -> FilterStep:
     """The step of ``variant`` (ukf, aukf, jukf, ajukf); ``options`` override the paper's."""
     base = VARIANTS[variant]
     if options is not None:

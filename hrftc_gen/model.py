@@ -159,85 +159,130 @@ def _function(name: str, inputs: dict[str, ca.SX], outputs: dict[str, ca.SX]) ->
                        list(inputs), list(outputs))
 
 
-class A465:
-    """The A465 plant (first three joints) with actuator loss, as CasADi Functions.
+class SerialArm:
+    """A serial arm of ``n`` actuated joints with actuator loss, as CasADi Functions.
+
+    A subclass gives the rigid-body model's expressions: :meth:`mass_matrix_expr` D(θ),
+    :meth:`coriolis_matrix_expr` C(θ, ω), :meth:`velocity_torque_expr` C(θ, ω) ω (a subclass
+    may have a cheaper form of it), :meth:`gravity_expr` g(θ) and, where the arm has joint
+    friction outside C, :meth:`friction_expr`. Every Function (the dynamics with the fault of
+    eq. (21), the sample step, the inverse dynamics and the Jacobians) is derived here from
+    them, the same for every arm.
 
     Every Function takes and returns dense column vectors/matrices (column-major in C).
     Functions are built on first use and cached; nothing is computed at construction.
     """
 
-    def __init__(self, parameters: A465Parameters | None = None,
-                 discretisation: Discretisation | None = None):
-        self.parameters = parameters if parameters is not None else A465Parameters()
+    #: The arm's name in the generated files and the manifest.
+    name = "arm"
+
+    def __init__(self, n: int, discretisation: Discretisation | None = None):
+        self.n = n
         self.discretisation = discretisation if discretisation is not None else Discretisation()
-        self._x = ca.SX.sym("x", N_STATES)
-        self._tau = ca.SX.sym("tau", N_JOINTS)
-        self._rho = ca.SX.sym("rho", N_JOINTS)
+        self._x = ca.SX.sym("x", 2 * n)
+        self._tau = ca.SX.sym("tau", n)
+        self._rho = ca.SX.sym("rho", n)
+
+    @property
+    def n_states(self) -> int:
+        return 2 * self.n
+
+    @property
+    def joint_kinds(self) -> tuple[str, ...]:
+        """"revolute" or "prismatic", per joint."""
+        return ("revolute",) * self.n
 
     @property
     def Te(self) -> float:
         return self.discretisation.Te
 
-    # -- the three matrices of eq. (43) -------------------------------------------------------
+    # -- the rigid-body model: a subclass's ----------------------------------------------------
+    def mass_matrix_expr(self, theta: ca.SX) -> ca.SX:
+        raise NotImplementedError
+
+    def coriolis_matrix_expr(self, theta: ca.SX, omega: ca.SX) -> ca.SX:
+        raise NotImplementedError
+
+    def gravity_expr(self, theta: ca.SX) -> ca.SX:
+        raise NotImplementedError
+
+    def velocity_torque_expr(self, theta: ca.SX, omega: ca.SX) -> ca.SX:
+        """C(θ, ω) ω."""
+        return self.coriolis_matrix_expr(theta, omega) @ omega
+
+    def friction_expr(self, omega: ca.SX) -> ca.SX | None:
+        """Joint friction outside C(θ, ω) ω, or None (the A465's viscous terms are in C)."""
+        return None
+
+    def bias_expr(self, theta: ca.SX, omega: ca.SX) -> ca.SX:
+        """C(θ, ω) ω + g(θ) (+ friction): the torque the arm needs at rest acceleration."""
+        h = self.velocity_torque_expr(theta, omega) + self.gravity_expr(theta)
+        friction = self.friction_expr(omega)
+        return h if friction is None else h + friction
+
+    # -- the three matrices ---------------------------------------------------------------------
     @cached_property
     def mass_matrix(self) -> ca.Function:
-        """theta[3] -> D[3x3], eq. (43)."""
-        theta = ca.SX.sym("theta", N_JOINTS)
-        return _function("mass_matrix", {"theta": theta},
-                         {"D": mass_matrix_expr(self.parameters, theta)})
+        """theta[n] -> D[n x n]."""
+        theta = ca.SX.sym("theta", self.n)
+        return _function("mass_matrix", {"theta": theta}, {"D": self.mass_matrix_expr(theta)})
 
     @cached_property
     def coriolis_matrix(self) -> ca.Function:
-        """(theta[3], omega[3]) -> C[3x3], eq. (43)."""
-        theta, omega = ca.SX.sym("theta", N_JOINTS), ca.SX.sym("omega", N_JOINTS)
+        """(theta[n], omega[n]) -> C[n x n]."""
+        theta, omega = ca.SX.sym("theta", self.n), ca.SX.sym("omega", self.n)
         return _function("coriolis_matrix", {"theta": theta, "omega": omega},
-                         {"C": coriolis_matrix_expr(self.parameters, theta, omega)})
+                         {"C": self.coriolis_matrix_expr(theta, omega)})
 
     @cached_property
     def bias(self) -> ca.Function:
-        """(theta[3], omega[3]) -> h[3] = C(θ, ω) ω + g(θ), the torque the arm needs at rest acceleration."""
-        theta, omega = ca.SX.sym("theta", N_JOINTS), ca.SX.sym("omega", N_JOINTS)
-        h = (coriolis_matrix_expr(self.parameters, theta, omega) @ omega
-             + gravity_expr(self.parameters, theta))
-        return _function("bias", {"theta": theta, "omega": omega}, {"h": h})
+        """(theta[n], omega[n]) -> h[n] = C(θ, ω) ω + g(θ), the torque the arm needs at rest acceleration."""
+        theta, omega = ca.SX.sym("theta", self.n), ca.SX.sym("omega", self.n)
+        return _function("bias", {"theta": theta, "omega": omega},
+                         {"h": self.bias_expr(theta, omega)})
 
     @cached_property
     def inverse_dynamics(self) -> ca.Function:
-        """(theta[3], omega[3], alpha[3]) -> tau[3] = D(θ) α + C(θ, ω) ω + g(θ), healthy arm.
+        """(theta[n], omega[n], alpha[n]) -> tau[n] = D(θ) α + C(θ, ω) ω + g(θ), healthy arm.
 
         The torque that gives the acceleration α; the feedback linearisation of §3.4 and the
         feed-forward of a reference trajectory."""
-        theta, omega = ca.SX.sym("theta", N_JOINTS), ca.SX.sym("omega", N_JOINTS)
-        alpha = ca.SX.sym("alpha", N_JOINTS)
-        p = self.parameters
-        tau = (mass_matrix_expr(p, theta) @ alpha + coriolis_matrix_expr(p, theta, omega) @ omega
-               + gravity_expr(p, theta))
+        theta, omega = ca.SX.sym("theta", self.n), ca.SX.sym("omega", self.n)
+        alpha = ca.SX.sym("alpha", self.n)
+        tau = (self.mass_matrix_expr(theta) @ alpha + self.velocity_torque_expr(theta, omega)
+               + self.gravity_expr(theta))
+        friction = self.friction_expr(omega)
+        if friction is not None:
+            tau = tau + friction
         return _function("inverse_dynamics", {"theta": theta, "omega": omega, "alpha": alpha},
                          {"tau": tau})
 
     @cached_property
     def configuration_joints(self) -> tuple[int, ...]:
-        """The joints whose angles D, C and g depend on (θ2, θ3: joint 1 turns about the
-        vertical), 0-based."""
-        theta, omega = ca.SX.sym("theta", N_JOINTS), ca.SX.sym("omega", N_JOINTS)
-        p = self.parameters
-        terms = ca.vertcat(ca.vec(mass_matrix_expr(p, theta)),
-                           ca.vec(coriolis_matrix_expr(p, theta, omega)), gravity_expr(p, theta))
-        return tuple(i for i in range(N_JOINTS) if ca.depends_on(terms, theta[i]))
+        """The joints whose angles D, C and g depend on (the A465: θ2, θ3, joint 1 turning
+        about the vertical), 0-based."""
+        theta, omega = ca.SX.sym("theta", self.n), ca.SX.sym("omega", self.n)
+        terms = ca.vertcat(ca.vec(self.mass_matrix_expr(theta)),
+                           ca.vec(self.coriolis_matrix_expr(theta, omega)),
+                           self.gravity_expr(theta))
+        return tuple(i for i in range(self.n) if ca.depends_on(terms, theta[i]))
 
     # -- continuous and discrete dynamics -----------------------------------------------------
     def dynamics_expr(self, x: ca.SX, tau: ca.SX, rho: ca.SX) -> ca.SX:
         """ẋ = f(x, τ, ρ): D(θ) ω̇ + C(θ, ω) ω + g(θ) = (I − ρ) τ, eqs. (42), (21)."""
-        p = self.parameters
-        theta, omega = x[:N_JOINTS], x[N_JOINTS:]
-        rhs = (1 - rho) * tau - coriolis_matrix_expr(p, theta, omega) @ omega - gravity_expr(p, theta)
-        # A sparse symbolic solve: CasADi sees D's block structure (1 + 2x2) and exploits it.
-        omega_dot = ca.solve(mass_matrix_expr(p, theta), rhs)
+        theta, omega = x[:self.n], x[self.n:]
+        rhs = (1 - rho) * tau - self.velocity_torque_expr(theta, omega) - self.gravity_expr(theta)
+        friction = self.friction_expr(omega)
+        if friction is not None:
+            rhs = rhs - friction
+        # A sparse symbolic solve: CasADi sees D's block structure (the A465: 1 + 2x2) and
+        # exploits it.
+        omega_dot = ca.solve(self.mass_matrix_expr(theta), rhs)
         return ca.vertcat(omega, omega_dot)
 
     @cached_property
     def dynamics(self) -> ca.Function:
-        """(x[6], tau[3], rho[3]) -> xdot[6]."""
+        """(x[2n], tau[n], rho[n]) -> xdot[2n]."""
         return _function("dynamics", {"x": self._x, "tau": self._tau, "rho": self._rho},
                          {"xdot": self.dynamics_expr(self._x, self._tau, self._rho)})
 
@@ -252,7 +297,7 @@ class A465:
 
     @cached_property
     def plant_step(self) -> ca.Function:
-        """(x[6], tau[3], rho[3]) -> x_next[6], one RK4 sample of Te seconds."""
+        """(x[2n], tau[n], rho[n]) -> x_next[2n], one RK4 sample of Te seconds."""
         return _function("plant_step", {"x": self._x, "tau": self._tau, "rho": self._rho},
                          {"x_next": self.plant_step_expr(self._x, self._tau, self._rho)})
 
@@ -264,17 +309,17 @@ class A465:
 
     @cached_property
     def dynamics_jac_x(self) -> ca.Function:
-        """(x, tau, rho) -> A[6x6] = ∂f/∂x."""
+        """(x, tau, rho) -> A[2n x 2n] = ∂f/∂x."""
         return self._dynamics_jacobian("dynamics_jac_x", self._x, "A")
 
     @cached_property
     def dynamics_jac_tau(self) -> ca.Function:
-        """(x, tau, rho) -> B[6x3] = ∂f/∂τ."""
+        """(x, tau, rho) -> B[2n x n] = ∂f/∂τ."""
         return self._dynamics_jacobian("dynamics_jac_tau", self._tau, "B")
 
     @cached_property
     def dynamics_jac_rho(self) -> ca.Function:
-        """(x, tau, rho) -> F[6x3] = ∂f/∂ρ."""
+        """(x, tau, rho) -> F[2n x n] = ∂f/∂ρ."""
         return self._dynamics_jacobian("dynamics_jac_rho", self._rho, "F")
 
     def functions(self) -> tuple[ca.Function, ...]:
@@ -282,3 +327,27 @@ class A465:
         return (self.mass_matrix, self.coriolis_matrix, self.bias, self.inverse_dynamics,
                 self.dynamics, self.plant_step,
                 self.dynamics_jac_x, self.dynamics_jac_tau, self.dynamics_jac_rho)
+
+
+class A465(SerialArm):
+    """The A465 plant (first three joints) with actuator loss: eq. (43) with Table 1's
+    parameters (or a config's)."""
+
+    name = "A465"
+
+    def __init__(self, parameters: A465Parameters | None = None,
+                 discretisation: Discretisation | None = None):
+        super().__init__(N_JOINTS, discretisation)
+        self.parameters = parameters if parameters is not None else A465Parameters()
+
+    def mass_matrix_expr(self, theta: ca.SX) -> ca.SX:
+        """D(θ), eq. (43)."""
+        return mass_matrix_expr(self.parameters, theta)
+
+    def coriolis_matrix_expr(self, theta: ca.SX, omega: ca.SX) -> ca.SX:
+        """C(θ, ω), eq. (43), viscous terms b10, b15 included."""
+        return coriolis_matrix_expr(self.parameters, theta, omega)
+
+    def gravity_expr(self, theta: ca.SX) -> ca.SX:
+        """g(θ), eq. (43)."""
+        return gravity_expr(self.parameters, theta)

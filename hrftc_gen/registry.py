@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import casadi as ca
 import numpy as np
@@ -20,7 +21,6 @@ from .contract import Accepted
 from .control import LAWS, ControlLaws
 from .controller import ControllerStep, controller_trajectory
 from .estimation import VARIANTS, FilterStep, filter_step, filter_trajectory
-from .model import N_JOINTS
 
 
 @dataclass(frozen=True)
@@ -34,17 +34,24 @@ class Box:
         return rng.uniform(self.low, self.high, size=(count, len(self.low)))
 
 
-ANGLES = Box((-np.pi,) * N_JOINTS, (np.pi,) * N_JOINTS)  # rad
-VELOCITIES = Box((-5.0,) * N_JOINTS, (5.0,) * N_JOINTS)  # rad/s
-#: Realistic ranges of the named signals (issue 2): every input called so is drawn from these.
-SIGNAL_DOMAINS: dict[str, Box] = {
-    "theta": ANGLES,
-    "omega": VELOCITIES,
-    "x": Box(ANGLES.low + VELOCITIES.low, ANGLES.high + VELOCITIES.high),
-    "tau": Box((-20.0,) * N_JOINTS, (20.0,) * N_JOINTS),
-    "rho": Box((0.0,) * N_JOINTS, (0.95,) * N_JOINTS),
-    "alpha": Box((-20.0,) * N_JOINTS, (20.0,) * N_JOINTS),  # rad/s²
-}
+def per_joint(joints: int, low: float, high: float) -> Box:
+    """The same range for each of ``joints``."""
+    return Box((low,) * joints, (high,) * joints)
+
+
+@lru_cache(maxsize=None)
+def signal_domains(joints: int) -> dict[str, Box]:
+    """Realistic ranges of the named signals of an arm of ``joints`` (issue 2): every input
+    called so is drawn from these."""
+    angles, velocities = per_joint(joints, -np.pi, np.pi), per_joint(joints, -5.0, 5.0)
+    return {
+        "theta": angles,  # rad
+        "omega": velocities,  # rad/s
+        "x": Box(angles.low + velocities.low, angles.high + velocities.high),
+        "tau": per_joint(joints, -20.0, 20.0),
+        "rho": per_joint(joints, 0.0, 0.95),
+        "alpha": per_joint(joints, -20.0, 20.0),  # rad/s²
+    }
 
 
 @dataclass(frozen=True)
@@ -96,22 +103,27 @@ class Stacked:
 #: What the C accepts for each named signal (bad input never corrupts); an input
 #: made of parts is a tuple of (size, Accepted) segments.
 Contract = tuple[tuple[int, Accepted], ...]
-X = accepted.arm_state(N_JOINTS)
 ERROR_LIMIT = 2 * accepted.ANGLE_LIMIT  # a difference of two angles (or velocities)
-SIGNAL_CONTRACTS: dict[str, Accepted | Contract] = {
-    "theta": accepted.ANGLES, "theta_ref": accepted.ANGLES,
-    "omega": accepted.VELOCITIES, "omega_ref": accepted.VELOCITIES,
-    "x": X, "x_hat0": X, "y": accepted.measurements(N_JOINTS, N_JOINTS),
-    "rho": accepted.LOSSES, "residual": accepted.LOSSES,
-    "alpha": accepted.ACCELERATIONS, "alpha_ref": accepted.ACCELERATIONS,
-    "v": accepted.ACCELERATIONS,
-    "e": Accepted(-ERROR_LIMIT, ERROR_LIMIT), "edot": Accepted(-ERROR_LIMIT, ERROR_LIMIT),
-    "armed": accepted.FLAG, "usable": accepted.MASK,
-    "P0": accepted.INITIAL_COVARIANCE, "Q0": accepted.INITIAL_PROCESS_NOISE,
-    "R0": accepted.INITIAL_MEASUREMENT_NOISE,
-    **accepted.STATE_FIELDS,  # the controller's state fields, as inputs of the other steps
-    "law": accepted.law_choice(len(LAWS)),
-}
+
+
+@lru_cache(maxsize=None)
+def signal_contracts(joints: int) -> dict[str, Accepted | Contract]:
+    """What the C accepts for each named signal of an arm of ``joints``."""
+    x = accepted.arm_state(joints)
+    return {
+        "theta": accepted.ANGLES, "theta_ref": accepted.ANGLES,
+        "omega": accepted.VELOCITIES, "omega_ref": accepted.VELOCITIES,
+        "x": x, "x_hat0": x, "y": accepted.measurements(joints, joints),
+        "rho": accepted.LOSSES, "residual": accepted.LOSSES,
+        "alpha": accepted.ACCELERATIONS, "alpha_ref": accepted.ACCELERATIONS,
+        "v": accepted.ACCELERATIONS,
+        "e": Accepted(-ERROR_LIMIT, ERROR_LIMIT), "edot": Accepted(-ERROR_LIMIT, ERROR_LIMIT),
+        "armed": accepted.FLAG, "usable": accepted.MASK,
+        "P0": accepted.INITIAL_COVARIANCE, "Q0": accepted.INITIAL_PROCESS_NOISE,
+        "R0": accepted.INITIAL_MEASUREMENT_NOISE,
+        **accepted.state_fields(joints),  # the controller's state fields, as inputs of the other steps
+        "law": accepted.law_choice(len(LAWS)),
+    }
 
 
 @dataclass(frozen=True)
@@ -121,6 +133,7 @@ class Emitted:
     function: ca.Function
     group: str
     summary: str  # one line of ASCII for the C header
+    joints: int  # the arm's (the named signals' sizes)
     domains: dict[str, Box | Choice | Covariance | Stacked] = field(default_factory=dict)
     #: The Function's inputs along verify's reference run (its signals x, tau, rho, y, ...),
     #: when they are not those signals themselves (a filter's are its own states).
@@ -129,7 +142,7 @@ class Emitted:
     controller: ControllerStep | None = field(default=None, compare=False)
     #: Set on a filter step: what its memory's parts are (verify's single-precision scales).
     filter: FilterStep | None = field(default=None, compare=False)
-    #: What the C accepts for inputs whose name alone does not say (see SIGNAL_CONTRACTS).
+    #: What the C accepts for inputs whose name alone does not say (see signal_contracts).
     accepts: dict[str, Accepted | Contract] = field(default_factory=dict, compare=False)
 
     @property
@@ -138,7 +151,7 @@ class Emitted:
 
     def domain(self, input_name: str) -> Box | Choice | Covariance | Stacked:
         try:
-            return self.domains.get(input_name) or SIGNAL_DOMAINS[input_name]
+            return self.domains.get(input_name) or signal_domains(self.joints)[input_name]
         except KeyError:
             raise KeyError(f"{self.name}: no sampling range for input '{input_name}'") from None
 
@@ -146,13 +159,15 @@ class Emitted:
         """What the C accepts for ``input_name``: (size, Accepted) segments covering it."""
         f = self.function
         size = f.numel_in(f.name_in().index(input_name))
-        return signal_contract(input_name, size, self.accepts.get(input_name), self.name)
+        return signal_contract(input_name, size, self.joints, self.accepts.get(input_name),
+                               self.name)
 
 
-def signal_contract(name: str, size: int, spec: Accepted | Contract | None = None,
+def signal_contract(name: str, size: int, joints: int, spec: Accepted | Contract | None = None,
                     where: str = "") -> Contract:
-    """``spec`` (or the named signal's contract) as segments covering ``size`` values."""
-    spec = spec or SIGNAL_CONTRACTS.get(name)
+    """``spec`` (or the named signal's contract on an arm of ``joints``) as segments covering
+    ``size`` values."""
+    spec = spec or signal_contracts(joints).get(name)
     if spec is None:
         raise KeyError(f"{where}: no accepted range for input '{name}'")
     segments = ((size, spec),) if isinstance(spec, Accepted) else spec
@@ -176,18 +191,23 @@ def registry(config: GeneratorConfig) -> tuple[Emitted, ...]:
     arm = config.plant()
     filters = {variant: filter_step(arm, variant, config.filter) for variant in VARIANTS}
     laws = ControlLaws(arm, config.control)
-    return (
-        Emitted(arm.mass_matrix, "model", "mass matrix D(theta), eq. (43)"),
-        Emitted(arm.coriolis_matrix, "model", "Coriolis and viscous matrix C(theta, omega), eq. (43)"),
-        Emitted(arm.bias, "model", "bias torque C(theta, omega) omega + g(theta), eq. (43)"),
-        Emitted(arm.dynamics, "model", "continuous dynamics xdot = f(x, tau, rho), eqs. (42), (21)"),
-        Emitted(arm.plant_step, "model", "one RK4 sample of Te: x(k+1) from x(k), tau and rho held"),
-        Emitted(arm.dynamics_jac_x, "model", "Jacobian df/dx of the continuous dynamics"),
-        Emitted(arm.dynamics_jac_tau, "model", "Jacobian df/dtau of the continuous dynamics"),
-        Emitted(arm.dynamics_jac_rho, "model", "Jacobian df/drho of the continuous dynamics"),
-        Emitted(arm.inverse_dynamics, "model",
-                "inverse dynamics tau = D(theta) alpha + C(theta, omega) omega + g(theta)"),
-    ) + tuple(_filter_entry(step) for step in filters.values()) + _law_entries(laws) + tuple(
+    # The A465's model is eq. (43); another arm's comes from its URDF.
+    source = "eq. (43)" if config.robot is None else "from the URDF"
+    friction = "" if config.robot is None else " + friction"
+    model = (
+        (arm.mass_matrix, f"mass matrix D(theta), {source}"),
+        (arm.coriolis_matrix, "Coriolis and viscous matrix C(theta, omega), eq. (43)"
+         if config.robot is None else "Coriolis matrix C(theta, omega) of D's Christoffel symbols"),
+        (arm.bias, f"bias torque C(theta, omega) omega + g(theta){friction}, {source}"),
+        (arm.dynamics, "continuous dynamics xdot = f(x, tau, rho), eqs. (42), (21)"),
+        (arm.plant_step, "one RK4 sample of Te: x(k+1) from x(k), tau and rho held"),
+        (arm.dynamics_jac_x, "Jacobian df/dx of the continuous dynamics"),
+        (arm.dynamics_jac_tau, "Jacobian df/dtau of the continuous dynamics"),
+        (arm.dynamics_jac_rho, "Jacobian df/drho of the continuous dynamics"),
+        (arm.inverse_dynamics,
+         f"inverse dynamics tau = D(theta) alpha + C(theta, omega) omega + g(theta){friction}"))
+    return tuple(Emitted(f, "model", summary, arm.n) for f, summary in model) + tuple(
+        _filter_entry(step) for step in filters.values()) + _law_entries(laws) + tuple(
         entry for variant, name in CONTROLLER_STEPS.items()
         for entry in _controller_entries(ControllerStep(filters[variant], laws, name)))
 
@@ -195,26 +215,28 @@ def registry(config: GeneratorConfig) -> tuple[Emitted, ...]:
 #: The closed-loop steps emitted: filter variant -> name of the flat step Function.
 CONTROLLER_STEPS = {"ajukf": "controller_step", "jukf": "controller_step_jukf"}
 
-ERRORS = Box((-0.5,) * N_JOINTS, (0.5,) * N_JOINTS)  # rad
-RATE_ERRORS = Box((-3.0,) * N_JOINTS, (3.0,) * N_JOINTS)  # rad/s
 THRESHOLDS = Box((0.005,), (0.1,))
-#: Losses a little outside [0, 1): the laws must clip what a filter hands them.
-ESTIMATED_LOSSES = Box((-0.1,) * N_JOINTS, (1.0,) * N_JOINTS)
+
+
+def estimated_losses(joints: int) -> Box:
+    """Losses a little outside [0, 1): the laws must clip what a filter hands them."""
+    return per_joint(joints, -0.1, 1.0)
 
 
 def _filter_domains(step) -> dict:
-    n = step.n
-    angles_losses = ANGLES.low + VELOCITIES.low + ESTIMATED_LOSSES.low[:n - 6]
-    highs = ANGLES.high + VELOCITIES.high + ESTIMATED_LOSSES.high[:n - 6]
+    n, nj, arm = step.n, step.nj, signal_domains(step.nj)["x"]
+    losses = estimated_losses(nj)
+    angles_losses = arm.low + losses.low[:n - 2 * nj]
+    highs = arm.high + losses.high[:n - 2 * nj]
     return {"x_hat": Box(angles_losses, highs), "P": Covariance(n, 0.1),
-            "Q_hat": Covariance(n, 3e-3), "R_hat": Covariance(6, 3e-3),
+            "Q_hat": Covariance(n, 3e-3), "R_hat": Covariance(step.nx, 3e-3),
             "stats": Box((-1e-4,) * step.n_stats, (1e-4,) * step.n_stats),
             "k": Box((0.0,), (5000.0,)),
-            "y": Box(ANGLES.low + VELOCITIES.low, ANGLES.high + VELOCITIES.high)}
+            "y": arm}
 
 
 def _filter_contracts(step) -> dict[str, Contract]:
-    return accepted.filter_state(step.n, N_JOINTS)
+    return accepted.filter_state(step.n, step.nj)
 
 
 def _filter_entry(step) -> Emitted:
@@ -222,72 +244,76 @@ def _filter_entry(step) -> Emitted:
     return Emitted(
         step.function, "controller",
         f"one {variant.upper()} step (docs/estimation.md): estimate at k from k-1, tau(k-1), y(k)",
-        _filter_domains(step), along=lambda run: filter_trajectory(step, run["tau"], run["y"]),
+        step.nj, _filter_domains(step), along=lambda run: filter_trajectory(step, run["tau"], run["y"]),
         accepts=_filter_contracts(step), filter=step)
 
 
 def _law_entries(laws: ControlLaws) -> tuple[Emitted, ...]:
-    order = laws.hinf.order
-    errors = {"e": ERRORS, "edot": RATE_ERRORS, "alpha_ref": SIGNAL_DOMAINS["alpha"]}
+    order, nj = laws.hinf.order, laws.nj
+    domains, losses = signal_domains(nj), estimated_losses(nj)
+    errors = {"e": per_joint(nj, -0.5, 0.5), "edot": per_joint(nj, -3.0, 3.0),  # rad, rad/s
+              "alpha_ref": domains["alpha"]}
     return (
         Emitted(laws.feedback_linearisation, "controller",
                 "feedback linearisation with loss compensation, tau = (D v + C omega + g)/(1 - rho)",
-                {"v": SIGNAL_DOMAINS["alpha"], "rho": ESTIMATED_LOSSES}),
+                nj, {"v": domains["alpha"], "rho": losses}),
         Emitted(laws.hinf_law, "controller",
                 "one sample of the per-joint discrete H-infinity controller (eqs. 27-32)",
-                {"xc": Box((-1.0,) * order * N_JOINTS, (1.0,) * order * N_JOINTS), **errors}),
+                nj, {"xc": per_joint(order * nj, -1.0, 1.0), **errors}),
         Emitted(laws.ntsm_law, "controller",
                 "acceleration asked by the non-singular terminal sliding mode law (eqs. 34, 40)",
-                errors),
+                nj, errors),
         Emitted(laws.smc_law, "controller",
                 "acceleration asked by the linear sliding mode law (the SM-FTC comparator)",
-                errors),
+                nj, errors),
         Emitted(laws.fuzzy_switch, "controller",
                 "fuzzy switch: held residuals, memberships of 'normal', phi1 (eqs. 25, 26)",
-                {"residual": ESTIMATED_LOSSES, "held": Box((0.0,) * N_JOINTS, (1.0,) * N_JOINTS),
+                nj, {"residual": losses, "held": per_joint(nj, 0.0, 1.0),
                  "armed": Choice((0.0, 1.0)), "threshold": THRESHOLDS}),
     )
 
 
 def _controller_entries(step: ControllerStep) -> tuple[Emitted, ...]:
     filter_domains = _filter_domains(step.filter)
-    order = step.laws.hinf.order
-    parts = {"tau": SIGNAL_DOMAINS["tau"],
-             "xc": Box((-1.0,) * order * N_JOINTS, (1.0,) * order * N_JOINTS),
-             "v_ftc": SIGNAL_DOMAINS["alpha"],
-             "held": Box((0.0,) * N_JOINTS, (0.5,) * N_JOINTS), "threshold": THRESHOLDS,
+    order, nj = step.laws.hinf.order, step.nj
+    domains = signal_domains(nj)
+    parts = {"tau": domains["tau"],
+             "xc": per_joint(order * nj, -1.0, 1.0),
+             "v_ftc": domains["alpha"],
+             "held": per_joint(nj, 0.0, 0.5), "threshold": THRESHOLDS,
              "warmup": Box((0.0,), (3.0,)), "law": Choice(tuple(range(len(LAWS)))),
              "start": Box((1e-3, 1e-10, 1e-10), (10.0, 1e-4, 1e-2)),
-             "rejoin": Box((-2.0,) * 3 + (-5.0,) * 3 + (0.0,) * 3,
-                           (2.0,) * 3 + (5.0,) * 3 + (1.0,) * 3),
-             "gate_count": Box((0.0,) * 6, (1e4,) * 6)}
+             "rejoin": Box((-2.0,) * nj + (-5.0,) * nj + (0.0,) * nj,
+                           (2.0,) * nj + (5.0,) * nj + (1.0,) * nj),
+             "gate_count": per_joint(2 * nj, 0.0, 1e4)}
     state = Stacked(tuple(filter_domains.get(f.name) or parts[f.name] for f in step.layout))
     state_contract = {"state": step.state_contract}
     trajectory = _remembered(lambda run: controller_trajectory(step, run))
-    references = {"theta_ref": ANGLES, "omega_ref": VELOCITIES, "alpha_ref": SIGNAL_DOMAINS["alpha"]}
+    references = {"theta_ref": domains["theta"], "omega_ref": domains["omega"],
+                  "alpha_ref": domains["alpha"]}
     init = Emitted(step.init, "controller",
                    f"the state of {step.name} at start: filter at [x_hat0; 0], P0 I, Q0 I, R0 I",
-                   {"x_hat0": SIGNAL_DOMAINS["x"], "P0": Box((1e-3,), (10.0,)),
+                   nj, {"x_hat0": domains["x"], "P0": Box((1e-3,), (10.0,)),
                     "Q0": Box((1e-10,), (1e-4,)), "R0": Box((1e-10,), (1e-2,)),
                     "threshold": THRESHOLDS, "warmup": Box((0.0,), (3.0,)),
                     "law": Choice(tuple(range(len(LAWS))))})
     variant = step.filter.name.removesuffix("_step").upper()
     run = Emitted(step.function, "controller",
                   f"the whole controller for one sample ({variant}, detector, switch, laws)",
-                  {"state": state, "y": filter_domains["y"], **references},
+                  nj, {"state": state, "y": filter_domains["y"], **references},
                   along=trajectory, controller=step,
                   accepts=state_contract)
     hold = Emitted(step.hold, "controller",
                    f"the safe torque hrftc_step{step.name.removeprefix('controller_step')} holds"
                    " on a rejected call: gravity compensation of the diagnosed arm",
-                   {"state": state}, along=trajectory,
+                   nj, {"state": state}, along=trajectory,
                    accepts=state_contract)
     # The recovery is handed a state with 0 wherever its mask says unusable; drawn from the
     # same states, masked at random (along the run: every entry usable).
     recover = Emitted(step.recover, "controller",
                       f"a state hrftc_step{step.name.removeprefix('controller_step')} cannot use,"
                       " re-initialised from the measurement (HRFTC_RECOVERED)",
-                      {"state": state, "usable": Flags(step.size), "y": filter_domains["y"],
+                      nj, {"state": state, "usable": Flags(step.size), "y": filter_domains["y"],
                        **references},
                       along=lambda run: _recovering(trajectory(run)),
                       accepts={"state": ((step.size, accepted.Accepted(-accepted.COUNT_LIMIT,

@@ -26,6 +26,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import InputError
+from .model import Discretisation, SerialArm
 
 #: Gravity along -z of the URDF's root frame (m/s², the value both adam and Pinocchio take).
 GRAVITY = 9.80665
@@ -165,77 +166,69 @@ def _prismatic_subspace(joint, math):
     return motion_subspace
 
 
-class UrdfArm:
+class UrdfArm(SerialArm):
     """A serial arm of n joints from a URDF (module docstring): its model as CasADi Functions
     of the joint positions q and velocities q̇ (rad and rad/s for a revolute joint, m and m/s
-    for a prismatic one)."""
+    for a prismatic one), every other Function derived from it as for the A465
+    (:class:`~hrftc_gen.model.SerialArm`)."""
 
-    def __init__(self, path: str | Path, joints: tuple[str, ...] | None = None):
-        self.path = Path(path)
-        text = _read(path)
+    def __init__(self, path: str | Path, joints: tuple[str, ...] | None = None, *,
+                 text: str | None = None, discretisation: Discretisation | None = None):
+        """The arm of the URDF file ``path``, or of ``text`` (``path`` then only names it in
+        messages: a generated folder's manifest keeps the URDF's text)."""
+        text = _read(path) if text is None else text
         robot = _parse(path, text)
+        chain = serial_chain(path, robot, tuple(joints) if joints else None)
+        super().__init__(len(chain), discretisation)
+        self.path = Path(path)
         self.name = robot.name
-        self.chain = serial_chain(path, robot, tuple(joints) if joints else None)
-        self.joints = tuple(j.name for j in self.chain)
-        self.n = len(self.chain)
+        self.chain = chain
+        self.joints = tuple(j.name for j in chain)
         self._rbd = _rigid_body_algorithms(text, self.joints)
         self._q = ca.SX.sym("q", self.n)
         self._qd = ca.SX.sym("qd", self.n)
 
+    @property
+    def joint_kinds(self) -> tuple[str, ...]:
+        return tuple(j.kind for j in self.chain)
+
     # -- expressions ---------------------------------------------------------------------------
-    def mass_matrix_expr(self, q: ca.SX) -> ca.SX:
+    def mass_matrix_expr(self, theta: ca.SX) -> ca.SX:
         """D(q), n × n, symmetric (CRBA)."""
-        mass, _ = self._rbd.crba(ca.SX.eye(4), q)
+        mass, _ = self._rbd.crba(ca.SX.eye(4), theta)
         return ca.SX(mass.array)[6:, 6:]
 
     def _rnea(self, q: ca.SX, qd: ca.SX, gravity) -> ca.SX:
         h = self._rbd.rnea(ca.SX.eye(4), q, ca.SX.zeros(6), qd, gravity)
         return ca.SX(h.array)[6:]
 
-    def gravity_expr(self, q: ca.SX) -> ca.SX:
+    def gravity_expr(self, theta: ca.SX) -> ca.SX:
         """g(q), n."""
-        return self._rnea(q, ca.SX.zeros(self.n), np.array([0, 0, -GRAVITY, 0, 0, 0]))
+        return self._rnea(theta, ca.SX.zeros(self.n), np.array([0, 0, -GRAVITY, 0, 0, 0]))
 
-    def velocity_torque_expr(self, q: ca.SX, qd: ca.SX) -> ca.SX:
-        """C(q, q̇) q̇: the Coriolis and centrifugal torques, n (RNEA without gravity)."""
-        return self._rnea(q, qd, np.zeros(6))
+    def velocity_torque_expr(self, theta: ca.SX, omega: ca.SX) -> ca.SX:
+        """C(q, q̇) q̇: the Coriolis and centrifugal torques, n (RNEA without gravity, cheaper
+        than the matrix times q̇)."""
+        return self._rnea(theta, omega, np.zeros(6))
 
-    def coriolis_matrix_expr(self, q: ca.SX, qd: ca.SX) -> ca.SX:
+    def coriolis_matrix_expr(self, theta: ca.SX, omega: ca.SX) -> ca.SX:
         """C(q, q̇) from D's Christoffel symbols: C_ij = Σ_k ½ (∂D_ij/∂q_k + ∂D_ik/∂q_j −
         ∂D_jk/∂q_i) q̇_k, so that C q̇ is the velocity torque and Ḋ − 2C is skew."""
+        q = ca.SX.sym("q", self.n)  # D's derivatives need a symbol, then θ is put in
         mass = self.mass_matrix_expr(q)
         dD = [ca.jacobian(mass[:, j], q) for j in range(self.n)]  # dD[j][i, k] = ∂D_ij/∂q_k
         rows = []
         for i in range(self.n):
             rows.append(ca.horzcat(*[
-                sum(0.5 * (dD[j][i, k] + dD[k][i, j] - dD[k][j, i]) * qd[k]
+                sum(0.5 * (dD[j][i, k] + dD[k][i, j] - dD[k][j, i]) * omega[k]
                     for k in range(self.n)) for j in range(self.n)]))
-        return ca.vertcat(*rows)
+        return ca.substitute(ca.vertcat(*rows), q, theta)
 
-    def joint_friction_expr(self, qd: ca.SX) -> ca.SX:
+    def friction_expr(self, omega: ca.SX) -> ca.SX:
         """Damping·q̇ + friction·tanh(q̇ / FRICTION_VELOCITY), the URDF's <dynamics>."""
         damping = ca.DM([j.damping for j in self.chain])
         friction = ca.DM([j.friction for j in self.chain])
-        return damping * qd + friction * ca.tanh(qd / FRICTION_VELOCITY)
-
-    # -- Functions -----------------------------------------------------------------------------
-    @cached_property
-    def mass_matrix(self) -> ca.Function:
-        return ca.Function("mass_matrix", [self._q], [self.mass_matrix_expr(self._q)],
-                           ["theta"], ["D"])
-
-    @cached_property
-    def coriolis_matrix(self) -> ca.Function:
-        return ca.Function("coriolis_matrix", [self._q, self._qd],
-                           [self.coriolis_matrix_expr(self._q, self._qd)],
-                           ["theta", "omega"], ["C"])
-
-    @cached_property
-    def bias(self) -> ca.Function:
-        """(q, q̇) -> h = C(q, q̇) q̇ + g(q) + the joints' damping and friction."""
-        h = (self.velocity_torque_expr(self._q, self._qd) + self.gravity_expr(self._q)
-             + self.joint_friction_expr(self._qd))
-        return ca.Function("bias", [self._q, self._qd], [h], ["theta", "omega"], ["h"])
+        return damping * omega + friction * ca.tanh(omega / FRICTION_VELOCITY)
 
     @cached_property
     def gravity(self) -> ca.Function:

@@ -35,8 +35,8 @@ from .build import compile_shared_library, default_build_dir, load_library
 from .codegen import MANIFEST, STATUSES
 from .config import config_from_dict
 from .errors import InputError
-from .controller import STRUCT_OUTPUTS, TRAJECTORY_START
-from .model import A465, N_JOINTS
+from .controller import trajectory_start
+from .model import SerialArm
 from .registry import Emitted, registry
 
 TOLERANCE = 1e-12
@@ -111,34 +111,37 @@ class VerifyReport:
         return data
 
 
-def reference_trajectory(arm: A465, duration: float = 10.0) -> dict[str, np.ndarray]:
+def reference_trajectory(arm: SerialArm, duration: float = 10.0) -> dict[str, np.ndarray]:
     """Samples of a 10 s RK4 run: the arm tracks sinusoids under PD + bias compensation.
 
-    Losses of 0.3, 0.7 and 0.9 hit actuators 1, 2, 3 at 3, 4 and 6 s (the paper's scenario 1),
-    so the trajectory covers healthy and faulty dynamics; ``y`` is the state with seeded noise
-    of variance 1e-5 (the filters' input). Returns each named signal as an array of shape
-    (samples, size).
+    Losses of 0.3, 0.7 and 0.9 hit actuators 1, 2, 3 at 3, 4 and 6 s (the paper's scenario 1;
+    on an arm of more joints the losses repeat, every 0.5 s from 6.5 s), so the trajectory
+    covers healthy and faulty dynamics; ``y`` is the state with seeded noise of variance 1e-5
+    (the filters' input). Returns each named signal as an array of shape (samples, size).
     """
-    Te = arm.Te
+    Te, n = arm.Te, arm.n
     steps = int(round(duration / Te))
     t = np.arange(steps + 1) * Te
-    amplitude, frequency = np.array([1.0, 0.6, 0.8]), np.array([0.31, 0.47, 0.23])
+    amplitude = np.resize([1.0, 0.6, 0.8], n)
+    frequency = np.resize([0.31, 0.47, 0.23], n)
+    losses = np.resize([0.3, 0.7, 0.9], n)
+    onsets = np.array([3.0, 4.0, 6.0] + [6.0 + 0.5 * j for j in range(1, n - 2)])[:n]
     phase = 2 * np.pi * np.outer(t, frequency)
     theta_ref = amplitude * np.sin(phase)
     omega_ref = amplitude * 2 * np.pi * frequency * np.cos(phase)
     alpha_ref = -amplitude * (2 * np.pi * frequency) ** 2 * np.sin(phase)
     kp, kd = 40.0, 8.0
-    x = np.full(2 * N_JOINTS, -0.5)
+    x = np.full(2 * n, -0.5)
     xs, taus, rhos = [], [], []
     for k in range(steps + 1):
-        rho = np.array([0.3 * (t[k] >= 3.0), 0.7 * (t[k] >= 4.0), 0.9 * (t[k] >= 6.0)])
-        bias = np.asarray(arm.bias(x[:N_JOINTS], x[N_JOINTS:])).ravel()
-        tau = np.clip(bias + kp * (theta_ref[k] - x[:N_JOINTS]) - kd * x[N_JOINTS:], -20, 20)
+        rho = losses * (t[k] >= onsets)
+        bias = np.asarray(arm.bias(x[:n], x[n:])).ravel()
+        tau = np.clip(bias + kp * (theta_ref[k] - x[:n]) - kd * x[n:], -20, 20)
         xs.append(x), taus.append(tau), rhos.append(rho)
         x = np.asarray(arm.plant_step(x, tau, rho)).ravel()
     xs = np.array(xs)
     noise = np.random.default_rng(20161).normal(0.0, np.sqrt(1e-5), xs.shape)
-    return {"x": xs, "theta": xs[:, :N_JOINTS].copy(), "omega": xs[:, N_JOINTS:].copy(),
+    return {"x": xs, "theta": xs[:, :n].copy(), "omega": xs[:, n:].copy(),
             "tau": np.array(taus), "rho": np.array(rhos), "y": xs + noise,
             "theta_ref": theta_ref, "omega_ref": omega_ref, "alpha_ref": alpha_ref}
 
@@ -255,7 +258,7 @@ def struct_types(step, double: type = ctypes.c_double) -> tuple[type, type]:
     state = type("State", (ctypes.Structure,),
                  {"_fields_": [(f.name, double * f.size) for f in step.layout] + counts})
     output = type("Output", (ctypes.Structure,),
-                  {"_fields_": [(name, double * size) for name, size in STRUCT_OUTPUTS] + counts})
+                  {"_fields_": [(name, double * size) for name, size in step.struct_outputs] + counts})
     return state, output
 
 
@@ -280,7 +283,7 @@ def verify_struct_api(library: ctypes.CDLL, entry: Emitted, inputs: list[np.ndar
     state, out = State(), Output()
     y0 = np.ascontiguousarray(inputs[1][0], dtype=real)
     status = np.zeros(steps, dtype=int)
-    status_init = init(ctypes.byref(state), y0.ctypes.data, *TRAJECTORY_START, 0)
+    status_init = init(ctypes.byref(state), y0.ctypes.data, *trajectory_start(step), 0)
     c_out = [np.zeros_like(block) for block in symbolic]
     for k in range(steps):
         if status_init != 0:
@@ -294,7 +297,7 @@ def verify_struct_api(library: ctypes.CDLL, entry: Emitted, inputs: list[np.ndar
                             ctypes.byref(out))
         c_out[0][k] = np.concatenate([np.ctypeslib.as_array(getattr(state, f.name))
                                       for f in step.layout])
-        for i, (name, _) in enumerate(STRUCT_OUTPUTS):
+        for i, (name, _) in enumerate(step.struct_outputs):
             c_out[i + 1][k] = np.ctypeslib.as_array(getattr(out, name))
     report = compare(entry, inputs, c_out, status, symbolic, tolerance,
                      single_precision_scales(entry, symbolic) if by_part else None)

@@ -14,6 +14,7 @@ class LinearArm:
     """x(k+1) = A x(k) + B (1 − ρ) τ: the UKF must then be the Kalman filter."""
 
     configuration_joints = ()  # no angle is special to a linear plant
+    n = 3
 
     def __init__(self, seed=0):
         rng = np.random.default_rng(seed)
@@ -55,7 +56,7 @@ def test_ukf_on_a_linear_plant_is_the_kalman_filter():
 
 def test_paper_weights_make_a_negative_centre_and_the_covariance_stays_pd(arm):
     step = filter_step(arm, "ajukf")
-    W0m, W0c, Wi = step.options.weights
+    W0m, W0c, Wi = step.weights
     assert W0m < -40 and W0c < -40 and Wi > 0  # α = 0.15, n = 9: the printed algorithm's trap
     rng = np.random.default_rng(2)
     for _ in range(30):

@@ -1,0 +1,170 @@
+"""Another arm than the A465, from its URDF: `generate --robot` emits the same controller sized
+for its joints, the folder's manifest keeps the arm so that `verify` needs nothing else, the
+example detects a loss of each actuator, and a URDF the model cannot take is one line, exit 2,
+nothing written. (tests/test_urdf.py holds the model itself to Pinocchio.)"""
+
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("adam", reason="the URDF model needs adam-robotics (the dev extra)")
+
+from hrftc_gen.cli import main  # noqa: E402
+from hrftc_gen.codegen import MANIFEST  # noqa: E402
+from hrftc_gen.config import GeneratorConfig, config_from_dict, load_config, robot_from_file  # noqa: E402
+from hrftc_gen.errors import InputError  # noqa: E402
+from hrftc_gen.verify import verify_folder  # noqa: E402
+
+ROBOTS = Path(__file__).resolve().parents[1] / "hrftc_gen" / "robots"
+UNSEEN = Path(__file__).resolve().parent / "data" / "unseen4.urdf"
+
+
+@pytest.fixture(scope="module")
+def planar(tmp_path_factory) -> Path:
+    """generated/ of the packaged 2-joint planar arm."""
+    out = tmp_path_factory.mktemp("planar2") / "generated"
+    assert main(["generate", "--robot", str(ROBOTS / "planar2.urdf"), "--out", str(out)]) == 0
+    return out
+
+
+def test_the_folder_is_sized_for_the_arm_and_keeps_it(planar):
+    header = (planar / "hrftc.h").read_text()
+    assert "#define HRFTC_N_JOINTS 2" in header and "#define HRFTC_N_STATES 4" in header
+    manifest = json.loads((planar / MANIFEST).read_text())
+    robot = manifest["config"]["robot"]
+    assert robot["description"] == (ROBOTS / "planar2.urdf").read_text()
+    assert "parameters" not in manifest["config"]  # Table 1 is the A465's
+    config = config_from_dict(manifest["config"], "manifest")
+    assert config.n_joints == 2 and config.sha256() == manifest["config_sha256"]
+    assert config.filter.gate_patience == (1000, 1000, 0, 0)
+    assert len(config.control.tau_max) == 2
+
+
+def test_verify_needs_only_the_folder(planar, tmp_path):
+    moved = Path(shutil.copytree(planar, tmp_path / "elsewhere"))  # no URDF beside it
+    report = verify_folder(moved, samples=200)
+    assert report.passed, [f.worst for f in report.functions if not f.passed]
+    assert len(report.functions) == 28 and report.contract.passed
+
+
+def test_the_example_finds_each_actuators_loss(planar, tmp_path, require_tool):
+    make = require_tool("make")
+    folder = Path(shutil.copytree(planar, tmp_path / "built"))
+    result = subprocess.run([make, "-j2", "hrftc_example",
+                             "CFLAGS=-std=c99 -pedantic -O2 -Wall -Wextra -Werror"],
+                            cwd=folder, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    out = subprocess.run(["./hrftc_example"], cwd=folder, capture_output=True, text=True,
+                         timeout=120).stdout
+    alarms = re.findall(r"^\s*(\d+\.\d+) s  alarm on actuator (\d), loss estimate (\d\.\d+)"
+                        r" \(fault (\d\.\d) at (\d+\.\d+) s\)$", out, re.MULTILINE)
+    assert sorted(int(a[1]) for a in alarms) == [1, 2], out  # each once, no false alarm
+    for time, _, _, _, onset in alarms:
+        assert float(onset) <= float(time) <= float(onset) + 0.1, out
+    losses = re.search(r"estimated losses \(mean of the last second\): (.*)$", out, re.MULTILINE)
+    for estimate, true in re.findall(r"(\d\.\d+) \(true (\d\.\d)\)", losses.group(1)):
+        assert abs(float(estimate) - float(true)) <= 0.02, out
+
+
+def test_the_a465_is_the_default_and_its_config_unchanged():
+    config = GeneratorConfig()
+    assert config.robot is None and config.n_joints == 3
+    assert "robot" not in config.as_dict() and "parameters" in config.as_dict()
+
+
+def test_a_config_file_names_the_urdf_relative_to_itself(tmp_path):
+    shutil.copy(UNSEEN, tmp_path / "arm.urdf")
+    (tmp_path / "arm.toml").write_text('[robot]\nurdf = "arm.urdf"\njoints = ["yaw", "pitch1"]\n'
+                                       '[control]\ntau_max = [30.0, 40.0]\n')
+    config = load_config(tmp_path / "arm.toml")
+    assert config.n_joints == 2 and config.plant().joints == ("yaw", "pitch1")
+    assert config.control.tau_max == (30.0, 40.0)
+    # --robot replaces the file's arm (whose per-joint settings must then fit it).
+    (tmp_path / "gains.toml").write_text('[robot]\nurdf = "arm.urdf"\njoints = ["yaw"]\n'
+                                         '[control]\nntsm_gain = 30.0\n')
+    other = load_config(tmp_path / "gains.toml", robot_from_file(UNSEEN))
+    assert other.n_joints == 4 and other.control.ntsm_gain == 30.0
+    with pytest.raises(InputError, match="expected a list of 4 finite numbers"):
+        load_config(tmp_path / "arm.toml", robot_from_file(UNSEEN))
+
+
+@pytest.mark.parametrize("toml, message", [
+    ('[robot]\nurdf = "arm.urdf"\n[parameters]\nb1 = 0.5\n', "b1..b17 are the A465's"),
+    ('[robot]\nurdf = "arm.urdf"\n[control]\ntau_max = [1.0, 2.0, 3.0]\n',
+     "expected a list of 4 finite numbers"),
+    ('[robot]\nurdf = "arm.urdf"\n[filter]\ngate_patience = [1, 2, 3, 4, 5, 6]\n',
+     "expected a list of 8 integers"),
+    ('[robot]\nurdf = "arm.urdf"\ndescription = "<robot/>"\n', "expected one of urdf"),
+    ('[robot]\njoints = ["yaw"]\n', "expected one of urdf"),
+    ('[robot]\nurdf = "arm.urdf"\njoints = "yaw"\n', "a list of distinct joint names"),
+    ('[robot]\nurdf = "absent.urdf"\n', "absent.urdf"),
+])
+def test_a_robot_config_that_does_not_fit_is_one_line(tmp_path, toml, message):
+    shutil.copy(UNSEEN, tmp_path / "arm.urdf")
+    (tmp_path / "arm.toml").write_text(toml)
+    with pytest.raises(InputError) as error:
+        load_config(tmp_path / "arm.toml")
+    assert message in str(error.value) and "\n" not in str(error.value)
+
+
+BROKEN = {
+    "a tree": UNSEEN.read_text().replace(
+        '<joint name="tool_mount" type="fixed"><parent link="d"/>',
+        '<joint name="side" type="revolute"><parent link="b"/><child link="side"/>'
+        '<axis xyz="1 0 0"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>'
+        '<link name="side"><inertial><mass value="1"/><inertia ixx="1" ixy="0" ixz="0" iyy="1"'
+        ' iyz="0" izz="1"/></inertial></link>'
+        '<joint name="tool_mount" type="fixed"><parent link="d"/>'),
+    "a floating joint": UNSEEN.read_text().replace('name="slide" type="prismatic"',
+                                                   'name="slide" type="floating"'),
+    "a link without inertia": re.sub(r'<link name="c">.*?</link>', '<link name="c"/>',
+                                     UNSEEN.read_text(), flags=re.DOTALL),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BROKEN))
+def test_generate_refuses_a_urdf_the_model_cannot_take(case, tmp_path, capsys):
+    urdf = tmp_path / "broken.urdf"
+    urdf.write_text(BROKEN[case])
+    out = tmp_path / "out"
+    assert main(["generate", "--robot", str(urdf), "--out", str(out)]) == 2
+    message = capsys.readouterr().err.strip()
+    assert message.count("\n") == 0 and "broken.urdf" in message, message
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["broken.urdf"]
+
+
+def test_joints_without_a_robot_and_an_empty_name_are_refused(tmp_path, capsys):
+    assert main(["generate", "--joints", "a,b", "--out", str(tmp_path / "x")]) == 2
+    assert "--joints names the actuated chain of --robot" in capsys.readouterr().err
+    assert main(["generate", "--robot", str(UNSEEN), "--joints", "yaw,,slide",
+                 "--out", str(tmp_path / "x")]) == 2
+    assert "expected joint names separated by commas" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_bench_counts_another_arms_steps(require_tool):
+    from hrftc_gen.bench import format_bench, robot_bench
+
+    require_tool("valgrind")
+    report = robot_bench(load_config(None, robot_from_file(ROBOTS / "planar2.urdf")), quick=True)
+    counts = {e["name"]: e["instructions"] for e in report["entries"] if e["impl"] == "c -O2"}
+    # The 2-joint step is smaller than the A465's (docs/model.md: about 31,000 for hrftc_step).
+    assert 0 < counts["ajukf_step"] < counts["hrftc_step"] < 31_000
+    assert report["footprint"]["zero_heap"] and report["robot"]["n"] == 2
+    text = format_bench(report)
+    assert text.splitlines()[0].startswith("arm planar2: 2 joints")
+    assert "not measured: the hand-written and filterpy comparators" in text
+
+
+@pytest.mark.parametrize("command", [["simulate", "--scenario", "paper-table2", "--no-plots"],
+                                     ["soak", "--duration", "1"], ["calibrate"]])
+def test_a_command_that_runs_the_a465_alone_refuses_a_robot(command, tmp_path, capsys):
+    shutil.copy(ROBOTS / "planar2.urdf", tmp_path / "arm.urdf")
+    (tmp_path / "arm.toml").write_text('[robot]\nurdf = "arm.urdf"\n')
+    assert main(command + ["--config", str(tmp_path / "arm.toml")]) == 2
+    message = capsys.readouterr().err.strip()
+    assert "runs the A465 only so far" in message and "\n" not in message
