@@ -22,7 +22,6 @@ from .backends import CBackend, EvaluationError, SymbolicBackend, compiled_libra
 from .build import load_library
 from .codegen import batch_loops as codegen_batch_loops
 from .config import GeneratorConfig
-from .model import N_JOINTS, N_STATES
 from .registry import registry
 
 
@@ -79,6 +78,7 @@ class BatchEngine:
         self.library = load_library(library)
         self.backend = CBackend(config, library)  # single calls: init, feed-forward torques
         self.threads = threads or os.cpu_count() or 1
+        self.joints = config.n_joints
         self.loops = batch_loops(config)
         for name, loop in self.loops.items():
             for suffix in ("", "_lanes") if loop.lanes else ("",):
@@ -101,13 +101,15 @@ class BatchEngine:
         sample-by-sample bits)."""
         loop = self.loops[name]
         runs, samples = rho.shape[0], rho.shape[1]
+        nj = self.joints
+        nx = 2 * nj
         state = np.array(state, dtype=float, order="C").reshape(runs, loop.state_size)
-        x = np.array(x, dtype=float, order="C").reshape(runs, N_STATES)
+        x = np.array(x, dtype=float, order="C").reshape(runs, nx)
         inputs = [np.ascontiguousarray(a, dtype=float) for a in (drive, rho, w, v)]
-        drive_shape = (samples, 3 * N_JOINTS if loop.kind == "controller" else N_JOINTS)
+        drive_shape = (samples, 3 * nj if loop.kind == "controller" else nj)
         drive_runs = runs if inputs[0].ndim == 3 else 1
         expected = [drive_shape if drive_runs == 1 else (runs,) + drive_shape,
-                    (runs, samples, N_JOINTS), (runs, samples, N_STATES), (runs, samples, N_STATES)]
+                    (runs, samples, nj), (runs, samples, nx), (runs, samples, nx)]
         for array, shape, what in zip(inputs, expected, ("drive", "rho", "w", "v")):
             if array.shape != shape:
                 raise ValueError(f"hrftc_batch_{name}: {what} of shape {array.shape},"
@@ -117,7 +119,7 @@ class BatchEngine:
             return np.full(shape + (width,), np.nan) if logs else None
 
         state_log = log(loop.state_size) if state_log else None
-        out_log, x_log, y_log = log(loop.out_size), log(N_STATES), log(N_STATES)
+        out_log, x_log, y_log = log(loop.out_size), log(nx), log(nx)
         status = np.zeros(runs, dtype=np.intc)
         suffix = "_lanes" if lanes and loop.lanes else ""
         code = getattr(self.library, f"hrftc_batch_{name}{suffix}")(

@@ -33,7 +33,7 @@ def _a465_config(args: argparse.Namespace, command: str):
     config = _config(args)
     if config.robot is not None:
         raise InputError(f"{args.config}: [robot]: `{command}` runs the A465 only so far;"
-                         " another arm is taken by generate, verify and bench")
+                         " another arm is taken by generate, verify, bench and simulate")
     return config
 
 
@@ -148,8 +148,8 @@ def _simulate(args: argparse.Namespace) -> int:
     from .scenario import load_scenario
     from .sim import CLOSED_LOOP_ESTIMATORS, check_run_folder, simulate_to_folder
 
-    config = _a465_config(args, "simulate")
-    scenario = load_scenario(args.scenario)
+    config = _config(args)
+    scenario = load_scenario(args.scenario, config.n_joints)
     if args.seed is not None:
         from dataclasses import replace
         scenario = replace(scenario, seed=args.seed)
@@ -445,6 +445,7 @@ def parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-plots", action="store_true", help="skip figures/*.png")
     sim.add_argument("--seed", type=_seed, help="override the scenario's seed")
     sim.add_argument("--config", metavar="FILE", help="generator config (as for generate)")
+    _robot_arguments(sim)
     sim.add_argument("--detector", metavar="FILE",
                      help="threshold file from `calibrate` (default: the packaged calibration)")
     sim.set_defaults(run=_simulate)

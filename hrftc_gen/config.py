@@ -124,12 +124,10 @@ class GeneratorConfig:
         return hashlib.sha256(canonical.encode()).hexdigest()
 
 
-def _robot(section: TableReader, base: Path | None) -> Robot | None:
+def _robot(section: TableReader, base: Path | None) -> Robot:
     """The [robot] section: ``urdf`` (a file, relative to the config's folder) or
     ``description`` (the URDF's text, as a manifest keeps it), and ``joints``."""
     table = section.table
-    if not table:
-        return None
     section.reject_unknown(("urdf", "description", "joints"))
     if ("urdf" in table) == ("description" in table):
         raise InputError(f"{section.where}: robot: expected one of urdf (a URDF file) or"
@@ -139,7 +137,7 @@ def _robot(section: TableReader, base: Path | None) -> Robot | None:
             isinstance(j, str) and j for j in joints) and len(set(joints)) == len(joints)):
         raise section.fail("joints", "a list of distinct joint names")
     if "description" in table:
-        if not isinstance(table["description"], str):
+        if not isinstance(table["description"], str) or not table["description"].strip():
             raise section.fail("description", "the URDF's text")
         robot = Robot(table["description"], tuple(joints) if joints else None, section.where)
     else:
@@ -165,7 +163,7 @@ def config_from_dict(data: dict, where: str, base: Path | None = None,
     the command line (it replaces the file's)."""
     root = TableReader(data, where)
     root.reject_unknown(SECTIONS)
-    robot = robot or _robot(root.sub("robot"), base)
+    robot = robot or (_robot(root.sub("robot"), base) if "robot" in root.table else None)
     if robot is not None and root.table.get("parameters"):
         raise InputError(f"{where}: parameters: b1..b17 are the A465's (eq. 43); a [robot]"
                          " arm takes its model from its URDF")

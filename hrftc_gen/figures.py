@@ -11,7 +11,6 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from .model import N_JOINTS, N_STATES  # noqa: E402
 
 #: Below this largest difference (rad) the NTSM-FTC and SM-FTC curves overlap on the figure:
 #: about a line's width on its ±0.15 rad axes.
@@ -40,6 +39,14 @@ def _time_label(run) -> str:
     return f"time (s); least and largest of every {run.bucket} samples drawn"
 
 
+def _joint_axes(summary: dict):
+    """A figure with one row of axes per joint of the run's arm (the A465's three: 8 × 7 in)."""
+    joints = len(summary["actuators"])
+    fig, axes = plt.subplots(joints, 1, sharex=True, figsize=(8, max(7.0, 1.75 * joints)),
+                             squeeze=False)
+    return fig, axes[:, 0]
+
+
 def _mark_faults(ax, summary: dict) -> None:
     """Vertical lines at the scenario's fault times, one legend entry for them all."""
     faults = sorted({a["fault_time"] for a in summary["actuators"] if a["fault_time"] is not None})
@@ -53,7 +60,7 @@ def estimation_figures(run, summary: dict) -> dict[str, bytes]:
     figures = {}
     title = _title(summary)
     if "rho_hat" in run.envelopes:
-        fig, axes = plt.subplots(N_JOINTS, 1, sharex=True, figsize=(8, 7))
+        fig, axes = _joint_axes(summary)
         for j, ax in enumerate(axes):
             ax.plot(*run.curve("rho", j), "k--", lw=1.2, label="true loss")
             ax.plot(*run.curve("rho_hat", j), lw=1.0, label="estimated loss")
@@ -68,7 +75,7 @@ def estimation_figures(run, summary: dict) -> dict[str, bytes]:
         axes[0].set_title(title)
         figures["losses.png"] = png_bytes(fig)
 
-    fig, axes = plt.subplots(N_JOINTS, 1, sharex=True, figsize=(8, 7))
+    fig, axes = _joint_axes(summary)
     t_sigma, sigma = run.curve("sigma")
     for j, ax in enumerate(axes):
         ax.plot(*run.curve("position_error", j), lw=0.6, label="estimate - truth")
@@ -82,7 +89,7 @@ def estimation_figures(run, summary: dict) -> dict[str, bytes]:
     figures["position_error.png"] = png_bytes(fig)
 
     fig, (ax_q, ax_r) = plt.subplots(2, 1, sharex=True, figsize=(8, 6))
-    for i in range(N_STATES):
+    for i in range(2 * len(summary["actuators"])):
         ax_q.semilogy(*run.curve("q_hat", i), lw=0.7)
         ax_r.semilogy(*run.curve("r_hat", i), lw=0.7)
     ax_q.semilogy(*run.curve("process"), "k--", lw=1.2, label="true")
@@ -110,7 +117,7 @@ def control_figures(run, comparisons: dict, summary: dict,
     switches = summary["control"]["switch_to_ftc"]
     figures = {}
 
-    fig, axes = plt.subplots(N_JOINTS, 1, sharex=True, figsize=(8, 7))
+    fig, axes = _joint_axes(summary)
     for j, ax in enumerate(axes):
         ax.plot(*run.curve("theta_ref", j), "k--", lw=1.2, label="reference")
         for name in [name for name in ("hrftc", "hinf") if name in runs] + (
@@ -124,7 +131,7 @@ def control_figures(run, comparisons: dict, summary: dict,
     figures["tracking.png"] = png_bytes(fig)
 
     shares = summary["control"]["torque_sample_to_sample"]
-    fig, axes = plt.subplots(N_JOINTS, 1, sharex=True, figsize=(8, 7))
+    fig, axes = _joint_axes(summary)
     for j, ax in enumerate(axes):
         before, after = shares["before_switch"], shares["after_switch"]
         if before is not None and after is not None:
@@ -149,7 +156,7 @@ def control_figures(run, comparisons: dict, summary: dict,
     figures["torques.png"] = png_bytes(fig)
 
     if "ntsm-ftc" in runs and "smc-ftc" in runs:
-        fig, axes = plt.subplots(N_JOINTS, 1, sharex=True, figsize=(8, 7))
+        fig, axes = _joint_axes(summary)
         for j, ax in enumerate(axes):
             ax.plot(*runs["smc-ftc"].curve("error", j), color="tab:blue", lw=2.4, alpha=0.45,
                     label="SM-FTC (wide, pale)")

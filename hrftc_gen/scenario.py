@@ -65,16 +65,25 @@ class Reference:
     phase: tuple[float, ...] = (0.0,) * N_JOINTS
     harmonics: tuple[int, ...] = (4,) * N_JOINTS
 
+    @classmethod
+    def sized(cls, joints: int) -> Reference:
+        """The default reference on an arm of ``joints`` (the A465's three repeated)."""
+        d = cls()
+        return cls(offset=(0.0,) * joints, amplitude=tuple(np.resize(d.amplitude, joints)),
+                   frequency=tuple(np.resize(d.frequency, joints)), phase=(0.0,) * joints,
+                   harmonics=(4,) * joints)
+
     def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """θd, θ̇d, θ̈d at times ``t``, each of shape (len(t), 3).
+        """θd, θ̇d, θ̈d at times ``t``, each of shape (len(t), n joints).
 
         s(φ) = Σ_{k odd ≤ 2H−1} sin(kφ)/k³, scaled to peak 1: for large H a parabolic wave,
         whose second derivative is a square wave (constant |θ̈d| between reversals); H = 1 is
         a sine.
         """
         t = np.asarray(t, dtype=float)
-        theta, omega, alpha = (np.zeros((t.size, N_JOINTS)) for _ in range(3))
-        for j in range(N_JOINTS):
+        joints = len(self.amplitude)
+        theta, omega, alpha = (np.zeros((t.size, joints)) for _ in range(3))
+        for j in range(joints):
             k = np.arange(1, 2 * self.harmonics[j], 2, dtype=float)
             scale = 1.0 / np.sum((-1.0) ** ((k - 1) // 2) / k ** 3)  # s(π/2) = 1
             w = 2 * np.pi * self.frequency[j]
@@ -171,9 +180,14 @@ class Scenario:
     detector: Detector = field(default_factory=Detector)
     sensors: tuple[SensorEvent, ...] = ()
 
+    @property
+    def joints(self) -> int:
+        """The arm's joints the scenario is written for (the A465's 3 by default)."""
+        return len(self.x0) // 2
+
     def losses(self, t: np.ndarray) -> np.ndarray:
-        """True ρ at times ``t``, shape (len(t), 3)."""
-        rho = np.zeros((np.size(t), N_JOINTS))
+        """True ρ at times ``t``, shape (len(t), n joints)."""
+        rho = np.zeros((np.size(t), self.joints))
         for fault in sorted(self.faults, key=lambda f: f.time):
             rho[np.asarray(t) >= fault.time - 1e-12, fault.actuator - 1] = fault.loss
         return rho
@@ -197,7 +211,9 @@ TOP_KEYS = ("name", "description", "duration", "seed", "plant", "reference", "no
             "filter", "detector", "sensors")
 
 
-def scenario_from_dict(data: dict, where: str) -> Scenario:
+def scenario_from_dict(data: dict, where: str, joints: int = N_JOINTS) -> Scenario:
+    """Check ``data`` (a parsed TOML document) and build the scenario for an arm of ``joints``:
+    its vectors are of that size (the defaults repeat the A465's)."""
     root = TableReader(data, where)
     root.reject_unknown(TOP_KEYS)
     name = root.output_name(Path(where).stem)
@@ -210,32 +226,32 @@ def scenario_from_dict(data: dict, where: str) -> Scenario:
 
     plant = root.sub("plant")
     plant.reject_unknown(("x0",))
-    x0 = plant.vector("x0", Scenario.x0, size=N_STATES, low=-100.0, high=100.0)
+    x0 = plant.vector("x0", (-0.5,) * 2 * joints, size=2 * joints, low=-100.0, high=100.0)
 
     ref = root.sub("reference")
     ref.reject_unknown(("offset", "amplitude", "frequency", "phase", "harmonics"))
-    d = Reference()
+    d = Reference.sized(joints)
     reference = Reference(
-        offset=ref.vector("offset", d.offset, size=N_JOINTS, low=-np.pi, high=np.pi),
-        amplitude=ref.vector("amplitude", d.amplitude, size=N_JOINTS, low=0.0, high=np.pi),
-        frequency=ref.vector("frequency", d.frequency, size=N_JOINTS, low=0.0, high=10.0),
-        phase=ref.vector("phase", d.phase, size=N_JOINTS, low=-10.0, high=10.0),
-        harmonics=(ref.integers("harmonics", d.harmonics, size=N_JOINTS, low=1, high=20)
+        offset=ref.vector("offset", d.offset, size=joints, low=-np.pi, high=np.pi),
+        amplitude=ref.vector("amplitude", d.amplitude, size=joints, low=0.0, high=np.pi),
+        frequency=ref.vector("frequency", d.frequency, size=joints, low=0.0, high=10.0),
+        phase=ref.vector("phase", d.phase, size=joints, low=-10.0, high=10.0),
+        harmonics=(ref.integers("harmonics", d.harmonics, size=joints, low=1, high=20)
                    if isinstance(ref.table.get("harmonics"), list)
-                   else (ref.integer("harmonics", d.harmonics[0], low=1, high=20),) * N_JOINTS))
+                   else (ref.integer("harmonics", d.harmonics[0], low=1, high=20),) * joints))
 
     noise = tuple(_noise_phase(TableReader(entry, where, f"noise[{i}]."))
                   for i, entry in enumerate(_array_of_tables(root, "noise", [{}])))
     if not any(phase.start == 0.0 for phase in noise):
         raise InputError(f"{where}: noise: expected a phase with start = 0.0")
-    faults = tuple(_fault(TableReader(entry, where, f"faults[{i}]."), duration)
+    faults = tuple(_fault(TableReader(entry, where, f"faults[{i}]."), duration, joints)
                    for i, entry in enumerate(_array_of_tables(root, "faults", [])))
 
     fil = root.sub("filter")
     fil.reject_unknown(("x0", "P0", "Q0", "R0"))
     f = FilterStart()
     filter_start = FilterStart(
-        x0=fil.vector("x0", f.x0, size=N_STATES, low=-100.0, high=100.0),
+        x0=fil.vector("x0", (0.0,) * 2 * joints, size=2 * joints, low=-100.0, high=100.0),
         # what the C's hrftc_init accepts
         P0=fil.number("P0", f.P0, low=INITIAL_COVARIANCE.low, high=INITIAL_COVARIANCE.high),
         Q0=fil.number("Q0", f.Q0, low=INITIAL_PROCESS_NOISE.low,
@@ -248,7 +264,7 @@ def scenario_from_dict(data: dict, where: str) -> Scenario:
     threshold = (det.number("threshold", 0.0, low=0.0, low_open=True, high=1.0)
                  if "threshold" in det.table else None)
     detector = Detector(threshold, det.number("warmup", Detector.warmup, low=0.0, high=duration))
-    sensors = tuple(_sensor_event(TableReader(entry, where, f"sensors[{i}]."), duration)
+    sensors = tuple(_sensor_event(TableReader(entry, where, f"sensors[{i}]."), duration, joints)
                     for i, entry in enumerate(_array_of_tables(root, "sensors", [])))
     return Scenario(name, description, duration, seed, x0, reference, noise, faults,
                     filter_start, detector, sensors)
@@ -268,13 +284,13 @@ def _noise_phase(table: TableReader) -> NoisePhase:
                       table.number("measurement", 1e-5, low=0.0, high=1.0))
 
 
-def _fault(table: TableReader, duration: float) -> Fault:
+def _fault(table: TableReader, duration: float, joints: int) -> Fault:
     table.reject_unknown(("actuator", "time", "loss"))
     for key in ("actuator", "time", "loss"):
         if key not in table.table:
             raise InputError(f"{table.where}: {table.key(key)}: missing (every fault needs"
                              " actuator, time and loss)")
-    actuator = table.integer("actuator", 1, low=1, high=N_JOINTS)
+    actuator = table.integer("actuator", 1, low=1, high=joints)
     time = table.number("time", 0.0, low=0.0, high=duration)
     loss = table.number("loss", 0.0, low=0.0)
     if loss >= 1.0:
@@ -282,7 +298,7 @@ def _fault(table: TableReader, duration: float) -> Fault:
     return Fault(actuator, time, loss)
 
 
-def _sensor_event(table: TableReader, duration: float) -> SensorEvent:
+def _sensor_event(table: TableReader, duration: float, joints: int) -> SensorEvent:
     table.reject_unknown(("kind", "channel", "time", "duration", "size"))
     for key in ("kind", "channel", "time", "duration"):
         if key not in table.table:
@@ -295,13 +311,14 @@ def _sensor_event(table: TableReader, duration: float) -> SensorEvent:
         raise InputError(f"{table.where}: {table.key('size')}: missing (a spike needs a size)")
     if kind != "spike" and "size" in table.table:
         raise InputError(f"{table.where}: {table.key('size')}: only a spike has a size")
-    return SensorEvent(kind, table.integer("channel", 1, low=1, high=N_STATES),
+    return SensorEvent(kind, table.integer("channel", 1, low=1, high=2 * joints),
                        table.number("time", 0.0, low=0.0, high=duration),
                        table.number("duration", 0.0, low=0.0, low_open=True, high=duration),
                        table.number("size", 0.0, low=-100.0, high=100.0))
 
 
-def load_scenario(name_or_path: str | Path) -> Scenario:
-    """A packaged scenario by name (``paper-table2`` ...) or a TOML file by path."""
+def load_scenario(name_or_path: str | Path, joints: int = N_JOINTS) -> Scenario:
+    """A packaged scenario by name (``paper-table2`` ...) or a TOML file by path, for an arm
+    of ``joints`` (the packaged ones are the A465's: three)."""
     return scenario_from_dict(*load_packaged_or_file(str(name_or_path), "scenarios", PACKAGED,
-                                                     "scenario"))
+                                                     "scenario"), joints)

@@ -37,10 +37,9 @@ from .codegen import STATUSES
 from .config import GeneratorConfig
 from .contract import ANGLE_LIMIT, VELOCITY_LIMIT
 from .control import LAWS, ControlLaws
-from .controller import LOG_OUTPUTS, ControllerStep
+from .controller import ControllerStep
 from .estimation import VARIANTS, filter_step
 from .files import check_replaceable, staged_folder
-from .model import N_JOINTS, N_STATES
 from .scenario import Reference, Scenario, glitched_noise, sensor_reading
 
 ESTIMATORS = tuple(VARIANTS)
@@ -97,12 +96,12 @@ def _arm_sample(engine, x, tau, rho, w, last, v) -> tuple[np.ndarray, np.ndarray
 
 
 def initial_filter_state(scenario: Scenario, n: int, n_stats: int) -> list[np.ndarray]:
-    x_hat = np.zeros(n)
-    x_hat[:N_STATES] = scenario.filter.x0
+    x_hat, nx = np.zeros(n), 2 * scenario.joints
+    x_hat[:nx] = scenario.filter.x0
     eye = np.eye(n)
     return [x_hat, (scenario.filter.P0 * eye).ravel(order="F"),
             (scenario.filter.Q0 * eye).ravel(order="F"),
-            (scenario.filter.R0 * np.eye(N_STATES)).ravel(order="F"), np.zeros(n_stats),
+            (scenario.filter.R0 * np.eye(nx)).ravel(order="F"), np.zeros(n_stats),
             np.zeros(1)]
 
 
@@ -134,16 +133,16 @@ def signal_chunks(scenario: Scenario, Te: float, chunk: int | None = None):
     The noise is the seed's standard normal draws for w(0..N−1), then those for v(0..N): two
     generators from the seed, the second advanced past w's draws first, so that every chunking
     draws the same numbers."""
-    steps = _steps(scenario, Te)
+    steps, nx = _steps(scenario, Te), 2 * scenario.joints
     chunk = chunk or steps + 1
     w_draws, v_draws = np.random.default_rng(scenario.seed), np.random.default_rng(scenario.seed)
     for first in range(0, steps, chunk):
-        v_draws.standard_normal((min(chunk, steps - first), N_STATES))
+        v_draws.standard_normal((min(chunk, steps - first), nx))
     for first in range(0, steps + 1, chunk):
         t = np.arange(first, min(first + chunk, steps + 1)) * Te
         q, r = scenario.noise_levels(t)
-        w = w_draws.standard_normal((min(len(t), steps - first), N_STATES))
-        v = v_draws.standard_normal((len(t), N_STATES))
+        w = w_draws.standard_normal((min(len(t), steps - first), nx))
+        v = v_draws.standard_normal((len(t), nx))
         yield (first, t, scenario.losses(t), q, r, np.sqrt(q[:len(w)])[:, None] * w,
                glitched_noise(scenario.sensors, t, np.sqrt(r)[:, None] * v))
 
@@ -154,9 +153,10 @@ def _true_signals(scenario: Scenario, Te: float):
     return next(signal_chunks(scenario, Te))[1:]
 
 
-#: A filter step's outputs after its state, in order (the batch engine's names), and their sizes.
-FILTER_OUTPUTS = {"nis": 1, "guards": 2, "jumps": N_JOINTS, "gated": N_STATES,
-                  "residual": N_JOINTS}
+def filter_outputs(joints: int) -> dict[str, int]:
+    """A filter step's outputs after its state, in order (the batch engine's names), and their
+    sizes on an arm of ``joints``."""
+    return {"nis": 1, "guards": 2, "jumps": joints, "gated": 2 * joints, "residual": joints}
 
 
 def _filter_start(step, scenario: Scenario) -> tuple[np.ndarray, dict]:
@@ -165,16 +165,16 @@ def _filter_start(step, scenario: Scenario) -> tuple[np.ndarray, dict]:
     fills = {"nis": np.nan, "residual": -np.inf}
     return (np.concatenate(initial_filter_state(scenario, step.n, step.n_stats))[None],
             {name: np.full((1, size), fills.get(name, 0.0))
-             for name, size in FILTER_OUTPUTS.items()})
+             for name, size in filter_outputs(step.nj).items()})
 
 
 def _filter_estimates(step, states: np.ndarray, outputs: dict) -> Estimates:
     """Estimates from a filter's flat states at some samples and its other outputs there."""
-    n = step.n
-    sizes = np.cumsum([0, n, n * n, n * n, 36])
+    n, nx = step.n, step.nx
+    sizes = np.cumsum([0, n, n * n, n * n, nx * nx])
     x_hat = states[:, :n]
     P, Q, R = (states[:, sizes[i]:sizes[i + 1]].reshape(-1, *shape).transpose(0, 2, 1)
-               for i, shape in ((1, (n, n)), (2, (n, n)), (3, (6, 6))))
+               for i, shape in ((1, (n, n)), (2, (n, n)), (3, (nx, nx))))
     return Estimates(x_hat, P, Q, R, outputs["nis"][:, 0], outputs["guards"], outputs["jumps"],
                      outputs["gated"], outputs["residual"])
 
@@ -184,7 +184,7 @@ def _with_start(step, scenario: Scenario, states: np.ndarray, outputs: dict) -> 
     start_state, start_outputs = _filter_start(step, scenario)
     return _filter_estimates(step, np.vstack([start_state, states]),
                              {name: np.vstack([start_outputs[name], outputs[name]])
-                              for name in FILTER_OUTPUTS})
+                              for name in filter_outputs(step.nj)})
 
 
 def _batch_signals(scenarios: list[Scenario], Te: float, who: str):
@@ -286,7 +286,7 @@ class ClosedLoop:
         self.engine, self.step = engine, step
         self.state = start_controller(engine, step, scenario, law, threshold)
         self.x = np.array(scenario.x0, dtype=float)
-        self.y = np.full(N_STATES, np.nan)  # the last reading (none yet)
+        self.y = np.full(len(scenario.x0), np.nan)  # the last reading (none yet)
 
     def sample(self, references, rho, w, v):
         """One sample: measure x(k) with the measurement noise ``v`` (glitched:
@@ -331,7 +331,7 @@ def batch_closed_loops(batch: BatchEngine, config: GeneratorConfig, scenarios: l
     drives = [np.hstack(reference.evaluate(t)) for reference in references]
     states = [start_controller(batch.backend, step, s, law, threshold) for s in scenarios]
     rho = np.stack([sig[1] for sig in signals])
-    w = np.stack([np.vstack([sig[4], np.zeros((1, N_STATES))]) for sig in signals])
+    w = np.stack([np.vstack([sig[4], np.zeros((1, 2 * step.nj))]) for sig in signals])
     v = np.stack([sig[5] for sig in signals])
     runs = batch.run(step.name, np.stack(states), np.array([s.x0 for s in scenarios], dtype=float),
                      _drive(drives, which), rho, w, v, state_log=keep_states, lanes=lanes)
@@ -340,10 +340,10 @@ def batch_closed_loops(batch: BatchEngine, config: GeneratorConfig, scenarios: l
     for i, (_, losses, q, r, _, _) in enumerate(signals):
         outputs = batch.loops[step.name].split_outputs(runs.out_log[i])
         truth = Truth(t, runs.x_log[i], runs.y_log[i], outputs["tau"], losses,
-                      drives[which[i]][:, :N_JOINTS], q, r, int(runs.status[i]))
+                      drives[which[i]][:, :step.nj], q, r, int(runs.status[i]))
         results.append(_closed_loop_records(step, truth,
                                             runs.state_log[i] if keep_states else None,
-                                            {name: outputs[name] for name, _ in LOG_OUTPUTS}))
+                                            {name: outputs[name] for name, _ in step.log_outputs}))
     return results
 
 
@@ -359,7 +359,7 @@ def _closed_loop_records(step: ControllerStep, truth: Truth, states: np.ndarray 
 
     estimates = Estimates(
         np.hstack([logs["x_hat"], logs["rho_hat"]]), matrices("P", n), matrices("Q_hat", n),
-        matrices("R_hat", N_STATES), logs["nis"][:, 0], logs["guards"], logs["jumps"],
+        matrices("R_hat", step.filter.nx), logs["nis"][:, 0], logs["guards"], logs["jumps"],
         logs["gated"], logs["residual"])
     return truth, estimates, ControllerLog(logs["phi1"][:, 0], logs["active_law"][:, 0],
                                            logs["alarm"] > 0.5)
@@ -393,10 +393,11 @@ class Stop:
         generated C accepts (:mod:`hrftc_gen.contract`)."""
         meaning = {status.code: status.doc for status in STATUSES}.get(self.status, "unknown")
         text = f"{self.call or 'a call of the generated C'} returned status {self.status} ({meaning})"
+        joints = len(self.x) // 2
         outside = ([f"joint {j + 1}'s angle is {v:.10g} rad, outside ±{ANGLE_LIMIT:g} rad"
-                    for j, v in enumerate(self.x[:N_JOINTS]) if not abs(v) <= ANGLE_LIMIT]
+                    for j, v in enumerate(self.x[:joints]) if not abs(v) <= ANGLE_LIMIT]
                    + [f"joint {j + 1}'s velocity is {v:.10g} rad/s, outside ±{VELOCITY_LIMIT:g}"
-                      " rad/s" for j, v in enumerate(self.x[N_JOINTS:]) if not abs(v) <= VELOCITY_LIMIT])
+                      " rad/s" for j, v in enumerate(self.x[joints:]) if not abs(v) <= VELOCITY_LIMIT])
         if outside:
             text += "; " + "; ".join(outside) + " (the ranges of hrftc_gen/contract.py)"
         return text
@@ -462,10 +463,11 @@ def open_loop_chunks(engine, config: GeneratorConfig, scenario: Scenario, estima
     arm = config.plant()
     step = filter_step(arm, estimator, config.filter)
     batch, backend = _engines(engine)
-    parts = np.cumsum([step.n, step.n ** 2, step.n ** 2, N_STATES ** 2, step.n_stats])
+    nx, outputs_of = step.nx, filter_outputs(step.nj)
+    parts = np.cumsum([step.n, step.n ** 2, step.n ** 2, nx ** 2, step.n_stats])
     start_state, start_outputs = _filter_start(step, scenario)
     state, x = start_state[0], np.array(scenario.x0, dtype=float)
-    y = np.full(N_STATES, np.nan)  # what the filter was delivered last (nothing yet)
+    y = np.full(nx, np.nan)  # what the filter was delivered last (nothing yet)
     before = None  # τ, ρ, w of the sample before a chunk: what moves the arm to its first
     for first, t, rho, q, r, w, v in signal_chunks(scenario, config.discretisation.Te, chunk):
         tau = feedforward_torque(arm, scenario.reference, t)
@@ -492,7 +494,7 @@ def open_loop_chunks(engine, config: GeneratorConfig, scenario: Scenario, estima
             if runs.status[0] != 0:
                 stop = Stop(stepped_from + done, int(runs.status[0]), x.copy())
         else:
-            xs, ys, states, rows = [], [], [], {name: [] for name in FILTER_OUTPUTS}
+            xs, ys, states, rows = [], [], [], {name: [] for name in outputs_of}
             for i, v_i in enumerate(v_steps):
                 arm_state = x  # what a refused call was given
                 try:
@@ -507,17 +509,17 @@ def open_loop_chunks(engine, config: GeneratorConfig, scenario: Scenario, estima
                 xs.append(x)
                 ys.append(y)
                 states.append(state)
-                for name, value in zip(FILTER_OUTPUTS, out[6:]):
+                for name, value in zip(outputs_of, out[6:]):
                     rows[name].append(value)
             outputs = {name: np.reshape(rows[name], (len(xs), size))
-                       for name, size in FILTER_OUTPUTS.items()}
-            xs, ys = np.reshape(xs, (-1, N_STATES)), np.reshape(ys, (-1, N_STATES))
+                       for name, size in outputs_of.items()}
+            xs, ys = np.reshape(xs, (-1, nx)), np.reshape(ys, (-1, nx))
             states = np.reshape(states, (len(xs), state.size))
         if first == 0:
             xs, ys = np.vstack([scenario.x0, xs]), np.vstack([np.add(scenario.x0, v[0]), ys])
             states = np.vstack([start_state, states])
             outputs = {name: np.vstack([start_outputs[name], outputs[name]])
-                       for name in FILTER_OUTPUTS}
+                       for name in outputs_of}
         kept = len(xs)
         truth = Truth(t[:kept], xs, ys, tau[:kept], rho[:kept], theta_d[:kept], q[:kept],
                       r[:kept], 0 if stop is None else stop.status)
@@ -541,7 +543,7 @@ def closed_loop_chunks(engine, config: GeneratorConfig, scenario: Scenario, law:
     for first, t, rho, q, r, w, v in signal_chunks(scenario, config.discretisation.Te, chunk):
         references = scenario.reference.evaluate(t)
         if len(w) < len(t):  # the run's last sample: the arm is not moved on
-            w = np.vstack([w, np.zeros((1, N_STATES))])
+            w = np.vstack([w, np.zeros((1, step.filter.nx))])
         stop = None
         if batch is not None and _block_may_start(first, v[0]):
             runs = batch.run(step.name, loop.state, loop.x, np.hstack(references), rho[None],
@@ -552,13 +554,13 @@ def closed_loop_chunks(engine, config: GeneratorConfig, scenario: Scenario, law:
                        in batch.loops[step.name].split_outputs(runs.out_log[0]).items()}
             x, y, tau = runs.x_log[0, :done], runs.y_log[0, :done], outputs["tau"]
             states = runs.state_log[0, :done] if keep_states else None
-            logs = {name: outputs[name] for name, _ in LOG_OUTPUTS}
+            logs = {name: outputs[name] for name, _ in step.log_outputs}
             if done:
                 loop.y = y[-1]
             if runs.status[0] != 0:
                 stop = Stop(first + done, int(runs.status[0]), loop.x.copy())
         else:
-            x, y, tau, states, logs = [], [], [], [], {name: [] for name, _ in LOG_OUTPUTS}
+            x, y, tau, states, logs = [], [], [], [], {name: [] for name, _ in step.log_outputs}
             for i in range(len(t)):
                 arm_state = loop.x  # what a refused call was given
                 try:
@@ -573,12 +575,13 @@ def closed_loop_chunks(engine, config: GeneratorConfig, scenario: Scenario, law:
                 tau.append(out[1])
                 if keep_states:
                     states.append(out[0])
-                for (name, _), value in zip(LOG_OUTPUTS, out[2:]):
+                for (name, _), value in zip(step.log_outputs, out[2:]):
                     logs[name].append(value)
-            x, y = np.reshape(x, (-1, N_STATES)), np.reshape(y, (-1, N_STATES))
-            tau = np.reshape(tau, (-1, N_JOINTS))
+            x, y = np.reshape(x, (-1, step.filter.nx)), np.reshape(y, (-1, step.filter.nx))
+            tau = np.reshape(tau, (-1, step.nj))
             states = np.reshape(states, (len(x), step.size)) if keep_states else None
-            logs = {name: np.reshape(logs[name], (len(x), size)) for name, size in LOG_OUTPUTS}
+            logs = {name: np.reshape(logs[name], (len(x), size))
+                    for name, size in step.log_outputs}
         kept = len(x)
         truth = Truth(t[:kept], x, y, tau, rho[:kept], references[0][:kept], q[:kept], r[:kept],
                       0 if stop is None else stop.status)
@@ -597,8 +600,9 @@ def alarms(estimates: Estimates, t: np.ndarray, threshold: float, warmup: float)
     filter's ``residual`` output); a loss is positive, so only the upper side alarms. (N+1, 3)
     booleans; all False for filters without ρ̂.
     """
-    if estimates.x_hat.shape[1] <= N_STATES:
-        return np.zeros((len(t), N_JOINTS), dtype=bool)
+    joints = estimates.residual.shape[1]
+    if estimates.x_hat.shape[1] <= 2 * joints:
+        return np.zeros((len(t), joints), dtype=bool)
     return (estimates.residual > threshold) & (t[:, None] >= warmup - 1e-12)
 
 
@@ -622,16 +626,17 @@ def actuator_outcomes(scenario: Scenario, t: np.ndarray, alarm: np.ndarray,
     """Per actuator: (its first fault or None, the time of the first alarm at or after it or
     None, the mean of ρ̂j over the last second or None without ρ̂, false alarm: an alarm
     before the fault, or on a healthy actuator) — summary.json's fields, unrounded."""
-    joint = x_hat.shape[1] > N_STATES
+    joints = alarm.shape[1]
+    joint = x_hat.shape[1] > 2 * joints
     last_second = t >= t[-1] - 1.0 + 1e-12
     outcomes = []
-    for j in range(N_JOINTS):
+    for j in range(joints):
         fault = scenario.fault_of(j + 1)
         onset = fault.time if fault else np.inf
         after = np.flatnonzero(alarm[:, j] & (t >= onset - 1e-12))
         before = alarm[:, j] & (t < onset - 1e-12)
         outcomes.append((fault, float(t[after[0]]) if fault and after.size else None,
-                         float(np.mean(x_hat[last_second, N_STATES + j])) if joint else None,
+                         float(np.mean(x_hat[last_second, 2 * joints + j])) if joint else None,
                          bool(before.any() or (not fault and alarm[:, j].any()))))
     return outcomes
 
@@ -651,14 +656,14 @@ class _TorqueSmoothness:
     and the first and last half-windows of a run, whose means are not centred. Streamed: each
     sum is the whole run's."""
 
-    def __init__(self):
+    def __init__(self, joints: int):
         self.mean = _MovingMean(SMOOTHNESS_WINDOW)
-        self.rows = np.empty((0, N_JOINTS))  # τ of the samples whose mean is not given yet
+        self.rows = np.empty((0, joints))  # τ of the samples whose mean is not given yet
         self.since = 0  # sample index of rows[0]
         # sample indices of the first sample after the warm-up and of the first marked one
         # (the masks are monotone: t ≥ a time)
         self.warm, self.mark = None, None
-        self.sums = {period: (np.zeros(N_JOINTS), np.zeros(N_JOINTS)) for period in (0, 1)}
+        self.sums = {period: (np.zeros(joints), np.zeros(joints)) for period in (0, 1)}
 
     def add(self, tau: np.ndarray, later: np.ndarray, after_warmup: np.ndarray) -> None:
         start = self.since + len(self.rows)  # sample index of tau[0]
@@ -708,7 +713,7 @@ def torque_sample_to_sample(tau: np.ndarray, later: np.ndarray, after_warmup: np
                             ) -> tuple[list[float] | None, list[float] | None]:
     """:class:`_TorqueSmoothness` of a whole run: per actuator, before and from the first
     sample after the warm-up marked ``later``."""
-    smoothness = _TorqueSmoothness()
+    smoothness = _TorqueSmoothness(tau.shape[1])
     smoothness.add(tau, later, after_warmup)
     return smoothness.result()
 
@@ -925,9 +930,9 @@ class _NoisePhase:
     samples within 3σ of the measurement noise, from 0.2 s after the phase began (the first
     phase: from 2 s) to the next phase."""
 
-    def __init__(self, start: float, end: float, since: float):
+    def __init__(self, start: float, end: float, since: float, joints: int):
         self.start, self.end, self.since = start, end, since
-        self.count, self.inside, self.squares = 0, 0, np.zeros(N_JOINTS)
+        self.count, self.inside, self.squares = 0, 0, np.zeros(joints)
 
     def add(self, t: np.ndarray, position_error: np.ndarray, inside: np.ndarray) -> None:
         window = (t >= self.since) & (t < self.end)
@@ -963,25 +968,25 @@ class RunSummary:
             t = np.arange(first, min(first + CHUNK_SAMPLES, steps + 1)) * Te
             for name, mask in self._masks(t).items():
                 planned[name] += int(np.count_nonzero(mask))
-        self.samples = 0
-        self.detected, self.false_alarm = [None] * N_JOINTS, [False] * N_JOINTS
+        self.samples, nj = 0, scenario.joints
+        self.detected, self.false_alarm = [None] * nj, [False] * nj
         self.last_second = _Last(int(np.ceil(1.0 / Te)) + 2)  # t, alarm, x̂ of the last second
-        self.tracking = {name: _PlannedSum(N_JOINTS * planned[name]) for name in ("pre", "post")}
+        self.tracking = {name: _PlannedSum(nj * planned[name]) for name in ("pre", "post")}
         self.max_abs_tau, self.held_tau = None, None  # the latest τ waits: τ(N) is never applied
         self.settled = 0
-        self.position_squares, self.velocity_squares = np.zeros(N_JOINTS), np.zeros(N_JOINTS)
+        self.position_squares, self.velocity_squares = np.zeros(nj), np.zeros(nj)
         self.inside_settled, self.within_from, self.moving_within_from = 0, None, None
         self.moving = _MovingMean(min(steps + 1, max(1, int(round(0.1 / Te)))))
         self.nis, self.nis_count, self.nis_finite = _PlannedSum(planned["settled"]), 0, False
         starts = sorted(p.start for p in scenario.noise)
         self.phases = [_NoisePhase(start, starts[i + 1] if i + 1 < len(starts) else np.inf,
-                                   max(start + 0.2, 2.0 if i == 0 else 0.0))
+                                   max(start + 0.2, 2.0 if i == 0 else 0.0), nj)
                        for i, start in enumerate(starts)]
         self.finite = True
         self.positive_definite = dict.fromkeys(("P", "Q_hat", "R_hat"), True)
         self.guards = np.zeros(2)
-        self.gated, self.not_delivered = np.zeros(N_STATES, dtype=int), np.zeros(N_STATES, dtype=int)
-        self.loss_jumps = [[] for _ in range(N_JOINTS)]
+        self.gated, self.not_delivered = np.zeros(2 * nj, dtype=int), np.zeros(2 * nj, dtype=int)
+        self.loss_jumps = [[] for _ in range(nj)]
         self.control = (_ControlSummary(scenario, Te, planned["after_warmup"], scratch)
                         if closed_loop else None)
 
@@ -996,13 +1001,13 @@ class RunSummary:
         t = truth.t
         if not len(t):
             return
-        masks = self._masks(t)
+        masks, nj = self._masks(t), self.scenario.joints
         for j, (_, detected, _, false_alarm) in enumerate(
                 actuator_outcomes(self.scenario, t, alarm, estimates.x_hat)):
             self.detected[j] = detected if self.detected[j] is None else self.detected[j]
             self.false_alarm[j] = self.false_alarm[j] or false_alarm
         self.last_second.add(t, alarm, estimates.x_hat)
-        error = truth.x[:, :N_JOINTS] - truth.theta_ref
+        error = truth.x[:, :nj] - truth.theta_ref
         for name, total in self.tracking.items():
             total.add(error[masks[name]] ** 2)
         taus = truth.tau if self.held_tau is None else np.vstack([self.held_tau, truth.tau])
@@ -1012,14 +1017,14 @@ class RunSummary:
                                                                                  peak)
         self.held_tau = taus[-1:]
 
-        position_error = estimates.x_hat[:, :N_JOINTS] - truth.x[:, :N_JOINTS]
+        position_error = estimates.x_hat[:, :nj] - truth.x[:, :nj]
         inside = np.all(np.abs(position_error) <= 3 * np.sqrt(truth.measurement)[:, None], axis=1)
         settled = masks["settled"]
         self.settled += int(np.count_nonzero(settled))
         self.position_squares = _add_rows(self.position_squares, position_error[settled] ** 2)
         self.velocity_squares = _add_rows(
             self.velocity_squares,
-            (estimates.x_hat[settled, N_JOINTS:N_STATES] - truth.x[settled, N_JOINTS:]) ** 2)
+            (estimates.x_hat[settled, nj:2 * nj] - truth.x[settled, nj:]) ** 2)
         self.inside_settled += int(np.count_nonzero(inside[settled]))
         self.within_from = _settled_on(self.within_from, t, inside)
         self._moving_rms(*self.moving.add(position_error ** 2))
@@ -1039,7 +1044,7 @@ class RunSummary:
         self.guards += estimates.guards.sum(axis=0)
         self.gated = self.gated + np.sum(estimates.gated == 1, axis=0)
         self.not_delivered = self.not_delivered + np.sum(estimates.gated == 2, axis=0)
-        for j in range(N_JOINTS):
+        for j in range(nj):
             self.loss_jumps[j] += [round(float(v), 9) for v in t[np.flatnonzero(estimates.jumps[:, j])]]
         if self.control is not None:
             self.control.add(truth, chunk.log, error, masks["after_warmup"])
@@ -1143,11 +1148,11 @@ class _ControlSummary:
         self.levels = {f.actuator - 1: (_TrailingRms(int(round(RECOVERY_WINDOW / Te))),
                                         _SpilledValues(scratch)) for f in self.faults}
         self.warm_sample = None  # the first sample after the warm-up
-        self.tracking = _PlannedSum(N_JOINTS * planned_after_warmup)
+        self.tracking = _PlannedSum(scenario.joints * planned_after_warmup)
         self.effort = _PlannedSum(planned_after_warmup)
         self.phi1_min, self.phi1_before = None, np.empty(0)
         self.switch_to_ftc, self.switch_to_hinf = [], []
-        self.smoothness = _TorqueSmoothness()
+        self.smoothness = _TorqueSmoothness(scenario.joints)
         self.samples = 0
 
     def add(self, truth: Truth, log: ControllerLog, error: np.ndarray,
@@ -1221,7 +1226,7 @@ def control_summary(scenario: Scenario, truth: Truth, log: ControllerLog) -> dic
     after_warmup = truth.t >= scenario.detector.warmup - 1e-12
     control = _ControlSummary(scenario, float(truth.t[1] - truth.t[0]),
                               int(np.count_nonzero(after_warmup)), None)
-    control.add(truth, log, truth.x[:, :N_JOINTS] - truth.theta_ref, after_warmup)
+    control.add(truth, log, truth.x[:, :scenario.joints] - truth.theta_ref, after_warmup)
     return control.result()
 
 
@@ -1241,28 +1246,30 @@ def summarize(scenario: Scenario, truth: Truth, estimates: Estimates,
 # -- output ---------------------------------------------------------------------------------
 
 
-TRAJECTORY_COLUMNS = (["time"] + [f"x{i + 1}" for i in range(N_STATES)]
-                      + [f"x{i + 1}_hat" for i in range(N_STATES)]
-                      + [f"rho{j + 1}" for j in range(N_JOINTS)]
-                      + [f"rho{j + 1}_hat" for j in range(N_JOINTS)]
-                      + [f"theta{j + 1}_ref" for j in range(N_JOINTS)]
-                      + [f"tau{j + 1}" for j in range(N_JOINTS)]
-                      + ["phi1"] + [f"alarm{j + 1}" for j in range(N_JOINTS)])
+def trajectory_columns(joints: int) -> list[str]:
+    """trajectory.csv's columns on an arm of ``joints``."""
+    states = range(2 * joints)
+    return (["time"] + [f"x{i + 1}" for i in states] + [f"x{i + 1}_hat" for i in states]
+            + [f"rho{j + 1}" for j in range(joints)] + [f"rho{j + 1}_hat" for j in range(joints)]
+            + [f"theta{j + 1}_ref" for j in range(joints)] + [f"tau{j + 1}" for j in range(joints)]
+            + ["phi1"] + [f"alarm{j + 1}" for j in range(joints)])
+
 
 
 def trajectory_csv(truth: Truth, estimates: Estimates, alarm: np.ndarray,
                    phi1: np.ndarray | None = None, header: bool = True) -> bytes:
     """trajectory.csv's rows of the samples of ``truth`` (a whole run, or a chunk of one:
     ``header`` only on the first)."""
-    n = estimates.x_hat.shape[1]
-    rho_hat = (estimates.x_hat[:, N_STATES:] if n > N_STATES
-               else np.full((len(truth.t), N_JOINTS), np.nan))
+    n, joints = estimates.x_hat.shape[1], truth.rho.shape[1]
+    rho_hat = (estimates.x_hat[:, 2 * joints:] if n > 2 * joints
+               else np.full((len(truth.t), joints), np.nan))
     if phi1 is None:  # no switch in open loop: the nominal law's weight is 1
         phi1 = np.ones(len(truth.t))
-    table = np.hstack([truth.t[:, None], truth.x, estimates.x_hat[:, :N_STATES], truth.rho, rho_hat,
+    table = np.hstack([truth.t[:, None], truth.x, estimates.x_hat[:, :2 * joints], truth.rho, rho_hat,
                        truth.theta_ref, truth.tau, phi1[:, None], alarm.astype(float)])
     buffer = io.StringIO()
-    np.savetxt(buffer, table, delimiter=",", header=",".join(TRAJECTORY_COLUMNS) if header else "",
+    np.savetxt(buffer, table, delimiter=",",
+               header=",".join(trajectory_columns(joints)) if header else "",
                comments="", fmt="%.12g")
     return buffer.getvalue().encode()
 
@@ -1316,18 +1323,19 @@ def figure_columns(chunk: Chunk, comparison: bool = False) -> dict[str, np.ndarr
     """A chunk's samples of the curves the figures draw, by name (``comparison``: only those of
     a law run beside the main one)."""
     truth, estimates = chunk.truth, chunk.estimates
-    columns = {"theta": truth.x[:, :N_JOINTS], "error": truth.x[:, :N_JOINTS] - truth.theta_ref}
+    nj = truth.rho.shape[1]
+    columns = {"theta": truth.x[:, :nj], "error": truth.x[:, :nj] - truth.theta_ref}
     if comparison:
         return columns
     columns.update({
-        "position_error": estimates.x_hat[:, :N_JOINTS] - truth.x[:, :N_JOINTS],
+        "position_error": estimates.x_hat[:, :nj] - truth.x[:, :nj],
         "sigma": np.sqrt(truth.measurement),
-        "q_hat": np.einsum("kii->ki", estimates.Q_hat)[:, :N_STATES],
+        "q_hat": np.einsum("kii->ki", estimates.Q_hat)[:, :2 * nj],
         "r_hat": np.einsum("kii->ki", estimates.R_hat),
         "process": truth.process, "measurement": truth.measurement,
         "theta_ref": truth.theta_ref, "tau": truth.tau})
-    if estimates.x_hat.shape[1] > N_STATES:
-        columns.update({"rho": truth.rho, "rho_hat": estimates.x_hat[:, N_STATES:]})
+    if estimates.x_hat.shape[1] > 2 * nj:
+        columns.update({"rho": truth.rho, "rho_hat": estimates.x_hat[:, 2 * nj:]})
     return columns
 
 
@@ -1446,6 +1454,7 @@ class _FtcGap:
         both = min(len(ntsm.truth.t), len(smc.truth.t))
         after = ntsm.truth.t[:both] >= self.warmup - 1e-12
         if after.any():  # e_NTSM − e_SMC is the angles' difference: one reference
-            gap = float(np.max(np.abs(ntsm.truth.x[:both, :N_JOINTS][after]
-                                      - smc.truth.x[:both, :N_JOINTS][after])))
+            nj = ntsm.truth.rho.shape[1]
+            gap = float(np.max(np.abs(ntsm.truth.x[:both, :nj][after]
+                                      - smc.truth.x[:both, :nj][after])))
             self.largest = gap if self.largest is None else max(self.largest, gap)

@@ -33,7 +33,8 @@ _UNARY = {ca.OP_NEG: "(-{0})", ca.OP_SQ: "({0} * {0})", ca.OP_TWICE: "(2.0 * {0}
           ca.OP_SIN: "np.sin({0})", ca.OP_COS: "np.cos({0})", ca.OP_TAN: "np.tan({0})",
           ca.OP_SQRT: "np.sqrt({0})", ca.OP_EXP: "np.exp({0})", ca.OP_LOG: "np.log({0})",
           ca.OP_FABS: "np.abs({0})", ca.OP_NOT: "1.0 * np.logical_not({0})",
-          ca.OP_INV: "(1.0 / {0})", ca.OP_SIGN: "np.sign({0})", ca.OP_ASSIGN: "{0}"}
+          ca.OP_INV: "(1.0 / {0})", ca.OP_SIGN: "np.sign({0})", ca.OP_ASSIGN: "{0}",
+          ca.OP_TANH: "np.tanh({0})"}
 
 
 @dataclass(frozen=True)
@@ -119,6 +120,9 @@ _C_UNARY = {ca.OP_NEG: "-{0}", ca.OP_SQ: "{0} * {0}", ca.OP_TWICE: "{0} + {0}",
             ca.OP_TAN: "hrftc_lane_tan({0})", ca.OP_SQRT: "hrftc_lane_sqrt({0})",
             ca.OP_EXP: "hrftc_lane_exp({0})", ca.OP_LOG: "hrftc_lane_log({0})",
             ca.OP_FABS: "hrftc_lane_fabs({0})", ca.OP_NOT: "hrftc_lane_bool({0} == hrftc_lane_zero)",
+            # a URDF joint's Coulomb friction, smoothed (hrftc_gen.urdf); declared only where
+            # a step uses it (batch_engine.c: lanes_tanh)
+            ca.OP_TANH: "hrftc_lane_tanh({0})",
             ca.OP_INV: "hrftc_lane_one / {0}", ca.OP_ASSIGN: "{0}",
             # CasADi's casadi_sign: -1, 1, or x itself (0 and NaN).
             ca.OP_SIGN: "hrftc_lane_select({0} < hrftc_lane_zero, -hrftc_lane_one,"
@@ -154,6 +158,12 @@ def lanes_c_source(f: ca.Function, name: str) -> str:
     lines += _statements(f, LANES_C)
     lines.append("}")
     return "\n".join(lines) + "\n"
+
+
+def uses_operation(f: ca.Function, op: int) -> bool:
+    """Whether ``f``'s instructions include CasADi operation ``op``."""
+    f = _sx(f)
+    return any(f.instruction_id(k) == op for k in range(f.n_instructions()))
 
 
 def lanes_work_size(f: ca.Function) -> int:

@@ -31,6 +31,8 @@ def read_text(path: str | Path, expected: str) -> str:
     """The UTF-8 text of ``path``, at most ``MAX_FILE_BYTES`` of it read whatever the file is
     (/dev/zero included); ``expected`` ("a TOML file") names what it should have been."""
     path = Path(path)
+    if path.is_fifo():  # opening a named pipe waits for a writer
+        raise InputError(f"{path}: is a named pipe, expected {expected}")
     try:
         with path.open("rb") as handle:
             data = handle.read(MAX_FILE_BYTES + 1)

@@ -26,6 +26,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import InputError
+from .tomlfile import read_text
 from .model import Discretisation, SerialArm
 
 #: Gravity along -z of the URDF's root frame (m/s², the value both adam and Pinocchio take).
@@ -35,6 +36,10 @@ GRAVITY = 9.80665
 FRICTION_VELOCITY = 0.01
 
 MOVING_JOINTS = {"revolute": "revolute", "continuous": "revolute", "prismatic": "prismatic"}
+
+#: The most actuated joints an arm may have: the filter's state grows as 3n and its C as about
+#: n³ (six joints: 15 MB of C, minutes to compile).
+MAX_JOINTS = 12
 
 
 @dataclass(frozen=True)
@@ -46,45 +51,117 @@ class ChainJoint:
     friction: float
 
 
-def _read(path: str | Path) -> str:
-    try:
-        return Path(path).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        reason = exc.strerror if isinstance(exc, OSError) else "not UTF-8 text"
-        raise InputError(f"{path}: cannot read the URDF ({reason})") from None
-
-
 def _parse(path: str | Path, text: str):
     from urdf_parser_py.urdf import URDF
 
     try:
         return URDF.from_xml_string(text)
     except Exception as exc:  # the parser raises whatever its XML library raises
-        first = (str(exc).splitlines() or ["not a URDF"])[0]
-        raise InputError(f"{path}: expected a URDF robot description ({first})") from None
+        said = "; ".join(line.strip() for line in str(exc).splitlines() if line.strip())
+        raise InputError(f"{path}: expected a URDF robot description"
+                         f" ({said[:300] or 'not a URDF'})") from None
+
+
+def _check_tree(path: str | Path, robot) -> None:
+    """Links and joints each defined once; every joint between two links the URDF defines, not
+    a link and itself; each link below at most one joint, and every link reached from the one
+    root (a tree: no loop)."""
+    for kind, items in (("link", robot.links), ("joint", robot.joints)):
+        seen = set()
+        for item in items:
+            if item.name in seen:
+                raise InputError(f"{path}: {kind} {item.name!r} is defined twice")
+            seen.add(item.name)
+    links = {link.name for link in robot.links}
+    parent_of: dict[str, str] = {}
+    for joint in robot.joints:
+        for end in (joint.parent, joint.child):
+            if end not in links:
+                raise InputError(f"{path}: joint {joint.name!r} names link {end!r}, which the"
+                                 " URDF does not define")
+        if joint.parent == joint.child:
+            raise InputError(f"{path}: joint {joint.name!r} connects link {joint.child!r} to"
+                             " itself")
+        if joint.child in parent_of:
+            raise InputError(f"{path}: link {joint.child!r} hangs below two joints"
+                             f" ({parent_of[joint.child]!r} and {joint.name!r}): expected a tree")
+        parent_of[joint.child] = joint.name
+    roots = sorted(links - set(parent_of))
+    if len(roots) != 1:
+        raise InputError(f"{path}: expected one root link (a tree), found {len(roots)}:"
+                         f" {', '.join(repr(r) for r in roots[:10]) or 'none'}")
+    reached, pending = {roots[0]}, [roots[0]]
+    while pending:
+        link = pending.pop()
+        for joint in robot.joints:
+            if joint.parent == link and joint.child not in reached:
+                reached.add(joint.child)
+                pending.append(joint.child)
+    unreached = sorted(links - reached)
+    if unreached:
+        raise InputError(f"{path}: link {unreached[0]!r} is not connected to the root"
+                         f" {roots[0]!r} (a loop of joints?): expected a tree")
+
+
+def _finite(values) -> bool:
+    return all(np.isfinite(float(v)) for v in values)
+
+
+def _check_link(path: str | Path, link, joint_name: str | None) -> None:
+    """A link's <inertial>: a positive finite mass and a finite, positive definite inertia
+    (``joint_name``: the actuated joint that moves it, which needs one)."""
+    inertial = link.inertial
+    moved = f" (moved by joint {joint_name!r})" if joint_name else ""
+    if inertial is None:
+        if joint_name:
+            raise InputError(f"{path}: link {link.name!r}{moved} has no inertia: expected an"
+                             " <inertial> with a positive mass")
+        return
+    mass = inertial.mass
+    if not (mass is not None and np.isfinite(mass) and mass > 0):
+        raise InputError(f"{path}: link {link.name!r}{moved} has mass {mass}: expected a"
+                         " positive finite number")
+    inertia = inertial.inertia
+    if inertia is None:
+        raise InputError(f"{path}: link {link.name!r} has an <inertial> without <inertia>")
+    matrix = np.array([[inertia.ixx, inertia.ixy, inertia.ixz],
+                       [inertia.ixy, inertia.iyy, inertia.iyz],
+                       [inertia.ixz, inertia.iyz, inertia.izz]], dtype=float)
+    if not np.all(np.isfinite(matrix)) or np.linalg.eigvalsh(matrix).min() < 0:
+        raise InputError(f"{path}: link {link.name!r}: its inertia is not finite and positive"
+                         " semidefinite, expected the inertia matrix about its centre of mass")
+    origin = inertial.origin
+    if origin is not None and not _finite(list(origin.xyz or ()) + list(origin.rpy or ())):
+        raise InputError(f"{path}: link {link.name!r}: its inertial origin is not finite")
 
 
 def serial_chain(path: str | Path, robot, names: tuple[str, ...] | None) -> tuple[ChainJoint, ...]:
     """The actuated joints, root first: ``names`` in that order, else every movable joint;
-    checked to be one chain of revolute or prismatic joints moving links with inertia."""
+    checked to be one chain of revolute or prismatic joints moving links with inertia. An
+    actuated joint without <axis> or <origin> gets URDF's defaults (x, the identity), and its
+    axis is made a unit vector (as urdfdom and Pinocchio read it), on ``robot`` itself."""
+    _check_tree(path, robot)
     joints = {j.name: j for j in robot.joints}
     parent_joint = {j.child: j for j in robot.joints}
     children: dict[str, list] = {}
     for j in robot.joints:
         children.setdefault(j.parent, []).append(j)
     roots = [link.name for link in robot.links if link.name not in parent_joint]
-    if len(roots) != 1:
-        raise InputError(f"{path}: expected one root link (a tree), found {len(roots)}:"
-                         f" {', '.join(sorted(roots)) or 'none'}")
     named = names is not None
     if not named:
         names = tuple(j.name for j in _tree_order(roots[0], children) if j.type != "fixed")
     missing = [n for n in names if n not in joints]
     if missing:
-        raise InputError(f"{path}: no joint named {missing[0]!r} (the URDF's joints:"
-                         f" {', '.join(joints)})")
+        shown = ", ".join(repr(n) for n in list(joints)[:20]) + (", ..." if len(joints) > 20 else "")
+        raise InputError(f"{path}: no joint named {missing[0]!r} (the URDF's joints: {shown})")
+    twice = [n for i, n in enumerate(names) if n in names[:i]]
+    if twice:
+        raise InputError(f"{path}: joint {twice[0]!r} is named twice among the actuated joints")
     if not names:
         raise InputError(f"{path}: no movable joint to actuate")
+    if len(names) > MAX_JOINTS:
+        raise InputError(f"{path}: {len(names)} actuated joints: expected at most {MAX_JOINTS}"
+                         " (name the chain's joints)")
     chain = []
     for name in names:
         joint = joints[name]
@@ -98,6 +175,10 @@ def serial_chain(path: str | Path, robot, names: tuple[str, ...] | None) -> tupl
         if joint.type not in MOVING_JOINTS:
             raise InputError(f"{path}: joint {name!r} is {joint.type}: expected revolute,"
                              " continuous or prismatic on the actuated chain")
+        if joint.mimic is not None:
+            raise InputError(f"{path}: joint {name!r} mimics joint {joint.mimic.joint!r}:"
+                             " expected independent actuated joints")
+        _normalise(path, joint)
         chain.append(joint)
     # One chain: each joint's parent link lies below the previous joint's child link.
     for before, after in zip(chain, chain[1:]):
@@ -105,18 +186,41 @@ def serial_chain(path: str | Path, robot, names: tuple[str, ...] | None) -> tupl
             hint = "" if named else "; name the actuated chain's joints"
             raise InputError(f"{path}: not a serial chain: joint {after.name!r} does not hang"
                              f" below joint {before.name!r}{hint}")
-    links = {link.name: link for link in robot.links}
+    moved_by = {joint.child: joint.name for joint in chain}
+    for link in robot.links:
+        _check_link(path, link, moved_by.get(link.name))
     result = []
     for joint in chain:
-        link = links[joint.child]
-        if link.inertial is None or not (link.inertial.mass or 0) > 0:
-            raise InputError(f"{path}: link {link.name!r} (moved by joint {joint.name!r}) has no"
-                             " inertia: expected an <inertial> with a positive mass")
         dynamics = joint.dynamics
-        result.append(ChainJoint(joint.name, MOVING_JOINTS[joint.type], joint.child,
-                                 float(getattr(dynamics, "damping", None) or 0.0),
-                                 float(getattr(dynamics, "friction", None) or 0.0)))
+        damping = float(getattr(dynamics, "damping", None) or 0.0)
+        friction = float(getattr(dynamics, "friction", None) or 0.0)
+        for what, value in (("damping", damping), ("friction", friction)):
+            if not (np.isfinite(value) and value >= 0):
+                raise InputError(f"{path}: joint {joint.name!r}: {what} {value:g}, expected a"
+                                 " finite number >= 0")
+        result.append(ChainJoint(joint.name, MOVING_JOINTS[joint.type], joint.child, damping,
+                                 friction))
     return tuple(result)
+
+
+def _normalise(path: str | Path, joint) -> None:
+    """URDF's defaults for a joint's missing <axis> (x) and <origin> (the identity), the axis
+    made a unit vector; refused when not finite or of length 0."""
+    from urdf_parser_py.urdf import Pose
+
+    if joint.origin is None:
+        joint.origin = Pose(xyz=[0.0, 0.0, 0.0], rpy=[0.0, 0.0, 0.0])
+    joint.origin.xyz = list(joint.origin.xyz or [0.0, 0.0, 0.0])
+    joint.origin.rpy = list(joint.origin.rpy or [0.0, 0.0, 0.0])
+    if not _finite(joint.origin.xyz + joint.origin.rpy):
+        raise InputError(f"{path}: joint {joint.name!r}: its origin is not finite")
+    axis = np.array(joint.axis if joint.axis is not None else [1.0, 0.0, 0.0], dtype=float)
+    length = float(np.linalg.norm(axis)) if np.all(np.isfinite(axis)) else float("nan")
+    if not (np.isfinite(length) and length > 1e-12):
+        raise InputError(f"{path}: joint {joint.name!r}: axis"
+                         f" {' '.join(f'{a:g}' for a in axis)}, expected a finite vector of"
+                         " nonzero length")
+    joint.axis = [float(a) for a in axis / length] if abs(length - 1.0) > 1e-15 else list(axis)
 
 
 def _tree_order(root: str, children: dict) -> list:
@@ -176,9 +280,12 @@ class UrdfArm(SerialArm):
                  text: str | None = None, discretisation: Discretisation | None = None):
         """The arm of the URDF file ``path``, or of ``text`` (``path`` then only names it in
         messages: a generated folder's manifest keeps the URDF's text)."""
-        text = _read(path) if text is None else text
+        text = read_text(path, "a URDF file") if text is None else text
         robot = _parse(path, text)
         chain = serial_chain(path, robot, tuple(joints) if joints else None)
+        # adam reads the URDF itself: it is given the robot with the defaults filled in and
+        # the axes normalised (the same text when nothing had to be).
+        text = robot.to_xml_string()
         super().__init__(len(chain), discretisation)
         self.path = Path(path)
         self.name = robot.name
@@ -187,6 +294,36 @@ class UrdfArm(SerialArm):
         self._rbd = _rigid_body_algorithms(text, self.joints)
         self._q = ca.SX.sym("q", self.n)
         self._qd = ca.SX.sym("qd", self.n)
+        self._check_mass_matrix(robot)
+
+    def _check_mass_matrix(self, robot) -> None:
+        """D(q) positive definite, and not nearly singular, at 32 seeded configurations
+        (revolute joints anywhere, prismatic ones within their limits): a joint that moves no
+        mass or inertia about its axis (a point mass on it) would make the filter's model and
+        the linearising law divide by zero."""
+        limits = {j.name: j.limit for j in robot.joints}
+        rng = np.random.default_rng(0)
+        low, high = [], []
+        for joint in self.chain:
+            limit = limits[joint.name]
+            if joint.kind == "prismatic" and limit is not None and limit.lower is not None \
+                    and limit.upper is not None and limit.lower < limit.upper:
+                low.append(limit.lower), high.append(limit.upper)
+            else:
+                low.append(-np.pi if joint.kind == "revolute" else -0.5)
+                high.append(np.pi if joint.kind == "revolute" else 0.5)
+        many = 32
+        q = rng.uniform(low, high, size=(many, self.n))
+        D = np.asarray(self.mass_matrix.map(many)(q.T)).reshape(self.n, self.n, many, order="F")
+        for k in range(many):
+            eigenvalues = np.linalg.eigvalsh(0.5 * (D[:, :, k] + D[:, :, k].T))
+            if not (np.all(np.isfinite(eigenvalues))
+                    and eigenvalues.min() > 1e-9 * max(1.0, eigenvalues.max())):
+                raise InputError(
+                    f"{self.path}: the mass matrix D(q) is singular or not finite at q ="
+                    f" [{', '.join(f'{v:.3g}' for v in q[k])}] (least eigenvalue"
+                    f" {eigenvalues.min():.3g}): expected every actuated joint to move mass or"
+                    " inertia about its axis")
 
     @property
     def joint_kinds(self) -> tuple[str, ...]:

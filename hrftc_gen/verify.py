@@ -23,6 +23,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import json
+import re
 import tempfile
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -410,6 +411,25 @@ def read_manifest(folder: Path) -> dict:
 SOURCE_SUFFIXES = (".c", ".h", ".inc", ".cc", ".cpp", ".cxx", ".s", ".S")
 
 
+SIZE_MACRO = re.compile(r"^#define HRFTC_(\w+)_SIZE (\d+)$", re.MULTILINE)
+
+
+def check_sizes(folder: Path, entries) -> None:
+    """Every argument's size in the folder's hrftc.h (HRFTC_<FUNCTION>_<ARGUMENT>_SIZE, a file
+    whose bytes the manifest vouches for) is the size of the Function verify builds from the
+    manifest's config: a config edited to another arm or size would have verify drive the C
+    with arrays of the wrong length."""
+    sizes = {name: int(size) for name, size in SIZE_MACRO.findall((folder / "hrftc.h").read_text())}
+    for entry in entries:
+        f = entry.function
+        for i, name in enumerate(f.name_in()):
+            key = f"{f.name()}_{name}".upper()
+            if sizes.get(key) != f.numel_in(i):
+                raise InputError(f"{folder / 'hrftc.h'}: HRFTC_{key}_SIZE is {sizes.get(key)},"
+                                 f" the manifest's config makes it {f.numel_in(i)}: the config"
+                                 " is not the one the C was generated from")
+
+
 def check_unedited(folder: Path, manifest: dict) -> None:
     """Every file the manifest lists is there with the bytes it was generated with, and no
     source it does not list sits beside them: C edited or added by hand is refused before it
@@ -452,11 +472,15 @@ def verify_folder(folder: str | Path, samples: int = 1000, seed: int = 0,
     real, _, default_tolerance, by_part, _ = PRECISIONS[precision]
     tolerance = default_tolerance if tolerance is None else tolerance
     config = config_from_dict(manifest.get("config", {}), f"{folder / MANIFEST}: config")
+    if config.sha256() != manifest.get("config_sha256"):
+        raise InputError(f"{folder / MANIFEST}: its config does not hash to its config_sha256"
+                         " (edited by hand?); regenerate with `hrftc-gen generate`")
     entries = registry(config)
     listed = [f.get("name") for f in manifest.get("functions", [])]
     if listed != [e.name for e in entries]:
         raise InputError(f"{folder / MANIFEST}: lists functions {listed}, this hrftc-gen emits"
                          f" {[e.name for e in entries]}; regenerate with `hrftc-gen generate`")
+    check_sizes(folder, entries)
     with tempfile.TemporaryDirectory(prefix="hrftc-verify-") as scratch:
         # The entry points verify compares; the host-only batch engine is tested on its own.
         path = compile_shared_library(folder, build_dir or default_build_dir() or scratch,

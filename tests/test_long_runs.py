@@ -144,7 +144,7 @@ def test_a_run_whose_open_loop_angle_leaves_the_range_stops_with_its_reason(
     assert {p.name for p in (tmp_path / "run" / "figures").iterdir()} == {
         "losses.png", "position_error.png", "noise.png"}
 
-    monkeypatch.setattr("hrftc_gen.scenario.load_scenario", lambda name: scenario)
+    monkeypatch.setattr("hrftc_gen.scenario.load_scenario", lambda name, joints=3: scenario)
     out = tmp_path / "cli"
     assert main(["simulate", "--scenario", "drifting", "--no-plots", "--out", str(out)]) == 1
     printed = capsys.readouterr().out

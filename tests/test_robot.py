@@ -9,6 +9,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytest.importorskip("adam", reason="the URDF model needs adam-robotics (the dev extra)")
@@ -111,7 +112,25 @@ def test_a_robot_config_that_does_not_fit_is_one_line(tmp_path, toml, message):
     assert message in str(error.value) and "\n" not in str(error.value)
 
 
+PLANAR = (ROBOTS / "planar2.urdf").read_text()
+
 BROKEN = {
+    "a loop": UNSEEN.read_text().replace(
+        '<joint name="tool_mount" type="fixed"><parent link="d"/>',
+        '<joint name="back" type="fixed"><parent link="d"/><child link="b"/></joint>'
+        '<joint name="tool_mount" type="fixed"><parent link="d"/>'),
+    "a joint to a link it does not define": UNSEEN.read_text().replace(
+        '<child link="tool"/>', '<child link="ghost"/>'),
+    "a joint defined twice": UNSEEN.read_text().replace('name="pitch2"', 'name="pitch1"'),
+    "a negative damping": PLANAR.replace('damping="0.3"', 'damping="-0.3"'),
+    "an axis of length 0": UNSEEN.read_text().replace('<axis xyz="0 1 0"/>', '<axis xyz="0 0 0"/>'),
+    "an inertial without inertia": re.sub(r'(<link name="c"><inertial>.*?)<inertia [^>]*/>',
+                                          r"\1", UNSEEN.read_text(), flags=re.DOTALL),
+    # a point mass on the elbow's axis: the elbow moves nothing, D(q) is singular
+    "a joint that moves no mass": re.sub(
+        r'(<link name="fore">\s*<inertial>\s*)<origin [^>]*/>(\s*<mass [^>]*/>\s*)<inertia [^>]*/>',
+        r'\1<origin xyz="0 0 0" rpy="0 0 0"/>\2<inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/>',
+        PLANAR),
     "a tree": UNSEEN.read_text().replace(
         '<joint name="tool_mount" type="fixed"><parent link="d"/>',
         '<joint name="side" type="revolute"><parent link="b"/><child link="side"/>'
@@ -129,6 +148,7 @@ BROKEN = {
 @pytest.mark.parametrize("case", sorted(BROKEN))
 def test_generate_refuses_a_urdf_the_model_cannot_take(case, tmp_path, capsys):
     urdf = tmp_path / "broken.urdf"
+    assert BROKEN[case] not in (PLANAR, UNSEEN.read_text())  # the case's edit took
     urdf.write_text(BROKEN[case])
     out = tmp_path / "out"
     assert main(["generate", "--robot", str(urdf), "--out", str(out)]) == 2
@@ -160,11 +180,93 @@ def test_bench_counts_another_arms_steps(require_tool):
     assert "not measured: the hand-written and filterpy comparators" in text
 
 
-@pytest.mark.parametrize("command", [["simulate", "--scenario", "paper-table2", "--no-plots"],
-                                     ["soak", "--duration", "1"], ["calibrate"]])
+EACH_ACTUATOR = """name = "each-actuator"
+duration = 7.0
+[[faults]]
+actuator = 1
+time = 3.0
+loss = 0.4
+[[faults]]
+actuator = 2
+time = 5.0
+loss = 0.6
+"""
+
+
+@pytest.mark.parametrize("backend", ["c", "symbolic"])
+def test_simulate_detects_a_loss_of_each_actuator(backend, tmp_path):
+    scenario = tmp_path / "each.toml"
+    scenario.write_text(EACH_ACTUATOR)
+    out = tmp_path / "run"
+    assert main(["simulate", "--robot", str(ROBOTS / "planar2.urdf"), "--scenario",
+                 str(scenario), "--controller", "hrftc", "--backend", backend, "--out",
+                 str(out)] + (["--no-plots"] if backend == "symbolic" else [])) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(summary["actuators"]) == 2
+    for actuator in summary["actuators"]:
+        assert 0 <= actuator["detection_delay"] <= 0.1, actuator
+        assert abs(actuator["estimated_loss"] - actuator["fault_loss"]) <= 0.02, actuator
+        assert not actuator["false_alarm"], actuator
+    header = (out / "trajectory.csv").read_text().splitlines()[0].split(",")
+    assert header[:5] == ["time", "x1", "x2", "x3", "x4"] and header[-2:] == ["alarm1", "alarm2"]
+    if backend == "c":
+        assert sorted(p.name for p in (out / "figures").iterdir())[:2] == ["ftc_comparison.png",
+                                                                           "losses.png"]
+
+
+def test_a_scenario_sized_for_another_arm_is_one_line(tmp_path, capsys):
+    assert main(["simulate", "--robot", str(ROBOTS / "planar2.urdf"), "--scenario",
+                 "paper-table2", "--out", str(tmp_path / "run"), "--no-plots"]) == 2
+    message = capsys.readouterr().err.strip()
+    assert "plant.x0: expected a list of 4 finite numbers" in message and "\n" not in message
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("command", [["soak", "--duration", "1"], ["calibrate"],
+                                     ["campaign", "--spec", "robustness-small"]])
 def test_a_command_that_runs_the_a465_alone_refuses_a_robot(command, tmp_path, capsys):
     shutil.copy(ROBOTS / "planar2.urdf", tmp_path / "arm.urdf")
     (tmp_path / "arm.toml").write_text('[robot]\nurdf = "arm.urdf"\n')
     assert main(command + ["--config", str(tmp_path / "arm.toml")]) == 2
     message = capsys.readouterr().err.strip()
     assert "runs the A465 only so far" in message and "\n" not in message
+
+
+def test_joint_friction_and_urdf_defaults_are_generated(tmp_path):
+    """Coulomb friction (a tanh in the lanes' C) and a joint without <axis> or <origin> (URDF's
+    defaults: x, the identity), and an axis not of unit length (made one)."""
+    urdf = tmp_path / "arm.urdf"
+    urdf.write_text(PLANAR.replace('friction="0.0"', 'friction="0.5"'))
+    out = tmp_path / "out"
+    assert main(["generate", "--robot", str(urdf), "--out", str(out)]) == 0
+    assert "HRFTC_LANE_FUNCTION(tanh, tanh)" in (out / "batch_engine.c").read_text()
+    assert "HRFTC_LANE_FUNCTION(tanh" not in (ROBOTS.parents[1] / "generated" /
+                                               "batch_engine.c").read_text()
+    from hrftc_gen.urdf import UrdfArm
+    unit, longer = (UrdfArm("arm.urdf", text=PLANAR.replace('<axis xyz="0 1 0"/>', axis))
+                    for axis in ('<axis xyz="0 1 0"/>', '<axis xyz="0 5 0"/>'))
+    q = [0.3, -0.4]
+    assert np.allclose(np.asarray(unit.mass_matrix(q)), np.asarray(longer.mass_matrix(q)),
+                       rtol=1e-14, atol=0)
+
+
+def test_verify_refuses_a_manifest_whose_config_was_edited(planar, tmp_path, capsys):
+    folder = Path(shutil.copytree(planar, tmp_path / "edited"))
+    manifest = json.loads((folder / MANIFEST).read_text())
+    manifest["config"]["robot"]["joints"] = ["shoulder"]
+    manifest["config"]["filter"]["gate_patience"] = [1000, 0]
+    manifest["config"]["control"]["tau_max"] = [1e4]
+    (folder / MANIFEST).write_text(json.dumps(manifest))
+    assert main(["verify", "--folder", str(folder)]) == 2
+    assert "does not hash to its config_sha256" in capsys.readouterr().err
+    # With the hash made to match, the C's sizes give it away.
+    manifest["config_sha256"] = config_from_dict(manifest["config"], "edited").sha256()
+    (folder / MANIFEST).write_text(json.dumps(manifest))
+    assert main(["verify", "--folder", str(folder)]) == 2
+    assert "is not the one the C was generated from" in capsys.readouterr().err
+
+
+def test_an_empty_robot_table_is_refused(tmp_path):
+    (tmp_path / "arm.toml").write_text("[robot]\n")
+    with pytest.raises(InputError, match="robot: expected one of urdf"):
+        load_config(tmp_path / "arm.toml")

@@ -67,7 +67,7 @@ def test_smoothness_is_the_same_streamed_and_whole():
     phi1 = np.where(np.arange(1000) < 400, 1.0, 0.3)
     warm = np.arange(1000) >= 100
     later = phi1 < 1
-    streamed = _TorqueSmoothness()
+    streamed = _TorqueSmoothness(3)
     for start in range(0, 1000, 37):
         streamed.add(tau[start:start + 37], later[start:start + 37], warm[start:start + 37])
     assert torque_sample_to_sample(tau, later, warm) == streamed.result()
@@ -84,7 +84,7 @@ def test_smoothness_is_the_same_streamed_and_whole():
     assert np.allclose(torque_sample_to_sample(tau, later, warm)[0], expected)
     # the mark at a chunk's edge: the samples before it were given out in the chunk before
     for size in (400, 395, 405, 410, 411):
-        streamed = _TorqueSmoothness()
+        streamed = _TorqueSmoothness(3)
         for start in range(0, 1000, size):
             streamed.add(tau[start:start + size], later[start:start + size],
                          warm[start:start + size])

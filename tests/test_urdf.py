@@ -133,5 +133,5 @@ def test_unknown_joint_and_missing_file(tmp_path):
         UrdfArm(path, joints=("yaw", "wrist"))
     with pytest.raises(InputError, match="does not hang below"):
         UrdfArm(path, joints=("pitch2", "pitch1"))
-    with pytest.raises(InputError, match="cannot read"):
+    with pytest.raises(InputError, match="no such file"):
         UrdfArm(tmp_path / "absent.urdf")
