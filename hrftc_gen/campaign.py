@@ -158,7 +158,19 @@ class CampaignSpec:
 
     @property
     def rows_per_run(self) -> int:
-        return N_JOINTS if self.family is not None else 1  # a family's: one per actuator
+        return self.base.joints if self.family is not None else 1  # a family's: one per actuator
+
+    def for_joints(self, joints: int) -> CampaignSpec:
+        """The campaign on an arm of ``joints``: a family's base taken to that size (the
+        family draws the pose, reference, faults and noise); a grid campaign's base scenario
+        must be written for it."""
+        if joints == self.base.joints:
+            return self
+        if self.family is None:
+            raise InputError(f"{self.name}: its base scenario {self.base_name!r} is written for"
+                             f" {self.base.joints} joints, the arm has {joints}: expected a"
+                             " family campaign (such as generalisation) for another arm")
+        return dataclasses.replace(self, base=self.base.for_joints(joints))
 
     def rows_of_chunk(self, index: int) -> int:
         return len(self.runs_of_chunk(index)) * self.rows_per_run
@@ -213,7 +225,8 @@ class CampaignSpec:
         seed, values = self.values(draw)
         base = self.base
         offset = values["x0_offset"]
-        x0 = tuple(v + offset for v in base.x0[:N_JOINTS]) + tuple(base.x0[N_JOINTS:])
+        nj = base.joints
+        x0 = tuple(v + offset for v in base.x0[:nj]) + tuple(base.x0[nj:])
         faults = ((Fault(values["actuator"], values["fault_time"], values["loss"]),)
                   if values["loss"] > 0 else ())
         scenario = dataclasses.replace(
@@ -445,7 +458,7 @@ def run_metrics(spec: CampaignSpec, scenario: Scenario, values: dict, truth: Tru
         considered = healthy & warm[:, None]
         out["peak_residual_healthy"] = float(np.where(considered, residual, -np.inf).max())
     if "tracking" in spec.metrics:
-        error = truth.x[:, :N_JOINTS] - truth.theta_ref
+        error = truth.x[:, :truth.rho.shape[1]] - truth.theta_ref
 
         def rms(mask):
             return float(np.sqrt(np.mean(error[mask] ** 2))) if mask.any() else nan
@@ -502,7 +515,7 @@ def family_rows(config: GeneratorConfig, scenario: Scenario, truth: Truth,
              "process_change": float(np.exp(largest_factor(q))),
              "measurement_change": float(np.exp(largest_factor(r))),
              "glitches": len(scenario.sensors)}
-    error = truth.x[:, :N_JOINTS] - truth.theta_ref
+    error = truth.x[:, :truth.rho.shape[1]] - truth.theta_ref
     shared = {"finite": int(np.all(np.isfinite(estimates.x_hat))), "status": truth.status,
               "tracking_rms": float(np.sqrt(np.mean(error[warm] ** 2))),
               "peak_torque": float(np.nanmax(np.abs(truth.tau[:-1]))), **noise}

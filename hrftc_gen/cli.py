@@ -33,7 +33,7 @@ def _a465_config(args: argparse.Namespace, command: str):
     config = _config(args)
     if config.robot is not None:
         raise InputError(f"{args.config}: [robot]: `{command}` runs the A465 only so far;"
-                         " another arm is taken by generate, verify, bench and simulate")
+                         " another arm is taken by generate, verify, bench, simulate, calibrate and campaign")
     return config
 
 
@@ -237,10 +237,13 @@ def _calibrate(args: argparse.Namespace) -> int:
     from .campaign import load_spec
     from .files import check_writable_file, write_file
 
-    config = _a465_config(args, "calibrate")
+    config = _config(args)
+    if config.robot is not None and args.validate:
+        raise InputError("--validate runs the A465's paper scenarios: expected no --validate"
+                         " with another arm (its faults are in a family campaign's runs)")
     out = Path(args.out)
     check_writable_file(out)
-    spec = load_spec(args.campaign)
+    spec = load_spec(args.campaign).for_joints(config.n_joints)
     folder = Path(args.campaign_out or Path("results") / "campaigns" / f"{spec.name}-calibration")
     result = calibrate(spec, args.false_alarm_rate, folder, hours=args.hours,
                        confidence=args.confidence, config=config, workers=args.workers,
@@ -307,8 +310,8 @@ def _campaign(args: argparse.Namespace) -> int:
     from .calibrate import load_threshold
     from .campaign import load_spec, run_campaign
 
-    spec = load_spec(args.spec)
-    config = _a465_config(args, "campaign")
+    config = _config(args)
+    spec = load_spec(args.spec).for_joints(config.n_joints)
     if spec.threshold is None:
         from dataclasses import replace
         spec = replace(spec, threshold=load_threshold(args.detector))
@@ -470,6 +473,7 @@ def parser() -> argparse.ArgumentParser:
                      help="processes for the runs (threads for the validation; default: all"
                           " cores)")
     cal.add_argument("--config", metavar="FILE", help="generator config (as for generate)")
+    _robot_arguments(cal)
     cal.add_argument("--out", metavar="FILE", default="detector.json",
                      help="where to write the threshold and its statistics")
     cal.add_argument("--campaign-out", metavar="DIR",
@@ -525,6 +529,7 @@ def parser() -> argparse.ArgumentParser:
     camp.add_argument("--scheduler", metavar="ADDRESS",
                       help="run the chunks on this dask.distributed scheduler instead")
     camp.add_argument("--config", metavar="FILE", help="generator config (as for generate)")
+    _robot_arguments(camp)
     camp.add_argument("--detector", metavar="FILE",
                       help="threshold file from `calibrate` when the spec has no threshold")
     camp.add_argument("--no-progress", action="store_true", help="no progress bar")

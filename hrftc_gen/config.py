@@ -88,6 +88,11 @@ class GeneratorConfig:
             object.__setattr__(self, "control", dataclasses.replace(
                 self.control, tau_max=(TORQUE_LIMIT,) * n))
 
+    def __getstate__(self) -> dict:
+        # A config goes to a campaign's worker processes: without the arm it caches (CasADi's
+        # expressions do not pickle), which the worker builds again.
+        return {name: value for name, value in self.__dict__.items() if name != "_arm"}
+
     @cached_property
     def _arm(self) -> SerialArm:
         if self.robot is None:

@@ -33,7 +33,6 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 from scipy.stats import norm
 
-from .model import N_JOINTS
 
 #: The false-alarm rate the visibility is judged at (per hour of healthy operation), the
 #: sample period and the actuators tested: one test per actuator and sample.
@@ -58,18 +57,18 @@ def _ideal_filter(q: float, r: float, Te: float) -> tuple[np.ndarray, np.ndarray
 
 def information(arm, theta: np.ndarray, tau: np.ndarray, process: np.ndarray,
                 measurement: np.ndarray, Te: float, lengths: list[int]) -> list[np.ndarray]:
-    """F (3 × 3) about unit loss jumps of the three actuators just before the first sample of
+    """F (n × n) about unit loss jumps of the n actuators just before the first sample of
     ``theta`` (L, 3) under the torques ``tau`` (L, 3) applied from it, with the true noise
     levels ``process``, ``measurement`` (L,) in force: one F for each of ``lengths`` (the
     window's first so many samples, each at most L)."""
-    length = len(theta)
-    F = np.zeros((N_JOINTS, N_JOINTS))
+    length, nj = len(theta), arm.n
+    F = np.zeros((nj, nj))
     found = {0: F.copy()}
     if length:
-        D = np.asarray(arm.mass_matrix.map(length)(theta.T)).reshape(N_JOINTS, length, N_JOINTS)
+        D = np.asarray(arm.mass_matrix.map(length)(theta.T)).reshape(nj, length, nj)
         # b(k): columns j = −Te D⁻¹ ej τj, per sample (L, 3 joints, 3 losses).
         b = -Te * np.linalg.inv(D.transpose(1, 0, 2)) * tau[:, None, :]
-        s = np.zeros((N_JOINTS, 2, N_JOINTS))  # per joint: [θ; ω] signature of each loss
+        s = np.zeros((nj, 2, nj))  # per joint: [θ; ω] signature of each loss
         for k in range(length):
             propagate, S_inv = _ideal_filter(float(process[k]), float(measurement[k]), Te)
             if k:
@@ -83,7 +82,7 @@ def information(arm, theta: np.ndarray, tau: np.ndarray, process: np.ndarray,
 def isolated_information(F: np.ndarray, j: int) -> float:
     """1 / (F⁻¹)jj: what F says about loss j with the others unknown (the Schur complement; a
     loss whose actuator never pushed, a zero row, says nothing and is left out)."""
-    others = [i for i in range(N_JOINTS) if i != j and F[i, i] > 1e-12 * max(F.trace(), 1e-300)]
+    others = [i for i in range(len(F)) if i != j and F[i, i] > 1e-12 * max(F.trace(), 1e-300)]
     if not others:
         return float(F[j, j])
     Foo = F[np.ix_(others, others)]
@@ -102,7 +101,7 @@ def fault_excitation(arm, t: np.ndarray, x: np.ndarray, tau: np.ndarray, process
     longest = max(windows.values())
     stop = min(len(t) - 1, k0 + int(round(longest / Te)))
     # The jump acts on the step from x(k0) to x(k0 + 1): measurements k0 + 1 .. k0 + L.
-    theta, torque = x[k0:stop, :N_JOINTS], tau[k0:stop]
+    theta, torque = x[k0:stop, :arm.n], tau[k0:stop]
     noise_q, noise_r = process[k0 + 1:stop + 1], measurement[k0 + 1:stop + 1]
     lengths = [min(stop - k0, int(round(seconds / Te))) for seconds in windows.values()]
     infos = information(arm, theta, torque, noise_q, noise_r, Te, lengths)

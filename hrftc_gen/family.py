@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InputError
-from .model import N_JOINTS, N_STATES
+from .model import N_JOINTS
 from .scenario import (SENSOR_KINDS, Detector, Fault, NoisePhase, Reference, Scenario,
                        SensorEvent)
 from .tomlfile import TableReader
@@ -67,25 +67,25 @@ class ScenarioFamily:
 
     def draw(self, base: Scenario, rng: np.random.Generator, name: str, seed: int) -> Scenario:
         """One scenario of the family on ``base``'s duration, warm-up and filter start."""
-        duration, warmup = base.duration, base.detector.warmup
+        duration, warmup, nj = base.duration, base.detector.warmup, base.joints
         reference = Reference(
-            offset=_floats(rng.uniform(*self.offset, N_JOINTS)),
-            amplitude=_floats(rng.uniform(*self.amplitude, N_JOINTS)),
-            frequency=_floats(rng.uniform(*self.frequency, N_JOINTS)),
-            phase=_floats(rng.uniform(0.0, 2 * np.pi, N_JOINTS)),
+            offset=_floats(rng.uniform(*self.offset, nj)),
+            amplitude=_floats(rng.uniform(*self.amplitude, nj)),
+            frequency=_floats(rng.uniform(*self.frequency, nj)),
+            phase=_floats(rng.uniform(0.0, 2 * np.pi, nj)),
             harmonics=tuple(int(h) for h in rng.integers(self.harmonics[0],
-                                                         self.harmonics[1] + 1, N_JOINTS)))
-        x0 = _floats(rng.uniform(-self.pose, self.pose, N_JOINTS)) + _floats(
-            rng.uniform(-self.speed, self.speed, N_JOINTS))
+                                                         self.harmonics[1] + 1, nj)))
+        x0 = _floats(rng.uniform(-self.pose, self.pose, nj)) + _floats(
+            rng.uniform(-self.speed, self.speed, nj))
         scenario = dataclasses.replace(
             base, name=name, seed=seed, reference=reference, x0=x0,
-            noise=self._noise(rng, duration), faults=self._faults(rng, warmup, duration),
+            noise=self._noise(rng, duration), faults=self._faults(rng, warmup, duration, nj),
             sensors=(), detector=Detector(base.detector.threshold, warmup))
         return self._with_glitches(scenario, rng) if self.glitches[1] else scenario
 
-    def _faults(self, rng, warmup: float, duration: float) -> tuple[Fault, ...]:
+    def _faults(self, rng, warmup: float, duration: float, joints: int) -> tuple[Fault, ...]:
         count = int(rng.integers(self.faults[0], self.faults[1] + 1))
-        actuators = rng.permutation(N_JOINTS)[:count] + 1
+        actuators = rng.permutation(joints)[:count] + 1
         earliest, latest = warmup + self.fault_after, duration - self.fault_before
         faults, previous = [], None
         for actuator in actuators:
@@ -121,7 +121,7 @@ class ScenarioFamily:
         events = []
         for _ in range(count):
             kind = SENSOR_KINDS[int(rng.integers(len(SENSOR_KINDS)))]
-            channel = int(rng.integers(N_STATES)) + 1
+            channel = int(rng.integers(2 * scenario.joints)) + 1
             time = round(float(rng.uniform(scenario.detector.warmup, scenario.duration)), 3)
             length = round(float(rng.uniform(0.001, self.glitch_longest)), 3)
             _, r = scenario.noise_levels(np.array([time]))

@@ -43,6 +43,7 @@ which feels no gravity.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -184,6 +185,16 @@ class Scenario:
     def joints(self) -> int:
         """The arm's joints the scenario is written for (the A465's 3 by default)."""
         return len(self.x0) // 2
+
+    def for_joints(self, joints: int) -> Scenario:
+        """The scenario as a family's base on an arm of ``joints``: its duration, seed, noise,
+        filter start (x̂0 = 0) and detector, the default pose and reference of that size, no
+        fault and no sensor event (a family draws those)."""
+        if joints == self.joints:
+            return self
+        return dataclasses.replace(
+            self, x0=(-0.5,) * 2 * joints, reference=Reference.sized(joints), faults=(),
+            sensors=(), filter=dataclasses.replace(self.filter, x0=(0.0,) * 2 * joints))
 
     def losses(self, t: np.ndarray) -> np.ndarray:
         """True ρ at times ``t``, shape (len(t), n joints)."""

@@ -222,8 +222,27 @@ def test_a_scenario_sized_for_another_arm_is_one_line(tmp_path, capsys):
     assert not (tmp_path / "run").exists()
 
 
-@pytest.mark.parametrize("command", [["soak", "--duration", "1"], ["calibrate"],
-                                     ["campaign", "--spec", "robustness-small"]])
+def test_calibrate_counts_another_arms_healthy_runs(tmp_path):
+    out = tmp_path / "detector.json"
+    assert main(["calibrate", "--robot", str(ROBOTS / "planar2.urdf"), "--hours", "0.1",
+                 "--false-alarm-rate", "1000", "--out", str(out), "--campaign-out",
+                 str(tmp_path / "runs"), "--no-progress"]) == 0
+    result = json.loads(out.read_text())
+    assert result["runs"] == 45 and 0 < result["threshold"] < 1  # 0.1 h of 8 s armed runs
+    assert len(result["by_threshold"]) > 10
+
+
+def test_a_grid_campaign_and_validate_need_the_a465(tmp_path, capsys):
+    robot = ["--robot", str(ROBOTS / "planar2.urdf")]
+    assert main(["campaign", "--spec", "robustness-small", "--out", str(tmp_path / "c")]
+                + robot) == 2
+    assert "written for 3 joints, the arm has 2" in capsys.readouterr().err
+    assert main(["calibrate", "--validate", "5", "--out", str(tmp_path / "d.json")] + robot) == 2
+    assert "--validate runs the A465's paper scenarios" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists() and not (tmp_path / "d.json").exists()
+
+
+@pytest.mark.parametrize("command", [["soak", "--duration", "1"]])
 def test_a_command_that_runs_the_a465_alone_refuses_a_robot(command, tmp_path, capsys):
     shutil.copy(ROBOTS / "planar2.urdf", tmp_path / "arm.urdf")
     (tmp_path / "arm.toml").write_text('[robot]\nurdf = "arm.urdf"\n')
