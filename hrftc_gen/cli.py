@@ -33,7 +33,7 @@ def _a465_config(args: argparse.Namespace, command: str):
     config = _config(args)
     if config.robot is not None:
         raise InputError(f"{args.config}: [robot]: `{command}` runs the A465 only so far;"
-                         " another arm is taken by generate, verify, bench, simulate, calibrate and campaign")
+                         " another arm is taken by every other command")
     return config
 
 
@@ -270,7 +270,7 @@ def _soak(args: argparse.Namespace) -> int:
     from .calibrate import load_threshold
     from .soak import SoakPlan, soak
 
-    config = _a465_config(args, "soak")
+    config = _config(args)
     threshold = load_threshold(args.detector)
     out = _report_file(args)
     engine = engine_for(args.backend, config)
@@ -503,6 +503,7 @@ def parser() -> argparse.ArgumentParser:
     soak_.add_argument("--estimator", choices=("ajukf", "jukf"), default="ajukf")
     soak_.add_argument("--backend", choices=("c", "symbolic"), default="c")
     soak_.add_argument("--config", metavar="FILE", help="generator config (as for generate)")
+    _robot_arguments(soak_)
     soak_.add_argument("--detector", metavar="FILE", help="threshold file from `calibrate`")
     soak_.add_argument("--noise-max", metavar="V", type=_noise_level, default=1e-5,
                        help="largest process and measurement noise variance drawn (default"

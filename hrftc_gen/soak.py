@@ -11,6 +11,7 @@ alarms on healthy actuators.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -18,7 +19,7 @@ import numpy as np
 
 from .config import GeneratorConfig
 from .controller import LOG_OUTPUTS
-from .model import N_JOINTS, N_STATES
+from .model import N_JOINTS
 from .scenario import Fault, NoisePhase, Scenario, SensorEvent, glitched_noise
 from .sim import ClosedLoop, controller_step
 
@@ -45,15 +46,17 @@ class SoakPlan:
     velocity_spikes: bool = True
 
 
-def soak_scenario(duration: float, seed: int, plan: SoakPlan = SoakPlan()) -> Scenario:
+def soak_scenario(duration: float, seed: int, plan: SoakPlan = SoakPlan(),
+                  joints: int = N_JOINTS) -> Scenario:
     """A scenario of ``duration`` s whose faults, noise phases and sensor glitches are drawn from
-    ``seed``: the paper-table2 reference and start, no event in the first 3 s (warm-up)."""
+    ``seed``: the paper-table2 reference and start (their sizes for an arm of ``joints``), no
+    event in the first 3 s (warm-up)."""
     rng = np.random.default_rng([seed, 5])
     faults, noise, sensors = [], [NoisePhase(0.0, 1e-5, 1e-5)], []
-    loss = [0.0] * N_JOINTS
+    loss = [0.0] * joints
     t = 3.0 + rng.exponential(plan.fault_every)
     while t < duration:
-        j = int(rng.integers(N_JOINTS))
+        j = int(rng.integers(joints))
         loss[j] = 0.0 if loss[j] > 0 and rng.random() < 0.5 else float(rng.uniform(*plan.losses))
         faults.append(Fault(j + 1, round(t, 3), loss[j]))
         t += rng.exponential(plan.fault_every)
@@ -70,22 +73,25 @@ def soak_scenario(duration: float, seed: int, plan: SoakPlan = SoakPlan()) -> Sc
         length = round(float(rng.uniform(0.001, plan.glitch_longest)), 3)
         sigma = np.sqrt(levels[max(s for s in levels if s <= t)])
         size = float(plan.spike_sigmas * sigma * rng.choice((-1.0, 1.0))) if kind == "spike" else 0.0
-        channel = int(rng.integers(N_STATES)) + 1
-        if kind == "spike" and not plan.velocity_spikes and channel > N_JOINTS:
-            channel -= N_JOINTS  # the same draws, moved to the joint's angle
+        channel = int(rng.integers(2 * joints)) + 1
+        if kind == "spike" and not plan.velocity_spikes and channel > joints:
+            channel -= joints  # the same draws, moved to the joint's angle
         sensors.append(SensorEvent(kind, channel, round(t, 3), length, size))
         t += rng.exponential(plan.glitch_every)
-    return Scenario(name=f"soak-{seed}", description=f"{duration:g} s of random events",
-                    duration=duration, seed=seed, faults=tuple(faults), noise=tuple(noise),
-                    sensors=tuple(sensors))
+    return dataclasses.replace(
+        Scenario(name=f"soak-{seed}", description=f"{duration:g} s of random events",
+                 duration=duration, seed=seed).for_joints(joints),
+        faults=tuple(faults), noise=tuple(noise), sensors=tuple(sensors))
 
 
 def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, threshold: float,
          law: str = "hrftc", estimator: str = "ajukf", plan: SoakPlan = SoakPlan(),
          chunk: float = 10.0, check_every: int = 100, progress=None) -> dict:
     """Run the soak and return its report (plain values, for JSON)."""
-    scenario = soak_scenario(duration, seed, plan)
+    scenario = soak_scenario(duration, seed, plan, config.n_joints)
     step = controller_step(config, estimator)
+    nj = step.nj
+    nx = 2 * nj
     Te, n = config.discretisation.Te, step.filter.n
     parts = step.offsets()
     loop = ClosedLoop(engine, step, scenario, law, threshold)
@@ -93,10 +99,10 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
     steps = int(round(duration / Te))
     per_chunk = max(1, int(round(chunk / Te)))
     changes = [np.array(sorted({0.0} | {f.time for f in scenario.faults if f.actuator == j + 1}))
-               for j in range(N_JOINTS)]
+               for j in range(nj)]
     noise_changes = np.array(sorted(p.start for p in scenario.noise))
     guards = np.zeros(2)
-    gated, missing = np.zeros(N_STATES, dtype=int), np.zeros(N_STATES, dtype=int)
+    gated, missing = np.zeros(nx, dtype=int), np.zeros(nx, dtype=int)
     nonfinite = 0
     min_eig, max_asym = np.inf, 0.0
     worst_loss, worst_loss_at, judged = 0.0, None, 0  # judged: samples of a settled ρ̂j
@@ -104,20 +110,20 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
     healthy_alarms = 0
     worst_jump, worst_jump_at = 0.0, None  # the largest loss jump on a healthy actuator
     started = time.perf_counter()
-    previous = np.zeros(N_JOINTS)  # ρ̂ at the sample before a chunk
+    previous = np.zeros(nj)  # ρ̂ at the sample before a chunk
     for first in range(0, steps + 1, per_chunk):
         k = np.arange(first, min(first + per_chunk, steps + 1))
         t = k * Te
         refs = scenario.reference.evaluate(t)
         rho = scenario.losses(t)
         q, r = scenario.noise_levels(t)
-        w = np.sqrt(q)[:, None] * rng.standard_normal((len(k), N_STATES))
+        w = np.sqrt(q)[:, None] * rng.standard_normal((len(k), nx))
         v = glitched_noise(scenario.sensors, t,
-                           np.sqrt(r)[:, None] * rng.standard_normal((len(k), N_STATES)))
-        x = np.empty((len(k), N_STATES))
-        rho_hat = np.full((len(k), N_JOINTS), np.nan)
-        alarm = np.zeros((len(k), N_JOINTS), dtype=bool)
-        jumped = np.zeros((len(k), N_JOINTS), dtype=bool)
+                           np.sqrt(r)[:, None] * rng.standard_normal((len(k), nx)))
+        x = np.empty((len(k), nx))
+        rho_hat = np.full((len(k), nj), np.nan)
+        alarm = np.zeros((len(k), nj), dtype=bool)
+        jumped = np.zeros((len(k), nj), dtype=bool)
         for i, ti in enumerate(t):
             x[i], _, out = loop.sample((refs[0][i], refs[1][i], refs[2][i]), rho[i],
                                        w[i] if k[i] < steps else None, v[i])
@@ -138,7 +144,7 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
             jumped[i] = out[LOG_INDEX["jumps"]] > 0.5
         # ρ̂j is judged from SETTLE after the last change of ρj or of the noise, past the warm-up.
         noise_since = noise_changes[np.searchsorted(noise_changes, t + 1e-12, side="right") - 1]
-        for j in range(N_JOINTS):
+        for j in range(nj):
             since = changes[j][np.searchsorted(changes[j], t + 1e-12, side="right") - 1]
             settled = t >= np.maximum(np.maximum(since, noise_since) + SETTLE,
                                       scenario.detector.warmup)
@@ -158,7 +164,7 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
                 worst_jump, worst_jump_at = float(sizes[at]), float(t[at])
         previous = rho_hat[-1].copy()
         tracked = t >= scenario.detector.warmup
-        e = x[tracked, :N_JOINTS] - refs[0][tracked]
+        e = x[tracked, :nj] - refs[0][tracked]
         if e.size:
             worst_tracking = max(worst_tracking, float(np.abs(e).max()))
             squares += float(np.sum(e ** 2))

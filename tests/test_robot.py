@@ -242,13 +242,22 @@ def test_a_grid_campaign_and_validate_need_the_a465(tmp_path, capsys):
     assert not (tmp_path / "c").exists() and not (tmp_path / "d.json").exists()
 
 
-@pytest.mark.parametrize("command", [["soak", "--duration", "1"]])
-def test_a_command_that_runs_the_a465_alone_refuses_a_robot(command, tmp_path, capsys):
+def test_soak_runs_another_arm(capsys):
+    assert main(["soak", "--robot", str(ROBOTS / "planar2.urdf"), "--duration", "6",
+                 "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["nonfinite_samples"] == 0 and report["P"]["positive_definite"]
+    assert len(report["guards"]["gated"]) == 4
+
+
+def test_the_fmus_refuse_another_arm(tmp_path, capsys):
     shutil.copy(ROBOTS / "planar2.urdf", tmp_path / "arm.urdf")
     (tmp_path / "arm.toml").write_text('[robot]\nurdf = "arm.urdf"\n')
-    assert main(command + ["--config", str(tmp_path / "arm.toml")]) == 2
+    assert main(["fmu", "--out", str(tmp_path / "fmus"), "--config",
+                 str(tmp_path / "arm.toml")]) == 2
     message = capsys.readouterr().err.strip()
     assert "runs the A465 only so far" in message and "\n" not in message
+    assert not (tmp_path / "fmus").exists()
 
 
 def test_joint_friction_and_urdf_defaults_are_generated(tmp_path):
