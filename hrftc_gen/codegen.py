@@ -41,7 +41,7 @@ from .estimation import VARIANTS
 from .errors import InputError
 from .files import check_replaceable, replace_folder
 from .registry import Emitted, registry
-from .sx_emit import lanes_c_source, uses_operation
+from .sx_emit import LANE_TANH, lanes_c_source
 
 MANIFEST = "manifest.json"
 MATHS_PREFIX = "hrftc_casadi_"
@@ -253,15 +253,10 @@ def batch_loops(entries: tuple[Emitted, ...]) -> list[dict]:
     return loops
 
 
-def lanes_entries(entries: tuple[Emitted, ...]) -> list[Emitted]:
-    """The steps hrftc_lanes.inc spells: the plant step and every step with a vector loop."""
-    return [e for e in entries if e.name == "plant_step" or has_lanes(e)]
-
-
 def lanes_source(entries: tuple[Emitted, ...]) -> str:
     """hrftc_lanes.inc: the plant step and every step with a vector loop, over HRFTC_LANES runs
     at once."""
-    chosen = lanes_entries(entries)
+    chosen = [e for e in entries if e.name == "plant_step" or has_lanes(e)]
     header = ("/* The batch engine's lane functions (hrftc_gen.sx_emit): CasADi's instruction list"
               " of each step,\n * every instruction over HRFTC_LANES runs; included by"
               " batch_engine.c only. */\n")
@@ -366,9 +361,9 @@ def render(config: GeneratorConfig, precision: str = "double") -> dict[str, byte
     context["max_values"] = max(sizes)
     context["max_args"] = max(max(len(spec["inputs"]), len(spec["outputs"])) for spec in specs.values())
     context["batch_loops"] = batch_loops(entries)
+    lanes = lanes_source(entries)
     # tanh (a URDF joint's smoothed friction) is declared for the lanes only where one uses it
-    context["lanes_tanh"] = any(uses_operation(e.function, ca.OP_TANH)
-                                for e in lanes_entries(entries))
+    context["lanes_tanh"] = LANE_TANH in lanes
     targets = ["hrftc.h", "hrftc_internal.h", "hrftc_common.c", "hrftc_step.c", "hrftc_batch.h",
                "batch_engine.c", "bench_main.c", "example_main.c", "Makefile", "CMakeLists.txt",
                "cortex_m_startup.c", "cortex_m_firmware.c", "cortex_m.ld", "cortex_m_stack.awk"]
@@ -376,7 +371,7 @@ def render(config: GeneratorConfig, precision: str = "double") -> dict[str, byte
         files[target] = env.get_template(f"{target}.j2").render(context)
     files["hrftc_lanes.inc"] = (env.from_string('{% import "util.j2" as util with context %}'
                                                 '{{ util.do_not_edit() }}\n').render(context)
-                                + lanes_source(entries))
+                                + lanes)
     for group, members in groups.items():
         maths_file = f"hrftc_{group}_casadi.inc"
         files[maths_file] = _casadi_source(group, members, precision)

@@ -101,6 +101,10 @@ def numpy_function(f: ca.Function) -> Callable:
     return namespace["evaluate"]
 
 
+#: How the lanes call tanh (a URDF joint's smoothed Coulomb friction, hrftc_gen.urdf), which
+#: batch_engine.c declares only where a step's C uses it.
+LANE_TANH = "hrftc_lane_tanh("
+
 # Spellings over hrftc_lane, a vector of HRFTC_LANES hrftc_real (GCC's vector extension,
 # declared in batch_engine.c with the helpers named here): arithmetic is native; comparisons
 # give masks, turned into 0/1 or used to select; libm's functions are applied lane by lane.
@@ -120,9 +124,7 @@ _C_UNARY = {ca.OP_NEG: "-{0}", ca.OP_SQ: "{0} * {0}", ca.OP_TWICE: "{0} + {0}",
             ca.OP_TAN: "hrftc_lane_tan({0})", ca.OP_SQRT: "hrftc_lane_sqrt({0})",
             ca.OP_EXP: "hrftc_lane_exp({0})", ca.OP_LOG: "hrftc_lane_log({0})",
             ca.OP_FABS: "hrftc_lane_fabs({0})", ca.OP_NOT: "hrftc_lane_bool({0} == hrftc_lane_zero)",
-            # a URDF joint's Coulomb friction, smoothed (hrftc_gen.urdf); declared only where
-            # a step uses it (batch_engine.c: lanes_tanh)
-            ca.OP_TANH: "hrftc_lane_tanh({0})",
+            ca.OP_TANH: LANE_TANH + "{0})",
             ca.OP_INV: "hrftc_lane_one / {0}", ca.OP_ASSIGN: "{0}",
             # CasADi's casadi_sign: -1, 1, or x itself (0 and NaN).
             ca.OP_SIGN: "hrftc_lane_select({0} < hrftc_lane_zero, -hrftc_lane_one,"
@@ -158,12 +160,6 @@ def lanes_c_source(f: ca.Function, name: str) -> str:
     lines += _statements(f, LANES_C)
     lines.append("}")
     return "\n".join(lines) + "\n"
-
-
-def uses_operation(f: ca.Function, op: int) -> bool:
-    """Whether ``f``'s instructions include CasADi operation ``op``."""
-    f = _sx(f)
-    return any(f.instruction_id(k) == op for k in range(f.n_instructions()))
 
 
 def lanes_work_size(f: ca.Function) -> int:
