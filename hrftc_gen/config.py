@@ -28,7 +28,7 @@ import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import lru_cache
 from pathlib import Path
 
 from .contract import TORQUE_LIMIT
@@ -53,13 +53,20 @@ class Robot:
     source: str = "URDF"  # where the text came from, for messages
 
     def arm(self, discretisation: Discretisation) -> SerialArm:
-        from .urdf import UrdfArm
-        return UrdfArm(self.source, self.joints, text=self.description,
-                       discretisation=discretisation)
+        """The arm (built once per robot and discretisation: a config is checked and then
+        built from it, and adam's model and the check of D take a while for six joints)."""
+        return _urdf_arm(self, discretisation)
 
     def as_dict(self) -> dict:
         return {"description": self.description,
                 **({"joints": list(self.joints)} if self.joints else {})}
+
+
+@lru_cache(maxsize=4)
+def _urdf_arm(robot: Robot, discretisation: Discretisation) -> SerialArm:
+    from .urdf import UrdfArm
+    return UrdfArm(robot.source, robot.joints, text=robot.description,
+                   discretisation=discretisation)
 
 
 @dataclass(frozen=True)
@@ -88,25 +95,16 @@ class GeneratorConfig:
             object.__setattr__(self, "control", dataclasses.replace(
                 self.control, tau_max=(TORQUE_LIMIT,) * n))
 
-    def __getstate__(self) -> dict:
-        # A config goes to a campaign's worker processes: without the arm it caches (CasADi's
-        # expressions do not pickle), which the worker builds again.
-        return {name: value for name, value in self.__dict__.items() if name != "_arm"}
+    @property
+    def n_joints(self) -> int:
+        return 3 if self.robot is None else self.plant().n
 
-    @cached_property
-    def _arm(self) -> SerialArm:
+    def plant(self) -> SerialArm:
+        # A URDF's arm is built once per robot and discretisation (Robot.arm); the A465's is
+        # built fresh, as before, so that callers may hold their own.
         if self.robot is None:
             return A465(self.parameters, self.discretisation)
         return self.robot.arm(self.discretisation)
-
-    @property
-    def n_joints(self) -> int:
-        return 3 if self.robot is None else self._arm.n
-
-    def plant(self) -> SerialArm:
-        # A URDF's model is read once per config (adam builds it in seconds); the A465's is
-        # built fresh, as before, so that callers may hold their own.
-        return A465(self.parameters, self.discretisation) if self.robot is None else self._arm
 
     def as_dict(self) -> dict:
         filter_options = {name: value for name, value in dataclasses.asdict(self.filter).items()
