@@ -409,16 +409,40 @@ NOT_FOR_A_ROBOT = [
 def not_measured(quick: bool = False, robot: bool = False) -> list[str]:
     """What this run does not measure, and how to make it: said, not silently left out."""
     if robot:
-        return list(NOT_FOR_A_ROBOT) + ([] if shutil.which("valgrind") else [
-            "instructions per step: valgrind is not installed (apt-get install valgrind)"])
-    missing = ["the -O3 -march=native build: --quick builds -O2 only"] if quick else []
-    if not FILTERPY_INSTALLED:
-        missing.append("the filterpy rows and ratios: filterpy is not installed"
-                       " (pip install '.[bench]')")
+        missing = list(NOT_FOR_A_ROBOT)
+    else:
+        missing = ["the -O3 -march=native build: --quick builds -O2 only"] if quick else []
+        if not FILTERPY_INSTALLED:
+            missing.append("the filterpy rows and ratios: filterpy is not installed"
+                           " (pip install '.[bench]')")
     if shutil.which("valgrind") is None:
         missing.append("instructions per step: valgrind is not installed"
                        " (apt-get install valgrind)")
     return missing
+
+
+#: The steps timed and counted one by one (the struct API's steps are counted too).
+STEP_NAMES = ["plant_step", "ukf_step", "aukf_step", "jukf_step", "ajukf_step"]
+
+
+def c_rows(folder: Path, build: Path, calls: int, trials: int,
+           builds: tuple[str, ...]) -> tuple[list[dict], Path]:
+    """:func:`c_timings` of ``builds``, the -O2 rows with their instructions per call (the
+    same calls quick or not: a count is the code's, not a timing to hurry), and the -O2
+    program (for the footprint)."""
+    entries, program = c_timings(folder, build, calls, trials, builds)
+    instructions = callgrind_instructions(program, STEP_NAMES + ["hrftc_step", "hrftc_step_jukf"],
+                                          INSTRUCTION_CALLS)
+    for entry in entries:
+        if entry["impl"] == "c -O2":
+            entry["instructions"] = (round(instructions[entry["name"]])
+                                     if entry["name"] in instructions else None)
+    return entries, program
+
+
+def least_us(entries: list[dict], name: str, impl: str) -> float:
+    """The least µs per call of ``name`` by ``impl`` among ``entries``."""
+    return next(e["us_min"] for e in entries if e["name"] == name and e["impl"] == impl)
 
 
 def robot_bench(config: GeneratorConfig, quick: bool = False) -> dict:
@@ -426,23 +450,13 @@ def robot_bench(config: GeneratorConfig, quick: bool = False) -> dict:
     step, the footprint, and CasADi's VM beside them (:data:`NOT_FOR_A_ROBOT` says what is
     left out)."""
     calls, trials = (200, 3) if quick else (1000, 11)
-    names = ["plant_step", "ukf_step", "aukf_step", "jukf_step", "ajukf_step"]
     folder = rendered_folder(config)
     with tempfile.TemporaryDirectory(prefix="hrftc-bench-") as scratch:
-        entries, program = c_timings(folder, Path(scratch), calls, trials, ("c -O2",))
-        instructions = callgrind_instructions(program, names + ["hrftc_step", "hrftc_step_jukf"],
-                                              INSTRUCTION_CALLS)
-        for entry in entries:
-            entry["instructions"] = (round(instructions[entry["name"]])
-                                     if entry["name"] in instructions else None)
+        entries, program = c_rows(folder, Path(scratch), calls, trials, ("c -O2",))
         memory = footprint(program)
-    entries += casadi_timings(config, names, 20 if quick else 100, 3 if quick else 5)
-
-    def us(name, impl):
-        return next(e["us_min"] for e in entries if e["name"] == name and e["impl"] == impl)
-
-    ratios = {f"{name}: casadi vm per call / c": us(name, "casadi vm, per call") / us(name, "c -O2")
-              for name in names}
+    entries += casadi_timings(config, STEP_NAMES, 20 if quick else 100, 3 if quick else 5)
+    ratios = {f"{name}: casadi vm per call / c": least_us(entries, name, "casadi vm, per call")
+              / least_us(entries, name, "c -O2") for name in STEP_NAMES}
     arm = config.plant()
     return {"robot": {"name": arm.name, "joints": list(arm.joints), "n": arm.n},
             "entries": entries, "ratios": {k: round(v, 2) for k, v in ratios.items()},
@@ -454,23 +468,15 @@ def bench(config: GeneratorConfig | None = None, quick: bool = False) -> dict:
     if config.robot is not None:
         return robot_bench(config, quick)
     calls, trials = (500, 5) if quick else (2000, 21)
-    names = ["plant_step", "ukf_step", "aukf_step", "jukf_step", "ajukf_step"]
     folder = rendered_folder(config)
     with tempfile.TemporaryDirectory(prefix="hrftc-bench-") as scratch:
         build = Path(scratch)
         # --quick builds the library once less: a build is most of a quick run
-        entries, program = c_timings(folder, build, calls, trials,
-                                     ("c -O2",) if quick else tuple(C_BUILDS))
-        steps = names + ["hrftc_step", "hrftc_step_jukf"]
-        # the same calls quick or not: a count is the code's, not a timing to hurry
-        instructions = callgrind_instructions(program, steps, INSTRUCTION_CALLS)
-        for entry in entries:
-            if entry["impl"] == "c -O2":
-                entry["instructions"] = (round(instructions[entry["name"]])
-                                         if entry["name"] in instructions else None)
+        entries, program = c_rows(folder, build, calls, trials,
+                                  ("c -O2",) if quick else tuple(C_BUILDS))
         memory = footprint(program)
         spread = step_time_spread(folder, build, 1000 if quick else 5000)
-    entries += casadi_timings(config, names, 50 if quick else 200, 3 if quick else 7)
+    entries += casadi_timings(config, STEP_NAMES, 50 if quick else 200, 3 if quick else 7)
     comparators = comparator_timings(config, 20 if quick else 100, 2 if quick else 3)
     entries += comparators
     loop_entries, agreement = closed_loop_timings(config, 2.0 if quick else 10.0)
@@ -478,10 +484,10 @@ def bench(config: GeneratorConfig | None = None, quick: bool = False) -> dict:
     throughput = batch_throughput(config, 32 if quick else 64, 0.25 if quick else 2.0)
 
     def us(name, impl):
-        return next(e["us_min"] for e in entries if e["name"] == name and e["impl"] == impl)
+        return least_us(entries, name, impl)
 
     ratios = {}
-    for name in names:
+    for name in STEP_NAMES:
         ratios[f"{name}: casadi vm per call / c"] = us(name, "casadi vm, per call") / us(name, "c -O2")
         ratios[f"{name}: Function.map / c"] = us(name, "casadi vm, Function.map") / us(name, "c -O2")
     for e in comparators:  # those that ran (filterpy's only where it is installed)
