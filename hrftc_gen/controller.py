@@ -33,7 +33,6 @@ import numpy as np
 from . import contract as accepted
 from .control import LAWS, ControlLaws
 from .estimation import FilterStep, measured_channels
-from .model import N_JOINTS
 
 
 def log_outputs(joints: int) -> tuple[tuple[str, int], ...]:
@@ -49,9 +48,6 @@ def struct_outputs(joints: int) -> tuple[tuple[str, int], ...]:
     """What the C struct ``hrftc_output`` holds: the torque, then the logs."""
     return (("tau", joints),) + log_outputs(joints)
 
-
-#: The A465's (three joints).
-LOG_OUTPUTS = log_outputs(N_JOINTS)
 
 #: rad (angles), rad/s (velocities): ``hrftc_step`` counts its state unusable, and recovers it,
 #: when a measured channel and the reference agree and the estimate contradicts both: farther

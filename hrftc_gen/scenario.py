@@ -70,9 +70,10 @@ class Reference:
     def sized(cls, joints: int) -> Reference:
         """The default reference on an arm of ``joints`` (the A465's three repeated)."""
         d = cls()
-        return cls(offset=(0.0,) * joints, amplitude=tuple(np.resize(d.amplitude, joints)),
-                   frequency=tuple(np.resize(d.frequency, joints)), phase=(0.0,) * joints,
-                   harmonics=(4,) * joints)
+        return cls(offset=(0.0,) * joints,
+                   amplitude=tuple(d.amplitude[j % len(d.amplitude)] for j in range(joints)),
+                   frequency=tuple(d.frequency[j % len(d.frequency)] for j in range(joints)),
+                   phase=(0.0,) * joints, harmonics=(4,) * joints)
 
     def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """θd, θ̇d, θ̈d at times ``t``, each of shape (len(t), n joints).

@@ -62,10 +62,10 @@ def _parse(path: str | Path, text: str):
                          f" ({said[:300] or 'not a URDF'})") from None
 
 
-def _check_tree(path: str | Path, robot) -> None:
+def _check_tree(path: str | Path, robot) -> str:
     """Links and joints each defined once; every joint between two links the URDF defines, not
     a link and itself; each link below at most one joint, and every link reached from the one
-    root (a tree: no loop)."""
+    root (a tree: no loop). Returns the root."""
     for kind, items in (("link", robot.links), ("joint", robot.joints)):
         seen = set()
         for item in items:
@@ -101,6 +101,7 @@ def _check_tree(path: str | Path, robot) -> None:
     if unreached:
         raise InputError(f"{path}: link {unreached[0]!r} is not connected to the root"
                          f" {roots[0]!r} (a loop of joints?): expected a tree")
+    return roots[0]
 
 
 def _finite(values) -> bool:
@@ -140,16 +141,15 @@ def serial_chain(path: str | Path, robot, names: tuple[str, ...] | None) -> tupl
     checked to be one chain of revolute or prismatic joints moving links with inertia. An
     actuated joint without <axis> or <origin> gets URDF's defaults (x, the identity), and its
     axis is made a unit vector (as urdfdom and Pinocchio read it), on ``robot`` itself."""
-    _check_tree(path, robot)
+    root = _check_tree(path, robot)
     joints = {j.name: j for j in robot.joints}
     parent_joint = {j.child: j for j in robot.joints}
     children: dict[str, list] = {}
     for j in robot.joints:
         children.setdefault(j.parent, []).append(j)
-    roots = [link.name for link in robot.links if link.name not in parent_joint]
     named = names is not None
     if not named:
-        names = tuple(j.name for j in _tree_order(roots[0], children) if j.type != "fixed")
+        names = tuple(j.name for j in _tree_order(root, children) if j.type != "fixed")
     missing = [n for n in names if n not in joints]
     if missing:
         shown = ", ".join(repr(n) for n in list(joints)[:20]) + (", ..." if len(joints) > 20 else "")
@@ -283,8 +283,8 @@ class UrdfArm(SerialArm):
         text = read_text(path, "a URDF file") if text is None else text
         robot = _parse(path, text)
         chain = serial_chain(path, robot, tuple(joints) if joints else None)
-        # adam reads the URDF itself: it is given the robot with the defaults filled in and
-        # the axes normalised (the same text when nothing had to be).
+        # adam reads the URDF itself: it is given the robot as serial_chain left it, with the
+        # defaults filled in and the axes normalised.
         text = robot.to_xml_string()
         super().__init__(len(chain), discretisation)
         self.path = Path(path)
