@@ -114,46 +114,61 @@ def test_a_robot_config_that_does_not_fit_is_one_line(tmp_path, toml, message):
 
 PLANAR = (ROBOTS / "planar2.urdf").read_text()
 
+FOUR = UNSEEN.read_text()
+
+#: URDFs the model cannot take, each with what its one-line refusal must say.
 BROKEN = {
-    "a loop": UNSEEN.read_text().replace(
+    "a loop": (FOUR.replace(
         '<joint name="tool_mount" type="fixed"><parent link="d"/>',
         '<joint name="back" type="fixed"><parent link="d"/><child link="b"/></joint>'
-        '<joint name="tool_mount" type="fixed"><parent link="d"/>'),
-    "a joint to a link it does not define": UNSEEN.read_text().replace(
-        '<child link="tool"/>', '<child link="ghost"/>'),
-    "a joint defined twice": UNSEEN.read_text().replace('name="pitch2"', 'name="pitch1"'),
-    "a negative damping": PLANAR.replace('damping="0.3"', 'damping="-0.3"'),
-    "an axis of length 0": UNSEEN.read_text().replace('<axis xyz="0 1 0"/>', '<axis xyz="0 0 0"/>'),
-    "an inertial without inertia": re.sub(r'(<link name="c"><inertial>.*?)<inertia [^>]*/>',
-                                          r"\1", UNSEEN.read_text(), flags=re.DOTALL),
+        '<joint name="tool_mount" type="fixed"><parent link="d"/>'), "hangs below two joints"),
+    "a joint to a link it does not define": (
+        FOUR.replace('<child link="tool"/>', '<child link="ghost"/>'),
+        "names link 'ghost', which the URDF does not define"),
+    "a joint defined twice": (FOUR.replace('name="pitch2"', 'name="pitch1"'),
+                              "joint 'pitch1' is defined twice"),
+    "a negative damping": (PLANAR.replace('damping="0.3"', 'damping="-0.3"'),
+                           "damping -0.3, expected a finite number >= 0"),
+    "an axis of length 0": (FOUR.replace('<axis xyz="0 1 0"/>', '<axis xyz="0 0 0"/>'),
+                            "axis 0 0 0, expected a finite vector of nonzero length"),
+    "an inertial without inertia": (
+        re.sub(r'(<link name="c"><inertial>.*?)<inertia [^>]*/>', r"\1", FOUR, flags=re.DOTALL),
+        "link 'c' has an <inertial> without <inertia>"),
     # a point mass on the elbow's axis: the elbow moves nothing, D(q) is singular
-    "a joint that moves no mass": re.sub(
+    "a joint that moves no mass": (re.sub(
         r'(<link name="fore">\s*<inertial>\s*)<origin [^>]*/>(\s*<mass [^>]*/>\s*)<inertia [^>]*/>',
         r'\1<origin xyz="0 0 0" rpy="0 0 0"/>\2<inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/>',
-        PLANAR),
-    "a tree": UNSEEN.read_text().replace(
-        '<joint name="tool_mount" type="fixed"><parent link="d"/>',
-        '<joint name="side" type="revolute"><parent link="b"/><child link="side"/>'
-        '<axis xyz="1 0 0"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>'
-        '<link name="side"><inertial><mass value="1"/><inertia ixx="1" ixy="0" ixz="0" iyy="1"'
-        ' iyz="0" izz="1"/></inertial></link>'
-        '<joint name="tool_mount" type="fixed"><parent link="d"/>'),
-    "a floating joint": UNSEEN.read_text().replace('name="slide" type="prismatic"',
-                                                   'name="slide" type="floating"'),
-    "a link without inertia": re.sub(r'<link name="c">.*?</link>', '<link name="c"/>',
-                                     UNSEEN.read_text(), flags=re.DOTALL),
+        PLANAR), "the mass matrix D(q) is singular"),
+    "a tree": (FOUR.replace(
+        '</robot>', '<link name="e"><inertial><mass value="1"/><inertia ixx="1" ixy="0" ixz="0"'
+        ' iyy="1" iyz="0" izz="1"/></inertial></link><joint name="side" type="revolute">'
+        '<parent link="a"/><child link="e"/><axis xyz="1 0 0"/><limit lower="-1" upper="1"'
+        ' effort="1" velocity="1"/></joint></robot>'), "not a serial chain"),
+    "a floating joint": (FOUR.replace('name="slide" type="prismatic"',
+                                      'name="slide" type="floating"'), "joint 'slide' is floating"),
+    "a planar joint": (FOUR.replace('name="slide" type="prismatic"', 'name="slide" type="planar"'),
+                       "joint 'slide' is planar"),
+    "a prismatic joint with a rotated origin": (
+        FOUR.replace('<origin xyz="0.3 0 0" rpy="0 0 0"/><axis xyz="0.8 0 0.6"/>',
+                     '<origin xyz="0.3 0 0" rpy="0 0.4 0"/><axis xyz="0.8 0 0.6"/>'),
+        "prismatic joint 'slide' has a rotated origin"),
+    "a link without inertia": (re.sub(r'<link name="c">.*?</link>', '<link name="c"/>', FOUR,
+                                      flags=re.DOTALL), "link 'c'"),
+    "not XML": ("<robot name='x'><link", "expected a URDF"),
 }
 
 
 @pytest.mark.parametrize("case", sorted(BROKEN))
 def test_generate_refuses_a_urdf_the_model_cannot_take(case, tmp_path, capsys):
+    text, expected = BROKEN[case]
     urdf = tmp_path / "broken.urdf"
-    assert BROKEN[case] not in (PLANAR, UNSEEN.read_text())  # the case's edit took
-    urdf.write_text(BROKEN[case])
+    assert text not in (PLANAR, FOUR)  # the case's edit took
+    urdf.write_text(text)
     out = tmp_path / "out"
     assert main(["generate", "--robot", str(urdf), "--out", str(out)]) == 2
     message = capsys.readouterr().err.strip()
     assert message.count("\n") == 0 and "broken.urdf" in message, message
+    assert expected in message, message
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["broken.urdf"]
 
 
@@ -298,3 +313,14 @@ def test_an_empty_robot_table_is_refused(tmp_path):
     (tmp_path / "arm.toml").write_text("[robot]\n")
     with pytest.raises(InputError, match="robot: expected one of urdf"):
         load_config(tmp_path / "arm.toml")
+
+
+def test_unknown_joint_and_missing_file(tmp_path):
+    from hrftc_gen.urdf import UrdfArm
+
+    with pytest.raises(InputError, match="no joint named 'wrist'"):
+        UrdfArm(UNSEEN, joints=("yaw", "wrist"))
+    with pytest.raises(InputError, match="does not hang below"):
+        UrdfArm(UNSEEN, joints=("pitch2", "pitch1"))
+    with pytest.raises(InputError, match="no such file"):
+        UrdfArm(tmp_path / "absent.urdf")

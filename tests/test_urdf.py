@@ -10,7 +10,6 @@ import pytest
 pytest.importorskip("adam", reason="adam-robotics (the urdf extra) is not installed")
 pin = pytest.importorskip("pinocchio", reason="Pinocchio is not installed (pip install '.[oracle]')")
 
-from hrftc_gen.errors import InputError  # noqa: E402
 from hrftc_gen.urdf import GRAVITY, UrdfArm  # noqa: E402
 
 ROBOTS = Path(__file__).resolve().parents[1] / "hrftc_gen" / "robots"
@@ -93,45 +92,3 @@ def test_a_chosen_chain_holds_the_other_joints_fixed(tmp_path):
     path.write_text(FOUR_JOINTS)
     arm = UrdfArm(path, joints=("pitch1", "pitch2"))
     assert arm.n == 2 and arm.joints == ("pitch1", "pitch2")
-
-
-BROKEN = {
-    "branch": (FOUR_JOINTS.replace(
-        '</robot>', '<link name="e"><inertial><mass value="1"/><inertia ixx="1" ixy="0" ixz="0"'
-        ' iyy="1" iyz="0" izz="1"/></inertial></link><joint name="side" type="revolute">'
-        '<parent link="a"/><child link="e"/><axis xyz="1 0 0"/><limit lower="-1" upper="1"'
-        ' effort="1" velocity="1"/></joint></robot>'), "not a serial chain"),
-    "floating": (FOUR_JOINTS.replace('name="slide" type="prismatic"',
-                                     'name="slide" type="floating"'), "joint 'slide' is floating"),
-    "planar": (FOUR_JOINTS.replace('name="slide" type="prismatic"', 'name="slide" type="planar"'),
-               "joint 'slide' is planar"),
-    "rotated slide": (FOUR_JOINTS.replace('<origin xyz="0.3 0 0" rpy="0 0 0"/><axis xyz="0.8 0 0.6"/>',
-                                          '<origin xyz="0.3 0 0" rpy="0 0.4 0"/><axis xyz="0.8 0 0.6"/>'),
-                      "prismatic joint 'slide' has a rotated origin"),
-    "no inertia": (FOUR_JOINTS.replace(
-        '<link name="c"><inertial><origin xyz="0.15 0 -0.01" rpy="0 0 0"/><mass value="1.3"/>\n'
-        '    <inertia ixx="0.002" ixy="0" ixz="0" iyy="0.02" iyz="0.0001" izz="0.021"/></inertial></link>',
-        '<link name="c"/>'), "link 'c'"),
-    "not xml": ("<robot name='x'><link", "expected a URDF"),
-}
-
-
-@pytest.mark.parametrize("case", sorted(BROKEN))
-def test_a_urdf_the_model_cannot_take_is_one_line(case, tmp_path):
-    text, message = BROKEN[case]
-    path = tmp_path / "broken.urdf"
-    path.write_text(text)
-    with pytest.raises(InputError) as error:
-        UrdfArm(path)
-    assert message in str(error.value) and "\n" not in str(error.value)
-
-
-def test_unknown_joint_and_missing_file(tmp_path):
-    path = tmp_path / "unseen4.urdf"
-    path.write_text(FOUR_JOINTS)
-    with pytest.raises(InputError, match="no joint named 'wrist'"):
-        UrdfArm(path, joints=("yaw", "wrist"))
-    with pytest.raises(InputError, match="does not hang below"):
-        UrdfArm(path, joints=("pitch2", "pitch1"))
-    with pytest.raises(InputError, match="no such file"):
-        UrdfArm(tmp_path / "absent.urdf")
