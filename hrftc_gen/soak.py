@@ -90,7 +90,8 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
     step = controller_step(config, estimator)
     nj = step.nj
     nx = 2 * nj
-    at = {name: i + 2 for i, (name, _) in enumerate(step.log_outputs)}  # in the step's outputs
+    # where each log lies in the step's outputs (after the next state and the torque)
+    output_at = {name: i + 2 for i, (name, _) in enumerate(step.log_outputs)}
     Te, n = config.discretisation.Te, step.filter.n
     parts = step.offsets()
     loop = ClosedLoop(engine, step, scenario, law, threshold)
@@ -130,17 +131,17 @@ def soak(engine, config: GeneratorConfig, duration: float, seed: int, *, thresho
             if not (np.all(np.isfinite(state)) and np.all(np.isfinite(out[1]))):
                 nonfinite += 1
                 continue
-            guards += out[at["guards"]]
-            flags = out[at["gated"]]
+            guards += out[output_at["guards"]]
+            flags = out[output_at["gated"]]
             gated += flags == 1
             missing += flags == 2
             if k[i] % check_every == 0:
                 P = state[parts["P"]].reshape(n, n, order="F")
                 max_asym = max(max_asym, float(np.abs(P - P.T).max() / np.abs(P).max()))
                 min_eig = min(min_eig, float(np.linalg.eigvalsh(0.5 * (P + P.T))[0]))
-            rho_hat[i] = out[at["rho_hat"]]
-            alarm[i] = out[at["alarm"]] > 0.5
-            jumped[i] = out[at["jumps"]] > 0.5
+            rho_hat[i] = out[output_at["rho_hat"]]
+            alarm[i] = out[output_at["alarm"]] > 0.5
+            jumped[i] = out[output_at["jumps"]] > 0.5
         # ρ̂j is judged from SETTLE after the last change of ρj or of the noise, past the warm-up.
         noise_since = noise_changes[np.searchsorted(noise_changes, t + 1e-12, side="right") - 1]
         for j in range(nj):
