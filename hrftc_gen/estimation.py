@@ -121,12 +121,24 @@ class FilterOptions:
     jump_drift_p: float = _option(1e-3, 0.0, 1.0, low_open=True)
     # share of a hypothesis's statistic its drift test allows beyond chance
     jump_mismatch: float = _option(0.3, 0.0, 10.0)
+    # What tells a window's jump from a change of the noise: "drift", the angles' and the
+    # block's velocities' summed innovations less their part along the signature (at
+    # jump_drift_p, with jump_mismatch), or "angles", the angles' summed innovations alone, at
+    # jump_angle_p (a loss does not move them; a change of the noise does)
+    jump_witness: str = _option("drift", choices=("drift", "angles"))
+    # level at which a window's summed angle innovations are not white ("angles")
+    jump_angle_p: float = _option(0.2, 0.0, 1.0, low_open=True)
     witness_fast: float = _option(0.7, 0.0, 0.9999)   # memory of the angles' fast NIS average
     witness_slow: float = _option(0.98, 0.0, 0.9999)  # ... and of the slow one, the noise scale
     witness_bound: float = _option(3.0, 1.0, 1e6)   # fast / slow above which the test holds off
     witness_limit: float = _option(2.0, 1.0, 1e6)   # ... and the slow average above which it does
     witness_lag: float = _option(0.3, 0.0, 1.0)     # ... and the angles' lag-one correlation
     witness_release: float = _option(20.0, 0.0, 1e9)  # quiet samples before the test resumes
+    # The angles' lag-one correlation beyond ±witness_lag restarts the noise moments too: the
+    # innovations of a filter whose Q̂ lags a fall of the noise alternate (it over-corrects),
+    # those of one whose R̂ is too large drift, and the moments' long memory would take
+    # seconds to follow.
+    witness_lag_restarts: bool = _option(False)
     # the residual is ρ̂ less this many standard deviations
     residual_sigmas: float = _option(3.0, 0.0, 100.0)
     # median angle-channel NIS above which the gate's bound is scaled
@@ -672,7 +684,9 @@ class FilterStep:
         alert = ca.logic_or(ca.logic_or(jumped, slow > o.witness_limit), lag > o.witness_lag)
         # The hold lasts until the witnesses have been quiet for ``witness_release`` samples.
         left = ca.if_else(alert, o.witness_release, ca.fmax(0, memory["witness"][3] - 1))
-        return {"hold": left > 0, "changed": jumped, "scale": ca.fmax(1, slow), "fast": fast,
+        changed = (ca.logic_or(jumped, ca.fabs(lag) > o.witness_lag) if o.witness_lag_restarts
+                   else jumped)
+        return {"hold": left > 0, "changed": changed, "scale": ca.fmax(1, slow), "fast": fast,
                 "z": z,
                 "memory": ca.vertcat(fast, slow, lag, left, ca.if_else(used_angles, z, 0))}
 
@@ -711,7 +725,10 @@ class FilterStep:
         nothing else, a noise the filter underestimates drifts every channel, so |D|² less the
         part along S must be χ²(3 + m − |A|) within ``jump_drift_p`` and a share
         ``jump_mismatch`` of eA (the fresh-jump signature is an approximation: a loss leaves a
-        trace of its size).
+        trace of its size). With ``jump_witness = "angles"`` the angles alone witness the
+        window, without the allowance: a loss does not move them, a change of the noise moves
+        them as much as the velocities, so their sums must be χ²(n) within ``jump_angle_p``
+        (the same test for every set of the window, and the velocities' sums are not kept).
 
         *Decided.* A block's best answer above ``jump_threshold`` is proposed; it is made when it
         has been proposed ``jump_confirm`` samples in a row (a single sample cannot tell a loss
@@ -775,6 +792,7 @@ class FilterStep:
                     added = {"G": part * g, "J": part * part * ca.vec(I), "angles": part * z_angles,
                              "velocities": part * z, "S": part * ca.vec(W),
                              "weight": part * part * (1 - hold)}
+                    added = {name: added[name] for name, _ in self.window_parts(m)[2:]}
                     summed = {name: ca.if_else(restart, value, memo[name] + value)
                               for name, value in added.items()}
                     kept = {"level": level, "unseen": unseen, **summed}
@@ -818,9 +836,13 @@ class FilterStep:
         actuators)."""
         o, nj = self.options, self.nj
         G, J = sums["G"], ca.reshape(sums["J"], m, m)
-        angles, z_sum, weight = sums["angles"], sums["velocities"], sums["weight"]
-        S = ca.reshape(sums["S"], m, m)
-        drift_total = ca.sumsqr(angles) + ca.sumsqr(z_sum)
+        angles, weight = sums["angles"], sums["weight"]
+        drifting = o.jump_witness == "drift"
+        if drifting:
+            z_sum, S = sums["velocities"], ca.reshape(sums["S"], m, m)
+            drift_total = ca.sumsqr(angles) + ca.sumsqr(z_sum)
+        else:  # the angles alone: the same for every set of the window
+            quiet_angles = ca.sumsqr(angles) <= weight * chi2.isf(o.jump_angle_p, nj)
         fits = {}
         for A in sets:
             idx = list(A)
@@ -830,7 +852,8 @@ class FilterStep:
                 explained = G[i] * sizes
                 variances = [1 / (J[i, i] + 1e-300)]
                 sizes = [sizes]
-                along = ca.dot(S[:, i], z_sum) ** 2 / (ca.sumsqr(S[:, i]) + 1e-300)
+                if drifting:
+                    along = ca.dot(S[:, i], z_sum) ** 2 / (ca.sumsqr(S[:, i]) + 1e-300)
             else:
                 a, b = idx
                 det = J[a, a] * J[b, b] - J[a, b] ** 2 + 1e-300
@@ -838,13 +861,17 @@ class FilterStep:
                          (J[a, a] * G[b] - J[a, b] * G[a]) / det]
                 explained = G[a] * sizes[0] + G[b] * sizes[1]
                 variances = [J[b, b] / det, J[a, a] / det]
-                M = S[:, idx].T @ S[:, idx]
-                c = S[:, idx].T @ z_sum
-                det_M = M[0, 0] * M[1, 1] - M[0, 1] ** 2 + 1e-300
-                along = (M[1, 1] * c[0] ** 2 - 2 * M[0, 1] * c[0] * c[1]
-                         + M[0, 0] * c[1] ** 2) / det_M
-            white = weight * chi2.isf(o.jump_drift_p, nj + m - len(idx))
-            quiet = drift_total - along <= white + o.jump_mismatch * explained
+                if drifting:
+                    M = S[:, idx].T @ S[:, idx]
+                    c = S[:, idx].T @ z_sum
+                    det_M = M[0, 0] * M[1, 1] - M[0, 1] ** 2 + 1e-300
+                    along = (M[1, 1] * c[0] ** 2 - 2 * M[0, 1] * c[0] * c[1]
+                             + M[0, 0] * c[1] ** 2) / det_M
+            if drifting:
+                white = weight * chi2.isf(o.jump_drift_p, nj + m - len(idx))
+                quiet = drift_total - along <= white + o.jump_mismatch * explained
+            else:
+                quiet = quiet_angles
             jumps, variance = ca.SX.zeros(nj), ca.SX.zeros(nj)
             for row, i in enumerate(idx):
                 jumps[block[i]], variance[block[i]] = sizes[row], variances[row]
@@ -903,10 +930,12 @@ class FilterStep:
 
     def window_parts(self, m: int) -> tuple[tuple[str, int], ...]:
         """The memory of one loss-jump window of a block of m actuators, in order: the CUSUM
-        level, the part of its jump not yet shown, G, J, the angles' sums, the velocities',
-        the signature's direction S and Σ c²."""
+        level, the part of its jump not yet shown, G, J, the angles' sums, the velocities'
+        and the signature's direction S (the drift test's: ``jump_witness = "drift"``), and
+        Σ c²."""
+        drift = (("velocities", m), ("S", m * m)) if self.options.jump_witness == "drift" else ()
         return (("level", 1), ("unseen", 1), ("G", m), ("J", m * m), ("angles", self.nj),
-                ("velocities", m), ("S", m * m), ("weight", 1))
+                *drift, ("weight", 1))
 
     def window_size(self, m: int) -> int:
         return sum(size for _, size in self.window_parts(m))

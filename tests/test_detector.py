@@ -2,7 +2,9 @@
 computation, the rate bounds, the randomised family, and the loss-jump test on coupled and
 simultaneous faults and on a change of the noise."""
 
+import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,6 +12,8 @@ from scipy.linalg import solve_discrete_are
 
 from hrftc_gen.calibrate import load_threshold, rate_bound
 from hrftc_gen.campaign import load_spec, rate_upper_bound
+from hrftc_gen.config import load_config
+from hrftc_gen.estimation import filter_step
 from hrftc_gen.excitation import VISIBLE, fault_excitation, information, isolated_information
 from hrftc_gen.scenario import Fault, NoisePhase, load_scenario
 from hrftc_gen.sim import actuator_outcomes, simulate_closed_loop
@@ -132,3 +136,56 @@ def test_a_rise_of_the_noise_is_no_loss(c_engine, default_config):
         outcomes = _closed_loop(c_engine, default_config, replace(base, seed=1000 + seed))
         alarms += sum(false for *_, false in outcomes)
     assert alarms == 0
+
+
+ANGLE_WITNESS = Path(__file__).resolve().parents[1] / "hrftc_gen" / "configs"
+
+
+@pytest.fixture(scope="module")
+def angle_witness():
+    """The packaged opt-in configuration whose loss-jump windows the angles witness, its
+    calibrated threshold, and its generated C."""
+    from hrftc_gen.backends import CBackend
+    config = load_config(ANGLE_WITNESS / "angle-witness.toml")
+    threshold = load_threshold(ANGLE_WITNESS / "angle-witness-detector.json")
+    return config, threshold, CBackend(config)
+
+
+def test_the_angle_witness_config_is_the_one_its_threshold_was_calibrated_for(angle_witness):
+    config, _, _ = angle_witness
+    record = json.loads((ANGLE_WITNESS / "angle-witness-detector.json").read_text())
+    assert record["generator_config_sha256"] == config.sha256()
+    assert record["campaign"] == "generalisation-healthy-tuning"  # the tuning seeds
+    drift = filter_step(config.plant(), "ajukf", replace(config.filter, jump_witness="drift"))
+    angles = filter_step(config.plant(), "ajukf", config.filter)
+    # the velocities' sums and the signature's direction are the drift test's alone
+    assert [name for name, _ in drift.window_parts(2)] == [
+        "level", "unseen", "G", "J", "angles", "velocities", "S", "weight"]
+    assert [name for name, _ in angles.window_parts(2)] == [
+        "level", "unseen", "G", "J", "angles", "weight"]
+    assert angles.n_stats == drift.n_stats - sum(m + m * m for m, _ in drift.window_starts)
+
+
+def test_with_the_angles_as_witnesses_a_rise_of_the_noise_is_no_loss_and_faults_are_found(
+        angle_witness):
+    """The issue's noise rise on a healthy arm, and the coupled and decoupled faults of the
+    test above, under the angle witness and its own threshold."""
+    config, threshold, engine = angle_witness
+
+    def outcomes(scenario):
+        truth, estimates, log = simulate_closed_loop(engine, config, scenario, "hrftc", "ajukf",
+                                                     threshold)
+        return actuator_outcomes(scenario, truth.t, log.alarm, estimates.x_hat)
+
+    rise = replace(load_scenario("paper-table2"), faults=(),
+                   noise=(NoisePhase(0.0, 1e-9, 1e-5), NoisePhase(4.0, 1e-5, 1e-4),
+                          NoisePhase(7.0, 1e-9, 1e-5)))
+    for seed in range(4):
+        assert not any(false for *_, false in outcomes(replace(rise, seed=1000 + seed)))
+    for faults in ((Fault(2, 3.0, 0.5), Fault(3, 3.0, 0.4)), (Fault(1, 3.0, 0.7), Fault(3, 3.0, 0.7))):
+        scenario = replace(load_scenario("paper-table2"), duration=6.0, faults=faults, seed=11)
+        for fault, detected, estimate, false_alarm in outcomes(scenario):
+            assert not false_alarm
+            if fault is not None:
+                assert detected is not None and detected - fault.time <= 0.05, (fault, detected)
+                assert abs(estimate - fault.loss) <= 0.01, (fault, estimate)
