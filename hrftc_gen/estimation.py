@@ -127,7 +127,7 @@ class FilterOptions:
     # jump_angle_p (a loss does not move them; a change of the noise does)
     jump_witness: str = _option("drift", choices=("drift", "angles"))
     # level at which a window's summed angle innovations are not white ("angles")
-    jump_angle_p: float = _option(0.2, 0.0, 1.0, low_open=True)
+    jump_angle_p: float = _option(0.2, 0.0, 0.999, low_open=True)
     witness_fast: float = _option(0.7, 0.0, 0.9999)   # memory of the angles' fast NIS average
     witness_slow: float = _option(0.98, 0.0, 0.9999)  # ... and of the slow one, the noise scale
     witness_bound: float = _option(3.0, 1.0, 1e6)   # fast / slow above which the test holds off

@@ -6,6 +6,7 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import pytest
 from scipy.linalg import solve_discrete_are
@@ -189,3 +190,44 @@ def test_with_the_angles_as_witnesses_a_rise_of_the_noise_is_no_loss_and_faults_
             if fault is not None:
                 assert detected is not None and detected - fault.time <= 0.05, (fault, detected)
                 assert abs(estimate - fault.loss) <= 0.01, (fault, estimate)
+
+
+def test_the_angle_witness_refuses_a_window_whose_angles_drift_with_its_jump(default_config):
+    """A window of joint 1 at the sizes of a replayed false jump after a rise of Q (statistic
+    39, weight Σc² 2.73): with white angle sums the jump stands, with the angles' χ² at 15.9
+    per unit weight (inside the drift test's 16.3 at 1e-3) it is refused."""
+    options = replace(default_config.filter, jump_witness="angles")
+    step = filter_step(default_config.plant(), "ajukf", options)
+    parts = step.window_parts(1)[2:]
+    assert [name for name, _ in parts] == ["G", "J", "angles", "weight"]
+    sums = {name: ca.SX.sym(name, size) for name, size in parts}
+    score, ok, jumps, _ = step._window_answer(sums, 1, [(0,)], (0,), ca.SX.zeros(3))
+    answer = ca.Function("answer", list(sums.values()), [score, ok, jumps])
+    weight, size = 2.73, 0.3
+    J = 39 / size ** 2
+    for angles, accepted in (([1.0, -1.0, 0.5], 1), ([5.0, 3.0, 2.95], 0)):
+        assert sum(a * a for a in angles) / weight < 16.3
+        got_score, got_ok, got_jumps = answer(size * J, J, angles, weight)
+        assert float(got_score) == pytest.approx(39) and float(got_jumps[0]) == pytest.approx(size)
+        assert float(got_ok) == accepted, angles
+
+
+@pytest.mark.parametrize("restarts", [False, True])
+def test_alternating_angle_innovations_restart_the_noise_moments_when_asked(default_config,
+                                                                            restarts):
+    options = replace(default_config.filter, witness_lag_restarts=restarts)
+    step = filter_step(default_config.plant(), "ajukf", options)
+    stats, used = ca.SX.sym("stats", step.n_stats), ca.SX.sym("used", 6)
+    xi, Pyy = ca.SX.sym("xi", 6), ca.SX.sym("Pyy", 6, 6)
+    witness = step._witness(step.split_stats(stats), used, xi, Pyy)
+    changed = ca.Function("changed", [stats, used, xi, Pyy], [witness["changed"]])
+    layout = dict(step.stats_layout)
+    memory = {name: np.zeros(size) for name, size in layout.items()}
+    memory["witness"] = np.array([1.0, 1.0, -0.5, 0.0])  # fast, slow, lag −0.5, no hold
+    memory["witness_last"] = np.ones(3)
+    flip = np.r_[-np.ones(3), np.zeros(3)]  # each angle innovation the opposite of the last
+    state = np.hstack([memory[name] for name in layout])
+    assert float(changed(state, np.ones(6), flip, np.eye(6))) == float(restarts)
+    memory["witness"][2] = 0.0  # white: no restart either way
+    state = np.hstack([memory[name] for name in layout])
+    assert float(changed(state, np.ones(6), flip, np.eye(6))) == 0.0
