@@ -100,6 +100,7 @@ class ControllerStep:
     @cached_property
     def layout(self) -> tuple[Field, ...]:
         n, order, nj, m = self.filter.n, self.laws.hinf.order, self.nj, self.filter.nx
+        sigmas = f"{self.filter.options.residual_sigmas:g}"
         return (
             Field("x_hat", n, "filter estimate [theta; omega; rho]"),
             Field("P", n * n, "its covariance, column-major"),
@@ -115,7 +116,8 @@ class ControllerStep:
             Field("held", nj, "held residuals the switch reads"),
             Field("rejoin", 3 * nj,
                   "re-join of the reference after a jump of the estimate: error, rate, time"),
-            Field("threshold", 1, "detection threshold on the residual (rho_hat_j less 3 sd)"),
+            Field("threshold", 1,
+                  f"detection threshold on the residual (rho_hat_j less {sigmas} sd)"),
             Field("warmup", 1, "s: no alarm before this time"),
             Field("law", 1, "0 hrftc, 1 hinf, 2 ntsm-ftc, 3 smc-ftc"),
             Field("start", 3, "P0, Q0, R0 of init: what a recovery restarts the filter from"),

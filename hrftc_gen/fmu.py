@@ -96,9 +96,10 @@ STATE_UNITS = ("rad",) * N_JOINTS + ("rad/s",) * N_JOINTS
 STATE_RANGES = (ANGLES,) * N_JOINTS + (VELOCITIES,) * N_JOINTS
 
 
-def controller_fmu(starts: dict) -> Fmu:
+def controller_fmu(starts: dict, residual_sigmas: float = 3.0) -> Fmu:
     """The controller's variables; ``starts`` the parameters' start values (the packaged
-    scenarios' filter start, the packaged threshold and warm-up)."""
+    scenarios' filter start, the packaged threshold and warm-up), ``residual_sigmas`` the
+    filter's (what the residual is less)."""
     return Fmu(
         "controller", "hrftc_controller", "HRFTC controller (AJUKF filter)",
         "Hybrid robust fault-tolerant control of the A465 arm: AJUKF, fault detector, fuzzy"
@@ -123,7 +124,7 @@ def controller_fmu(starts: dict) -> Fmu:
          Part("R0", "R0", 1, "Real", "parameter", "initial measurement noise estimate R0 I",
               start=(starts["R0"],), ranges=(INITIAL_MEASUREMENT_NOISE,)),
          Part("THRESHOLD", "threshold", 1, "Real", "parameter",
-              "detection threshold on the residual (loss estimate less 3 sd)",
+              f"detection threshold on the residual (loss estimate less {residual_sigmas:g} sd)",
               start=(starts["threshold"],), ranges=(THRESHOLD,)),
          Part("WARMUP", "warmup", 1, "Real", "parameter", "no alarm before this time", ("s",),
               (starts["warmup"],), (WARMUP,)),
@@ -137,7 +138,7 @@ def controller_fmu(starts: dict) -> Fmu:
          Part("RHO_HAT", "rho_hat", N_JOINTS, "Real", "output",
               "estimated loss of effectiveness of actuator {j}"),
          Part("RESIDUAL", "residual", N_JOINTS, "Real", "output",
-              "residual of actuator {j} (loss estimate less 3 sd)"),
+              f"residual of actuator {{j}} (loss estimate less {residual_sigmas:g} sd)"),
          Part("PHI1", "phi1", 1, "Real", "output", "switch weight of the H-infinity law"),
          Part("ALARM", "alarm", N_JOINTS, "Boolean", "output", "fault alarm on actuator {j}"),
          Part("ACTIVE_LAW", "active_law", 1, "Integer", "output",
@@ -333,7 +334,7 @@ def build_fmus(config: GeneratorConfig, out_dir: str | Path, starts: dict,
     headers = fmi_headers()
     library = render(config, precision)
     archives = {}
-    for fmu in (controller_fmu(starts), plant_fmu(starts)):
+    for fmu in (controller_fmu(starts, config.filter.residual_sigmas), plant_fmu(starts)):
         files = render_fmu(fmu, library, headers, config, precision)
         files[f"binaries/linux64/{fmu.identifier}.so"] = compile_binary(fmu, files)
         archives[f"{fmu.identifier}.fmu"] = _zipped(files)

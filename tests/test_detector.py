@@ -165,6 +165,15 @@ def test_the_angle_witness_config_is_the_one_its_threshold_was_calibrated_for(an
     assert [name for name, _ in angles.window_parts(2)] == [
         "level", "unseen", "G", "J", "angles", "weight"]
     assert angles.n_stats == drift.n_stats - sum(m + m * m for m, _ in drift.window_starts)
+    # the C API's and the FMU's words for the residual follow the config's five deviations
+    from hrftc_gen.fmu import controller_fmu
+    from hrftc_gen.sim import controller_step
+    layout = {field.name: field.doc for field in controller_step(config, "ajukf").layout}
+    assert "rho_hat_j less 5 sd" in layout["threshold"]
+    starts = {"x_hat0": [0.0] * 6, "P0": 10.0, "Q0": 1e-10, "R0": 0.01, "threshold": 0.03,
+              "warmup": 2.0}
+    parts = {part.name: part.description for part in controller_fmu(starts, 5.0).parts}
+    assert "less 5 sd" in parts["threshold"] and "less 5 sd" in parts["residual"]
 
 
 def test_with_the_angles_as_witnesses_a_rise_of_the_noise_is_no_loss_and_faults_are_found(
