@@ -836,13 +836,7 @@ class FilterStep:
         actuators)."""
         o, nj = self.options, self.nj
         G, J = sums["G"], ca.reshape(sums["J"], m, m)
-        angles, weight = sums["angles"], sums["weight"]
-        drifting = o.jump_witness == "drift"
-        if drifting:
-            z_sum, S = sums["velocities"], ca.reshape(sums["S"], m, m)
-            drift_total = ca.sumsqr(angles) + ca.sumsqr(z_sum)
-        else:  # the angles alone: the same for every set of the window
-            quiet_angles = ca.sumsqr(angles) <= weight * chi2.isf(o.jump_angle_p, nj)
+        witnessed = self._window_witness(sums, m)
         fits = {}
         for A in sets:
             idx = list(A)
@@ -852,8 +846,6 @@ class FilterStep:
                 explained = G[i] * sizes
                 variances = [1 / (J[i, i] + 1e-300)]
                 sizes = [sizes]
-                if drifting:
-                    along = ca.dot(S[:, i], z_sum) ** 2 / (ca.sumsqr(S[:, i]) + 1e-300)
             else:
                 a, b = idx
                 det = J[a, a] * J[b, b] - J[a, b] ** 2 + 1e-300
@@ -861,21 +853,11 @@ class FilterStep:
                          (J[a, a] * G[b] - J[a, b] * G[a]) / det]
                 explained = G[a] * sizes[0] + G[b] * sizes[1]
                 variances = [J[b, b] / det, J[a, a] / det]
-                if drifting:
-                    M = S[:, idx].T @ S[:, idx]
-                    c = S[:, idx].T @ z_sum
-                    det_M = M[0, 0] * M[1, 1] - M[0, 1] ** 2 + 1e-300
-                    along = (M[1, 1] * c[0] ** 2 - 2 * M[0, 1] * c[0] * c[1]
-                             + M[0, 0] * c[1] ** 2) / det_M
-            if drifting:
-                white = weight * chi2.isf(o.jump_drift_p, nj + m - len(idx))
-                quiet = drift_total - along <= white + o.jump_mismatch * explained
-            else:
-                quiet = quiet_angles
             jumps, variance = ca.SX.zeros(nj), ca.SX.zeros(nj)
             for row, i in enumerate(idx):
                 jumps[block[i]], variance[block[i]] = sizes[row], variances[row]
-            fits[A] = (explained - o.jump_pair * (len(A) - 1), quiet, jumps, variance)
+            fits[A] = (explained - o.jump_pair * (len(A) - 1), witnessed(idx, explained), jumps,
+                       variance)
         best = ca.SX(-1e300)
         for score, *_ in fits.values():
             best = ca.fmax(best, score)
@@ -892,6 +874,33 @@ class FilterStep:
             answer = tuple(ca.if_else(pick, new, old) for new, old in
                            zip((score, ok, jumps, variance), answer))
         return answer
+
+    def _window_witness(self, sums, m):
+        """What tells a window's jump of the actuators ``idx`` (explaining ``explained`` of its
+        statistic) from a change of the noise (``jump_witness``; see :meth:`_loss_jump`): a
+        function (idx, explained) -> 1 when the window's other channels stay white."""
+        o, nj = self.options, self.nj
+        angles, weight = sums["angles"], sums["weight"]
+        if o.jump_witness == "angles":  # the same test for every set of the window
+            white = ca.sumsqr(angles) <= weight * chi2.isf(o.jump_angle_p, nj)
+            return lambda idx, explained: white
+        z_sum, S = sums["velocities"], ca.reshape(sums["S"], m, m)
+        drift_total = ca.sumsqr(angles) + ca.sumsqr(z_sum)
+
+        def quiet(idx, explained):
+            if len(idx) == 1:  # the velocities' drift along the signature, |D·S|² / |S|²
+                i = idx[0]
+                along = ca.dot(S[:, i], z_sum) ** 2 / (ca.sumsqr(S[:, i]) + 1e-300)
+            else:
+                M = S[:, idx].T @ S[:, idx]
+                c = S[:, idx].T @ z_sum
+                det_M = M[0, 0] * M[1, 1] - M[0, 1] ** 2 + 1e-300
+                along = (M[1, 1] * c[0] ** 2 - 2 * M[0, 1] * c[0] * c[1]
+                         + M[0, 0] * c[1] ** 2) / det_M
+            white = weight * chi2.isf(o.jump_drift_p, nj + m - len(idx))
+            return drift_total - along <= white + o.jump_mismatch * explained
+
+        return quiet
 
     @cached_property
     def actuator_blocks(self) -> tuple[tuple[int, ...], ...]:

@@ -34,6 +34,7 @@ from .build import compile_objects, default_build_dir, find_compiler, run_compil
 from .codegen import PRECISIONS, _c_real, render, template_environment, template_files
 from .config import GeneratorConfig
 from .errors import InputError
+from .estimation import FilterOptions
 from .files import check_replaceable, replace_folder
 from .contract import (ACCELERATIONS, ANGLES, INITIAL_COVARIANCE, INITIAL_MEASUREMENT_NOISE,
                        INITIAL_PROCESS_NOISE, THRESHOLD, TORQUES, VELOCITIES, WARMUP, Accepted)
@@ -96,7 +97,8 @@ STATE_UNITS = ("rad",) * N_JOINTS + ("rad/s",) * N_JOINTS
 STATE_RANGES = (ANGLES,) * N_JOINTS + (VELOCITIES,) * N_JOINTS
 
 
-def controller_fmu(starts: dict, residual_sigmas: float = 3.0) -> Fmu:
+def controller_fmu(starts: dict,
+                   residual_sigmas: float = FilterOptions.residual_sigmas) -> Fmu:
     """The controller's variables; ``starts`` the parameters' start values (the packaged
     scenarios' filter start, the packaged threshold and warm-up), ``residual_sigmas`` the
     filter's (what the residual is less)."""

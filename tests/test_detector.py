@@ -105,10 +105,28 @@ def test_family_draws_are_reproducible_and_in_their_ranges():
         assert all(1e-9 <= p.process <= 1e-4 and 1e-6 <= p.measurement <= 1e-4 for p in levels)
 
 
-def _closed_loop(c_engine, config, scenario):
-    truth, estimates, log = simulate_closed_loop(c_engine, config, scenario, "hrftc", "ajukf",
-                                                 load_threshold())
+def _closed_loop(engine, config, scenario, threshold=None):
+    truth, estimates, log = simulate_closed_loop(engine, config, scenario, "hrftc", "ajukf",
+                                                 load_threshold() if threshold is None
+                                                 else threshold)
     return actuator_outcomes(scenario, truth.t, log.alarm, estimates.x_hat)
+
+
+def _assert_found_without_false_alarm(outcomes):
+    """Every fault detected within 50 ms and its loss estimated within 0.01; no false alarm."""
+    for fault, detected, estimate, false_alarm in outcomes:
+        assert not false_alarm, outcomes
+        if fault is not None:
+            assert detected is not None and detected - fault.time <= 0.05, (fault, detected)
+            assert abs(estimate - fault.loss) <= 0.01, (fault, estimate)
+
+
+def _noise_rise(seed):
+    """The issue's case: on a healthy arm the process noise rises 10⁴× and the measurement
+    noise 10× for three seconds."""
+    return replace(load_scenario("paper-table2"), faults=(), seed=seed,
+                   noise=(NoisePhase(0.0, 1e-9, 1e-5), NoisePhase(4.0, 1e-5, 1e-4),
+                          NoisePhase(7.0, 1e-9, 1e-5)))
 
 
 @pytest.mark.parametrize("faults", [
@@ -118,28 +136,19 @@ def _closed_loop(c_engine, config, scenario):
 ])
 def test_coupled_and_simultaneous_faults_are_isolated(c_engine, default_config, faults):
     scenario = replace(load_scenario("paper-table2"), duration=6.0, faults=faults, seed=11)
-    outcomes = _closed_loop(c_engine, default_config, scenario)
-    for fault, detected, estimate, false_alarm in outcomes:
-        assert not false_alarm, outcomes
-        if fault is not None:
-            assert detected is not None and detected - fault.time <= 0.05, (fault, detected)
-            assert abs(estimate - fault.loss) <= 0.01, (fault, estimate)
+    _assert_found_without_false_alarm(_closed_loop(c_engine, default_config, scenario))
 
 
 def test_a_rise_of_the_noise_is_no_loss(c_engine, default_config):
-    """The issue's case: the process noise rises 10⁴× and the measurement noise 10× for a few
-    seconds on a healthy arm (27 actuator false alarms in 20 runs before)."""
-    base = replace(load_scenario("paper-table2"), faults=(),
-                   noise=(NoisePhase(0.0, 1e-9, 1e-5), NoisePhase(4.0, 1e-5, 1e-4),
-                          NoisePhase(7.0, 1e-9, 1e-5)))
+    """The issue's noise rise (27 actuator false alarms in 20 runs before)."""
     alarms = 0
     for seed in range(6):
-        outcomes = _closed_loop(c_engine, default_config, replace(base, seed=1000 + seed))
+        outcomes = _closed_loop(c_engine, default_config, _noise_rise(1000 + seed))
         alarms += sum(false for *_, false in outcomes)
     assert alarms == 0
 
 
-ANGLE_WITNESS = Path(__file__).resolve().parents[1] / "hrftc_gen" / "configs"
+CONFIGS = Path(__file__).resolve().parents[1] / "hrftc_gen" / "configs"
 
 
 @pytest.fixture(scope="module")
@@ -147,14 +156,14 @@ def angle_witness():
     """The packaged opt-in configuration whose loss-jump windows the angles witness, its
     calibrated threshold, and its generated C."""
     from hrftc_gen.backends import CBackend
-    config = load_config(ANGLE_WITNESS / "angle-witness.toml")
-    threshold = load_threshold(ANGLE_WITNESS / "angle-witness-detector.json")
+    config = load_config(CONFIGS / "angle-witness.toml")
+    threshold = load_threshold(CONFIGS / "angle-witness-detector.json")
     return config, threshold, CBackend(config)
 
 
 def test_the_angle_witness_config_is_the_one_its_threshold_was_calibrated_for(angle_witness):
     config, _, _ = angle_witness
-    record = json.loads((ANGLE_WITNESS / "angle-witness-detector.json").read_text())
+    record = json.loads((CONFIGS / "angle-witness-detector.json").read_text())
     assert record["generator_config_sha256"] == config.sha256()
     assert record["campaign"] == "generalisation-healthy-tuning"  # the tuning seeds
     drift = filter_step(config.plant(), "ajukf", replace(config.filter, jump_witness="drift"))
@@ -181,24 +190,12 @@ def test_with_the_angles_as_witnesses_a_rise_of_the_noise_is_no_loss_and_faults_
     """The issue's noise rise on a healthy arm, and the coupled and decoupled faults of the
     test above, under the angle witness and its own threshold."""
     config, threshold, engine = angle_witness
-
-    def outcomes(scenario):
-        truth, estimates, log = simulate_closed_loop(engine, config, scenario, "hrftc", "ajukf",
-                                                     threshold)
-        return actuator_outcomes(scenario, truth.t, log.alarm, estimates.x_hat)
-
-    rise = replace(load_scenario("paper-table2"), faults=(),
-                   noise=(NoisePhase(0.0, 1e-9, 1e-5), NoisePhase(4.0, 1e-5, 1e-4),
-                          NoisePhase(7.0, 1e-9, 1e-5)))
     for seed in range(4):
-        assert not any(false for *_, false in outcomes(replace(rise, seed=1000 + seed)))
+        outcomes = _closed_loop(engine, config, _noise_rise(1000 + seed), threshold)
+        assert not any(false for *_, false in outcomes)
     for faults in ((Fault(2, 3.0, 0.5), Fault(3, 3.0, 0.4)), (Fault(1, 3.0, 0.7), Fault(3, 3.0, 0.7))):
         scenario = replace(load_scenario("paper-table2"), duration=6.0, faults=faults, seed=11)
-        for fault, detected, estimate, false_alarm in outcomes(scenario):
-            assert not false_alarm
-            if fault is not None:
-                assert detected is not None and detected - fault.time <= 0.05, (fault, detected)
-                assert abs(estimate - fault.loss) <= 0.01, (fault, estimate)
+        _assert_found_without_false_alarm(_closed_loop(engine, config, scenario, threshold))
 
 
 def test_the_angle_witness_refuses_a_window_whose_angles_drift_with_its_jump(default_config):
