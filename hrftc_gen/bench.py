@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -133,6 +134,17 @@ def step_time_spread(folder: Path, build: Path, calls: int, seed: int = 1) -> li
     return [json.loads(line) for line in lines]
 
 
+def _counted_copies() -> dict[str, str]:
+    """The environment callgrind counts in. glibc copies blocks of 4 KB and more (a 6-joint arm's
+    17.5 KB controller state; the A465's 3.4 KB is below) with one ``rep movsb``, which the CPU
+    retires as one instruction and callgrind counts once per byte: 17,544 "instructions" a
+    copy, three copies a step. Raising glibc's threshold for it counts the copy as the vector
+    loop glibc uses below it (about 1,700 instructions), what the copy is on other machines."""
+    tunables = [os.environ.get("GLIBC_TUNABLES", ""),
+                "glibc.cpu.x86_rep_movsb_threshold=1000000000"]
+    return {**os.environ, "GLIBC_TUNABLES": ":".join(filter(None, tunables))}
+
+
 def callgrind_instructions(program: Path, names: list[str], calls: int) -> dict[str, float]:
     """Instructions per call of each step under callgrind (the driver's run_<name> loop)."""
     if shutil.which("valgrind") is None:
@@ -143,7 +155,7 @@ def callgrind_instructions(program: Path, names: list[str], calls: int) -> dict[
             out = Path(scratch) / f"{name}.out"
             subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={out}",
                             f"--toggle-collect=run_{name}", str(program), "--count", name,
-                            str(calls)], capture_output=True, check=True)
+                            str(calls)], capture_output=True, check=True, env=_counted_copies())
             totals = re.search(r"^(?:summary|totals):\s+(\d+)", out.read_text(), re.MULTILINE)
             counts[name] = int(totals.group(1)) / calls
     return counts

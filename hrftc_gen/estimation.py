@@ -171,6 +171,12 @@ class FilterOptions:
     # The scheme for the other sigma points' offsets from the central one (the propagation
     # of P) and for the loss signature (point 8).
     covariance_integrator: str = _option("euler", choices=tuple(INTEGRATORS))
+    # How the loss signature is propagated (point 8): "derivative", by the model's directional
+    # derivatives (A Σ + B exactly, at x̂); "sigma", by the sigma points' offsets, the
+    # statistical linearisation the time update makes anyway (A S from their central
+    # differences, S the spread), which skips differentiating the dynamics; "auto", the arm's
+    # cheaper one (SerialArm.signature_scheme).
+    signature_scheme: str = _option("auto", choices=("auto", "derivative", "sigma"))
 
     @staticmethod
     def default_gate_patience(joints: int) -> tuple[int, ...]:
@@ -379,6 +385,12 @@ class FilterStep:
             start += size
         return scales
 
+    @property
+    def signature_scheme(self) -> str:
+        """``signature_scheme`` resolved: "auto" is the arm's cheaper scheme."""
+        scheme = self.options.signature_scheme
+        return self.arm.signature_scheme if scheme == "auto" else scheme
+
     @cached_property
     def sigma_order(self) -> list[int]:
         """The states in the order P is factored: the arm's configuration angles first."""
@@ -476,7 +488,7 @@ class FilterStep:
             stats_new += [witness["memory"], noise_memory]
             if o.joint:
                 x_new, P_new, jump_memory, jumps = self._loss_jump(
-                    memory, x_hat, centre, K, Pyy, U, xi, witness, k, x_new, P_new)
+                    memory, x_hat, centre, (D, L), K, Pyy, U, xi, witness, k, x_new, P_new)
                 stats_new.append(jump_memory)
                 scale = witness["scale"]
         else:
@@ -690,7 +702,8 @@ class FilterStep:
                 "z": z,
                 "memory": ca.vertcat(fast, slow, lag, left, ca.if_else(used_angles, z, 0))}
 
-    def _loss_jump(self, memory, x_hat, centre, K, Pyy, U, xi, witness, k, x_new, P_new):
+    def _loss_jump(self, memory, x_hat, centre, offsets, K, Pyy, U, xi, witness, k, x_new,
+                   P_new):
         """Generalised likelihood-ratio test for a jump in ρ, and the jump when it is accepted.
 
         Eq. (22) models ρ as a slow random walk, which cannot follow a fault's step, and the
@@ -745,9 +758,16 @@ class FilterStep:
         # Σ⁻ = A Σ + B at this sample (Σ is stored after the update), A and B the Jacobians of
         # ``centre``, x̂ stepped by the spread's scheme, which the time update computed already.
         # Column j is its derivative along [Σj; ej]: three forward directional derivatives
-        # instead of the nine columns of [A B].
+        # instead of the nine columns of [A B]. Or, by the sigma points (``offsets``: their
+        # offsets D from the centre and P's reordered Cholesky factor L), [A B] v ≈ (A S) S⁻¹ v
+        # with A S = (D₊ − D₋) / 2 and S = spread · L's rows in the state's order.
         directions = ca.vertcat(sig, ca.SX.eye(nj))
-        if o.structured:
+        if self.signature_scheme == "sigma":
+            D, L = offsets
+            AS = 0.5 * (D[:nx, :self.n] - D[:nx, self.n:])
+            sig_pred = AS @ (forward_substitution(L, directions[self.sigma_order, :])
+                             / self.spread)
+        elif o.structured:
             sig_pred = ca.jtimes(centre[:nx], x_hat, directions)
         else:
             sig_pred = ca.jacobian(centre[:nx], x_hat) @ directions
@@ -793,8 +813,12 @@ class FilterStep:
                              "velocities": part * z, "S": part * ca.vec(W),
                              "weight": part * part * (1 - hold)}
                     added = {name: added[name] for name, _ in self.window_parts(m)[2:]}
-                    summed = {name: ca.if_else(restart, value, memo[name] + value)
+                    summed = {name: value + ca.if_else(restart, 0, memo[name])
                               for name, value in added.items()}
+                    # J is symmetric: its lower triangle's sums, mirrored
+                    J = ca.reshape(summed["J"], m, m)
+                    summed["J"] = ca.vec(ca.vertcat(*[ca.horzcat(*[
+                        J[max(r, c), min(r, c)] for c in range(m)]) for r in range(m)]))
                     kept = {"level": level, "unseen": unseen, **summed}
                     restarted.append(ca.vertcat(*[kept[name] for name, _ in self.window_parts(m)]))
                     answers.append(self._window_answer(summed, m, sets, block, rho) + (part,))
@@ -820,8 +844,10 @@ class FilterStep:
                 nu, var = nu + confirmed * jumps, var + confirmed * variances
                 shown = shown + confirmed * part * jumps
             # After a jump the block's windows start afresh: the corrected estimate explains
-            # their past.
-            new_windows += [(1 - block_accept) * memo for memo in restarted]
+            # their past. A CUSUM level of 0 restarts its window at the next sample, which then
+            # replaces the sums instead of adding to them.
+            new_windows += [ca.vertcat((1 - block_accept) * memo[0], memo[1:])
+                            for memo in restarted]
         sig_new = (ca.SX.eye(nx) - Kx) @ sig_pred    # Σ after this sample's update
         jump = accept * nu
         x_new = x_new + ca.vertcat(ca.SX.zeros(nj), sig_new[w, :] @ shown, jump)
@@ -871,7 +897,9 @@ class FilterStep:
             pick = ca.logic_and(score >= best, found == 0)
             found = found + pick
             ok = distinct * quiet * self._plausible(rho + jumps)
-            answer = tuple(ca.if_else(pick, new, old) for new, old in
+            # one set is picked: its values summed in (what is not picked adds 0, and the
+            # zeros of a set's jumps add nothing at all)
+            answer = tuple(old + ca.if_else(pick, new, 0) for new, old in
                            zip((score, ok, jumps, variance), answer))
         return answer
 

@@ -175,6 +175,11 @@ class SerialArm:
 
     #: The arm's name in the generated files and the manifest.
     name = "arm"
+    #: How the loss-jump test propagates its signature when the filter's options leave it to
+    #: the arm (FilterOptions.signature_scheme "auto"): by the sigma points, which skips
+    #: differentiating the dynamics (an AJUKF step of 105,477 symbolic instructions instead
+    #: of 122,591 on the packaged 6-joint arm, 46,288 instead of 54,444 on a 4-joint one).
+    signature_scheme = "sigma"
 
     def __init__(self, n: int, discretisation: Discretisation | None = None):
         self.n = n
@@ -249,13 +254,15 @@ class SerialArm:
         feed-forward of a reference trajectory."""
         theta, omega = ca.SX.sym("theta", self.n), ca.SX.sym("omega", self.n)
         alpha = ca.SX.sym("alpha", self.n)
+        return _function("inverse_dynamics", {"theta": theta, "omega": omega, "alpha": alpha},
+                         {"tau": self.inverse_dynamics_expr(theta, omega, alpha)})
+
+    def inverse_dynamics_expr(self, theta: ca.SX, omega: ca.SX, alpha: ca.SX) -> ca.SX:
+        """D(θ) α + C(θ, ω) ω + g(θ) (+ friction)."""
         tau = (self.mass_matrix_expr(theta) @ alpha + self.velocity_torque_expr(theta, omega)
                + self.gravity_expr(theta))
         friction = self.friction_expr(omega)
-        if friction is not None:
-            tau = tau + friction
-        return _function("inverse_dynamics", {"theta": theta, "omega": omega, "alpha": alpha},
-                         {"tau": tau})
+        return tau if friction is None else tau + friction
 
     @cached_property
     def configuration_joints(self) -> tuple[int, ...]:
@@ -268,16 +275,22 @@ class SerialArm:
         return tuple(i for i in range(self.n) if ca.depends_on(terms, theta[i]))
 
     # -- continuous and discrete dynamics -----------------------------------------------------
+    def forcing_expr(self, theta: ca.SX, omega: ca.SX, tau: ca.SX, rho: ca.SX) -> ca.SX:
+        """D(θ) ω̇ = (I − ρ) τ − C(θ, ω) ω − g(θ) (− friction), eqs. (42), (21)."""
+        rhs = (1 - rho) * tau - self.velocity_torque_expr(theta, omega) - self.gravity_expr(theta)
+        friction = self.friction_expr(omega)
+        return rhs if friction is None else rhs - friction
+
+    def acceleration_expr(self, theta: ca.SX, forcing: ca.SX) -> ca.SX:
+        """ω̇ = D(θ)⁻¹ ``forcing``."""
+        # A sparse symbolic solve: CasADi sees D's block structure (the A465: 1 + 2x2) and
+        # exploits it.
+        return ca.solve(self.mass_matrix_expr(theta), forcing)
+
     def dynamics_expr(self, x: ca.SX, tau: ca.SX, rho: ca.SX) -> ca.SX:
         """ẋ = f(x, τ, ρ): D(θ) ω̇ + C(θ, ω) ω + g(θ) = (I − ρ) τ, eqs. (42), (21)."""
         theta, omega = x[:self.n], x[self.n:]
-        rhs = (1 - rho) * tau - self.velocity_torque_expr(theta, omega) - self.gravity_expr(theta)
-        friction = self.friction_expr(omega)
-        if friction is not None:
-            rhs = rhs - friction
-        # A sparse symbolic solve: CasADi sees D's block structure (the A465: 1 + 2x2) and
-        # exploits it.
-        omega_dot = ca.solve(self.mass_matrix_expr(theta), rhs)
+        omega_dot = self.acceleration_expr(theta, self.forcing_expr(theta, omega, tau, rho))
         return ca.vertcat(omega, omega_dot)
 
     @cached_property
@@ -334,6 +347,9 @@ class A465(SerialArm):
     parameters (or a config's)."""
 
     name = "A465"
+    #: Eq. (43) is 161 operations: its directional derivatives cost less than the fit through
+    #: the sigma points (10,171 symbolic instructions per AJUKF step against 10,257).
+    signature_scheme = "derivative"
 
     def __init__(self, parameters: A465Parameters | None = None,
                  discretisation: Discretisation | None = None):

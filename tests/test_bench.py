@@ -158,6 +158,35 @@ def test_benchmark_driver_times_and_counts_every_step(bench_program, require_too
     assert 1000 < count < 10000
 
 
+COPY_PROGRAM = r"""
+#include <stdlib.h>
+#include <string.h>
+static double state[2193], flat[2193];  /* a 6-joint arm's controller state: 17.5 KB */
+int run_copy(long calls) {
+  long k;
+  for (k = 0; k < calls; ++k) {
+    memcpy(flat, state, sizeof state);
+    state[k % 2193] += flat[(k + 1) % 2193];
+  }
+  return (int)state[0];
+}
+int main(int argc, char** argv) { return argc == 4 ? run_copy(atol(argv[3])) * 0 : 2; }
+"""
+
+
+def test_callgrind_counts_a_large_copy_as_the_loop_it_is_elsewhere(tmp_path, require_tool):
+    """glibc copies 17.5 KB with one rep movsb, which callgrind counts once per byte; bench
+    counts with the threshold for it raised: a copy is about 1,700 instructions, not 17,500."""
+    from hrftc_gen.bench import callgrind_instructions
+
+    require_tool("valgrind")
+    source = tmp_path / "copy.c"
+    source.write_text(COPY_PROGRAM)
+    program = tmp_path / "copy"
+    subprocess.run(["cc", "-O2", str(source), "-o", str(program)], check=True)
+    assert callgrind_instructions(program, ["copy"], 100)["copy"] < 5000
+
+
 def test_step_time_spread_times_every_kind_of_closed_loop_input(committed_generated, tmp_path):
     """bench's data-independence figure: the fuzz driver, built without sanitizers, times each
     struct API call over its closed loops (no assertion on the times: the machine is noisy;

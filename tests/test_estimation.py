@@ -164,6 +164,42 @@ def test_the_mean_follows_the_integrator_and_the_spread_the_covariance_integrato
     assert 0 < np.abs(P_default - P_rk4).max() < 1e-2 * np.abs(P_rk4).max()
 
 
+@pytest.mark.parametrize("robot", ["A465", "planar2.urdf", "arm6.urdf"])
+def test_the_signature_by_the_sigma_points_is_the_derivatives(robot, arm):
+    """signature_scheme "sigma" propagates the loss signature by the sigma points' central
+    differences (A S, then S⁻¹): with a small P that is the directional derivatives' A Σ + B
+    to the differences' second-order error, on every arm ("auto" takes the arm's cheaper
+    one: the A465's derivatives, a URDF arm's sigma points)."""
+    if robot != "A465":
+        pytest.importorskip("adam", reason="adam-robotics (the urdf extra) is not installed")
+        from pathlib import Path
+
+        from hrftc_gen.config import robot_from_file
+        from hrftc_gen.model import Discretisation
+        robots = Path(__file__).resolve().parents[1] / "hrftc_gen" / "robots"
+        arm = robot_from_file(robots / robot).arm(Discretisation())
+    assert arm.signature_scheme == ("derivative" if robot == "A465" else "sigma")
+    n = arm.n
+    rng = np.random.default_rng(8)
+    x_hat = np.concatenate([rng.uniform(-1, 1, n), rng.uniform(-2, 2, n), rng.uniform(0, 0.3, n)])
+    P, Q, R = _spd(rng, 3 * n, 1e-4), 1e-10 * np.eye(3 * n), 1e-5 * np.eye(2 * n)
+    tau, y = rng.uniform(-10, 10, n), np.full(2 * n, np.nan)  # the prediction alone
+    signatures = []
+    for scheme in ("derivative", "sigma"):
+        options = FilterOptions(gate_patience=FilterOptions.default_gate_patience(n),
+                                signature_scheme=scheme)
+        step = filter_step(arm, "ajukf", options)
+        stats = np.zeros(step.n_stats)
+        where = dict(zip([name for name, _ in step.stats_layout],
+                         np.cumsum([0] + [size for _, size in step.stats_layout])))
+        signature = slice(where["signature"], where["signature"] + 2 * n * n)
+        stats[signature] = np.random.default_rng(9).normal(size=2 * n * n)
+        out = _call(step, x_hat, P, Q, R, tau, y, stats, k=500.0)
+        signatures.append(out[4].ravel()[signature])
+    exact, fitted = signatures
+    assert np.abs(fitted - exact).max() < 1e-6 * np.abs(exact).max()
+
+
 def test_adaptive_filters_read_only_the_diagonals_of_their_noise_estimates(arm):
     """Q̂, R̂ of the AUKF and AJUKF are diagonal estimates (one variance a channel): a full
     matrix handed in acts as its diagonal; the UKF's fixed Q, R are used whole."""

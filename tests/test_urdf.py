@@ -46,9 +46,11 @@ def _states(n, seed=0):
 
 
 def test_the_model_equals_pinocchios(robot):
-    """D = crba, C q̇ + g = rnea(q, q̇, 0), g = computeGeneralizedGravity and the Christoffel
-    C = computeCoriolisMatrix, to 1e-10 at 1,000 random states (the joints' damping and
-    friction, which Pinocchio's algorithms leave out, taken off)."""
+    """D = crba, C q̇ + g = rnea(q, q̇, 0), g = computeGeneralizedGravity, the Christoffel
+    C = computeCoriolisMatrix and the dynamics' acceleration under a torque and a loss (one
+    RNEA and D's Cholesky factor) = aba, to 1e-10 at 1,000 random states (the acceleration
+    relative to its largest entry; the joints' damping and friction, which Pinocchio's
+    algorithms leave out, taken off)."""
     arm, model = robot
     data = model.createData()
     assert model.nq == model.nv == arm.n
@@ -62,7 +64,10 @@ def test_the_model_equals_pinocchios(robot):
                                                                       order="F")
     friction = np.asarray(ca.Function("f", [arm._qd], [arm.friction_expr(arm._qd)])
                           .map(many)(qd.T)).T
-    worst = {"D": 0.0, "h": 0.0, "g": 0.0, "C": 0.0}
+    rng = np.random.default_rng(1)
+    tau, rho = rng.uniform(-20.0, 20.0, (many, arm.n)), rng.uniform(0.0, 1.0, (many, arm.n))
+    xdot = np.asarray(arm.dynamics.map(many)(np.hstack([q, qd]).T, tau.T, rho.T)).T
+    worst = {"D": 0.0, "h": 0.0, "g": 0.0, "C": 0.0, "acceleration": 0.0}
     for k in range(many):
         M = pin.crba(model, data, q[k])
         M = np.triu(M) + np.triu(M, 1).T  # crba fills the upper triangle
@@ -74,6 +79,12 @@ def test_the_model_equals_pinocchios(robot):
             model, data, q[k])).max())
         worst["C"] = max(worst["C"], np.abs(C[:, :, k] - pin.computeCoriolisMatrix(
             model, data, q[k], qd[k])).max())
+        # relative to the largest acceleration: D(q) is ill-conditioned at some random
+        # configurations of the 6-joint arm, whose accelerations reach 1.7e5
+        acceleration = pin.aba(model, data, q[k], qd[k], (1 - rho[k]) * tau[k] - friction[k])
+        worst["acceleration"] = max(worst["acceleration"],
+                                    np.abs(xdot[k, arm.n:] - acceleration).max()
+                                    / max(1.0, np.abs(acceleration).max()))
     assert max(worst.values()) < 1e-10, worst
 
 
