@@ -176,6 +176,21 @@ def test_reference_trajectory_is_ten_seconds_and_excites_every_joint(arm):
     assert set(np.unique(trajectory["rho"][:, 2])) == {0.0, 0.9}
 
 
+def test_the_reference_run_holds_a_light_wrist_as_it_holds_the_a465():
+    """The 6-joint arm's last joint (1.2e-4 kg m²) under the reference run's PD gains swung
+    ±60 rad/s from one sample to the next; scaled to its inertia it follows its sinusoid."""
+    pytest.importorskip("adam", reason="adam-robotics (the urdf extra) is not installed")
+    from pathlib import Path
+
+    from hrftc_gen.config import robot_from_file
+    from hrftc_gen.model import Discretisation
+
+    path = Path(__file__).resolve().parents[1] / "hrftc_gen" / "robots" / "arm6.urdf"
+    trajectory = reference_trajectory(robot_from_file(path).arm(Discretisation()), 2.0)
+    assert np.abs(trajectory["omega"]).max() < 10.0
+    assert np.all(np.ptp(trajectory["theta"], axis=0) > 0.3)
+
+
 def test_verify_refuses_a_hand_edited_folder_before_compiling(committed_generated,
                                                               generated_copy, capsys):
     _perturb_first_literal_of(generated_copy, "mass_matrix", rehash=False)
