@@ -132,11 +132,12 @@ def reference_trajectory(arm: SerialArm, duration: float = 10.0) -> dict[str, np
     omega_ref = amplitude * 2 * np.pi * frequency * np.cos(phase)
     alpha_ref = -amplitude * (2 * np.pi * frequency) ** 2 * np.sin(phase)
     x = np.full(2 * n, -0.5)
-    # PD gains of 40 and 8 per joint, scaled down on a joint so light that a sample of them
-    # would reverse its velocity (Te kd > D_jj: a wrist's 1e-4 kg m² swung ±60 rad/s from one
-    # sample to the next); every joint of the A465 is far heavier, and its run is as it was.
-    scale = np.minimum(1.0, np.diag(np.asarray(arm.mass_matrix(x[:n]))) / (8.0 * Te))
-    kp, kd = 40.0 * scale, 8.0 * scale
+    # PD gains per joint, scaled down on a joint so light that a sample of them would reverse
+    # its velocity (Te kd > D_jj: a wrist's 1e-4 kg m² swung ±60 rad/s from one sample to the
+    # next); every joint of the A465 is far heavier, and its run is as it was.
+    kp, kd = 40.0, 8.0
+    scale = np.minimum(1.0, np.diag(np.asarray(arm.mass_matrix(x[:n]))) / (kd * Te))
+    kp, kd = kp * scale, kd * scale
     xs, taus, rhos = [], [], []
     for k in range(steps + 1):
         rho = losses * (t[k] >= onsets)

@@ -190,12 +190,9 @@ def test_the_signature_by_the_sigma_points_is_the_derivatives(robot, arm):
                                 signature_scheme=scheme)
         step = filter_step(arm, "ajukf", options)
         stats = np.zeros(step.n_stats)
-        where = dict(zip([name for name, _ in step.stats_layout],
-                         np.cumsum([0] + [size for _, size in step.stats_layout])))
-        signature = slice(where["signature"], where["signature"] + 2 * n * n)
-        stats[signature] = np.random.default_rng(9).normal(size=2 * n * n)
+        step.split_stats(stats)["signature"][:] = np.random.default_rng(9).normal(size=2 * n * n)
         out = _call(step, x_hat, P, Q, R, tau, y, stats, k=500.0)
-        signatures.append(out[4].ravel()[signature])
+        signatures.append(step.split_stats(out[4].ravel())["signature"])
     exact, fitted = signatures
     assert np.abs(fitted - exact).max() < 1e-6 * np.abs(exact).max()
 
