@@ -177,6 +177,11 @@ class FilterOptions:
     # differences, S the spread), which skips differentiating the dynamics; "auto", the arm's
     # cheaper one (SerialArm.signature_scheme).
     signature_scheme: str = _option("auto", choices=("auto", "derivative", "sigma"))
+    # How ρ̂ is kept within ``jump_slack`` of [0, 1]: "clip", each loss estimate clipped
+    # alone; "project", the estimate moved to its conditional mean given the loss at the bound
+    # it crossed (the other losses and the states with it, along P's column); "auto", the
+    # arm's (SerialArm.loss_bounds).
+    loss_bounds: str = _option("auto", choices=("auto", "clip", "project"))
 
     @staticmethod
     def default_gate_patience(joints: int) -> tuple[int, ...]:
@@ -391,6 +396,12 @@ class FilterStep:
         scheme = self.options.signature_scheme
         return self.arm.signature_scheme if scheme == "auto" else scheme
 
+    @property
+    def loss_bounds(self) -> str:
+        """``loss_bounds`` resolved: "auto" is the arm's."""
+        bounds = self.options.loss_bounds
+        return self.arm.loss_bounds if bounds == "auto" else bounds
+
     @cached_property
     def sigma_order(self) -> list[int]:
         """The states in the order P is factored: the arm's configuration angles first."""
@@ -496,6 +507,15 @@ class FilterStep:
         if o.joint:
             # A loss lies in [0, 1]: the estimate is kept within ``jump_slack`` of it (while the
             # filter converges from P0, the losses' wide prior takes up the states' errors).
+            if self.loss_bounds == "project":
+                # The estimate conditioned on each loss it pushed out at the bound it crossed
+                # (estimate projection, Simon 2010): a loss whose wide prior took up the states'
+                # errors takes its correlated states and losses along, rather than leaving
+                # them at values fitted to a loss the clip threw away.
+                for j in range(nx, n):
+                    excess = x_new[j] - ca.fmin(ca.fmax(x_new[j], -o.jump_slack),
+                                                1 + o.jump_slack)
+                    x_new = x_new - P_new[:, j] * (excess / ca.fmax(P_new[j, j], 1e-300))
             rho_kept = ca.fmin(ca.fmax(x_new[nx:], -o.jump_slack), 1 + o.jump_slack)
             x_new = ca.vertcat(x_new[:nx], rho_kept)
         # The detector's residual: the loss's lower confidence bound, ρ̂ less

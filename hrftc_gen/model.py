@@ -180,6 +180,9 @@ class SerialArm:
     #: differentiating the dynamics (an AJUKF step of 105,477 symbolic instructions instead
     #: of 122,591 on the packaged 6-joint arm, 46,288 instead of 54,444 on a 4-joint one).
     signature_scheme = "sigma"
+    #: How the filter keeps its loss estimates within their bounds when the options leave it
+    #: to the arm (FilterOptions.loss_bounds "auto"): by projecting the whole estimate.
+    loss_bounds = "project"
 
     def __init__(self, n: int, discretisation: Discretisation | None = None):
         self.n = n
@@ -350,6 +353,7 @@ class A465(SerialArm):
     #: Eq. (43) is 161 operations: its directional derivatives cost less than the fit through
     #: the sigma points (10,171 symbolic instructions per AJUKF step against 10,257).
     signature_scheme = "derivative"
+    loss_bounds = "clip"
 
     def __init__(self, parameters: A465Parameters | None = None,
                  discretisation: Discretisation | None = None):

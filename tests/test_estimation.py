@@ -7,7 +7,7 @@ import pytest
 from scipy.stats import chi2
 
 from hrftc_gen.estimation import VARIANTS, FilterOptions, FilterStep, filter_step
-from hrftc_gen.model import N_STATES
+from hrftc_gen.model import N_STATES, SerialArm
 
 
 class LinearArm:
@@ -195,6 +195,40 @@ def test_the_signature_by_the_sigma_points_is_the_derivatives(robot, arm):
         signatures.append(step.split_stats(out[4].ravel())["signature"])
     exact, fitted = signatures
     assert np.abs(fitted - exact).max() < 1e-6 * np.abs(exact).max()
+
+
+def test_a_loss_pushed_past_its_bound_takes_what_it_is_correlated_with_along(arm):
+    """loss_bounds "project": a loss estimate the update pushed out of (−slack, 1 + slack) is
+    set on the bound it crossed and the whole estimate moved to its conditional mean there,
+    x̂ − P[:, j] (ρ̂j − bound) / Pjj, loss by loss; "clip" moves that loss alone. P is the same
+    either way, and "auto" is the arm's: clip for the A465, project for a URDF arm."""
+    rng = np.random.default_rng(12)
+    x_hat = np.concatenate([rng.uniform(-1, 1, 3), rng.uniform(-2, 2, 3), [0.1, 0.2, 0.3]])
+    P = _spd(rng, 9, 0.1)
+    P[6:, 6:] += 10 * np.eye(3)  # the losses' wide prior
+    Q, R, tau = 1e-8 * np.eye(9), 1e-4 * np.eye(6), np.array([3.0, 20.0, 5.0])
+    y = x_hat[:6] + np.array([0, 0, 0, 0.3, -0.4, 0.5])  # velocities the losses must explain
+
+    def stepped(**options):
+        out = _call(filter_step(arm, "jukf", FilterOptions(**options)), x_hat, P, Q, R, tau, y,
+                    k=500.0)
+        return out[0].ravel(), out[1]
+
+    free, P_free = stepped(jump_slack=10.0)
+    clipped, P_clipped = stepped(loss_bounds="clip")
+    projected, P_projected = stepped(loss_bounds="project")
+    outside = [j for j in range(6, 9) if not -0.2 <= free[j] <= 1.2]
+    assert outside, "the case must push a loss past its bound"
+    expected = free.copy()
+    for j in range(6, 9):
+        excess = expected[j] - np.clip(expected[j], -0.2, 1.2)
+        expected -= P_free[:, j] * excess / P_free[j, j]
+    expected[6:] = np.clip(expected[6:], -0.2, 1.2)
+    assert np.abs(projected - expected).max() < 1e-9 * np.abs(expected).max()
+    assert np.array_equal(clipped[:6], free[:6]) and not np.allclose(projected[:6], free[:6])
+    assert np.array_equal(P_clipped, P_free) and np.array_equal(P_projected, P_free)
+    assert filter_step(arm, "ajukf").loss_bounds == arm.loss_bounds == "clip"
+    assert SerialArm.loss_bounds == "project"
 
 
 def test_adaptive_filters_read_only_the_diagonals_of_their_noise_estimates(arm):
