@@ -13,7 +13,7 @@ from .errors import HrftcError, InputError
 def _config(args: argparse.Namespace):
     """The generator config of ``--config`` with ``--robot``/``--joints`` (they replace the
     file's [robot])."""
-    from .config import load_config, robot_from_file
+    from .symbolic.config import load_config, robot_from_file
 
     joints = getattr(args, "joints", None)
     if joints is not None and getattr(args, "robot", None) is None:
@@ -38,7 +38,7 @@ def _a465_config(args: argparse.Namespace, command: str):
 
 
 def _generate(args: argparse.Namespace) -> int:
-    from .codegen import generate
+    from .emit.codegen import generate
 
     config = _config(args)
     out = generate(config, args.out, args.precision)
@@ -55,9 +55,9 @@ def _robot_arguments(command: argparse.ArgumentParser) -> None:
 
 
 def _fmu(args: argparse.Namespace) -> int:
-    from .calibrate import load_threshold
-    from .fmu import build_fmus
-    from .scenario import Detector, FilterStart, Scenario, load_scenario
+    from .studies.calibrate import load_threshold
+    from .emit.fmu import build_fmus
+    from .run.scenario import Detector, FilterStart, Scenario, load_scenario
 
     config = _a465_config(args, "fmu")
     start, detector = FilterStart(), Detector()
@@ -72,7 +72,7 @@ def _fmu(args: argparse.Namespace) -> int:
         print(f"wrote {path} ({path.stat().st_size // 1024} KB)")
     if scenario is None:
         return 0
-    from .cosim import TORQUE_TOLERANCE, compare_with_simulate
+    from .run.cosim import TORQUE_TOLERANCE, compare_with_simulate
 
     report = compare_with_simulate(args.out, config, scenario, starts["threshold"])
     for name, problems in report["validation"].items():
@@ -99,7 +99,7 @@ def _fmu(args: argparse.Namespace) -> int:
 
 
 def _verify(args: argparse.Namespace) -> int:
-    from .verify import format_report, verify_folder
+    from .emit.verify import format_report, verify_folder
 
     report = verify_folder(args.folder, samples=args.samples, seed=args.seed)
     if args.json:
@@ -135,7 +135,7 @@ def _report(report: dict, out, as_json: bool, formatted) -> None:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from .bench import bench, format_bench
+    from .studies.bench import bench, format_bench
 
     out = _report_file(args)
     _report(bench(_config(args), quick=args.quick), out, args.json, format_bench)
@@ -143,10 +143,10 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from .batch import simulation_engine
-    from .calibrate import load_threshold
-    from .scenario import load_scenario
-    from .sim import CLOSED_LOOP_ESTIMATORS, check_run_folder, simulate_to_folder
+    from .run.batch import simulation_engine
+    from .studies.calibrate import load_threshold
+    from .run.scenario import load_scenario
+    from .run.sim import CLOSED_LOOP_ESTIMATORS, check_run_folder, simulate_to_folder
 
     config = _config(args)
     scenario = load_scenario(args.scenario, config.n_joints)
@@ -233,8 +233,8 @@ def format_run(summary: dict) -> str:
 def _calibrate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from .calibrate import calibrate, validate
-    from .campaign import load_spec
+    from .studies.calibrate import calibrate, validate
+    from .studies.campaign import load_spec
     from .files import check_writable_file, write_file
 
     config = _config(args)
@@ -266,9 +266,9 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 
 def _soak(args: argparse.Namespace) -> int:
-    from .backends import engine_for
-    from .calibrate import load_threshold
-    from .soak import SoakPlan, soak
+    from .run.backends import engine_for
+    from .studies.calibrate import load_threshold
+    from .studies.soak import SoakPlan, soak
 
     config = _config(args)
     threshold = load_threshold(args.detector)
@@ -298,17 +298,17 @@ def _campaign(args: argparse.Namespace) -> int:
         if args.action[0] != "report" or len(args.action) != 2 or args.spec:
             raise InputError("expected `campaign --spec FILE [options]` or"
                              " `campaign report DIR`")
-        from .campaign_report import write_report
+        from .studies.campaign_report import write_report
 
         written = write_report(Path(args.action[1]))
         print(f"wrote {written}")
         return 0
     if not args.spec:
-        from .campaign import PACKAGED_CAMPAIGNS
+        from .studies.campaign import PACKAGED_CAMPAIGNS
         raise InputError(f"--spec: expected a campaign spec ({', '.join(PACKAGED_CAMPAIGNS)}"
                          " or a .toml file)")
-    from .calibrate import load_threshold
-    from .campaign import load_spec, run_campaign
+    from .studies.calibrate import load_threshold
+    from .studies.campaign import load_spec, run_campaign
 
     config = _config(args)
     spec = load_spec(args.spec).for_joints(config.n_joints)
@@ -427,9 +427,9 @@ def parser() -> argparse.ArgumentParser:
     ver.add_argument("--json", action="store_true", help="print the report as JSON")
     ver.set_defaults(run=_verify)
 
-    from .campaign import PACKAGED_CAMPAIGNS
-    from .scenario import PACKAGED as PACKAGED_SCENARIOS
-    from .sim import CONTROLLERS, ESTIMATORS
+    from .studies.campaign import PACKAGED_CAMPAIGNS
+    from .run.scenario import PACKAGED as PACKAGED_SCENARIOS
+    from .run.sim import CONTROLLERS, ESTIMATORS
     sim = commands.add_parser("simulate", help="run a scenario: the arm, its faults and noise,"
                                                " the filter and the detector")
     sim.add_argument("--scenario", required=True, metavar="NAME|FILE",

@@ -3,7 +3,7 @@ from pathlib import Path
 
 import pytest
 
-from hrftc_gen.config import GeneratorConfig
+from hrftc_gen.symbolic.config import GeneratorConfig
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -19,7 +19,7 @@ def committed_generated() -> Path:
 @pytest.fixture(scope="session")
 def single_generated(default_config, tmp_path_factory) -> Path:
     """The default config's C generated in single precision (``generate --precision single``)."""
-    from hrftc_gen.codegen import render
+    from hrftc_gen.emit.codegen import render
 
     folder = tmp_path_factory.mktemp("single")
     for name, data in render(default_config, "single").items():
@@ -91,11 +91,11 @@ def shared_build_cache(tmp_path_factory):
 @pytest.fixture(scope="session")
 def c_engine(default_config):
     """The generated C of the default config, compiled once per session."""
-    from hrftc_gen.backends import CBackend
+    from hrftc_gen.run.backends import CBackend
     return CBackend(default_config)
 
 
 @pytest.fixture(scope="session")
 def symbolic_engine(default_config):
-    from hrftc_gen.backends import SymbolicBackend
+    from hrftc_gen.run.backends import SymbolicBackend
     return SymbolicBackend(default_config)

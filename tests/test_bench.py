@@ -8,12 +8,12 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from hrftc_gen.batch import BatchEngine
-from hrftc_gen.bench import HandWrittenA465, NumpyJointUKF, build_benchmark, footprint
-from hrftc_gen.model import A465, Discretisation
-from hrftc_gen.sx_emit import numpy_function
-from hrftc_gen.scenario import load_scenario
-from hrftc_gen.sim import batch_estimations, run_estimation, simulate_closed_loop
+from hrftc_gen.run.batch import BatchEngine
+from hrftc_gen.studies.bench import HandWrittenA465, NumpyJointUKF, build_benchmark, footprint
+from hrftc_gen.symbolic.model import A465, Discretisation
+from hrftc_gen.emit.sx_emit import numpy_function
+from hrftc_gen.run.scenario import load_scenario
+from hrftc_gen.run.sim import batch_estimations, run_estimation, simulate_closed_loop
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +56,7 @@ def test_batch_closed_loop_lanes_match_the_call_by_call_loop(default_config, bat
     """Nine closed loops (a full group of lanes and one more) through the vector loop against
     the call-by-call one: the same trajectory and estimates to rounding, the same alarms and
     switch, through paper-table2's first fault."""
-    from hrftc_gen.sim import batch_closed_loops
+    from hrftc_gen.run.sim import batch_closed_loops
 
     base = replace(load_scenario("paper-table2"), duration=3.3)
     scenarios = [replace(base, seed=s) for s in range(1, 10)]
@@ -143,7 +143,7 @@ def test_benchmark_driver_times_and_counts_every_step(bench_program, require_too
     where the machine-independent figure should (a few thousand instructions)."""
     import json
 
-    from hrftc_gen.bench import callgrind_instructions
+    from hrftc_gen.studies.bench import callgrind_instructions
 
     program = bench_program
     rows = [json.loads(line) for line in subprocess.run(
@@ -177,7 +177,7 @@ int main(int argc, char** argv) { return argc == 4 ? run_copy(atol(argv[3])) * 0
 def test_callgrind_counts_a_large_copy_as_the_loop_it_is_elsewhere(tmp_path, require_tool):
     """glibc copies 17.5 KB with one rep movsb, which callgrind counts once per byte; bench
     counts with the threshold for it raised: a copy is about 1,700 instructions, not 17,500."""
-    from hrftc_gen.bench import callgrind_instructions
+    from hrftc_gen.studies.bench import callgrind_instructions
 
     require_tool("valgrind")
     source = tmp_path / "copy.c"
@@ -191,7 +191,7 @@ def test_step_time_spread_times_every_kind_of_closed_loop_input(committed_genera
     """bench's data-independence figure: the fuzz driver, built without sanitizers, times each
     struct API call over its closed loops (no assertion on the times: the machine is noisy;
     `hrftc-gen bench` prints the worst/median ratio)."""
-    from hrftc_gen.bench import step_time_spread
+    from hrftc_gen.studies.bench import step_time_spread
 
     rows = step_time_spread(committed_generated, tmp_path, 300)
     assert [r["name"] for r in rows] == ["hrftc_step", "hrftc_step_jukf"]

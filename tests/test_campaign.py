@@ -11,8 +11,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hrftc_gen.campaign import (FAMILY_COLUMNS, TABLE_FILE, load_spec, read_table, run_campaign,
-                                spec_from_dict)
+from hrftc_gen.studies.campaign import (FAMILY_COLUMNS, TABLE_FILE, load_spec, read_table,
+                                        run_campaign, spec_from_dict)
 from hrftc_gen.cli import main
 from hrftc_gen.errors import InputError
 from hrftc_gen.tomlfile import tomllib  # tomli before Python 3.11

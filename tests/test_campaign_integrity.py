@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from hrftc_gen.campaign import (CHUNK_RUN_SECONDS, MAX_RUNS, PACKAGED_CAMPAIGNS, TABLE_FILE,
+from hrftc_gen.studies.campaign import (CHUNK_RUN_SECONDS, MAX_RUNS, PACKAGED_CAMPAIGNS, TABLE_FILE,
                                 _die_with_parent, load_spec, merge_chunks, read_table,
                                 run_campaign, spec_from_dict)
 from hrftc_gen.errors import InputError

@@ -6,10 +6,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hrftc_gen.calibrate import load_threshold
+from hrftc_gen.studies.calibrate import load_threshold
 from hrftc_gen.cli import main
-from hrftc_gen.scenario import load_scenario
-from hrftc_gen.sim import run_closed_loop, simulate_closed_loop, trailing_rms
+from hrftc_gen.run.scenario import load_scenario
+from hrftc_gen.run.sim import run_closed_loop, simulate_closed_loop, trailing_rms
 
 
 @pytest.fixture(scope="module")

@@ -12,11 +12,11 @@ import casadi as ca
 import pytest
 
 from hrftc_gen import __version__
-from hrftc_gen.build import (STRICT_FLAGS, compile_objects, default_build_dir, find_compiler,
+from hrftc_gen.emit.build import (STRICT_FLAGS, compile_objects, default_build_dir, find_compiler,
                              library_sources)
-from hrftc_gen.codegen import MANIFEST, generate, render, write_folder
+from hrftc_gen.emit.codegen import MANIFEST, generate, render, write_folder
 from hrftc_gen.errors import InputError
-from hrftc_gen.registry import registry
+from hrftc_gen.emit.registry import registry
 
 
 def _text_diff(expected: bytes, actual: bytes, name: str) -> str:

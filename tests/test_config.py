@@ -2,7 +2,7 @@
 
 import pytest
 
-from hrftc_gen.config import GeneratorConfig, config_from_dict, load_config
+from hrftc_gen.symbolic.config import GeneratorConfig, config_from_dict, load_config
 from hrftc_gen.errors import InputError
 
 

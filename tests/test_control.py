@@ -1,10 +1,11 @@
-"""The control laws of hrftc_gen.control: H∞ design, sliding-mode laws, compensation, switch."""
+"""The control laws of hrftc_gen.symbolic.control: H∞ design, sliding-mode laws, compensation,
+switch."""
 
 import numpy as np
 import pytest
 
-from hrftc_gen.config import config_from_dict
-from hrftc_gen.control import ControlLaws, ControlOptions
+from hrftc_gen.symbolic.config import config_from_dict
+from hrftc_gen.symbolic.control import ControlLaws, ControlOptions
 from hrftc_gen.errors import InputError
 
 
@@ -30,7 +31,7 @@ def test_hinf_design_meets_its_bound_and_is_stable(laws):
 
 def test_gamma_iteration_finds_the_optimum(laws):
     # Just below γopt no controller exists; at γopt one does (SB10FD's admissibility test).
-    from hrftc_gen.control import _suboptimal_controller, generalised_plant
+    from hrftc_gen.symbolic.control import _suboptimal_controller, generalised_plant
     P = generalised_plant(ControlOptions())
     assert _suboptimal_controller(P, laws.hinf.gamma_opt) is not None
     assert _suboptimal_controller(P, 0.99 * laws.hinf.gamma_opt) is None

@@ -11,13 +11,14 @@ import numpy as np
 import pytest
 from scipy.linalg import solve_discrete_are
 
-from hrftc_gen.calibrate import load_threshold, rate_bound
-from hrftc_gen.campaign import load_spec, rate_upper_bound
-from hrftc_gen.config import load_config
-from hrftc_gen.estimation import filter_step
-from hrftc_gen.excitation import VISIBLE, fault_excitation, information, isolated_information
-from hrftc_gen.scenario import Fault, NoisePhase, load_scenario
-from hrftc_gen.sim import actuator_outcomes, simulate_closed_loop
+from hrftc_gen.studies.calibrate import load_threshold, rate_bound
+from hrftc_gen.studies.campaign import load_spec, rate_upper_bound
+from hrftc_gen.symbolic.config import load_config
+from hrftc_gen.symbolic.estimation import filter_step
+from hrftc_gen.studies.excitation import (VISIBLE, fault_excitation, information,
+                                          isolated_information)
+from hrftc_gen.run.scenario import Fault, NoisePhase, load_scenario
+from hrftc_gen.run.sim import actuator_outcomes, simulate_closed_loop
 
 
 def test_visible_is_a_99_percent_test_at_one_false_alarm_in_ten_hours():
@@ -155,7 +156,7 @@ CONFIGS = Path(__file__).resolve().parents[1] / "hrftc_gen" / "configs"
 def angle_witness():
     """The packaged opt-in configuration whose loss-jump windows the angles witness, its
     calibrated threshold, and its generated C."""
-    from hrftc_gen.backends import CBackend
+    from hrftc_gen.run.backends import CBackend
     config = load_config(CONFIGS / "angle-witness.toml")
     threshold = load_threshold(CONFIGS / "angle-witness-detector.json")
     return config, threshold, CBackend(config)
@@ -175,8 +176,8 @@ def test_the_angle_witness_config_is_the_one_its_threshold_was_calibrated_for(an
         "level", "unseen", "G", "J", "angles", "weight"]
     assert angles.n_stats == drift.n_stats - sum(m + m * m for m, _ in drift.window_starts)
     # the C API's and the FMU's words for the residual follow the config's five deviations
-    from hrftc_gen.fmu import controller_fmu
-    from hrftc_gen.sim import controller_step
+    from hrftc_gen.emit.fmu import controller_fmu
+    from hrftc_gen.run.sim import controller_step
     layout = {field.name: field.doc for field in controller_step(config, "ajukf").layout}
     assert "rho_hat_j less 5 sd" in layout["threshold"]
     starts = {"x_hat0": [0.0] * 6, "P0": 10.0, "Q0": 1e-10, "R0": 0.01, "threshold": 0.03,

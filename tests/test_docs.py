@@ -110,7 +110,7 @@ def test_the_checks_catch_what_they_are_for(tmp_path):
     the repository, and accept what exists (so the tests above are not vacuous)."""
     doc = REPO / "docs" / "_probe.md"
     text = ("[ok](method.md) [gone](no-such.md) [out](../../x.md) [web](https://example.org)\n"
-            "`hrftc_gen/model.py`, `hrftc_gen/no_such.py`, hrftc_gen/campaigns/generalisation*.toml"
+            "`hrftc_gen/symbolic/model.py`, `hrftc_gen/no_such.py`, hrftc_gen/campaigns/generalisation*.toml"
             " and `generated/hrftc_nothing*.{c,inc}`; `hrftc_<group>.c`.\n")
     links = LINK.findall(text)
     assert links == ["method.md", "no-such.md", "../../x.md", "https://example.org"]
@@ -118,6 +118,6 @@ def test_the_checks_catch_what_they_are_for(tmp_path):
     assert [(_inside(p) and p.exists()) for p in resolved] == [True, False, False]
     paths = [m.group(0).rstrip(".,:;") for m in REPO_PATH.finditer(LINK.sub(" ", text))]
     assert [p for p in paths if "<" not in p] == [
-        "hrftc_gen/model.py", "hrftc_gen/no_such.py", "hrftc_gen/campaigns/generalisation*.toml",
+        "hrftc_gen/symbolic/model.py", "hrftc_gen/no_such.py", "hrftc_gen/campaigns/generalisation*.toml",
         "generated/hrftc_nothing*.{c,inc}"]
     assert [_exists(p) for p in paths[:4]] == [True, False, True, False]

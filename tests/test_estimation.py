@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from hrftc_gen.estimation import VARIANTS, FilterOptions, FilterStep, filter_step
-from hrftc_gen.model import N_STATES, SerialArm
+from hrftc_gen.symbolic.estimation import VARIANTS, FilterOptions, FilterStep, filter_step
+from hrftc_gen.symbolic.model import N_STATES, SerialArm
 
 
 class LinearArm:
@@ -93,8 +93,8 @@ def test_every_variant_has_the_same_signature(arm, variant):
 def test_nees_and_nis_inside_chi_square_bounds_with_known_noise(c_engine, default_config):
     from dataclasses import replace
 
-    from hrftc_gen.scenario import FilterStart, load_scenario
-    from hrftc_gen.sim import open_loop_chunks
+    from hrftc_gen.run.scenario import FilterStart, load_scenario
+    from hrftc_gen.run.sim import open_loop_chunks
 
     base = load_scenario("paper-unknown-noise")
     start = FilterStart(x0=base.x0, P0=1e-4, Q0=1e-5, R0=1e-5)  # the truth, told to the filter
@@ -127,8 +127,8 @@ def test_structured_step_equals_the_plain_formulation(default_config, arm, varia
     it is held to 1e-11 (measured worst 1.3e-12)."""
     from dataclasses import replace
 
-    from hrftc_gen.registry import registry
-    from hrftc_gen.verify import evaluate_symbolic, reference_trajectory, sample_inputs
+    from hrftc_gen.emit.registry import registry
+    from hrftc_gen.emit.verify import evaluate_symbolic, reference_trajectory, sample_inputs
 
     entry = next(e for e in registry(default_config) if e.name == f"{variant}_step")
     plain = filter_step(arm, variant, replace(default_config.filter, structured=False))
@@ -174,8 +174,8 @@ def test_the_signature_by_the_sigma_points_is_the_derivatives(robot, arm):
         pytest.importorskip("adam", reason="adam-robotics (the urdf extra) is not installed")
         from pathlib import Path
 
-        from hrftc_gen.config import robot_from_file
-        from hrftc_gen.model import Discretisation
+        from hrftc_gen.symbolic.config import robot_from_file
+        from hrftc_gen.symbolic.model import Discretisation
         robots = Path(__file__).resolve().parents[1] / "hrftc_gen" / "robots"
         arm = robot_from_file(robots / robot).arm(Discretisation())
     assert arm.signature_scheme == ("derivative" if robot == "A465" else "sigma")

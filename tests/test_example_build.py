@@ -4,7 +4,7 @@ controller (hrftc_init, hrftc_step) in closed loop with the plant under paper-ta
 import re
 import subprocess
 
-from hrftc_gen.scenario import load_scenario
+from hrftc_gen.run.scenario import load_scenario
 
 ALARM = re.compile(r"^\s*(\d+\.\d+) s  alarm on actuator (\d), loss estimate (\d+\.\d+)"
                    r" \((.*)\)$", re.MULTILINE)

@@ -13,10 +13,10 @@ fmpy = pytest.importorskip("fmpy", reason="fmpy (the fmu extra) is not installed
 from fmpy.fmi1 import FMICallException  # noqa: E402
 from fmpy.validation import validate_fmu  # noqa: E402
 
-from hrftc_gen.calibrate import load_threshold  # noqa: E402
+from hrftc_gen.studies.calibrate import load_threshold  # noqa: E402
 from hrftc_gen.cli import main  # noqa: E402
-from hrftc_gen.cosim import TORQUE_TOLERANCE, _Slave, compare_with_simulate  # noqa: E402
-from hrftc_gen.scenario import load_scenario  # noqa: E402
+from hrftc_gen.run.cosim import TORQUE_TOLERANCE, _Slave, compare_with_simulate  # noqa: E402
+from hrftc_gen.run.scenario import load_scenario  # noqa: E402
 
 NAMES = ("hrftc_controller.fmu", "hrftc_plant.fmu")
 
@@ -193,7 +193,7 @@ def test_initial_outputs_are_calculated_in_initialisation_mode(plant):
 
 
 def test_the_guid_changes_with_the_start_values(default_config):
-    from hrftc_gen.fmu import _guid, controller_fmu
+    from hrftc_gen.emit.fmu import _guid, controller_fmu
 
     starts = {"x_hat0": (0.0,) * 6, "P0": 10.0, "Q0": 1e-10, "R0": 0.01, "threshold": 0.045,
               "warmup": 2.0}

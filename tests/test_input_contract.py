@@ -10,9 +10,9 @@ import subprocess
 import numpy as np
 import pytest
 
-from hrftc_gen.controller import TRAJECTORY_START
-from hrftc_gen.registry import registry
-from hrftc_gen.verify import struct_types
+from hrftc_gen.symbolic.controller import TRAJECTORY_START
+from hrftc_gen.emit.registry import registry
+from hrftc_gen.emit.verify import struct_types
 
 INPUT_RANGE, NONFINITE_INPUT = -6, -2
 

@@ -9,10 +9,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hrftc_gen.batch import BatchEngine
+from hrftc_gen.run.batch import BatchEngine
 from hrftc_gen.cli import main
-from hrftc_gen.scenario import Fault, NoisePhase, Scenario, SensorEvent, load_scenario
-from hrftc_gen import sim
+from hrftc_gen.run.scenario import Fault, NoisePhase, Scenario, SensorEvent, load_scenario
+from hrftc_gen.run import sim
 
 THRESHOLD = 0.045
 
@@ -125,7 +125,7 @@ def test_the_figures_copy_keeps_each_buckets_extremes_in_at_most_its_points():
 def test_a_run_whose_open_loop_angle_leaves_the_range_stops_with_its_reason(
         batch, default_config, tmp_path, monkeypatch, capsys):
     """Open loop on the feed-forward torque, joint 1 turns freely and its angle grows without
-    bound; the C accepts angles within ±1e4 rad (hrftc_gen/contract.py). Started 0.1 rad short
+    bound; the C accepts angles within ±1e4 rad (hrftc_gen/symbolic/contract.py). Started 0.1 rad short
     of it at 5 rad/s, the run reaches it within 20 samples: it stops there (before: a
     traceback, nothing written), writes the summary and trajectory of what it simulated with
     the reason, and `simulate` says so and exits 1."""
@@ -144,7 +144,7 @@ def test_a_run_whose_open_loop_angle_leaves_the_range_stops_with_its_reason(
     assert {p.name for p in (tmp_path / "run" / "figures").iterdir()} == {
         "losses.png", "position_error.png", "noise.png"}
 
-    monkeypatch.setattr("hrftc_gen.scenario.load_scenario", lambda name, joints=3: scenario)
+    monkeypatch.setattr("hrftc_gen.run.scenario.load_scenario", lambda name, joints=3: scenario)
     out = tmp_path / "cli"
     assert main(["simulate", "--scenario", "drifting", "--no-plots", "--out", str(out)]) == 1
     printed = capsys.readouterr().out

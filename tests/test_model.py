@@ -6,7 +6,7 @@ from scipy.integrate import solve_ivp
 
 import casadi as ca
 
-from hrftc_gen.model import A465, INTEGRATORS, A465Parameters, Discretisation, N_JOINTS
+from hrftc_gen.symbolic.model import A465, INTEGRATORS, A465Parameters, Discretisation, N_JOINTS
 
 RNG_SEED = 20161
 

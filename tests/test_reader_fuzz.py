@@ -19,7 +19,9 @@ hypothesis = pytest.importorskip("hypothesis", reason="the fuzz of the file read
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from hrftc_gen import campaign, config, family, scenario  # noqa: E402
+from hrftc_gen.studies import campaign  # noqa: E402
+from hrftc_gen.symbolic import config  # noqa: E402
+from hrftc_gen.run import family, scenario  # noqa: E402
 from hrftc_gen.errors import InputError  # noqa: E402
 
 # Keys the readers know, by table (the fuzz mostly uses them, so it gets past reject_unknown).

@@ -15,11 +15,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hrftc_gen import contract as accepted
-from hrftc_gen.calibrate import load_threshold
-from hrftc_gen.registry import registry
-from hrftc_gen.scenario import load_scenario
-from hrftc_gen.verify import struct_types
+from hrftc_gen.symbolic import contract as accepted
+from hrftc_gen.studies.calibrate import load_threshold
+from hrftc_gen.emit.registry import registry
+from hrftc_gen.run.scenario import load_scenario
+from hrftc_gen.emit.verify import struct_types
 
 OK, RECOVERED, INVALID_SETTING, INPUT_RANGE = 0, 1, -5, -6
 SEEDS = range(20)

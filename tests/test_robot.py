@@ -15,10 +15,11 @@ import pytest
 pytest.importorskip("adam", reason="the URDF model needs adam-robotics (the dev extra)")
 
 from hrftc_gen.cli import main  # noqa: E402
-from hrftc_gen.codegen import MANIFEST  # noqa: E402
-from hrftc_gen.config import GeneratorConfig, config_from_dict, load_config, robot_from_file  # noqa: E402
+from hrftc_gen.emit.codegen import MANIFEST  # noqa: E402
+from hrftc_gen.symbolic.config import (GeneratorConfig, config_from_dict, load_config,  # noqa: E402
+                                       robot_from_file)
 from hrftc_gen.errors import InputError  # noqa: E402
-from hrftc_gen.verify import verify_folder  # noqa: E402
+from hrftc_gen.emit.verify import verify_folder  # noqa: E402
 
 ROBOTS = Path(__file__).resolve().parents[1] / "hrftc_gen" / "robots"
 UNSEEN = Path(__file__).resolve().parent / "data" / "unseen4.urdf"
@@ -182,7 +183,7 @@ def test_joints_without_a_robot_and_an_empty_name_are_refused(tmp_path, capsys):
 
 
 def test_bench_counts_another_arms_steps(require_tool):
-    from hrftc_gen.bench import format_bench, robot_bench
+    from hrftc_gen.studies.bench import format_bench, robot_bench
 
     require_tool("valgrind")
     report = robot_bench(load_config(None, robot_from_file(ROBOTS / "planar2.urdf")), quick=True)
@@ -285,7 +286,7 @@ def test_joint_friction_and_urdf_defaults_are_generated(tmp_path):
     assert "HRFTC_LANE_FUNCTION(tanh, tanh)" in (out / "batch_engine.c").read_text()
     assert "HRFTC_LANE_FUNCTION(tanh" not in (ROBOTS.parents[1] / "generated" /
                                                "batch_engine.c").read_text()
-    from hrftc_gen.urdf import UrdfArm
+    from hrftc_gen.symbolic.urdf import UrdfArm
     unit, longer = (UrdfArm("arm.urdf", text=PLANAR.replace('<axis xyz="0 1 0"/>', axis))
                     for axis in ('<axis xyz="0 1 0"/>', '<axis xyz="0 5 0"/>'))
     q = [0.3, -0.4]
@@ -316,7 +317,7 @@ def test_an_empty_robot_table_is_refused(tmp_path):
 
 
 def test_unknown_joint_and_missing_file(tmp_path):
-    from hrftc_gen.urdf import UrdfArm
+    from hrftc_gen.symbolic.urdf import UrdfArm
 
     with pytest.raises(InputError, match="no joint named 'wrist'"):
         UrdfArm(UNSEEN, joints=("yaw", "wrist"))

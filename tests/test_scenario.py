@@ -5,7 +5,7 @@ import pytest
 
 from hrftc_gen.cli import main
 from hrftc_gen.errors import InputError
-from hrftc_gen.scenario import PACKAGED, load_scenario, scenario_from_dict
+from hrftc_gen.run.scenario import PACKAGED, load_scenario, scenario_from_dict
 
 
 @pytest.mark.parametrize("name", PACKAGED)

@@ -5,11 +5,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hrftc_gen.calibrate import load_threshold
+from hrftc_gen.studies.calibrate import load_threshold
 from hrftc_gen.errors import InputError
-from hrftc_gen.scenario import (SensorEvent, glitched_noise, load_scenario, scenario_from_dict,
+from hrftc_gen.run.scenario import (SensorEvent, glitched_noise, load_scenario, scenario_from_dict,
                                 sensor_reading)
-from hrftc_gen.sim import run_closed_loop, run_estimation, simulate_closed_loop
+from hrftc_gen.run.sim import run_closed_loop, run_estimation, simulate_closed_loop
 
 GLITCHES = "paper-table2-glitches"
 
@@ -140,9 +140,9 @@ def test_channels_back_from_a_long_blackout_are_readmitted_not_gated(default_con
     return on in every seed (before: 1.5-2.9 s, overshooting by up to 4 rad on the way). The
     process noise is 1e-7, at which the healthy arm tracks within 0.03 rad; at paper-table2's
     1e-5 the H∞ law's own tracking error reaches 0.18-0.25 rad without any blackout."""
-    from hrftc_gen.batch import BatchEngine
-    from hrftc_gen.scenario import NoisePhase
-    from hrftc_gen.sim import batch_closed_loops
+    from hrftc_gen.run.batch import BatchEngine
+    from hrftc_gen.run.scenario import NoisePhase
+    from hrftc_gen.run.sim import batch_closed_loops
     base = replace(load_scenario("paper-table2"), duration=16.0, faults=(),
                    noise=(NoisePhase(0.0, 1e-7, 1e-5),))
     dark = tuple(SensorEvent("dropout", channel, 3.0, 10.0) for channel in range(1, 7))

@@ -7,10 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hrftc_gen.calibrate import load_threshold, validate
+from hrftc_gen.studies.calibrate import load_threshold, validate
 from hrftc_gen.cli import main
-from hrftc_gen.scenario import load_scenario
-from hrftc_gen.sim import run_estimation
+from hrftc_gen.run.scenario import load_scenario
+from hrftc_gen.run.sim import run_estimation
 
 
 def _run(engine, config, name, estimator, **changes):

@@ -4,9 +4,9 @@ import json
 
 import pytest
 
-from hrftc_gen.calibrate import load_threshold
+from hrftc_gen.studies.calibrate import load_threshold
 from hrftc_gen.cli import main
-from hrftc_gen.soak import SoakPlan, soak, soak_scenario
+from hrftc_gen.studies.soak import SoakPlan, soak, soak_scenario
 
 
 def test_soak_scenario_has_every_kind_of_event():

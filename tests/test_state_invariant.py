@@ -7,13 +7,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hrftc_gen import contract as accepted
-from hrftc_gen.batch import BatchEngine
-from hrftc_gen.control import LAWS
-from hrftc_gen.scenario import Fault, NoisePhase, SensorEvent, load_scenario
-from hrftc_gen.backends import CBackend, EvaluationError
-from hrftc_gen.sim import ClosedLoop, _true_signals, batch_closed_loops, controller_step
-from hrftc_gen.verify import contract_verdict
+from hrftc_gen.symbolic import contract as accepted
+from hrftc_gen.run.batch import BatchEngine
+from hrftc_gen.symbolic.control import LAWS
+from hrftc_gen.run.scenario import Fault, NoisePhase, SensorEvent, load_scenario
+from hrftc_gen.run.backends import CBackend, EvaluationError
+from hrftc_gen.run.sim import ClosedLoop, _true_signals, batch_closed_loops, controller_step
+from hrftc_gen.emit.verify import contract_verdict
 
 RUNS, DURATION = 96, 2.0
 

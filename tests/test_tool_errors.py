@@ -8,11 +8,11 @@ from pathlib import Path
 import pytest
 
 from hrftc_gen.cli import main
-from hrftc_gen.config import FILTER_KEYS, config_from_dict
-from hrftc_gen.control import ControlOptions
+from hrftc_gen.symbolic.config import FILTER_KEYS, config_from_dict
+from hrftc_gen.symbolic.control import ControlOptions
 from hrftc_gen.errors import InputError
-from hrftc_gen.model import A465Parameters
-from hrftc_gen.scenario import scenario_from_dict
+from hrftc_gen.symbolic.model import A465Parameters
+from hrftc_gen.run.scenario import scenario_from_dict
 
 # Every key of a scenario file, with a value of the wrong type for it (a table's keys are
 # reached through a one-entry array for [[noise]], [[faults]], [[sensors]]).
@@ -155,7 +155,7 @@ BAD_NAMES = ["../../../../tmp/x", "..", ".", ".hidden", "a/b", "a\\b", "x" * 101
 def test_a_name_that_would_leave_its_output_folder_is_refused(name):
     """Issue 18: a scenario or campaign name is an output folder's name (results/<name>/): a
     path, '..', a 10 MB string or a NUL in it is one line, naming what was expected."""
-    from hrftc_gen.campaign import spec_from_dict
+    from hrftc_gen.studies.campaign import spec_from_dict
 
     for read in (scenario_from_dict, spec_from_dict):
         with pytest.raises(InputError) as error:
@@ -202,7 +202,7 @@ def test_generate_does_not_replace_a_folder_holding_a_users_file(committed_gener
 
     folder = Path(shutil.copytree(committed_generated, tmp_path / "gen"))
     (folder / "hrftc_step.o").write_bytes(b"built")  # what make leaves is the tool's
-    from hrftc_gen.codegen import _is_generated_folder
+    from hrftc_gen.emit.codegen import _is_generated_folder
     assert _is_generated_folder(folder)
     (folder / "my_driver.c").write_text("int main(void) { return 0; }\n")
     assert main(["generate", "--out", str(folder)]) == 2
@@ -345,8 +345,8 @@ def test_a_run_of_another_setup_gets_its_own_default_folder(options, folder):
 
 
 def test_help_names_every_packaged_scenario_and_campaign(capsys):
-    from hrftc_gen.campaign import PACKAGED_CAMPAIGNS
-    from hrftc_gen.scenario import PACKAGED
+    from hrftc_gen.studies.campaign import PACKAGED_CAMPAIGNS
+    from hrftc_gen.run.scenario import PACKAGED
 
     for command, names in (("simulate", PACKAGED), ("campaign", PACKAGED_CAMPAIGNS)):
         with pytest.raises(SystemExit):
@@ -364,7 +364,7 @@ def test_verify_reads_its_folder_from_folder_and_out_is_an_alias():
 
 def test_bench_says_what_it_could_not_measure(monkeypatch):
     """`bench` dropped filterpy's rows (the headline ratio) silently without `.[bench]`."""
-    from hrftc_gen import bench
+    from hrftc_gen.studies import bench
 
     monkeypatch.setattr(bench, "FILTERPY_INSTALLED", False)
     monkeypatch.setattr(bench.shutil, "which", lambda name: None)
@@ -375,7 +375,7 @@ def test_bench_says_what_it_could_not_measure(monkeypatch):
 
 def test_the_first_build_says_it_is_compiling(generated_copy, tmp_path, monkeypatch, capsys):
     """The first `simulate` stalled about a minute, silently, while it built the C."""
-    from hrftc_gen import build
+    from hrftc_gen.emit import build
 
     def pretend(folder, command, target):  # no compiler run: the message is what is tested
         target.write_bytes(b"")

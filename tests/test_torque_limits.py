@@ -7,12 +7,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hrftc_gen.batch import BatchEngine
-from hrftc_gen.config import config_from_dict
-from hrftc_gen.control import ControlLaws
+from hrftc_gen.run.batch import BatchEngine
+from hrftc_gen.symbolic.config import config_from_dict
+from hrftc_gen.symbolic.control import ControlLaws
 from hrftc_gen.errors import InputError
-from hrftc_gen.scenario import load_scenario
-from hrftc_gen.sim import (SMOOTHNESS_WINDOW, _TorqueSmoothness, run_closed_loop,
+from hrftc_gen.run.scenario import load_scenario
+from hrftc_gen.run.sim import (SMOOTHNESS_WINDOW, _TorqueSmoothness, run_closed_loop,
                            torque_sample_to_sample)
 
 THRESHOLD = 0.045
@@ -49,7 +49,7 @@ def test_torque_limit_and_low_pass(default_config):
 
 
 def test_the_state_holds_the_low_pass_only_when_there_is_one(default_config):
-    from hrftc_gen.sim import controller_step
+    from hrftc_gen.run.sim import controller_step
     smooth = config_from_dict({"control": {"ftc_smoothing": 0.02}}, "c")
     assert "v_ftc" not in [f.name for f in controller_step(default_config, "ajukf").layout]
     assert "v_ftc" in [f.name for f in controller_step(smooth, "ajukf").layout]

@@ -1,5 +1,5 @@
-"""The model of a serial arm from its URDF (hrftc_gen/urdf.py, through adam-robotics) against
-Pinocchio, an independent implementation of the same rigid-body algorithms."""
+"""The model of a serial arm from its URDF (hrftc_gen/symbolic/urdf.py, through adam-robotics)
+against Pinocchio, an independent implementation of the same rigid-body algorithms."""
 
 from pathlib import Path
 
@@ -10,7 +10,7 @@ import pytest
 pytest.importorskip("adam", reason="adam-robotics (the urdf extra) is not installed")
 pin = pytest.importorskip("pinocchio", reason="Pinocchio is not installed (pip install '.[oracle]')")
 
-from hrftc_gen.urdf import GRAVITY, UrdfArm  # noqa: E402
+from hrftc_gen.symbolic.urdf import GRAVITY, UrdfArm  # noqa: E402
 
 ROBOTS = Path(__file__).resolve().parents[1] / "hrftc_gen" / "robots"
 STATES = 1000

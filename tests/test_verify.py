@@ -9,8 +9,8 @@ import pytest
 
 from hrftc_gen.cli import main
 from hrftc_gen.errors import InputError
-from hrftc_gen import contract as accepted
-from hrftc_gen.verify import (INPUT_RANGE, NONFINITE_INPUT, TOLERANCE, contract_verdict,
+from hrftc_gen.symbolic import contract as accepted
+from hrftc_gen.emit.verify import (INPUT_RANGE, NONFINITE_INPUT, TOLERANCE, contract_verdict,
                                  format_report, reference_trajectory, verify_folder)
 
 
@@ -49,7 +49,7 @@ def test_verify_cli_prints_the_report_and_exits_0(committed_generated, committed
         calls.append((folder, samples, seed))
         return committed_report
 
-    monkeypatch.setattr("hrftc_gen.verify.verify_folder", verified)
+    monkeypatch.setattr("hrftc_gen.emit.verify.verify_folder", verified)
     argv = ["verify", "--out", str(committed_generated), "--samples", "50"]
     assert main(argv + (["--json"] if as_json else [])) == 0
     assert calls == [(str(committed_generated), 50, 0)]
@@ -93,10 +93,10 @@ def _exits_1_printing(report, folder, capsys, *patterns):
     """`hrftc-gen verify` on the report a test just computed: exit 1 and the patterns printed.
     (The report is handed to the command instead of computed again: a verify is the suite's
     costliest step, and what it computes is the test's own.)"""
-    import hrftc_gen.verify
+    import hrftc_gen.emit.verify
 
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(hrftc_gen.verify, "verify_folder", lambda folder, **_: report)
+        patch.setattr(hrftc_gen.emit.verify, "verify_folder", lambda folder, **_: report)
         assert main(["verify", "--folder", str(folder)]) == 1
     out = capsys.readouterr().out
     assert all(re.search(pattern, out) for pattern in patterns), out
@@ -182,8 +182,8 @@ def test_the_reference_run_holds_a_light_wrist_as_it_holds_the_a465():
     pytest.importorskip("adam", reason="adam-robotics (the urdf extra) is not installed")
     from pathlib import Path
 
-    from hrftc_gen.config import robot_from_file
-    from hrftc_gen.model import Discretisation
+    from hrftc_gen.symbolic.config import robot_from_file
+    from hrftc_gen.symbolic.model import Discretisation
 
     path = Path(__file__).resolve().parents[1] / "hrftc_gen" / "robots" / "arm6.urdf"
     trajectory = reference_trajectory(robot_from_file(path).arm(Discretisation()), 2.0)
@@ -224,8 +224,8 @@ def test_single_precision_c_agrees_at_its_stated_tolerance(single_generated):
 def test_single_precision_scales_are_per_part_and_can_fail(default_config):
     """A P entry 2 % of P's largest entry off fails, 0.2 % passes; a loss-jump window's
     evidence G is measured against √J of its information, the rest of the memory per field."""
-    from hrftc_gen.registry import registry
-    from hrftc_gen.verify import compare, single_precision_scales
+    from hrftc_gen.emit.registry import registry
+    from hrftc_gen.emit.verify import compare, single_precision_scales
 
     entry = next(e for e in registry(default_config) if e.name == "ajukf_step")
     step, f = entry.filter, entry.function

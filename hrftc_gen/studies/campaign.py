@@ -59,21 +59,21 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import chi2
 
-from . import __version__
-from .backends import compiled_library
-from .batch import BatchEngine
-from .config import GeneratorConfig
-from .control import LAWS
-from .errors import InputError
+from .. import __version__
+from ..run.backends import compiled_library
+from ..run.batch import BatchEngine
+from ..symbolic.config import GeneratorConfig
+from ..symbolic.control import LAWS
+from ..errors import InputError
 from .excitation import fault_excitation
-from .family import ScenarioFamily, family_from_table
-from .files import check_writable, write_file
-from .model import N_JOINTS
-from .scenario import Detector, Fault, NoisePhase, Scenario, load_scenario
-from .sim import (CLOSED_LOOP_ESTIMATORS, ControllerLog, Estimates, Truth, actuator_outcomes,
+from ..run.family import ScenarioFamily, family_from_table
+from ..files import check_writable, write_file
+from ..symbolic.model import N_JOINTS
+from ..run.scenario import Detector, Fault, NoisePhase, Scenario, load_scenario
+from ..run.sim import (CLOSED_LOOP_ESTIMATORS, ControllerLog, Estimates, Truth, actuator_outcomes,
                   alarms, batch_closed_loops, batch_estimations, control_summary,
                   torque_sample_to_sample)
-from .tomlfile import TableReader, load_packaged_or_file
+from ..tomlfile import TableReader, load_packaged_or_file
 
 PACKAGED_CAMPAIGNS = ("robustness-small", "paper-noise", "generalisation",
                       "generalisation-tuning", "generalisation-healthy",
@@ -496,11 +496,11 @@ def family_rows(config: GeneratorConfig, scenario: Scenario, truth: Truth,
     apply). A healthy actuator's row has loss 0; ``false_alarm`` is an alarm of the actuator
     while healthy (before its fault, or at all without one), ``false_alarms`` the number of
     such alarms that began (rising edges), ``healthy_time`` the seconds it was healthy with
-    the detector armed; the excitation (:mod:`hrftc_gen.excitation`) of a fault over the 30 ms,
-    50 ms and 1 s after it; the noise columns are the run's (its first levels, largest levels,
+    the detector armed; the excitation (:mod:`hrftc_gen.studies.excitation`) of a fault over
+    the 30 ms, 50 ms and 1 s after it; the noise columns are the run's (its first levels, largest levels,
     number of changes and the largest factor of one change); ``torque_sample_to_sample`` is the
     actuator's share over the run after the warm-up
-    (:func:`~hrftc_gen.sim.torque_sample_to_sample`)."""
+    (:func:`~hrftc_gen.run.sim.torque_sample_to_sample`)."""
     t, Te = truth.t, truth.t[1] - truth.t[0]
     warm = t >= scenario.detector.warmup - 1e-12
     arm = config.plant()

@@ -9,7 +9,7 @@
 - What a user would otherwise run on the same model, on the joint state (the JUKF's model),
   compared with the C JUKF step: filterpy's UnscentedKalmanFilter (the ``bench`` extra) with
   the arm written by hand in numpy (:class:`HandWrittenA465`, what a filterpy user has), and
-  again with the plant emitted from the CasADi model by :mod:`hrftc_gen.sx_emit` (the fastest
+  again with the plant emitted from the CasADi model by :mod:`hrftc_gen.emit.sx_emit` (the fastest
   Python model there is: it isolates filterpy's own cost); a vectorised numpy UKF with the
   emitted plant over all sigma points at once.
 - The batch engine: AJUKF filter steps per second over many open-loop runs on all cores.
@@ -37,19 +37,19 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .backends import SymbolicBackend, rendered_folder
-from .batch import BatchEngine
-from .build import find_compiler, library_sources
-from .config import GeneratorConfig
-from .errors import BuildError
-from .estimation import filter_step, filter_trajectory
-from .model import A465, N_JOINTS, N_STATES, runge_kutta_step
-from .sx_emit import numpy_function
-from .registry import registry
-from .scenario import load_scenario
-from .sim import (controller_step, feedforward_torque, initial_filter_state,
+from ..run.backends import SymbolicBackend, rendered_folder
+from ..run.batch import BatchEngine
+from ..emit.build import find_compiler, library_sources
+from ..symbolic.config import GeneratorConfig
+from ..errors import BuildError
+from ..symbolic.estimation import filter_step, filter_trajectory
+from ..symbolic.model import A465, N_JOINTS, N_STATES, runge_kutta_step
+from ..emit.sx_emit import numpy_function
+from ..emit.registry import registry
+from ..run.scenario import load_scenario
+from ..run.sim import (controller_step, feedforward_torque, initial_filter_state,
                   simulate_closed_loop, start_controller)
-from .verify import reference_trajectory
+from ..emit.verify import reference_trajectory
 
 C_BUILDS = {"c -O2": ("-O2",), "c -O3 -march=native": ("-O3", "-march=native")}
 #: Calls per step callgrind counts (the average over the driver's run along the trajectory).
@@ -224,8 +224,8 @@ def casadi_timings(config: GeneratorConfig, names: list[str], samples: int, tria
 class HandWrittenA465:
     """The arm as a filterpy user without hrftc_gen writes it for ``fx``, one sigma point per
     call: eq. (43)'s D(θ), C(θ, ω) and g(θ) as numpy arrays, three functions as
-    :mod:`hrftc_gen.model` spells them, ω̇ by ``np.linalg.solve``, stepped by the filter's
-    Runge-Kutta scheme. Written out again on purpose rather than derived from the CasADi
+    :mod:`hrftc_gen.symbolic.model` spells them, ω̇ by ``np.linalg.solve``, stepped by the
+    filter's Runge-Kutta scheme. Written out again on purpose rather than derived from the CasADi
     model, since it stands for the code a user would have instead; a test holds it to the
     CasADi plant within 1e-12."""
 

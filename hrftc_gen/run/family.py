@@ -17,7 +17,7 @@ run's own random stream:
 - optional sensor glitches (spikes of ``spike_sigmas`` σ of the measurement noise in force,
   stuck values and dropouts of up to ``glitch_longest`` s, any channel, after the warm-up).
 
-A campaign spec (:mod:`hrftc_gen.campaign`) with a ``[family]`` table runs one draw per run;
+A campaign spec (:mod:`hrftc_gen.studies.campaign`) with a ``[family]`` table runs one draw per run;
 ``family_from_table`` reads that table.
 """
 
@@ -28,11 +28,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import InputError
-from .model import N_JOINTS
+from ..errors import InputError
+from ..symbolic.model import N_JOINTS
 from .scenario import (SENSOR_KINDS, Detector, Fault, NoisePhase, Reference, Scenario,
                        SensorEvent)
-from .tomlfile import TableReader
+from ..tomlfile import TableReader
 
 
 def _floats(values) -> tuple[float, ...]:

@@ -101,8 +101,8 @@ def numpy_function(f: ca.Function) -> Callable:
     return namespace["evaluate"]
 
 
-#: How the lanes call tanh (a URDF joint's smoothed Coulomb friction, hrftc_gen.urdf), which
-#: batch_engine.c declares only where a step's C uses it.
+#: How the lanes call tanh (a URDF joint's smoothed Coulomb friction,
+#: hrftc_gen.symbolic.urdf), which batch_engine.c declares only where a step's C uses it.
 LANE_TANH = "hrftc_lane_tanh("
 
 # Spellings over hrftc_lane, a vector of HRFTC_LANES hrftc_real (GCC's vector extension,

@@ -2,7 +2,7 @@
 watched for numerical health rather than recorded (an hour is 3.6 million samples).
 
 The run is a scenario drawn from a seed (:func:`soak_scenario`), advanced by the same
-:class:`~hrftc_gen.sim.ClosedLoop` as ``simulate``, in chunks whose noise is drawn chunk by
+:class:`~hrftc_gen.run.sim.ClosedLoop` as ``simulate``, in chunks whose noise is drawn chunk by
 chunk. What is kept: counts of the guards by kind and of the gated and missing measurement
 channels, the least eigenvalue of P and its asymmetry (checked every ``check_every`` samples),
 any non-finite value, the loss estimates' error once they have settled, the tracking error, the
@@ -17,10 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import GeneratorConfig
-from .model import N_JOINTS
-from .scenario import Fault, NoisePhase, Scenario, SensorEvent, glitched_noise
-from .sim import ClosedLoop, controller_step
+from ..symbolic.config import GeneratorConfig
+from ..symbolic.model import N_JOINTS
+from ..run.scenario import Fault, NoisePhase, Scenario, SensorEvent, glitched_noise
+from ..run.sim import ClosedLoop, controller_step
 
 #: ρ̂ is judged this long after the last change of its actuator's loss or of the noise (s), and
 #: after the detector's warm-up.

@@ -9,7 +9,7 @@ eq. (43), or another arm, changes this module only.
 State ``x = [θ1, θ2, θ3, ω1, ω2, ω3]`` (rad, rad/s), input ``τ`` (the identified model's
 torque units), loss ``ρ = [ρ1, ρ2, ρ3]`` with ρj ∈ [0, 1] (0 healthy, 1 dead).
 
-    >>> from hrftc_gen.model import A465
+    >>> from hrftc_gen.symbolic.model import A465
     >>> arm = A465()
     >>> x_next = arm.plant_step(x, tau, rho)     # one RK4 step of Te seconds
 """

@@ -4,7 +4,7 @@ detector on the filter's loss estimates, and what a run writes.
 Estimation only (``--controller feedforward``): the arm is driven open loop by the healthy
 inverse-dynamics torque of the reference, τ = D(θd) θ̈d + C(θd, θ̇d) θ̇d + g(θd).
 Closed loop (``--controller hrftc|hinf|ntsm-ftc|smc-ftc``): the generated controller step
-(:mod:`hrftc_gen.controller`) is called once per sample on y(k) and returns τ(k).
+(:mod:`hrftc_gen.symbolic.controller`) is called once per sample on y(k) and returns τ(k).
 
 Timing: x(k+1) = plant_step(x(k), τ(k), ρ(k)) + w(k), y(k) = x(k) + v(k) (then the scenario's
 sensor glitches); the filter's step k takes τ(k−1) and y(k) and returns the estimate of x(k).
@@ -14,8 +14,8 @@ Long runs (``simulate``, up to the hour a scenario may last) are advanced in chu
 is written to trajectory.csv, added to the summary (:class:`RunSummary`) and to the figures'
 decimated curves (:class:`Envelope`), then dropped, so a run's memory does not grow with its
 length. The numbers are those of the whole run's arrays, bit for bit. A sample the generated C
-refuses (an input outside the range of :mod:`hrftc_gen.contract`, as an open-loop arm's angle
-drifting past 1e4 rad) ends the run there: what was simulated is written, with the reason.
+refuses (an input outside the range of :mod:`hrftc_gen.symbolic.contract`, as an open-loop
+arm's angle drifting past 1e4 rad) ends the run there: what was simulated is written, with the reason.
 """
 
 from __future__ import annotations
@@ -33,13 +33,13 @@ import numpy as np
 
 from .backends import EvaluationError
 from .batch import BatchEngine
-from .codegen import STATUSES
-from .config import GeneratorConfig
-from .contract import ANGLE_LIMIT, VELOCITY_LIMIT
-from .control import LAWS, ControlLaws
-from .controller import ControllerStep
-from .estimation import VARIANTS, filter_step
-from .files import check_replaceable, staged_folder
+from ..emit.codegen import STATUSES
+from ..symbolic.config import GeneratorConfig
+from ..symbolic.contract import ANGLE_LIMIT, VELOCITY_LIMIT
+from ..symbolic.control import LAWS, ControlLaws
+from ..symbolic.controller import ControllerStep
+from ..symbolic.estimation import VARIANTS, filter_step
+from ..files import check_replaceable, staged_folder
 from .scenario import Reference, Scenario, glitched_noise, sensor_reading
 
 ESTIMATORS = tuple(VARIANTS)
@@ -260,7 +260,7 @@ class ControllerLog:
 def controller_step(config: GeneratorConfig, estimator: str) -> ControllerStep:
     """The controller step of ``estimator`` for ``config`` (built once: the H∞ synthesis and
     the symbolic step take a while, and a config is immutable)."""
-    from .registry import CONTROLLER_STEPS
+    from ..emit.registry import CONTROLLER_STEPS
     arm = config.plant()
     return ControllerStep(filter_step(arm, estimator, config.filter),
                           ControlLaws(arm, config.control), CONTROLLER_STEPS[estimator])
@@ -290,7 +290,7 @@ class ClosedLoop:
 
     def sample(self, references, rho, w, v):
         """One sample: measure x(k) with the measurement noise ``v`` (glitched:
-        :func:`~hrftc_gen.scenario.glitched_noise`), run the controller on the reference's
+        :func:`~hrftc_gen.run.scenario.glitched_noise`), run the controller on the reference's
         angle, velocity and acceleration, then move the arm to x(k+1) under the torque with
         losses ``rho`` and process noise ``w`` (None: the last sample, no move). Returns
         (x(k), y(k), the controller's outputs)."""
@@ -390,7 +390,7 @@ class Stop:
 
     def reason(self) -> str:
         """The refusal in words, with the arm's angles and velocities outside the ranges the
-        generated C accepts (:mod:`hrftc_gen.contract`)."""
+        generated C accepts (:mod:`hrftc_gen.symbolic.contract`)."""
         meaning = {status.code: status.doc for status in STATUSES}.get(self.status, "unknown")
         text = f"{self.call or 'a call of the generated C'} returned status {self.status} ({meaning})"
         joints = len(self.x) // 2
@@ -399,7 +399,7 @@ class Stop:
                    + [f"joint {j + 1}'s velocity is {v:.10g} rad/s, outside ±{VELOCITY_LIMIT:g}"
                       " rad/s" for j, v in enumerate(self.x[joints:]) if not abs(v) <= VELOCITY_LIMIT])
         if outside:
-            text += "; " + "; ".join(outside) + " (the ranges of hrftc_gen/contract.py)"
+            text += "; " + "; ".join(outside) + " (the ranges of hrftc_gen/symbolic/contract.py)"
         return text
 
 

@@ -3,7 +3,8 @@
 `generate`, `verify` and the tests all loop over :func:`registry`; adding a Function to the
 generated code is one :class:`Emitted` entry here, nothing else. Each entry says which C
 source it goes to, what it is (for the header's comments), from what range `verify`
-draws each of its inputs, and what values the C accepts for each (:mod:`hrftc_gen.contract`).
+draws each of its inputs, and what values the C accepts for each
+(:mod:`hrftc_gen.symbolic.contract`).
 """
 
 from __future__ import annotations
@@ -15,12 +16,12 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from . import contract as accepted
-from .config import GeneratorConfig
-from .contract import Accepted
-from .control import LAWS, ControlLaws
-from .controller import ControllerStep, controller_trajectory
-from .estimation import VARIANTS, FilterStep, filter_step, filter_trajectory
+from ..symbolic import contract as accepted
+from ..symbolic.config import GeneratorConfig
+from ..symbolic.contract import Accepted
+from ..symbolic.control import LAWS, ControlLaws
+from ..symbolic.controller import ControllerStep, controller_trajectory
+from ..symbolic.estimation import VARIANTS, FilterStep, filter_step, filter_trajectory
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """Run every generated C function beside its CasADi twin on the same inputs.
 
 Inputs are seeded: ``samples`` random points drawn from each input's realistic range (see
-:mod:`hrftc_gen.registry`) and every sample of a 10 s closed-loop RK4 trajectory of the arm
+:mod:`hrftc_gen.emit.registry`) and every sample of a 10 s closed-loop RK4 trajectory of the arm
 (:func:`reference_trajectory`). The struct API of the controller (``hrftc_init``,
 ``hrftc_step``) is driven along that trajectory, sample after sample, and compared too. An output element agrees when
 
@@ -14,8 +14,8 @@ element's part instead (:func:`single_precision_scales`), and its struct runs st
 
 The input checks are compared too (:func:`check_contract`): every entry point at the edges of
 its inputs' accepted ranges and with non-finite values, its status against the one the
-contract (:mod:`hrftc_gen.contract`) gives. A folder with a source file its manifest does not
-list is refused (:func:`check_unedited`).
+contract (:mod:`hrftc_gen.symbolic.contract`) gives. A folder with a source file its
+manifest does not list is refused (:func:`check_unedited`).
 """
 
 from __future__ import annotations
@@ -34,10 +34,10 @@ import numpy as np
 
 from .build import compile_shared_library, default_build_dir, load_library
 from .codegen import MANIFEST, STATUSES
-from .config import config_from_dict
-from .errors import InputError
-from .controller import trajectory_start
-from .model import SerialArm
+from ..symbolic.config import config_from_dict
+from ..errors import InputError
+from ..symbolic.controller import trajectory_start
+from ..symbolic.model import SerialArm
 from .registry import Emitted, registry
 
 TOLERANCE = 1e-12

@@ -25,8 +25,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .errors import InputError
-from .tomlfile import read_text
+from ..errors import InputError
+from ..tomlfile import read_text
 from .model import Discretisation, SerialArm
 
 #: Gravity along -z of the URDF's root frame (m/s², the value both adam and Pinocchio take).
@@ -274,7 +274,7 @@ class UrdfArm(SerialArm):
     """A serial arm of n joints from a URDF (module docstring): its model as CasADi Functions
     of the joint positions q and velocities q̇ (rad and rad/s for a revolute joint, m and m/s
     for a prismatic one), every other Function derived from it as for the A465
-    (:class:`~hrftc_gen.model.SerialArm`)."""
+    (:class:`~hrftc_gen.symbolic.model.SerialArm`)."""
 
     def __init__(self, path: str | Path, joints: tuple[str, ...] | None = None, *,
                  text: str | None = None, discretisation: Discretisation | None = None):

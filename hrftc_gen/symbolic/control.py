@@ -1,7 +1,7 @@
 """The control laws of the hybrid robust fault-tolerant controller (docs/control.md; paper §3).
 
 Every law is a CasADi Function of the estimated state, the reference and its own state; the
-assembly into one step per sample is :mod:`hrftc_gen.controller`.
+assembly into one step per sample is :mod:`hrftc_gen.symbolic.controller`.
 
 - **Feedback linearisation** (§3.4, step 4): ``τ = (I − ρ̃)⁻¹ (D(θ) v + C(θ, ω) ω + g(θ))``
   turns each joint into the double integrator ``θ̈ = v``; ρ̃ is the loss the law compensates
@@ -36,7 +36,7 @@ import casadi as ca
 import numpy as np
 
 from .contract import ACCELERATION_LIMIT, TORQUE_LIMIT
-from .errors import InputError
+from ..errors import InputError
 from .model import N_JOINTS, SerialArm
 
 #: The laws a controller step can run, by their CLI names; the index is the C enum value.

@@ -49,10 +49,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .contract import INITIAL_COVARIANCE, INITIAL_MEASUREMENT_NOISE, INITIAL_PROCESS_NOISE
-from .errors import InputError
-from .model import N_JOINTS, N_STATES
-from .tomlfile import TableReader, load_packaged_or_file
+from ..symbolic.contract import INITIAL_COVARIANCE, INITIAL_MEASUREMENT_NOISE, INITIAL_PROCESS_NOISE
+from ..errors import InputError
+from ..symbolic.model import N_JOINTS, N_STATES
+from ..tomlfile import TableReader, load_packaged_or_file
 
 PACKAGED = ("paper-table2", "paper-table4", "paper-unknown-noise", "paper-varying-noise",
             "paper-table2-glitches")

@@ -33,13 +33,13 @@ from pathlib import Path
 import casadi as ca
 import jinja2
 
-from . import __version__
-from .config import GeneratorConfig
-from .control import LAWS
-from .controller import CONTRADICTED, struct_outputs
-from .estimation import VARIANTS
-from .errors import InputError
-from .files import check_replaceable, replace_folder
+from .. import __version__
+from ..symbolic.config import GeneratorConfig
+from ..symbolic.control import LAWS
+from ..symbolic.controller import CONTRADICTED, struct_outputs
+from ..symbolic.estimation import VARIANTS
+from ..errors import InputError
+from ..files import check_replaceable, replace_folder
 from .registry import Emitted, registry
 from .sx_emit import LANE_TANH, lanes_c_source
 
@@ -95,7 +95,7 @@ def template_root() -> Traversable:
     try:
         return importlib.resources.files("hrftc_gen.templates")
     except ModuleNotFoundError:  # running from a source folder that was not installed
-        return Path(__file__).resolve().parent.parent / "templates"
+        return Path(__file__).resolve().parents[2] / "templates"
 
 
 def template_files() -> dict[str, str]:
@@ -228,7 +228,7 @@ def state_inputs(kind: str) -> int:
 
 
 def batch_loops(entries: tuple[Emitted, ...]) -> list[dict]:
-    """The batch engine's loops, as its templates and :mod:`hrftc_gen.batch` read them: one per
+    """The batch engine's loops, as its templates and :mod:`hrftc_gen.run.batch` read them: one per
     filter step (the arm in open loop) and one per controller step (closed loop), with the
     step's state and other outputs laid out flat."""
     loops = []
@@ -257,8 +257,8 @@ def lanes_source(entries: tuple[Emitted, ...]) -> str:
     """hrftc_lanes.inc: the plant step and every step with a vector loop, over HRFTC_LANES runs
     at once."""
     chosen = [e for e in entries if e.name == "plant_step" or has_lanes(e)]
-    header = ("/* The batch engine's lane functions (hrftc_gen.sx_emit): CasADi's instruction list"
-              " of each step,\n * every instruction over HRFTC_LANES runs; included by"
+    header = ("/* The batch engine's lane functions (hrftc_gen.emit.sx_emit): CasADi's"
+              " instruction list of each step,\n * every instruction over HRFTC_LANES runs; included by"
               " batch_engine.c only. */\n")
     return header + "\n".join(lanes_c_source(e.function, f"hrftc_lanes_{e.name}") for e in chosen)
 

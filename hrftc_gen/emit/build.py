@@ -20,7 +20,7 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from .errors import BuildError, InputError
+from ..errors import BuildError, InputError
 
 #: What the generated C must compile cleanly under (issue 2's acceptance); the host library is
 #: built under them too, so the strictness check reuses its objects.

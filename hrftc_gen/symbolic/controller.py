@@ -17,7 +17,7 @@ one flat vector in the Functions and a struct of named arrays in C; :attr:`Contr
 is the one description both follow. The first step predicts from the initial estimate with
 τ = 0 over one sample, then takes y(0): every step is the same computation.
 
-The law is a run-time setting (``law``, an index into :data:`~hrftc_gen.control.LAWS`):
+The law is a run-time setting (``law``, an index into :data:`~hrftc_gen.symbolic.control.LAWS`):
 ``hrftc`` switches, ``hinf`` holds φ1 = 1, ``ntsm-ftc`` and ``smc-ftc`` hold φ1 = 0 with the
 terminal or the linear sliding surface.
 """

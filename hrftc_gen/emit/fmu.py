@@ -29,17 +29,17 @@ from pathlib import Path
 
 import casadi as ca
 
-from . import __version__
+from .. import __version__
 from .build import compile_objects, default_build_dir, find_compiler, run_compiler
 from .codegen import PRECISIONS, _c_real, render, template_environment, template_files
-from .config import GeneratorConfig
-from .errors import InputError
-from .estimation import FilterOptions
-from .files import check_replaceable, replace_folder
-from .contract import (ACCELERATIONS, ANGLES, INITIAL_COVARIANCE, INITIAL_MEASUREMENT_NOISE,
-                       INITIAL_PROCESS_NOISE, THRESHOLD, TORQUES, VELOCITIES, WARMUP, Accepted)
-from .control import LAWS
-from .model import N_JOINTS, N_STATES
+from ..symbolic.config import GeneratorConfig
+from ..errors import InputError
+from ..symbolic.estimation import FilterOptions
+from ..files import check_replaceable, replace_folder
+from ..symbolic.contract import (ACCELERATIONS, ANGLES, INITIAL_COVARIANCE,
+                                 INITIAL_MEASUREMENT_NOISE, INITIAL_PROCESS_NOISE, THRESHOLD, TORQUES, VELOCITIES, WARMUP, Accepted)
+from ..symbolic.control import LAWS
+from ..symbolic.model import N_JOINTS, N_STATES
 
 #: Value references: Reals from 0, Integers and Booleans from these (unique across types).
 INTEGER_BASE, BOOLEAN_BASE = 1000, 2000
@@ -74,7 +74,7 @@ class Part:
     description: str    # with {j}: the element's number
     units: tuple = (None,)
     start: tuple = (None,)
-    ranges: tuple = (None,)  # Accepted ranges of hrftc_gen.contract, element by element
+    ranges: tuple = (None,)  # Accepted ranges of hrftc_gen.symbolic.contract, element by element
 
 
 @dataclass(frozen=True)

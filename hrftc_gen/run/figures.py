@@ -1,5 +1,5 @@
 """Figures of a run, as PNG bytes (matplotlib, no display needed), drawn from its decimated
-curves (:class:`~hrftc_gen.sim.FigureCurves`: at most ~20,000 points a curve, each bucket of
+curves (:class:`~hrftc_gen.run.sim.FigureCurves`: at most ~20,000 points a curve, each bucket of
 samples kept as its least and its largest value)."""
 
 from __future__ import annotations

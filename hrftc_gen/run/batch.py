@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from .backends import CBackend, EvaluationError, SymbolicBackend, compiled_library
-from .build import load_library
-from .codegen import batch_loops as codegen_batch_loops
-from .config import GeneratorConfig
-from .registry import registry
+from ..emit.build import load_library
+from ..emit.codegen import batch_loops as codegen_batch_loops
+from ..symbolic.config import GeneratorConfig
+from ..emit.registry import registry
 
 
 @dataclass

@@ -5,7 +5,7 @@ The master (:func:`run_fmus`) does at each sample t_k what the simulation does: 
 state x(k) plus the scenario's measurement noise v(k) into the controller, one controller step
 (τ(k) out), τ(k) and the losses ρ(k) into the arm with the scenario's process noise w(k) as its
 ``w`` input, one arm step (x(k+1) out). The noise is the scenario's seeded draws
-(:func:`~hrftc_gen.sim.signal_chunks`), so the loop and `simulate` see the same numbers.
+(:func:`~hrftc_gen.run.sim.signal_chunks`), so the loop and `simulate` see the same numbers.
 """
 
 from __future__ import annotations
@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .fmu import FMU_NAMES
-from .model import N_JOINTS, N_STATES
+from ..errors import InputError
+from ..emit.fmu import FMU_NAMES
+from ..symbolic.model import N_JOINTS, N_STATES
 from .scenario import Scenario, sensor_reading
-from .control import LAWS
+from ..symbolic.control import LAWS
 from .sim import signal_chunks
 
 

@@ -5,12 +5,12 @@
     [discretisation]
     Te = 0.001            # sample period, s
     substeps = 1          # RK4 steps per sample
-    [filter]              # sigma-point filter options (hrftc_gen.estimation.FilterOptions)
+    [filter]              # sigma-point filter options (hrftc_gen.symbolic.estimation.FilterOptions)
     alpha = 0.15
     forgetting = 0.999
     integrator = "rk4"    # the filter's model for the mean: "rk4", "heun" or "euler"
     covariance_integrator = "euler"  # ... for the sigma points' spread and the loss signature
-    [control]             # weights and gains of the laws (hrftc_gen.control.ControlOptions)
+    [control]             # weights and gains of the laws (hrftc_gen.symbolic.control.ControlOptions)
     hinf_bandwidth = 8.0
     ntsm_gain = 40.0
     [robot]               # another arm than the A465: its URDF (path relative to this file)
@@ -32,11 +32,11 @@ from functools import lru_cache
 from pathlib import Path
 
 from .contract import TORQUE_LIMIT
-from .errors import InputError
+from ..errors import InputError
 from .control import ControlOptions, design_hinf
 from .estimation import FilterOptions
 from .model import A465, A465Parameters, Discretisation, SerialArm, mass_matrix_least_pivots
-from .tomlfile import TableReader, load_toml, read_text
+from ..tomlfile import TableReader, load_toml, read_text
 
 SECTIONS = ("parameters", "discretisation", "filter", "control", "robot")
 #: Filter options a config may set (the variant switches and ``structured`` are not options).

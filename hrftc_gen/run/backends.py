@@ -14,12 +14,12 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .build import compile_shared_library, default_build_dir, load_library
-from .codegen import render
-from .config import GeneratorConfig
-from .errors import HrftcError
-from .files import replace_folder
-from .registry import registry
+from ..emit.build import compile_shared_library, default_build_dir, load_library
+from ..emit.codegen import render
+from ..symbolic.config import GeneratorConfig
+from ..errors import HrftcError
+from ..files import replace_folder
+from ..emit.registry import registry
 
 
 class EvaluationError(HrftcError):

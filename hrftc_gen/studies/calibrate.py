@@ -2,7 +2,7 @@
 rate's confidence bound from the counts, and Monte-Carlo checks of the packaged scenarios.
 
 The paper picks its threshold "by trial and error" from fault-free runs. Here a healthy
-campaign (a family spec without faults, :mod:`hrftc_gen.family`; by default
+campaign (a family spec without faults, :mod:`hrftc_gen.run.family`; by default
 ``generalisation-healthy-tuning``, the tuning seeds) runs for a stated number of hours with the
 detector out of reach (threshold 1: the nominal law throughout, as an arm runs until its first
 alarm), and each run keeps the largest residual of its healthy actuators after the warm-up. A
@@ -34,15 +34,15 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import beta
 
-from . import __version__
-from .batch import BatchEngine
+from .. import __version__
+from ..run.batch import BatchEngine
 from .campaign import (DETECTION_WINDOW, MAX_RUNS, CampaignSpec, read_table, run_campaign,
                        run_draws)
-from .config import GeneratorConfig
-from .errors import InputError
-from .scenario import load_scenario
-from .sim import actuator_outcomes
-from .tomlfile import read_text
+from ..symbolic.config import GeneratorConfig
+from ..errors import InputError
+from ..run.scenario import load_scenario
+from ..run.sim import actuator_outcomes
+from ..tomlfile import read_text
 
 DETECTOR_FILE = "detector.json"
 VALIDATION_SEED_BASE = 200_000

@@ -1,6 +1,6 @@
 """`hrftc-gen campaign report DIR`: the maps of a finished campaign and a Markdown summary.
 
-From ``DIR/runs.csv`` (:mod:`hrftc_gen.campaign`) into ``DIR/report/``:
+From ``DIR/runs.csv`` (:mod:`hrftc_gen.studies.campaign`) into ``DIR/report/``:
 
 - ``detection-delay.png``: detection delay against loss size, per actuator (median and the
   10-90 % band of the detected runs; the share missed within the run written above);
@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from .campaign import DETECTION_WINDOW, SPEC_FILE, TABLE_FILE, rate_upper_bound, read_table
-from .errors import InputError
-from .files import replace_folder
+from ..errors import InputError
+from ..files import replace_folder
 
 BINS = 6  # bands of a random axis (quantiles); a grid axis is shown value by value
 #: The units of a noise level Q / I or R / I: the variance of the noise on each measured state
@@ -134,13 +134,13 @@ def _per_law(spec: dict, t: dict[str, np.ndarray], column: str) -> list[dict]:
 
 
 def _pyplot():
-    from . import figures  # noqa: F401  (selects the Agg backend)
+    from ..run import figures  # noqa: F401  (selects the Agg backend)
     import matplotlib.pyplot as plt
     return plt
 
 
 def _png(fig) -> bytes:
-    from .figures import png_bytes
+    from ..run.figures import png_bytes
     fig.tight_layout()
     return png_bytes(fig)
 
@@ -325,8 +325,8 @@ def family_summary(spec: dict, t: dict[str, np.ndarray], *, visible: float,
     within 1 s, detected within it; the loss estimate's error over the run's last second.
     Runs with a fault: how many raised an alarm on a healthy actuator (or before a fault).
     Runs without one (healthy operation): the alarms that began, the hours armed, the rate and
-    its exact upper ``confidence`` bound (:func:`~hrftc_gen.campaign.rate_upper_bound`), also
-    for the runs whose noise never changed.
+    its exact upper ``confidence`` bound
+    (:func:`~hrftc_gen.studies.campaign.rate_upper_bound`), also for the runs whose noise never changed.
     Runs the step stopped (status ≠ 0) are counted apart and left out of the rest."""
     armed = spec["duration"] - spec["warmup"]
     out = {}
