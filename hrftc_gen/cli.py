@@ -243,7 +243,7 @@ def _calibrate(args: argparse.Namespace) -> int:
                          " with another arm (its faults are in a family campaign's runs)")
     out = Path(args.out)
     check_writable_file(out)
-    spec = load_spec(args.campaign).for_joints(config.n_joints)
+    spec = load_spec(args.campaign, config.n_joints)
     folder = Path(args.campaign_out or Path("results") / "campaigns" / f"{spec.name}-calibration")
     result = calibrate(spec, args.false_alarm_rate, folder, hours=args.hours,
                        confidence=args.confidence, config=config, workers=args.workers,
@@ -311,7 +311,7 @@ def _campaign(args: argparse.Namespace) -> int:
     from .studies.campaign import load_spec, run_campaign
 
     config = _config(args)
-    spec = load_spec(args.spec).for_joints(config.n_joints)
+    spec = load_spec(args.spec, config.n_joints)
     if spec.threshold is None:
         from dataclasses import replace
         spec = replace(spec, threshold=load_threshold(args.detector))

@@ -3,6 +3,7 @@ for its joints, the folder's manifest keeps the arm so that `verify` needs nothi
 example detects a loss of each actuator, and a URDF the model cannot take is one line, exit 2,
 nothing written. (tests/test_urdf.py holds the model itself to Pinocchio.)"""
 
+import csv
 import json
 import re
 import shutil
@@ -20,6 +21,7 @@ from hrftc_gen.symbolic.config import (GeneratorConfig, config_from_dict, load_c
                                        robot_from_file)
 from hrftc_gen.errors import InputError  # noqa: E402
 from hrftc_gen.emit.verify import verify_folder  # noqa: E402
+from hrftc_gen.run.scenario import load_scenario  # noqa: E402
 
 ROBOTS = Path(__file__).resolve().parents[1] / "hrftc_gen" / "robots"
 UNSEEN = Path(__file__).resolve().parent / "data" / "unseen4.urdf"
@@ -196,26 +198,28 @@ def test_bench_counts_another_arms_steps(require_tool):
     assert "not measured: the hand-written and filterpy comparators" in text
 
 
-EACH_ACTUATOR = """name = "each-actuator"
-duration = 7.0
-[[faults]]
-actuator = 1
-time = 3.0
-loss = 0.4
-[[faults]]
-actuator = 2
-time = 5.0
-loss = 0.6
-"""
+@pytest.mark.parametrize("arm, joints", [(ROBOTS / "planar2", 2), (ROBOTS / "arm6", 6),
+                                         (UNSEEN.with_suffix(""), 4)])
+def test_each_example_arm_has_a_scenario_failing_each_of_its_actuators_in_turn(arm, joints):
+    """The scenarios the README runs on the example arms: one loss of 0.4-0.6 per actuator, a
+    second or more apart, after the warm-up (the A465 refuses an actuator it has not)."""
+    path = arm.parent / f"{arm.name}-each-actuator.toml"
+    scenario = load_scenario(path, joints=joints)
+    assert sorted(f.actuator for f in scenario.faults) == list(range(1, joints + 1))
+    assert all(0.4 <= f.loss <= 0.6 for f in scenario.faults)
+    times = sorted(f.time for f in scenario.faults)
+    assert times[0] >= scenario.detector.warmup + 0.5 and min(np.diff(times)) >= 1.0
+    assert times[-1] <= scenario.duration - 1.0
+    if joints > 3:
+        with pytest.raises(InputError, match="actuator: expected an integer in 1..3"):
+            load_scenario(path, joints=3)
 
 
 @pytest.mark.parametrize("backend", ["c", "symbolic"])
 def test_simulate_detects_a_loss_of_each_actuator(backend, tmp_path):
-    scenario = tmp_path / "each.toml"
-    scenario.write_text(EACH_ACTUATOR)
     out = tmp_path / "run"
     assert main(["simulate", "--robot", str(ROBOTS / "planar2.urdf"), "--scenario",
-                 str(scenario), "--controller", "hrftc", "--backend", backend, "--out",
+                 str(ROBOTS / "planar2-each-actuator.toml"), "--controller", "hrftc", "--backend", backend, "--out",
                  str(out)] + (["--no-plots"] if backend == "symbolic" else [])) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert len(summary["actuators"]) == 2
@@ -248,14 +252,36 @@ def test_calibrate_counts_another_arms_healthy_runs(tmp_path):
     assert len(result["by_threshold"]) > 10
 
 
-def test_a_grid_campaign_and_validate_need_the_a465(tmp_path, capsys):
+def test_a_grid_campaign_runs_on_a_base_written_for_the_arm(tmp_path, capsys):
+    """A grid campaign varies its base scenario's faults and noise: on another arm the base must
+    be written for it (the paper's, for three joints, is refused in one line), and the axes'
+    actuators are the arm's."""
     robot = ["--robot", str(ROBOTS / "planar2.urdf")]
     assert main(["campaign", "--spec", "robustness-small", "--out", str(tmp_path / "c")]
                 + robot) == 2
-    assert "written for 3 joints, the arm has 2" in capsys.readouterr().err
+    message = capsys.readouterr().err.strip()
+    assert "plant.x0: expected a list of 4 finite numbers" in message and "\n" not in message
+    spec = tmp_path / "grid.toml"
+    grid = ('name = "planar2-grid"\nbase = "{}"\nduration = 5.0\nrepeats = 1\n'
+            '[grid]\nactuator = {}\nloss = [0.5]\n[random]\nfault_time = [3.0, 3.5]\n')
+    spec.write_text(grid.format(ROBOTS / "planar2-each-actuator.toml", "[1, 3]"))
+    assert main(["campaign", "--spec", str(spec), "--out", str(tmp_path / "c")] + robot) == 2
+    assert "actuator" in capsys.readouterr().err and not (tmp_path / "c").exists()
+    spec.write_text(grid.format(ROBOTS / "planar2-each-actuator.toml", "[1, 2]"))
+    assert main(["campaign", "--spec", str(spec), "--out", str(tmp_path / "c"), "--no-progress"]
+                + robot) == 0
+    rows = list(csv.DictReader((tmp_path / "c" / "runs.csv").open()))
+    assert [int(r["actuator"]) for r in rows] == [1, 2]
+    for row in rows:
+        assert row["detected"] == "1" and float(row["detection_delay"]) <= 0.5, row
+        assert abs(float(row["estimated_loss"]) - 0.5) <= 0.02 and row["false_alarm"] == "0"
+
+
+def test_validate_needs_the_a465(tmp_path, capsys):
+    robot = ["--robot", str(ROBOTS / "planar2.urdf")]
     assert main(["calibrate", "--validate", "5", "--out", str(tmp_path / "d.json")] + robot) == 2
     assert "--validate runs the A465's paper scenarios" in capsys.readouterr().err
-    assert not (tmp_path / "c").exists() and not (tmp_path / "d.json").exists()
+    assert not (tmp_path / "d.json").exists()
 
 
 def test_soak_runs_another_arm(capsys):

@@ -239,9 +239,10 @@ class CampaignSpec:
         return range(index * self.chunk, min((index + 1) * self.chunk, self.runs))
 
 
-def load_spec(name_or_path: str | Path) -> CampaignSpec:
-    """A packaged campaign spec by name or a TOML file by path, checked whole."""
-    return spec_from_dict(*_spec_document(str(name_or_path), ()))
+def load_spec(name_or_path: str | Path, joints: int = N_JOINTS) -> CampaignSpec:
+    """A packaged campaign spec by name or a TOML file by path, checked whole, for an arm of
+    ``joints``: a grid campaign's base scenario read for that arm, a family's taken to it."""
+    return spec_from_dict(*_spec_document(str(name_or_path), ()), joints=joints)
 
 
 def _spec_document(text: str, chain: tuple[str, ...]) -> tuple[dict, str]:
@@ -281,9 +282,10 @@ def _strings(root: TableReader, name: str, default: tuple[str, ...],
     return tuple(value)
 
 
-def _axis_limits(axis: str, warmup: float, duration: float) -> tuple[float, float, str]:
+def _axis_limits(axis: str, warmup: float, duration: float, joints: int
+                 ) -> tuple[float, float, str]:
     """(low, high, what) of an axis's values."""
-    return {"actuator": (1, N_JOINTS, f"an actuator 1..{N_JOINTS}"),
+    return {"actuator": (1, joints, f"an actuator 1..{joints}"),
             "loss": (0.0, 0.999, "a loss in [0, 1)"),
             "fault_time": (warmup, duration, f"a time in [{warmup:g}, {duration:g}] s (after"
                            " the warm-up, before the end)"),
@@ -292,7 +294,7 @@ def _axis_limits(axis: str, warmup: float, duration: float) -> tuple[float, floa
             "x0_offset": (-1.0, 1.0, "an angle offset in [-1, 1] rad")}[axis]
 
 
-def spec_from_dict(data: dict, where: str) -> CampaignSpec:
+def spec_from_dict(data: dict, where: str, joints: int = N_JOINTS) -> CampaignSpec:
     root = TableReader(data, where)
     root.reject_unknown(TOP_KEYS)
     name = root.output_name(Path(where).stem)
@@ -302,7 +304,9 @@ def spec_from_dict(data: dict, where: str) -> CampaignSpec:
     base_name = data.get("base", "paper-table2")
     if not isinstance(base_name, str):
         raise root.fail("base", "a scenario name or file")
-    base = load_scenario(base_name)
+    # A family draws the pose, reference and faults for the arm (CampaignSpec.for_joints); a
+    # grid varies its base scenario's, which must be written for the arm.
+    base = load_scenario(base_name, joints=N_JOINTS if "family" in data else joints)
     duration = root.number("duration", base.duration, low=0.01, high=3600.0)  # as a scenario's
     warmup = root.number("warmup", base.detector.warmup, low=0.0, high=duration)
     base = dataclasses.replace(base, duration=duration,
@@ -321,7 +325,7 @@ def spec_from_dict(data: dict, where: str) -> CampaignSpec:
     random_table.reject_unknown(AXES)
     grid, random = {}, {}
     for axis in AXES:
-        low, high, what = _axis_limits(axis, warmup, duration)
+        low, high, what = _axis_limits(axis, warmup, duration, joints)
         if axis in grid_table.table:
             if axis in random_table.table:
                 raise InputError(f"{where}: {axis}: in both [grid] and [random] (expected one)")
@@ -329,7 +333,7 @@ def spec_from_dict(data: dict, where: str) -> CampaignSpec:
                                        max_size=10_000)
             if axis == "actuator":
                 if any(v != int(v) for v in values):
-                    raise grid_table.fail(axis, "a list of actuators 1..3")
+                    raise grid_table.fail(axis, f"a list of actuators 1..{joints}")
                 values = tuple(int(v) for v in values)
             grid[axis] = values
         elif axis in random_table.table:
@@ -361,7 +365,7 @@ def spec_from_dict(data: dict, where: str) -> CampaignSpec:
         raise InputError(f"{where}: chunk, duration: expected at most {CHUNK_RUN_SECONDS:g} s"
                          f" of runs a chunk (chunk × duration: its runs are in memory"
                          f" together), got {chunk} × {duration:g} s")
-    return spec
+    return spec.for_joints(joints)
 
 
 # -- one chunk: the batch engine's vector loop, then a row per run ----------------------------
