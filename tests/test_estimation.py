@@ -198,35 +198,37 @@ def test_the_signature_by_the_sigma_points_is_the_derivatives(robot, arm):
 
 
 def test_a_loss_pushed_past_its_bound_takes_what_it_is_correlated_with_along(arm):
-    """loss_bounds "project": a loss estimate the update pushed out of (−slack, 1 + slack) is
-    set on the bound it crossed and the whole estimate moved to its conditional mean there,
-    x̂ − P[:, j] (ρ̂j − bound) / Pjj, loss by loss; "clip" moves that loss alone. P is the same
+    """loss_bounds "project": the losses the update pushed out of (−slack, 1 + slack) are set on
+    the bounds they crossed and the whole estimate moved to its conditional mean given them,
+    x̂ − P[:, A] P[A, A]⁻¹ (ρ̂A − bounds); "clip" moves those losses alone. P is the same
     either way, and "auto" is the arm's: clip for the A465, project for a URDF arm."""
     rng = np.random.default_rng(12)
     x_hat = np.concatenate([rng.uniform(-1, 1, 3), rng.uniform(-2, 2, 3), [0.1, 0.2, 0.3]])
     P = _spd(rng, 9, 0.1)
     P[6:, 6:] += 10 * np.eye(3)  # the losses' wide prior
     Q, R, tau = 1e-8 * np.eye(9), 1e-4 * np.eye(6), np.array([3.0, 20.0, 5.0])
-    y = x_hat[:6] + np.array([0, 0, 0, 0.3, -0.4, 0.5])  # velocities the losses must explain
 
-    def stepped(**options):
+    def stepped(y, **options):
         out = _call(filter_step(arm, "jukf", FilterOptions(**options)), x_hat, P, Q, R, tau, y,
                     k=500.0)
         return out[0].ravel(), out[1]
 
-    free, P_free = stepped(jump_slack=10.0)
-    clipped, P_clipped = stepped(loss_bounds="clip")
-    projected, P_projected = stepped(loss_bounds="project")
-    outside = [j for j in range(6, 9) if not -0.2 <= free[j] <= 1.2]
-    assert outside, "the case must push a loss past its bound"
-    expected = free.copy()
-    for j in range(6, 9):
-        excess = expected[j] - np.clip(expected[j], -0.2, 1.2)
-        expected -= P_free[:, j] * excess / P_free[j, j]
-    expected[6:] = np.clip(expected[6:], -0.2, 1.2)
-    assert np.abs(projected - expected).max() < 1e-9 * np.abs(expected).max()
-    assert np.array_equal(clipped[:6], free[:6]) and not np.allclose(projected[:6], free[:6])
-    assert np.array_equal(P_clipped, P_free) and np.array_equal(P_projected, P_free)
+    # velocities the losses must explain: all three losses out of range, then one alone
+    for offsets, crossed in (([0.3, -0.4, 0.5], 3), ([0.0, 0.0, 0.3], 1)):
+        y = x_hat[:6] + np.concatenate([np.zeros(3), offsets])
+        free, P_free = stepped(y, jump_slack=10.0)
+        clipped, P_clipped = stepped(y, loss_bounds="clip")
+        projected, P_projected = stepped(y, loss_bounds="project")
+        active = [j for j in range(6, 9) if not -0.2 <= free[j] <= 1.2]
+        assert len(active) == crossed, free[6:]
+        bounds = np.clip(free[active], -0.2, 1.2)
+        expected = free - P_free[:, active] @ np.linalg.solve(P_free[np.ix_(active, active)],
+                                                                free[active] - bounds)
+        assert np.allclose(expected[active], bounds, atol=1e-12)
+        assert all(-0.2 <= v <= 1.2 for v in expected[6:])  # no loss pushed out by the rest
+        assert np.abs(projected - expected).max() < 1e-9 * np.abs(expected).max()
+        assert np.array_equal(clipped[:6], free[:6]) and not np.allclose(projected[:6], free[:6])
+        assert np.array_equal(P_clipped, P_free) and np.array_equal(P_projected, P_free)
     assert filter_step(arm, "ajukf").loss_bounds == arm.loss_bounds == "clip"
     assert SerialArm.loss_bounds == "project"
 

@@ -22,6 +22,7 @@ from hrftc_gen.symbolic.config import (GeneratorConfig, config_from_dict, load_c
 from hrftc_gen.errors import InputError  # noqa: E402
 from hrftc_gen.emit.verify import verify_folder  # noqa: E402
 from hrftc_gen.run.scenario import load_scenario  # noqa: E402
+from hrftc_gen.studies.campaign import load_spec  # noqa: E402
 
 ROBOTS = Path(__file__).resolve().parents[1] / "hrftc_gen" / "robots"
 UNSEEN = Path(__file__).resolve().parent / "data" / "unseen4.urdf"
@@ -260,7 +261,12 @@ def test_a_grid_campaign_runs_on_a_base_written_for_the_arm(tmp_path, capsys):
     assert main(["campaign", "--spec", "robustness-small", "--out", str(tmp_path / "c")]
                 + robot) == 2
     message = capsys.readouterr().err.strip()
-    assert "plant.x0: expected a list of 4 finite numbers" in message and "\n" not in message
+    assert "base: 'paper-table2' is written for 3 joints, the arm has 2" in message
+    assert "\n" not in message and not (tmp_path / "c").exists()
+    family = tmp_path / "family.toml"  # a family takes a base of either size
+    for base in ("paper-table2", ROBOTS / "planar2-each-actuator.toml"):
+        family.write_text(f'extends = "generalisation"\nbase = "{base}"\n')
+        assert load_spec(family, joints=2).base.joints == 2
     spec = tmp_path / "grid.toml"
     grid = ('name = "planar2-grid"\nbase = "{}"\nduration = 5.0\nrepeats = 1\n'
             '[grid]\nactuator = {}\nloss = [0.5]\n[random]\nfault_time = [3.0, 3.5]\n')

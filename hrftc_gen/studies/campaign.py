@@ -160,18 +160,6 @@ class CampaignSpec:
     def rows_per_run(self) -> int:
         return self.base.joints if self.family is not None else 1  # a family's: one per actuator
 
-    def for_joints(self, joints: int) -> CampaignSpec:
-        """The campaign on an arm of ``joints``: a family's base taken to that size (the
-        family draws the pose, reference, faults and noise); a grid campaign's base scenario
-        must be written for it."""
-        if joints == self.base.joints:
-            return self
-        if self.family is None:
-            raise InputError(f"{self.name}: its base scenario {self.base_name!r} is written for"
-                             f" {self.base.joints} joints, the arm has {joints}: expected a"
-                             " family campaign (such as generalisation) for another arm")
-        return dataclasses.replace(self, base=self.base.for_joints(joints))
-
     def rows_of_chunk(self, index: int) -> int:
         return len(self.runs_of_chunk(index)) * self.rows_per_run
 
@@ -294,6 +282,26 @@ def _axis_limits(axis: str, warmup: float, duration: float, joints: int
             "x0_offset": (-1.0, 1.0, "an angle offset in [-1, 1] rad")}[axis]
 
 
+def _base_scenario(base_name: str, joints: int, family: bool, where: str) -> Scenario:
+    """A spec's base scenario for an arm of ``joints``: written for it, or, for a family (which
+    draws the pose, reference and faults: CampaignSpec.for_joints), for the A465. A grid
+    varies its base's own, so a base written for the A465 is refused on another arm."""
+    try:
+        return load_scenario(base_name, joints=joints)
+    except InputError as sized:
+        if joints == N_JOINTS:
+            raise
+        try:
+            base = load_scenario(base_name)
+        except InputError:
+            raise sized from None
+    if family:
+        return base
+    raise InputError(f"{where}: base: {base_name!r} is written for {N_JOINTS} joints, the arm"
+                     f" has {joints}: expected a base scenario written for the arm (vectors of"
+                     f" {joints}) or a family campaign (such as generalisation)")
+
+
 def spec_from_dict(data: dict, where: str, joints: int = N_JOINTS) -> CampaignSpec:
     root = TableReader(data, where)
     root.reject_unknown(TOP_KEYS)
@@ -304,9 +312,7 @@ def spec_from_dict(data: dict, where: str, joints: int = N_JOINTS) -> CampaignSp
     base_name = data.get("base", "paper-table2")
     if not isinstance(base_name, str):
         raise root.fail("base", "a scenario name or file")
-    # A family draws the pose, reference and faults for the arm (CampaignSpec.for_joints); a
-    # grid varies its base scenario's, which must be written for the arm.
-    base = load_scenario(base_name, joints=N_JOINTS if "family" in data else joints)
+    base = _base_scenario(base_name, joints, "family" in data, where)
     duration = root.number("duration", base.duration, low=0.01, high=3600.0)  # as a scenario's
     warmup = root.number("warmup", base.detector.warmup, low=0.0, high=duration)
     base = dataclasses.replace(base, duration=duration,
@@ -354,6 +360,8 @@ def spec_from_dict(data: dict, where: str, joints: int = N_JOINTS) -> CampaignSp
                 raise InputError(f"{where}: {key}: a [family] spec draws whole scenarios"
                                  f" (expected no {key} beside it)")
         family = family_from_table(root.sub("family"), duration, warmup)
+    if family is not None:  # the family draws the pose, reference, faults and noise
+        base = base.for_joints(joints)
     spec = CampaignSpec(name, base, base_name, controllers, estimator, threshold, repeats, seed,
                         chunk, metrics, grid, random, description, family)
     if spec.runs > MAX_RUNS:
@@ -365,7 +373,7 @@ def spec_from_dict(data: dict, where: str, joints: int = N_JOINTS) -> CampaignSp
         raise InputError(f"{where}: chunk, duration: expected at most {CHUNK_RUN_SECONDS:g} s"
                          f" of runs a chunk (chunk × duration: its runs are in memory"
                          f" together), got {chunk} × {duration:g} s")
-    return spec.for_joints(joints)
+    return spec
 
 
 # -- one chunk: the batch engine's vector loop, then a row per run ----------------------------

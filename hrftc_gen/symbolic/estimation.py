@@ -508,14 +508,7 @@ class FilterStep:
             # A loss lies in [0, 1]: the estimate is kept within ``jump_slack`` of it (while the
             # filter converges from P0, the losses' wide prior takes up the states' errors).
             if self.loss_bounds == "project":
-                # The estimate conditioned on each loss it pushed out at the bound it crossed
-                # (estimate projection, Simon 2010): a loss whose wide prior took up the states'
-                # errors takes its correlated states and losses along, rather than leaving
-                # them at values fitted to a loss the clip threw away.
-                for j in range(nx, n):
-                    excess = x_new[j] - ca.fmin(ca.fmax(x_new[j], -o.jump_slack),
-                                                1 + o.jump_slack)
-                    x_new = x_new - P_new[:, j] * (excess / ca.fmax(P_new[j, j], 1e-300))
+                x_new = self._project_losses(x_new, P_new)
             rho_kept = ca.fmin(ca.fmax(x_new[nx:], -o.jump_slack), 1 + o.jump_slack)
             x_new = ca.vertcat(x_new[:nx], rho_kept)
         # The detector's residual: the loss's lower confidence bound, ρ̂ less
@@ -532,6 +525,28 @@ class FilterStep:
             ["x_hat", "P", "Q_hat", "R_hat", "stats", "k", "tau", "y"],
             ["x_hat_next", "P_next", "Q_hat_next", "R_hat_next", "stats_next", "k_next", "nis",
              "guards", "jumps", "gated", "residual"])
+
+    def _project_losses(self, x_new, P_new):
+        """The estimate conditioned on each loss it pushed out of (−slack, 1 + slack) lying on
+        the bound it crossed: the estimate projection of D. Simon's survey "Kalman filtering
+        with state constraints" (2010), so that a loss whose wide prior took up the states'
+        errors takes its correlated states and losses along instead of leaving them fitted to
+        a value the clip threw away. Loss by loss, each on the covariance already conditioned
+        on the ones before it (so the joint conditional mean: a loss set on its bound stays
+        there); only P's loss columns are conditioned, and P itself is kept. A loss whose
+        variance the earlier ones have all but explained (below 1e-9 of its own) is left to
+        the clip."""
+        o, nx = self.options, self.nx
+        columns = P_new[:, nx:]          # P's loss columns, conditioned as the losses are set
+        for j in range(self.nj):
+            value = x_new[nx + j]
+            excess = value - ca.fmin(ca.fmax(value, -o.jump_slack), 1 + o.jump_slack)
+            pivot = columns[nx + j, j]
+            active = ca.logic_and(excess != 0, pivot > 1e-9 * P_new[nx + j, nx + j])
+            gain = ca.if_else(active, 1 / pivot, 0)
+            x_new = x_new - columns[:, j] * (gain * excess)
+            columns = columns - columns[:, j] @ (gain * columns[nx + j, :])
+        return x_new
 
     def _unscented_moments(self, x_hat, tau, centre, spread, D):
         """x̄ − γ0 and P_γ of eqs. (4)-(5) from the sigma points' offsets D = [γ(x̂ ± Sj) − c],
