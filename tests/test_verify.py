@@ -111,7 +111,7 @@ def _rehash(folder, path):
 def test_verify_checks_the_input_contract_of_every_entry_point(committed_report):
     contract = committed_report.contract
     assert contract.passed and contract.cases > 1000 and not contract.disagreements
-    assert "every status the contract's" in format_report(committed_report)
+    assert "every status the one the contract gives" in format_report(committed_report)
 
 
 def test_verify_catches_a_widened_range_check(generated_copy, capsys):

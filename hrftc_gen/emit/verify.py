@@ -535,7 +535,7 @@ def format_report(report: VerifyReport) -> str:
         c = report.contract
         lines.append(f"input contract: {c.cases} calls at the edges of the accepted ranges and"
                      " with non-finite values, "
-                     + ("every status the contract's" if c.passed
+                     + ("every status the one the contract gives" if c.passed
                         else f"{c.disagreeing} disagree with the contract"))
         lines += [f"contract mismatch: {text}" for text in c.disagreements]
     return "\n".join(lines)
