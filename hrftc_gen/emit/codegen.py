@@ -258,8 +258,8 @@ def lanes_source(entries: tuple[Emitted, ...]) -> str:
     at once."""
     chosen = [e for e in entries if e.name == "plant_step" or has_lanes(e)]
     header = ("/* The batch engine's lane functions (hrftc_gen.emit.sx_emit): CasADi's"
-              " instruction list of each step,\n * every instruction over HRFTC_LANES runs; included by"
-              " batch_engine.c only. */\n")
+              " instruction list of each step,\n * every instruction over HRFTC_LANES runs;"
+              " included by batch_engine.c only. */\n")
     return header + "\n".join(lanes_c_source(e.function, f"hrftc_lanes_{e.name}") for e in chosen)
 
 

@@ -15,7 +15,8 @@ is written to trajectory.csv, added to the summary (:class:`RunSummary`) and to 
 decimated curves (:class:`Envelope`), then dropped, so a run's memory does not grow with its
 length. The numbers are those of the whole run's arrays, bit for bit. A sample the generated C
 refuses (an input outside the range of :mod:`hrftc_gen.symbolic.contract`, as an open-loop
-arm's angle drifting past 1e4 rad) ends the run there: what was simulated is written, with the reason.
+arm's angle drifting past 1e4 rad) ends the run there: what was simulated is written, with the
+reason.
 """
 
 from __future__ import annotations

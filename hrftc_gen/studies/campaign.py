@@ -284,7 +284,7 @@ def _axis_limits(axis: str, warmup: float, duration: float, joints: int
 
 def _base_scenario(base_name: str, joints: int, family: bool, where: str) -> Scenario:
     """A spec's base scenario for an arm of ``joints``: written for it, or, for a family (which
-    draws the pose, reference and faults: CampaignSpec.for_joints), for the A465. A grid
+    draws the pose, reference and faults: Scenario.for_joints), for the A465. A grid
     varies its base's own, so a base written for the A465 is refused on another arm."""
     try:
         return load_scenario(base_name, joints=joints)
@@ -509,8 +509,8 @@ def family_rows(config: GeneratorConfig, scenario: Scenario, truth: Truth,
     while healthy (before its fault, or at all without one), ``false_alarms`` the number of
     such alarms that began (rising edges), ``healthy_time`` the seconds it was healthy with
     the detector armed; the excitation (:mod:`hrftc_gen.studies.excitation`) of a fault over
-    the 30 ms, 50 ms and 1 s after it; the noise columns are the run's (its first levels, largest levels,
-    number of changes and the largest factor of one change); ``torque_sample_to_sample`` is the
+    the 30 ms, 50 ms and 1 s after it; the noise columns are the run's (its first levels,
+    largest levels, number of changes and the largest factor of one change); ``torque_sample_to_sample`` is the
     actuator's share over the run after the warm-up
     (:func:`~hrftc_gen.run.sim.torque_sample_to_sample`)."""
     t, Te = truth.t, truth.t[1] - truth.t[0]

@@ -178,9 +178,9 @@ class FilterOptions:
     # cheaper one (SerialArm.signature_scheme).
     signature_scheme: str = _option("auto", choices=("auto", "derivative", "sigma"))
     # How ρ̂ is kept within ``jump_slack`` of [0, 1]: "clip", each loss estimate clipped
-    # alone; "project", the estimate moved to its conditional mean given the loss at the bound
-    # it crossed (the other losses and the states with it, along P's column); "auto", the
-    # arm's (SerialArm.loss_bounds).
+    # alone; "project", the whole estimate moved to its conditional mean given the losses on
+    # the bounds they crossed (FilterStep._project_losses); "auto", the arm's
+    # (SerialArm.loss_bounds).
     loss_bounds: str = _option("auto", choices=("auto", "clip", "project"))
 
     @staticmethod
@@ -390,17 +390,21 @@ class FilterStep:
             start += size
         return scales
 
+    def _resolved(self, option: str) -> str:
+        """An option that may leave the choice to the arm, resolved: "auto" is the arm's
+        attribute of the same name."""
+        value = getattr(self.options, option)
+        return getattr(self.arm, option) if value == "auto" else value
+
     @property
     def signature_scheme(self) -> str:
         """``signature_scheme`` resolved: "auto" is the arm's cheaper scheme."""
-        scheme = self.options.signature_scheme
-        return self.arm.signature_scheme if scheme == "auto" else scheme
+        return self._resolved("signature_scheme")
 
     @property
     def loss_bounds(self) -> str:
         """``loss_bounds`` resolved: "auto" is the arm's."""
-        bounds = self.options.loss_bounds
-        return self.arm.loss_bounds if bounds == "auto" else bounds
+        return self._resolved("loss_bounds")
 
     @cached_property
     def sigma_order(self) -> list[int]:
