@@ -238,3 +238,36 @@ def test_alternating_angle_innovations_restart_the_noise_moments_when_asked(defa
     memory["witness"][2] = 0.0  # white: no restart either way
     state = np.hstack([memory[name] for name in layout])
     assert float(changed(state, np.ones(6), flip, np.eye(6))) == 0.0
+
+
+def test_a_jump_the_data_after_it_do_not_bear_out_raises_no_alarm():
+    """Replayed from the tuning seeds (tests/data/false-jump-after-noise-rise.json): 18 ms
+    after the process noise rose 43×, the angle witness's test accepts a jump of 0.74 on
+    joint 1 from a window whose information the lagging Q̂ overstates. Trusted at its window's
+    information (jump_variance = 1) the jump's residual clears 0.1 at once, an alarm at any
+    threshold calibrate would choose; trusted as half of it, the next samples take the loss
+    back before the residual reaches 0.03. Same jump, same sample: only P's entry differs."""
+    case = json.loads((Path(__file__).parent / "data" / "false-jump-after-noise-rise.json")
+                      .read_text())
+    config = load_config(CONFIGS / "angle-witness.toml")
+    peaks, jumps, variances = {}, {}, {}
+    for trust in (1.0, 2.0):
+        step = filter_step(config.plant(), "ajukf", replace(config.filter, jump_variance=trust))
+        f, n = step.function, step.n
+        state = [np.array(case["x_hat"]), np.array(case["P"]).reshape(n, n, order="F"),
+                 np.array(case["Q_hat"]).reshape(n, n, order="F"),
+                 np.array(case["R_hat"]).reshape(6, 6, order="F"), np.array(case["stats"]),
+                 np.array(case["k"])]
+        residuals = []
+        for tau, y in zip(case["tau"], case["y"]):
+            out = f(*state, tau, y)
+            if float(out[8][0]) and trust not in jumps:  # the first accepted jump of joint 1
+                jumps[trust] = (int(float(out[5])), float(out[0][6]))
+                variances[trust] = float(out[1][6, 6])
+            residuals.append(float(out[10][0]))
+            state = [np.asarray(o) for o in out[:6]]
+        peaks[trust] = max(residuals)
+    assert jumps[1.0][0] == jumps[2.0][0] and jumps[1.0][1] == pytest.approx(jumps[2.0][1])
+    assert jumps[1.0][1] > 0.7
+    assert variances[2.0] == pytest.approx(2 * variances[1.0], rel=1e-9)
+    assert peaks[1.0] > 0.1 and peaks[2.0] < 0.03, peaks

@@ -147,6 +147,10 @@ class FilterOptions:
     jump_margin: float = _option(0.1, 0.0, 10.0)  # a jump lands ρ̂ within it of [0, 1]
     # statistic by which a jump must beat an overlapping rival's
     jump_isolation: float = _option(10.0, 0.0, 1e6)
+    # A jump's losses get this many times the variance 1/J its window gives them: J is what
+    # the noise estimates say the window holds, and they lag a change of the noise, so the
+    # residual clears the threshold once the samples after the jump bear it out
+    jump_variance: float = _option(1.0, 1.0, 1e6)
     pivot_floor: float = _option(1e-14, 0.0, 1e-3, low_open=True)  # relative Cholesky floor
     gate_bound: float = _option(25.0, 1.0, 1e9)  # χ²(1) of a channel's NIS beyond which an outlier
     # Samples in a row a channel may be gated (θ, then ω channels): a loss shows first as a
@@ -787,9 +791,9 @@ class FilterStep:
         from the onset of a noise change) and no witness holds the test off. A jump corrects ρ̂
         and the block's velocities (by the part of Σ ν shown since the window began; the
         angles, which a few samples of it move by Te Σ Δω, are left to the filter), raises P's
-        entries for the losses to their variance 1/J (a positive semidefinite term keeps P
-        positive definite), and restarts the block's windows. Channels the gate left out
-        (``U`` = diag(used)) add neither evidence nor information.
+        entries for the losses to their variance, ``jump_variance``/J (a positive semidefinite
+        term keeps P positive definite), and restarts the block's windows. Channels the gate
+        left out (``U`` = diag(used)) add neither evidence nor information.
         """
         o, nx, nj = self.options, self.nx, self.nj
         sig = ca.reshape(memory["signature"], nx, nj)
@@ -890,6 +894,8 @@ class FilterStep:
         sig_new = (ca.SX.eye(nx) - Kx) @ sig_pred    # Σ after this sample's update
         jump = accept * nu
         x_new = x_new + ca.vertcat(ca.SX.zeros(nj), sig_new[w, :] @ shown, jump)
+        if o.jump_variance != 1:  # (1: the generated C as without the option)
+            var = o.jump_variance * var
         P_new = P_new + ca.diag(ca.vertcat(ca.SX.zeros(nx),
                                            accept * ca.fmax(0, var - ca.diag(P_new)[nx:])))
         packed = [ca.vec(sig_new), *new_windows, proposed * (1 - accept) * (pending + 1)]
