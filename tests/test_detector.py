@@ -260,12 +260,12 @@ def test_a_jump_the_data_after_it_do_not_bear_out_raises_no_alarm():
                  np.array(case["k"])]
         residuals = []
         for tau, y in zip(case["tau"], case["y"]):
-            out = f(*state, tau, y)
-            if float(out[8][0]) and trust not in jumps:  # the first accepted jump of joint 1
-                jumps[trust] = (int(float(out[5])), float(out[0][6]))
-                variances[trust] = float(out[1][6, 6])
-            residuals.append(float(out[10][0]))
-            state = [np.asarray(o) for o in out[:6]]
+            out = dict(zip(f.name_out(), f(*state, tau, y)))
+            if float(out["jumps"][0]) and trust not in jumps:  # the first jump of joint 1
+                jumps[trust] = (int(float(out["k_next"])), float(out["x_hat_next"][6]))
+                variances[trust] = float(out["P_next"][6, 6])
+            residuals.append(float(out["residual"][0]))
+            state = [np.asarray(o) for o in list(out.values())[:6]]
         peaks[trust] = max(residuals)
     assert jumps[1.0][0] == jumps[2.0][0] and jumps[1.0][1] == pytest.approx(jumps[2.0][1])
     assert jumps[1.0][1] > 0.7

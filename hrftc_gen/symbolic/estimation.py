@@ -894,8 +894,7 @@ class FilterStep:
         sig_new = (ca.SX.eye(nx) - Kx) @ sig_pred    # Σ after this sample's update
         jump = accept * nu
         x_new = x_new + ca.vertcat(ca.SX.zeros(nj), sig_new[w, :] @ shown, jump)
-        if o.jump_variance != 1:  # (1: the generated C as without the option)
-            var = o.jump_variance * var
+        var = o.jump_variance * var  # (CasADi folds a factor of 1: the C is as without it)
         P_new = P_new + ca.diag(ca.vertcat(ca.SX.zeros(nx),
                                            accept * ca.fmax(0, var - ca.diag(P_new)[nx:])))
         packed = [ca.vec(sig_new), *new_windows, proposed * (1 - accept) * (pending + 1)]
