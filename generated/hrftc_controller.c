@@ -317,7 +317,7 @@ int hrftc_ajukf_step(const hrftc_real x_hat[9], const hrftc_real P[81], const hr
   const casadi_real* cas_arg[8];
   casadi_real* cas_res[11];
   casadi_int cas_iw[1];
-  casadi_real cas_w[574];
+  casadi_real cas_w[575];
   hrftc_real tmp_x_hat_next[9];
   hrftc_real tmp_P_next[81];
   hrftc_real tmp_Q_hat_next[81];
@@ -626,7 +626,7 @@ int hrftc_controller_step(const hrftc_real state[422], const hrftc_real y[6], co
   const casadi_real* cas_arg[13];
   casadi_real* cas_res[24];
   casadi_int cas_iw[1];
-  casadi_real cas_w[1865];
+  casadi_real cas_w[1866];
   hrftc_real tmp_state_next[422];
   hrftc_real tmp_tau[3];
   hrftc_real tmp_x_hat[6];

@@ -138,7 +138,7 @@ class FilterOptions:
     # innovations of a filter whose Q̂ lags a fall of the noise alternate (it over-corrects),
     # those of one whose R̂ is too large drift, and the moments' long memory would take
     # seconds to follow.
-    witness_lag_restarts: bool = _option(False)
+    witness_lag_restarts: bool = _option(True)
     # the residual is ρ̂ less this many standard deviations
     residual_sigmas: float = _option(3.0, 0.0, 100.0)
     # median angle-channel NIS above which the gate's bound is scaled
